@@ -1,0 +1,5 @@
+import sys
+
+from stsoslam_offline.cli import main
+
+sys.exit(main())

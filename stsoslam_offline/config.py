@@ -1,0 +1,288 @@
+"""One nested configuration (CONVENTIONS §5): defaults in code → YAML → ``--set`` overrides.
+
+Each component receives only the section it needs (``make_motion_model(cfg.motion)``).
+Sections belong to the modules that read them; add a field to your section with a
+unit in its name where it could be ambiguous, and validate it in ``__post_init__``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import enum
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from stsoslam_offline.errors import ConfigError
+
+
+class Association(str, enum.Enum):
+    KNOWN = 'known'        # by landmark id (simulation)
+    UNKNOWN = 'unknown'    # per-particle maximum likelihood with gates
+
+
+class StfStatistic(str, enum.Enum):
+    """How STSOSLAM carries the residual statistic V of eq. 10 (ALGORITHM §3)."""
+    PER_PARTICLE_SCALAR = 'per_particle_scalar'
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    format: str = 'auto'               # key into formats.READERS, or 'auto'
+    scan_topic: str | None = None
+    odom_topic: str | None = None
+    lenient: bool = False              # skip bad records (counted and located) instead of failing
+    max_range_m: float | None = None   # clip the scanner's range_max (None: the log's)
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    use_lines: bool = True
+    use_corners: bool = True
+    min_line_points: int = 8
+    min_line_length_m: float = 0.5
+    split_threshold_m: float = 0.05            # split-and-merge distance threshold
+    breakpoint_lambda_deg: float = 10.0        # adaptive breakpoint (Borges & Aldon)
+    breakpoint_sigma_m: float = 0.03
+    range_sigma_m: float = 0.02                # per-beam range noise for line covariances
+    max_range_m: float = 30.0                  # beams further than this are not used for features
+    corner_min_angle_deg: float = 45.0         # corners only where lines meet at 45..135 deg
+    corner_max_gap_m: float = 0.3              # segment endpoints must meet within this distance
+    min_update_distance_m: float = 0.2         # GMapping-style linear update threshold
+    min_update_angle_deg: float = 10.0         # ... and angular
+    odometry: str = 'raw'                      # 'raw' | 'icp'
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    model: str = 'odometry'            # 'odometry' (real logs) | 'car' (ACFR simulator)
+    # odometry model: std of each increment component grows with the motion (Thrun's alphas)
+    alpha_trans_per_m: float = 0.05    # [m per m] translational noise from translation
+    alpha_trans_per_rad: float = 0.01  # [m per rad]
+    alpha_rot_per_m: float = 0.02      # [rad per m]
+    alpha_rot_per_rad: float = 0.05    # [rad per rad]
+    min_sigma_xy_m: float = 0.005
+    min_sigma_theta_deg: float = 0.2
+    # car model (ACFR): u = (V, G)
+    wheelbase_m: float = 4.0
+    sigma_v_mps: float = 0.3
+    sigma_g_deg: float = 3.0
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    algorithm: str = 'stsoslam'        # key into filters.FILTERS
+    num_particles: int = 30
+    resample_ess_ratio: float = 0.5    # resample when ESS < ratio * P
+    seed: int = 0
+    association: Association = Association.UNKNOWN
+    gate_reject: float = 4.0           # squared Mahalanobis distance: associate below
+    gate_augment: float = 25.0         # ... create a new landmark above; ignore in between
+    sigma_h: float = 1.7320508075688772   # Stirling step h = sqrt(3) (ALGORITHM §2)
+    cd_order: int = 1                  # CDFastSLAM moment order: 1 = DD1 (default), 2 = DD2
+    stf_forgetting: float = 0.95       # rho in eq. 10
+    stf_softening: float = 1.0         # beta >= 1
+    stf_lambda_max: float = 10.0
+    stf_statistic: StfStatistic = StfStatistic.PER_PARTICLE_SCALAR
+    stf_whiten: bool = False           # whiten residuals by R^-1/2 before the traces
+    landmark_min_seen: int = 2         # tentative until seen this many times
+    landmark_prune_missed: int = 5     # pruned when missed this many more times than seen
+
+    def __post_init__(self) -> None:
+        if self.num_particles < 1:
+            raise ConfigError(f'filter.num_particles must be >= 1, got {self.num_particles}')
+        if not 0.0 < self.resample_ess_ratio <= 1.0:
+            raise ConfigError(f'filter.resample_ess_ratio must be in (0, 1], got {self.resample_ess_ratio}')
+        if self.gate_reject > self.gate_augment:
+            raise ConfigError('filter.gate_reject must not exceed filter.gate_augment')
+        if self.cd_order not in (1, 2):
+            raise ConfigError(f'filter.cd_order must be 1 or 2, got {self.cd_order}')
+        if not 0.0 < self.stf_forgetting <= 1.0:
+            raise ConfigError(f'filter.stf_forgetting must be in (0, 1], got {self.stf_forgetting}')
+        if self.stf_softening < 1.0:
+            raise ConfigError(f'filter.stf_softening must be >= 1, got {self.stf_softening}')
+        if self.stf_lambda_max < 1.0:
+            raise ConfigError(f'filter.stf_lambda_max must be >= 1, got {self.stf_lambda_max}')
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    resolution_m: float = 0.05
+    max_range_m: float = 30.0
+    log_odds_hit: float = 0.85
+    log_odds_miss: float = -0.4
+    log_odds_clamp: float = 10.0
+    occupied_thresh: float = 0.65
+    free_thresh: float = 0.196
+    wall_height_m: float = 2.5         # walls.ply extrusion
+    render_png: bool = True
+    exports: tuple[str, ...] = ('pgm', 'png', 'geojson', 'csv', 'dxf', 'ply', 'report')
+
+    def __post_init__(self) -> None:
+        if self.resolution_m <= 0:
+            raise ConfigError(f'map.resolution_m must be > 0, got {self.resolution_m}')
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    input: InputConfig = field(default_factory=InputConfig)
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+
+
+# --------------------------------------------------------------------------- loading
+
+def to_dict(cfg: Any) -> dict:
+    """The config as plain YAML-able data (enums by value, tuples as lists)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, enum.Enum):
+            out[f.name] = v.value
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def dump_yaml(cfg: SlamConfig) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        if isinstance(value, str) and value.lower() in ('none', 'null', '~'):
+            return None
+        return _coerce(value, args[0], key)
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(',') if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key '{key}': expected a list, got {value!r}")
+        (item_tp, *_rest) = typing.get_args(tp)
+        return tuple(_coerce(v, item_tp, key) for v in value)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        try:
+            return tp(value)
+        except ValueError:
+            choices = ', '.join(repr(m.value) for m in tp)
+            raise ConfigError(f"config key '{key}': {value!r} is not one of {choices}") from None
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ('true', 'yes', '1', 'on', 'false', 'no', '0', 'off'):
+            return value.lower() in ('true', 'yes', '1', 'on')
+        raise ConfigError(f"config key '{key}': expected true/false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"config key '{key}': expected an integer, got {value!r}")
+        try:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return int(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"config key '{key}': expected an integer, got {value!r}") from None
+    if tp is float:
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"config key '{key}': expected a number, got {value!r}") from None
+    if tp is str:
+        if not isinstance(value, (str, int, float)):
+            raise ConfigError(f"config key '{key}': expected a string, got {value!r}")
+        return str(value)
+    return value
+
+
+def _build(cls: type, data: dict, prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        dotted = f'{prefix}{key}'
+        if key not in fields:
+            close = difflib.get_close_matches(str(key), list(fields), n=1)
+            hint = f"; did you mean '{prefix}{close[0]}'?" if close else ''
+            raise ConfigError(f"unknown config key '{dotted}'{hint}")
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key '{dotted}' is a section; expected a mapping")
+            kwargs[key] = _build(tp, value, dotted + '.')
+        else:
+            kwargs[key] = _coerce(value, tp, dotted)
+    return cls(**kwargs)
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def parse_override(text: str) -> dict:
+    """``'filter.num_particles=300'`` → ``{'filter': {'num_particles': 300}}`` (value parsed as YAML)."""
+    if '=' not in text:
+        raise ConfigError(f"--set needs KEY=VALUE, got {text!r}")
+    key, raw = text.split('=', 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"--set needs KEY=VALUE, got {text!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ''
+    except yaml.YAMLError:
+        value = raw
+    node: Any = value
+    for part in reversed(key.split('.')):
+        node = {part: node}
+    return node
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
+                extra: dict | None = None) -> SlamConfig:
+    """Defaults → YAML file (may set only what it changes) → ``extra`` → ``--set`` overrides."""
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding='utf-8')
+        except OSError as err:
+            raise ConfigError(f'{p}: cannot read config: {err.strerror or err}') from err
+        try:
+            loaded = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            mark = getattr(err, 'problem_mark', None)
+            where = f':{mark.line + 1}' if mark is not None else ''
+            raise ConfigError(f'{p}{where}: invalid YAML: {getattr(err, "problem", err)}') from err
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ConfigError(f'{p}: a config file must be a mapping of sections')
+        data = loaded
+    if extra:
+        data = _merge(data, extra)
+    for text in overrides:
+        data = _merge(data, parse_override(text))
+    return _build(SlamConfig, data, '')
+
+
+def replace(cfg: SlamConfig, **sections: dict) -> SlamConfig:
+    """A copy with some fields of some sections changed: ``replace(cfg, filter={'seed': 3})``."""
+    return _build(SlamConfig, _merge(to_dict(cfg), sections), '')

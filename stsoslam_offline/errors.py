@@ -1,0 +1,38 @@
+"""The project's one exception tree (CONVENTIONS §4).
+
+Every error a user can cause (bad input, bad config, unwritable output) is a
+``StsoslamError``; ``cli.main`` prints its one-line message and exits with 2.
+Anything else escaping is a bug (exit 1).
+"""
+from __future__ import annotations
+
+
+class StsoslamError(Exception):
+    """Base of every error caused by input, configuration or environment."""
+
+    def __init__(self, msg: str, *, path: str | None = None, line: int | None = None,
+                 offset: int | None = None) -> None:
+        super().__init__(msg)
+        self.path = None if path is None else str(path)
+        self.line = line
+        self.offset = offset
+
+
+class ConfigError(StsoslamError):
+    """A configuration file or override is invalid."""
+
+
+class FilterError(StsoslamError):
+    """The filter cannot continue (e.g. every particle weight is -inf)."""
+
+
+class OutputError(StsoslamError):
+    """An output cannot be written (unwritable folder, full disk, existing results)."""
+
+
+class EvaluationError(StsoslamError):
+    """A ground-truth, relations or floor-plan file is invalid or does not match the run."""
+
+
+class Interrupted(StsoslamError):
+    """The run was stopped by SIGINT/SIGTERM; outputs are left marked partial."""

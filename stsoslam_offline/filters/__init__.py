@@ -1,0 +1,1 @@
+"""Estimators, keyed by name (``FILTERS``); see ``base.SlamFilter``."""
