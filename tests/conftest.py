@@ -1,0 +1,41 @@
+"""Shared fixtures (CONVENTIONS §9)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO_ROOT.parent / 'shared' / 'data'
+
+
+def shared_data_path() -> Path | None:
+    """../shared/data beside the checkout, or None when this is a user's fresh clone."""
+    return SHARED_DATA if SHARED_DATA.is_dir() else None
+
+
+@pytest.fixture(scope='session')
+def shared_data() -> Path:
+    """The real public logs (../shared/data); skips with a reason when absent."""
+    path = shared_data_path()
+    if path is None:
+        pytest.skip(f'real-data test: {SHARED_DATA} not found beside the checkout '
+                    '(only CI and the developers have ../shared/data)')
+    return path
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture
+def write_carmen(tmp_path):
+    """Write CARMEN text lines to a file in tmp_path and return its path."""
+    def _write(lines: list[str] | str, name: str = 'log.clf') -> Path:
+        p = tmp_path / name
+        text = lines if isinstance(lines, str) else '\n'.join(lines) + '\n'
+        p.write_text(text)
+        return p
+    return _write
