@@ -255,6 +255,8 @@ class StepInfo:
     num_associated: int             # over the best particle
     num_new_landmarks: int          # over the best particle
     fading_mean: float = 1.0        # mean STF lambda over particles (1 when not STSOSLAM)
+    parents: NDArray[np.intp] | None = None   # (P,) index (before this step) each particle descends
+                                              # from: the resampling indices, or None if not resampled
 
 
 @dataclass(frozen=True, slots=True)
