@@ -1,0 +1,280 @@
+"""The ``map`` job: one log in, one finished run folder out (used by ``cli map`` and ``batch``).
+
+The folder appears under its final name only when everything in it is written:
+work happens in ``OUT.partial/`` (holding a ``PARTIAL`` marker that says why it is
+unfinished), which is renamed to ``OUT`` at the end. An interrupted or failed run
+therefore never looks complete, and a rerun redoes it.
+
+Output folder (CONVENTIONS §10, issue 4/5): ``trajectory.tum`` (best particle's path,
+one pose per scan), ``trajectory_filtered.tum`` (weighted-mean estimate),
+``odometry.tum`` (raw odometry at the scan stamps), ``landmarks.geojson`` /
+``landmarks.csv``, ``map.pgm`` + ``map.yaml``, ``map.png``, ``map.dxf``,
+``cloud.ply``, ``walls.ply``, ``uncertainty.png``, ``report.html`` / ``report.md``,
+``config.yaml`` and ``run.json``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from stsoslam_offline import __version__
+from stsoslam_offline.config import SlamConfig, dump_yaml, to_dict
+from stsoslam_offline.errors import OutputError, StsoslamError
+
+PARTIAL_MARKER = 'PARTIAL'
+COMPLETE_MARKER = 'run.json'
+
+
+def input_checksum(path: Path) -> str:
+    """sha256 over the log's bytes (a ROS 2 bag folder: over its files, by name)."""
+    h = hashlib.sha256()
+    files = sorted(p for p in path.rglob('*') if p.is_file()) if path.is_dir() else [path]
+    for f in files:
+        if path.is_dir():
+            h.update(str(f.relative_to(path)).encode())
+        with open(f, 'rb') as fh:
+            for block in iter(lambda: fh.read(1 << 20), b''):
+                h.update(block)
+    return h.hexdigest()
+
+
+def config_checksum(cfg: SlamConfig) -> str:
+    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f'.{path.name}.tmp-{os.getpid()}')
+    try:
+        with open(tmp, 'w', encoding='utf-8') as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise OutputError(f'{path}: cannot write: {err.strerror or err}') from err
+
+
+def prepare_output(out: Path, force: bool) -> Path:
+    """Check ``out`` may be written and return the fresh ``OUT.partial`` work folder."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f'{out}: exists and is not a folder')
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise OutputError(f'{out}: folder exists and is not empty (use --force to replace it)')
+    work = out.with_name(out.name + '.partial')
+    try:
+        if work.exists():
+            shutil.rmtree(work)
+        work.mkdir(parents=True)
+        (work / PARTIAL_MARKER).write_text('run started; not finished\n')
+    except OSError as err:
+        raise OutputError(f'{work}: cannot create the output folder: {err.strerror or err}') from err
+    return work
+
+
+def finish_output(work: Path, out: Path) -> None:
+    """Rename the finished work folder into place (replacing an old ``out`` under --force)."""
+    (work / PARTIAL_MARKER).unlink(missing_ok=True)
+    old = None
+    try:
+        if out.exists():
+            old = out.with_name(out.name + f'.old-{os.getpid()}')
+            os.replace(out, old)
+        os.replace(work, out)
+    except OSError as err:
+        raise OutputError(f'{out}: cannot move the finished run into place: {err.strerror or err}') from err
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def mark_partial(work: Path, reason: str) -> None:
+    try:
+        (work / PARTIAL_MARKER).write_text(f'unfinished: {reason}\n')
+    except OSError:
+        pass
+
+
+def is_complete(out: Path) -> bool:
+    return (Path(out) / COMPLETE_MARKER).is_file() and not (Path(out) / PARTIAL_MARKER).exists()
+
+
+def _pairs(log_path: Path, cfg: SlamConfig, meta_out: dict | None = None):
+    """Open the log and yield (scan, odometry pose) pairs; fills ``meta_out['metadata']`` at the end."""
+    import formats
+    from stsoslam_offline.sync import pair_scans_with_odometry
+
+    icfg = cfg.input
+    with formats.open_log(log_path, format=icfg.format, scan_topic=icfg.scan_topic,
+                          odom_topic=icfg.odom_topic, lenient=icfg.lenient) as log:
+        pairer = pair_scans_with_odometry(log.records())
+        for scan, pose in pairer:
+            if icfg.max_range_m is not None and icfg.max_range_m < scan.range_max:
+                scan = _clip_range(scan, icfg.max_range_m)
+            yield scan, pose
+        if meta_out is not None:
+            meta_out['metadata'] = log.metadata()
+            meta_out['pairing'] = getattr(pairer, 'stats', None)
+
+
+def _clip_range(scan, max_range: float):
+    import dataclasses
+    return dataclasses.replace(scan, range_max=float(max_range))
+
+
+def run_map(log_path: Path, out: Path, cfg: SlamConfig, *, force: bool = False,
+            progress: Callable[[int, float], None] | None = None,
+            should_stop: Callable[[], bool] | None = None,
+            relations: Path | None = None, groundtruth: Path | None = None,
+            floorplan: Path | None = None) -> dict:
+    """Map one log into ``out``; returns the run summary (what ``run.json`` holds).
+
+    Raises:
+        StsoslamError: bad input, bad config, unwritable output, or interruption
+            (then ``OUT.partial/PARTIAL`` says so and ``OUT`` is untouched).
+    """
+    from stsoslam_offline.pipeline import run_slam
+
+    log_path = Path(log_path)
+    out = Path(out)
+    if not log_path.exists():
+        raise StsoslamError(f'{log_path}: no such file or folder')
+    work = prepare_output(out, force)
+    t_start = time.perf_counter()
+    try:
+        summary = _run_into(work, log_path, cfg, run_slam, progress, should_stop,
+                            relations, groundtruth, floorplan)
+        summary['timings_s']['total_s'] = time.perf_counter() - t_start
+        atomic_write_text(work / 'run.json', json.dumps(summary, indent=2, default=_json_default))
+        finish_output(work, out)
+        return summary
+    except BaseException as err:  # noqa: BLE001 - the marker must say why, whatever stopped us
+        mark_partial(work, f'{type(err).__name__}: {err}')
+        raise
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, '__dataclass_fields__'):
+        import dataclasses
+        return dataclasses.asdict(o)
+    return str(o)
+
+
+def _metadata_dict(meta) -> dict:
+    if meta is None:
+        return {}
+    import dataclasses
+    d = dataclasses.asdict(meta)
+    skipped = d.pop('skipped', []) or []
+    d['skipped_count'] = getattr(meta, 'skipped_total', len(skipped))
+    d['skipped_first'] = skipped[:20]
+    return d
+
+
+def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, should_stop,
+              relations, groundtruth, floorplan) -> dict:
+    from stsoslam_offline.evaluation.trajectory import write_tum
+    from stsoslam_offline.mapping.exports import write_map_products
+    from stsoslam_offline.mapping.occupancy import OccupancyBuilder
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    checksum = input_checksum(log_path)
+    timings['checksum_s'] = time.perf_counter() - t0
+
+    meta: dict = {}
+    t0 = time.perf_counter()
+    result = run_slam(_pairs(log_path, cfg, meta), cfg, progress=progress, should_stop=should_stop)
+    timings['slam_s'] = time.perf_counter() - t0
+    timings.update({f'slam.{k}': v for k, v in result.timings_s.items()})
+
+    # Second pass over the log for the occupancy grid and the point cloud: streaming keeps
+    # memory flat (no scan is kept from the first pass).
+    t0 = time.perf_counter()
+    builder = OccupancyBuilder(cfg.map)
+    poses = result.best_trajectory.poses
+    cloud_cap = 2_000_000
+    cloud: list[np.ndarray] = []
+    n_cloud = 0
+    from stsoslam_offline import geometry
+    for i, (scan, _pose) in enumerate(_pairs(log_path, cfg)):
+        if should_stop is not None and should_stop():
+            from stsoslam_offline.errors import Interrupted
+            raise Interrupted('interrupted while rendering the map')
+        if i >= len(poses):
+            break
+        builder.add(scan, poses[i])
+        if n_cloud < cloud_cap:
+            pts = geometry.transform_points(poses[i], scan.points('robot'))
+            cloud.append(pts)
+            n_cloud += len(pts)
+    grid = builder.grid()
+    scan_points = np.concatenate(cloud) if cloud else np.zeros((0, 2))
+    timings['render_s'] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    write_tum(work / 'trajectory.tum', result.best_trajectory)
+    write_tum(work / 'trajectory_filtered.tum', result.trajectory)
+    write_tum(work / 'odometry.tum', result.odometry)
+    (work / 'config.yaml').write_text(dump_yaml(cfg))
+    np.savez_compressed(work / 'diagnostics.npz', update_stamps=result.update_stamps,
+                        ess=result.ess, fading=result.fading, pose_std=result.pose_std,
+                        stamps=result.trajectory.stamps)
+    summary = {
+        'tool': 'stsoslam-offline', 'version': __version__,
+        'python': platform.python_version(), 'numpy': np.__version__,
+        'input': {'path': str(log_path), 'sha256': checksum, **_metadata_dict(meta.get('metadata'))},
+        'pairing': meta.get('pairing'),
+        'algorithm': cfg.filter.algorithm, 'particles': cfg.filter.num_particles,
+        'seed': cfg.filter.seed, 'odometry_mode': cfg.frontend.odometry,
+        'config': to_dict(cfg), 'config_sha256': config_checksum(cfg),
+        'counts': result.counts,
+        'degenerate_stretches': [list(s) for s in result.degenerate],
+        'timings_s': timings,
+        'trajectory': 'best particle path (trajectory.tum); weighted mean in trajectory_filtered.tum',
+    }
+    if relations is not None:
+        from stsoslam_offline.evaluation.relations import evaluate_relations
+        summary['relations'] = evaluate_relations(result.best_trajectory, Path(relations))
+    if groundtruth is not None:
+        from stsoslam_offline.evaluation.trajectory import evaluate_groundtruth, read_tum
+        summary['groundtruth'] = evaluate_groundtruth(result.best_trajectory, read_tum(Path(groundtruth)))
+    write_map_products(work, result, grid, cfg.map, scan_points=scan_points)
+    if floorplan is not None:
+        from stsoslam_offline.evaluation.floorplan import check_run_folder, write_check_outputs
+        report = check_run_folder(work, Path(floorplan))
+        write_check_outputs(work, report)
+        summary['distance_checks'] = report.to_dict() if hasattr(report, 'to_dict') else report
+    timings['export_s'] = time.perf_counter() - t0
+    _write_report(work, summary, result)
+    return summary
+
+
+def _write_report(work: Path, summary: dict, result) -> None:
+    from stsoslam_offline.plotting import plot_uncertainty
+    from stsoslam_offline.report import write_report
+
+    images = {}
+    if (work / 'map.png').exists():
+        images['map'] = work / 'map.png'
+    unc = work / 'uncertainty.png'
+    plot_uncertainty(unc, result.trajectory.stamps, result.pose_std, result.update_stamps,
+                     result.ess, result.fading, result.degenerate)
+    images['uncertainty'] = unc
+    if (work / 'floorplan_overlay.png').exists():
+        images['floorplan'] = work / 'floorplan_overlay.png'
+    write_report(work, summary, images)

@@ -1,0 +1,234 @@
+"""One SLAM run over a stream of scans paired with odometry: no files, no prints.
+
+``run_slam`` drives the chain of CONVENTIONS §1: paired (scan, odometry pose) →
+optional ICP refinement of the odometry → GMapping-style update thresholds →
+front end (lines, corners) → ``filter.step`` → a pose for every scan.
+
+Trajectories:
+- ``SlamResult.best_trajectory`` is the highest-weight particle's own path, traced
+  back through the resampling ancestry (``StepInfo.parents``). It is the path the
+  exported map was built along, so it is what ``trajectory.tum`` holds.
+- ``SlamResult.trajectory`` is the filtered estimate (weighted mean pose at each
+  update, circular mean for θ — ALGORITHM §4).
+Scans between filter updates get the pose of the last update composed with the
+(raw or ICP-refined) odometry since then, so every scan of the log has a pose.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stsoslam_offline import geometry
+from stsoslam_offline.config import SlamConfig
+from stsoslam_offline.errors import ConfigError, Interrupted
+from stsoslam_offline.types import (
+    ControlInput, LandmarkObservations, MapLandmarks, Scan, SlamResult, Trajectory,
+)
+
+ProgressFn = Callable[[int, float], None]     # (scans done, stamp)
+
+
+@dataclass
+class _Timer:
+    totals: dict = field(default_factory=dict)
+
+    def add(self, key: str, seconds: float) -> None:
+        self.totals[key] = self.totals.get(key, 0.0) + seconds
+
+
+def _merge_stretches(stamps: list[float], flags: list[bool], min_duration_s: float
+                     ) -> list[tuple[float, float]]:
+    """Consecutive flagged updates → (t_start, t_end) stretches lasting at least ``min_duration_s``."""
+    out: list[tuple[float, float]] = []
+    start = None
+    prev = None
+    for t, f in zip(stamps, flags):
+        if f and start is None:
+            start = t
+        if not f and start is not None:
+            if prev - start >= min_duration_s:
+                out.append((start, prev))
+            start = None
+        prev = t
+    if start is not None and prev is not None and prev - start >= min_duration_s:
+        out.append((start, prev))
+    return out
+
+
+def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig, *,
+             progress: ProgressFn | None = None,
+             should_stop: Callable[[], bool] | None = None) -> SlamResult:
+    """Run the configured filter over (scan, odometry pose) pairs in time order.
+
+    Args:
+        pairs: each scan with the raw odometry pose interpolated at its stamp
+            (``sync.pair_scans_with_odometry``).
+        cfg: the effective configuration.
+        progress: called now and then with (scans processed, current stamp).
+        should_stop: polled once per scan; True raises ``Interrupted``.
+    Returns:
+        The SlamResult: one pose per scan, the best particle's map, diagnostics.
+    Raises:
+        ConfigError: unknown algorithm or odometry mode.
+        Interrupted: ``should_stop`` returned True.
+    """
+    from stsoslam_offline.filters import FILTERS, best_particle_landmarks, make_filter
+    from stsoslam_offline.frontend.degeneracy import degenerate_directions
+    from stsoslam_offline.frontend.extract import extract_observations
+    from stsoslam_offline.models.motion import make_motion_model
+
+    fcfg = cfg.frontend
+    if cfg.filter.algorithm not in FILTERS:
+        raise ConfigError(f"unknown algorithm '{cfg.filter.algorithm}'; choose from "
+                          + ', '.join(sorted(FILTERS)))
+    if fcfg.odometry not in ('raw', 'icp'):
+        raise ConfigError(f"frontend.odometry must be 'raw' or 'icp', got '{fcfg.odometry}'")
+    icp = None
+    if fcfg.odometry == 'icp':
+        from stsoslam_offline.frontend.scanmatch import IcpOdometry
+        icp = IcpOdometry(fcfg)
+
+    slam = make_filter(cfg.filter, make_motion_model(cfg.motion))
+    rng = np.random.default_rng(cfg.filter.seed)
+    timer = _Timer()
+    min_d = fcfg.min_update_distance_m
+    min_a = math.radians(fcfg.min_update_angle_deg)
+
+    scan_stamps: list[float] = []
+    scan_odom: list[NDArray] = []          # odometry used for control (raw or ICP) at each scan
+    raw_odom: list[NDArray] = []
+    scan_update: list[int] = []            # index of the latest update at or before each scan
+    upd_stamps: list[float] = []
+    upd_odom: list[NDArray] = []
+    upd_mean: list[NDArray] = []
+    upd_poses: list[NDArray] = []          # (P, 3) per update, for the ancestry trace
+    upd_parents: list[NDArray | None] = []
+    ess: list[float] = []
+    fading: list[float] = []
+    pose_std_upd: list[float] = []
+    degenerate_flags: list[bool] = []
+    n_obs = n_lines = n_corners = 0
+    state = None
+    last_odom = None
+    last_stamp = None
+    t_iter = time.perf_counter()
+
+    for i, (scan, odom_pose) in enumerate(pairs):
+        timer.add('read_sync_s', time.perf_counter() - t_iter)
+        if should_stop is not None and should_stop():
+            raise Interrupted('interrupted: the run was stopped before the end of the log')
+        odom_pose = np.asarray(odom_pose, float)
+        raw_odom.append(odom_pose)
+        if icp is not None:
+            t0 = time.perf_counter()
+            odom_pose = np.asarray(icp.update(scan, odom_pose), float)
+            timer.add('scan_matching_s', time.perf_counter() - t0)
+        scan_stamps.append(scan.stamp)
+        scan_odom.append(odom_pose)
+
+        if state is None:
+            state = slam.initial_state(cfg.filter.num_particles, np.zeros(3))
+            do_update, u = True, None
+        else:
+            d = geometry.between(last_odom, odom_pose)
+            do_update = math.hypot(d[0], d[1]) >= min_d or abs(d[2]) >= min_a
+            u = d
+        if do_update:
+            t0 = time.perf_counter()
+            obs = extract_observations(scan, fcfg)
+            timer.add('extraction_s', time.perf_counter() - t0)
+            n_obs += obs.count
+            n_lines += int((obs.kind == 1).sum())
+            n_corners += int((obs.kind == 0).sum())
+            t0 = time.perf_counter()
+            if u is None:
+                # First scan: the map starts at the robot's first pose; fold in the first
+                # observations with zero motion so the first landmarks exist.
+                u = np.zeros(3)
+            dt = 0.0 if last_stamp is None else max(scan.stamp - last_stamp, 0.0)
+            state, info = slam.step(state, ControlInput(u, dt), obs, rng)
+            timer.add('filter_s', time.perf_counter() - t0)
+            degenerate_flags.append(bool(degenerate_directions(obs).degenerate))
+            mean = slam.estimate(state)
+            upd_stamps.append(scan.stamp)
+            upd_odom.append(odom_pose)
+            upd_mean.append(mean)
+            upd_poses.append(state.poses.copy())
+            upd_parents.append(None if info.parents is None else np.asarray(info.parents))
+            ess.append(info.ess)
+            fading.append(info.fading_mean)
+            w = np.exp(state.log_weights)
+            pos = state.poses[:, :2]
+            mu = w @ pos
+            pose_std_upd.append(float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))))
+            last_odom = odom_pose
+            last_stamp = scan.stamp
+        scan_update.append(len(upd_stamps) - 1)
+        if progress is not None and (i % 50 == 0):
+            progress(i + 1, scan.stamp)
+        t_iter = time.perf_counter()
+
+    if state is None:
+        raise ConfigError('the log has no scans paired with odometry: nothing to map')
+
+    t0 = time.perf_counter()
+    best = int(np.argmax(state.log_weights))
+    best_path = _trace_ancestry(upd_poses, upd_parents, best)          # (U, 3)
+    su = np.asarray(scan_update)
+    odom_arr = np.asarray(scan_odom)
+    rel = geometry.between(np.asarray(upd_odom)[su], odom_arr)          # odometry since the update
+    best_traj = geometry.compose(best_path[su], rel)
+    mean_traj = geometry.compose(np.asarray(upd_mean)[su], rel)
+    stamps = np.asarray(scan_stamps)
+    landmarks: MapLandmarks = best_particle_landmarks(state)
+    timer.add('trajectory_s', time.perf_counter() - t0)
+
+    degenerate = _merge_stretches(upd_stamps, degenerate_flags, min_duration_s=2.0)
+    counts = {
+        'scans': len(scan_stamps), 'updates': len(upd_stamps), 'observations': n_obs,
+        'line_observations': n_lines, 'corner_observations': n_corners,
+        'landmarks': len(landmarks), 'particles': cfg.filter.num_particles,
+        'resamples': int(sum(p is not None for p in upd_parents)),
+        'degenerate_updates': int(sum(degenerate_flags)),
+    }
+    return SlamResult(
+        trajectory=Trajectory(stamps, mean_traj),
+        best_trajectory=Trajectory(stamps, best_traj),
+        odometry=Trajectory(stamps, np.asarray(raw_odom)),
+        landmarks=landmarks,
+        ess=np.asarray(ess), fading=np.asarray(fading), update_stamps=np.asarray(upd_stamps),
+        pose_std=np.asarray(pose_std_upd)[su],
+        degenerate=degenerate, counts=counts, timings_s=dict(timer.totals))
+
+
+def _trace_ancestry(poses: list[NDArray], parents: list[NDArray | None], last: int) -> NDArray:
+    """The path of particle ``last`` through the updates, following resampling parents back.
+
+    ``parents[k][j]`` is the particle index before update k that particle j after it
+    descends from (None: no resampling, identity).
+    """
+    U = len(poses)
+    out = np.empty((U, 3))
+    j = last
+    for k in range(U - 1, -1, -1):
+        out[k] = poses[k][j]
+        p = parents[k]
+        if p is not None:
+            j = int(p[j])
+    return out
+
+
+def iter_with_stop(it: Iterable, should_stop: Callable[[], bool]) -> Iterator:
+    """Pass items through until ``should_stop()`` — for streams consumed outside run_slam."""
+    for item in it:
+        if should_stop():
+            raise Interrupted('interrupted')
+        yield item
+
+
+__all__ = ['run_slam', 'LandmarkObservations']
