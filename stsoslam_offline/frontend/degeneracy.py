@@ -1,0 +1,114 @@
+"""Does one scan's geometry pin the robot down? (long featureless tunnels see only parallel walls)
+
+The Fisher information of the observations about the robot pose (x, y, theta), evaluated at the
+robot (all observations are robot-frame), is
+
+    I = sum_j H_j^T R_j^-1 H_j
+
+with, for a line (rho, alpha) seen from the robot (ALGORITHM §5, rho' = rho - (x cos a + y sin a),
+alpha' = alpha - theta):     H = [[-cos a, -sin a, 0], [0, 0, -1]]
+and for a point (range r, bearing b):
+                             H = [[-cos b, -sin b, 0], [sin b / r, -cos b / r, -1]].
+
+The position information with the heading marginalised is the Schur complement
+I_xy - I_xt I_tt^-1 I_tx (2x2). Its eigenvector with the smallest eigenvalue lambda_min is the
+weakest direction, and sigma_weak = 1 / sqrt(lambda_min) is the best 1-sigma position accuracy the
+scan alone could give along it. A scan is *degenerate* when sigma_weak exceeds
+``FrontendConfig.degeneracy_max_sigma_m`` (default 0.5 m): e.g. two tunnel walls 1 deg off
+parallel with sigma_rho = 2 cm give sigma_along ~ 1.6 m -> degenerate; a single corner
+(sigma ~ 3 cm) or a cross wall makes it well constrained. When a travel direction is given,
+``sigma_along_travel_m`` (marginal std along it) decides instead, so that a corridor only seen
+side-on while turning on the spot is not flagged.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from stsoslam_offline.types import LandmarkKind, LandmarkObservations
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class DegeneracyInfo:
+    """Result of ``degenerate_directions`` (robot frame).
+
+    Attributes:
+        degenerate: the observations leave a direction (or the travel direction) unconstrained.
+        info_xy: (2, 2) position information, heading marginalised [1/m^2].
+        eigenvalues: (2,) ascending eigenvalues of ``info_xy``.
+        weak_direction: (2,) unit eigenvector of the smallest eigenvalue.
+        sigma_weak_m: 1/sqrt(lambda_min) [m] (inf when singular).
+        sigma_along_travel_m: marginal std along the travel direction [m], None without one.
+        threshold_m: the threshold used.
+    """
+    degenerate: bool
+    info_xy: F64
+    eigenvalues: F64
+    weak_direction: F64
+    sigma_weak_m: float
+    sigma_along_travel_m: float | None
+    threshold_m: float
+
+
+def information_matrix(obs: LandmarkObservations) -> F64:
+    """(3, 3) Fisher information of ``obs`` about the robot pose (x, y, theta) at the robot."""
+    M = obs.count
+    if M == 0:
+        return np.zeros((3, 3))
+    H = np.zeros((M, 2, 3))
+    line = obs.kind == LandmarkKind.LINE
+    a = obs.z[:, 1]
+    ca, sa = np.cos(a), np.sin(a)
+    H[:, 0, 0] = -ca
+    H[:, 0, 1] = -sa
+    H[:, 1, 2] = -1.0
+    pt = ~line
+    if pt.any():
+        r = np.maximum(obs.z[pt, 0], 1e-6)
+        H[pt, 1, 0] = sa[pt] / r
+        H[pt, 1, 1] = -ca[pt] / r
+    Rinv = np.linalg.inv(obs.R)
+    return np.einsum('mki,mkl,mlj->ij', H, Rinv, H)
+
+
+def degenerate_directions(obs: LandmarkObservations, travel_direction: ArrayLike | None = None,
+                          max_sigma_m: float = 0.5) -> DegeneracyInfo:
+    """Whether the scan's observations constrain the robot position (see the module docstring).
+
+    Args:
+        obs: one scan's observations (robot frame), e.g. ``extract_observations``.
+        travel_direction: (2,) robot-frame direction of motion (any length; (1, 0) for a robot
+            driving forward), or None to test the weakest direction.
+        max_sigma_m: threshold on the 1-sigma accuracy [m] (``FrontendConfig.degeneracy_max_sigma_m``).
+    Returns:
+        ``DegeneracyInfo``.
+    """
+    I = information_matrix(obs)
+    itt = I[2, 2]
+    if itt > 1e-12:
+        Ixy = I[:2, :2] - np.outer(I[:2, 2], I[2, :2]) / itt
+    else:
+        Ixy = I[:2, :2]
+    Ixy = 0.5 * (Ixy + Ixy.T)
+    w, v = np.linalg.eigh(Ixy)
+    w = np.maximum(w, 0.0)
+    lam_min = float(w[0])
+    sigma_weak = float(1.0 / np.sqrt(lam_min)) if lam_min > 1e-12 else float('inf')
+    sigma_travel = None
+    if travel_direction is not None:
+        u = np.asarray(travel_direction, float)
+        nu = float(np.hypot(u[0], u[1]))
+        if nu > 0:
+            u = u / nu
+            proj = (v.T @ u) ** 2                   # (2,) weights on the eigen-directions
+            with np.errstate(divide='ignore', invalid='ignore'):
+                var = np.where(proj > 1e-12, proj / np.where(w > 1e-12, w, 0.0), 0.0)
+            sigma_travel = float(np.sqrt(var.sum())) if np.all(np.isfinite(var)) else float('inf')
+    decisive = sigma_travel if sigma_travel is not None else sigma_weak
+    return DegeneracyInfo(degenerate=bool(decisive > max_sigma_m), info_xy=Ixy, eigenvalues=w,
+                          weak_direction=v[:, 0].copy(), sigma_weak_m=sigma_weak,
+                          sigma_along_travel_m=sigma_travel, threshold_m=float(max_sigma_m))

@@ -1,0 +1,113 @@
+"""Scan -> landmark observations (lines and corners) in the robot frame.
+
+``extract_features`` returns the full detail (segments, fits, corners) for debugging and
+plots; ``extract_observations`` packs it into the ``LandmarkObservations`` the filters take:
+LINE rows first (z = (rho, alpha), rho >= 0, Hessian normal form relative to the robot
+origin; ALGORITHM §5), then POINT rows (corners, z = (range, bearing)). Observation
+covariances are the fitted ones plus the floors of ``FrontendConfig`` (see config.py).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from stsoslam_offline.config import FrontendConfig
+from stsoslam_offline.frontend.corners import Corners, extract_corners
+from stsoslam_offline.frontend.lines import LineSegments, lines_flat, split_by_scan
+from stsoslam_offline.types import LandmarkKind, LandmarkObservations, Scan
+
+
+@dataclass(frozen=True, slots=True)
+class Features:
+    """Everything extracted from one scan (robot frame)."""
+    stamp: float
+    lines: LineSegments
+    corners: Corners
+
+
+def extract_features(scan: Scan, cfg: FrontendConfig) -> Features:
+    """Lines (if ``cfg.use_lines`` or corners are wanted) and corners (if ``cfg.use_corners``).
+
+    Args:
+        scan: one scan; ``scan.sensor_pose`` maps it into the robot frame.
+        cfg: the front-end section of the config.
+    Returns:
+        ``Features`` with all segments (even when ``use_lines`` is off, since corners need them).
+    """
+    return extract_features_batch([scan], cfg)[0]
+
+
+def extract_features_batch(scans: Sequence[Scan], cfg: FrontendConfig) -> list[Features]:
+    """``extract_features`` for a batch of scans (identical results, ~5-10x faster per scan).
+
+    The front end does not depend on the filter state, so a pipeline can extract a few hundred
+    scans at a time; numpy's per-call overhead is then shared by the whole batch.
+    """
+    n = len(scans)
+    if not (cfg.use_lines or cfg.use_corners) or n == 0:
+        return [Features(s.stamp, LineSegments.empty(), Corners.empty()) for s in scans]
+    lines, sid = lines_flat(scans, cfg)
+    per_scan = split_by_scan(lines, sid, n)
+    if cfg.use_corners and len(lines) > 1:
+        c = extract_corners(lines, cfg, scan_of_line=sid)
+        csid = sid[c.lines[:, 0]] if len(c) else np.zeros(0, np.int64)
+        ccuts = np.searchsorted(csid, np.arange(n + 1))
+        lcuts = np.searchsorted(sid, np.arange(n + 1))
+        corners = []
+        for k in range(n):
+            a, b = ccuts[k], ccuts[k + 1]
+            if b > a:
+                corners.append(Corners(c.xy[a:b], c.cov_xy[a:b], c.z[a:b], c.R[a:b],
+                                       c.lines[a:b] - lcuts[k], c.angle[a:b]))
+            else:
+                corners.append(Corners.empty())
+    else:
+        corners = [Corners.empty()] * n
+    return [Features(s.stamp, l, c) for s, l, c in zip(scans, per_scan, corners)]
+
+
+def features_to_observations(feat: Features, cfg: FrontendConfig) -> LandmarkObservations:
+    """Pack ``Features`` into ``LandmarkObservations`` (noise floors added, ids = -1)."""
+    L = len(feat.lines) if cfg.use_lines else 0
+    C = len(feat.corners) if cfg.use_corners else 0
+    M = L + C
+    z = np.empty((M, 2))
+    R = np.zeros((M, 2, 2))
+    kind = np.empty(M, np.int8)
+    ends = np.full((M, 2, 2), np.nan)
+    if L:
+        z[:L, 0] = feat.lines.rho
+        z[:L, 1] = feat.lines.alpha
+        R[:L] = feat.lines.cov
+        R[:L, 0, 0] += cfg.line_rho_floor_m ** 2
+        R[:L, 1, 1] += np.deg2rad(cfg.line_alpha_floor_deg) ** 2
+        kind[:L] = LandmarkKind.LINE
+        ends[:L] = feat.lines.endpoints
+    if C:
+        z[L:] = feat.corners.z
+        R[L:] = feat.corners.R
+        R[L:, 0, 0] += cfg.corner_range_floor_m ** 2
+        R[L:, 1, 1] += np.deg2rad(cfg.corner_bearing_floor_deg) ** 2
+        kind[L:] = LandmarkKind.POINT
+    return LandmarkObservations(stamp=feat.stamp, z=z, R=R, kind=kind,
+                                ids=np.full(M, -1, np.int64), endpoints=ends)
+
+
+def extract_observations(scan: Scan, cfg: FrontendConfig) -> LandmarkObservations:
+    """Line and corner observations of one scan in the robot frame (see the module docstring).
+
+    Args:
+        scan: one scan.
+        cfg: the front-end section of the config.
+    Returns:
+        (M,) observations: LINE rows (rho [m] >= 0, alpha [rad]) with ``endpoints`` (2, 2)
+        [m], then POINT rows (range [m], bearing [rad]) with NaN endpoints; ``R`` (M, 2, 2).
+    """
+    return features_to_observations(extract_features(scan, cfg), cfg)
+
+
+def extract_observations_batch(scans: Sequence[Scan], cfg: FrontendConfig) -> list[LandmarkObservations]:
+    """``extract_observations`` for a batch of scans (identical results, much faster per scan)."""
+    return [features_to_observations(f, cfg) for f in extract_features_batch(scans, cfg)]
