@@ -137,6 +137,12 @@ class FilterConfig:
     stf_whiten: bool = False           # whiten residuals by R^-1/2 before the traces
     landmark_min_seen: int = 2         # tentative until seen this many times
     landmark_prune_missed: int = 5     # pruned when missed this many more times than seen
+    landmark_capacity: int = 16        # initial landmark slots per particle (grows by doubling)
+    association_candidates: int = 3    # nearest landmarks per observation given the full Mahalanobis test
+    line_extent_gap_m: float = 1.0     # a line observation must overlap the landmark's extent within this
+    line_min_rho_sigmas: float = 3.0   # lines passing within this many std of the robot are not associated
+    sensor_max_range_m: float | None = None  # for the landmark life cycle (None: never prune)
+    sensor_fov_deg: float = 360.0      # field of view for 'expected in view' (pruning)
 
     def __post_init__(self) -> None:
         if self.num_particles < 1:
@@ -153,6 +159,16 @@ class FilterConfig:
             raise ConfigError(f'filter.stf_softening must be >= 1, got {self.stf_softening}')
         if self.stf_lambda_max < 1.0:
             raise ConfigError(f'filter.stf_lambda_max must be >= 1, got {self.stf_lambda_max}')
+        if self.landmark_capacity < 1:
+            raise ConfigError(f'filter.landmark_capacity must be >= 1, got {self.landmark_capacity}')
+        if self.association_candidates < 1:
+            raise ConfigError(f'filter.association_candidates must be >= 1, got {self.association_candidates}')
+        if self.sigma_h <= 0:
+            raise ConfigError(f'filter.sigma_h must be > 0, got {self.sigma_h}')
+        if self.sensor_max_range_m is not None and self.sensor_max_range_m <= 0:
+            raise ConfigError(f'filter.sensor_max_range_m must be > 0, got {self.sensor_max_range_m}')
+        if not 0.0 < self.sensor_fov_deg <= 360.0:
+            raise ConfigError(f'filter.sensor_fov_deg must be in (0, 360], got {self.sensor_fov_deg}')
 
 
 @dataclass(frozen=True)

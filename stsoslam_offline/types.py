@@ -240,6 +240,7 @@ class FilterState:
     landmarks: LandmarkSet
     step: int = 0
     stf_v: F64 | None = None    # (P,) STSOSLAM's per-observation residual statistic v_t (§3)
+    pose_sqrt: F64 | None = None  # (P, 3, 3) lower square-root factor of pose_covs (sigma-point filters)
 
     @property
     def num_particles(self) -> int:

@@ -22,3 +22,44 @@ constructor ``Cls(filter_cfg, motion_model, observation_models=None)``; ``make_f
 ``filter_cfg.algorithm``. Association: ``FilterConfig.association == KNOWN`` uses
 ``obs.ids`` (>= 0), ``UNKNOWN`` per-particle maximum likelihood with gates.
 """
+from __future__ import annotations
+
+from stsoslam_offline.config import FilterConfig
+from stsoslam_offline.errors import ConfigError
+from stsoslam_offline.filters.base import SlamFilter
+from stsoslam_offline.filters.cdfastslam import CDFastSLAM
+from stsoslam_offline.filters.fastslam1 import FastSLAM1
+from stsoslam_offline.filters.fastslam2 import FastSLAM2
+from stsoslam_offline.filters.framework import ParticleFilter
+from stsoslam_offline.filters.landmarks import best_particle_landmarks
+from stsoslam_offline.filters.stsoslam import STSOSLAM
+
+FILTERS: dict[str, type[ParticleFilter]] = {
+    'fastslam1': FastSLAM1,
+    'fastslam2': FastSLAM2,
+    'cdfastslam': CDFastSLAM,
+    'stsoslam': STSOSLAM,
+}
+
+
+def make_filter(filter_cfg: FilterConfig, motion_model, observation_models: dict | None = None
+                ) -> SlamFilter:
+    """The estimator named by ``filter_cfg.algorithm``.
+
+    Args:
+        filter_cfg: the ``filter`` config section.
+        motion_model: from ``models.motion.make_motion_model(cfg.motion)``.
+        observation_models: {LandmarkKind: model}; default range-bearing points and Hessian lines.
+    Raises:
+        ConfigError: unknown algorithm name.
+    """
+    try:
+        cls = FILTERS[filter_cfg.algorithm]
+    except KeyError:
+        raise ConfigError(f"filter.algorithm: unknown {filter_cfg.algorithm!r}; choose from "
+                          f"{', '.join(FILTERS)}") from None
+    return cls(filter_cfg, motion_model, observation_models)
+
+
+__all__ = ['FILTERS', 'make_filter', 'best_particle_landmarks', 'FastSLAM1', 'FastSLAM2',
+           'CDFastSLAM', 'STSOSLAM']

@@ -1,0 +1,88 @@
+"""FastSLAM 2.0: EKF proposal and EKF landmarks with analytic Jacobians.
+
+M. Montemerlo, S. Thrun, D. Koller, B. Wegbreit, "FastSLAM 2.0: An improved particle filtering
+algorithm for simultaneous localization and mapping that provably converges", IJCAI 2003; the
+comparison baseline of Dai, Li, Wang, Liang, "A novel STSOSLAM algorithm based on strong tracking
+second order central difference Kalman filter", Robotics and Autonomous Systems 116 (2019) 114–125
+(ALGORITHM §1, §4 with first-order Taylor linearisation in place of sigma points).
+
+Implements, in the paper's numbering: the prediction (eqs. 14–16 as x̄ = f(x, u),
+P = F_x P F_xᵀ + F_v Q F_vᵀ, applied every control step as Bailey's code does), the proposal
+update (eqs. 27–29 with S = H_x P H_xᵀ + H_m Σ H_mᵀ + R, K = P H_xᵀ S⁻¹), the importance weight
+before each update (eq. 36, L = S), sampling (§4 step 4), EKF landmark update (eqs. 30–35 with
+Jacobians) and initialisation Σ = G_z R G_zᵀ.
+Symbols: Q control noise (paper's Q), R observation noise (paper's R), P pose covariance,
+Σ landmark covariance, H_x/H_m observation Jacobians wrt pose/landmark.
+Covariance updates use the Joseph form so P and Σ stay symmetric positive semi-definite; the
+proposal is sampled with a semi-definite closed-form Cholesky (P may be rank 2 with the car model).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from stsoslam_offline.filters.framework import ParticleFilter, _wrap
+from stsoslam_offline.filters.sigma_points import inv2, psd_sqrt3, sym
+from stsoslam_offline.types import ControlInput
+
+_T = np.swapaxes
+
+
+class FastSLAM2(ParticleFilter):
+    """FastSLAM 2.0 (EKF proposal, EKF landmarks)."""
+
+    name = 'fastslam2'
+    sqrt_form = False
+
+    def _predict(self, poses, P, u: ControlInput, rng):
+        x = self.motion.f(poses, u.u, None, u.dt)
+        Fx = self.motion.jac_state(poses, u.u, u.dt)
+        Fv = self.motion.jac_noise(poses, u.u, u.dt)
+        Q = self.motion.Q(u.u, u.dt)
+        return x, sym(Fx @ P @ _T(Fx, -1, -2) + Fv @ Q @ _T(Fv, -1, -2))
+
+    def _innovation(self, xbar, P, mu, Sig, model):
+        zh = model.h(xbar, mu)
+        Hx = model.jac_pose(xbar, mu)
+        Hm = model.jac_landmark(xbar, mu)
+        return zh, Hx @ P @ _T(Hx, -1, -2), Hm @ Sig @ _T(Hm, -1, -2)
+
+    def _proposal_update(self, xbar, P, mu, Sig, z, R, model):
+        zh = model.h(xbar, mu)
+        Hx = model.jac_pose(xbar, mu)
+        Hm = model.jac_landmark(xbar, mu)
+        Rm = Hm @ Sig @ _T(Hm, -1, -2) + R                                 # landmark + sensor part
+        PHt = P @ _T(Hx, -1, -2)
+        S = Hx @ PHt + Rm
+        Sinv, _ = inv2(S)
+        K = PHt @ Sinv                                                      # eq. 27
+        nu = z - zh
+        nu[..., 1] = _wrap(nu[..., 1])
+        x = xbar + np.einsum('...ij,...j->...i', K, nu)                     # eq. 28
+        x[..., 2] = _wrap(x[..., 2])
+        IKH = np.eye(3) - K @ Hx
+        P_new = IKH @ P @ _T(IKH, -1, -2) + K @ Rm @ _T(K, -1, -2)          # eq. 29 (Joseph form)
+        return x, sym(P_new), zh, S
+
+    def _sample(self, xbar, P, rng):
+        xi = rng.standard_normal(xbar.shape)
+        x = xbar + np.einsum('...ij,...j->...i', psd_sqrt3(sym(P)), xi)
+        x[..., 2] = _wrap(x[..., 2])
+        return x
+
+    def _landmark_update(self, pose, mu, Sig, z, R, model):
+        zh = model.h(pose, mu)
+        Hm = model.jac_landmark(pose, mu)
+        SHt = Sig @ _T(Hm, -1, -2)
+        S = Hm @ SHt + R
+        Sinv, _ = inv2(S)
+        K = SHt @ Sinv
+        nu = z - zh
+        nu[..., 1] = _wrap(nu[..., 1])
+        mu_new = model.wrap_landmark(mu + np.einsum('...ij,...j->...i', K, nu))
+        IKH = np.eye(2) - K @ Hm
+        Sig_new = IKH @ Sig @ _T(IKH, -1, -2) + K @ R @ _T(K, -1, -2)
+        return mu_new, sym(Sig_new), zh, S
+
+    def _landmark_init(self, pose, z, R, model):
+        Gz = model.jac_g_z(pose, z, normalise=False)
+        return model.g(pose, z, normalise=False), sym(Gz @ R @ _T(Gz, -1, -2))

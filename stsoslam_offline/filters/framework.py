@@ -1,0 +1,544 @@
+"""The Rao-Blackwellised particle-filter framework the four estimators share (ALGORITHM §1, §4).
+
+One step, for all particles at once (P particles, M observations):
+
+1. predict the pose mean and its uncertainty from the control (filter-specific; FastSLAM 1.0
+   samples here). Steps without observations stop here: the particle keeps the predicted
+   mean and the accumulated uncertainty, as Bailey's FastSLAM 2.0 does, so the proposal at the
+   next observation step sees the whole motion since the last sample.
+2. associate (known by id, or per-particle maximum likelihood, ``association.py``);
+3. STSOSLAM only: strong-tracking fading of the predicted uncertainty (§3);
+4. proposal update with the confirmed landmarks, observation after observation (the loop over
+   observations is sequential by the algorithm: each one uses the pose posterior updated by the
+   earlier ones, §4 step 3) — with the importance weight of each factor taken before its update
+   (eq. 36);
+5. sample the pose from the proposal, set its uncertainty to zero (§4 steps 1, 4);
+6. landmark updates with the sampled pose, batched over all (particle, observation) pairs —
+   mutual exclusion guarantees each landmark is touched at most once per step;
+   new landmarks from the inverse model; line extents; landmark life cycle;
+7. normalise the log weights, resample (systematic) when N_eff < ratio·P. Resampling happens
+   after the update (Montemerlo's order; Bailey resamples before sampling — both are defensible).
+
+Landmark life cycle under unknown association: a landmark is tentative while seen <
+``landmark_min_seen``; a tentative landmark is updated when associated but does not enter the
+proposal or the weight (it has not yet proved it is not clutter). Every observation that does not
+enter the weight through a confirmed landmark (new, tentative, ignored) contributes the constant
+new-feature likelihood log p₀ = −½ gate_augment − log 2π − ½ log|R|, so that all particles
+receive one factor per observation. Landmarks expected in view (range and field of view from
+``sensor_max_range_m``/``sensor_fov_deg``; lines by their extent's midpoint) but not associated
+gain a miss; a landmark is pruned when misses − sightings ≥ ``landmark_prune_missed``. Under known
+association (simulation) every landmark is confirmed at once and none is pruned; a new
+landmark's constant factor is the same in every particle, so it is left out of the weights (§4 step 5).
+"""
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stsoslam_offline.config import Association, FilterConfig
+from stsoslam_offline.errors import FilterError
+from stsoslam_offline.filters.association import IGNORE, NEW, associate_unknown, known_slots
+from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
+from stsoslam_offline.filters.sigma_points import (chol2, dd_moments, factor_cov, sigma_points,
+                                                   sr_measurement_update, sym, triag)
+from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
+                                                 systematic_resample)
+from stsoslam_offline.geometry import circular_mean, transform_points
+from stsoslam_offline.models.observation import default_observation_models, line_coordinate
+from stsoslam_offline.types import (ControlInput, FilterState, LandmarkKind, LandmarkObservations,
+                                    LandmarkSet, StepInfo)
+
+F64 = NDArray[np.float64]
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_TWO_PI = 2.0 * np.pi
+
+
+def _wrap(a: F64) -> F64:
+    return (a + np.pi) % _TWO_PI - np.pi
+
+
+class ParticleFilter(abc.ABC):
+    """Shared machinery; subclasses provide the Gaussian-propagation hooks.
+
+    Subclass hooks (all batched over leading axes; U is the pose uncertainty representation —
+    the lower square-root factor when ``sqrt_form``, else the covariance):
+
+    - ``_predict(poses (P,3), U (P,3,3), u, rng) -> (poses, U)``
+    - ``_innovation(xbar, U, mu, Sigma, model) -> (z_hat, Pzz_x, Pzz_m)``
+    - ``_proposal_update(xbar, U, mu, Sigma, z, R, model) -> (xbar, U, z_hat, S)``
+    - ``_sample(xbar, U, rng) -> poses``
+    - ``_landmark_update(pose, mu, Sigma, z, R, model) -> (mu, Sigma, z_hat, S)``
+    - ``_landmark_init(pose, z, R, model) -> (mu, Sigma)``
+    """
+
+    name = 'base'
+    sqrt_form = False       # U is a square-root factor (sigma-point filters)
+    uses_proposal = True    # FastSLAM 2.0 family; False: FastSLAM 1.0 (weights from the map)
+    stf = False             # strong tracking fading (STSOSLAM)
+
+    def __init__(self, cfg: FilterConfig, motion_model, observation_models: dict | None = None
+                 ) -> None:
+        self.cfg = cfg
+        self.motion = motion_model
+        self.models = dict(default_observation_models() if observation_models is None
+                           else observation_models)
+        self.h = float(cfg.sigma_h)
+        self.known = cfg.association == Association.KNOWN
+
+    # ------------------------------------------------------------------ protocol
+
+    def initial_state(self, num_particles: int, pose: F64 | None = None) -> FilterState:
+        """All particles at ``pose`` (default the origin), equal weights, no landmarks, zero covariance."""
+        P = int(num_particles)
+        if P < 1:
+            raise FilterError(f'need at least one particle, got {P}')
+        p0 = np.zeros(3) if pose is None else np.asarray(pose, float).reshape(3).copy()
+        p0[2] = _wrap(p0[2])
+        return FilterState(
+            poses=np.tile(p0, (P, 1)), pose_covs=np.zeros((P, 3, 3)),
+            log_weights=np.full(P, -np.log(P)),
+            landmarks=LandmarkSet.empty(P, self.cfg.landmark_capacity), step=0,
+            stf_v=np.full(P, np.nan) if self.stf else None,
+            pose_sqrt=np.zeros((P, 3, 3)) if self.sqrt_form else None)
+
+    def estimate(self, state: FilterState) -> F64:
+        """(3,) weighted mean pose; circular mean for θ."""
+        w = np.exp(state.log_weights)
+        xy = w @ state.poses[:, :2]
+        th = circular_mean(state.poses[:, 2], w)
+        return np.array([xy[0], xy[1], float(th)])
+
+    def step(self, state: FilterState, u: ControlInput, obs: LandmarkObservations,
+             rng: np.random.Generator) -> tuple[FilterState, StepInfo]:
+        """Move by ``u``, fold in ``obs`` (may be empty), resample if needed (module docstring)."""
+        U0 = state.pose_sqrt if self.sqrt_form else state.pose_covs
+        if U0 is None:
+            U0 = np.zeros_like(state.pose_covs)
+        xbar, U = self._predict(state.poses, U0, u, rng)
+        M = obs.count
+        if M == 0:
+            covs = U @ np.swapaxes(U, -1, -2) if self.sqrt_form else U
+            new = FilterState(xbar, covs, state.log_weights, state.landmarks, state.step + 1,
+                              state.stf_v, U if self.sqrt_form else None)
+            ess = effective_sample_size(state.log_weights)
+            return new, StepInfo(ess, False, 0, 0, 0, 1.0, None)
+        return self._observe(state, xbar, U, obs, rng)
+
+    # ------------------------------------------------------------------ observation step
+
+    def _observe(self, state: FilterState, xbar: F64, U: F64, obs: LandmarkObservations,
+                 rng: np.random.Generator) -> tuple[FilterState, StepInfo]:
+        cfg = self.cfg
+        P = state.num_particles
+        M = obs.count
+        for k in np.unique(obs.kind):
+            if LandmarkKind(int(k)) not in self.models:
+                raise FilterError(f'observations of kind {LandmarkKind(int(k)).name} at t={obs.stamp:.3f} s '
+                                  f'but the filter has no observation model for them')
+        lm = mutable_copy(ensure_free(state.landmarks, M))
+        ar = np.arange(P)
+        log_w = state.log_weights.copy()
+
+        # ---- association (from the predicted, un-faded pose distribution)
+        if self.known:
+            assoc = known_slots(lm, obs)
+        else:
+            assoc, _ = associate_unknown(xbar, U, lm, obs, self.models, self._innovation,
+                                         cfg.gate_reject, cfg.gate_augment,
+                                         cfg.association_candidates, cfg.line_extent_gap_m,
+                                         cfg.line_min_rho_sigmas)
+        has = assoc >= 0
+        slot = np.where(has, assoc, 0)                                      # (P, M)
+        if self.known:
+            confirmed = has
+        else:
+            confirmed = has & (lm.seen[ar[:, None], slot] >= cfg.landmark_min_seen)
+
+        # ---- strong tracking fading (STSOSLAM, §3)
+        lam = np.ones(P)
+        stf_v = state.stf_v
+        if self.stf and confirmed.any():
+            lam, stf_v = self._fading(xbar, U, lm, obs, slot, confirmed, stf_v)
+            U = self._inflate(U, lam)
+
+        # ---- proposal: fold the confirmed observations in one after another (eqs. 18–29)
+        if self.uses_proposal:
+            for j in range(M):
+                mask = confirmed[:, j]
+                if not mask.any():
+                    continue
+                model = self.models[LandmarkKind(int(obs.kind[j]))]
+                mu, Sig = self._gather(lm, slot[:, j], mask, xbar, obs.z[j], model)
+                xn, Un, zh, S = self._proposal_update(xbar, U, mu, Sig, obs.z[j], obs.R[j], model)
+                ll = self._log_lik(obs.z[j], zh, S, model)                # eq. 36, before the update
+                xbar = np.where(mask[:, None], xn, xbar)
+                U = np.where(mask[:, None, None], Un, U)
+                log_w += np.where(mask, ll, 0.0)
+
+        # ---- sample the pose; its uncertainty becomes zero (§4 steps 1, 4)
+        poses = self._sample(xbar, U, rng)
+
+        # ---- landmark updates with the sampled pose, all pairs at once (eqs. 30–35)
+        kinds = obs.kind
+        num_new = np.zeros(P, int)
+        for k in np.unique(kinds):
+            model = self.models[LandmarkKind(int(k))]
+            J = np.flatnonzero(kinds == k)
+            m_has = has[:, J]
+            if m_has.any():
+                sl = slot[:, J]
+                mu = lm.means[ar[:, None], sl]
+                Sig = lm.covs[ar[:, None], sl]
+                stand_in = model.g(poses[:, None, :], obs.z[J][None], normalise=False)
+                mu = np.where(m_has[..., None], mu, stand_in)
+                Sig = np.where(m_has[..., None, None], Sig, np.eye(2))
+                mu_n, Sig_n, zh, S = self._landmark_update(poses[:, None, :], mu, Sig, obs.z[J][None],
+                                                           obs.R[J][None], model)
+                if not self.uses_proposal:
+                    ll = self._log_lik(obs.z[J][None], zh, S, model)
+                    log_w += np.where(confirmed[:, J], ll, 0.0).sum(axis=1)
+                pp, jj = np.nonzero(m_has)
+                lm.means[pp, sl[pp, jj]] = mu_n[pp, jj]
+                lm.covs[pp, sl[pp, jj]] = Sig_n[pp, jj]
+                lm.seen[pp, sl[pp, jj]] += 1
+                if model.kind == LandmarkKind.LINE:
+                    t = self._segment_coords(poses[pp], obs.endpoints[J][jj], mu_n[pp, jj])
+                    ext = lm.extents[pp, sl[pp, jj]]
+                    lo = np.fmin(ext[:, 0], t.min(axis=-1))
+                    hi = np.fmax(ext[:, 1], t.max(axis=-1))
+                    lm.extents[pp, sl[pp, jj], 0] = lo
+                    lm.extents[pp, sl[pp, jj], 1] = hi
+        new_mask = assoc == NEW
+        if new_mask.any():
+            new_slot = allocate_slots(lm.active, new_mask)
+            for k in np.unique(kinds):
+                model = self.models[LandmarkKind(int(k))]
+                J = np.flatnonzero(kinds == k)
+                nm = new_mask[:, J]
+                if not nm.any():
+                    continue
+                pp, jj = np.nonzero(nm)
+                mu0, Sig0 = self._landmark_init(poses[pp], obs.z[J][jj], obs.R[J][jj], model)
+                s = new_slot[:, J][pp, jj]
+                lm.means[pp, s] = mu0
+                lm.covs[pp, s] = Sig0
+                lm.active[pp, s] = True
+                lm.kind[pp, s] = int(k)
+                lm.ids[pp, s] = obs.ids[J][jj]
+                lm.seen[pp, s] = 1
+                lm.missed[pp, s] = 0
+                if model.kind == LandmarkKind.LINE:
+                    t = self._segment_coords(poses[pp], obs.endpoints[J][jj], mu0)
+                    lm.extents[pp, s, 0] = t.min(axis=-1)
+                    lm.extents[pp, s, 1] = t.max(axis=-1)
+                else:
+                    lm.extents[pp, s] = np.nan
+            num_new = new_mask.sum(axis=1)
+
+        if not self.known:
+            # constant new-feature likelihood for every observation outside the weight
+            detR = obs.R[:, 0, 0] * obs.R[:, 1, 1] - obs.R[:, 0, 1] * obs.R[:, 1, 0]
+            log_p0 = -0.5 * cfg.gate_augment - _LOG_2PI - 0.5 * np.log(detR)     # (M,)
+            log_w += np.where(confirmed, 0.0, log_p0[None, :]).sum(axis=1)
+            self._life_cycle(lm, poses, has, slot)
+
+        # ---- weights and resampling
+        if not np.all(np.isfinite(log_w)):
+            log_w = np.where(np.isfinite(log_w), log_w, -np.inf)
+        try:
+            log_w = normalise_log_weights(log_w)
+        except FilterError as err:
+            raise FilterError(f'{err} (step {state.step + 1}, t={obs.stamp:.3f} s)') from None
+        ess = effective_sample_size(log_w)
+        best = int(np.argmax(log_w))
+        info_assoc = int(has[best].sum())
+        info_new = int(num_new[best])
+        parents = None
+        if ess < cfg.resample_ess_ratio * P:
+            parents = systematic_resample(log_w, rng)
+            poses = poses[parents]
+            lm = lm.take(parents)
+            log_w = np.full(P, -np.log(P))
+            if stf_v is not None:
+                stf_v = stf_v[parents]
+        zeros = np.zeros((P, 3, 3))
+        new = FilterState(poses, zeros, log_w, lm, state.step + 1, stf_v,
+                          np.zeros((P, 3, 3)) if self.sqrt_form else None)
+        info = StepInfo(ess, parents is not None, M, info_assoc, info_new, float(lam.mean()),
+                        parents)
+        return new, info
+
+    # ------------------------------------------------------------------ helpers
+
+    @staticmethod
+    def _gather(lm: LandmarkSet, slot: NDArray[np.intp], mask: NDArray[np.bool_], xbar: F64,
+                z: F64, model) -> tuple[F64, F64]:
+        """(P, 2), (P, 2, 2) landmark of each particle's slot; stand-ins where ``mask`` is False."""
+        ar = np.arange(slot.shape[0])
+        mu = lm.means[ar, slot]
+        Sig = lm.covs[ar, slot]
+        if not mask.all():
+            mu = np.where(mask[:, None], mu, model.g(xbar, z[None], normalise=False))
+            Sig = np.where(mask[:, None, None], Sig, np.eye(2))
+        return mu, Sig
+
+    @staticmethod
+    def _log_lik(z: F64, zh: F64, S: F64, model) -> F64:
+        """log N(wrap(z − ẑ); 0, S) (eq. 36), closed-form 2×2."""
+        nu = z - zh
+        nu[..., 1] = _wrap(nu[..., 1])
+        det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+        # νᵀ S⁻¹ ν with the 2×2 adjugate
+        q = (S[..., 1, 1] * nu[..., 0] ** 2 - (S[..., 0, 1] + S[..., 1, 0]) * nu[..., 0] * nu[..., 1]
+             + S[..., 0, 0] * nu[..., 1] ** 2) / det
+        with np.errstate(invalid='ignore', divide='ignore'):
+            return -0.5 * q - _LOG_2PI - 0.5 * np.log(det)
+
+    @staticmethod
+    def _segment_coords(poses: F64, endpoints: F64, lines: F64) -> F64:
+        """(K, 2) coordinates along ``lines`` (K, 2) of observed segment ends (K, 2, 2) seen from ``poses`` (K, 3)."""
+        world = transform_points(poses, endpoints)                          # (K, 2, 2)
+        return line_coordinate(lines[:, None, :], world)
+
+    def _life_cycle(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
+                    slot: NDArray[np.intp]) -> None:
+        """Count misses of landmarks expected in view but not associated; prune (in place)."""
+        cfg = self.cfg
+        if cfg.sensor_max_range_m is None:
+            return
+        P, L = lm.active.shape
+        hit = np.zeros((P, L), bool)
+        pp, jj = np.nonzero(has)
+        hit[pp, slot[pp, jj]] = True
+        half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
+        expected = np.zeros((P, L), bool)
+        for kind, model in self.models.items():
+            sel = lm.active & (lm.kind == int(kind))
+            if not sel.any():
+                continue
+            with np.errstate(invalid='ignore'):
+                ev = model.expected_in_view(poses[:, None, :], lm.means, lm.extents,
+                                            cfg.sensor_max_range_m, half_fov)
+            expected |= sel & ev
+        miss = expected & ~hit
+        lm.missed[miss] += 1
+        prune = lm.active & (lm.missed - lm.seen >= cfg.landmark_prune_missed)
+        lm.active[prune] = False
+
+    # ------------------------------------------------------------------ STF (§3)
+
+    def _fading(self, xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
+                slot: NDArray[np.intp], confirmed: NDArray[np.bool_], stf_v: F64 | None
+                ) -> tuple[F64, F64]:
+        """Per-particle fading factor λ (eqs. 6, 10) from this step's confirmed residuals.
+
+        The residual statistic is one scalar per particle normalised per observation,
+        v_t = (ρ v_{t−1} + (1/m) Σ εᵀε) / (1 + ρ) (``StfStatistic.PER_PARTICLE_SCALAR``);
+        N = v − β·mean tr(R + P_zzᵐ), M = mean tr(P_zzˣ), λ = clip(N / M, 1, λ_max). The
+        predictions use the un-faded (x̄, P_t|t−1). Particles without confirmed observations keep
+        v and get λ = 1.
+
+        Returns:
+            λ (P,), updated v (P,).
+        """
+        cfg = self.cfg
+        P = xbar.shape[0]
+        ar = np.arange(P)
+        sum_e2 = np.zeros(P)
+        sum_n = np.zeros(P)
+        sum_m = np.zeros(P)
+        for k in np.unique(obs.kind):
+            J = np.flatnonzero(obs.kind == k)
+            c = confirmed[:, J]
+            if not c.any():
+                continue
+            model = self.models[LandmarkKind(int(k))]
+            z = obs.z[J][None]                                              # (1, Mk, 2)
+            R = obs.R[J][None]                                              # (1, Mk, 2, 2)
+            mu = lm.means[ar[:, None], slot[:, J]]
+            Sig = lm.covs[ar[:, None], slot[:, J]]
+            mu = np.where(c[..., None], mu, model.g(xbar[:, None, :], z, normalise=False))
+            Sig = np.where(c[..., None, None], Sig, np.eye(2))
+            zh, Pzx, Pzm = self._innovation(xbar[:, None, :], U[:, None], mu, Sig, model)
+            eps = z - zh
+            eps[..., 1] = _wrap(eps[..., 1])
+            if cfg.stf_whiten:
+                W = _inv_lower2(chol2(np.broadcast_to(R, Pzx.shape)))       # R^(-1/2)
+                eps = np.einsum('...ij,...j->...i', W, eps)
+                Wt = np.swapaxes(W, -1, -2)
+                tr_n = 2.0 + _trace2(W @ Pzm @ Wt)
+                tr_m = _trace2(W @ Pzx @ Wt)
+            else:
+                tr_n = _trace2(R + Pzm)
+                tr_m = _trace2(Pzx)
+            e2 = (eps * eps).sum(axis=-1)
+            sum_e2 += np.where(c, e2, 0.0).sum(axis=1)
+            sum_n += np.where(c, cfg.stf_softening * tr_n, 0.0).sum(axis=1)
+            sum_m += np.where(c, tr_m, 0.0).sum(axis=1)
+        m = confirmed.sum(axis=1)
+        any_obs = m > 0
+        mm = np.maximum(m, 1)
+        e2_bar = sum_e2 / mm
+        v_prev = np.full(P, np.nan) if stf_v is None else stf_v
+        rho = cfg.stf_forgetting
+        v_new = np.where(np.isnan(v_prev), e2_bar, (rho * np.nan_to_num(v_prev) + e2_bar) / (1.0 + rho))
+        v = np.where(any_obs, v_new, v_prev)                                # eq. 10
+        N = v - sum_n / mm
+        Mt = sum_m / mm
+        with np.errstate(divide='ignore', invalid='ignore'):
+            lam0 = np.where(Mt > 0, N / np.where(Mt > 0, Mt, 1.0), 1.0)     # eq. 6
+        lam = np.where(any_obs, np.clip(lam0, 1.0, cfg.stf_lambda_max), 1.0)
+        return lam, v
+
+    def _inflate(self, U: F64, lam: F64) -> F64:
+        """Eq. 22: P_t|t−1 ← λ P_t|t−1 (square-root form S ← √λ S)."""
+        if self.sqrt_form:
+            return U * np.sqrt(lam)[:, None, None]
+        return U * lam[:, None, None]
+
+    # ------------------------------------------------------------------ hooks
+
+    @abc.abstractmethod
+    def _predict(self, poses: F64, U: F64, u: ControlInput, rng: np.random.Generator
+                 ) -> tuple[F64, F64]:
+        """Pose mean and uncertainty after the control (for all particles)."""
+
+    @abc.abstractmethod
+    def _innovation(self, xbar: F64, U: F64, mu: F64, Sig: F64, model) -> tuple[F64, F64, F64]:
+        """Predicted observation ẑ and its covariance parts (P_zzˣ from the pose, P_zzᵐ from the landmark)."""
+
+    @abc.abstractmethod
+    def _proposal_update(self, xbar: F64, U: F64, mu: F64, Sig: F64, z: F64, R: F64, model
+                         ) -> tuple[F64, F64, F64, F64]:
+        """Condition the pose proposal on one observation: (x̄⁺, U⁺, ẑ, S)."""
+
+    @abc.abstractmethod
+    def _sample(self, xbar: F64, U: F64, rng: np.random.Generator) -> F64:
+        """Draw each particle's pose from its proposal."""
+
+    @abc.abstractmethod
+    def _landmark_update(self, pose: F64, mu: F64, Sig: F64, z: F64, R: F64, model
+                         ) -> tuple[F64, F64, F64, F64]:
+        """Landmark posterior given the (fixed) pose: (μ⁺, Σ⁺, ẑ, S)."""
+
+    @abc.abstractmethod
+    def _landmark_init(self, pose: F64, z: F64, R: F64, model) -> tuple[F64, F64]:
+        """A new landmark's mean and covariance from the inverse model."""
+
+
+def _trace2(C: F64) -> F64:
+    return C[..., 0, 0] + C[..., 1, 1]
+
+
+def _inv_lower2(L: F64) -> F64:
+    """Inverse of lower-triangular (..., 2, 2)."""
+    out = np.zeros_like(L)
+    out[..., 0, 0] = 1.0 / L[..., 0, 0]
+    out[..., 1, 1] = 1.0 / L[..., 1, 1]
+    out[..., 1, 0] = -L[..., 1, 0] / (L[..., 0, 0] * L[..., 1, 1])
+    return out
+
+
+class SigmaPointParticleFilter(ParticleFilter):
+    """Derivative-free hooks: Stirling sigma points in square-root form (ALGORITHM §2, §4).
+
+    ``order`` 1 = DD1 (CDFastSLAM), 2 = DD2 (STSOSLAM). U is the lower square-root factor of the
+    pose covariance. The measurement sigma set is the pose augmented with the landmark
+    (N = 5, 11 points — the paper's "N = 5"); P_xz uses only the pose rows.
+    """
+
+    sqrt_form = True
+    order = 2
+
+    _POSE_ANGLES = (False, False, True)
+
+    def _predict(self, poses: F64, S: F64, u: ControlInput, rng: np.random.Generator
+                 ) -> tuple[F64, F64]:
+        """Eqs. 11–16: augmented set [x; v] with blkdiag(S, chol Q), pushed through f.
+
+        One fused pass for mean and factor: 2N+1 points (N = 3 + r), DD moments, and
+        S_t|t−1 = triag([Y₁, Y₂]).
+        """
+        h = self.h
+        Qs = self.motion.Q_sqrt(u.u, u.dt)                                 # (r, r)
+        r = Qs.shape[0]
+        N = 3 + r
+        P = poses.shape[0]
+        X = np.empty((P, 2 * N + 1, 3))
+        X[:] = poses[:, None, :]
+        hS = h * np.swapaxes(S, -1, -2)                                     # (P, 3, 3) rows = columns
+        X[:, 1:4] += hS
+        X[:, N + 1:N + 4] -= hS
+        V = np.zeros((2 * N + 1, r))
+        V[4:N + 1] = h * Qs.T
+        V[N + 4:] = -h * Qs.T
+        Y = self.motion.f(X, u.u, V, u.dt)
+        mean, Y1, Y2 = dd_moments(Y, h, self.order, self._POSE_ANGLES)
+        A = Y1 if Y2 is None else np.concatenate((Y1, Y2), axis=-1)
+        return mean, triag(A)
+
+    def _joint_moments(self, xbar: F64, S: F64, mu: F64, Sig: F64, model
+                       ) -> tuple[F64, F64, F64 | None]:
+        """DD moments of h over the pose ⊕ landmark set (N = 5, 11 points, eqs. 18–21)."""
+        h = self.h
+        lead = np.broadcast_shapes(xbar.shape[:-1], mu.shape[:-1])
+        Sm = chol2(Sig)
+        Xp = np.empty(lead + (11, 3))
+        Xp[...] = xbar[..., None, :]
+        hS = h * np.swapaxes(S, -1, -2)
+        Xp[..., 1:4, :] += hS
+        Xp[..., 6:9, :] -= hS
+        Xm = np.empty(lead + (11, 2))
+        Xm[...] = mu[..., None, :]
+        hSm = h * np.swapaxes(Sm, -1, -2)
+        Xm[..., 4:6, :] += hSm
+        Xm[..., 9:11, :] -= hSm
+        Z = model.h(Xp, Xm)
+        return dd_moments(Z, h, self.order, model.z_angle)
+
+    def _innovation(self, xbar, S, mu, Sig, model):
+        zh, Z1, Z2 = self._joint_moments(xbar, S, mu, Sig, model)
+        Pzx = factor_cov(Z1[..., :3], None if Z2 is None else Z2[..., :3])
+        Pzm = factor_cov(Z1[..., 3:], None if Z2 is None else Z2[..., 3:])
+        return zh, Pzx, Pzm
+
+    def _proposal_update(self, xbar, S, mu, Sig, z, R, model):
+        """Eqs. 26–29 in square-root form (sigma_points.sr_measurement_update)."""
+        zh, Z1, Z2 = self._joint_moments(xbar, S, mu, Sig, model)
+        K, Szz, _, S_new = sr_measurement_update(
+            S, Z1[..., :3], Z1[..., 3:], None if Z2 is None else Z2[..., :3],
+            None if Z2 is None else Z2[..., 3:], chol2(R))
+        nu = z - zh
+        nu[..., 1] = _wrap(nu[..., 1])
+        x_new = xbar + np.einsum('...ij,...j->...i', K, nu)                # eq. 28
+        x_new[..., 2] = _wrap(x_new[..., 2])
+        return x_new, S_new, zh, Szz
+
+    def _sample(self, xbar, S, rng):
+        """x = x̄ + S̄ ξ, ξ ~ N(0, I) (§4 step 4)."""
+        xi = rng.standard_normal(xbar.shape)
+        x = xbar + np.einsum('...ij,...j->...i', S, xi)
+        x[..., 2] = _wrap(x[..., 2])
+        return x
+
+    def _landmark_update(self, pose, mu, Sig, z, R, model):
+        """Eqs. 30–35: landmark-only set (N = 2, 5 points) with the pose fixed, square-root form."""
+        Sm = chol2(Sig)
+        Xm = sigma_points(mu, Sm, self.h)                                   # (..., 5, 2)
+        Z = model.h(pose[..., None, :], Xm)
+        zh, Z1, Z2 = dd_moments(Z, self.h, self.order, model.z_angle)
+        K, Szz, _, Sm_new = sr_measurement_update(Sm, Z1, None, Z2, None,
+                                                  chol2(np.broadcast_to(R, Sig.shape)))
+        nu = z - zh
+        nu[..., 1] = _wrap(nu[..., 1])
+        mu_new = model.wrap_landmark(mu + np.einsum('...ij,...j->...i', K, nu))
+        return mu_new, Sm_new @ np.swapaxes(Sm_new, -1, -2), zh, Szz
+
+    def _landmark_init(self, pose, z, R, model):
+        """μ = g(x, z); Σ = DD covariance of g(x, z + v), v ~ N(0, R) (N = 2, 5 points)."""
+        Zp = sigma_points(z, chol2(R), self.h)                              # (K, 5, 2)
+        G = model.g(pose[..., None, :], Zp, normalise=False)
+        _, G1, G2 = dd_moments(G, self.h, self.order, model.m_angle)
+        return model.g(pose, z, normalise=False), sym(factor_cov(G1, G2))

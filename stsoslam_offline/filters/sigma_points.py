@@ -1,0 +1,213 @@
+"""Stirling-interpolation sigma points: DD1 / DD2 moments and square-root updates (ALGORITHM §2).
+
+Nørgaard, Poulsen & Ravn (2000), "New developments in state estimation for nonlinear systems",
+Automatica 36(11) — the DD1/DD2 filters — as used by Dai et al. (2019), eqs. 1–3 and 13–17, 21.
+This module is the only place the point sets and their moments are formed; it serves the motion
+proposal, the landmark update and landmark initialisation of CDFastSLAM and STSOSLAM.
+
+Symbols: x̄ mean (..., n), S a square-root factor (..., n, N) with P = S Sᵀ (zero columns allowed),
+h the Stirling step (h² = 3), points χ₀ = x̄, χᵢ = x̄ + h Sᵢ, χᵢ₊N = x̄ − h Sᵢ (eq. 13).
+For pushed points 𝒴 (..., 2N+1, m):
+
+- Y₁ = √wᶜ¹ [𝒴ᵢ − 𝒴ᵢ₊N] (m × N), Y₂ = √wᶜ² [𝒴ᵢ + 𝒴ᵢ₊N − 2𝒴₀] (m × N),
+  P_yy = Y₁Y₁ᵀ + Y₂Y₂ᵀ (eq. 16; DD1 keeps Y₁ only), P_xy = S Y₁ᵀ (eq. 21 with Sᵢ, not χᵢ − x̄),
+- mean ȳ = 𝒴₀ + wᵢᵐ Σᵢ (dᵢ + dᵢ₊N) (eq. 15, using w₀ᵐ + 2N wᵢᵐ = 1); DD1: ȳ = 𝒴₀.
+
+Angular outputs are differenced relative to the centre point, dᵢ = wrap(𝒴ᵢ − 𝒴₀), so no raw angle
+is ever summed. All functions are batched over leading axes; 2×2 algebra is closed form.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+_TWO_PI = 2.0 * np.pi
+
+
+def _wrap(a: F64) -> F64:
+    return (a + np.pi) % _TWO_PI - np.pi
+
+
+def dd_weights(N: int, h: float) -> tuple[float, float, float, float]:
+    """(w₀ᵐ, wᵢᵐ, wᶜ¹, wᶜ²) of eq. 17 for N perturbed directions and step h."""
+    h2 = h * h
+    return (h2 - N) / h2, 1.0 / (2.0 * h2), 1.0 / (4.0 * h2), (h2 - 1.0) / (4.0 * h2 * h2)
+
+
+def sigma_points(mean: F64, S: F64, h: float) -> F64:
+    """Eq. 13: the 2N+1 points of (mean, S).
+
+    Args:
+        mean: (..., n).
+        S: (..., n, N) square-root factor (columns are the perturbation directions).
+        h: Stirling step.
+    Returns:
+        (..., 2N+1, n) points [χ₀, χ₁..χ_N, χ_N+1..χ_2N]. Angles are not wrapped here: the
+        functions the points are pushed through wrap their outputs.
+    """
+    hS = h * np.swapaxes(S, -1, -2)                        # (..., N, n)
+    c = mean[..., None, :]
+    return np.concatenate((c, c + hS, c - hS), axis=-2)
+
+
+def dd_moments(Y: F64, h: float, order: int, angle_mask: tuple[bool, ...] | None = None
+               ) -> tuple[F64, F64, F64 | None]:
+    """DD1/DD2 mean and covariance factors of pushed points (eqs. 15–16).
+
+    Args:
+        Y: (..., 2N+1, m) points pushed through the function, ordered as ``sigma_points``.
+        h: Stirling step used to make the points.
+        order: 1 (DD1: mean 𝒴₀, Y₁ only) or 2 (DD2).
+        angle_mask: which of the m output components are angles (differenced with wrapping).
+    Returns:
+        mean (..., m) (angles wrapped), Y1 (..., m, N), Y2 (..., m, N) or None for DD1;
+        P_yy = Y1 Y1ᵀ (+ Y2 Y2ᵀ).
+    """
+    N = (Y.shape[-2] - 1) // 2
+    y0 = Y[..., :1, :]
+    dp = Y[..., 1:N + 1, :] - y0                            # (..., N, m)
+    dm = Y[..., N + 1:, :] - y0
+    if angle_mask is not None and any(angle_mask):
+        idx = [i for i, a in enumerate(angle_mask) if a]
+        dp[..., idx] = _wrap(dp[..., idx])
+        dm[..., idx] = _wrap(dm[..., idx])
+    _, wim, wc1, wc2 = dd_weights(N, h)
+    Y1 = np.sqrt(wc1) * np.swapaxes(dp - dm, -1, -2)        # (..., m, N)
+    if order == 1:
+        mean = Y[..., 0, :].copy()
+        return mean, Y1, None
+    s = dp + dm
+    mean = Y[..., 0, :] + wim * s.sum(axis=-2)
+    if angle_mask is not None and any(angle_mask):
+        mean[..., idx] = _wrap(mean[..., idx])
+    Y2 = np.sqrt(wc2) * np.swapaxes(s, -1, -2)
+    return mean, Y1, Y2
+
+
+def factor_cov(*factors: F64 | None) -> F64:
+    """Σ F Fᵀ over the given (..., m, k) factors (None entries skipped)."""
+    out = None
+    for F in factors:
+        if F is None:
+            continue
+        c = F @ np.swapaxes(F, -1, -2)
+        out = c if out is None else out + c
+    return out
+
+
+def triag(A: F64) -> F64:
+    """Lower-triangular S (..., n, n) with S Sᵀ = A Aᵀ, from one QR of Aᵀ (Nørgaard's triag).
+
+    Works for rank-deficient A (zero columns, rank-2 covariances): the factor then has a zero
+    or tiny diagonal entry but S Sᵀ stays positive semi-definite by construction.
+
+    Args:
+        A: (..., n, k) compound factor, any k.
+    Returns:
+        (..., n, n) lower-triangular factor with a non-negative diagonal.
+    """
+    n, k = A.shape[-2], A.shape[-1]
+    if k < n:
+        pad = np.zeros(A.shape[:-1] + (n - k,))
+        A = np.concatenate((A, pad), axis=-1)
+    R = np.linalg.qr(np.swapaxes(A, -1, -2), mode='r')     # (..., n, n) upper
+    S = np.swapaxes(R[..., :n, :], -1, -2)
+    d = np.diagonal(S, axis1=-2, axis2=-1)
+    sgn = np.where(d < 0, -1.0, 1.0)
+    return S * sgn[..., None, :]
+
+
+# --------------------------------------------------------------------------- closed-form small algebra
+
+def det2(C: F64) -> F64:
+    """(...,) determinant of (..., 2, 2)."""
+    return C[..., 0, 0] * C[..., 1, 1] - C[..., 0, 1] * C[..., 1, 0]
+
+
+def inv2(C: F64) -> tuple[F64, F64]:
+    """Closed-form inverse of (..., 2, 2) matrices; returns (inverse, determinant)."""
+    d = det2(C)
+    inv = np.empty_like(C)
+    inv[..., 0, 0] = C[..., 1, 1] / d
+    inv[..., 1, 1] = C[..., 0, 0] / d
+    inv[..., 0, 1] = -C[..., 0, 1] / d
+    inv[..., 1, 0] = -C[..., 1, 0] / d
+    return inv, d
+
+
+def chol2(C: F64) -> F64:
+    """Closed-form lower Cholesky factor of symmetric PSD (..., 2, 2) (semi-definite allowed)."""
+    L = np.zeros_like(C)
+    a = np.sqrt(np.maximum(C[..., 0, 0], 0.0))
+    safe = np.where(a > 0, a, 1.0)
+    b = np.where(a > 0, C[..., 1, 0] / safe, 0.0)
+    L[..., 0, 0] = a
+    L[..., 1, 0] = b
+    L[..., 1, 1] = np.sqrt(np.maximum(C[..., 1, 1] - b * b, 0.0))
+    return L
+
+
+def psd_sqrt3(C: F64) -> F64:
+    """Closed-form lower semi-definite Cholesky of symmetric PSD (..., 3, 3).
+
+    Negative pivots from round-off are clamped to zero (a rank-deficient P gives a zero column),
+    so L Lᵀ = C up to round-off and never NaN. Used to sample from EKF proposals.
+    """
+    L = np.zeros_like(C)
+    l00 = np.sqrt(np.maximum(C[..., 0, 0], 0.0))
+    i00 = np.where(l00 > 0, 1.0 / np.where(l00 > 0, l00, 1.0), 0.0)
+    l10 = C[..., 1, 0] * i00
+    l20 = C[..., 2, 0] * i00
+    l11 = np.sqrt(np.maximum(C[..., 1, 1] - l10 * l10, 0.0))
+    i11 = np.where(l11 > 1e-300, 1.0 / np.where(l11 > 1e-300, l11, 1.0), 0.0)
+    l21 = (C[..., 2, 1] - l20 * l10) * i11
+    l22 = np.sqrt(np.maximum(C[..., 2, 2] - l20 * l20 - l21 * l21, 0.0))
+    L[..., 0, 0] = l00
+    L[..., 1, 0] = l10
+    L[..., 2, 0] = l20
+    L[..., 1, 1] = l11
+    L[..., 2, 1] = l21
+    L[..., 2, 2] = l22
+    return L
+
+
+def sym(C: F64) -> F64:
+    """(C + Cᵀ) / 2."""
+    return 0.5 * (C + np.swapaxes(C, -1, -2))
+
+
+# --------------------------------------------------------------------------- square-root updates
+
+def sr_measurement_update(S: F64, Z1x: F64, Z1m: F64 | None, Z2x: F64 | None, Z2m: F64 | None,
+                          R_sqrt: F64) -> tuple[F64, F64, F64, F64]:
+    """Square-root Kalman update of the state factor with a sigma-point observation (ALGORITHM §2).
+
+    The observation factors are split into the columns of the state's own directions (ˣ) and of
+    the other directions (ᵐ: landmark or noise). Implements eqs. 26–29 in factor form:
+
+        S_zz Sᵀ_zz = Z₁ˣZ₁ˣᵀ + Z₁ᵐZ₁ᵐᵀ + Z₂ˣZ₂ˣᵀ + Z₂ᵐZ₂ᵐᵀ + R,   P_xz = S Z₁ˣᵀ,   K = P_xz S_zz⁻¹,
+        S⁺ = triag([S − K Z₁ˣ, K Z₁ᵐ, K Z₂ˣ, K Z₂ᵐ, K chol R])  ( = P − K S_zz Kᵀ ).
+
+    Args:
+        S: (..., n, n) state factor.
+        Z1x, Z2x: (..., 2, n) first/second-order factors of the state directions (Z2x None: DD1).
+        Z1m, Z2m: (..., 2, q) factors of the other directions, or None.
+        R_sqrt: (..., 2, 2) lower factor of the observation noise.
+    Returns:
+        K (..., n, 2), innovation covariance Szz (..., 2, 2), its inverse (..., 2, 2), S⁺ (..., n, n).
+    """
+    Szz = Z1x @ np.swapaxes(Z1x, -1, -2) + R_sqrt @ np.swapaxes(R_sqrt, -1, -2)
+    for F in (Z1m, Z2x, Z2m):
+        if F is not None:
+            Szz = Szz + F @ np.swapaxes(F, -1, -2)
+    Pxz = S @ np.swapaxes(Z1x, -1, -2)                      # eq. 21 (factor form)
+    Sinv, _ = inv2(Szz)
+    K = Pxz @ Sinv                                          # eq. 27
+    blocks = [S - K @ Z1x]
+    for F in (Z1m, Z2x, Z2m):
+        if F is not None:
+            blocks.append(K @ F)
+    blocks.append(K @ R_sqrt)
+    S_new = triag(np.concatenate(blocks, axis=-1))          # eq. 29 in square-root form
+    return K, Szz, Sinv, S_new

@@ -1,0 +1,180 @@
+"""Motion models x_t = f(x_{t-1}, u_t + v), v ~ N(0, Q(u, dt)) (ALGORITHM §5).
+
+Both models are batched over any leading axes of the pose and of the noise, expose the noise
+covariance ``Q(u, dt)`` (paper's Q; r noise dimensions), and analytic Jacobians wrt the state
+(``F_x``, 3x3) and the noise (``F_v``, 3xr) for FastSLAM 2.0. The derivative-free filters only
+call ``f``.
+
+- ``CarModel``: the ACFR simulator's vehicle, u = (V [m/s], G [rad]), wheelbase B,
+  x' = x + V dt cos(θ+G), y' = y + V dt sin(θ+G), θ' = wrap(θ + V dt sin(G) / B).
+- ``OdometryModel``: real logs, u = robot-frame increment (dx, dy, dθ); additive noise in the
+  increment whose std grows with the motion (Thrun's alphas), f(x, u + v) = x ⊕ (u + v).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stsoslam_offline.config import MotionConfig
+from stsoslam_offline.errors import ConfigError
+
+F64 = NDArray[np.float64]
+
+_TWO_PI = 2.0 * np.pi
+
+
+def _wrap(a: F64) -> F64:
+    return (a + np.pi) % _TWO_PI - np.pi
+
+
+@dataclass(frozen=True)
+class CarModel:
+    """ACFR car-like vehicle (front-wheel steered bicycle), control u = (V, G).
+
+    Attributes:
+        wheelbase_m: B [m].
+        sigma_v_mps: std of the speed noise [m/s].
+        sigma_g_rad: std of the steering noise [rad].
+    """
+    wheelbase_m: float = 4.0
+    sigma_v_mps: float = 0.3
+    sigma_g_rad: float = np.deg2rad(3.0)
+
+    noise_dim: int = 2
+
+    def f(self, x: F64, u: F64, v: F64 | None, dt: float) -> F64:
+        """Propagate poses.
+
+        Args:
+            x: (..., 3) poses.
+            u: (2,) control (V [m/s], G [rad]).
+            v: (..., 2) control noise broadcasting against ``x``'s leading axes, or None.
+            dt: time step [s].
+        Returns:
+            (..., 3) new poses, heading wrapped.
+        """
+        if v is None:
+            V, G = float(u[0]), float(u[1])
+        else:
+            V = u[0] + v[..., 0]
+            G = u[1] + v[..., 1]
+        a = x[..., 2] + G
+        vdt = V * dt
+        out = np.empty(np.broadcast_shapes(x.shape, np.shape(a) + (3,)))
+        out[..., 0] = x[..., 0] + vdt * np.cos(a)
+        out[..., 1] = x[..., 1] + vdt * np.sin(a)
+        out[..., 2] = _wrap(x[..., 2] + vdt * np.sin(G) / self.wheelbase_m)
+        return out
+
+    def Q(self, u: F64, dt: float) -> F64:
+        """(2, 2) control noise covariance diag(σV², σG²)."""
+        return np.diag([self.sigma_v_mps ** 2, self.sigma_g_rad ** 2])
+
+    def Q_sqrt(self, u: F64, dt: float) -> F64:
+        """(2, 2) lower-triangular factor of Q."""
+        return np.diag([self.sigma_v_mps, self.sigma_g_rad])
+
+    def jac_state(self, x: F64, u: F64, dt: float) -> F64:
+        """(..., 3, 3) ∂f/∂x at zero noise."""
+        V, G = float(u[0]), float(u[1])
+        a = x[..., 2] + G
+        J = np.zeros(x.shape[:-1] + (3, 3))
+        J[..., 0, 0] = J[..., 1, 1] = J[..., 2, 2] = 1.0
+        J[..., 0, 2] = -V * dt * np.sin(a)
+        J[..., 1, 2] = V * dt * np.cos(a)
+        return J
+
+    def jac_noise(self, x: F64, u: F64, dt: float) -> F64:
+        """(..., 3, 2) ∂f/∂v at zero noise."""
+        V, G = float(u[0]), float(u[1])
+        a = x[..., 2] + G
+        ca, sa = np.cos(a), np.sin(a)
+        J = np.zeros(x.shape[:-1] + (3, 2))
+        J[..., 0, 0] = dt * ca
+        J[..., 0, 1] = -V * dt * sa
+        J[..., 1, 0] = dt * sa
+        J[..., 1, 1] = V * dt * ca
+        J[..., 2, 0] = dt * np.sin(G) / self.wheelbase_m
+        J[..., 2, 1] = V * dt * np.cos(G) / self.wheelbase_m
+        return J
+
+
+@dataclass(frozen=True)
+class OdometryModel:
+    """Odometry increments u = (dx, dy, dθ) in the robot frame, noise added to the increment.
+
+    σ_trans = a_tm |d| + a_tr |dθ| (floored at ``min_sigma_xy_m``), σ_rot = a_rm |d| + a_rr |dθ|
+    (floored at ``min_sigma_theta_rad``), with d = hypot(dx, dy); Q = diag(σ_t², σ_t², σ_r²).
+    """
+    alpha_trans_per_m: float = 0.05
+    alpha_trans_per_rad: float = 0.01
+    alpha_rot_per_m: float = 0.02
+    alpha_rot_per_rad: float = 0.05
+    min_sigma_xy_m: float = 0.005
+    min_sigma_theta_rad: float = np.deg2rad(0.2)
+
+    noise_dim: int = 3
+
+    def f(self, x: F64, u: F64, v: F64 | None, dt: float) -> F64:
+        """(..., 3) x ⊕ (u + v); ``v`` (..., 3) or None. ``dt`` is unused (kept for the interface)."""
+        d = u if v is None else u + v
+        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
+        dx, dy, dth = d[..., 0], d[..., 1], d[..., 2]
+        out = np.empty(np.broadcast_shapes(x.shape, np.shape(d)))
+        out[..., 0] = x[..., 0] + c * dx - s * dy
+        out[..., 1] = x[..., 1] + s * dx + c * dy
+        out[..., 2] = _wrap(x[..., 2] + dth)
+        return out
+
+    def sigmas(self, u: F64) -> tuple[float, float]:
+        """(σ_trans [m], σ_rot [rad]) for the increment ``u``."""
+        d = float(np.hypot(u[0], u[1]))
+        dth = abs(float(u[2]))
+        st = max(self.alpha_trans_per_m * d + self.alpha_trans_per_rad * dth, self.min_sigma_xy_m)
+        sr = max(self.alpha_rot_per_m * d + self.alpha_rot_per_rad * dth, self.min_sigma_theta_rad)
+        return st, sr
+
+    def Q(self, u: F64, dt: float) -> F64:
+        """(3, 3) increment noise covariance."""
+        st, sr = self.sigmas(u)
+        return np.diag([st * st, st * st, sr * sr])
+
+    def Q_sqrt(self, u: F64, dt: float) -> F64:
+        st, sr = self.sigmas(u)
+        return np.diag([st, st, sr])
+
+    def jac_state(self, x: F64, u: F64, dt: float) -> F64:
+        """(..., 3, 3) ∂f/∂x at zero noise."""
+        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
+        J = np.zeros(x.shape[:-1] + (3, 3))
+        J[..., 0, 0] = J[..., 1, 1] = J[..., 2, 2] = 1.0
+        J[..., 0, 2] = -s * u[0] - c * u[1]
+        J[..., 1, 2] = c * u[0] - s * u[1]
+        return J
+
+    def jac_noise(self, x: F64, u: F64, dt: float) -> F64:
+        """(..., 3, 3) ∂f/∂v: the rotation of the increment into the world."""
+        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
+        J = np.zeros(x.shape[:-1] + (3, 3))
+        J[..., 0, 0] = c
+        J[..., 0, 1] = -s
+        J[..., 1, 0] = s
+        J[..., 1, 1] = c
+        J[..., 2, 2] = 1.0
+        return J
+
+
+MotionModel = CarModel | OdometryModel
+
+
+def make_motion_model(cfg: MotionConfig) -> MotionModel:
+    """The motion model named by ``cfg.model`` ('car' or 'odometry')."""
+    if cfg.model == 'car':
+        return CarModel(cfg.wheelbase_m, cfg.sigma_v_mps, float(np.deg2rad(cfg.sigma_g_deg)))
+    if cfg.model == 'odometry':
+        return OdometryModel(cfg.alpha_trans_per_m, cfg.alpha_trans_per_rad, cfg.alpha_rot_per_m,
+                             cfg.alpha_rot_per_rad, cfg.min_sigma_xy_m,
+                             float(np.deg2rad(cfg.min_sigma_theta_deg)))
+    raise ConfigError(f"motion.model must be 'car' or 'odometry', got {cfg.model!r}")
