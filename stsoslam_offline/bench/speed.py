@@ -1,0 +1,147 @@
+"""Wall time of one full two-lap ACFR webmap run per estimator, and its growth with particles.
+
+Runs are sequential in this process (no pool), so timings are not inflated by our own workers;
+the machine may still be shared, so CPU time is recorded beside wall time (speed_detail.csv).
+Reference figures measured by others on this kind of machine (for the ratio in SECTION.md):
+Bailey's ACFR MATLAB FastSLAM 2.0 under GNU Octave takes about 70 s CPU at 20 particles and about
+330 s at 100; PythonRobotics' FastSLAM 2.0 about 90-100 µs per particle per landmark sighting.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from stsoslam_offline.bench.paper import (LABELS, FilterFactory, _atomic_write, run_estimator, save_figure,
+                                          write_csv)
+from stsoslam_offline.simulation.acfr import default_world, paper_config, simulate
+
+SPEED_COLUMNS = ['algorithm', 'particles', 'steps', 'wall_s']
+DETAIL_COLUMNS = ['algorithm', 'particles', 'steps', 'observation_updates', 'sightings', 'wall_s', 'cpu_s',
+                  'us_per_particle_sighting', 'rmse_m']
+DEFAULT_PARTICLES = (10, 20, 40, 80, 100)
+OCTAVE_FASTSLAM2_CPU_S = {20: 70.0, 100: 330.0}
+PYTHONROBOTICS_US_PER_PARTICLE_SIGHTING = (90.0, 100.0)
+TARGET_STSOSLAM_20_S = 15.0
+
+
+def default_algorithms() -> list[str]:
+    from stsoslam_offline.filters import FILTERS
+    order = ['fastslam1', 'fastslam2', 'cdfastslam', 'stsoslam']
+    return [a for a in order if a in FILTERS] + sorted(a for a in FILTERS if a not in order)
+
+
+def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
+                    particles: Sequence[int] | None = None, data_dir: Path | None = None, *,
+                    max_steps: int | None = None, seed: int = 0, factory: FilterFactory | None = None,
+                    progress: Callable[[str], None] | None = None) -> list[dict]:
+    """Time each estimator on the paper's full run (two laps of the webmap, σr 0.4 m, σb 5°).
+
+    Args:
+        out_dir: writes ``speed.csv`` (algorithm, particles, steps, wall_s), ``speed_detail.csv``,
+            ``speed.png`` and ``SECTION.md``.
+        algorithms: default every key of ``filters.FILTERS``.
+        particles: default (10, 20, 40, 80, 100).
+        data_dir: ``shared/data``; without the webmap a generated world is used (said in SECTION.md).
+        max_steps: truncate the run (tests); default the whole route.
+        seed: the simulated run's seed (run index).
+        factory: filter constructor (tests); default ``filters.make_filter``.
+    Returns:
+        The ``speed_detail.csv`` rows as dicts.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    algs = list(algorithms) if algorithms is not None else default_algorithms()
+    Ps = sorted(particles) if particles is not None else list(DEFAULT_PARTICLES)
+    world = default_world(data_dir)
+    sim = simulate(world, paper_config(max_steps=max_steps), seed)
+    sightings = int(sim.obs_z.shape[0])
+    rows: list[dict] = []
+    for alg in algs:
+        for P in Ps:
+            r = run_estimator(sim, alg, P, seed, factory=factory)
+            rows.append({'algorithm': alg, 'particles': P, 'steps': sim.num_steps,
+                         'observation_updates': sim.num_observation_updates, 'sightings': sightings,
+                         'wall_s': r.wall_s, 'cpu_s': r.cpu_s,
+                         'us_per_particle_sighting': 1e6 * r.cpu_s / (P * max(sightings, 1)),
+                         'rmse_m': r.rmse_m})
+            if progress is not None:
+                progress(f'{alg} P={P}: {r.wall_s:.2f} s wall, {r.cpu_s:.2f} s CPU, RMSE {r.rmse_m:.3f} m'
+                         + (f' FAILED {r.failed}' if r.failed else ''))
+    write_csv(out_dir / 'speed.csv', SPEED_COLUMNS, rows)
+    write_csv(out_dir / 'speed_detail.csv', DETAIL_COLUMNS, rows)
+    _speed_plot(out_dir, rows, algs)
+    _atomic_write(out_dir / 'SECTION.md', speed_section(rows, sim.counts(), world.source, world.generated,
+                                                         max_steps))
+    return rows
+
+
+def growth(rows: list[dict], alg: str) -> dict:
+    """Linear fit wall = a + b P of one algorithm, and the cost ratio between its largest and smallest
+    particle counts against the particle ratio (<= 1: at most linear)."""
+    rs = sorted((r for r in rows if r['algorithm'] == alg), key=lambda r: r['particles'])
+    P = np.array([r['particles'] for r in rs], float)
+    w = np.array([r['cpu_s'] for r in rs], float)
+    if len(rs) < 2:
+        return {'a_s': float('nan'), 'b_s_per_particle': float('nan'), 'superlinearity': float('nan')}
+    b, a = np.polyfit(P, w, 1)
+    return {'a_s': float(a), 'b_s_per_particle': float(b),
+            'superlinearity': float((w[-1] / w[0]) / (P[-1] / P[0]))}
+
+
+def _speed_plot(out_dir: Path, rows: list[dict], algs: Sequence[str]) -> None:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for alg in algs:
+        rs = sorted((r for r in rows if r['algorithm'] == alg), key=lambda r: r['particles'])
+        ax.plot([r['particles'] for r in rs], [r['wall_s'] for r in rs], marker='o', label=LABELS.get(alg, alg))
+    ax.set_xlabel('particles')
+    ax.set_ylabel('wall time of one run [s]')
+    ax.set_title('Speed: one simulated run per estimator')
+    ax.grid(alpha=0.3)
+    ax.legend()
+    save_figure(fig, out_dir / 'speed.png')
+    plt.close(fig)
+
+
+def speed_section(rows: list[dict], counts: dict, world: str, generated: bool, max_steps: int | None) -> str:
+    L = LABELS
+    md = ['### Speed (ACFR simulator, one run per estimator)', '']
+    md.append(f"World: {world}{' — NOT the paper map' if generated else ''}; {counts['steps']} control steps, "
+              f"{counts['observation_updates']} observation updates, {counts['observations']} landmark sightings"
+              + (f' (truncated to {max_steps} steps)' if max_steps else ' (the full two laps)') + '.')
+    md += ['', '| algorithm | particles | wall [s] | CPU [s] | µs / particle / sighting | RMSE [m] |',
+           '|---|---|---|---|---|---|']
+    for r in rows:
+        md.append(f"| {L.get(r['algorithm'], r['algorithm'])} | {r['particles']} | {r['wall_s']:.2f} | "
+                  f"{r['cpu_s']:.2f} | {r['us_per_particle_sighting']:.1f} | {r['rmse_m']:.3f} |")
+    md.append('')
+    for alg in dict.fromkeys(r['algorithm'] for r in rows):
+        g = growth(rows, alg)
+        if math.isfinite(g['superlinearity']):
+            md.append(f"- {L.get(alg, alg)}: CPU ≈ {g['a_s']:.2f} s + {g['b_s_per_particle'] * 1000:.1f} ms × P; "
+                      f"cost ratio / particle ratio (largest vs smallest P) = {g['superlinearity']:.2f} "
+                      f"({'at most linear' if g['superlinearity'] <= 1.05 else 'SUPER-LINEAR'}).")
+    fs2 = {r['particles']: r for r in rows if r['algorithm'] == 'fastslam2'}
+    for P, ref in OCTAVE_FASTSLAM2_CPU_S.items():
+        if P in fs2 and not max_steps:
+            md.append(f"- FastSLAM 2.0 at {P} particles: {fs2[P]['cpu_s']:.1f} s CPU vs ≈ {ref:.0f} s for Bailey's "
+                      f"MATLAB code under Octave (measured by others) → {ref / fs2[P]['cpu_s']:.1f}× faster.")
+    lo, hi = PYTHONROBOTICS_US_PER_PARTICLE_SIGHTING
+    for r in rows:
+        if r['algorithm'] == 'fastslam2' and r['particles'] == 20:
+            md.append(f"- FastSLAM 2.0 per particle per sighting: {r['us_per_particle_sighting']:.1f} µs (all step "
+                      f"costs included) vs {lo:.0f}–{hi:.0f} µs for PythonRobotics' FastSLAM 2.0 → "
+                      f"{lo / r['us_per_particle_sighting']:.1f}–{hi / r['us_per_particle_sighting']:.1f}× faster.")
+    st = [r for r in rows if r['algorithm'] == 'stsoslam' and r['particles'] == 20]
+    if st and not max_steps:
+        ok = st[0]['wall_s'] <= TARGET_STSOSLAM_20_S
+        md.append(f"- Target STSOSLAM with 20 particles ≤ {TARGET_STSOSLAM_20_S:.0f} s for the full run: "
+                  f"{st[0]['wall_s']:.2f} s → **{'met' if ok else 'NOT met'}**.")
+    md += ['', 'Timings on a 2-core machine shared with other jobs (CPU time is the steadier figure). '
+           'Produced by `stsoslam_offline.bench.speed.run_speed_bench`.']
+    return '\n'.join(md) + '\n'
