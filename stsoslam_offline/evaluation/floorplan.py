@@ -30,6 +30,7 @@ told apart from a mapping error.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -340,6 +341,8 @@ class CheckReport:
     transform: F64                      # (3,) pose of the map frame in the plan frame
     registration: dict
     plan_path: str = '<memory>'
+    plan: FloorPlan | None = field(default=None, repr=False, compare=False)        # for the writers
+    grid: OccupancyGrid | None = field(default=None, repr=False, compare=False)    # for the overlay
 
     def to_dict(self) -> dict:
         def r(v: float | None, nd: int = 2) -> float | None:
@@ -559,7 +562,7 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
     summ = summarise(results)
     return CheckReport(tuple(results), summ['rmse_mm'], summ['mae_mm'], summ['max_abs_error_mm'],
                        summ['mean_error_mm'], summ['scale'], summ['rmse_scale_removed_mm'],
-                       summ['found'], summ['total'], summ['passed'], T, reg_info, plan.path)
+                       summ['found'], summ['total'], summ['passed'], T, reg_info, plan.path, plan)
 
 
 # --------------------------------------------------------------------------- run folders
@@ -733,8 +736,9 @@ def check_run_folder(out_dir: str | os.PathLike, plan_path: str | os.PathLike,
     segs = load_landmark_segments(lm_path) if lm_path.is_file() else np.zeros((0, 2, 2))
     tum = out / 'trajectory.tum'
     start = read_tum_first_pose(tum) if tum.is_file() else np.zeros(3)
-    return check_floorplan(segs, occ, start, plan, tolerance_mm=tolerance_mm, window_m=window_m,
-                           resolution_m=grid.resolution)
+    report = check_floorplan(segs, occ, start, plan, tolerance_mm=tolerance_mm, window_m=window_m,
+                             resolution_m=grid.resolution)
+    return dataclasses.replace(report, grid=grid)
 
 
 # --------------------------------------------------------------------------- writers
@@ -853,11 +857,14 @@ def _render_overlay(report: CheckReport, map_grid: OccupancyGrid | None, plan: F
     return buf.getvalue()
 
 
-def write_check_outputs(out_dir: str | os.PathLike, report: CheckReport, map_grid: OccupancyGrid | None,
-                        plan: FloorPlan, transform: F64 | None = None) -> list[Path]:
+def write_check_outputs(out_dir: str | os.PathLike, report: CheckReport,
+                        map_grid: OccupancyGrid | None = None, plan: FloorPlan | None = None,
+                        transform: F64 | None = None) -> list[Path]:
     """Write ``distance_checks.md``, ``.csv``, ``.json`` and ``floorplan_overlay.png`` atomically.
 
     Args:
+        map_grid: the map drawn in the overlay (default: ``report.grid``; none: walls only).
+        plan: the floor plan (default: ``report.plan``, else parsed from ``report.plan_path``).
         transform: (3,) map frame in the plan frame; defaults to ``report.transform``.
     Returns:
         The written paths.
@@ -865,6 +872,10 @@ def write_check_outputs(out_dir: str | os.PathLike, report: CheckReport, map_gri
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     T = report.transform if transform is None else np.asarray(transform, float)
+    map_grid = report.grid if map_grid is None else map_grid
+    plan = report.plan if plan is None else plan
+    if plan is None:
+        plan = parse_floorplan(report.plan_path)
     files = {
         'distance_checks.md': report_markdown(report).encode(),
         'distance_checks.csv': report_csv(report).encode(),

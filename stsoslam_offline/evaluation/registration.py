@@ -58,36 +58,80 @@ def voxel_downsample(points: F64, cell_m: float, max_points: int = 4000) -> F64:
     return out
 
 
-def point_segment_closest(points: F64, segs: F64, chunk: int = 2048) -> tuple[F64, F64, NDArray[np.intp]]:
-    """Closest point on any segment for each point.
+def _closest_on(points: F64, segs: F64, cand: NDArray[np.intp]) -> tuple[F64, F64, NDArray[np.intp]]:
+    """Closest point among candidate segments ``cand`` (N, C) for each point."""
+    a = segs[cand, 0]                                # (N, C, 2)
+    d = segs[cand, 1] - a
+    dd = np.maximum(np.einsum('nkj,nkj->nk', d, d), 1e-18)
+    w = points[:, None, :] - a
+    t = np.clip(np.einsum('nkj,nkj->nk', w, d) / dd, 0.0, 1.0)
+    q = a + t[..., None] * d
+    r2 = np.sum((points[:, None, :] - q) ** 2, axis=-1)
+    j = np.argmin(r2, axis=1)
+    rows = np.arange(points.shape[0])
+    return np.sqrt(r2[rows, j]), q[rows, j], cand[rows, j]
 
-    Args:
-        points: (N, 2); segs: (K, 2, 2).
+
+class SegmentIndex:
+    """Nearest-segment queries against a fixed set of (K, 2, 2) segments.
+
+    Small sets are searched exhaustively; larger ones through a k-d tree of points sampled along
+    the segments (``step_m`` apart): the exact closest point is then taken over the segments of the
+    ``k`` nearest samples, which contains the true nearest segment except in pathological layouts.
+    """
+
+    def __init__(self, segs: F64, step_m: float = 0.1, k: int = 6) -> None:
+        from scipy.spatial import cKDTree
+        self.segs = np.asarray(segs, float).reshape(-1, 2, 2)
+        self.k = k
+        self.tree = None
+        if self.segs.shape[0] > 48:
+            pts, ids = [], []
+            for i, (a, b) in enumerate(self.segs):
+                n = max(2, int(math.ceil(np.hypot(*(b - a)) / step_m)) + 1)
+                f = np.linspace(0.0, 1.0, n)[:, None]
+                pts.append(a + f * (b - a))
+                ids.append(np.full(n, i, np.intp))
+            self.tree = cKDTree(np.vstack(pts))
+            self.sample_seg = np.concatenate(ids)
+
+    def closest(self, points: F64, chunk: int = 4096) -> tuple[F64, F64, NDArray[np.intp]]:
+        """``(dist (N,), closest (N, 2), seg_index (N,))`` for (N, 2) points."""
+        N = points.shape[0]
+        dist = np.empty(N)
+        closest = np.empty((N, 2))
+        idx = np.empty(N, np.intp)
+        K = self.segs.shape[0]
+        for s in range(0, N, chunk):
+            p = points[s:s + chunk]
+            if self.tree is None:
+                cand = np.broadcast_to(np.arange(K), (p.shape[0], K))
+            else:
+                _, nn = self.tree.query(p, k=self.k)
+                cand = self.sample_seg[nn]
+            d, q, j = _closest_on(p, self.segs, cand)
+            dist[s:s + chunk], closest[s:s + chunk], idx[s:s + chunk] = d, q, j
+        return dist, closest, idx
+
+
+def point_segment_closest(points: F64, segs: F64) -> tuple[F64, F64, NDArray[np.intp]]:
+    """Closest point on any of the (K, 2, 2) segments for each of the (N, 2) points (exhaustive).
+
     Returns:
         ``(dist (N,), closest (N, 2), seg_index (N,))``.
     """
-    a = segs[:, 0]                                   # (K, 2)
-    d = segs[:, 1] - segs[:, 0]                      # (K, 2)
-    dd = np.maximum(np.einsum('kj,kj->k', d, d), 1e-18)
-    N = points.shape[0]
-    dist = np.empty(N)
-    closest = np.empty((N, 2))
-    idx = np.empty(N, np.intp)
-    for s in range(0, N, chunk):
-        p = points[s:s + chunk]                      # (n, 2)
-        w = p[:, None, :] - a[None]                  # (n, K, 2)
-        t = np.clip(np.einsum('nkj,kj->nk', w, d) / dd, 0.0, 1.0)
-        q = a[None] + t[..., None] * d[None]         # (n, K, 2)
-        r2 = np.sum((p[:, None, :] - q) ** 2, axis=-1)
-        j = np.argmin(r2, axis=1)
-        rows = np.arange(p.shape[0])
-        idx[s:s + chunk] = j
-        closest[s:s + chunk] = q[rows, j]
-        dist[s:s + chunk] = np.sqrt(r2[rows, j])
-    return dist, closest, idx
+    segs = np.asarray(segs, float).reshape(-1, 2, 2)
+    out_d, out_q, out_i = [], [], []
+    for s in range(0, points.shape[0], 1024):
+        p = points[s:s + 1024]
+        d, q, j = _closest_on(p, segs, np.broadcast_to(np.arange(segs.shape[0]), (p.shape[0], segs.shape[0])))
+        out_d.append(d), out_q.append(q), out_i.append(j)
+    if not out_d:
+        return np.zeros(0), np.zeros((0, 2)), np.zeros(0, np.intp)
+    return np.concatenate(out_d), np.concatenate(out_q), np.concatenate(out_i)
 
 
-def icp_point_to_segment(points: F64, segs: F64, init: F64, *, gate_m: float = 2.0,
+def icp_point_to_segment(points: F64, segs: F64 | SegmentIndex, init: F64, *, gate_m: float = 2.0,
                          final_gate_m: float = 0.3, kernel_m: float = 0.1, iterations: int = 40
                          ) -> tuple[F64, dict]:
     """Robust point-to-segment ICP (Gauss–Newton, Cauchy weights, shrinking gate).
@@ -101,13 +145,15 @@ def icp_point_to_segment(points: F64, segs: F64, init: F64, *, gate_m: float = 2
     Returns:
         ``(T (3,), info)`` with ``rmse_m`` (inliers within 0.2 m), ``inlier_fraction``, ``score``.
     """
+    index = segs if isinstance(segs, SegmentIndex) else SegmentIndex(segs)
+    segs = index.segs
     T = np.asarray(init, float).copy()
     for it in range(iterations):
         f = it / max(1, iterations - 1)
         gate = gate_m * (final_gate_m / gate_m) ** min(1.0, 2.0 * f)
         c, s = math.cos(T[2]), math.sin(T[2])
         q = transform_points(T, points)
-        dist, closest, idx = point_segment_closest(q, segs)
+        dist, closest, idx = index.closest(q)
         use = dist < gate
         if np.count_nonzero(use) < 3:
             break
@@ -134,7 +180,7 @@ def icp_point_to_segment(points: F64, segs: F64, init: F64, *, gate_m: float = 2
         if np.hypot(delta[0], delta[1]) < 1e-6 and abs(delta[2]) < 1e-7 and f > 0.5:
             break
     q = transform_points(T, points)
-    dist, _, _ = point_segment_closest(q, segs)
+    dist, _, _ = index.closest(q)
     inl = dist < 0.2
     info = {'iterations': it + 1,
             'rmse_m': float(np.sqrt(np.mean(dist[inl] ** 2))) if np.any(inl) else None,
@@ -164,6 +210,9 @@ def global_search(points: F64, segs: F64, *, angle_step_deg: float = 2.0, cell_m
     Returns:
         list of ``(score, T (3,))``, best first, with distinct rotations (> 10°) or positions (> 2 m).
     """
+    span = float(np.max(np.ptp(segs.reshape(-1, 2), axis=0)))
+    cell_m = max(cell_m, span / 160.0)        # bound the FFT size on large plans (a mine panel)
+    sigma_m = max(sigma_m, 1.5 * cell_m)
     L, lo = _likelihood_field(segs, cell_m, sigma_m, margin=3.0)
     HL, WL = L.shape
     centre = points.mean(axis=0)
@@ -220,8 +269,9 @@ def register_map_to_plan(evidence: F64, plan_walls: F64, init: F64 | None = None
     if pts.shape[0] < 3:
         raise EvaluationError('the map has fewer than 3 wall points; cannot register it to the plan')
     segs = np.asarray(plan_walls, float)
+    index = SegmentIndex(segs)
     if init is not None:
-        T, info = icp_point_to_segment(pts, segs, np.asarray(init, float), gate_m=2.0)
+        T, info = icp_point_to_segment(pts, index, np.asarray(init, float), gate_m=2.0)
         info['method'] = 'start pose + point-to-segment ICP (Cauchy)'
         # A poor fit from the start pose (large drift at the first scan is impossible, but a
         # wrong start heading in the plan is not): fall back to the global search.
@@ -229,13 +279,13 @@ def register_map_to_plan(evidence: F64, plan_walls: F64, init: F64 | None = None
             info['initial'] = [float(v) for v in init]
             return T, info
     best: tuple[F64, dict] | None = None
-    coarse = voxel_downsample(pts, 0.25, 1500)
+    coarse = voxel_downsample(pts, 0.25, 800)
     for _, T0 in global_search(coarse, segs):
-        T, info = icp_point_to_segment(pts, segs, T0, gate_m=1.5, iterations=40)
+        T, info = icp_point_to_segment(coarse, index, T0, gate_m=1.5, iterations=25)
         if best is None or info['score'] > best[1]['score']:
             best = (T, info)
     assert best is not None   # global_search returns at least one candidate
-    T, info = best
+    T, info = icp_point_to_segment(pts, index, best[0], gate_m=0.6, final_gate_m=0.3, iterations=30)
     info['method'] = ('global correlative search + point-to-segment ICP (Cauchy)' if init is None else
                       'start pose rejected (poor fit); global correlative search + ICP')
     return T, info
