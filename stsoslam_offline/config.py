@@ -183,10 +183,43 @@ class MapConfig:
     wall_height_m: float = 2.5         # walls.ply extrusion
     render_png: bool = True
     exports: tuple[str, ...] = ('pgm', 'png', 'geojson', 'csv', 'dxf', 'ply', 'report')
+    render_every_k: int = 1            # ray-cast only every k-th scan into the occupancy grid
+    invalid_beams: str = 'clear'       # NaN / below range_min: 'clear' to max range | 'ignore'
+    cloud_max_points: int = 2_000_000  # cloud.ply decimated (uniformly at random) to this many
+    dxf_occupied: bool = True          # OCCUPIED layer in map.dxf (one POINT per occupied cell)
 
     def __post_init__(self) -> None:
         if self.resolution_m <= 0:
             raise ConfigError(f'map.resolution_m must be > 0, got {self.resolution_m}')
+        if self.max_range_m <= 0:
+            raise ConfigError(f'map.max_range_m must be > 0, got {self.max_range_m}')
+        if self.log_odds_hit <= 0 or self.log_odds_miss >= 0:
+            raise ConfigError('map.log_odds_hit must be > 0 and map.log_odds_miss < 0, got '
+                              f'{self.log_odds_hit} and {self.log_odds_miss}')
+        if self.log_odds_clamp <= 0:
+            raise ConfigError(f'map.log_odds_clamp must be > 0, got {self.log_odds_clamp}')
+        if not 0.0 < self.free_thresh < 0.5 < self.occupied_thresh < 1.0:
+            raise ConfigError('map thresholds need 0 < map.free_thresh < 0.5 < '
+                              f'map.occupied_thresh < 1, got {self.free_thresh} and '
+                              f'{self.occupied_thresh}')
+        if self.wall_height_m <= 0:
+            raise ConfigError(f'map.wall_height_m must be > 0, got {self.wall_height_m}')
+        if self.render_every_k < 1:
+            raise ConfigError(f'map.render_every_k must be >= 1, got {self.render_every_k}')
+        if self.invalid_beams not in ('clear', 'ignore'):
+            raise ConfigError(f"map.invalid_beams must be 'clear' or 'ignore', "
+                              f'got {self.invalid_beams!r}')
+        if self.cloud_max_points < 1:
+            raise ConfigError(f'map.cloud_max_points must be >= 1, got {self.cloud_max_points}')
+        unknown = sorted(set(self.exports) - set(EXPORTS))
+        if unknown:
+            raise ConfigError(f'map.exports: unknown export(s) {", ".join(map(repr, unknown))}; '
+                              f'choose from {", ".join(EXPORTS)}')
+
+
+# every product map.exports may name (mapping.exports.write_map_products; 'report' is
+# written by report.write_report, which the CLI calls)
+EXPORTS = ('pgm', 'png', 'geojson', 'csv', 'dxf', 'ply', 'report')
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,343 @@
+"""Log-odds occupancy grid from a trajectory and the raw scans (streaming, vectorised).
+
+The grid is a by-product of the landmark SLAM: the filter estimates one robot pose per
+scan, and every scan is then ray-cast from that pose into a log-odds grid (the classic
+inverse sensor model, Thrun, Burgard & Fox, *Probabilistic Robotics* §9.2 — the paper
+behind this project maps landmarks only, so this module cites no equation of it).
+
+Model (per beam, in the world frame; beam = ``compose(robot_pose, scan.sensor_pose)``
+then polar):
+
+- a valid return at range ``r <= cfg.max_range_m`` adds ``cfg.log_odds_hit`` to the cell
+  holding the endpoint and ``cfg.log_odds_miss`` once to every other cell the beam crosses;
+- a no-return (``r >= scan.range_max`` or ``+inf``) and a valid return beyond
+  ``cfg.max_range_m`` clear space up to ``min(cfg.max_range_m, scan.range_max)`` and mark
+  no hit;
+- other invalid beams (NaN, ``-inf``, below ``range_min``) clear up to that same range when
+  ``cfg.invalid_beams == 'clear'`` (the default) and are dropped when it is ``'ignore'``;
+- log-odds are clamped to ``±cfg.log_odds_clamp``.
+
+Ray casting is a vectorised DDA (the Bresenham stepping rule): every ray advances exactly
+one cell along its major axis per sample and the minor coordinate follows the ray, so each
+beam updates each cell it crosses once and never its own endpoint cell as a miss. There is
+no Python loop per beam: beams are sorted by length and processed in padded (beams × steps)
+blocks of ~10^5 samples, and the counts are accumulated with ``np.bincount`` over the
+bounding box of a batch of scans.
+
+Clamping is applied after every batch of scans (``_FLUSH_BEAMS`` beams, a few hundred
+scans) rather than after every single scan: a deviation from the textbook's per-update
+clamp that only matters for cells hit or missed more than ``clamp/|l|`` times within one
+batch (12+ hits at the defaults, e.g. a person standing still, then walking away), and buys
+an order of magnitude in speed because the grid is touched once per batch.
+
+Memory is bounded by the map's extent, not the log's length: ``OccupancyBuilder`` keeps a
+grid that grows (with a margin, amortised) to the union of the rays seen so far plus a
+buffer of at most one batch of beams.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from stsoslam_offline.config import MapConfig
+from stsoslam_offline.errors import StsoslamError
+from stsoslam_offline.types import OccupancyGrid, Scan
+
+F64 = NDArray[np.float64]
+
+_FLUSH_BEAMS = 50_000          # beams buffered before the grid is updated (~280 Intel scans)
+_BLOCK_SAMPLES = 131_072       # padded samples per vectorised block (keeps arrays in cache)
+_GROW_MARGIN_M = 10.0          # extra room added on each side when the grid must grow
+
+OCCUPIED, FREE, UNKNOWN = 1, 0, -1
+
+
+class OccupancyBuilder:
+    """Streaming occupancy-grid renderer: ``add(scan, robot_pose)`` per scan, then ``grid()``.
+
+    Args:
+        cfg: the ``map`` config section (resolution, max range, log-odds, clamp, every-k).
+        every_k: render only every k-th scan added (``None``: ``cfg.render_every_k``); the
+            first scan is always used.
+
+    Example::
+
+        b = OccupancyBuilder(cfg.map)
+        for scan, pose in zip(scans, result.trajectory.poses):
+            b.add(scan, pose)
+        grid = b.grid()
+    """
+
+    def __init__(self, cfg: MapConfig, every_k: int | None = None) -> None:
+        self.cfg = cfg
+        self.every_k = int(cfg.render_every_k if every_k is None else every_k)
+        if self.every_k < 1:
+            raise StsoslamError(f'occupancy: every_k must be >= 1, got {self.every_k}')
+        self.res = float(cfg.resolution_m)
+        self.scans_seen = 0         # scans passed to add()
+        self.scans_used = 0         # scans actually ray-cast
+        self.beams_used = 0
+        # grid state; allocated on the first flush
+        self._lo: NDArray[np.float32] | None = None       # (H, W) log-odds
+        self._obs: NDArray[np.bool_] | None = None         # (H, W) observed
+        self._i0 = 0                                       # world cell index of column 0
+        self._j0 = 0                                       # world cell index of row 0
+        # buffered beams (world frame): origin x, y; direction angle; free length; hit range
+        self._buf: list[tuple] = []      # per scan: origin x, y, angle_min (world), increment,
+        self._buf_beams = 0              #   range_min, range_max, ranges (N,)
+
+    # ------------------------------------------------------------------ input
+    def add(self, scan: Scan, robot_pose: ArrayLike) -> None:
+        """Queue one scan taken at ``robot_pose`` (3,) world [m, m, rad] for ray casting."""
+        k = self.scans_seen
+        self.scans_seen += 1
+        if k % self.every_k:
+            return
+        x, y, th = (float(v) for v in np.asarray(robot_pose, dtype=float).reshape(3))
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(th)):
+            raise StsoslamError(f'{scan.source}: occupancy: robot pose is not finite: '
+                                f'({x}, {y}, {th})')
+        sx, sy, sth = (float(v) for v in np.asarray(scan.sensor_pose, dtype=float).reshape(3))
+        c, s = np.cos(th), np.sin(th)
+        r = np.asarray(scan.ranges, dtype=float)
+        # per-scan scalars only: the per-beam work happens vectorised in _flush
+        self._buf.append((x + c * sx - s * sy, y + s * sx + c * sy,
+                          th + sth + scan.angle_min, scan.angle_increment,
+                          float(scan.range_min), float(scan.range_max), r))
+        self._buf_beams += r.shape[0]
+        self.scans_used += 1
+        if self._buf_beams >= _FLUSH_BEAMS:
+            self._flush()
+
+    def add_many(self, scans: Iterable[Scan], robot_poses: ArrayLike) -> None:
+        """``add`` for each (scan, pose) pair; ``robot_poses`` is (T, 3) with one pose per scan."""
+        poses = np.asarray(robot_poses, dtype=float)
+        n = 0
+        for n, scan in enumerate(scans):
+            if n >= poses.shape[0]:
+                raise StsoslamError(f'{scan.source}: occupancy: more scans than poses '
+                                    f'({poses.shape[0]} poses)')
+            self.add(scan, poses[n])
+
+    # ------------------------------------------------------------------ output
+    def grid(self, crop: bool = True) -> OccupancyGrid:
+        """The grid so far (a copy), cropped to the observed cells (+1 cell) when ``crop``.
+
+        Returns:
+            ``OccupancyGrid`` with float64 log-odds (H, W), row 0 at the bottom, the
+            ``observed`` mask, and ``origin`` the world position of cell (0, 0)'s
+            lower-left corner (yaw 0). With no scan rendered: a 1×1 unknown grid at 0.
+        """
+        self._flush()
+        if self._lo is None or not self._obs.any():
+            return OccupancyGrid(np.zeros((1, 1)), self.res, np.zeros(3), np.zeros((1, 1), bool))
+        lo, obs, i0, j0 = self._lo, self._obs, self._i0, self._j0
+        if crop:
+            rows = np.flatnonzero(obs.any(axis=1))
+            cols = np.flatnonzero(obs.any(axis=0))
+            r0, r1 = max(rows[0] - 1, 0), min(rows[-1] + 2, lo.shape[0])
+            c0, c1 = max(cols[0] - 1, 0), min(cols[-1] + 2, lo.shape[1])
+            lo, obs = lo[r0:r1, c0:c1], obs[r0:r1, c0:c1]
+            i0, j0 = i0 + c0, j0 + r0
+        origin = np.array([i0 * self.res, j0 * self.res, 0.0])
+        return OccupancyGrid(lo.astype(np.float64), self.res, origin, obs.copy())
+
+    # ------------------------------------------------------------------ internals
+    def _ensure(self, i_lo: int, j_lo: int, i_hi: int, j_hi: int) -> None:
+        """Grow the grid so world cells [i_lo, i_hi) × [j_lo, j_hi) are inside it."""
+        if self._lo is None:
+            m = int(np.ceil(_GROW_MARGIN_M / self.res))
+            self._i0, self._j0 = i_lo - m, j_lo - m
+            shape = (j_hi - j_lo + 2 * m, i_hi - i_lo + 2 * m)
+            self._lo = np.zeros(shape, np.float32)
+            self._obs = np.zeros(shape, bool)
+            return
+        H, W = self._lo.shape
+        if i_lo >= self._i0 and j_lo >= self._j0 and i_hi <= self._i0 + W and j_hi <= self._j0 + H:
+            return
+        m = int(np.ceil(_GROW_MARGIN_M / self.res))
+        # grow by at least a margin and by half the current size on a side that overflows
+        ni0 = min(self._i0, i_lo - m - (W // 2 if i_lo < self._i0 else 0))
+        nj0 = min(self._j0, j_lo - m - (H // 2 if j_lo < self._j0 else 0))
+        ni1 = max(self._i0 + W, i_hi + m + (W // 2 if i_hi > self._i0 + W else 0))
+        nj1 = max(self._j0 + H, j_hi + m + (H // 2 if j_hi > self._j0 + H else 0))
+        lo = np.zeros((nj1 - nj0, ni1 - ni0), np.float32)
+        obs = np.zeros(lo.shape, bool)
+        dr, dc = self._j0 - nj0, self._i0 - ni0
+        lo[dr:dr + H, dc:dc + W] = self._lo
+        obs[dr:dr + H, dc:dc + W] = self._obs
+        self._lo, self._obs, self._i0, self._j0 = lo, obs, ni0, nj0
+
+    def _beams(self) -> tuple[F64, F64, F64, F64, F64, NDArray[np.bool_]]:
+        """The buffered scans as beams: origin x, y [m], cos, sin, free length [m], hit."""
+        ox_s, oy_s, a0_s, inc_s, rmin_s, rmax_s, rs = zip(*self._buf)
+        counts = np.fromiter((len(r) for r in rs), np.int64, len(rs))
+        r = np.concatenate(rs)
+        rep = lambda v: np.repeat(np.asarray(v, dtype=float), counts)   # noqa: E731
+        first = np.repeat(np.cumsum(counts) - counts, counts)
+        ang = rep(a0_s) + rep(inc_s) * (np.arange(r.shape[0]) - first)
+        rmin, rmax = rep(rmin_s), rep(rmax_s)
+        with np.errstate(invalid='ignore'):
+            valid = np.isfinite(r) & (r >= rmin) & (r < rmax)
+            hit = valid & (r <= self.cfg.max_range_m)
+            noreturn = (r >= rmax) & ~np.isnan(r)                    # includes +inf
+        clear_m = np.minimum(rmax, float(self.cfg.max_range_m))
+        free_m = np.where(hit, r, clear_m)
+        ox, oy = rep(ox_s), rep(oy_s)
+        if self.cfg.invalid_beams != 'clear':
+            use = valid | noreturn
+            ox, oy, ang, free_m, hit = ox[use], oy[use], ang[use], free_m[use], hit[use]
+        self.beams_used += int(free_m.shape[0])
+        return ox, oy, np.cos(ang), np.sin(ang), free_m, hit
+
+    def _flush(self) -> None:
+        """Ray-cast the buffered beams into the grid (vectorised DDA, see the module doc)."""
+        if not self._buf:
+            return
+        ox, oy, c, s, free_m, hit = self._beams()
+        self._buf, self._buf_beams = [], 0
+        if ox.shape[0] == 0:
+            return
+        res = self.res
+        ex, ey = ox + free_m * c, oy + free_m * s                     # far end of every ray
+        # world cell bounds of this batch (+1 cell against rounding at the edges)
+        i_lo = int(np.floor(min(ox.min(), ex.min()) / res)) - 1
+        j_lo = int(np.floor(min(oy.min(), ey.min()) / res)) - 1
+        i_hi = int(np.floor(max(ox.max(), ex.max()) / res)) + 2
+        j_hi = int(np.floor(max(oy.max(), ey.max()) / res)) + 2
+        self._ensure(i_lo, j_lo, i_hi, j_hi)
+        bw, bh = i_hi - i_lo, j_hi - j_lo
+        size = bw * bh
+        if size >= 2**31:
+            raise StsoslamError(f'occupancy: one batch of scans spans {bw}x{bh} cells at '
+                                f'{res} m; raise map.resolution_m or lower map.max_range_m')
+        # batch-local cell coordinates, all >= 0
+        gx, gy = ox / res - i_lo, oy / res - j_lo
+        hx, hy = np.floor(ex / res) - i_lo, np.floor(ey / res) - j_lo   # far-end cell
+        # DDA: step exactly one cell along the major axis per sample (as Bresenham does);
+        # sample k sits on the centre line of major cell m0 + k*sgn, so every sample is in a
+        # different cell and the far-end cell is reached after |m_end - m0| steps.
+        xmajor = np.abs(c) >= np.abs(s)
+        cm = np.where(xmajor, np.abs(c), np.abs(s))                   # > 0.7
+        dx, dy = c / cm, s / cm                                       # (±1, slope) or (slope, ±1)
+        g_major = np.where(xmajor, gx, gy)
+        m0 = np.floor(g_major)
+        m_end = np.where(xmajor, hx, hy)
+        sgn = np.where(xmajor, np.sign(c), np.sign(s))
+        off = (m0 + 0.5 - g_major) * sgn                              # steps to the first centre
+        # hits stop before their endpoint's cell; clearing rays include their last cell
+        n_samp = (np.abs(m_end - m0) + np.where(hit, 0, 1)).astype(np.int64)
+        sx0 = (gx + off * dx).astype(np.float32)
+        sy0 = (gy + off * dy).astype(np.float32)
+        dx32, dy32 = dx.astype(np.float32), dy.astype(np.float32)
+        hit_lin = (hy * bw + hx).astype(np.int64)[hit]
+
+        order = np.argsort(-n_samp, kind='stable')                     # longest rays first
+        n_sorted = n_samp[order]
+        miss_parts: list[NDArray[np.int64]] = []
+        a, nb = 0, order.shape[0]
+        while a < nb and n_sorted[a] > 0:
+            w = int(n_sorted[a])
+            b = min(nb, a + max(1, _BLOCK_SAMPLES // w))
+            idx = order[a:b]
+            k = np.arange(w, dtype=np.float32)                          # (w,)
+            px = dx32[idx, None] * k
+            px += sx0[idx, None]                                        # (n, w) cells
+            py = dy32[idx, None] * k
+            py += sy0[idx, None]
+            lin = py.astype(np.int64)
+            lin *= bw
+            lin += px.astype(np.int64)
+            keep = k < n_sorted[a:b, None]
+            miss_parts.append(lin[keep])
+            a = b
+        miss = np.bincount(np.concatenate(miss_parts), minlength=size) if miss_parts else \
+            np.zeros(size, np.int64)
+        hits = np.bincount(hit_lin, minlength=size)
+        # a cell both crossed and hit within one batch gets both updates (sum of log-odds)
+        delta = (hits * self.cfg.log_odds_hit + miss * self.cfg.log_odds_miss).astype(np.float32)
+        r0, c0 = j_lo - self._j0, i_lo - self._i0
+        view = self._lo[r0:r0 + bh, c0:c0 + bw]
+        view += delta.reshape(bh, bw)
+        np.clip(view, -self.cfg.log_odds_clamp, self.cfg.log_odds_clamp, out=view)
+        self._obs[r0:r0 + bh, c0:c0 + bw] |= ((hits + miss) > 0).reshape(bh, bw)
+
+
+def render_occupancy(scans: Iterable[Scan], robot_poses: ArrayLike, cfg: MapConfig,
+                     every_k: int | None = None) -> OccupancyGrid:
+    """Occupancy grid of ``scans`` taken at ``robot_poses`` (T, 3), one pose per scan.
+
+    Args:
+        scans: the log's scans in order (a generator is fine: memory stays flat).
+        robot_poses: (T, 3) world robot poses [m, m, rad], e.g. ``result.trajectory.poses``.
+        cfg: the ``map`` config section.
+        every_k: render every k-th scan only (``None``: ``cfg.render_every_k``).
+    Returns:
+        The cropped ``OccupancyGrid``.
+    """
+    b = OccupancyBuilder(cfg, every_k=every_k)
+    b.add_many(scans, robot_poses)
+    return b.grid()
+
+
+def probabilities(grid: OccupancyGrid) -> F64:
+    """(H, W) occupancy probability p = 1 - 1 / (1 + exp(l)) of every cell (0.5 = unknown)."""
+    return 1.0 / (1.0 + np.exp(-np.clip(grid.log_odds, -50.0, 50.0)))
+
+
+def classify_cells(grid: OccupancyGrid, occupied_thresh: float, free_thresh: float
+                   ) -> NDArray[np.int8]:
+    """(H, W) ``OCCUPIED`` (1) where p > occupied_thresh, ``FREE`` (0) where p < free_thresh,
+    ``UNKNOWN`` (-1) otherwise and wherever no beam touched the cell (map_server trinary)."""
+    p = probabilities(grid)
+    out = np.full(p.shape, UNKNOWN, np.int8)
+    out[p > occupied_thresh] = OCCUPIED
+    out[p < free_thresh] = FREE
+    if grid.observed is not None:
+        out[~grid.observed] = UNKNOWN
+    return out
+
+
+def occupied_points(grid: OccupancyGrid, occupied_thresh: float) -> F64:
+    """(K, 2) world centres [m] of the occupied cells (yaw of the origin applied)."""
+    p = probabilities(grid)
+    rows, cols = np.nonzero(p > occupied_thresh)
+    local = np.column_stack(((cols + 0.5) * grid.resolution, (rows + 0.5) * grid.resolution))
+    x0, y0, yaw = (float(v) for v in grid.origin)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.column_stack((x0 + c * local[:, 0] - s * local[:, 1],
+                            y0 + s * local[:, 0] + c * local[:, 1]))
+
+
+def scan_points_world(scans: Iterable[Scan], robot_poses: ArrayLike, max_points: int | None = None,
+                      rng: np.random.Generator | None = None, every_k: int = 1) -> F64:
+    """(K, 2) all valid returns of ``scans`` in the world (map) frame, for ``cloud.ply``.
+
+    Args:
+        scans: scans in order, one per row of ``robot_poses``.
+        robot_poses: (T, 3) robot poses [m, m, rad].
+        max_points: cap on K; beyond it a uniform random subset (``rng``) is kept.
+        rng: generator for the decimation (required when the cap is exceeded).
+        every_k: use only every k-th scan.
+    """
+    poses = np.asarray(robot_poses, dtype=float)
+    parts: list[F64] = []
+    for n, scan in enumerate(scans):
+        if n % every_k:
+            continue
+        pts = scan.points('robot')
+        if pts.shape[0] == 0:
+            continue
+        x, y, th = poses[n]
+        c, s = np.cos(th), np.sin(th)
+        parts.append(np.column_stack((x + c * pts[:, 0] - s * pts[:, 1],
+                                      y + s * pts[:, 0] + c * pts[:, 1])))
+    out = np.concatenate(parts) if parts else np.zeros((0, 2))
+    if max_points is not None and out.shape[0] > max_points:
+        if rng is None:
+            raise StsoslamError('scan_points_world: rng is required to decimate to max_points')
+        keep = np.sort(rng.choice(out.shape[0], size=max_points, replace=False))
+        out = out[keep]
+    return out

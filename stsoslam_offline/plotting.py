@@ -1,0 +1,209 @@
+"""Figures for the map products and the run report (matplotlib, Agg backend, no display).
+
+matplotlib is imported inside each function (CONVENTIONS §6) and only the non-interactive
+Agg canvas is used, so plotting works on a headless survey laptop or a cluster node.
+Every figure is written atomically (temp file + ``os.replace``).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from stsoslam_offline.config import MapConfig
+from stsoslam_offline.mapping.atomic import atomic_path
+from stsoslam_offline.mapping.occupancy import probabilities
+from stsoslam_offline.types import LandmarkKind, OccupancyGrid, SlamResult
+
+
+def _figure(width_in: float, height_in: float):
+    from matplotlib.figure import Figure
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = Figure(figsize=(width_in, height_in))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, out_png: Path, dpi: int) -> Path:
+    out_png = Path(out_png)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, dpi=dpi, format='png')
+    return out_png
+
+
+def _nice_length(span_m: float) -> float:
+    """A round scale-bar length (1, 2 or 5 × 10^k m) of about a fifth of ``span_m``."""
+    target = max(span_m / 5.0, 1e-3)
+    k = math.floor(math.log10(target))
+    for m in (5, 2, 1):
+        if m * 10 ** k <= target:
+            return m * 10 ** k
+    return 10 ** k
+
+
+def _scale_bar(ax, x0: float, x1: float, y0: float, y1: float) -> None:
+    length = _nice_length(x1 - x0)
+    bx = x0 + 0.04 * (x1 - x0)
+    by = y0 + 0.05 * (y1 - y0)
+    ax.plot([bx, bx + length], [by, by], color='k', lw=4, solid_capstyle='butt', zorder=6)
+    label = f'{length:g} m' if length >= 1 else f'{length * 100:g} cm'
+    ax.text(bx + length / 2, by + 0.015 * (y1 - y0), label, ha='center', va='bottom',
+            fontsize=9, zorder=6, bbox={'facecolor': 'white', 'alpha': 0.7, 'lw': 0, 'pad': 1})
+
+
+def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg: MapConfig,
+             title: str | None = None, dpi: int = 150) -> Path:
+    """``map.png``: the occupancy map with the SLAM trajectory, the raw odometry (faint),
+    the wall (line) and corner landmarks, a scale bar in metres, a legend and a title.
+
+    Args:
+        out_png: file to write.
+        grid: occupancy grid (``None``: landmarks and trajectories only).
+        result: the run (``trajectory``, ``odometry``, ``landmarks``).
+        cfg: ``map`` section (thresholds for the grey levels).
+        title: figure title; the default names the scan count and path length.
+    Returns:
+        ``out_png``.
+    """
+    traj = result.trajectory.poses[:, :2] if len(result.trajectory) else np.zeros((0, 2))
+    odom = result.odometry.poses[:, :2] if len(result.odometry) else np.zeros((0, 2))
+    lms = result.landmarks
+    # extent: the grid's observed box, else the trajectories and landmarks
+    boxes = []
+    if grid is not None and grid.log_odds.size > 1:
+        h, w = grid.log_odds.shape
+        gx0, gy0 = float(grid.origin[0]), float(grid.origin[1])
+        boxes.append([gx0, gy0, gx0 + w * grid.resolution, gy0 + h * grid.resolution])
+    pts = [traj]
+    if len(lms):
+        finite = np.isfinite(lms.segments).all(axis=(1, 2))
+        pts.append(lms.segments[finite].reshape(-1, 2))
+        pts.append(lms.means[lms.kind == LandmarkKind.POINT])
+    allp = np.concatenate([p for p in pts if p.size] or [np.zeros((1, 2))])
+    boxes.append([allp[:, 0].min(), allp[:, 1].min(), allp[:, 0].max(), allp[:, 1].max()])
+    b = np.asarray(boxes)
+    x0, y0, x1, y1 = b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max()
+    pad = 0.03 * max(x1 - x0, y1 - y0, 1.0)
+    x0, y0, x1, y1 = x0 - pad, y0 - pad, x1 + pad, y1 + pad
+    aspect = (y1 - y0) / max(x1 - x0, 1e-9)
+    width = 10.0
+    height = float(np.clip(width * aspect, 4.0, 14.0)) + 0.8
+    fig = _figure(width, height)
+    ax = fig.add_subplot(1, 1, 1)
+    if grid is not None and grid.log_odds.size > 1:
+        p = probabilities(grid)
+        grey = 1.0 - p                                     # free white, occupied black
+        unknown = ~(grid.observed if grid.observed is not None else grid.log_odds != 0)
+        grey = np.where(unknown, 0.80, grey)              # unknown: map_server's 205 grey
+        h, w = grid.log_odds.shape
+        gx0, gy0 = float(grid.origin[0]), float(grid.origin[1])
+        ax.imshow(grey, cmap='gray', vmin=0.0, vmax=1.0, origin='lower', interpolation='nearest',
+                  extent=(gx0, gx0 + w * grid.resolution, gy0, gy0 + h * grid.resolution),
+                  zorder=1)
+    else:
+        ax.set_facecolor((0.8, 0.8, 0.8))
+    if odom.shape[0] >= 2:
+        ax.plot(odom[:, 0], odom[:, 1], color='tab:orange', lw=0.8, alpha=0.45,
+                label='raw odometry', zorder=2)
+    if traj.shape[0] >= 2:
+        ax.plot(traj[:, 0], traj[:, 1], color='tab:blue', lw=1.2, label='SLAM trajectory',
+                zorder=3)
+        ax.plot(traj[0, 0], traj[0, 1], marker='o', color='tab:green', ms=7, ls='none',
+                label='start', zorder=5)
+        ax.plot(traj[-1, 0], traj[-1, 1], marker='s', color='tab:red', ms=6, ls='none',
+                label='end', zorder=5)
+    if len(lms):
+        lines = (lms.kind == LandmarkKind.LINE) & np.isfinite(lms.segments).all(axis=(1, 2))
+        if lines.any():
+            from matplotlib.collections import LineCollection
+            ax.add_collection(LineCollection(lms.segments[lines], colors='tab:purple',
+                                             linewidths=1.8, zorder=4,
+                                             label=f'walls (line landmarks: {int(lines.sum())})'))
+        corners = lms.kind == LandmarkKind.POINT
+        if corners.any():
+            c = lms.means[corners]
+            ax.plot(c[:, 0], c[:, 1], marker='+', color='tab:red', ms=7, mew=1.5, ls='none',
+                    label=f'corners ({int(corners.sum())})', zorder=4)
+    _scale_bar(ax, x0, x1, y0, y1)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect('equal')
+    ax.set_xlabel('x [m]')
+    ax.set_ylabel('y [m]')
+    if title is None:
+        n = len(result.trajectory)
+        length = float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum()) if n > 1 else 0.0
+        title = f'stsoslam-offline map: {n} scans, path {length:.1f} m'
+    ax.set_title(title)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc='upper right', fontsize=8, framealpha=0.85)
+    fig.tight_layout()
+    return _save(fig, out_png, dpi)
+
+
+def plot_uncertainty(out_png: Path, stamps: ArrayLike, pose_std: ArrayLike,
+                     update_stamps: ArrayLike, ess: ArrayLike, fading: ArrayLike | None = None,
+                     degenerate_stretches: list[tuple[float, float]] | None = None,
+                     num_particles: int | None = None, dpi: int = 130) -> Path:
+    """Pose uncertainty and effective particle count over time; degenerate stretches shaded.
+
+    Args:
+        out_png: file to write.
+        stamps: (T,) scan stamps [s] (``result.trajectory.stamps``).
+        pose_std: (T,) std of particle positions per scan [m] (``result.pose_std``).
+        update_stamps: (U,) filter update stamps [s] (``result.update_stamps``).
+        ess: (U,) effective sample size before resampling (``result.ess``).
+        fading: (U,) mean STF fading factor lambda (``result.fading``); drawn when it is not
+            identically 1.
+        degenerate_stretches: (t_start, t_end) [s] where the scans constrain the pose in too
+            few directions (e.g. a featureless drive) and the map leans on odometry alone.
+        num_particles: P, drawn as the ESS ceiling when given.
+    Returns:
+        ``out_png``. Time on the x axis is in seconds from the first scan.
+    """
+    t = np.asarray(stamps, float)
+    sd = np.asarray(pose_std, float)
+    tu = np.asarray(update_stamps, float)
+    e = np.asarray(ess, float)
+    f = None if fading is None else np.asarray(fading, float)
+    t0 = float(t[0]) if t.size else (float(tu[0]) if tu.size else 0.0)
+    show_fading = f is not None and f.size and np.any(np.abs(f - 1.0) > 1e-9)
+    nrows = 3 if show_fading else 2
+    fig = _figure(10.0, 2.4 * nrows + 0.6)
+    axes = [fig.add_subplot(nrows, 1, i + 1) for i in range(nrows)]
+    for ax in axes[1:]:
+        ax.sharex(axes[0])
+    shaded = False
+    for a, b in degenerate_stretches or []:
+        for ax in axes:
+            ax.axvspan(a - t0, b - t0, color='tab:red', alpha=0.18, lw=0,
+                       label=None if shaded else 'degenerate: map leans on odometry')
+            shaded = True
+    ax = axes[0]
+    if t.size:
+        ax.plot(t - t0, sd, color='tab:blue', lw=1.0, label='pose std (particles)')
+    ax.set_ylabel('position std [m]')
+    ax.set_title('Pose uncertainty and particle diversity over the run')
+    ax.grid(True, alpha=0.3)
+    ax = axes[1]
+    if tu.size:
+        ax.plot(tu - t0, e, color='tab:green', lw=1.0, label='effective particles (ESS)')
+    if num_particles:
+        ax.axhline(num_particles, color='k', lw=0.8, ls='--', label=f'P = {num_particles}')
+    ax.set_ylabel('ESS [particles]')
+    ax.set_ylim(bottom=0)
+    ax.grid(True, alpha=0.3)
+    if show_fading:
+        ax = axes[2]
+        ax.plot(tu - t0, f, color='tab:purple', lw=1.0, label='STF fading factor (mean)')
+        ax.set_ylabel('fading λ')
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel('time since first scan [s]')
+    for ax in axes:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc='upper right', fontsize=8, framealpha=0.85)
+    fig.tight_layout()
+    return _save(fig, out_png, dpi)
