@@ -1,0 +1,235 @@
+"""Map products: each written atomically and read back with an independent parser."""
+from __future__ import annotations
+
+import csv
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stsoslam_offline.config import MapConfig
+from stsoslam_offline.errors import OutputError
+from stsoslam_offline.mapping import exports
+from stsoslam_offline.mapping.atomic import atomic_open
+from stsoslam_offline.types import LandmarkKind, OccupancyGrid
+
+from .conftest import make_landmarks, make_result
+
+
+def known_grid() -> OccupancyGrid:
+    """6 rows x 8 cols at 0.1 m, origin (-0.4, -0.2): known free / occupied / unknown cells."""
+    lo = np.zeros((6, 8))
+    lo[0, :] = -3.0         # bottom row free
+    lo[5, 0] = 4.0          # top-left corner occupied
+    lo[2, 6] = 2.0          # occupied, p = 0.88
+    lo[3, 3] = 0.3          # observed but in between: unknown (p = 0.57)
+    obs = lo != 0
+    obs[4, 4] = True        # observed with log-odds 0: unknown
+    return OccupancyGrid(lo, 0.1, np.array([-0.4, -0.2, 0.0]), obs)
+
+
+# ---------------------------------------------------------------- map_server round trip
+
+def read_map_server(yaml_path: Path) -> tuple[dict, np.ndarray]:
+    """Read a map the way ROS map_server does: YAML keys, PGM P5, p = (255 - v) / 255 with
+    negate 0, trinary: 100 occupied, 0 free, -1 unknown; returns rows bottom-up."""
+    import yaml
+    meta = yaml.safe_load(yaml_path.read_text())
+    for key in ('image', 'resolution', 'origin', 'negate', 'occupied_thresh', 'free_thresh'):
+        assert key in meta, key
+    assert meta['mode'] == 'trinary' and meta['negate'] == 0
+    data = (yaml_path.parent / meta['image']).read_bytes()
+    m = re.match(rb'P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(\d+)\s+(\d+)\s', data)
+    assert m, 'not a binary PGM'
+    w, h, maxval = (int(g) for g in m.groups())
+    assert maxval == 255
+    pix = np.frombuffer(data[m.end():], np.uint8)
+    assert pix.size == w * h
+    p = (255.0 - pix.reshape(h, w).astype(float)) / 255.0
+    occ = np.full((h, w), -1, int)
+    occ[p > meta['occupied_thresh']] = 100
+    occ[p < meta['free_thresh']] = 0
+    return meta, occ[::-1]          # map_server's cell (0, 0) is the image's bottom-left
+
+
+def test_pgm_yaml_round_trip_with_map_server_schema(tmp_path):
+    grid, cfg = known_grid(), MapConfig()
+    pgm, yml = exports.write_pgm_yaml(tmp_path, grid, cfg)
+    meta, occ = read_map_server(yml)
+    assert meta['image'] == 'map.pgm' and pgm.name == 'map.pgm'
+    assert meta['resolution'] == pytest.approx(0.1)
+    assert meta['origin'] == pytest.approx([-0.4, -0.2, 0.0])
+    assert occ.shape == (6, 8)
+    assert np.all(occ[0] == 0)
+    assert occ[5, 0] == 100 and occ[2, 6] == 100
+    assert occ[3, 3] == -1 and occ[4, 4] == -1 and occ[1, 1] == -1
+    assert (occ == 100).sum() == 2 and (occ == 0).sum() == 8
+    # the world position of the occupied cell from the YAML origin
+    x = meta['origin'][0] + (6 + 0.5) * meta['resolution']
+    y = meta['origin'][1] + (2 + 0.5) * meta['resolution']
+    assert (x, y) == pytest.approx((0.25, 0.05))
+
+
+def test_pgm_yaml_keeps_unknown_decodable_with_loose_free_thresh(tmp_path):
+    cfg = MapConfig(free_thresh=0.3)
+    _, yml = exports.write_pgm_yaml(tmp_path, known_grid(), cfg)
+    meta, occ = read_map_server(yml)
+    assert meta['free_thresh'] < (255 - 205) / 255
+    assert occ[3, 3] == -1 and occ[1, 1] == -1
+
+
+# ---------------------------------------------------------------- GeoJSON / CSV
+
+def test_geojson_parses_back(tmp_path):
+    lms = make_landmarks()
+    path = exports.write_landmarks_geojson(tmp_path / 'landmarks.geojson', lms)
+    doc = json.loads(path.read_text())
+    assert doc['type'] == 'FeatureCollection' and doc['units'] == 'm'
+    feats = doc['features']
+    assert len(feats) == len(lms)
+    by_id = {f['properties']['id']: f for f in feats}
+    wall = by_id[0]
+    assert wall['properties']['kind'] == 'line'
+    assert wall['geometry'] == {'type': 'LineString', 'coordinates': [[5.0, -5.0], [5.0, 5.0]]}
+    assert wall['properties']['rho'] == 5.0 and wall['properties']['alpha'] == 0.0
+    assert wall['properties']['covariance'] == [[0.01, 0.001], [0.001, 0.0004]]
+    assert wall['properties']['seen'] == 12
+    assert by_id[2]['geometry'] is None                      # extent unknown
+    corner = by_id[7]
+    assert corner['geometry'] == {'type': 'Point', 'coordinates': [5.0, 5.0]}
+    assert corner['properties']['kind'] == 'corner'
+    assert (corner['properties']['x'], corner['properties']['y']) == (5.0, 5.0)
+    assert corner['properties']['covariance'] == [[0.04, 0.01], [0.01, 0.09]]
+
+
+def test_csv_parses_back(tmp_path):
+    lms = make_landmarks()
+    path = exports.write_landmarks_csv(tmp_path / 'landmarks.csv', lms)
+    rows = list(csv.DictReader(path.open(newline='')))
+    assert list(rows[0]) == list(exports.CSV_COLUMNS)
+    assert len(rows) == len(lms)
+    for i, row in enumerate(rows):
+        assert int(row['id']) == lms.ids[i]
+        assert row['type'] == ('line' if lms.kind[i] == LandmarkKind.LINE else 'corner')
+        assert float(row['p1']) == lms.means[i, 0] and float(row['p2']) == lms.means[i, 1]
+        assert float(row['cov_12']) == lms.covs[i, 0, 1]
+        assert float(row['cov_22']) == lms.covs[i, 1, 1]
+        assert int(row['seen']) == lms.seen[i]
+    assert [float(rows[1][k]) for k in ('x1', 'y1', 'x2', 'y2')] == [5.0, 5.0, -5.0, 5.0]
+    assert rows[2]['x1'] == ''                                # line of unknown extent
+    assert (float(rows[4]['x1']), rows[4]['x2']) == (-5.0, '')
+
+
+# ---------------------------------------------------------------- DXF
+
+def test_dxf_reopens_with_layers_and_counts(tmp_path):
+    import ezdxf
+    res = make_result()
+    grid, cfg = known_grid(), MapConfig()
+    path = exports.write_dxf(tmp_path / 'map.dxf', res.landmarks, res.trajectory, grid, cfg)
+    doc = ezdxf.readfile(path)
+    names = {layer.dxf.name for layer in doc.layers}
+    assert {'WALLS', 'CORNERS', 'TRAJECTORY', 'OCCUPIED'} <= names
+    msp = doc.modelspace()
+    walls = msp.query('LINE[layer=="WALLS"]')
+    assert len(walls) == 2                                   # the third wall has no extent
+    starts = sorted(tuple(round(v, 9) for v in e.dxf.start)[:2] for e in walls)
+    assert starts == [(5.0, -5.0), (5.0, 5.0)]
+    assert len(msp.query('POINT[layer=="CORNERS"]')) == 2
+    circles = msp.query('CIRCLE[layer=="CORNERS"]')
+    assert len(circles) == 2
+    assert sorted(round(c.dxf.radius, 9) for c in circles) == [0.1, round(2 * np.sqrt(
+        np.linalg.eigvalsh(res.landmarks.covs[3]).max()), 9)]
+    poly = msp.query('LWPOLYLINE[layer=="TRAJECTORY"]')
+    assert len(poly) == 1 and len(poly[0]) == len(res.trajectory)
+    occ = msp.query('POINT[layer=="OCCUPIED"]')
+    assert len(occ) == 2
+    assert sorted((round(e.dxf.location.x, 9), round(e.dxf.location.y, 9)) for e in occ) == \
+        [(-0.35, 0.35), (0.25, 0.05)]
+    assert doc.units == ezdxf.units.M
+
+
+# ---------------------------------------------------------------- PLY
+
+def test_ply_cloud_and_walls_reopen_in_open3d(tmp_path):
+    o3d = pytest.importorskip('open3d')
+    lms = make_landmarks()
+    cfg = MapConfig(cloud_max_points=1000, wall_height_m=3.0)
+    pts = np.random.default_rng(0).uniform(-5, 5, (2500, 2))
+    cpath = exports.write_cloud_ply(tmp_path / 'cloud.ply', pts, cfg)
+    pc = o3d.io.read_point_cloud(str(cpath))
+    xyz = np.asarray(pc.points)
+    assert xyz.shape == (1000, 3)
+    assert np.all(xyz[:, 2] == 0.0)
+    np.testing.assert_allclose(xyz[0, :2], pts[0])
+    np.testing.assert_allclose(xyz[-1, :2], pts[-1])
+    wpath = exports.write_walls_ply(tmp_path / 'walls.ply', lms, cfg)
+    mesh = o3d.io.read_triangle_mesh(str(wpath))
+    v, t = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    assert t.shape == (4, 3) and v.shape == (8, 3)            # two walls with extents
+    assert sorted(set(np.round(v[:, 2], 9))) == [0.0, 3.0]
+    # every triangle is vertical and lies on its wall's line
+    assert np.allclose(v[t[:2]].reshape(-1, 3)[:, 0], 5.0)
+    assert np.allclose(v[t[2:]].reshape(-1, 3)[:, 1], 5.0)
+
+
+def test_open3d_missing_raises_output_error(monkeypatch, tmp_path):
+    import builtins
+    real_import = builtins.__import__
+
+    def fake_import(name, *a, **kw):
+        if name == 'open3d':
+            raise ImportError('libGL.so.1: cannot open shared object file')
+        return real_import(name, *a, **kw)
+
+    monkeypatch.setattr(builtins, '__import__', fake_import)
+    with pytest.raises(OutputError, match=r'open3d.*libGL\.so\.1'):
+        exports.write_walls_ply(tmp_path / 'walls.ply', make_landmarks(), MapConfig())
+    assert not list(tmp_path.iterdir())
+
+
+# ---------------------------------------------------------------- atomicity, all products
+
+def test_atomic_write_leaves_no_temp_file_on_failure(tmp_path):
+    target = tmp_path / 'map.yaml'
+    target.write_text('old\n')
+    with pytest.raises(RuntimeError, match='disk on fire'):
+        with atomic_open(target, 'w') as fh:
+            fh.write('half a ')
+            raise RuntimeError('disk on fire')
+    assert [p.name for p in tmp_path.iterdir()] == ['map.yaml']
+    assert target.read_text() == 'old\n'                       # previous product intact
+
+
+def test_writer_failure_mid_write_leaves_nothing(tmp_path, monkeypatch):
+    lms = make_landmarks()
+    def boom(*a, **kw):
+        raise ValueError('simulated failure while serialising')
+    monkeypatch.setattr(exports.json, 'dump', boom)
+    with pytest.raises(ValueError, match='simulated'):
+        exports.write_landmarks_geojson(tmp_path / 'landmarks.geojson', lms)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unwritable_folder_is_output_error(tmp_path):
+    with pytest.raises(OutputError, match=r'missing.*map\.pgm'):
+        exports.write_pgm_yaml(tmp_path / 'missing', known_grid(), MapConfig())
+
+
+def test_write_map_products_writes_enabled_exports(tmp_path):
+    res = make_result()
+    pts = np.random.default_rng(1).uniform(-5, 5, (300, 2))
+    cfg = MapConfig()
+    paths = exports.write_map_products(tmp_path, res, known_grid(), cfg, scan_points=pts)
+    names = [p.name for p in paths]
+    assert names == ['map.pgm', 'map.yaml', 'map.png', 'landmarks.geojson', 'landmarks.csv',
+                     'map.dxf', 'cloud.ply', 'walls.ply']
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)
+    assert (tmp_path / 'map.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    only = MapConfig(exports=('geojson', 'csv'))
+    out2 = tmp_path / 'two'
+    out2.mkdir()
+    assert [p.name for p in exports.write_map_products(out2, res, known_grid(), only)] == \
+        ['landmarks.geojson', 'landmarks.csv']
