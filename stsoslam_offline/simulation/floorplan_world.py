@@ -236,7 +236,7 @@ def simulate(world: World, seed: int, duration_s: float | None = None) -> Simula
     travelled = 0.0
     k = 0
     while True:
-        t = world.t0 + k * dt
+        t = round(world.t0 + k * dt, 6)
         if k > 0:
             # ---- motion: pure pursuit on the densified loop, unicycle integration
             lo, hi = idx, min(len(dense), idx + 200)
@@ -263,7 +263,9 @@ def simulate(world: World, seed: int, duration_s: float | None = None) -> Simula
             n = rng.normal(size=3)
             odelta = np.array([dx_r * (1.0 + f_slip) + st * n[0], dy_r + 0.3 * st * n[1], dth + sr * n[2]])
             odo = compose(odo, odelta)
-        records.append(OdometryPose(t, odo.copy(), SourceRef(SIM_SOURCE, topic='/odom', index=k)))
+        opose = np.round(odo, 6)
+        opose[2] = wrap_angle(opose[2])
+        records.append(OdometryPose(t, opose, SourceRef(SIM_SOURCE, topic='/odom', index=k)))
         if k % scan_every == 0:
             r = raycast(pose[:2], pose[2] + beam_angles, walls, lp.range_max_m)
             noisy = r + lp.sigma_range_m * rng.normal(size=lp.beams)
@@ -274,7 +276,8 @@ def simulate(world: World, seed: int, duration_s: float | None = None) -> Simula
             drop = u[1] < lp.dropout_prob
             noisy = np.where(~np.isfinite(r) | drop | (noisy >= lp.range_max_m), lp.range_max_m, noisy)
             noisy = np.maximum(noisy, lp.range_min_m)
-            noisy = np.round(noisy / lp.quantum_m) * lp.quantum_m
+            # decimal rounding (not x/q*q) so text logs read back bit-identical with short fields
+            noisy = np.round(noisy, max(0, int(round(-math.log10(lp.quantum_m)))))
             j = k // scan_every
             records.append(Scan(t, noisy.astype(np.float64), angle_min, angle_inc, lp.range_min_m,
                                 lp.range_max_m, np.zeros(3), SourceRef(SIM_SOURCE, topic='/scan', index=j)))
@@ -319,7 +322,7 @@ def write_groundtruth(path: Path, traj: Trajectory) -> None:
     except ImportError:
         write_tum = None
     if write_tum is not None:
-        write_tum(path, traj)
+        write_tum(traj, path)
     else:
         _atomic_text(path, _tum_text(traj))
 
