@@ -1,0 +1,412 @@
+"""Long logs, flat memory (issue 6): peak RSS of ``map`` on the Intel log and on the same
+log repeated N times, per stage, plus a cProfile breakdown of one whole run.
+
+``run_longlog_bench(out_dir, data_dir)`` writes into ``out_dir``:
+
+- ``longlog.csv``: one row per (copies, stage) with scans, wall time and peak RSS;
+- ``profile.txt``: the top of the cProfile listing of one ``map`` run, by cumulative time;
+- ``SECTION.md``: the tables, for BENCHMARKS.md.
+
+The repeated log is written with the rosbags ROS 1 ``Writer`` into a temporary folder:
+copy k is shifted in time by k·(span + gap), and its odometry (``/odom`` and the
+odom→base_link ``/tf``) is moved so it continues from where copy k−1 ended — the robot
+drives the lab loop N times rather than teleporting back to the start. Only the
+header stamps and poses change; the bytes are patched in place (ROS 1 serialisation
+is little-endian with fixed offsets once the frame-id strings are skipped), which is
+~20× faster than deserialising and serialising every message.
+
+Each stage runs in its own subprocess (``python -m stsoslam_offline.bench.longlog``);
+its peak RSS is the child's ``ru_maxrss`` from ``os.wait4``. Stages:
+
+- ``read``: stream every record of the log through ``formats.open_log``;
+- ``slam``: ``pipeline.run_slam`` over the paired stream (no map products);
+- ``map``: the whole ``mapjob.run_map`` (SLAM, occupancy grid, exports, report).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stsoslam_offline import geometry
+
+INTEL_BAG = Path('intel-lab') / 'intel.orig.bag'
+STAGES = ('read', 'slam', 'map')
+RSS_RATIO_LIMIT = 1.5
+
+# --------------------------------------------------------------------------- repeated bag
+
+_U32 = struct.Struct('<I')
+_STAMP = struct.Struct('<II')          # sec, nsec
+_POSE = struct.Struct('<7d')           # position x y z, orientation x y z w
+
+
+def _skip_string(buf: bytes | bytearray, off: int) -> int:
+    (n,) = _U32.unpack_from(buf, off)
+    return off + 4 + n
+
+
+def _shift_stamp(buf: bytearray, off: int, shift_ns: int) -> None:
+    sec, nsec = _STAMP.unpack_from(buf, off)
+    t = sec * 1_000_000_000 + nsec + shift_ns
+    _STAMP.pack_into(buf, off, t // 1_000_000_000, t % 1_000_000_000)
+
+
+def _header_end(buf: bytearray, off: int, shift_ns: int) -> int:
+    """Shift the std_msgs/Header stamp at ``off``; return the offset after the header."""
+    _shift_stamp(buf, off + 4, shift_ns)          # after uint32 seq
+    return _skip_string(buf, off + 12)           # frame_id
+
+
+def _yaw(qz: float, qw: float, qx: float = 0.0, qy: float = 0.0) -> float:
+    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+def _move_pose(buf: bytearray, off: int, offset: np.ndarray) -> tuple[float, float, float]:
+    """Apply the planar transform ``offset`` to the pose (Point + Quaternion) at ``off``;
+    returns the original (x, y, yaw)."""
+    x, y, z, qx, qy, qz, qw = _POSE.unpack_from(buf, off)
+    yaw = _yaw(qz, qw, qx, qy)
+    nx, ny, nyaw = geometry.compose(offset, np.array([x, y, yaw]))
+    _POSE.pack_into(buf, off, float(nx), float(ny), z, 0.0, 0.0,
+                    math.sin(nyaw / 2.0), math.cos(nyaw / 2.0))
+    return x, y, yaw
+
+
+def _patch(topic_kind: str, raw: bytes, shift_ns: int, offset: np.ndarray | None
+           ) -> tuple[bytes, tuple[float, float, float] | None]:
+    buf = bytearray(raw)
+    pose = None
+    if topic_kind == 'scan':
+        _header_end(buf, 0, shift_ns)
+    elif topic_kind == 'odom':
+        off = _header_end(buf, 0, shift_ns)
+        off = _skip_string(buf, off)              # child_frame_id
+        pose = _move_pose(buf, off, offset) if offset is not None else None
+    elif topic_kind == 'tf':
+        (n,) = _U32.unpack_from(buf, 0)
+        off = 4
+        for _ in range(n):
+            start = off
+            off = _header_end(buf, off, shift_ns)
+            frame_len = _U32.unpack_from(buf, start + 12)[0]
+            parent = bytes(buf[start + 16:start + 16 + frame_len]).decode()
+            child_start = off
+            off = _skip_string(buf, off)
+            child = bytes(buf[child_start + 4:off]).decode()
+            if offset is not None and parent.lstrip('/') == 'odom' and child.lstrip('/') == 'base_link':
+                _move_pose(buf, off, offset)      # Transform: Vector3 + Quaternion, same layout
+            off += _POSE.size
+    return bytes(buf), pose
+
+
+def write_repeated_bag(src: Path, dst: Path, copies: int, gap_s: float = 1.0) -> dict:
+    """Write ``src`` (a ROS 1 bag with LaserScan, Odometry, TF) ``copies`` times into ``dst``.
+
+    Args:
+        src: the original bag (the Intel log).
+        dst: the new bag (must not exist).
+        copies: how many times the log is repeated (>= 1).
+        gap_s: pause between copies [s].
+
+    Returns:
+        ``{'copies', 'messages', 'scans', 'span_s', 'bytes'}`` of the written bag.
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1 import Writer
+
+    kinds = {'sensor_msgs/msg/LaserScan': 'scan', 'nav_msgs/msg/Odometry': 'odom',
+             'tf2_msgs/msg/TFMessage': 'tf'}
+    with AnyReader([Path(src)]) as reader:
+        span_ns = reader.end_time - reader.start_time
+        odom_conns = [c for c in reader.connections if c.msgtype == 'nav_msgs/msg/Odometry']
+        first = last = None
+        for conn, _ts, raw in reader.messages(connections=odom_conns):
+            buf = bytearray(raw)
+            off = _skip_string(buf, _header_end(buf, 0, 0))
+            x, y, _z, qx, qy, qz, qw = _POSE.unpack_from(buf, off)
+            p = np.array([x, y, _yaw(qz, qw, qx, qy)])
+            if first is None:
+                first = p
+            last = p
+        if first is None:
+            raise ValueError(f'{src}: no odometry messages')
+        loop = geometry.compose(last, geometry.inverse(first))   # end ∘ start⁻¹
+        writer = Writer(Path(dst))
+        writer.set_compression(Writer.CompressionFormat.LZ4)
+        n_msgs = n_scans = 0
+        with writer:
+            out_conns = {}
+            for c in reader.connections:
+                out_conns[c.id] = writer.add_connection(
+                    c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest,
+                    callerid=getattr(c.ext, 'callerid', None), latching=getattr(c.ext, 'latching', None))
+            offset = np.zeros(3)
+            for k in range(copies):
+                shift_ns = k * (span_ns + int(gap_s * 1e9))
+                for conn, ts, raw in reader.messages():
+                    kind = kinds.get(conn.msgtype)
+                    if conn.topic.endswith('tf_static'):
+                        if k:
+                            continue
+                        kind = None
+                    data = raw
+                    if kind is not None and (k or kind != 'tf'):
+                        data, _pose = _patch(kind, raw, shift_ns, offset if k else None)
+                    writer.write(out_conns[conn.id], ts + shift_ns, data)
+                    n_msgs += 1
+                    n_scans += kind == 'scan'
+                offset = geometry.compose(offset, loop)
+    return {'copies': copies, 'messages': n_msgs, 'scans': n_scans,
+            'span_s': (copies * span_ns + (copies - 1) * int(gap_s * 1e9)) / 1e9,
+            'bytes': Path(dst).stat().st_size}
+
+
+# --------------------------------------------------------------------------- stages (child side)
+
+def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list[str]) -> None:
+    """Run one stage in this (child) process and write its result JSON to ``result``."""
+    from stsoslam_offline.config import load_config
+    cfg = load_config(None, overrides)
+    t0 = time.perf_counter()
+    info: dict = {'stage': stage}
+    if stage == 'read':
+        import formats
+        n_scans = n_odom = 0
+        with formats.open_log(log) as reader:
+            for rec in reader.records():
+                if hasattr(rec, 'ranges'):
+                    n_scans += 1
+                else:
+                    n_odom += 1
+        info.update(scans=n_scans, odometry=n_odom)
+    elif stage == 'slam':
+        from stsoslam_offline.mapjob import _pairs
+        from stsoslam_offline.pipeline import run_slam
+        res = run_slam(_pairs(log, cfg), cfg)
+        info.update(scans=int(res.counts.get('scans', 0)), updates=int(res.counts.get('updates', 0)))
+    elif stage == 'map':
+        from stsoslam_offline.mapjob import run_map
+        summary = run_map(log, out, cfg, force=True)
+        info.update(scans=summary['counts']['scans'], updates=summary['counts'].get('updates'),
+                    timings_s=summary['timings_s'])
+    elif stage == 'profile':
+        import cProfile
+        import pstats
+
+        from stsoslam_offline.mapjob import run_map
+        prof = cProfile.Profile()
+        prof.enable()
+        summary = run_map(log, out, cfg, force=True)
+        prof.disable()
+        buf = io.StringIO()
+        st = pstats.Stats(prof, stream=buf)
+        st.sort_stats('cumulative').print_stats(45)
+        (result.parent / 'profile.txt').write_text(_trim_profile(buf.getvalue()))
+        info.update(scans=summary['counts']['scans'], timings_s=summary['timings_s'],
+                    groups=profile_groups(st.stats))
+    else:
+        raise ValueError(f'unknown stage {stage!r}')
+    info['wall_s'] = time.perf_counter() - t0
+    tmp = result.with_name(result.name + '.tmp')
+    tmp.write_text(json.dumps(info, indent=1))
+    os.replace(tmp, result)
+
+
+def _trim_profile(text: str) -> str:
+    root = str(Path(__file__).resolve().parents[2])
+    return text.replace(root + os.sep, '')
+
+
+# Module path fragments → stage of the breakdown (first match wins).
+PROFILE_GROUPS = (
+    ('reading', ('/formats/', '/sync.py', '/rosbags/', '/mcap')),
+    ('extraction', ('/frontend/lines.py', '/frontend/corners.py', '/frontend/extract.py',
+                    '/frontend/degeneracy.py', '/frontend/scanmatch.py')),
+    ('association', ('/filters/association.py', '/frontend/association.py')),
+    ('filter', ('/filters/', '/models/')),
+    ('rendering', ('/mapping/occupancy.py',)),
+    ('export', ('/mapping/exports.py', '/report.py', '/plotting.py', '/evaluation/',
+                '/matplotlib/', '/ezdxf/', '/open3d/')),
+)
+
+
+def _group_of(filename: str) -> str | None:
+    for name, frags in PROFILE_GROUPS:
+        if any(f in filename for f in frags):
+            return name
+    return None
+
+
+def profile_groups(stats: dict) -> dict[str, float]:
+    """Inclusive time [s] spent in each stage's code, from ``pstats.Stats.stats``.
+
+    A group's time is the cumulative time of its functions summed over the call edges
+    that enter the group from outside it (so nested calls inside a group are not counted
+    twice). Groups nest (the filter calls association), so they are inclusive.
+    """
+    out: dict[str, float] = {name: 0.0 for name, _ in PROFILE_GROUPS}
+    for (fname, _line, _func), (_cc, _nc, _tt, _ct, callers) in stats.items():
+        g = _group_of(fname)
+        if g is None:
+            continue
+        for (cfile, _cl, _cf), edge in callers.items():
+            if _group_of(cfile) != g:
+                out[g] += edge[3]
+    return out
+
+
+# --------------------------------------------------------------------------- parent side
+
+def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None = None,
+                  timeout_s: float = 7200.0) -> dict:
+    """Run ``stage`` on ``log`` in a fresh subprocess; returns its result plus
+    ``peak_rss_mib`` (the child's ru_maxrss from ``os.wait4``)."""
+    work.mkdir(parents=True, exist_ok=True)
+    result = work / f'{stage}-{os.getpid()}-{time.monotonic_ns()}.json'
+    out = work / f'run-{stage}'
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env['PYTHONPATH'] = root + os.pathsep + env.get('PYTHONPATH', '')
+    cmd = [sys.executable, '-m', 'stsoslam_offline.bench.longlog', stage, str(log), str(out),
+           str(result), *(overrides or [])]
+    with open(work / f'{stage}.stderr', 'w') as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
+        t_end = time.monotonic() + timeout_s
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.monotonic() > t_end:
+                proc.kill()
+                pid, status, usage = os.wait4(proc.pid, 0)
+                break
+            time.sleep(0.1)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0 or not result.exists():
+        tail = (work / f'{stage}.stderr').read_text()[-1500:]
+        raise RuntimeError(f'stage {stage} on {log} failed (exit {proc.returncode}): {tail}')
+    info = json.loads(result.read_text())
+    info['peak_rss_mib'] = usage.ru_maxrss / 1024.0      # Linux: KiB
+    return info
+
+
+def run_longlog_bench(out_dir: Path, data_dir: Path, *, copies: int = 10,
+                      overrides: list[str] | None = None, stages: tuple[str, ...] = STAGES,
+                      work_dir: Path | None = None, profile: bool = True) -> dict:
+    """Peak RSS of each stage on the Intel log ×1 and ×``copies``; cProfile of one run.
+
+    Args:
+        out_dir: where ``longlog.csv``, ``profile.txt`` and ``SECTION.md`` go.
+        data_dir: ``../shared/data`` (holds ``intel-lab/intel.orig.bag``).
+        copies: repetitions of the long log.
+        overrides: ``--set`` style config overrides for every stage (same for both lengths).
+        stages: which stages to measure.
+        work_dir: scratch folder (default: a temporary folder, removed afterwards).
+        profile: also run the cProfile stage on one copy.
+
+    Returns:
+        ``{'rows': [...], 'ratios': {stage: rss_N / rss_1}, 'profile': {...} | None}``.
+    """
+    import shutil
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    src = Path(data_dir) / INTEL_BAG
+    if not src.is_file():
+        raise FileNotFoundError(f'{src}: the Intel bag is needed for the long-log benchmark')
+    tmp_ctx = tempfile.TemporaryDirectory(prefix='longlog-') if work_dir is None else None
+    work = Path(tmp_ctx.name) if tmp_ctx is not None else Path(work_dir)
+    try:
+        long_bag = work / f'intel-x{copies}.bag'
+        if long_bag.exists():
+            long_bag.unlink()
+        t0 = time.perf_counter()
+        bag_info = write_repeated_bag(src, long_bag, copies)
+        bag_info['write_s'] = time.perf_counter() - t0
+        rows = []
+        for n, log in ((1, src), (copies, long_bag)):
+            for stage in stages:
+                info = measure_stage(stage, log, work / f'x{n}', overrides)
+                rows.append({'copies': n, 'stage': stage, 'scans': info.get('scans'),
+                             'updates': info.get('updates'), 'wall_s': round(info['wall_s'], 2),
+                             'peak_rss_mib': round(info['peak_rss_mib'], 1)})
+                shutil.rmtree(work / f'x{n}' / f'run-{stage}', ignore_errors=True)
+        ratios = {}
+        for stage in stages:
+            r1 = next(r for r in rows if r['copies'] == 1 and r['stage'] == stage)
+            rn = next(r for r in rows if r['copies'] == copies and r['stage'] == stage)
+            ratios[stage] = rn['peak_rss_mib'] / r1['peak_rss_mib']
+        prof = None
+        if profile:
+            prof = measure_stage('profile', src, work / 'profile', overrides)
+            shutil.copyfile(work / 'profile' / 'profile.txt', out_dir / 'profile.txt')
+        _write_outputs(out_dir, rows, ratios, prof, bag_info, copies, overrides or [])
+        return {'rows': rows, 'ratios': ratios, 'profile': prof, 'bag': bag_info}
+    finally:
+        if tmp_ctx is not None:
+            tmp_ctx.cleanup()
+
+
+def _write_outputs(out_dir: Path, rows, ratios, prof, bag_info, copies, overrides) -> None:
+    from stsoslam_offline.mapjob import atomic_write_text
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=['copies', 'stage', 'scans', 'updates', 'wall_s',
+                                        'peak_rss_mib', 'rss_ratio_vs_1x'], lineterminator='\n')
+    w.writeheader()
+    for r in rows:
+        ratio = ratios[r['stage']] if r['copies'] != 1 else 1.0
+        w.writerow({**r, 'rss_ratio_vs_1x': f'{ratio:.3f}'})
+    atomic_write_text(out_dir / 'longlog.csv', buf.getvalue())
+
+    cfg_note = ', '.join(f'`{o}`' for o in overrides) if overrides else 'the default config'
+    md = ['## Long logs: memory and where the time goes', '',
+          f'Intel Research Lab (`intel.orig.bag`, {rows[0]["scans"] if rows else "?"} scans) against '
+          f'the same log repeated {copies}× ({bag_info["scans"]} scans, {bag_info["span_s"] / 3600:.1f} h '
+          f'of driving; odometry continued across copies, time shifted), {cfg_note}. '
+          'Each stage ran in its own process; peak RSS is the child\'s `ru_maxrss`. '
+          'Produced by `stsoslam_offline.bench.longlog.run_longlog_bench` '
+          f'(the {copies}× bag, {bag_info["bytes"] / 1e6:.0f} MB, took {bag_info["write_s"]:.0f} s to write).', '',
+          '| stage | copies | scans | wall time [s] | peak RSS [MiB] | RSS vs 1× |',
+          '| --- | ---: | ---: | ---: | ---: | ---: |']
+    for r in rows:
+        ratio = ratios[r['stage']] if r['copies'] != 1 else 1.0
+        md.append(f"| {r['stage']} | {r['copies']} | {r['scans']} | {r['wall_s']:.1f} | "
+                  f"{r['peak_rss_mib']:.0f} | {ratio:.2f} |")
+    md.append('')
+    verdict = ', '.join(f'{s}: {v:.2f}×' for s, v in ratios.items())
+    ok = all(v < RSS_RATIO_LIMIT for v in ratios.values())
+    md.append(f'Peak RSS ratio {copies}× / 1×: {verdict} — '
+              + ('below' if ok else '**not** below') + f' the {RSS_RATIO_LIMIT}× target.')
+    md.append('')
+    if prof is not None:
+        t = prof.get('timings_s', {})
+        total = t.get('total_s') or prof['wall_s']
+        md += ['### Profile of one `map` run on Intel', '',
+               f'cProfile of `run_map` ({prof.get("scans")} scans; profiling overhead included; '
+               f'{prof["wall_s"]:.1f} s under the profiler). Groups are inclusive: the filter\'s '
+               'time contains association. Full listing by cumulative time: `profile.txt`.', '',
+               '| part (cProfile, by module) | time [s] | share |', '| --- | ---: | ---: |']
+        for name, secs in prof['groups'].items():
+            md.append(f'| {name} | {secs:.1f} | {100 * secs / prof["wall_s"]:.0f}% |')
+        md += ['', '| stage (run.json `timings_s`) | time [s] |', '| --- | ---: |']
+        for k, v in t.items():
+            if isinstance(v, (int, float)):
+                md.append(f'| {k} | {v:.2f} |')
+        md.append('')
+        md.append(f'(run.json total under the profiler: {total:.1f} s)')
+        md.append('')
+    atomic_write_text(out_dir / 'SECTION.md', '\n'.join(md))
+
+
+if __name__ == '__main__':      # the stage subprocess (see measure_stage)
+    _stage_child(sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4]), sys.argv[5:])
