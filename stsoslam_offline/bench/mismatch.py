@@ -27,7 +27,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from stsoslam_offline.bench.paper import (LABELS, PAPER_ALGORITHMS, QUICK_STEPS, RMSE_COLUMNS, FilterFactory,
-                                          Task, _atomic_write, mean_ci, run_tasks, save_figure, write_csv)
+                                          Task, _atomic_write, mean_ci, run_tasks, save_figure, section_markdown,
+                                          write_csv)
 from stsoslam_offline.bench.stats import nees_bounds, paired_ci
 from stsoslam_offline.simulation.acfr import SimConfig, default_world, paper_config
 
@@ -44,7 +45,8 @@ NEES_EVERY = 8
 
 
 def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs: int = 2,
-                       data_dir: Path | None = None, *, algorithms: Sequence[str] = PAPER_ALGORITHMS,
+                       data_dir: Path | None = None, *,
+                       algorithms: Sequence[str] = PAPER_ALGORITHMS + ('stsoslam_nostf',),
                        scenarios: Sequence[str] | None = None, particles: int = 20,
                        max_steps: int | None = None, factory: FilterFactory | None = None,
                        progress: Callable[[str], None] | None = None) -> dict:
@@ -56,7 +58,8 @@ def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs:
         quick: CI version: at most 2 runs, the first ``QUICK_STEPS`` steps.
         jobs: worker processes.
         data_dir: ``shared/data`` (webmap); absent -> generated world (said so).
-        algorithms: estimators (default the paper's three).
+        algorithms: estimators (default the paper's three and STSOSLAM with the fading factor off,
+            ``stsoslam_nostf``, to isolate what strong tracking contributes).
         scenarios: subset of ``SCENARIOS`` (default all).
         particles: particles per filter.
         max_steps: truncate runs.
@@ -142,7 +145,8 @@ def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs:
     claims, md = _summary(world, counts, names, algorithms, runs, particles, rmse_rows, nees_rows, comp_rows,
                           results, quick, max_steps, time.perf_counter() - t0, jobs)
     _atomic_write(out_dir / 'summary.md', md)
-    files.append(out_dir / 'summary.md')
+    _atomic_write(out_dir / 'SECTION.md', section_markdown(md, 'benchmarks/mismatch', files))
+    files += [out_dir / 'summary.md', out_dir / 'SECTION.md']
     return {'files': files, 'rmse': rmse_rows, 'nees': nees_rows, 'comparisons': comp_rows, 'claims': claims,
             'world': world.source, 'wall_s': time.perf_counter() - t0}
 
@@ -222,11 +226,19 @@ def _summary(world, counts, names, algorithms, runs, particles, rmse_rows, nees_
             if sc == 'matched':
                 continue
             vs = [c for c in comp_rows if c['scenario'] == sc and 'stsoslam' in (c['a'], c['b'])
-                  and not c['b'].endswith('@matched')]
+                  and not c['b'].endswith('@matched') and c['a'] != 'stsoslam_nostf' and c['b'] != 'stsoslam_nostf']
             better = all((c['verdict'] == 'lower') if c['a'] == 'stsoslam' else (c['verdict'] == 'higher') for c in vs)
             claims[f'{sc}_stsoslam_best'] = 'holds' if better and vs else 'not shown'
             md.append(f"- {sc}: STSOSLAM significantly lower RMSE than every other estimator — "
                       f"**{'yes' if better and vs else 'no'}**.")
+        for sc in names:
+            c = next((c for c in comp_rows if c['scenario'] == sc and c['a'] == 'stsoslam'
+                      and c['b'] == 'stsoslam_nostf'), None)
+            if c is not None:
+                lam = np.mean([r.mean_fading for k, r in results.items() if k[0] == sc and k[1] == 'stsoslam'])
+                md.append(f"- {sc}: the fading factor's own effect (STSOSLAM − STSOSLAM without STF, same DD2 "
+                          f"filter): {c['mean_diff_m']:+.3f} m [{c['ci95_low_m']:+.3f}, {c['ci95_high_m']:+.3f}] → "
+                          f"{c['verdict']}; mean λ over observation updates {lam:.2f}.")
     md += ['', '## Consistency: pose NEES (3 dof, expected 3)', '',
            '| scenario | algorithm | runs | mean ANEES | median ANEES | median NEES (single runs) | time inside 95 % band | above band |',
            '|---|---|---|---|---|---|---|---|']

@@ -37,7 +37,11 @@ F64 = NDArray[np.float64]
 
 PAPER_ALGORITHMS: tuple[str, ...] = ('fastslam2', 'cdfastslam', 'stsoslam')
 LABELS = {'fastslam1': 'FastSLAM 1.0', 'fastslam2': 'FastSLAM 2.0', 'cdfastslam': 'CDFastSLAM',
-          'stsoslam': 'STSOSLAM', 'dead_reckoning': 'dead reckoning'}
+          'stsoslam': 'STSOSLAM', 'dead_reckoning': 'dead reckoning',
+          'stsoslam_nostf': 'STSOSLAM without STF'}
+# Ablations: a bench name -> (filters.FILTERS key, FilterConfig changes). λ_max = 1 switches the strong
+# tracking fading factor off (λ = min(λ_max, max(1, λ0)) = 1), leaving the DD2 square-root FastSLAM.
+VARIANTS: dict[str, tuple[str, dict]] = {'stsoslam_nostf': ('stsoslam', {'stf_lambda_max': 1.0})}
 NOISE_LEVELS: tuple[tuple[float, float], ...] = ((0.1, 3.0), (0.3, 3.0), (0.4, 5.0), (0.4, 8.0))
 DEFAULT_LEVEL = (0.4, 5.0)
 PARTICLE_COUNTS: tuple[int, ...] = (10, 20, 40, 60, 80)
@@ -106,7 +110,7 @@ def run_estimator(sim: SimRun, algorithm: str, particles: int, run: int, *,
 
     Args:
         sim: the run (controls and observations as the filter receives them).
-        algorithm: key into ``filters.FILTERS``.
+        algorithm: key into ``filters.FILTERS`` or ``VARIANTS`` (ablations).
         particles: number of particles.
         run: run index (filter seed :func:`filter_seed`).
         factory: ``(FilterConfig, MotionConfig) -> SlamFilter``; default ``filters.make_filter``.
@@ -118,7 +122,8 @@ def run_estimator(sim: SimRun, algorithm: str, particles: int, run: int, *,
         ``StsoslamError`` (e.g. every weight -inf) or a numerical error is recorded as failed with
         its message, not hidden.
     """
-    fcfg, mcfg = filter_configs(sim.config, algorithm, particles, filter_seed(run), **filter_changes)
+    base, changes = VARIANTS.get(algorithm, (algorithm, {}))
+    fcfg, mcfg = filter_configs(sim.config, base, particles, filter_seed(run), **{**changes, **filter_changes})
     f = (factory or default_factory)(fcfg, mcfg)
     rng = np.random.default_rng(fcfg.seed)
     T = sim.num_steps
@@ -420,10 +425,22 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                                 noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm, base_P,
                                 default_level, quick, max_steps, time.perf_counter() - t_start, jobs)
     _atomic_write(out_dir / 'summary.md', md)
-    files.append(out_dir / 'summary.md')
+    _atomic_write(out_dir / 'SECTION.md', section_markdown(md, 'benchmarks/paper', files))
+    files += [out_dir / 'summary.md', out_dir / 'SECTION.md']
     return {'files': files, 'rmse_by_noise': noise_rows, 'rmse_by_particles': part_rows, 'runtime': rt_rows,
             'comparisons': comp_rows, 'claims': claims, 'counts': counts, 'world': world.source,
             'wall_s': time.perf_counter() - t_start}
+
+
+def section_markdown(summary: str, rel_dir: str, files: Sequence[Path]) -> str:
+    """The summary as a BENCHMARKS.md section: headings demoted two levels, figures linked from ``rel_dir``."""
+    lines = []
+    for line in summary.splitlines():
+        lines.append('##' + line if line.startswith('#') else line)
+    pngs = [Path(f).name for f in files if str(f).endswith('.png')]
+    if pngs:
+        lines += [''] + [f'![{p[:-4]}]({rel_dir}/{p})' for p in pngs]
+    return '\n'.join(lines) + '\n'
 
 
 # --------------------------------------------------------------------------- plots
@@ -579,6 +596,11 @@ def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, level
                   f"{c['mean_diff_m']:+.3f} m [{c['ci95_low_m']:+.3f}, {c['ci95_high_m']:+.3f}], p={c['p_value']:.3g}, "
                   f"wins {c['wins_a']}/{c['n']} → **{c['verdict']}**")
         lowest_all &= c['verdict'] == 'lower'
+    lam = [r.mean_fading for r in results.values() if r.algorithm == 'stsoslam' and not r.failed]
+    if lam:
+        md += ['', f'STSOSLAM\'s fading factor λ averaged {np.mean(lam):.2f} over its observation updates '
+                   f'(range of run means {np.min(lam):.2f}–{np.max(lam):.2f}; λ_max = 10), although the noise model '
+                   'is matched here.']
     if any_comp:
         claims['fig9_stsoslam_lowest_at_every_level'] = 'holds' if lowest_all else 'not shown'
         md += ['', f"**Claim (Fig. 9): STSOSLAM has the lowest RMSE at every noise level — "

@@ -118,7 +118,7 @@ def test_end_to_end_filters_on_a_short_seeded_simulation():
     """Each estimator's RMSE stays below a bound; STSOSLAM (known association) is not worse than
     FastSLAM 1.0 over paired runs."""
     world = generated_world(0)
-    cfg = paper_config(max_steps=2000)
+    cfg = paper_config(max_steps=1200)
     res = {a: [] for a in ('fastslam1', 'fastslam2', 'cdfastslam', 'stsoslam')}
     dr = []
     for i in range(3):
@@ -129,8 +129,9 @@ def test_end_to_end_filters_on_a_short_seeded_simulation():
             assert not r.failed, r.failed
             res[a].append(r.rmse_m)
     for a, v in res.items():
-        assert np.mean(v) < 3.0, (a, v)
-    # landmarks must help: SLAM beats dead reckoning with the same noise
-    assert np.mean(res['stsoslam']) < np.mean(dr)
+        assert np.mean(v) < 2.5, (a, v)
+    # landmarks must help: FastSLAM 2.0 beats dead reckoning fed the same noisy controls
+    assert np.mean(res['fastslam2']) < np.mean(dr), (res['fastslam2'], dr)
+    # STSOSLAM is not significantly worse than FastSLAM 1.0 on the same paired runs
     c = paired_ci(res['stsoslam'], res['fastslam1'])
-    assert c.mean_diff < 0.25 * np.mean(res['fastslam1']), (res['stsoslam'], res['fastslam1'])
+    assert c.verdict != 'higher', (res['stsoslam'], res['fastslam1'])

@@ -1,0 +1,122 @@
+"""The long-log benchmark's tools: the repeated bag and the profile grouping."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stsoslam_offline.bench.longlog import profile_groups, write_repeated_bag
+
+
+def _write_bag(path: Path, poses: list[tuple[float, float, float]], t0: float = 100.0) -> None:
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    if 'tf2_msgs/msg/TFMessage' not in ts.types:
+        ts.register(get_types_from_msg('geometry_msgs/TransformStamped[] transforms',
+                                       'tf2_msgs/msg/TFMessage'))
+    T = ts.types
+    Time, Header = T['builtin_interfaces/msg/Time'], T['std_msgs/msg/Header']
+
+    def stamp(t):
+        return Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))
+
+    def quat(yaw):
+        return T['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+
+    with Writer(path) as w:
+        c_scan = w.add_connection('/scan', 'sensor_msgs/msg/LaserScan', typestore=ts)
+        c_odom = w.add_connection('/odom', 'nav_msgs/msg/Odometry', typestore=ts)
+        c_tf = w.add_connection('/tf', 'tf2_msgs/msg/TFMessage', typestore=ts)
+        for i, (x, y, th) in enumerate(poses):
+            t = t0 + 0.1 * i
+            hdr = Header(seq=i, stamp=stamp(t), frame_id='odom')
+            pose = T['geometry_msgs/msg/Pose'](position=T['geometry_msgs/msg/Point'](x=x, y=y, z=0.0),
+                                               orientation=quat(th))
+            odom = T['nav_msgs/msg/Odometry'](
+                header=hdr, child_frame_id='base_link',
+                pose=T['geometry_msgs/msg/PoseWithCovariance'](pose=pose, covariance=np.zeros(36)),
+                twist=T['geometry_msgs/msg/TwistWithCovariance'](
+                    twist=T['geometry_msgs/msg/Twist'](linear=T['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0),
+                                                       angular=T['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0)),
+                    covariance=np.zeros(36)))
+            tf = T['tf2_msgs/msg/TFMessage'](transforms=[T['geometry_msgs/msg/TransformStamped'](
+                header=hdr, child_frame_id='base_link',
+                transform=T['geometry_msgs/msg/Transform'](
+                    translation=T['geometry_msgs/msg/Vector3'](x=x, y=y, z=0.0), rotation=quat(th)))])
+            scan = T['sensor_msgs/msg/LaserScan'](
+                header=Header(seq=i, stamp=stamp(t + 0.01), frame_id='laser'), angle_min=-1.0,
+                angle_max=1.0, angle_increment=1.0, time_increment=0.0, scan_time=0.0, range_min=0.1,
+                range_max=10.0, ranges=np.array([1.0, 2.0, 3.0], dtype=np.float32),
+                intensities=np.zeros(0, dtype=np.float32))
+            ns = int(round(t * 1e9))
+            w.write(c_odom, ns, ts.serialize_ros1(odom, 'nav_msgs/msg/Odometry'))
+            w.write(c_tf, ns, ts.serialize_ros1(tf, 'tf2_msgs/msg/TFMessage'))
+            w.write(c_scan, ns + 10_000_000, ts.serialize_ros1(scan, 'sensor_msgs/msg/LaserScan'))
+
+
+def _yaw(q) -> float:
+    return 2 * math.atan2(q.z, q.w)
+
+
+def test_repeated_bag_shifts_time_and_continues_odometry(tmp_path):
+    from rosbags.highlevel import AnyReader
+    poses = [(0.0, 0.0, 0.0), (1.0, 0.0, 0.5), (2.0, 1.0, 1.0), (2.5, 2.0, math.pi / 2)]
+    src, dst = tmp_path / 'src.bag', tmp_path / 'x3.bag'
+    _write_bag(src, poses)
+    info = write_repeated_bag(src, dst, 3, gap_s=1.0)
+    assert (info['copies'], info['scans'], info['messages']) == (3, 12, 36)
+    odom, tf, scans = [], [], []
+    with AnyReader([dst]) as r:
+        for c, ts, raw in r.messages():
+            m = r.deserialize(raw, c.msgtype)
+            if c.topic == '/odom':
+                p = m.pose.pose
+                odom.append((ts, m.header.stamp.sec + m.header.stamp.nanosec * 1e-9,
+                             p.position.x, p.position.y, _yaw(p.orientation)))
+            elif c.topic == '/tf':
+                tr = m.transforms[0].transform
+                tf.append((tr.translation.x, tr.translation.y, _yaw(tr.rotation)))
+            else:
+                scans.append((ts, m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, list(m.ranges)))
+    span = (poses and 0.1 * 3 + 0.01)            # first odom → last scan [s]
+    for k in range(3):
+        shift = k * (span + 1.0)
+        for i in range(4):
+            ts_ns, stamp, *_ = odom[4 * k + i]
+            assert stamp == pytest.approx(100.0 + 0.1 * i + shift, abs=1e-6)
+            assert ts_ns == pytest.approx((100.0 + 0.1 * i + shift) * 1e9, abs=2e3)
+            assert scans[4 * k + i][1] == pytest.approx(100.01 + 0.1 * i + shift, abs=1e-6)
+            assert scans[4 * k + i][2] == [1.0, 2.0, 3.0]
+    # copy k starts where copy k-1 ended; relative motion within a copy is unchanged
+    for k in (1, 2):
+        assert odom[4 * k][2:] == pytest.approx(odom[4 * k - 1][2:], abs=1e-9)
+        for i in range(1, 4):
+            a, b = np.array(odom[4 * k + i - 1][2:]), np.array(odom[4 * k + i][2:])
+            a0, b0 = np.array(poses[i - 1]), np.array(poses[i])
+            from stsoslam_offline.geometry import between
+            assert between(a, b) == pytest.approx(between(a0, b0), abs=1e-9)
+    assert np.allclose(np.array(tf), np.array([o[2:] for o in odom]), atol=1e-9)
+
+
+def test_profile_groups_count_entry_edges_only():
+    # pstats layout: key -> (cc, nc, tottime, cumtime, callers{caller_key: (cc, nc, tt, ct)})
+    main = ('/x/mapjob.py', 1, 'run')
+    step = ('/x/filters/stsoslam.py', 1, 'step')
+    inner = ('/x/filters/resampling.py', 1, 'resample')
+    assoc = ('/x/filters/association.py', 1, 'associate')
+    read = ('/x/formats/carmen.py', 1, 'records')
+    stats = {
+        main: (1, 1, 0.1, 10.0, {}),
+        step: (5, 5, 1.0, 6.0, {main: (5, 5, 1.0, 6.0)}),
+        inner: (5, 5, 1.0, 1.0, {step: (5, 5, 1.0, 1.0)}),     # nested in the same group
+        assoc: (5, 5, 2.0, 2.0, {step: (5, 5, 2.0, 2.0)}),
+        read: (9, 9, 3.0, 3.0, {main: (9, 9, 3.0, 3.0)}),
+    }
+    g = profile_groups(stats)
+    assert g['filter'] == pytest.approx(6.0)
+    assert g['association'] == pytest.approx(2.0)
+    assert g['reading'] == pytest.approx(3.0)
+    assert g['rendering'] == 0.0
