@@ -81,7 +81,7 @@ def test_repeated_bag_shifts_time_and_continues_odometry(tmp_path):
                 tf.append((tr.translation.x, tr.translation.y, _yaw(tr.rotation)))
             else:
                 scans.append((ts, m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, list(m.ranges)))
-    span = (poses and 0.1 * 3 + 0.01)            # first odom → last scan [s]
+    span = 0.1 * 3 + 0.01                 # first odom → last scan [s]
     for k in range(3):
         shift = k * (span + 1.0)
         for i in range(4):
