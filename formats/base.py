@@ -37,7 +37,10 @@ class LogMetadata:
     max_range_m: float | None = None
     path_length_m: float = 0.0
     reordered: int = 0                       # records the reader moved to restore time order
-    skipped: list[SkippedRecord] = field(default_factory=list)
+    skipped: list[SkippedRecord] = field(default_factory=list)   # the first ~20 skipped records
+    skipped_total: int = 0                   # how many records were skipped in all (lenient)
+    backward_pairs: int = 0                  # consecutive scan pairs going back in time in file order
+    extra: dict = field(default_factory=dict)  # format-specific facts (ignored record types, ...)
     anomalies: list[str] = field(default_factory=list)      # time jumps, odometry gaps, missing TF
     size_bytes: int = 0
 

@@ -1,0 +1,375 @@
+"""Pieces every reader shares: time ordering with a bounded heap, skip bookkeeping, the
+library-exception boundary, atomic output paths.
+
+Time-order policy (all formats): records are released in stamp order through a min-heap
+that holds at most ``reorder_window_s`` seconds of log. A record that arrives late by less
+than the window is put back in place and counted in ``LogMetadata.reordered``; a record
+older than one already released (late by more than the window) is a time reversal: an
+error naming its line / message, or, with ``lenient=True``, skipped and located like any
+bad record. Memory stays bounded by the window, not by the log's length.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from stsoslam_offline.types import OdometryPose, Scan
+
+from .base import LogMetadata, Record, SkippedRecord
+from .errors import FormatError
+
+MAX_SKIPPED_KEPT = 20          # locations kept in LogMetadata.skipped; the total is counted
+DEFAULT_REORDER_WINDOW_S = 1.0
+
+
+class SkipLog:
+    """Bad records skipped under ``lenient=True``: the first ``MAX_SKIPPED_KEPT`` and a total."""
+
+    def __init__(self, lenient: bool) -> None:
+        self.lenient = lenient
+        self.first: list[SkippedRecord] = []
+        self.total = 0
+
+    def bad(self, err: FormatError, where: str) -> None:
+        """Raise ``err`` (strict) or record it as skipped (lenient)."""
+        if not self.lenient:
+            raise err
+        self.total += 1
+        if len(self.first) < MAX_SKIPPED_KEPT:
+            self.first.append(SkippedRecord(where=where, reason=str(err)))
+
+    def fill(self, meta: LogMetadata) -> None:
+        meta.skipped = list(self.first)
+        meta.skipped_total = self.total
+
+
+def where_of(rec: Record) -> str:
+    return str(rec.source)
+
+
+class TimeOrderer:
+    """Bounded min-heap that restores stamp order within ``window_s`` (module docstring)."""
+
+    def __init__(self, window_s: float, skips: SkipLog) -> None:
+        if not window_s >= 0.0:
+            raise ValueError('reorder window must be >= 0')
+        self.window = float(window_s)
+        self.skips = skips
+        self.heap: list[tuple[float, int, Record]] = []
+        self.counter = 0
+        self.max_in = -math.inf
+        self.last_out = -math.inf
+        self.last_out_rec: Record | None = None
+        self.reordered = 0
+
+    def push(self, rec: Record) -> Iterator[Record]:
+        s = rec.stamp
+        if s < self.last_out:
+            err = FormatError(
+                f'{where_of(rec)}: timestamp {s:.6f} s goes back {self.last_out - s:.6f} s behind '
+                f'{where_of(self.last_out_rec)} ({self.last_out:.6f} s), more than the reorder window of '
+                f'{self.window:g} s (lenient=True skips such records)',
+                path=rec.source.path, line=rec.source.line, offset=rec.source.offset)
+            self.skips.bad(err, where_of(rec))
+            return
+        if s < self.max_in:
+            self.reordered += 1
+        else:
+            self.max_in = s
+        heapq.heappush(self.heap, (s, self.counter, rec))
+        self.counter += 1
+        limit = self.max_in - self.window
+        heap = self.heap
+        while heap and heap[0][0] <= limit:
+            out = heapq.heappop(heap)[2]
+            self.last_out = out.stamp
+            self.last_out_rec = out
+            yield out
+
+    def flush(self) -> Iterator[Record]:
+        while self.heap:
+            out = heapq.heappop(self.heap)[2]
+            self.last_out = out.stamp
+            self.last_out_rec = out
+            yield out
+
+
+def ordered(raw: Iterator[Record], orderer: TimeOrderer) -> Iterator[Record]:
+    """Feed ``raw`` through ``orderer``; yields records in stamp order.
+
+    Same logic as ``TimeOrderer.push`` inlined with local variables: this loop runs once per
+    record of every log, and the generator-per-record of ``push`` costs ~20 % of CARMEN parsing.
+    """
+    heap = orderer.heap
+    push, pop = heapq.heappush, heapq.heappop
+    window = orderer.window
+    counter = orderer.counter
+    max_in = orderer.max_in
+    last_out = orderer.last_out
+    reordered = 0
+    try:
+        for rec in raw:
+            s = rec.stamp
+            if s < last_out:
+                orderer.last_out = last_out
+                for _ in orderer.push(rec):   # raises or records the reversal; yields nothing
+                    pass
+                continue
+            if s < max_in:
+                reordered += 1
+            else:
+                max_in = s
+            push(heap, (s, counter, rec))
+            counter += 1
+            limit = max_in - window
+            while heap[0][0] <= limit:
+                out = pop(heap)[2]
+                last_out = out.stamp
+                orderer.last_out_rec = out
+                yield out
+                if not heap:
+                    break
+        orderer.last_out = last_out
+        yield from orderer.flush()
+    finally:
+        orderer.counter, orderer.max_in = counter, max_in
+        orderer.reordered += reordered
+
+
+def check_scan_values(scan: Scan, allow_nonfinite: bool, skips: SkipLog) -> bool:
+    """Validate a decoded scan; returns False (after recording) when it must be skipped.
+
+    Ranges must be >= 0; NaN/inf are allowed only where the format defines them (ROS, REP 117).
+    """
+    r = scan.ranges
+    msg = None
+    if r.shape[0] == 0:
+        msg = 'scan has 0 ranges'
+    elif not (math.isfinite(scan.stamp) and math.isfinite(scan.angle_min)
+              and math.isfinite(scan.angle_increment)):
+        msg = (f'stamp or angles not finite (stamp={scan.stamp}, angle_min={scan.angle_min}, '
+               f'angle_increment={scan.angle_increment})')
+    else:
+        lo = r.min()
+        if not lo >= 0.0:        # NaN or negative somewhere (min propagates NaN)
+            fin = np.isfinite(r)
+            if not allow_nonfinite and not fin.all():
+                k = int(np.flatnonzero(~fin)[0])
+                msg = f'range #{k} is {r[k]} (ranges must be finite)'
+            else:
+                neg = np.flatnonzero(np.where(fin, r, 0.0) < 0)
+                if neg.size:
+                    k = int(neg[0])
+                    msg = f'range #{k} is negative ({r[k]} m)'
+        elif not allow_nonfinite and r.max() == math.inf:
+            k = int(np.flatnonzero(np.isinf(r))[0])
+            msg = f'range #{k} is {r[k]} (ranges must be finite)'
+    if msg is None:
+        return True
+    err = FormatError(f'{scan.source}: {msg}', path=scan.source.path, line=scan.source.line,
+                      offset=scan.source.offset)
+    skips.bad(err, str(scan.source))
+    return False
+
+
+class ReaderBase:
+    """Context-manager plumbing and the scans()/odometry() views over ``records()``."""
+
+    format_name = ''
+
+    def __init__(self, path: str | os.PathLike, *, lenient: bool = False,
+                 reorder_window_s: float = DEFAULT_REORDER_WINDOW_S) -> None:
+        self.path = Path(path)
+        self.lenient = bool(lenient)
+        self.reorder_window_s = float(reorder_window_s)
+        self.skips = SkipLog(self.lenient)
+        self.reordered = 0
+        self._open = False
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        self._open = True
+
+    def close(self) -> None:
+        self._open = False
+
+    def records(self) -> Iterator[Record]:
+        raise NotImplementedError
+
+    def scans(self) -> Iterator[Scan]:
+        for rec in self.records():
+            if isinstance(rec, Scan):
+                yield rec
+
+    def odometry(self) -> Iterator[OdometryPose]:
+        for rec in self.records():
+            if isinstance(rec, OdometryPose):
+                yield rec
+
+    def _new_skips(self) -> SkipLog:
+        self.skips = SkipLog(self.lenient)
+        return self.skips
+
+    def _base_metadata(self) -> LogMetadata:
+        meta = LogMetadata(path=str(self.path), format=self.format_name)
+        meta.size_bytes = path_size(self.path)
+        meta.reordered = self.reordered
+        self.skips.fill(meta)
+        return meta
+
+
+def path_size(path: Path) -> int:
+    try:
+        if path.is_dir():
+            return sum(p.stat().st_size for p in path.rglob('*') if p.is_file())
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
+def wrap_library_errors(path: Path, what: str, fn: Callable[[], object]) -> object:
+    """Call ``fn``; any library exception becomes one FormatError naming the file."""
+    try:
+        return fn()
+    except FormatError:
+        raise
+    except Exception as err:  # library boundary: rosbags/mcap raise many types
+        raise FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path)) from err
+
+
+class AtomicTarget:
+    """A temporary sibling of ``final`` (file or directory) renamed into place on commit."""
+
+    def __init__(self, final: str | os.PathLike, is_dir: bool = False, suffix: str = '') -> None:
+        self.final = Path(final)
+        self.final.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f'.{self.final.name}.', suffix='.tmp' + suffix,
+                                   dir=self.final.parent)
+        os.close(fd)
+        self.tmp = Path(tmp)
+        self.is_dir = is_dir
+        # writers that create the target themselves (rosbags) need it absent
+        os.unlink(self.tmp)
+
+    def commit(self) -> None:
+        if self.is_dir and self.final.is_dir():
+            shutil.rmtree(self.final)
+        os.replace(self.tmp, self.final)
+
+    def abort(self) -> None:
+        if self.tmp.is_dir():
+            shutil.rmtree(self.tmp, ignore_errors=True)
+        elif self.tmp.exists():
+            self.tmp.unlink()
+
+
+def _field_names(cls) -> tuple[str, ...]:
+    """Fast record constructors below set every slot of a frozen dataclass directly: its generated
+    ``__init__`` goes through ``object.__setattr__`` per field (~2 us per record, a third of the
+    per-line cost of CARMEN parsing). If ``types.py`` gains a field, they fall back to the class."""
+    import dataclasses
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def _source_line_factory():
+    from stsoslam_offline.types import SourceRef
+    d = SourceRef.__dict__
+    sp, sl, st, si, so = (d[n].__set__ for n in ('path', 'line', 'topic', 'index', 'offset'))
+    new = object.__new__
+    if _field_names(SourceRef) != ('path', 'line', 'topic', 'index', 'offset'):
+        return lambda path, line: SourceRef(path, line=line)     # types changed: the safe way
+
+    def source_at_line(path: str, line: int) -> SourceRef:
+        obj = new(SourceRef)
+        sp(obj, path)
+        sl(obj, line)
+        st(obj, None)
+        si(obj, None)
+        so(obj, None)
+        return obj
+    return source_at_line
+
+
+def _odom_factory():
+    from stsoslam_offline.types import OdometryPose
+    d = OdometryPose.__dict__
+    s0, s1, s2, s3 = (d[n].__set__ for n in ('stamp', 'pose', 'source', 'logger_stamp'))
+    new = object.__new__
+    if _field_names(OdometryPose) != ('stamp', 'pose', 'source', 'logger_stamp'):
+        return OdometryPose
+
+    def make_odometry(stamp, pose, source, logger_stamp) -> OdometryPose:
+        obj = new(OdometryPose)
+        s0(obj, stamp)
+        s1(obj, pose)
+        s2(obj, source)
+        s3(obj, logger_stamp)
+        return obj
+    return make_odometry
+
+
+def _scan_factory():
+    from stsoslam_offline.types import Scan
+    names = ('stamp', 'ranges', 'angle_min', 'angle_increment', 'range_min', 'range_max',
+             'sensor_pose', 'source', 'intensities', 'logger_stamp', 'frame_id')
+    if _field_names(Scan) != names:
+        return lambda *a: Scan(*a)
+    d = Scan.__dict__
+    setters = tuple(d[n].__set__ for n in names)
+    s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10 = setters
+    new = object.__new__
+
+    def make_scan(stamp, ranges, angle_min, angle_increment, range_min, range_max, sensor_pose,
+                  source, intensities, logger_stamp, frame_id) -> Scan:
+        obj = new(Scan)
+        s0(obj, stamp)
+        s1(obj, ranges)
+        s2(obj, angle_min)
+        s3(obj, angle_increment)
+        s4(obj, range_min)
+        s5(obj, range_max)
+        s6(obj, sensor_pose)
+        s7(obj, source)
+        s8(obj, intensities)
+        s9(obj, logger_stamp)
+        s10(obj, frame_id)
+        return obj
+    return make_scan
+
+
+make_scan = _scan_factory()
+def _source_msg_factory():
+    from stsoslam_offline.types import SourceRef
+    d = SourceRef.__dict__
+    sp, sl, st, si, so = (d[n].__set__ for n in ('path', 'line', 'topic', 'index', 'offset'))
+    new = object.__new__
+    if _field_names(SourceRef) != ('path', 'line', 'topic', 'index', 'offset'):
+        return lambda path, topic, index: SourceRef(path, topic=topic, index=index)
+
+    def source_at_message(path: str, topic: str, index: int) -> SourceRef:
+        obj = new(SourceRef)
+        sp(obj, path)
+        sl(obj, None)
+        st(obj, topic)
+        si(obj, index)
+        so(obj, None)
+        return obj
+    return source_at_message
+
+
+source_at_message = _source_msg_factory()
+source_at_line = _source_line_factory()
+make_odometry = _odom_factory()

@@ -1,0 +1,406 @@
+"""ROS 1 bags and ROS 2 bags (sqlite3 and mcap storage) through ``rosbags``: reader and writer.
+
+Reading uses ``rosbags.highlevel.AnyReader`` for the container (chunk decompression, indexes) and
+the fast layout decoders of ``ros_messages`` for the payload; the bag's own message definitions
+(or the ROS 2 Humble typestore) serve as the generic fallback. Topic choice: ``formats.topics``.
+Frames and TF: ``formats.ros_convert``. Records come out in header-stamp order (bounded heap,
+``formats.common``).
+
+ROS 1 note: rosbags yields a ROS 1 bag's messages in log-time order (it merges the per-connection
+chunk indexes), so records stored out of time order in the file (the Intel bag has 631 consecutive
+scan pairs going backwards in recording order) arrive already re-sorted. ``metadata()`` reports
+them from the index: ``backward_pairs`` (consecutive scan pairs going back in file order) and
+``reordered`` (messages delivered earlier than their file position, plus any the heap moved).
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from stsoslam_offline.geometry import yaw_to_quaternion
+from stsoslam_offline.types import OdometryPose, Scan
+
+from .base import LogMetadata, Record
+from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered,
+                     path_size)
+from .errors import FormatError
+from .ros_convert import RosConverter
+from .ros_messages import make_decoder
+from .topics import TopicChoice, choose_topics, normalise_type
+
+
+def _err(path, what: str, err: Exception) -> FormatError:
+    return FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path))
+
+
+class RosbagReader(ReaderBase):
+    """A ROS 1 ``.bag`` file or a ROS 2 bag folder (``metadata.yaml``; a ``.db3``/``.mcap`` file
+    inside one names its folder).
+
+    Args:
+        path: the bag.
+        scan_topic, odom_topic: override the automatic choice (``formats.topics``).
+        lenient: skip bad messages (counted, located); an unreadable rest of the bag ends the log.
+        reorder_window_s: bounded reordering by header stamp [s].
+        odom_frame, base_frame: TF frame names (``formats.ros_convert``).
+    """
+
+    format_name = 'rosbag'
+
+    def __init__(self, path, *, scan_topic: str | None = None, odom_topic: str | None = None,
+                 lenient: bool = False, reorder_window_s: float = DEFAULT_REORDER_WINDOW_S,
+                 odom_frame: str = 'odom', base_frame: str | None = None, **unknown) -> None:
+        if unknown:
+            raise FormatError(f'{path}: unknown rosbag reader option(s): {", ".join(sorted(unknown))}',
+                              path=str(path))
+        p = Path(path)
+        if p.is_file() and p.suffix in ('.db3', '.mcap') and (p.parent / 'metadata.yaml').is_file():
+            p = p.parent
+        super().__init__(p, lenient=lenient, reorder_window_s=reorder_window_s)
+        self.scan_topic_opt, self.odom_topic_opt = scan_topic, odom_topic
+        self.odom_frame, self.base_frame = odom_frame, base_frame
+        self._reader = None
+        self.choice: TopicChoice | None = None
+        self.topics: dict[str, str] = {}
+        self._conv: RosConverter | None = None
+
+    def open(self) -> None:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+        if not self.path.exists():
+            raise FormatError(f'{self.path}: no such file or folder', path=str(self.path))
+        if self.path.is_dir() and not (self.path / 'metadata.yaml').is_file():
+            raise FormatError(f'{self.path}: a folder but not a ROS 2 bag (no metadata.yaml)',
+                              path=str(self.path))
+        try:
+            reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+            reader.open()
+        except Exception as err:    # library boundary: ReaderError, OSError, struct errors, ...
+            raise _err(self.path, 'cannot open the bag', err) from err
+        self._reader = reader
+        self.topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
+        try:
+            self.choice = choose_topics(str(self.path), self.topics, self.scan_topic_opt,
+                                        self.odom_topic_opt)
+        except FormatError:
+            self.close()
+            raise
+        super().open()
+
+    def close(self) -> None:
+        if self._reader is not None:
+            try:
+                self._reader.close()
+            except Exception:   # noqa: BLE001 - closing a broken bag must not mask the real error
+                pass
+            self._reader = None
+        super().close()
+
+    @property
+    def encoding(self) -> str:
+        return 'cdr' if self._reader.is2 else 'ros1'
+
+    def _conns(self, topics):
+        return [c for c in self._reader.connections if c.topic in topics]
+
+    def _decoder(self, kind: str, msgtype: str):
+        r = self._reader
+        return make_decoder(kind, self.encoding, lambda buf: r.deserialize(buf, msgtype))
+
+    def _messages(self, conns, what: str) -> Iterator[tuple]:
+        """(connection, log time ns, raw) with library errors wrapped (lenient: end of log)."""
+        item = None
+        it = self._reader.messages(connections=conns)
+        while True:
+            try:
+                item = yield_item = next(it)
+            except StopIteration:
+                return
+            except Exception as err:   # library boundary
+                last = ('the first message' if item is None else
+                        f"topic '{item[0].topic}' message at t={item[1] * 1e-9:.3f} s")
+                e = _err(self.path, f'bag data unreadable after {last}', err)
+                self.skips.bad(e, f'{self.path}: after {last}')
+                return
+            yield yield_item
+
+    def _raw_records(self) -> Iterator[Record]:
+        ch = self.choice
+        conv = self._conv
+        # the static TF tree first (small), so that the first scan already has its sensor pose
+        for c in self._conns(ch.tf_static):
+            dec = self._decoder('tf', c.msgtype)
+            for i, (_, _, raw) in enumerate(self._messages([c], 'tf_static')):
+                try:
+                    conv.add_static(dec(raw))
+                except Exception as err:
+                    self.skips.bad(_err(self.path, f"topic '{c.topic}' message #{i}", err),
+                                   f"{self.path}: topic '{c.topic}' message #{i}")
+        want = [ch.scan] + ([ch.odom] if ch.odom else [])
+        conns = self._conns(want)
+        decoders = {}
+        for c in conns:
+            kind = 'scan' if c.topic == ch.scan else ('odom' if ch.odom_kind == 'odom' else 'tf')
+            decoders[c.id] = (kind, self._decoder(kind, c.msgtype), c.topic)
+        index = {c.id: 0 for c in conns}
+        # the hot loop (one pass per message): kept flat, library errors wrapped around next()
+        it = self._reader.messages(connections=conns)
+        conv_scan, conv_odom, conv_tf = conv.scan, conv.odometry, conv.tf_odometry
+        item = None
+        while True:
+            try:
+                item = c, _t, raw = next(it)
+            except StopIteration:
+                return
+            except Exception as err:   # library boundary: truncated chunk, bad index, ...
+                last = ('the first message' if item is None else
+                        f"topic '{item[0].topic}' message at t={item[1] * 1e-9:.3f} s")
+                e = _err(self.path, f'bag data unreadable after {last}', err)
+                self.skips.bad(e, f'{self.path}: after {last}')
+                return
+            cid = c.id
+            kind, dec, topic = decoders[cid]
+            i = index[cid]
+            index[cid] = i + 1
+            try:
+                fields = dec(raw)
+            except Exception as err:    # generic deserialiser failed too
+                e = FormatError(f"{self.path}: topic '{topic}' message #{i} (t={_t * 1e-9:.3f} s): "
+                                f'cannot decode {kind}: {type(err).__name__}: {err}', path=str(self.path))
+                self.skips.bad(e, f"{self.path}: topic '{topic}' message #{i}")
+                continue
+            if kind == 'odom':
+                rec = conv_odom(fields, topic, i)
+                if rec is not None:
+                    yield rec
+            elif kind == 'scan':
+                rec = conv_scan(fields, topic, i)
+                if rec is not None:
+                    yield rec
+            else:
+                yield from conv_tf(fields, topic, i)
+
+    def records(self) -> Iterator[Record]:
+        """Scans and odometry in header-stamp order."""
+        if not self._open:
+            raise FormatError(f'{self.path}: reader is not open (use it as a context manager)',
+                              path=str(self.path))
+        self._new_skips()
+        self._conv = RosConverter(str(self.path), self.skips, odom_frame=self.odom_frame,
+                                  base_frame=self.base_frame)
+        orderer = TimeOrderer(self.reorder_window_s, self.skips)
+        yield from ordered(self._raw_records(), orderer)
+        self.reordered = orderer.reordered
+
+    # -- metadata ---------------------------------------------------------------------------
+    def file_order_stats(self) -> tuple[int, int]:
+        """(backward pairs, messages moved) of the scan topic in ROS 1 file order, from the index.
+
+        (0, 0) for ROS 2 bags (their storage is ordered by time).
+        """
+        r = self._reader
+        if r is None or r.is2:
+            return 0, 0
+        back = moved = 0
+        for sub in getattr(r, 'readers', []):
+            indexes = getattr(sub, 'indexes', None)
+            if not indexes:
+                continue
+            for c in sub.connections:
+                if c.topic != self.choice.scan:
+                    continue
+                entries = indexes.get(c.id, [])
+                if not entries:
+                    continue
+                t = np.array([e.time for e in entries], dtype=np.int64)
+                pos = np.array([(e.chunk_pos, e.offset) for e in entries], dtype=np.int64)
+                file_order = np.lexsort((pos[:, 1], pos[:, 0]))
+                back += int((np.diff(t[file_order]) < 0).sum())
+                # entries are in time order; a message is moved when it sits before one stored later
+                key = pos[:, 0] * (1 << 32) + pos[:, 1]
+                moved += int((key < np.maximum.accumulate(key)).sum())
+        return back, moved
+
+    def metadata(self) -> LogMetadata:
+        meta = self._base_metadata()
+        meta.format = 'rosbag2' if self._reader is not None and self._reader.is2 else 'rosbag1'
+        meta.topics = dict(self.topics)
+        if self.choice is not None:
+            meta.scan_topic = self.choice.scan
+            meta.odom_topic = self.choice.odom
+            meta.extra['odometry_source'] = self.choice.odom_kind
+        r = self._reader
+        if r is not None:
+            counts = {}
+            for c in r.connections:
+                counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+            meta.extra['message_counts'] = counts
+            if self.choice is not None:
+                meta.scans = counts.get(self.choice.scan, 0)
+                if self.choice.odom_kind == 'odom':
+                    meta.odometry = counts.get(self.choice.odom, 0)
+            try:
+                meta.start_s = r.start_time * 1e-9
+                meta.end_s = r.end_time * 1e-9
+                meta.duration_s = meta.end_s - meta.start_s
+            except Exception:   # noqa: BLE001 - empty bags have no times
+                pass
+            back, moved = self.file_order_stats()
+            meta.backward_pairs = back
+            meta.reordered = self.reordered + moved
+            meta.extra['reordered_by_index'] = moved
+        if self._conv is not None and self._conv.missing_tf:
+            meta.anomalies.append('missing TF: no base_link -> ' + ', '.join(sorted(self._conv.missing_tf))
+                                  + ' transform in /tf_static; sensor pose taken as identity')
+        return meta
+
+
+# ---------------------------------------------------------------------------------------------
+def _ns(stamp: float) -> int:
+    return int(round(stamp * 1e9)) if stamp >= 0 else 0
+
+
+class RosMessageFactory:
+    """Builds typestore messages (ROS 1 Noetic or ROS 2 Humble) for records; shared by writers."""
+
+    def __init__(self, ros_version: int, odom_frame: str = 'odom', base_frame: str = 'base_link') -> None:
+        from rosbags.typesys import Stores, get_typestore
+        self.ros_version = ros_version
+        self.ts = get_typestore(Stores.ROS1_NOETIC if ros_version == 1 else Stores.ROS2_HUMBLE)
+        self.odom_frame, self.base_frame = odom_frame, base_frame
+        T = self.ts.types
+        self.Header, self.Time = T['std_msgs/msg/Header'], T['builtin_interfaces/msg/Time']
+        self.LaserScan, self.Odometry = T['sensor_msgs/msg/LaserScan'], T['nav_msgs/msg/Odometry']
+        self.TFMessage = T['tf2_msgs/msg/TFMessage']
+        self.TransformStamped = T['geometry_msgs/msg/TransformStamped']
+        self.Transform = T['geometry_msgs/msg/Transform']
+        self.Vector3, self.Quaternion = T['geometry_msgs/msg/Vector3'], T['geometry_msgs/msg/Quaternion']
+        self.Pose, self.Point = T['geometry_msgs/msg/Pose'], T['geometry_msgs/msg/Point']
+        self.PoseWC = T['geometry_msgs/msg/PoseWithCovariance']
+        self.Twist, self.TwistWC = T['geometry_msgs/msg/Twist'], T['geometry_msgs/msg/TwistWithCovariance']
+        self.seq = 0
+
+    def header(self, stamp: float, frame: str):
+        ns = _ns(stamp)
+        t = self.Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        if self.ros_version == 1:
+            self.seq += 1
+            return self.Header(seq=self.seq - 1, stamp=t, frame_id=frame)
+        return self.Header(stamp=t, frame_id=frame)
+
+    def scan(self, s: Scan):
+        n = s.ranges.shape[0]
+        inten = (np.asarray(s.intensities, np.float32) if s.intensities is not None
+                 else np.zeros(0, np.float32))
+        return self.LaserScan(header=self.header(s.stamp, s.frame_id), angle_min=s.angle_min,
+                              angle_max=s.angle_min + s.angle_increment * (n - 1),
+                              angle_increment=s.angle_increment, time_increment=0.0, scan_time=0.0,
+                              range_min=s.range_min, range_max=s.range_max,
+                              ranges=np.asarray(s.ranges, np.float32), intensities=inten)
+
+    def odometry(self, o: OdometryPose):
+        q = yaw_to_quaternion(o.pose[2])
+        pose = self.Pose(position=self.Point(x=float(o.pose[0]), y=float(o.pose[1]), z=0.0),
+                         orientation=self.Quaternion(x=0.0, y=0.0, z=float(q[2]), w=float(q[3])))
+        zero3 = self.Vector3(x=0.0, y=0.0, z=0.0)
+        return self.Odometry(header=self.header(o.stamp, self.odom_frame), child_frame_id=self.base_frame,
+                             pose=self.PoseWC(pose=pose, covariance=np.zeros(36)),
+                             twist=self.TwistWC(twist=self.Twist(linear=zero3, angular=zero3),
+                                                covariance=np.zeros(36)))
+
+    def static_tf(self, stamp: float, frames: dict[str, np.ndarray]):
+        out = []
+        for frame, p in frames.items():
+            q = yaw_to_quaternion(p[2])
+            out.append(self.TransformStamped(
+                header=self.header(stamp, self.base_frame), child_frame_id=frame,
+                transform=self.Transform(translation=self.Vector3(x=float(p[0]), y=float(p[1]), z=0.0),
+                                         rotation=self.Quaternion(x=0.0, y=0.0, z=float(q[2]), w=float(q[3])))))
+        return self.TFMessage(transforms=out)
+
+
+class RosbagWriter:
+    """Writes a ROS 1 bag (``version=1``) or a ROS 2 bag folder (``version=2``, ``storage`` 'sqlite3' |
+    'mcap') with ``/scan`` LaserScan, ``/odom`` Odometry and a ``/tf_static`` ``base_link -> laser``
+    transform for every scan frame (one message each time a new frame or sensor pose appears).
+    The bag appears under its final name only when the writer closes without an exception.
+    """
+
+    def __init__(self, path, *, version: int = 1, storage: str = 'sqlite3', scan_topic: str = '/scan',
+                 odom_topic: str = '/odom', odom_frame: str = 'odom', base_frame: str = 'base_link',
+                 compression: str | None = None, **unknown) -> None:
+        if unknown:
+            raise FormatError(f'{path}: unknown rosbag writer option(s): {", ".join(sorted(unknown))}',
+                              path=str(path))
+        if version not in (1, 2):
+            raise FormatError(f'{path}: rosbag version must be 1 or 2, not {version!r}', path=str(path))
+        if storage not in ('sqlite3', 'mcap'):
+            raise FormatError(f"{path}: ROS 2 storage must be 'sqlite3' or 'mcap', not {storage!r}",
+                              path=str(path))
+        self.path = Path(path)
+        self.version, self.storage, self.compression = version, storage, compression
+        self.scan_topic, self.odom_topic = scan_topic, odom_topic
+        self.fac = RosMessageFactory(version, odom_frame, base_frame)
+        self.counts = {'scans': 0, 'odometry': 0}
+        self._frames: dict[str, np.ndarray] = {}
+        self._target: AtomicTarget | None = None
+        self._w = None
+        self._conns = {}
+
+    def __enter__(self) -> 'RosbagWriter':
+        from rosbags.rosbag1 import Writer as Writer1
+        from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+        self._target = AtomicTarget(self.path, is_dir=self.version == 2)
+        if self.version == 1:
+            self._w = Writer1(self._target.tmp)
+            if self.compression:
+                self._w.set_compression(Writer1.CompressionFormat[self.compression.upper()])
+        else:
+            plugin = StoragePlugin.MCAP if self.storage == 'mcap' else StoragePlugin.SQLITE3
+            self._w = Writer2(self._target.tmp, version=9, storage_plugin=plugin)
+        self._w.open()
+        ts = self.fac.ts
+        for key, topic, msgtype in (('scan', self.scan_topic, 'sensor_msgs/msg/LaserScan'),
+                                    ('odom', self.odom_topic, 'nav_msgs/msg/Odometry'),
+                                    ('tf_static', '/tf_static', 'tf2_msgs/msg/TFMessage')):
+            kw = {'latching': 1} if (self.version == 1 and key == 'tf_static') else {}
+            self._conns[key] = self._w.add_connection(topic, msgtype, typestore=ts, **kw)
+        return self
+
+    def _serialize(self, msg, msgtype: str) -> bytes:
+        ts = self.fac.ts
+        return ts.serialize_ros1(msg, msgtype) if self.version == 1 else ts.serialize_cdr(msg, msgtype)
+
+    def write(self, record: Record) -> None:
+        if isinstance(record, Scan):
+            frame = record.frame_id
+            known = self._frames.get(frame)
+            if known is None or not np.array_equal(known, record.sensor_pose):
+                self._frames[frame] = np.asarray(record.sensor_pose, float).copy()
+                msg = self.fac.static_tf(record.stamp, self._frames)
+                self._w.write(self._conns['tf_static'], _ns(record.stamp),
+                              self._serialize(msg, 'tf2_msgs/msg/TFMessage'))
+            self._w.write(self._conns['scan'], _ns(record.stamp),
+                          self._serialize(self.fac.scan(record), 'sensor_msgs/msg/LaserScan'))
+            self.counts['scans'] += 1
+        elif isinstance(record, OdometryPose):
+            self._w.write(self._conns['odom'], _ns(record.stamp),
+                          self._serialize(self.fac.odometry(record), 'nav_msgs/msg/Odometry'))
+            self.counts['odometry'] += 1
+        else:
+            raise TypeError(f'cannot write {type(record).__name__}')
+
+    def __exit__(self, exc_type, *rest) -> None:
+        try:
+            self._w.close()
+        except BaseException:
+            self._target.abort()
+            raise
+        if exc_type is None:
+            self._target.commit()
+        else:
+            self._target.abort()
