@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike
 
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.mapping.atomic import atomic_path
-from stsoslam_offline.mapping.occupancy import probabilities
+from stsoslam_offline.mapping.occupancy import UNKNOWN, classify_cells, probabilities
 from stsoslam_offline.types import LandmarkKind, OccupancyGrid, SlamResult
 
 
@@ -54,6 +54,20 @@ def _scale_bar(ax, x0: float, x1: float, y0: float, y1: float) -> None:
             fontsize=9, zorder=6, bbox={'facecolor': 'white', 'alpha': 0.7, 'lw': 0, 'pad': 1})
 
 
+def _grey_levels(grid: OccupancyGrid, cfg: MapConfig) -> np.ndarray:
+    """(H, W) grey in [0, 1]: unknown (p = 0.5 or never seen) map_server's 205 grey, fading
+    to white at ``free_thresh`` and to black at ``occupied_thresh``, so a cell crossed by
+    a single ray reads lighter than unknown, never darker."""
+    p = probabilities(grid)
+    unknown_grey = 205.0 / 255.0
+    free = np.clip((0.5 - p) / (0.5 - cfg.free_thresh), 0.0, 1.0)
+    occ = np.clip((p - 0.5) / (cfg.occupied_thresh - 0.5), 0.0, 1.0)
+    grey = np.where(p < 0.5, unknown_grey + (1.0 - unknown_grey) * free, unknown_grey * (1.0 - occ))
+    if grid.observed is not None:
+        grey[~grid.observed] = unknown_grey
+    return grey
+
+
 def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg: MapConfig,
              title: str | None = None, dpi: int = 150) -> Path:
     """``map.png``: the occupancy map with the SLAM trajectory, the raw odometry (faint),
@@ -71,12 +85,17 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
     traj = result.trajectory.poses[:, :2] if len(result.trajectory) else np.zeros((0, 2))
     odom = result.odometry.poses[:, :2] if len(result.odometry) else np.zeros((0, 2))
     lms = result.landmarks
-    # extent: the grid's observed box, else the trajectories and landmarks
+    # extent: the grid's confidently known cells (free or occupied; lone no-return rays
+    # through doorways would otherwise zoom the view out to the sensor's range), the
+    # trajectories and the landmarks
     boxes = []
     if grid is not None and grid.log_odds.size > 1:
-        h, w = grid.log_odds.shape
-        gx0, gy0 = float(grid.origin[0]), float(grid.origin[1])
-        boxes.append([gx0, gy0, gx0 + w * grid.resolution, gy0 + h * grid.resolution])
+        known = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh) != UNKNOWN
+        if known.any():
+            rows, cols = np.flatnonzero(known.any(axis=1)), np.flatnonzero(known.any(axis=0))
+            gx0, gy0, res = float(grid.origin[0]), float(grid.origin[1]), grid.resolution
+            boxes.append([gx0 + cols[0] * res, gy0 + rows[0] * res,
+                          gx0 + (cols[-1] + 1) * res, gy0 + (rows[-1] + 1) * res])
     pts = [traj]
     if len(lms):
         finite = np.isfinite(lms.segments).all(axis=(1, 2))
@@ -94,10 +113,7 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
     fig = _figure(width, height)
     ax = fig.add_subplot(1, 1, 1)
     if grid is not None and grid.log_odds.size > 1:
-        p = probabilities(grid)
-        grey = 1.0 - p                                     # free white, occupied black
-        unknown = ~(grid.observed if grid.observed is not None else grid.log_odds != 0)
-        grey = np.where(unknown, 0.80, grey)              # unknown: map_server's 205 grey
+        grey = _grey_levels(grid, cfg)
         h, w = grid.log_odds.shape
         gx0, gy0 = float(grid.origin[0]), float(grid.origin[1])
         ax.imshow(grey, cmap='gray', vmin=0.0, vmax=1.0, origin='lower', interpolation='nearest',
