@@ -399,3 +399,24 @@ def test_dask_worker_death_is_rescheduled_nothing_lost_or_duplicated(tmp_path, d
     # the same batch again on Dask: every finished run is reused
     res2 = batch.run_batch(logs, root, SlamConfig(), task=fake_task, dask_client=dask_client)
     assert [r['reused'] for r in res2['rows']] == [True] * 5 + [False]
+
+
+def test_dask_stop_request_reaches_running_tasks(tmp_path, dask_client):
+    logs = _logs(tmp_path, {'s1.clf': 'slow\n', 's2.clf': 'slow\n', 's3.clf': 'slow\n'})
+    root = tmp_path / 'root'
+    t_stop = time.monotonic() + 1.5
+    t0 = time.monotonic()
+    with pytest.raises(Interrupted, match='batch interrupted: 0 of 3'):
+        batch.run_batch(logs, root, SlamConfig(), task=fake_task, dask_client=dask_client,
+                        should_stop=lambda: time.monotonic() > t_stop)
+    # the fake run polls should_stop (a scheduler Event, asked every 0.5 s) and stops;
+    # without the event each task would run for 20 s
+    assert time.monotonic() - t0 < 8.0
+    rows = json.loads((root / 'index.json').read_text())['rows']
+    assert [r['status'] for r in rows] == ['failed'] * 3
+    assert sum('interrupted' in r['error'] for r in rows) == 3
+    assert not any(mapjob.is_complete(root / run_name_for(p)) for p in logs)
+    # the runs that had started are left marked partial (how many started depends on how
+    # many workers are up: the previous test killed one and its nanny restarts it)
+    partial = [p for p in root.iterdir() if p.name.endswith('.partial')]
+    assert partial and all((p / 'PARTIAL').is_file() for p in partial)
