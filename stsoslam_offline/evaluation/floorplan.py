@@ -18,8 +18,15 @@ Wall-surface location (the documented choice, tested in tests/evaluation/test_fl
    expected end are candidates. The candidate nearest the expected end picks the wall; the points
    of that wall layer (within 1.5 cells along the line of that candidate) are fitted with
    ``s = s0 + k * l`` (along-line position ``s`` against lateral offset ``l``) so an oblique wall
-   gives a sub-cell, unbiased position ``s0`` on the line itself. In a ray-cast map the cell that
-   holds a surface is the one marked occupied, so its centre is an unbiased surface estimate.
+   gives a sub-cell position ``s0`` of the layer's centre on the line itself. The surface is then
+   taken ``surface_offset_cells`` (default 0.25 cell) from that centre towards the span's inside:
+   in a ray-cast occupancy grid the cell holding a surface ends up occupied mostly when the surface
+   lies in its inner part (when it lies in the outer part, beams pass through the cell and the
+   next one becomes the first occupied), so the surface sits on average a quarter cell inside the
+   first occupied cell's centre. Measured on this project's own grids built from true poses
+   (tests/evaluation/test_floorplan.py::test_true_pose_grid_is_unbiased) this removes a +25 mm
+   per-span bias at 5 cm cells; on a map whose walls are rasterised lines the estimate is then
+   a quarter cell short at each end, still within one cell.
 3. A check with no evidence at an end is reported with ``found = False``, never dropped.
 
 Summary statistics are over found checks: RMSE, MAE, largest |error|, mean (bias) error, the
@@ -51,6 +58,7 @@ F64 = NDArray[np.float64]
 
 DEFAULT_TOLERANCE_MM = 50.0
 DEFAULT_WINDOW_M = 1.0
+DEFAULT_SURFACE_OFFSET_CELLS = 0.25
 KINDS = ('wall', 'distance', 'point', 'start')
 
 
@@ -456,7 +464,8 @@ def _locate_on_lines(segs: F64, origin: F64, u: F64, s_expect: float, lo: float,
 
 def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F64,
                  resolution_m: float, window_m: float = DEFAULT_WINDOW_M,
-                 band_m: float | None = None) -> tuple[F64 | None, str, str]:
+                 band_m: float | None = None, surface_offset_cells: float = DEFAULT_SURFACE_OFFSET_CELLS
+                 ) -> tuple[F64 | None, str, str]:
     """Measure one span in the map (map frame).
 
     Args:
@@ -466,6 +475,8 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
         resolution_m: grid cell size [m].
         window_m: search window along the line around each end [m] (capped at 45 % of the span).
         band_m: lateral half-width of the grid search band [m] (default: one cell).
+        surface_offset_cells: surface position inside the occupied layer, from its centre towards
+            the span's inside [cells] (see the module docstring).
     Returns:
         ``(ends (2, 2) or None, source, note)``; ``ends`` are the located wall points on the line.
     """
@@ -482,6 +493,9 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
         s0 = _locate_on_grid(occupied_points, a_map, u, n, s_expect, lo, hi, band, resolution_m) \
             if occupied_points.shape[0] else None
         src = 'grid'
+        if s0 is not None:
+            inward = 1.0 if s_expect == 0.0 else -1.0
+            s0 += inward * surface_offset_cells * resolution_m
         if s0 is None:
             s0 = _locate_on_lines(wall_segments, a_map, u, s_expect, lo, hi, grace=0.3)
             src = 'lines'
@@ -502,7 +516,8 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
 def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_start_pose: F64 | None,
                     plan: FloorPlan, *, tolerance_mm: float | None = None,
                     window_m: float = DEFAULT_WINDOW_M, resolution_m: float | None = None,
-                    transform: F64 | None = None) -> CheckReport:
+                    transform: F64 | None = None,
+                    surface_offset_cells: float = DEFAULT_SURFACE_OFFSET_CELLS) -> CheckReport:
     """Check a built map against a floor plan (FLOORPLAN.md).
 
     Args:
@@ -516,6 +531,7 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
         window_m: search window around each span end [m].
         resolution_m: grid cell size [m] (estimated from the point spacing when None).
         transform: (3,) known pose of the map frame in the plan frame: skips registration.
+        surface_offset_cells: see :func:`measure_span`.
     Returns:
         The :class:`CheckReport`; ``transform`` maps map points into the plan frame.
     Raises:
@@ -548,7 +564,8 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
     for sp in plan.spans:
         tol = sp.tolerance_mm if sp.tolerance_mm is not None else tol_default
         a_m, b_m = transform_points(T_inv, np.stack([sp.a, sp.b]))
-        ends, source, note = measure_span(a_m, b_m, occ, segs, res, window_m)
+        ends, source, note = measure_span(a_m, b_m, occ, segs, res, window_m,
+                                          surface_offset_cells=surface_offset_cells)
         if ends is None:
             nan = np.full((2, 2), np.nan)
             results.append(CheckResult(sp.name, sp.surveyed_mm, None, None, None, tol, False, False,

@@ -284,3 +284,26 @@ def test_check_run_folder_without_map_names_the_folder(tmp_path):
     plan_path = _write(tmp_path, PLAN)
     with pytest.raises(EvaluationError, match=r'no map\.yaml in the run folder'):
         check_run_folder(tmp_path / 'empty', plan_path)
+
+
+@pytest.mark.parametrize('rot', [0.0, 0.5])
+def test_true_pose_grid_is_unbiased(rot):
+    """The project's own occupancy grid from the simulator's true poses: spans measured without bias.
+
+    This is the measurement that fixes the quarter-cell surface offset (module docstring).
+    """
+    from stsoslam_offline.config import MapConfig
+    from stsoslam_offline.evaluation.floorplan import occupied_cell_centres
+    from stsoslam_offline.geometry import compose
+    from stsoslam_offline.mapping.occupancy import render_occupancy
+    from stsoslam_offline.simulation.floorplan_world import simulate
+    from stsoslam_offline.simulation.worlds import make_world
+    w = make_world('corridor')
+    log = simulate(w, 1)
+    poses = compose(np.array([0.37, -0.21, rot]), log.truth.poses)    # map frame != plan frame
+    grid = render_occupancy(log.scans, poses, MapConfig(resolution_m=RES))
+    rep = check_floorplan(np.zeros((0, 2, 2)), occupied_cell_centres(grid), poses[0], w.floorplan(),
+                          resolution_m=grid.resolution)
+    assert rep.found == rep.total == 7
+    assert abs(rep.mean_error_mm) < 0.25 * RES * 1000
+    assert rep.max_abs_error_mm < 0.6 * RES * 1000

@@ -1,0 +1,143 @@
+"""The bundled sample logs (``sample_logs/``), regenerated with ``python -m stsoslam_offline.simulation.samples``.
+
+Deterministic: fixed worlds, fixed seeds, fixed durations. Each sample is written in the four
+formats (CARMEN ``.clf``, ROS 1 ``.bag``, ROS 2 bag folder ``_ros2/``, ``.mcap``) with its floor
+plan (``<name>.floorplan.geojson``), ground truth (``<name>.groundtruth.tum``) and parameters
+(``<name>.README.txt``); ``README.md`` lists the files with sizes and SHA-256 sums.
+This module does not print (only ``cli.py`` does); ``main`` returns the written paths.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from stsoslam_offline.simulation.floorplan_world import simulate_world
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_DIR = REPO_ROOT / 'sample_logs'
+
+
+@dataclass(frozen=True)
+class Sample:
+    name: str           # file stem in sample_logs/
+    world: str
+    seed: int
+    duration_s: float | None
+    what: str
+
+
+SAMPLES: tuple[Sample, ...] = (
+    Sample('corridor', 'corridor', 1, None,
+           'ring corridor, one ~64 m loop plus a revisit of the start (~80 s); the flagship'),
+    Sample('office', 'office', 3, None,
+           "office like the paper's: corridor loop and a visit to room 1, spans A-H (~2 min)"),
+    Sample('mine_short', 'mine', 2, 60.0,
+           'room-and-pillar panel, first 60 s (no loop closure): dust, dropouts, wheel slip'),
+)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open('rb') as fh:
+        for block in iter(lambda: fh.read(1 << 20), b''):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _files(out: Path, stem: str) -> list[Path]:
+    out_files = []
+    for p in sorted(out.iterdir()):
+        if p.name.startswith(stem + '.') or p.name.startswith(stem + '_ros2'):
+            out_files.extend(sorted(q for q in p.rglob('*') if q.is_file()) if p.is_dir() else [p])
+    return out_files
+
+
+def _readme(out: Path, samples: tuple[Sample, ...]) -> str:
+    lines = [
+        '# Sample logs',
+        '',
+        'Small simulated survey logs made by this project\'s own floor-plan simulator',
+        '(`stsoslam_offline/simulation/floorplan_world.py`, worlds in `worlds.py`), for trying the',
+        'tool and for tests. They are regenerated, deterministically, by',
+        '',
+        '```',
+        'python -m stsoslam_offline.simulation.samples        # writes sample_logs/',
+        '```',
+        '',
+        'Try:',
+        '',
+        '```',
+        'stsoslam-offline map sample_logs/corridor.clf -o out/corridor',
+        'stsoslam-offline check out/corridor --floorplan sample_logs/corridor.floorplan.geojson',
+        'stsoslam-offline evaluate out/corridor --groundtruth sample_logs/corridor.groundtruth.tum',
+        '```',
+        '',
+        'Each log is the same recording in four formats: CARMEN (`.clf`, ROBOTLASER1 + ODOM lines),',
+        'ROS 1 bag (`.bag`), ROS 2 bag (`_ros2/` folder) and MCAP (`.mcap`), all with `/scan`',
+        '(sensor_msgs/LaserScan) and `/odom` (nav_msgs/Odometry). Beside it: the floor plan with',
+        'the surveyed spans and the start pose (`.floorplan.geojson`, /work/shared/FLOORPLAN.md',
+        'format), the true robot poses at the scan stamps (`.groundtruth.tum`) and the simulation',
+        'parameters (`.README.txt`: laser, odometry noise, wheel-slip stretches).',
+        '',
+        'The data are simulated, not recorded: ranges are exact ray casts against the plan\'s walls',
+        'plus Gaussian noise, dropouts (written as range_max, i.e. no return) and, in the mine,',
+        'spurious short returns (dust); wheel odometry integrates noisy increments and, in the',
+        'mine, over-reports distance by 10-40 % during wheel-slip stretches.',
+        '',
+        '| sample | world | seed | duration | what |',
+        '|---|---|---:|---|---|',
+    ]
+    for s in samples:
+        dur = 'full loop' if s.duration_s is None else f'{s.duration_s:.0f} s'
+        lines.append(f'| `{s.name}` | {s.world} | {s.seed} | {dur} | {s.what} |')
+    lines += ['', '| file | bytes | sha256 |', '|---|---:|---|']
+    total = 0
+    for s in samples:
+        for p in _files(out, s.name):
+            size = p.stat().st_size
+            total += size
+            lines.append(f'| `{p.relative_to(out)}` | {size} | `{_sha256(p)[:16]}…` |')
+    lines += ['', f'Total: {total / 1e6:.2f} MB.', '',
+              'ROS 2 bag and MCAP containers embed write-time metadata, so their bytes (not their',
+              'messages) may differ between regenerations; the CARMEN text, plans and ground truth',
+              'are byte-identical for the same seeds.', '']
+    return '\n'.join(lines)
+
+
+def generate(out_dir: str | os.PathLike = DEFAULT_DIR,
+             formats: tuple[str, ...] = ('carmen', 'rosbag1', 'rosbag2', 'mcap'),
+             samples: tuple[Sample, ...] = SAMPLES) -> dict[str, dict]:
+    """Write every sample and ``README.md`` into ``out_dir``.
+
+    Returns:
+        ``{sample name: simulate_world's result dict}``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict] = {}
+    for s in samples:
+        results[s.name] = simulate_world(s.world, s.seed, out, formats=formats, duration_s=s.duration_s,
+                                         stem=s.name)
+    text = _readme(out, samples)
+    fd, tmp = tempfile.mkstemp(prefix='.README.md.', suffix='.tmp', dir=out)
+    with os.fdopen(fd, 'w') as fh:
+        fh.write(text)
+    os.replace(tmp, out / 'README.md')
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog='python -m stsoslam_offline.simulation.samples',
+                                 description='regenerate the bundled sample logs')
+    ap.add_argument('-o', '--out', type=Path, default=DEFAULT_DIR)
+    args = ap.parse_args(argv)
+    generate(args.out)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
