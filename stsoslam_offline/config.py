@@ -143,6 +143,7 @@ class FilterConfig:
     line_min_rho_sigmas: float = 3.0   # lines passing within this many std of the robot are not associated
     sensor_max_range_m: float | None = None  # for the landmark life cycle (None: never prune)
     sensor_fov_deg: float = 360.0      # field of view for 'expected in view' (pruning)
+    compose_max_steps: int = 16        # sigma-point filters: predict-only steps composed into one DD step
 
     def __post_init__(self) -> None:
         if self.num_particles < 1:
@@ -169,6 +170,8 @@ class FilterConfig:
             raise ConfigError(f'filter.sensor_max_range_m must be > 0, got {self.sensor_max_range_m}')
         if not 0.0 < self.sensor_fov_deg <= 360.0:
             raise ConfigError(f'filter.sensor_fov_deg must be in (0, 360], got {self.sensor_fov_deg}')
+        if self.compose_max_steps < 1:
+            raise ConfigError(f'filter.compose_max_steps must be >= 1, got {self.compose_max_steps}')
 
 
 @dataclass(frozen=True)

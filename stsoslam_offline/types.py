@@ -241,6 +241,12 @@ class FilterState:
     step: int = 0
     stf_v: F64 | None = None    # (P,) STSOSLAM's per-observation residual statistic v_t (§3)
     pose_sqrt: F64 | None = None  # (P, 3, 3) lower square-root factor of pose_covs (sigma-point filters)
+    # Sigma-point filters defer the prediction between observation steps (filters/framework.py):
+    # ``pending`` lists the controls applied since the pose uncertainty was last formed, ``poses``
+    # then hold the noise-free propagation of ``base_poses`` and ``pose_covs`` is NaN;
+    # ``filter.materialise(state)`` gives the exact predicted poses and covariances.
+    pending: tuple = ()
+    base_poses: F64 | None = None
 
     @property
     def num_particles(self) -> int:

@@ -33,6 +33,7 @@ landmark's constant factor is the same in every particle, so it is left out of t
 from __future__ import annotations
 
 import abc
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,11 +42,12 @@ from stsoslam_offline.config import Association, FilterConfig
 from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import IGNORE, NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
-from stsoslam_offline.filters.sigma_points import (chol2, dd_moments, factor_cov, sigma_points,
-                                                   sr_measurement_update, sym, triag)
+from stsoslam_offline.filters.sigma_points import (chol2, dd_moments, dd_weights, factor_cov,
+                                                   psd_sqrt3, sigma_points, sr_measurement_update,
+                                                   sym)
 from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
                                                  systematic_resample)
-from stsoslam_offline.geometry import circular_mean, transform_points
+from stsoslam_offline.geometry import transform_points
 from stsoslam_offline.models.observation import default_observation_models, line_coordinate
 from stsoslam_offline.types import (ControlInput, FilterState, LandmarkKind, LandmarkObservations,
                                     LandmarkSet, StepInfo)
@@ -57,6 +59,15 @@ _TWO_PI = 2.0 * np.pi
 
 def _wrap(a: F64) -> F64:
     return (a + np.pi) % _TWO_PI - np.pi
+
+
+def _pose_trig(poses: F64) -> F64:
+    """(P, 4) x, y, cos θ, sin θ (for the weighted circular mean)."""
+    out = np.empty((poses.shape[0], 4))
+    out[:, :2] = poses[:, :2]
+    out[:, 2] = np.cos(poses[:, 2])
+    out[:, 3] = np.sin(poses[:, 2])
+    return out
 
 
 class ParticleFilter(abc.ABC):
@@ -106,9 +117,8 @@ class ParticleFilter(abc.ABC):
     def estimate(self, state: FilterState) -> F64:
         """(3,) weighted mean pose; circular mean for θ."""
         w = np.exp(state.log_weights)
-        xy = w @ state.poses[:, :2]
-        th = circular_mean(state.poses[:, 2], w)
-        return np.array([xy[0], xy[1], float(th)])
+        x, y, c, s = w @ _pose_trig(state.poses)
+        return np.array([x, y, math.atan2(s, c)])
 
     def step(self, state: FilterState, u: ControlInput, obs: LandmarkObservations,
              rng: np.random.Generator) -> tuple[FilterState, StepInfo]:
@@ -122,8 +132,7 @@ class ParticleFilter(abc.ABC):
             covs = U @ np.swapaxes(U, -1, -2) if self.sqrt_form else U
             new = FilterState(xbar, covs, state.log_weights, state.landmarks, state.step + 1,
                               state.stf_v, U if self.sqrt_form else None)
-            ess = effective_sample_size(state.log_weights)
-            return new, StepInfo(ess, False, 0, 0, 0, 1.0, None)
+            return new, StepInfo(effective_sample_size(state.log_weights), False, 0, 0, 0, 1.0, None)
         return self._observe(state, xbar, U, obs, rng)
 
     # ------------------------------------------------------------------ observation step
@@ -454,36 +463,104 @@ class SigmaPointParticleFilter(ParticleFilter):
 
     _POSE_ANGLES = (False, False, True)
 
+    # Deferred prediction. Between observation steps only the noise-free propagation of each
+    # particle's mean is formed; the controls are kept in ``state.pending``. At the next observation
+    # step (or after ``compose_max_steps`` steps, or on ``materialise``) one DD step over the
+    # composed motion x_k = f(… f(x_0, u_1 + v_1) …, u_k + v_k), with the augmented set
+    # [x_0; v_1; …; v_k] (N = 3 + r·k), gives the predicted mean and factor. This is the Stirling
+    # interpolation of the whole motion since the last sample — the proposal needs only the
+    # prediction at the observation step (Bailey's code predicts every step; with S_0 = 0 both
+    # agree to second order). It makes predict-only steps a single f evaluation per particle.
+
+    def step(self, state: FilterState, u: ControlInput, obs: LandmarkObservations,
+             rng: np.random.Generator) -> tuple[FilterState, StepInfo]:
+        """Move by ``u``, fold in ``obs`` (may be empty), resample if needed (module docstring)."""
+        pending = state.pending + (u,)
+        if obs.count == 0 and len(pending) < self.cfg.compose_max_steps:
+            base = state.poses if not state.pending else state.base_poses
+            poses = self.motion.f(state.poses, u.u, None, u.dt)
+            new = FilterState(poses, self._nan_covs(state.num_particles), state.log_weights,
+                              state.landmarks, state.step + 1, state.stf_v, state.pose_sqrt,
+                              pending, base)
+            return new, StepInfo(effective_sample_size(state.log_weights), False, 0, 0, 0, 1.0, None)
+        xbar, S = self._predict_composed(state, pending)
+        if obs.count == 0:
+            new = FilterState(xbar, S @ np.swapaxes(S, -1, -2), state.log_weights, state.landmarks,
+                              state.step + 1, state.stf_v, S)
+            return new, StepInfo(effective_sample_size(state.log_weights), False, 0, 0, 0, 1.0, None)
+        return self._observe(state, xbar, S, obs, rng)
+
+    def materialise(self, state: FilterState) -> FilterState:
+        """The state with its deferred prediction formed: exact predicted poses, pose_covs, pose_sqrt."""
+        if not state.pending:
+            return state
+        xbar, S = self._predict_composed(state, state.pending)
+        return FilterState(xbar, S @ np.swapaxes(S, -1, -2), state.log_weights, state.landmarks,
+                           state.step, state.stf_v, S)
+
+    def _nan_covs(self, P: int) -> F64:
+        cache = getattr(self, '_nan_cache', None)
+        if cache is None or cache.shape[0] != P:
+            cache = np.full((P, 3, 3), np.nan)
+            cache.setflags(write=False)
+            self._nan_cache = cache
+        return cache
+
+    def _predict_composed(self, state: FilterState, controls: tuple) -> tuple[F64, F64]:
+        """Prediction from the state's base pose and factor over ``controls`` (all since the base)."""
+        base = state.poses if not state.pending else state.base_poses
+        S0 = state.pose_sqrt if state.pose_sqrt is not None else np.zeros((state.num_particles, 3, 3))
+        return self._predict_many(base, S0, controls)
+
     def _predict(self, poses: F64, S: F64, u: ControlInput, rng: np.random.Generator
                  ) -> tuple[F64, F64]:
-        """Eqs. 11–16: augmented set [x; v] with blkdiag(S, chol Q), pushed through f.
+        """Eqs. 11–16 for one control step (``_predict_many`` with k = 1)."""
+        return self._predict_many(poses, S, (u,))
 
-        One fused pass for mean and factor: 2N+1 points (N = 3 + r), DD moments, and
-        S_t|t−1 = triag([Y₁, Y₂]).
+    def _predict_many(self, poses: F64, S: F64, controls: tuple) -> tuple[F64, F64]:
+        """Eqs. 11–16: augmented set [x; v₁ … v_k] with blkdiag(S, chol Q₁ … chol Q_k) through f.
+
+        One fused pass for mean and factor: 2N+1 points (N = 3 + r·k), DD moments (heading
+        differenced with wrapping), S_t|t−1 = triag([Y₁, Y₂]).
         """
         h = self.h
-        Qs = self.motion.Q_sqrt(u.u, u.dt)                                 # (r, r)
-        r = Qs.shape[0]
-        N = 3 + r
+        k = len(controls)
+        Qs = [self.motion.Q_sqrt(c.u, c.dt) for c in controls]              # (r, r) each
+        r = Qs[0].shape[0]
+        N = 3 + r * k
         P = poses.shape[0]
         X = np.empty((P, 2 * N + 1, 3))
         X[:] = poses[:, None, :]
         hS = h * np.swapaxes(S, -1, -2)                                     # (P, 3, 3) rows = columns
         X[:, 1:4] += hS
         X[:, N + 1:N + 4] -= hS
-        V = np.zeros((2 * N + 1, r))
-        V[4:N + 1] = h * Qs.T
-        V[N + 4:] = -h * Qs.T
-        Y = self.motion.f(X, u.u, V, u.dt)
-        mean, Y1, Y2 = dd_moments(Y, h, self.order, self._POSE_ANGLES)
-        A = Y1 if Y2 is None else np.concatenate((Y1, Y2), axis=-1)
-        return mean, triag(A)
+        for i, c in enumerate(controls):
+            V = np.zeros((2 * N + 1, r))
+            a = 4 + r * i
+            V[a:a + r] = h * Qs[i].T
+            V[N + a:N + a + r] = -h * Qs[i].T
+            X = self.motion.f(X, c.u, V, c.dt)                              # (P, 2N+1, 3)
+        Y = X
+        d = Y[:, 1:] - Y[:, :1]
+        d[..., 2] = (d[..., 2] + np.pi) % _TWO_PI - np.pi
+        _, wim, wc1, wc2 = dd_weights(N, h)
+        dp = d[:, :N]
+        dm = d[:, N:]
+        if self.order == 1:
+            mean = Y[:, 0].copy()
+            A = np.sqrt(wc1) * (dp - dm)                                    # (P, N, 3) = Y₁ᵀ
+        else:
+            s = dp + dm
+            mean = Y[:, 0] + wim * s.sum(axis=1)
+            mean[:, 2] = (mean[:, 2] + np.pi) % _TWO_PI - np.pi
+            A = np.concatenate((np.sqrt(wc1) * (dp - dm), np.sqrt(wc2) * s), axis=1)  # [Y₁, Y₂]ᵀ
+        return mean, psd_sqrt3(np.swapaxes(A, -1, -2) @ A)                  # triag([Y₁, Y₂])
 
     def _joint_moments(self, xbar: F64, S: F64, mu: F64, Sig: F64, model
                        ) -> tuple[F64, F64, F64 | None]:
         """DD moments of h over the pose ⊕ landmark set (N = 5, 11 points, eqs. 18–21)."""
         h = self.h
-        lead = np.broadcast_shapes(xbar.shape[:-1], mu.shape[:-1])
+        lead = np.broadcast(xbar[..., 0], mu[..., 0]).shape
         Sm = chol2(Sig)
         Xp = np.empty(lead + (11, 3))
         Xp[...] = xbar[..., None, :]

@@ -3,11 +3,19 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import logsumexp
 
 from stsoslam_offline.errors import FilterError
 
 F64 = NDArray[np.float64]
+
+
+def logsumexp(a: F64) -> float:
+    """log Σ exp(a), stable; the same value as ``scipy.special.logsumexp`` (tested), without its
+    per-call array-API overhead (~0.5 ms), which matters at one call per observation step."""
+    m = np.max(a)
+    if not np.isfinite(m):
+        return float(m) if m == np.inf else float('-inf') if m == -np.inf else float('nan')
+    return float(m + np.log(np.sum(np.exp(a - m))))
 
 
 def normalise_log_weights(log_w: F64) -> F64:

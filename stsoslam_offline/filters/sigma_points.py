@@ -65,23 +65,21 @@ def dd_moments(Y: F64, h: float, order: int, angle_mask: tuple[bool, ...] | None
         P_yy = Y1 Y1ᵀ (+ Y2 Y2ᵀ).
     """
     N = (Y.shape[-2] - 1) // 2
-    y0 = Y[..., :1, :]
-    dp = Y[..., 1:N + 1, :] - y0                            # (..., N, m)
-    dm = Y[..., N + 1:, :] - y0
-    if angle_mask is not None and any(angle_mask):
-        idx = [i for i, a in enumerate(angle_mask) if a]
-        dp[..., idx] = _wrap(dp[..., idx])
-        dm[..., idx] = _wrap(dm[..., idx])
+    d = Y[..., 1:, :] - Y[..., :1, :]                       # (..., 2N, m) deviations from 𝒴₀
+    idx = [] if angle_mask is None else [i for i, a in enumerate(angle_mask) if a]
+    for i in idx:
+        d[..., i] = (d[..., i] + np.pi) % _TWO_PI - np.pi
+    dp = d[..., :N, :]
+    dm = d[..., N:, :]
     _, wim, wc1, wc2 = dd_weights(N, h)
-    Y1 = np.sqrt(wc1) * np.swapaxes(dp - dm, -1, -2)        # (..., m, N)
+    Y1 = np.swapaxes(np.sqrt(wc1) * (dp - dm), -1, -2)      # (..., m, N)
     if order == 1:
-        mean = Y[..., 0, :].copy()
-        return mean, Y1, None
+        return Y[..., 0, :].copy(), Y1, None
     s = dp + dm
-    mean = Y[..., 0, :] + wim * s.sum(axis=-2)
-    if angle_mask is not None and any(angle_mask):
-        mean[..., idx] = _wrap(mean[..., idx])
-    Y2 = np.sqrt(wc2) * np.swapaxes(s, -1, -2)
+    mean = Y[..., 0, :] + wim * s.sum(axis=-2)              # eq. 15 with w₀ᵐ + 2N wᵢᵐ = 1
+    for i in idx:
+        mean[..., i] = (mean[..., i] + np.pi) % _TWO_PI - np.pi
+    Y2 = np.swapaxes(np.sqrt(wc2) * s, -1, -2)
     return mean, Y1, Y2
 
 
@@ -97,16 +95,31 @@ def factor_cov(*factors: F64 | None) -> F64:
 
 
 def triag(A: F64) -> F64:
-    """Lower-triangular S (..., n, n) with S Sᵀ = A Aᵀ, from one QR of Aᵀ (Nørgaard's triag).
+    """Lower-triangular S (..., n, n) with S Sᵀ = A Aᵀ (Nørgaard's triag).
 
-    Works for rank-deficient A (zero columns, rank-2 covariances): the factor then has a zero
-    or tiny diagonal entry but S Sᵀ stays positive semi-definite by construction.
+    For the 2×2 and 3×3 factors of this filter the factor is the closed-form semi-definite
+    Cholesky of the Gram matrix A Aᵀ: for batches of tiny matrices this is several times
+    faster than LAPACK's QR (``triag_qr``), and the result is a valid factor by construction
+    (negative round-off pivots clamp to zero, a rank-2 covariance gives a zero column; S Sᵀ is
+    positive semi-definite whatever the input). What it gives up is accuracy in a null direction
+    at the √eps level of the factor (eps of the covariance), which no quantity here depends on.
+    Other sizes use the QR.
 
     Args:
         A: (..., n, k) compound factor, any k.
     Returns:
         (..., n, n) lower-triangular factor with a non-negative diagonal.
     """
+    n = A.shape[-2]
+    if n == 3:
+        return psd_sqrt3(A @ np.swapaxes(A, -1, -2))
+    if n == 2:
+        return chol2(A @ np.swapaxes(A, -1, -2))
+    return triag_qr(A)
+
+
+def triag_qr(A: F64) -> F64:
+    """Reference triag: S from one QR of Aᵀ (any n), non-negative diagonal."""
     n, k = A.shape[-2], A.shape[-1]
     if k < n:
         pad = np.zeros(A.shape[:-1] + (n - k,))
@@ -136,12 +149,14 @@ def inv2(C: F64) -> tuple[F64, F64]:
     return inv, d
 
 
+_TINY = 1e-300   # added under square roots of pivots so a zero pivot with a zero column gives 0, not NaN
+
+
 def chol2(C: F64) -> F64:
     """Closed-form lower Cholesky factor of symmetric PSD (..., 2, 2) (semi-definite allowed)."""
-    L = np.zeros_like(C)
-    a = np.sqrt(np.maximum(C[..., 0, 0], 0.0))
-    safe = np.where(a > 0, a, 1.0)
-    b = np.where(a > 0, C[..., 1, 0] / safe, 0.0)
+    a = np.sqrt(np.maximum(C[..., 0, 0], 0.0) + _TINY)
+    b = C[..., 1, 0] / a
+    L = np.zeros(C.shape)
     L[..., 0, 0] = a
     L[..., 1, 0] = b
     L[..., 1, 1] = np.sqrt(np.maximum(C[..., 1, 1] - b * b, 0.0))
@@ -152,17 +167,19 @@ def psd_sqrt3(C: F64) -> F64:
     """Closed-form lower semi-definite Cholesky of symmetric PSD (..., 3, 3).
 
     Negative pivots from round-off are clamped to zero (a rank-deficient P gives a zero column),
-    so L Lᵀ = C up to round-off and never NaN. Used to sample from EKF proposals.
+    so L Lᵀ = C up to round-off and never NaN.
     """
-    L = np.zeros_like(C)
-    l00 = np.sqrt(np.maximum(C[..., 0, 0], 0.0))
-    i00 = np.where(l00 > 0, 1.0 / np.where(l00 > 0, l00, 1.0), 0.0)
-    l10 = C[..., 1, 0] * i00
-    l20 = C[..., 2, 0] * i00
-    l11 = np.sqrt(np.maximum(C[..., 1, 1] - l10 * l10, 0.0))
-    i11 = np.where(l11 > 1e-300, 1.0 / np.where(l11 > 1e-300, l11, 1.0), 0.0)
-    l21 = (C[..., 2, 1] - l20 * l10) * i11
+    l00 = np.sqrt(np.maximum(C[..., 0, 0], 0.0) + _TINY)
+    ok0 = l00 > 1e-140                  # a zero first pivot: its column must be zero too
+    l10 = np.where(ok0, C[..., 1, 0] / l00, 0.0)
+    l20 = np.where(ok0, C[..., 2, 0] / l00, 0.0)
+    p11 = C[..., 1, 1] - l10 * l10
+    l11 = np.sqrt(np.maximum(p11, 0.0))
+    # a (numerically) zero second pivot: the third row has nothing left to project on it
+    ok = l11 > 1e-12 * np.sqrt(np.abs(C[..., 1, 1]) + _TINY)
+    l21 = np.where(ok, (C[..., 2, 1] - l20 * l10) / np.where(ok, l11, 1.0), 0.0)
     l22 = np.sqrt(np.maximum(C[..., 2, 2] - l20 * l20 - l21 * l21, 0.0))
+    L = np.zeros(C.shape)
     L[..., 0, 0] = l00
     L[..., 1, 0] = l10
     L[..., 2, 0] = l20

@@ -62,7 +62,7 @@ class CarModel:
             G = u[1] + v[..., 1]
         a = x[..., 2] + G
         vdt = V * dt
-        out = np.empty(np.broadcast_shapes(x.shape, np.shape(a) + (3,)))
+        out = np.empty(np.shape(a) + (3,))
         out[..., 0] = x[..., 0] + vdt * np.cos(a)
         out[..., 1] = x[..., 1] + vdt * np.sin(a)
         out[..., 2] = _wrap(x[..., 2] + vdt * np.sin(G) / self.wheelbase_m)
@@ -122,8 +122,9 @@ class OdometryModel:
         d = u if v is None else u + v
         c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
         dx, dy, dth = d[..., 0], d[..., 1], d[..., 2]
-        out = np.empty(np.broadcast_shapes(x.shape, np.shape(d)))
-        out[..., 0] = x[..., 0] + c * dx - s * dy
+        ox = x[..., 0] + c * dx - s * dy
+        out = np.empty(ox.shape + (3,))
+        out[..., 0] = ox
         out[..., 1] = x[..., 1] + s * dx + c * dy
         out[..., 2] = _wrap(x[..., 2] + dth)
         return out

@@ -41,7 +41,7 @@ class RangeBearingModel:
         """(..., 2) (range [m], bearing [rad]) of landmarks ``m`` (..., 2) from poses (..., 3)."""
         dx = m[..., 0] - pose[..., 0]
         dy = m[..., 1] - pose[..., 1]
-        out = np.empty(np.broadcast_shapes(dx.shape) + (2,))
+        out = np.empty(dx.shape + (2,))
         out[..., 0] = np.hypot(dx, dy)
         out[..., 1] = _wrap(np.arctan2(dy, dx) - pose[..., 2])
         return out
@@ -49,7 +49,7 @@ class RangeBearingModel:
     def g(self, pose: F64, z: F64, normalise: bool = True) -> F64:
         """(..., 2) world point seen at ``z`` (..., 2) from ``pose`` (..., 3) (``normalise`` unused)."""
         a = pose[..., 2] + z[..., 1]
-        out = np.empty(np.broadcast_shapes(a.shape) + (2,))
+        out = np.empty(a.shape + (2,))
         out[..., 0] = pose[..., 0] + z[..., 0] * np.cos(a)
         out[..., 1] = pose[..., 1] + z[..., 0] * np.sin(a)
         return out
