@@ -81,23 +81,19 @@ def run_name_for(log: Path) -> str:
 
 
 def _detect(path: Path) -> bool:
-    """Whether ``path`` (a file or folder) looks like a supported log."""
+    """Whether ``path`` (met while searching a folder) is a supported log.
+
+    Folder search goes by the suffixes of the issue (``LOG_SUFFIXES``, plus bare ROS 2
+    ``.db3`` files), deliberately narrower than ``formats.detect_format``, which also takes
+    ``.txt`` as CARMEN: a campaign folder's ``README.txt`` must not become a failed run.
+    A file named on the command line is taken as a log whatever its suffix.
+    """
     if path.is_dir():
         return (path / 'metadata.yaml').is_file()
     lower = path.name.lower()
     if lower.startswith('.') or lower.endswith(_NOT_LOGS):
         return False
-    try:  # the readers' own rule when they have landed (CONVENTIONS §6)
-        import formats
-        detect = getattr(formats, 'detect_format', None)
-    except ImportError:   # pragma: no cover - formats is part of the package
-        detect = None
-    if detect is not None:
-        try:
-            return bool(detect(path))
-        except Exception:  # noqa: BLE001 - "not a log" is what any failure means here
-            return False
-    return lower.endswith(LOG_SUFFIXES)
+    return lower.endswith(LOG_SUFFIXES + ('.db3',))
 
 
 def is_manifest(path: Path) -> bool:

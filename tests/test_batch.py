@@ -114,7 +114,7 @@ def test_run_names_are_stable_and_distinct_for_same_stem(tmp_path):
 def test_folder_search_finds_every_format_and_ros2_folders(tmp_path):
     root = tmp_path / 'campaign'
     for rel in ('a.clf', 'sub/b.log', 'sub/c.log.gz', 'd.bag', 'e.mcap', 'notes.txt',
-                'sub/deep/f.gz', 'archive.tar.gz', '.hidden.clf'):
+                'sub/deep/f.gz', 'archive.tar.gz', '.hidden.clf', 'README.txt', 'g.db3'):
         p = root / rel
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_bytes(b'x')
@@ -124,7 +124,7 @@ def test_folder_search_finds_every_format_and_ros2_folders(tmp_path):
     (bag2 / 'ros2run_0.db3').write_bytes(b'')
     items = collect_items([root], SlamConfig())
     names = sorted(Path(i.log).name for i in items)
-    assert names == ['a.clf', 'b.log', 'c.log.gz', 'd.bag', 'e.mcap', 'f.gz', 'ros2run']
+    assert names == ['a.clf', 'b.log', 'c.log.gz', 'd.bag', 'e.mcap', 'f.gz', 'g.db3', 'ros2run']
 
 
 def test_duplicates_are_mapped_once_and_output_root_is_not_searched(tmp_path):
