@@ -420,3 +420,72 @@ def test_dask_stop_request_reaches_running_tasks(tmp_path, dask_client):
     # many workers are up: the previous test killed one and its nanny restarts it)
     partial = [p for p in root.iterdir() if p.name.endswith('.partial')]
     assert partial and all((p / 'PARTIAL').is_file() for p in partial)
+
+
+# --------------------------------------------------------------------------- real sample logs
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _sample_clf() -> Path:
+    d = REPO / 'sample_logs'
+    logs = sorted(d.glob('*.clf'), key=lambda p: p.stat().st_size) if d.is_dir() else []
+    if not logs:
+        pytest.skip(f'no CARMEN sample log in {d} yet')
+    return logs[0]
+
+
+def test_real_log_local_dask_and_direct_runs_are_byte_identical(tmp_path, dask_client):
+    import shutil
+    src = _sample_clf()
+    log = tmp_path / 'in' / src.name
+    log.parent.mkdir()
+    shutil.copy2(src, log)
+    cfg = SlamConfig()
+    res_l = batch.run_batch([log], tmp_path / 'local', cfg, jobs=1)
+    res_d = batch.run_batch([log], tmp_path / 'dask', cfg, dask_client=dask_client)
+    (row_l,), (row_d,) = res_l['rows'], res_d['rows']
+    assert (row_l['status'], row_d['status']) == ('ok', 'ok'), (row_l['error'], row_d['error'])
+    assert row_l['run'] == row_d['run'] == run_name_for(log)
+    assert row_l['scans'] == row_d['scans'] > 0
+    direct = tmp_path / 'direct'
+    mapjob.run_map(log, direct, cfg)
+    for name in ('trajectory.tum', 'landmarks.geojson'):
+        a = (tmp_path / 'local' / row_l['run'] / name).read_bytes()
+        b = (tmp_path / 'dask' / row_d['run'] / name).read_bytes()
+        c = (direct / name).read_bytes()
+        assert a == b == c, f'{name} differs between local, Dask and a direct run'
+    # resumable: the same batch again reuses the finished run without touching it
+    run_json = tmp_path / 'local' / row_l['run'] / 'run.json'
+    mtime = run_json.stat().st_mtime_ns
+    again = batch.run_batch([log], tmp_path / 'local', cfg, jobs=1)
+    assert [(r['status'], r['reused']) for r in again['rows']] == [('ok', True)]
+    assert run_json.stat().st_mtime_ns == mtime
+    assert again['rows'][0]['scans'] == row_l['scans']
+
+
+def test_cli_batch_exit_code_and_index_with_one_bad_log(tmp_path, capsys):
+    import shutil
+
+    from stsoslam_offline import cli
+    src = _sample_clf()
+    good = tmp_path / 'in' / src.name
+    good.parent.mkdir()
+    shutil.copy2(src, good)
+    bad = tmp_path / 'in' / 'broken.clf'
+    bad.write_text('FLASER 180 1.0 2.0\nODOM x y\n')
+    root = tmp_path / 'root'
+    rc = cli.main(['-q', 'batch', str(tmp_path / 'in'), '-o', str(root), '--jobs', '2'])
+    out = capsys.readouterr().out
+    assert rc == 2
+    assert 'batch: 1/2 ok, 0 reused' in out
+    with open(root / 'index.csv', newline='') as fh:
+        table = {Path(r['log']).name: r for r in csv.DictReader(fh)}
+    assert table[src.name]['status'] == 'ok' and table['broken.clf']['status'] == 'failed'
+    assert 'broken.clf' in table['broken.clf']['error']
+    assert mapjob.is_complete(root / table[src.name]['run'])
+    assert not (root / table['broken.clf']['run']).exists()
+    # only the good log → exit 0, reused
+    rc = cli.main(['-q', 'batch', str(good), '-o', str(root)])
+    assert rc == 0
+    assert 'batch: 1/1 ok, 1 reused' in capsys.readouterr().out
