@@ -42,7 +42,6 @@ import io
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -761,18 +760,16 @@ def check_run_folder(out_dir: str | os.PathLike, plan_path: str | os.PathLike,
 # --------------------------------------------------------------------------- writers
 
 def _atomic_write(path: Path, data: bytes) -> None:
+    """Write to a temporary file beside ``path`` (default permissions), then ``os.replace``."""
     from stsoslam_offline.errors import OutputError
+    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-        try:
-            with os.fdopen(fd, 'wb') as fh:
-                fh.write(data)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with open(tmp, 'wb') as fh:
+            fh.write(data)
+        os.replace(tmp, path)
     except OSError as err:
+        if tmp.exists():
+            tmp.unlink()
         raise OutputError(f'{path}: cannot write: {err.strerror or err}', path=str(path)) from err
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -296,15 +295,16 @@ def simulate(world: World, seed: int, duration_s: float | None = None) -> Simula
 # --------------------------------------------------------------------------- writing
 
 def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
+    """Write ``text`` to a temporary file beside ``path`` (default permissions), then rename."""
+    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
     try:
-        with os.fdopen(fd, 'w') as fh:
+        with open(tmp, 'w', encoding='utf-8', newline='\n') as fh:
             fh.write(text)
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    except OSError as err:
+        if tmp.exists():
+            tmp.unlink()
+        raise OutputError(f'{path}: cannot write: {err.strerror or err}', path=str(path)) from err
 
 
 def _tum_text(traj: Trajectory) -> str:

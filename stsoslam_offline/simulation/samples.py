@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -123,9 +122,8 @@ def generate(out_dir: str | os.PathLike = DEFAULT_DIR,
         results[s.name] = simulate_world(s.world, s.seed, out, formats=formats, duration_s=s.duration_s,
                                          stem=s.name)
     text = _readme(out, samples)
-    fd, tmp = tempfile.mkstemp(prefix='.README.md.', suffix='.tmp', dir=out)
-    with os.fdopen(fd, 'w') as fh:
-        fh.write(text)
+    tmp = out / f'.README.md.{os.getpid()}.tmp'
+    tmp.write_text(text)
     os.replace(tmp, out / 'README.md')
     return results
 

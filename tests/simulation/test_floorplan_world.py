@@ -185,11 +185,13 @@ def test_simulated_carmen_log_reads_back(tmp_path):
         pytest.skip('formats.open_writer/open_log not available yet')
     res = simulate_world('corridor', 3, tmp_path, formats=('carmen',), duration_s=10.0, stem='c')
     log = simulate(make_world('corridor'), 3, 10.0)
-    with formats.open_log(res['carmen']) as rd:
+    with formats.open_log(res['carmen'], odometry='odom') as rd:   # ODOM lines only
         scans = list(rd.scans())
         odo = list(rd.odometry())
     assert len(scans) == len(log.scans) and len(odo) == len(log.odometry)
     assert np.allclose(scans[5].ranges, log.scans[5].ranges)
+    assert scans[5].range_max == log.scans[5].range_max
+    assert np.array_equal(scans[5].valid, log.scans[5].valid)        # no-returns stay no-returns
     assert scans[5].stamp == pytest.approx(log.scans[5].stamp, abs=1e-6)
     rel = between(odo[0].pose, odo[-1].pose)
     ref = between(log.odometry[0].pose, log.odometry[-1].pose)
