@@ -1,0 +1,56 @@
+"""The occupancy grid and products on a real log (Intel lab, SLAM-corrected poses)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stsoslam_offline.config import MapConfig
+from stsoslam_offline.mapping.exports import write_pgm_yaml
+from stsoslam_offline.mapping.occupancy import (FREE, OCCUPIED, OccupancyBuilder, classify_cells,
+                                                scan_points_world)
+from stsoslam_offline.bench.mapping import _corrected
+
+pytestmark = pytest.mark.realdata
+
+
+@pytest.fixture(scope='module')
+def intel_corrected(request):
+    shared = request.getfixturevalue('shared_data')
+    return _corrected(shared / 'intel-lab' / 'intel-corrected.log.gz')
+
+
+def test_intel_corrected_map_is_consistent_with_its_scans(intel_corrected, tmp_path):
+    scans, poses = intel_corrected
+    assert len(scans) > 850
+    cfg = MapConfig()
+    b = OccupancyBuilder(cfg)
+    for s, p in zip(scans, poses):
+        b.add(s, p)
+    grid = b.grid()
+    cls = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh)
+    res, (x0, y0) = grid.resolution, grid.origin[:2]
+
+    def cells(xy):
+        return (np.floor((xy[:, 1] - y0) / res).astype(int), np.floor((xy[:, 0] - x0) / res).astype(int))
+
+    # the robot drove through free space: its own cells are free
+    r, c = cells(poses[:, :2])
+    assert np.mean(cls[r, c] == FREE) > 0.95
+    # the scans' returns land on walls: within one cell of an occupied cell
+    pts = scan_points_world(scans[::10], poses[::10])
+    occ = cls == OCCUPIED
+    near = occ.copy()
+    near[1:] |= occ[:-1]
+    near[:-1] |= occ[1:]
+    near2 = near.copy()
+    near2[:, 1:] |= near[:, :-1]
+    near2[:, :-1] |= near[:, 1:]
+    r, c = cells(pts)
+    assert np.mean(near2[r, c]) > 0.9
+    # the Intel lab is about 39 m x 29 m: occupied cells span that, not the 80 m sensor range
+    rows, cols = np.nonzero(occ)
+    span = (np.ptp(cols) * res, np.ptp(rows) * res)
+    assert 33 < span[0] < 45 and 24 < span[1] < 35
+    pgm, yml = write_pgm_yaml(tmp_path, grid, cfg)
+    h, w = grid.log_odds.shape
+    assert pgm.stat().st_size > h * w
