@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from stsoslam_offline.bench.paper import (LABELS, PAPER_ALGORITHMS, QUICK_STEPS, RMSE_COLUMNS, FilterFactory,
-                                          Task, _atomic_write, mean_ci, run_tasks, save_figure, section_markdown,
+                                          Task, _atomic_write, mean_ci, run_tasks, save_figure, provenance, section_markdown,
                                           write_csv)
 from stsoslam_offline.bench.stats import nees_bounds, paired_ci
 from stsoslam_offline.simulation.acfr import SimConfig, default_world, paper_config
@@ -202,6 +202,7 @@ def _summary(world, counts, names, algorithms, runs, particles, rmse_rows, nees_
               + f'; {runs} paired runs per scenario, {particles} particles, σr 0.4 m, σb 5°, known association. '
               + ('QUICK MODE: too few runs for conclusions. ' if quick else '')
               + f'Study wall time {wall_s / 60:.1f} min on {jobs} worker(s).')
+    md.append(f'- Code: {provenance()} (at the end of the study).')
     failed = [r for r in results.values() if r.failed]
     if failed:
         md.append(f'- **{len(failed)} of {len(results)} runs failed** (excluded). First: {failed[0].algorithm} '
@@ -250,7 +251,8 @@ def _summary(world, counts, names, algorithms, runs, particles, rmse_rows, nees_
         b = nees_rows[0]
         md.append(f"\n95 % band for the ANEES over {b['runs']} runs: [{b['bound_low']:.2f}, {b['bound_high']:.2f}]. "
                   'Mean ANEES is dominated by the worst moments (collapsed clouds give huge values); the median is the '
-                  'typical state. P is the mixture covariance of the weighted cloud (own pose covariances + spread).')
+                  'typical state. P is the mixture covariance of the weighted cloud (own pose covariances + spread), '
+                  'evaluated every 8th step, i.e. right after each observation update (and any resampling).')
     md += ['', 'Files: mismatch_rmse.csv, mismatch_nees.csv, nees_over_time.csv, comparisons.csv, mismatch_rmse.png, '
            'mismatch_nees.png.']
     return claims, '\n'.join(md) + '\n'

@@ -443,6 +443,24 @@ def section_markdown(summary: str, rel_dir: str, files: Sequence[Path]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def provenance() -> str:
+    """Which estimator code produced a result: git HEAD and a hash of filters/ and models/ as loaded."""
+    import hashlib
+    import subprocess
+    pkg = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for sub in ('filters', 'models'):
+        for f in sorted((pkg / sub).glob('*.py')):
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    try:
+        head = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=pkg, capture_output=True, text=True,
+                              timeout=10).stdout.strip() or 'unknown'
+    except (OSError, subprocess.SubprocessError):
+        head = 'unknown'
+    return f'git HEAD {head}, filters+models sha256 {h.hexdigest()[:12]}'
+
+
 # --------------------------------------------------------------------------- plots
 
 def _paper_plots(out_dir: Path, algorithms: Sequence[str], sweep_algs: Sequence[str],
@@ -572,6 +590,7 @@ def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, level
               f'particle count; run i = `SeedSequence(i)` for the noise, the same filter seed for every '
               f'algorithm. {"QUICK MODE (CI smoke test): too few runs and steps for conclusions. " if quick else ""}'
               f'Wall time of the study: {wall_s / 60:.1f} min on {jobs} worker(s) of a shared 2-core machine.')
+    md.append(f'- Code: {provenance()} (at the end of the study).')
     failed = [r for r in results.values() if r.failed]
     if failed:
         md.append(f'- **{len(failed)} of {len(results)} estimator runs failed** (excluded from means; paired '

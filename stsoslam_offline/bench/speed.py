@@ -14,8 +14,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from stsoslam_offline.bench.paper import (LABELS, FilterFactory, _atomic_write, run_estimator, save_figure,
-                                          write_csv)
+from stsoslam_offline.bench.paper import (LABELS, FilterFactory, _atomic_write, provenance, run_estimator,
+                                          save_figure, write_csv)
 from stsoslam_offline.simulation.acfr import default_world, paper_config, simulate
 
 SPEED_COLUMNS = ['algorithm', 'particles', 'steps', 'wall_s']
@@ -142,6 +142,7 @@ def speed_section(rows: list[dict], counts: dict, world: str, generated: bool, m
         ok = st[0]['wall_s'] <= TARGET_STSOSLAM_20_S
         md.append(f"- Target STSOSLAM with 20 particles ≤ {TARGET_STSOSLAM_20_S:.0f} s for the full run: "
                   f"{st[0]['wall_s']:.2f} s → **{'met' if ok else 'NOT met'}**.")
+    md += ['', f'Code: {provenance()}.']
     md += ['', 'Timings on a 2-core machine shared with other jobs (CPU time is the steadier figure). '
            'Produced by `stsoslam_offline.bench.speed.run_speed_bench`.']
     return '\n'.join(md) + '\n'

@@ -135,3 +135,17 @@ def test_end_to_end_filters_on_a_short_seeded_simulation():
     # STSOSLAM is not significantly worse than FastSLAM 1.0 on the same paired runs
     c = paired_ci(res['stsoslam'], res['fastslam1'])
     assert c.verdict != 'higher', (res['stsoslam'], res['fastslam1'])
+
+
+@needs_filters
+@pytest.mark.slow
+def test_quick_paper_bench_with_the_real_filters(tmp_path):
+    """The CI version of the study with the real estimators: every file, right columns, < 60 s."""
+    import time
+    t0 = time.perf_counter()
+    res = run_paper_bench(tmp_path, quick=True, jobs=2)
+    assert time.perf_counter() - t0 < 60.0
+    _check_paper_outputs(tmp_path, res, ('fastslam2', 'cdfastslam', 'stsoslam'))
+    _, rows = _read(tmp_path / 'runs.csv')
+    assert all(r['failed'] == '' for r in rows)
+    assert all(0.0 < float(r['rmse_m']) < 10.0 for r in rows)
