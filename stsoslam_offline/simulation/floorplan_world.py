@@ -327,13 +327,13 @@ def write_groundtruth(path: Path, traj: Trajectory) -> None:
         _atomic_text(path, _tum_text(traj))
 
 
-def write_log(path: Path, fmt: str, records: list) -> None:
-    """Write records with the formats package's writer (``formats.open_writer``)."""
+def write_log(path: Path, fmt: str, records: list, options: dict | None = None) -> None:
+    """Write records with the formats package's writer (``formats.open_writer(path, format, **options)``)."""
     import formats  # the core never imports formats/ at module level (CONVENTIONS §1)
     open_writer = getattr(formats, 'open_writer', None)
     if open_writer is None:
         raise OutputError(f'{path}: the formats package has no open_writer yet; cannot write {fmt}')
-    with open_writer(path, format=fmt) as w:
+    with open_writer(path, format=fmt, **(options or {})) as w:
         for r in records:
             w.write(r)
 
@@ -363,7 +363,8 @@ def _readme(log: SimulatedLog, files: dict[str, str], duration_s: float | None) 
 
 def simulate_world(world: str, seed: int, out_dir: str | os.PathLike,
                    formats: Sequence[str] = ('carmen', 'rosbag1', 'rosbag2', 'mcap'),
-                   duration_s: float | None = None, stem: str | None = None) -> dict:
+                   duration_s: float | None = None, stem: str | None = None,
+                   writer_options: dict[str, dict] | None = None) -> dict:
     """Simulate a named world and write its logs, floor plan, ground truth and README.
 
     Args:
@@ -372,7 +373,10 @@ def simulate_world(world: str, seed: int, out_dir: str | os.PathLike,
         out_dir: output folder (created).
         formats: any of 'carmen' (``.clf``), 'rosbag1' (``.bag``), 'rosbag2' (folder), 'mcap'.
         duration_s: cut the drive after this long.
-        stem: file-name stem (default: the world's name).
+        stem: file-name stem (default: the world's name); with a stem the plan, ground truth and
+            README are named ``<stem>.floorplan.geojson`` etc., without it ``floorplan.geojson``.
+        writer_options: per-format options for ``formats.open_writer`` (e.g.
+            ``{'rosbag2': {'storage': 'mcap'}, 'rosbag1': {'compression': 'bz2'}}``).
     Returns:
         dict with the written paths (``carmen``, ``rosbag1``, …, ``floorplan``, ``groundtruth``,
         ``readme``) as strings, and ``scans``, ``odometry``, ``duration_s``, ``path_length_m``.
@@ -397,7 +401,7 @@ def simulate_world(world: str, seed: int, out_dir: str | os.PathLike,
     files: dict[str, str] = {}
     for fmt in formats:
         p = out / f'{stem}{FORMAT_SUFFIX[fmt]}'
-        write_log(p, fmt, log.records)
+        write_log(p, fmt, log.records, (writer_options or {}).get(fmt))
         files[fmt] = str(p)
     fp = out / f'{prefix}floorplan.geojson'
     _atomic_text(fp, json.dumps(w.floorplan_geojson(), indent=1) + '\n')

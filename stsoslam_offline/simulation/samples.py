@@ -32,10 +32,11 @@ class Sample:
 SAMPLES: tuple[Sample, ...] = (
     Sample('corridor', 'corridor', 1, None,
            'ring corridor, one ~64 m loop plus a revisit of the start (~80 s); the flagship'),
-    Sample('office', 'office', 3, None,
-           "office like the paper's: corridor loop and a visit to room 1, spans A-H (~2 min)"),
-    Sample('mine_short', 'mine', 2, 60.0,
-           'room-and-pillar panel, first 60 s (no loop closure): dust, dropouts, wheel slip'),
+    Sample('office_short', 'office', 3, 60.0,
+           "office like the paper's, first 60 s of the corridor loop (spans C-H in view; the full "
+           'run with the room visit: `stsoslam-offline simulate --world office`)'),
+    Sample('mine_short', 'mine', 2, 40.0,
+           'room-and-pillar panel, first 40 s (no loop closure): dust, dropouts, wheel slip'),
 )
 
 
@@ -107,6 +108,10 @@ def _readme(out: Path, samples: tuple[Sample, ...]) -> str:
     return '\n'.join(lines)
 
 
+# Compact containers keep the bundle small: a ROS 2 bag with MCAP storage, bz2 chunks in ROS 1.
+WRITER_OPTIONS = {'rosbag2': {'storage': 'mcap'}, 'rosbag1': {'compression': 'bz2'}}
+
+
 def generate(out_dir: str | os.PathLike = DEFAULT_DIR,
              formats: tuple[str, ...] = ('carmen', 'rosbag1', 'rosbag2', 'mcap'),
              samples: tuple[Sample, ...] = SAMPLES) -> dict[str, dict]:
@@ -120,7 +125,7 @@ def generate(out_dir: str | os.PathLike = DEFAULT_DIR,
     results: dict[str, dict] = {}
     for s in samples:
         results[s.name] = simulate_world(s.world, s.seed, out, formats=formats, duration_s=s.duration_s,
-                                         stem=s.name)
+                                         stem=s.name, writer_options=WRITER_OPTIONS)
     text = _readme(out, samples)
     tmp = out / f'.README.md.{os.getpid()}.tmp'
     tmp.write_text(text)

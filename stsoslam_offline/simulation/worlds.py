@@ -204,7 +204,7 @@ def office_world() -> World:
     path = np.array([[6.0, ys], [xe, ys], [xe, yn], [xw, yn], [xw, ys], [xd, ys], [xd, by0 + 1.2],
                      [5.6, 4.6], [5.6, 9.0], [3.4, 9.0], [3.4, 5.2], [xd, by0 + 1.2], [xd, ys],
                      [8.0, ys]], float)
-    return World('office', polylines, spans, path, speed_mps=0.5, lookahead_m=0.6, max_turn_rate=1.2,
+    return World('office', polylines, spans, path, speed_mps=0.6, lookahead_m=0.6, max_turn_rate=1.2,
                  laser=LaserParams(beams=181, fov_deg=180.0, range_max_m=30.0, sigma_range_m=0.01,
                                    dropout_prob=0.005, dust_prob=0.0, rate_hz=5.0),
                  odometry=OdometryParams(rate_hz=20.0),
