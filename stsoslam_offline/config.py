@@ -66,25 +66,31 @@ class FrontendConfig:
     # alone locate the robot along it worse than this (1 sigma)
     degeneracy_max_sigma_m: float = 0.5
     # ICP odometry (frontend.scanmatch, used with odometry: icp)
-    icp_min_distance_m: float = 0.1            # match only after moving this far (odometry) ...
-    icp_min_angle_deg: float = 3.0             # ... or turning this much since the last match
+    icp_min_distance_m: float = 0.05           # match only after moving this far (odometry) ...
+    icp_min_angle_deg: float = 1.5             # ... or turning this much since the last match,
+    icp_burst_gap_s: float = 0.02              # ... or when stamped this soon after the previous scan
     icp_keyframe_distance_m: float = 0.5       # new keyframe after this much refined motion ...
     icp_keyframe_angle_deg: float = 15.0       # ... or rotation
     icp_local_map_keyframes: int = 8           # local map = the last N keyframes
     icp_max_iterations: int = 15
     icp_max_correspondence_m: float = 0.5      # first-iteration gate; shrinks to a third of it
     icp_min_inliers: int = 40                  # fewer inlier pairs: fall back to odometry
+    icp_map: str = 'grid'                      # local map lookup: 'grid' (cells) | 'kdtree' (scipy)
+    icp_cell_m: float = 0.1                    # grid cell size [m]
     icp_max_correction_m: float = 0.5          # match moving the increment more than this ...
     icp_max_correction_deg: float = 20.0       # ... or turning it more than this: rejected
 
     def __post_init__(self) -> None:
         if self.odometry not in ('raw', 'icp'):
             raise ConfigError(f"frontend.odometry must be 'raw' or 'icp', got {self.odometry!r}")
+        if self.icp_map not in ('grid', 'kdtree'):
+            raise ConfigError(f"frontend.icp_map must be 'grid' or 'kdtree', got {self.icp_map!r}")
         if self.min_line_points < 2:
             raise ConfigError(f'frontend.min_line_points must be >= 2, got {self.min_line_points}')
         for key in ('min_line_length_m', 'split_threshold_m', 'breakpoint_sigma_m', 'range_sigma_m',
                     'max_range_m', 'corner_max_gap_m', 'degeneracy_max_sigma_m',
-                    'icp_max_correspondence_m', 'icp_max_correction_m', 'icp_max_correction_deg'):
+                    'icp_max_correspondence_m', 'icp_max_correction_m', 'icp_max_correction_deg',
+                    'icp_cell_m'):
             if getattr(self, key) <= 0:
                 raise ConfigError(f'frontend.{key} must be > 0, got {getattr(self, key)}')
         if not 0.0 < self.breakpoint_lambda_deg < 90.0:
@@ -95,7 +101,7 @@ class FrontendConfig:
                               f'{self.corner_min_angle_deg}')
         for key in ('line_rho_floor_m', 'line_alpha_floor_deg', 'corner_range_floor_m',
                     'corner_bearing_floor_deg', 'icp_min_distance_m', 'icp_min_angle_deg',
-                    'icp_keyframe_distance_m', 'icp_keyframe_angle_deg'):
+                    'icp_keyframe_distance_m', 'icp_keyframe_angle_deg', 'icp_burst_gap_s'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
         for key in ('icp_local_map_keyframes', 'icp_max_iterations', 'icp_min_inliers'):

@@ -1,0 +1,495 @@
+"""Odometry refinement by scan-to-local-map ICP (``--odometry icp``).
+
+Point-to-line ICP (the 2-D case of point-to-plane: Chen & Medioni 1992; Censi's PLICP,
+ICRA 2008, uses the same residual), against a bounded local map made of the last
+``icp_local_map_keyframes`` keyframe scans (KISS-ICP's idea of registering to a local map
+rather than to the previous scan: Vizzo et al., RA-L 2023). Each map point carries a normal from
+a PCA of its 6 nearest map neighbours; the residual of a scan point p (world frame, pose x) and
+its nearest map point q with normal n is r = n . (p - q), with the Jacobian
+dr/d(t_x, t_y, theta) = (n_x, n_y, n . perp(p - t)). A Gauss-Newton step uses Huber weights and
+a weak prior on the odometry guess, so that in a featureless corridor the unconstrained direction
+stays with odometry instead of sliding.
+
+Budget: one match costs ~1-2 ms with numpy + scipy's cKDTree, so matching all 13,631 Intel scans
+would cost ~20 s. Matches are therefore made only after ``icp_min_distance_m`` /
+``icp_min_angle_deg`` of odometry motion; in between, the refined pose follows odometry from the
+last refined pose (short odometry increments are accurate; it is their accumulation that drifts).
+Why not open3d's registration: it is 3-D point-to-plane, whose z / roll / pitch are
+unconstrained by a planar scan (rank-deficient normal equations), and per-call overhead of
+building open3d point clouds exceeds the whole numpy match on 180-point scans (measured in
+``stsoslam_offline.bench.frontend``).
+
+A match is rejected (the pose falls back to the odometry guess) when it has fewer than
+``icp_min_inliers`` correspondences within the final gate, or when it moves the guess by more
+than ``icp_max_correction_m`` / ``icp_max_correction_deg``.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from stsoslam_offline.config import FrontendConfig
+from stsoslam_offline.geometry import between, compose, transform_points, wrap_angle
+from stsoslam_offline.types import Scan
+
+F64 = NDArray[np.float64]
+
+_NORMAL_NEIGHBOURS = 6
+_HUBER_M = 0.05            # Huber threshold of the point-to-line residual [m]
+_PRIOR_SIGMA_M = 0.5       # weak prior on the odometry guess (only matters in degenerate scenes)
+_PRIOR_SIGMA_RAD = np.deg2rad(10.0)
+_RESIDUAL_SIGMA_M = 0.03   # scale of the residuals against the prior
+# an eigen-direction of the data information below this is "unconstrained" (1/(5 cm)^2 with the
+# residual sigma of 3 cm, i.e. the scan locates the robot worse than 5 cm along it)
+_MIN_INFORMATION = 1.0 / 0.05 ** 2
+_STOP_M = 5e-4             # converged when a step moves less than this ...
+_STOP_RAD = np.deg2rad(0.03)   # ... and turns less than this
+
+
+def _solve_spd3(a11: float, a12: float, a13: float, a22: float, a23: float, a33: float,
+                b1: float, b2: float, b3: float) -> tuple[float, float, float] | None:
+    """Solve a symmetric positive-definite 3x3 system by Cholesky; None if not SPD."""
+    if a11 <= 0:
+        return None
+    l11 = math.sqrt(a11)
+    l21 = a12 / l11
+    l31 = a13 / l11
+    d2 = a22 - l21 * l21
+    if d2 <= 0:
+        return None
+    l22 = math.sqrt(d2)
+    l32 = (a23 - l31 * l21) / l22
+    d3 = a33 - l31 * l31 - l32 * l32
+    if d3 <= 0:
+        return None
+    l33 = math.sqrt(d3)
+    y1 = b1 / l11
+    y2 = (b2 - l21 * y1) / l22
+    y3 = (b3 - l31 * y1 - l32 * y2) / l33
+    x3 = y3 / l33
+    x2 = (y2 - l32 * x3) / l22
+    x1 = (y1 - l21 * x2 - l31 * x3) / l11
+    return x1, x2, x3
+
+
+@dataclass(frozen=True, slots=True)
+class IcpResult:
+    """One ICP registration."""
+    pose: F64               # (3,) estimated pose of the scan in the map frame
+    inliers: int            # correspondences inside the final gate
+    rmse_m: float           # RMS point-to-line residual of the inliers [m]
+    iterations: int
+    converged: bool
+    information: F64 | None = None   # (3, 3) data-only Gauss-Newton information at the end
+                                     # [1/m^2, 1/(m rad), 1/rad^2] (residual sigma 3 cm)
+    weak_directions: int = 0         # eigen-directions left with the guess (degenerate scene)
+
+
+@dataclass
+class IcpStats:
+    """Counters of an ``IcpOdometry`` run (for run.json)."""
+    scans: int = 0
+    matched: int = 0
+    rejected_inliers: int = 0
+    rejected_correction: int = 0
+    skipped_small_motion: int = 0
+    keyframes: int = 0
+    rmse_m: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        r = np.asarray(self.rmse_m) if self.rmse_m else np.zeros(0)
+        return {'scans': self.scans, 'matched': self.matched,
+                'rejected_inliers': self.rejected_inliers,
+                'rejected_correction': self.rejected_correction,
+                'skipped_small_motion': self.skipped_small_motion, 'keyframes': self.keyframes,
+                'median_rmse_m': float(np.median(r)) if r.size else None}
+
+
+def scan_points(scan: Scan, max_range_m: float) -> F64:
+    """(K, 2) robot-frame returns of ``scan`` closer than ``max_range_m``."""
+    with np.errstate(invalid='ignore'):
+        ok = scan.valid & (scan.ranges <= max_range_m)
+    a = scan.angles[ok] + scan.sensor_pose[2]
+    r = scan.ranges[ok]
+    return np.column_stack((scan.sensor_pose[0] + r * np.cos(a), scan.sensor_pose[1] + r * np.sin(a)))
+
+
+def estimate_normals(pts: F64, tree: cKDTree, k: int = _NORMAL_NEIGHBOURS) -> tuple[F64, NDArray[np.bool_]]:
+    """Unit normals (M, 2) of map points by PCA of their k nearest neighbours, and which are usable.
+
+    A normal is usable when the neighbourhood is line-like: the smaller eigenvalue of the local
+    scatter is below a tenth of the larger one.
+    """
+    m = pts.shape[0]
+    if m < 3:
+        return np.zeros((m, 2)), np.zeros(m, bool)
+    k = min(k, m)
+    _, nb = tree.query(pts, k=k)
+    q = pts[nb]                                     # (M, k, 2)
+    d = q - q.mean(1, keepdims=True)
+    sxx = (d[..., 0] ** 2).sum(1)
+    syy = (d[..., 1] ** 2).sum(1)
+    sxy = (d[..., 0] * d[..., 1]).sum(1)
+    # normal = eigenvector of the smaller eigenvalue of [[sxx, sxy], [sxy, syy]]
+    ang = 0.5 * np.arctan2(-2.0 * sxy, syy - sxx)
+    nrm = np.column_stack((np.cos(ang), np.sin(ang)))
+    tr = sxx + syy
+    disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy ** 2, 0.0))
+    lmin = 0.5 * tr - disc
+    lmax = 0.5 * tr + disc
+    good = (lmax > 1e-12) & (lmin <= 0.1 * lmax)
+    return nrm, good
+
+
+def scan_normals(pts: F64, half_window: int = 2, max_step_m: float = 0.3) -> tuple[F64, NDArray[np.bool_]]:
+    """Normals of scan-ordered points (K, 2) by PCA over ±``half_window`` neighbours in scan order.
+
+    A window that spans a jump larger than ``max_step_m`` between consecutive points, or that is
+    not line-like (smaller scatter eigenvalue above a tenth of the larger), gives no normal.
+    """
+    K = pts.shape[0]
+    w = 2 * half_window + 1
+    if K < w:
+        return np.zeros((K, 2)), np.zeros(K, bool)
+    step = np.hypot(*np.diff(pts, axis=0).T)
+    seg = np.concatenate(([0], np.cumsum(step > max_step_m)))
+    x, y = pts[:, 0], pts[:, 1]
+    # windowed sums by cumulative sums (centred at the window's first point to limit cancellation)
+    cs = np.zeros((K + 1, 5))
+    cs[1:] = np.cumsum(np.column_stack((x, y, x * x, y * y, x * y)), axis=0)
+    S = cs[w:] - cs[:-w]                                   # (K - w + 1, 5) windows [i, i + w)
+    mx, my = S[:, 0] / w, S[:, 1] / w
+    sxx = S[:, 2] - w * mx * mx
+    syy = S[:, 3] - w * my * my
+    sxy = S[:, 4] - w * mx * my
+    ang = 0.5 * np.arctan2(-2.0 * sxy, syy - sxx)
+    disc = np.sqrt(0.25 * (sxx - syy) ** 2 + sxy ** 2)
+    lmin = 0.5 * (sxx + syy) - disc
+    lmax = 0.5 * (sxx + syy) + disc
+    ok_w = (seg[:K - w + 1] == seg[w - 1:]) & (lmax > 1e-12) & (lmin <= 0.1 * lmax)
+    nrm = np.zeros((K, 2))
+    good = np.zeros(K, bool)
+    c = slice(half_window, K - half_window)
+    nrm[c, 0] = np.cos(ang)
+    nrm[c, 1] = np.sin(ang)
+    good[c] = ok_w
+    return nrm, good
+
+
+class GridMap:
+    """Local map as a grid of cells, each a small line element (centroid + normal).
+
+    Point-to-line residuals do not care where along a wall the matched point lies, so one
+    representative per ``cell_m`` cell loses nothing, and a lookup in the 3x3 cells around a
+    query replaces a KD-tree search (which costs ~2 us per point with scipy here). Cells
+    average the normals of their points (estimated once per keyframe in scan order) with the
+    doubled-angle mean, so that opposite signs agree; cells whose normals disagree (corners,
+    clutter) are dropped.
+    """
+
+    def __init__(self, max_keyframes: int, cell_m: float = 0.2) -> None:
+        self.frames: deque[tuple[F64, F64]] = deque(maxlen=max_keyframes)
+        self.cell = float(cell_m)
+        self.points = np.zeros((0, 2))
+        self.normals = np.zeros((0, 2))
+        self._grid = np.zeros(0, np.int64)
+        self._shape = (0, 0)
+        self._origin = np.zeros(2)
+
+    def add(self, pts_world: F64, normals_world: F64) -> None:
+        """Add one keyframe (its usable points and their normals, map frame) and rebuild."""
+        self.frames.append((pts_world, normals_world))
+        pts = np.concatenate([f[0] for f in self.frames])
+        nrm = np.concatenate([f[1] for f in self.frames])
+        self.points = np.zeros((0, 2))
+        if pts.shape[0] == 0:
+            return
+        g = self.cell
+        # two empty cells of border: every 3x3 neighbourhood of a clamped query is inside
+        self._origin = pts.min(0) - 2 * g
+        ij = np.floor((pts - self._origin) / g).astype(np.int64)
+        H, W = int(ij[:, 0].max()) + 3, int(ij[:, 1].max()) + 3
+        key = ij[:, 0] * W + ij[:, 1]
+        ukey, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        cx = np.bincount(inv, pts[:, 0]) / cnt
+        cy = np.bincount(inv, pts[:, 1]) / cnt
+        phi2 = 2.0 * np.arctan2(nrm[:, 1], nrm[:, 0])
+        c2 = np.bincount(inv, np.cos(phi2)) / cnt
+        s2 = np.bincount(inv, np.sin(phi2)) / cnt
+        keep = np.hypot(c2, s2) > 0.8
+        if not keep.any():
+            return
+        phi = 0.5 * np.arctan2(s2[keep], c2[keep])
+        self.points = np.column_stack((cx[keep], cy[keep]))
+        self.normals = np.column_stack((np.cos(phi), np.sin(phi)))
+        ukey = ukey[keep]
+        # Dilate: every cell in the 3x3 neighbourhood of an element points to the element whose
+        # centroid is nearest to the cell centre, so that a query is one gather.
+        target = (ukey[:, None] + (_OFF[:, 0] * W + _OFF[:, 1])).ravel()          # (E*9,)
+        src = np.repeat(np.arange(ukey.shape[0]), _OFF.shape[0])
+        tc_i, tc_j = np.divmod(target, W)
+        d2 = ((tc_i + 0.5) * g + self._origin[0] - self.points[src, 0]) ** 2 \
+            + ((tc_j + 0.5) * g + self._origin[1] - self.points[src, 1]) ** 2
+        o = np.lexsort((d2, target))
+        first = np.ones(o.shape[0], bool)
+        first[1:] = target[o][1:] != target[o][:-1]
+        grid = np.full(H * W, -1, np.int64)
+        grid[target[o[first]]] = src[o[first]]
+        self._grid = grid
+        self._shape = (H, W)
+
+    def query(self, q: F64, gate: float) -> tuple[F64, NDArray[np.int64]]:
+        """Map element near each query point (Q, 2): the nearest to its cell's centre.
+
+        Returns:
+            distances (Q,) to the element's centroid [m] (inf where none, or beyond ``gate``)
+            and element indices (Q,) (valid indices even where the distance is inf).
+        """
+        if self.points.shape[0] == 0:
+            return np.full(q.shape[0], np.inf), np.zeros(q.shape[0], np.int64)
+        H, W = self._shape
+        ij = ((q - self._origin) * (1.0 / self.cell)).astype(np.int64)
+        np.clip(ij, 0, (H - 1, W - 1), out=ij)
+        k = self._grid[ij @ np.array([W, 1])]
+        kk = np.maximum(k, 0)
+        diff = self.points[kk] - q
+        d = np.sqrt(np.einsum('ij,ij->i', diff, diff))
+        d[(k < 0) | (d > gate)] = np.inf
+        return d, kk
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+_OFF = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], np.int64)
+
+
+class LocalMap:
+    """Points of the last N keyframes (map frame) with a KD-tree and k-NN normals (reference
+    implementation; ``GridMap`` is the one ``IcpOdometry`` uses)."""
+
+    def __init__(self, max_keyframes: int) -> None:
+        self.frames: deque[F64] = deque(maxlen=max_keyframes)
+        self.points = np.zeros((0, 2))
+        self.normals = np.zeros((0, 2))
+        self.tree: cKDTree | None = None
+
+    def add(self, pts_world: F64, normals_world: F64 | None = None) -> None:
+        self.frames.append(pts_world)
+        pts = np.concatenate(list(self.frames))
+        tree = cKDTree(pts)
+        nrm, good = estimate_normals(pts, tree)
+        self.points = pts[good]
+        self.normals = nrm[good]
+        self.tree = cKDTree(self.points) if self.points.shape[0] else None
+
+    def query(self, q: F64, gate: float) -> tuple[F64, NDArray[np.int64]]:
+        if self.tree is None:
+            return np.full(q.shape[0], np.inf), np.zeros(q.shape[0], np.int64)
+        return self.tree.query(q, distance_upper_bound=gate)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike, max_iterations: int = 15,
+                      max_correspondence_m: float = 0.5, prior: ArrayLike | None = None,
+                      min_correspondence_m: float | None = None,
+                      min_information: float | None = _MIN_INFORMATION) -> IcpResult:
+    """Register robot-frame points ``src`` (K, 2) to ``local_map`` starting from pose ``init`` (3,).
+
+    The correspondence gate on the point-to-line residual shrinks from ``max_correspondence_m``
+    to ``min_correspondence_m`` (default a third of it) over the first three iterations.
+    ``prior`` (3,) is the pose the weak prior pulls toward (default: ``init``). Eigen-directions
+    of the final data information below ``min_information`` are reset to the prior (None: never).
+    """
+    x0, y0, t0 = (float(v) for v in init)
+    xp, yp, tp = (x0, y0, t0) if prior is None else (float(v) for v in prior)
+    if len(local_map) == 0 or src.shape[0] < 3:
+        return IcpResult(np.array([x0, y0, t0]), 0, float('nan'), 0, False)
+    info_t = 1.0 / _PRIOR_SIGMA_M ** 2
+    info_r = 1.0 / _PRIOR_SIGMA_RAD ** 2
+    w_res = 1.0 / _RESIDUAL_SIGMA_M ** 2
+    gate_final = max_correspondence_m / 3.0 if min_correspondence_m is None else min_correspondence_m
+    mp, mn = local_map.points, local_map.normals
+    # Euclidean reach of the lookup: a map element may lie anywhere along the wall near the
+    # point; the point-to-line residual |r| is what the gate applies to.
+    reach = getattr(local_map, 'cell', 0.0) * 1.5
+    K = src.shape[0]
+    J = np.empty((K, 4))              # columns: n_x, n_y, n . perp(R s), r
+    x, y, t = x0, y0, t0
+    converged = False
+    it = 0
+    inl = 0
+    rmse = float('nan')
+    M = np.zeros((3, 4))
+    prev1 = prev2 = None
+    for it in range(1, max_iterations + 1):
+        frac = min((it - 1) / 2.0, 1.0)
+        gate = max_correspondence_m + frac * (gate_final - max_correspondence_m)
+        c, s = math.cos(t), math.sin(t)
+        rot = src @ np.array([[c, s], [-s, c]])            # (K, 2) R s
+        q = rot + (x, y)
+        d, j = local_map.query(q, gate + reach)
+        n = mn[j]
+        diff = q - mp[j]
+        J[:, 0:2] = n
+        np.subtract(rot[:, 0] * n[:, 1], rot[:, 1] * n[:, 0], out=J[:, 2])
+        np.einsum('ij,ij->i', n, diff, out=J[:, 3])
+        use = (d < np.inf) & (np.abs(J[:, 3]) <= gate)
+        inl = int(np.count_nonzero(use))
+        if inl < 3:
+            return IcpResult(np.array([x, y, t]), inl, float('nan'), it, False)
+        A = J[use]
+        r = A[:, 3]
+        w = np.minimum(w_res, (w_res * _HUBER_M) / np.maximum(np.abs(r), 1e-12))   # Huber
+        M = (A[:, :3] * w[:, None]).T @ A                   # (3, 4): [H | g] of the data
+        dth = (t - tp + math.pi) % (2 * math.pi) - math.pi
+        step = _solve_spd3(M[0, 0] + info_t, M[0, 1], M[0, 2], M[1, 1] + info_t, M[1, 2],
+                           M[2, 2] + info_r, -(M[0, 3] + info_t * (x - xp)),
+                           -(M[1, 3] + info_t * (y - yp)), -(M[2, 3] + info_r * dth))
+        if step is None:
+            return IcpResult(np.array([x, y, t]), inl, float('nan'), it, False)
+        prev2, prev1 = prev1, (x, y, t)
+        x += step[0]
+        y += step[1]
+        t = (t + step[2] + math.pi) % (2 * math.pi) - math.pi
+        rmse = float(math.sqrt((r @ r) / inl))
+        if frac >= 1.0 and abs(step[0]) < _STOP_M and abs(step[1]) < _STOP_M and abs(step[2]) < _STOP_RAD:
+            converged = True
+            break
+        if (frac >= 1.0 and prev2 is not None and abs(x - prev2[0]) < _STOP_M
+                and abs(y - prev2[1]) < _STOP_M and abs(t - prev2[2]) < _STOP_RAD):
+            # a 2-cycle (correspondences flipping between two sets): settle between them
+            x, y = 0.5 * (x + prev1[0]), 0.5 * (y + prev1[1])
+            t = prev1[2] + 0.5 * ((t - prev1[2] + math.pi) % (2 * math.pi) - math.pi)
+            converged = True
+            break
+    info = M[:, :3].copy()
+    pose = np.array([x, y, t])
+    weak = 0
+    if min_information is not None:
+        # Solution remapping (Zhang, Kaess & Singh, "On degeneracy of optimization-based state
+        # estimation problems", ICRA 2016): along eigen-directions the scan does not constrain,
+        # keep the prior (odometry) instead of whatever the correspondences drifted to.
+        w_eig, V = np.linalg.eigh(info)
+        weakm = w_eig < min_information
+        weak = int(weakm.sum())
+        if weak:
+            dlt = pose - (xp, yp, tp)
+            dlt[2] = (dlt[2] + math.pi) % (2 * math.pi) - math.pi
+            keep = V[:, ~weakm]
+            dlt = keep @ (keep.T @ dlt)
+            pose = np.array([xp + dlt[0], yp + dlt[1], (tp + dlt[2] + math.pi) % (2 * math.pi) - math.pi])
+    return IcpResult(pose, inl, rmse, it, converged, info, weak)
+
+
+class IcpOdometry:
+    """Stateful odometry refinement: feed scans in order with their raw-odometry poses.
+
+    ``update(scan, odom_pose)`` returns the refined pose (3,) in the odometry frame (the first
+    refined pose equals the first odometry pose). The control input for the filter is the
+    increment ``geometry.between(previous_refined, refined)``.
+    """
+
+    def __init__(self, cfg: FrontendConfig) -> None:
+        self.cfg = cfg
+        self.map = (GridMap(cfg.icp_local_map_keyframes, cfg.icp_cell_m) if cfg.icp_map == 'grid'
+                    else LocalMap(cfg.icp_local_map_keyframes))
+        self.stats = IcpStats()
+        self._last_odom: F64 | None = None
+        self._last_stamp = -np.inf
+        self._last_refined: F64 | None = None
+        self._last_match_odom: F64 | None = None
+        self._last_keyframe: F64 | None = None
+        self.last_result: IcpResult | None = None
+
+    def _add_keyframe(self, pose: F64, pts: F64) -> None:
+        nrm, good = scan_normals(pts)
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        nw = nrm[good] @ np.array([[c, s], [-s, c]])
+        self.map.add(transform_points(pose, pts[good]), nw)
+        self._last_keyframe = pose.copy()
+        self.stats.keyframes += 1
+
+    def update(self, scan: Scan, odom_pose: ArrayLike) -> F64:
+        """Refined pose of the robot at ``scan`` (3,) given its raw-odometry pose (3,)."""
+        cfg = self.cfg
+        odom = np.asarray(odom_pose, float).copy()
+        self.stats.scans += 1
+        self.last_result = None
+        if self._last_odom is None:
+            self._last_stamp = scan.stamp
+            self._last_odom = odom
+            self._last_refined = odom.copy()
+            self._last_match_odom = odom.copy()
+            pts = scan_points(scan, cfg.max_range_m)
+            if pts.shape[0] >= cfg.icp_min_inliers:
+                self._add_keyframe(odom, pts)
+            return odom.copy()
+        guess = compose(self._last_refined, between(self._last_odom, odom))
+        self._last_odom = odom
+        moved = between(self._last_match_odom, odom)
+        gap = scan.stamp - self._last_stamp
+        self._last_stamp = scan.stamp
+        # A scan stamped within icp_burst_gap_s of the previous one belongs to a burst of late
+        # stamps: odometry at its stamp says "no motion" while the robot did move, so it is
+        # always matched.
+        if (gap >= cfg.icp_burst_gap_s
+                and np.hypot(moved[0], moved[1]) < cfg.icp_min_distance_m
+                and abs(moved[2]) < np.deg2rad(cfg.icp_min_angle_deg)):
+            self.stats.skipped_small_motion += 1
+            self._last_refined = guess
+            return guess.copy()
+        self._last_match_odom = odom.copy()
+        pts = scan_points(scan, cfg.max_range_m)
+        if len(self.map) == 0:
+            refined = guess
+            if pts.shape[0] >= cfg.icp_min_inliers:
+                self._add_keyframe(refined, pts)
+            self._last_refined = refined
+            return refined.copy()
+        res = icp_point_to_line(pts, self.map, guess, cfg.icp_max_iterations,
+                                cfg.icp_max_correspondence_m)
+        self.last_result = res
+        corr = between(guess, res.pose)
+        if res.inliers < cfg.icp_min_inliers:
+            self.stats.rejected_inliers += 1
+            refined = guess
+        elif (np.hypot(corr[0], corr[1]) > cfg.icp_max_correction_m
+              or abs(corr[2]) > np.deg2rad(cfg.icp_max_correction_deg)):
+            self.stats.rejected_correction += 1
+            refined = guess
+        else:
+            self.stats.matched += 1
+            self.stats.rmse_m.append(res.rmse_m)
+            refined = res.pose
+        self._last_refined = refined
+        kf = between(self._last_keyframe, refined) if self._last_keyframe is not None else None
+        if kf is None or (np.hypot(kf[0], kf[1]) >= cfg.icp_keyframe_distance_m
+                          or abs(kf[2]) >= np.deg2rad(cfg.icp_keyframe_angle_deg)):
+            if pts.shape[0] >= cfg.icp_min_inliers:
+                self._add_keyframe(refined, pts)
+        return refined.copy()
+
+
+def refine_odometry(scans, odom_poses: F64, cfg: FrontendConfig) -> tuple[F64, dict]:
+    """Run ``IcpOdometry`` over a whole log.
+
+    Args:
+        scans: iterable of ``Scan`` in time order.
+        odom_poses: (T, 3) raw odometry at each scan's stamp.
+        cfg: front-end config.
+    Returns:
+        (T, 3) refined poses and the run's statistics dict.
+    """
+    icp = IcpOdometry(cfg)
+    out = np.empty_like(np.asarray(odom_poses, float))
+    for k, scan in enumerate(scans):
+        out[k] = icp.update(scan, odom_poses[k])
+    return out, icp.stats.as_dict()
