@@ -49,7 +49,7 @@ def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs:
                        algorithms: Sequence[str] = PAPER_ALGORITHMS + ('stsoslam_nostf',),
                        scenarios: Sequence[str] | None = None, particles: int = 20,
                        max_steps: int | None = None, factory: FilterFactory | None = None,
-                       progress: Callable[[str], None] | None = None) -> dict:
+                       progress: Callable[[str], None] | None = None, cache_dir: Path | None = None) -> dict:
     """Run every algorithm in every mismatch scenario on paired runs; write CSV, plots, summary.md.
 
     Args:
@@ -65,6 +65,7 @@ def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs:
         max_steps: truncate runs.
         factory: filter constructor (tests); default ``filters.make_filter``.
         progress: called with one line per finished run.
+        cache_dir: resumable per-task result cache (``paper.run_tasks``).
     Returns:
         dict with 'files', 'rmse' rows, 'nees' rows, 'comparisons', 'claims', 'world'.
     """
@@ -85,7 +86,7 @@ def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs:
             for i in range(runs):
                 tasks.append(Task(world, sims[sc], i, alg, particles, factory, nees_every=NEES_EVERY,
                                   key=(sc, alg, particles, i)))
-    results, counts = run_tasks(tasks, jobs=jobs, progress=progress)
+    results, counts = run_tasks(tasks, jobs=jobs, progress=progress, cache_dir=cache_dir)
 
     def rm(sc: str, alg: str) -> np.ndarray:
         return np.array([results[(sc, alg, particles, i)].rmse_m for i in range(runs)])

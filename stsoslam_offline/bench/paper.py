@@ -208,14 +208,42 @@ def _run_task(task: Task) -> tuple[tuple, EstimatorRun, dict]:
     return task.key, res, sim.counts()
 
 
-def run_tasks(tasks: Sequence[Task], jobs: int = 2, progress: Callable[[str], None] | None = None
-              ) -> tuple[dict[tuple, EstimatorRun], dict]:
+def _cache_name(task: Task, code: str) -> str:
+    import hashlib
+    text = repr((task.world.source, task.world.landmarks.tobytes(), task.world.waypoints.tobytes(), task.sim,
+                 task.run, task.algorithm, task.particles, task.nees_every, task.filter_changes, code))
+    return hashlib.sha256(text.encode()).hexdigest()[:24] + '.pkl'
+
+
+def run_tasks(tasks: Sequence[Task], jobs: int = 2, progress: Callable[[str], None] | None = None,
+              cache_dir: Path | None = None) -> tuple[dict[tuple, EstimatorRun], dict]:
     """Run tasks on ``jobs`` processes (expensive first); returns results by task key and the
-    simulation counts of the first run seen."""
+    simulation counts of the first run seen.
+
+    With ``cache_dir``, each finished task is pickled there under a hash of the task and of the
+    estimator code (:func:`provenance`), so an interrupted study resumes where it stopped and a
+    change in the filters invalidates the cache. Tasks with an injected factory are not cached.
+    """
+    import pickle
     order = sorted(tasks, key=lambda t: -t.cost)
     out: dict[tuple, EstimatorRun] = {}
     counts: dict = {}
     done = 0
+    code = provenance().split('sha256 ')[-1] if cache_dir is not None else ''
+    if cache_dir is not None:
+        Path(cache_dir).mkdir(parents=True, exist_ok=True)
+        todo = []
+        for t in order:
+            f = Path(cache_dir) / _cache_name(t, code)
+            if t.factory is None and f.is_file():
+                key, res, c = pickle.loads(f.read_bytes())
+                out[t.key] = res
+                counts = counts or c
+            else:
+                todo.append(t)
+        done = len(order) - len(todo)
+        order = todo
+    by_key = {t.key: t for t in order}
 
     def _collect(item: tuple[tuple, EstimatorRun, dict]) -> None:
         nonlocal done, counts
@@ -223,12 +251,16 @@ def run_tasks(tasks: Sequence[Task], jobs: int = 2, progress: Callable[[str], No
         out[key] = res
         counts = counts or c
         done += 1
+        if cache_dir is not None and by_key[key].factory is None:
+            _atomic_write(Path(cache_dir) / _cache_name(by_key[key], code), pickle.dumps(item))
         if progress is not None:
             status = f'FAILED {res.failed}' if res.failed else f'RMSE {res.rmse_m:.3f} m'
-            progress(f'[{done}/{len(order)}] {res.algorithm} P={res.particles} run {res.run} '
+            progress(f'[{done}/{len(tasks)}] {res.algorithm} P={res.particles} run {res.run} '
                      f'{key[1:3] if len(key) > 2 else ""}: {status}, {res.wall_s:.1f} s')
 
-    if jobs <= 1 or len(order) <= 1:
+    if not order:
+        pass
+    elif jobs <= 1 or len(order) <= 1:
         for t in order:
             _collect(_run_task(t))
     else:
@@ -308,7 +340,7 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                     particle_counts: Sequence[int] | None = None,
                     sweep_algorithms: Sequence[str] | None = None, sweep_runs: int | None = None,
                     max_steps: int | None = None, factory: FilterFactory | None = None,
-                    progress: Callable[[str], None] | None = None) -> dict:
+                    progress: Callable[[str], None] | None = None, cache_dir: Path | None = None) -> dict:
     """Reproduce the paper's Figs. 8-12 on the ACFR simulator and judge its claims.
 
     Args:
@@ -327,6 +359,7 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
         max_steps: truncate every run (default: the whole two laps; quick: ``QUICK_STEPS``).
         factory: filter constructor (tests inject a stand-in); default ``filters.make_filter``.
         progress: called with one line per finished task.
+        cache_dir: resumable per-task result cache (:func:`run_tasks`); None = no cache.
     Returns:
         A dict: 'files' (written paths), 'rmse_by_noise' / 'rmse_by_particles' / 'runtime' (the CSV
         rows), 'claims' (name -> verdict string), 'counts' (simulation counts), 'world', 'wall_s'.
@@ -361,7 +394,7 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                 if P == base_P and alg in algorithms:
                     continue
                 tasks.append(Task(world, sim0, i, alg, P, factory, key=key))
-    results, counts = run_tasks(tasks, jobs=jobs, progress=progress)
+    results, counts = run_tasks(tasks, jobs=jobs, progress=progress, cache_dir=cache_dir)
 
     def rm(alg: str, lvl: tuple[float, float], P: int, n: int) -> F64:
         return np.array([results[(alg, lvl[0], lvl[1], P, i)].rmse_m for i in range(n)])
