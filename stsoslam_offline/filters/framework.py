@@ -120,6 +120,10 @@ class ParticleFilter(abc.ABC):
         x, y, c, s = w @ _pose_trig(state.poses)
         return np.array([x, y, math.atan2(s, c)])
 
+    def materialise(self, state: FilterState) -> FilterState:
+        """The state with any deferred prediction formed (this filter defers none: unchanged)."""
+        return state
+
     def step(self, state: FilterState, u: ControlInput, obs: LandmarkObservations,
              rng: np.random.Generator) -> tuple[FilterState, StepInfo]:
         """Move by ``u``, fold in ``obs`` (may be empty), resample if needed (module docstring)."""

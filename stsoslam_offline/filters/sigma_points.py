@@ -157,7 +157,7 @@ def chol2(C: F64) -> F64:
     a = np.sqrt(np.maximum(C[..., 0, 0], 0.0) + _TINY)
     b = C[..., 1, 0] / a
     L = np.zeros(C.shape)
-    L[..., 0, 0] = a
+    L[..., 0, 0] = np.where(a > 1e-140, a, 0.0)
     L[..., 1, 0] = b
     L[..., 1, 1] = np.sqrt(np.maximum(C[..., 1, 1] - b * b, 0.0))
     return L
@@ -180,7 +180,7 @@ def psd_sqrt3(C: F64) -> F64:
     l21 = np.where(ok, (C[..., 2, 1] - l20 * l10) / np.where(ok, l11, 1.0), 0.0)
     l22 = np.sqrt(np.maximum(C[..., 2, 2] - l20 * l20 - l21 * l21, 0.0))
     L = np.zeros(C.shape)
-    L[..., 0, 0] = l00
+    L[..., 0, 0] = np.where(ok0, l00, 0.0)
     L[..., 1, 0] = l10
     L[..., 2, 0] = l20
     L[..., 1, 1] = l11

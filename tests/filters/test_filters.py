@@ -1,0 +1,162 @@
+"""End-to-end behaviour of the four estimators on the toy world."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+
+from stsoslam_offline.config import Association, FilterConfig
+from stsoslam_offline.errors import ConfigError, FilterError
+from stsoslam_offline.filters import FILTERS, best_particle_landmarks, make_filter
+from stsoslam_offline.geometry import wrap_angle
+from stsoslam_offline.models.motion import CarModel, OdometryModel
+from stsoslam_offline.types import ControlInput, LandmarkKind, LandmarkObservations
+
+from . import toy_world as tw
+
+ALGS = list(FILTERS)
+
+
+def _filter(alg, **kw):
+    cfg = FilterConfig(algorithm=alg, **{'association': Association.KNOWN, **kw})
+    return make_filter(cfg, tw.car())
+
+
+@pytest.mark.parametrize('alg', ALGS)
+@pytest.mark.parametrize('model', ['car', 'odometry'])
+def test_zero_noise_no_observations_equals_dead_reckoning(alg, model):
+    if model == 'car':
+        mm = CarModel(2.0, 0.0, 0.0)
+        us = [np.array([2.0, 0.1 * np.sin(0.1 * k)]) for k in range(60)]
+    else:
+        mm = OdometryModel(0, 0, 0, 0, 0, 0)
+        us = [np.array([0.2, 0.01, 0.05 + 0.01 * np.cos(k)]) for k in range(60)]
+    f = make_filter(FilterConfig(algorithm=alg), mm)
+    x0 = np.array([1.0, -2.0, 3.0])
+    state = f.initial_state(7, x0)
+    rng = np.random.default_rng(0)
+    dr = x0.copy()
+    for k, u in enumerate(us):
+        state, info = f.step(state, ControlInput(u, 0.1), LandmarkObservations.empty(k * 0.1), rng)
+        dr = mm.f(dr, u, None, 0.1)
+        assert not info.resampled
+    state = f.materialise(state)
+    np.testing.assert_allclose(state.poses, np.tile(dr, (7, 1)), atol=1e-9)
+    np.testing.assert_allclose(state.pose_covs, 0.0, atol=1e-12)
+    np.testing.assert_allclose(f.estimate(state), dr, atol=1e-9)
+
+
+@pytest.mark.parametrize('alg', ALGS)
+def test_known_association_tracks_the_toy_world(alg):
+    run = tw.point_world(seed=1)
+    f = _filter(alg)
+    est, state, infos = tw.run_filter(f, run, P=20, seed=2)
+    # dead reckoning with these controls drifts far more than the filters
+    dr = [run.truth[0]]
+    for u, _ in run.steps:
+        dr.append(tw.car().f(dr[-1], u.u, None, u.dt))
+    dr_ate = tw.ate(np.array(dr), run.truth)
+    err = tw.ate(est, run.truth)
+    assert err < 0.8, (alg, err, dr_ate)
+    assert err < 0.5 * dr_ate
+    assert abs(float(logsumexp(state.log_weights))) < 1e-9
+    for info in infos:
+        assert 0 < info.ess <= 20 + 1e-9
+    lm = best_particle_landmarks(state)
+    assert len(lm) == len(set(int(i) for i in np.concatenate([o.ids for _, o in run.steps])))
+    true = run.landmarks[lm.ids]
+    assert np.sqrt(np.mean(np.sum((lm.means - true) ** 2, axis=1))) < 1.0
+    assert np.all(np.linalg.eigvalsh(lm.covs) > 0)
+
+
+@pytest.mark.parametrize('alg', ['fastslam2', 'stsoslam'])
+def test_unknown_association_points(alg):
+    run = tw.point_world(seed=3, known=False)
+    f = make_filter(FilterConfig(algorithm=alg, association=Association.UNKNOWN, landmark_min_seen=2,
+                                 gate_reject=9.0, gate_augment=30.0), tw.car())
+    est, state, infos = tw.run_filter(f, run, P=15, seed=4)
+    assert tw.ate(est, run.truth) < 1.0
+    lm = best_particle_landmarks(state)
+    # no duplicated landmarks: each true landmark explained by one map landmark within 1 m
+    d = np.linalg.norm(lm.means[:, None, :] - run.landmarks[None], axis=-1)
+    assert np.all(d.min(axis=1) < 1.0)
+    assert len(lm) <= len(run.landmarks)
+
+
+@pytest.mark.parametrize('alg', ['fastslam2', 'cdfastslam', 'stsoslam'])
+def test_unknown_association_lines_in_a_room(alg):
+    run = tw.room_world(seed=5)
+    f = make_filter(FilterConfig(algorithm=alg, association=Association.UNKNOWN,
+                                 sensor_max_range_m=40.0, sensor_fov_deg=360.0), tw.car())
+    est, state, infos = tw.run_filter(f, run, P=10, seed=6)
+    assert tw.ate(est, run.truth) < 0.8
+    lm = best_particle_landmarks(state)
+    assert np.all(lm.kind == LandmarkKind.LINE)
+    assert len(lm) == 4
+    # normalised output: rho >= 0 and each wall found with its extent
+    assert np.all(lm.means[:, 0] >= 0)
+    for rho, alpha in run.landmarks:
+        k = np.argmin(np.abs(wrap_angle(lm.means[:, 1] - alpha)))
+        assert abs(lm.means[k, 0] - rho) < 0.5
+        length = np.linalg.norm(lm.segments[k, 1] - lm.segments[k, 0])
+        assert 20.0 < length < 40.0          # the walls are 32 m long; seen in full from inside
+
+
+def test_state_handed_out_is_never_modified():
+    run = tw.point_world(seed=7, T=40)
+    f = _filter('stsoslam')
+    rng = np.random.default_rng(0)
+    state = f.initial_state(5, run.truth[0])
+    snapshots = []
+    for u, obs in run.steps:
+        new, _ = f.step(state, u, obs, rng)
+        snapshots.append((state, state.landmarks.means.copy(), state.poses.copy()))
+        state = new
+    for st, means, poses in snapshots:
+        np.testing.assert_array_equal(st.landmarks.means, means)
+        np.testing.assert_array_equal(st.poses, poses)
+
+
+def test_composed_prediction_close_to_per_step_prediction():
+    f1 = _filter('stsoslam', compose_max_steps=1)
+    f16 = _filter('stsoslam', compose_max_steps=16)
+    rng = np.random.default_rng(0)
+    s1 = f1.initial_state(3, np.array([0.0, 0.0, 3.1]))
+    s16 = f16.initial_state(3, np.array([0.0, 0.0, 3.1]))
+    for k in range(10):
+        u = ControlInput(np.array([3.0, 0.2 * np.sin(k)]), 0.1)
+        s1, _ = f1.step(s1, u, LandmarkObservations.empty(), rng)
+        s16, _ = f16.step(s16, u, LandmarkObservations.empty(), rng)
+    assert len(s16.pending) == 10 and not s1.pending
+    assert np.all(np.isnan(s16.pose_covs))
+    m = f16.materialise(s16)
+    np.testing.assert_allclose(wrap_angle(m.poses - s1.poses), 0, atol=2e-3)
+    np.testing.assert_allclose(m.pose_covs, s1.pose_covs, rtol=0.05, atol=1e-6)
+    assert np.all(np.linalg.eigvalsh(m.pose_covs) > -1e-12)
+
+
+def test_capacity_grows_and_keeps_landmarks():
+    f = _filter('fastslam2', landmark_capacity=2)
+    state = f.initial_state(3)
+    rng = np.random.default_rng(0)
+    z = np.column_stack((np.linspace(2, 10, 9), np.linspace(-1, 1, 9)))
+    obs = LandmarkObservations.points(0.0, z, np.tile(np.diag([0.01, 1e-4]), (9, 1, 1)), np.arange(9))
+    state, info = f.step(state, ControlInput(np.array([0.0, 0.0]), 0.1), obs, rng)
+    assert state.landmarks.capacity >= 9
+    assert info.num_new_landmarks == 9
+    assert state.landmarks.active.sum(axis=1).tolist() == [9, 9, 9]
+    lm = best_particle_landmarks(state)
+    np.testing.assert_array_equal(np.sort(lm.ids), np.arange(9))
+
+
+def test_errors():
+    with pytest.raises(ConfigError, match='filter.algorithm'):
+        make_filter(FilterConfig(algorithm='ekfslam'), tw.car())
+    f = make_filter(FilterConfig(algorithm='stsoslam'), tw.car(),
+                    observation_models={LandmarkKind.POINT: tw.RangeBearingModel()})
+    state = f.initial_state(2)
+    line_obs = LandmarkObservations(1.0, np.array([[1.0, 0.0]]), np.eye(2)[None] * 0.01,
+                                    np.array([LandmarkKind.LINE], np.int8), np.array([-1]),
+                                    np.full((1, 2, 2), np.nan))
+    with pytest.raises(FilterError, match='LINE'):
+        f.step(state, ControlInput(np.array([1.0, 0.0]), 0.1), line_obs, np.random.default_rng(0))

@@ -1,0 +1,95 @@
+"""Strong tracking fading factor (ALGORITHM §3, eqs. 6–10, 22)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stsoslam_offline.config import Association, FilterConfig
+from stsoslam_offline.filters import make_filter
+from stsoslam_offline.models.motion import CarModel
+from stsoslam_offline.types import LandmarkObservations, LandmarkSet
+
+RHO = 0.95
+LMAX = 10.0
+
+
+def _setup(P=3):
+    f = make_filter(FilterConfig(algorithm='stsoslam', association=Association.KNOWN,
+                                 stf_forgetting=RHO, stf_lambda_max=LMAX), CarModel())
+    lm = LandmarkSet.empty(P, 2)
+    lm.active[:, 0] = True
+    lm.means[:, 0] = [10.0, 3.0]
+    lm.covs[:, 0] = np.diag([0.05, 0.02])
+    lm.ids[:, 0] = 0
+    xbar = np.zeros((P, 3))
+    S = np.tile(np.diag([0.3, 0.2, 0.05]), (P, 1, 1))   # predicted pose factor
+    R = np.diag([0.1 ** 2, np.deg2rad(2) ** 2])
+    zh, Pzx, Pzm = f._innovation(xbar[:, None], S[:, None], lm.means[:, :1], lm.covs[:, :1], f.models[0])
+    return f, lm, xbar, S, R, zh[:, 0], Pzx[:, 0], Pzm[:, 0]
+
+
+def _obs(z, R):
+    return LandmarkObservations.points(0.0, z[None], R[None], np.array([0]))
+
+
+def _residual(direction, e2):
+    d = np.asarray(direction, float)
+    return d / np.linalg.norm(d) * np.sqrt(e2)
+
+
+def test_lambda_is_one_when_residuals_match_the_prediction():
+    f, lm, xbar, S, R, zh, Pzx, Pzm = _setup()
+    trS = np.trace(R + Pzm[0] + Pzx[0])
+    z = zh[0] + _residual([1, 1], trS)          # eps^T eps = tr(S): exactly what the filter predicts
+    slot = np.zeros((3, 1), np.intp)
+    conf = np.ones((3, 1), bool)
+    lam, v = f._fading(xbar, S, lm, _obs(z, R), slot, conf, None)
+    np.testing.assert_allclose(lam, 1.0, atol=1e-9)
+    np.testing.assert_allclose(v, trS)           # v_1 = eps_1^T eps_1 (first step)
+    small = zh[0] + _residual([1, 0], 0.1 * trS)
+    lam, _ = f._fading(xbar, S, lm, _obs(small, R), slot, conf, None)
+    np.testing.assert_array_equal(lam, 1.0)       # never below 1
+
+
+def test_lambda_grows_with_inflated_residuals_and_is_capped():
+    f, lm, xbar, S, R, zh, Pzx, Pzm = _setup()
+    trN = np.trace(R + Pzm[0])
+    trM = np.trace(Pzx[0])
+    slot = np.zeros((3, 1), np.intp)
+    conf = np.ones((3, 1), bool)
+    z = zh[0] + _residual([1, 0.3], trN + 4.0 * trM)
+    lam, _ = f._fading(xbar, S, lm, _obs(z, R), slot, conf, None)
+    np.testing.assert_allclose(lam, 4.0, rtol=1e-6)       # (tr V - tr(R + Pzz^m)) / tr Pzz^x
+    huge = zh[0] + _residual([1, 0], 1e4)
+    lam, _ = f._fading(xbar, S, lm, _obs(huge, R), slot, conf, None)
+    np.testing.assert_array_equal(lam, LMAX)
+
+
+def test_v_is_carried_and_forgotten_per_eq_10():
+    f, lm, xbar, S, R, zh, Pzx, Pzm = _setup()
+    slot = np.zeros((3, 1), np.intp)
+    conf = np.ones((3, 1), bool)
+    e2a, e2b = 0.5, 2.0
+    _, v1 = f._fading(xbar, S, lm, _obs(zh[0] + _residual([1, 0], e2a), R), slot, conf, None)
+    np.testing.assert_allclose(v1, e2a)
+    _, v2 = f._fading(xbar, S, lm, _obs(zh[0] + _residual([0, 1], e2b), R), slot, conf, v1)
+    np.testing.assert_allclose(v2, (RHO * e2a + e2b) / (1 + RHO))
+    # a particle without confirmed observations keeps its v and gets lambda = 1
+    conf2 = np.array([[True], [False], [True]])
+    lam3, v3 = f._fading(xbar, S, lm, _obs(zh[0] + _residual([1, 0], 1e4), R), slot, conf2, v2)
+    assert v3[1] == v2[1] and lam3[1] == 1.0 and lam3[0] > 1.0
+
+
+def test_fading_inflates_the_proposal_in_a_step():
+    """In a full step, a surprising observation gives fading_mean > 1, a consistent one 1."""
+    f, lm, xbar, S, R, zh, Pzx, Pzm = _setup(P=4)
+    from stsoslam_offline.types import ControlInput, FilterState
+    state = FilterState(xbar.copy(), np.zeros((4, 3, 3)), np.full(4, -np.log(4)), lm, 0,
+                        np.full(4, np.nan), np.zeros((4, 3, 3)))
+    rng = np.random.default_rng(0)
+    u = ControlInput(np.array([0.0, 0.0]), 0.025)
+    z_true = f.models[0].h(np.zeros(3), lm.means[0, 0])
+    _, info_ok = f.step(state, u, _obs(z_true, R), rng)
+    _, info_bad = f.step(state, u, _obs(z_true + np.array([3.0, 0.3]), R), rng)
+    assert info_ok.fading_mean == pytest.approx(1.0)
+    assert 1.0 < info_bad.fading_mean <= LMAX
