@@ -194,6 +194,7 @@ class MapConfig:
     exports: tuple[str, ...] = ('pgm', 'png', 'geojson', 'csv', 'dxf', 'ply', 'report')
     render_every_k: int = 1            # ray-cast only every k-th scan into the occupancy grid
     invalid_beams: str = 'clear'       # NaN / below range_min: 'clear' to max range | 'ignore'
+    noreturn_beams: str = 'clear'      # >= range_max: 'clear' to max range | 'ignore' (dropouts)
     cloud_max_points: int = 2_000_000  # cloud.ply decimated (uniformly at random) to this many
     dxf_occupied: bool = True          # OCCUPIED layer in map.dxf (one POINT per occupied cell)
 
@@ -218,6 +219,9 @@ class MapConfig:
         if self.invalid_beams not in ('clear', 'ignore'):
             raise ConfigError(f"map.invalid_beams must be 'clear' or 'ignore', "
                               f'got {self.invalid_beams!r}')
+        if self.noreturn_beams not in ('clear', 'ignore'):
+            raise ConfigError(f"map.noreturn_beams must be 'clear' or 'ignore', "
+                              f'got {self.noreturn_beams!r}')
         if self.cloud_max_points < 1:
             raise ConfigError(f'map.cloud_max_points must be >= 1, got {self.cloud_max_points}')
         unknown = sorted(set(self.exports) - set(EXPORTS))

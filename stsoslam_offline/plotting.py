@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike
 
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.mapping.atomic import atomic_path
-from stsoslam_offline.mapping.occupancy import UNKNOWN, classify_cells, probabilities
+from stsoslam_offline.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, classify_cells
 from stsoslam_offline.types import LandmarkKind, OccupancyGrid, SlamResult
 
 
@@ -55,16 +55,13 @@ def _scale_bar(ax, x0: float, x1: float, y0: float, y1: float) -> None:
 
 
 def _grey_levels(grid: OccupancyGrid, cfg: MapConfig) -> np.ndarray:
-    """(H, W) grey in [0, 1]: unknown (p = 0.5 or never seen) map_server's 205 grey, fading
-    to white at ``free_thresh`` and to black at ``occupied_thresh``, so a cell crossed by
-    a single ray reads lighter than unknown, never darker."""
-    p = probabilities(grid)
-    unknown_grey = 205.0 / 255.0
-    free = np.clip((0.5 - p) / (0.5 - cfg.free_thresh), 0.0, 1.0)
-    occ = np.clip((p - 0.5) / (cfg.occupied_thresh - 0.5), 0.0, 1.0)
-    grey = np.where(p < 0.5, unknown_grey + (1.0 - unknown_grey) * free, unknown_grey * (1.0 - occ))
-    if grid.observed is not None:
-        grey[~grid.observed] = unknown_grey
+    """(H, W) grey in [0, 1], the same three classes as map.pgm: free white, occupied black,
+    unknown map_server's 205 grey (cells crossed by only a stray ray or two stay unknown,
+    so the picture shows what the map asserts, not every dropout beam)."""
+    cls = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh)
+    grey = np.full(cls.shape, 205.0 / 255.0)
+    grey[cls == FREE] = 1.0
+    grey[cls == OCCUPIED] = 0.0
     return grey
 
 

@@ -32,6 +32,8 @@ or section is left out of the report, never guessed::
     timings_s         dict      stage -> seconds
     degenerate_stretches  list of [t_start, t_end] [s] (absolute, same clock as input)
                                 (``degenerate`` is accepted as well)
+    first_stamp_s     float     first scan stamp [s]: the origin of the relative times in
+                                the warnings when ``input.start_s`` is missing
     distance_checks   dict      floor-plan checks (evaluation.floorplan CheckReport.to_dict):
                                 plan, total, found, passed, rmse_mm, mae_mm,
                                 max_abs_error_mm, mean_error_mm, scale,
@@ -288,7 +290,7 @@ def _headline(doc: _Doc, run: dict) -> None:
     deg = _degenerate(run)
     if deg:
         total_deg = sum(max(b - a, 0.0) for a, b in deg)
-        dur = _num(inp.get('duration_s'))
+        dur = _log_duration(run)
         share = f' ({100 * total_deg / dur:.0f} % of the log)' if dur else ''
         cards.append((_duration(total_deg), f'(m:s) where the map leans on odometry alone{share}',
                       'warn'))
@@ -304,18 +306,47 @@ def _headline(doc: _Doc, run: dict) -> None:
                  'the run. Run "stsoslam-offline check OUT --floorplan PLAN.geojson" to measure '
                  'surveyed distances in the map.', cls='note')
     facts = []
-    if inp.get('scans') is not None:
-        facts.append((_int(inp.get('scans')), 'scans', ''))
-    if inp.get('duration_s') is not None:
-        facts.append((_duration(inp.get('duration_s')), 'log duration (m:s)', ''))
-    if inp.get('path_length_m') is not None:
-        facts.append((_fmt(inp.get('path_length_m'), 0, 'm'), 'distance driven (odometry)', ''))
+    scans = _scans(run)
+    if scans is not None:
+        facts.append((_int(scans), 'scans', ''))
+    dur = _log_duration(run)
+    if dur is not None:
+        facts.append((_duration(dur), 'log duration (m:s)', ''))
+        if _num(inp.get('path_length_m')) is not None:
+            facts.append((_fmt(inp.get('path_length_m'), 0, 'm'), 'distance driven (odometry)', ''))
     for key, label in (('landmarks_line', 'walls (line landmarks)'),
                        ('landmarks_point', 'corners'),
                        ('landmarks', 'landmarks (walls and corners)')):
         if counts.get(key) is not None:
             facts.append((_int(counts[key]), label, ''))
     doc.cards(facts)
+
+
+def _scans(run: dict) -> float | None:
+    """Scan count: the reader's, else the filter's (``counts.scans``) when the reader's
+    streaming metadata was not filled (0 with scans mapped is not a real count)."""
+    n_in = _num(_d(run, 'input').get('scans'))
+    n_f = _num(_d(run, 'counts').get('scans'))
+    if n_in and n_in > 0:
+        return n_in
+    return n_f if n_f is not None else n_in
+
+
+def _log_duration(run: dict) -> float | None:
+    """Log duration [s], or None when unknown (a 0 s log with several scans is unknown)."""
+    inp = _d(run, 'input')
+    dur = _num(inp.get('duration_s'))
+    if dur is None and _num(inp.get('start_s')) is not None and _num(inp.get('end_s')) is not None:
+        dur = _num(inp['end_s']) - _num(inp['start_s'])
+    if dur is not None and dur <= 0 and (_scans(run) or 0) > 1:
+        return None
+    return dur
+
+
+def _start_stamp(run: dict) -> float | None:
+    """The log's first stamp [s] (input.start_s, else first_stamp_s) for relative times."""
+    t0 = _num(_d(run, 'input').get('start_s'))
+    return t0 if t0 is not None else _num(run.get('first_stamp_s'))
 
 
 def _degenerate(run: dict) -> list[tuple[float, float]]:
@@ -332,7 +363,7 @@ def _degenerate(run: dict) -> list[tuple[float, float]]:
 
 def _warnings(doc: _Doc, run: dict) -> None:
     inp = _d(run, 'input')
-    t0 = _num(inp.get('start_s'))
+    t0 = _start_stamp(run)
     lines: list[str] = []
     deg = _degenerate(run)
     if deg:

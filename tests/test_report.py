@@ -135,3 +135,13 @@ def test_plot_uncertainty_writes_png_without_fading_panel(tmp_path):
                            np.ones(10), [])
     assert out.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert [p.name for p in tmp_path.iterdir()] == ['u.png']
+
+
+def test_unfilled_reader_metadata_falls_back_to_filter_counts(tmp_path):
+    run = {'input': {'scans': 0, 'duration_s': 0.0, 'path_length_m': 0.0, 'start_s': None},
+           'counts': {'scans': 402, 'landmarks': 24}, 'first_stamp_s': 1700000000.0,
+           'degenerate_stretches': [[1700000035.2, 1700000039.2]]}
+    _, md = render_report(run, {}, tmp_path)
+    assert '| **402** | scans |' in md
+    assert 'log duration' not in md and 'distance driven' not in md      # unknown, not "0"
+    assert 'At 0:35–0:39' in md

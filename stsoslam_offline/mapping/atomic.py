@@ -15,11 +15,24 @@ from typing import IO
 from stsoslam_offline.errors import OutputError
 
 
+def _current_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+# read once: os.umask can only be read by setting it, which is not thread-safe later on
+_UMASK = _current_umask()
+
+
 def _tmp_path(path: Path) -> Path:
     # same folder (os.replace is atomic only within one file system); keep the suffix so
     # libraries that pick the format from the name (open3d) still do
     fd, name = tempfile.mkstemp(prefix=f'.{path.name}.', suffix=f'.tmp{path.suffix}',
                                 dir=path.parent)
+    # mkstemp creates the file 0600; a product should get the usual permissions (0644 with
+    # the common umask), as a plain open() would give it
+    os.fchmod(fd, 0o666 & ~_UMASK)
     os.close(fd)
     return Path(name)
 

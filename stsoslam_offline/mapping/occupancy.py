@@ -10,9 +10,12 @@ then polar):
 
 - a valid return at range ``r <= cfg.max_range_m`` adds ``cfg.log_odds_hit`` to the cell
   holding the endpoint and ``cfg.log_odds_miss`` once to every other cell the beam crosses;
-- a no-return (``r >= scan.range_max`` or ``+inf``) and a valid return beyond
-  ``cfg.max_range_m`` clear space up to ``min(cfg.max_range_m, scan.range_max)`` and mark
-  no hit;
+- a valid return beyond ``cfg.max_range_m`` clears space up to ``cfg.max_range_m`` and
+  marks no hit;
+- a no-return (``r >= scan.range_max`` or ``+inf``) clears space up to
+  ``min(cfg.max_range_m, scan.range_max)`` without a hit when ``cfg.noreturn_beams ==
+  'clear'`` (the default; set 'ignore' for a scanner whose max-range readings are dropouts
+  on dark or wet surfaces, which would otherwise erase the walls behind them);
 - other invalid beams (NaN, ``-inf``, below ``range_min``) clear up to that same range when
   ``cfg.invalid_beams == 'clear'`` (the default) and are dropped when it is ``'ignore'``;
 - log-odds are clamped to ``±cfg.log_odds_clamp``.
@@ -186,8 +189,12 @@ class OccupancyBuilder:
         clear_m = np.minimum(rmax, float(self.cfg.max_range_m))
         free_m = np.where(hit, r, clear_m)
         ox, oy = rep(ox_s), rep(oy_s)
-        if self.cfg.invalid_beams != 'clear':
-            use = valid | noreturn
+        if self.cfg.invalid_beams != 'clear' or self.cfg.noreturn_beams != 'clear':
+            use = np.ones(r.shape[0], bool)
+            if self.cfg.invalid_beams != 'clear':
+                use &= valid | noreturn
+            if self.cfg.noreturn_beams != 'clear':
+                use &= ~noreturn
             ox, oy, ang, free_m, hit = ox[use], oy[use], ang[use], free_m[use], hit[use]
         self.beams_used += int(free_m.shape[0])
         return ox, oy, np.cos(ang), np.sin(ang), free_m, hit

@@ -233,3 +233,14 @@ def test_write_map_products_writes_enabled_exports(tmp_path):
     out2.mkdir()
     assert [p.name for p in exports.write_map_products(out2, res, known_grid(), only)] == \
         ['landmarks.geojson', 'landmarks.csv']
+
+
+def test_atomic_files_get_umask_permissions(tmp_path):
+    import os
+    from stsoslam_offline.mapping import atomic
+    plain = tmp_path / 'plain.txt'
+    plain.write_text('x')
+    with atomic_open(tmp_path / 'atomic.txt') as fh:
+        fh.write('x')
+    assert os.stat(tmp_path / 'atomic.txt').st_mode & 0o777 == \
+        os.stat(plain).st_mode & 0o777 == 0o666 & ~atomic._UMASK

@@ -179,3 +179,14 @@ def test_scan_points_world_transforms_and_decimates(rng):
     many = scan_points_world([room_scan((0, 0, 0))] * 3, np.zeros((3, 3)), max_points=100, rng=rng)
     assert many.shape == (100, 2)
     assert np.all(np.abs(np.maximum(np.abs(many[:, 0]), np.abs(many[:, 1])) - HALF) < 1e-9)
+
+
+def test_noreturn_beams_can_be_ignored():
+    scan = Scan(0.0, np.array([9.0, 1.0]), 0.0, 1.0, 0.05, 8.0)     # a no-return and a hit
+    b = OccupancyBuilder(MapConfig(resolution_m=0.1, noreturn_beams='ignore'))
+    b.add(scan, [0.0, 0.0, 0.0])
+    g = b.grid()
+    assert b.beams_used == 1
+    rows, cols = np.nonzero(g.log_odds < 0)
+    xc, yc = g.origin[0] + (cols + 0.5) * 0.1, g.origin[1] + (rows + 0.5) * 0.1
+    assert np.hypot(xc, yc).max() < 1.1        # only the 1 m hit beam's ray, no 8 m clearing
