@@ -508,7 +508,13 @@ def _details(doc: _Doc, run: dict, images: dict[str, Path], md_dir: Path) -> Non
                   ('max_range_m', 'max range [m]', lambda v: _fmt(v, 2)),
                   ('reordered', 'records re-ordered', _int),
                   ('skipped_count', 'records skipped', _int))
-        doc.table(['', ''], [[label, f(inp[k])] for k, label, f in fields if inp.get(k) is not None])
+        unfilled = not _num(inp.get('scans')) and (_num(_d(run, 'counts').get('scans')) or 0) > 0
+        hide = {'scans', 'odometry', 'duration_s', 'path_length_m'} if unfilled else set()
+        doc.table(['', ''], [[label, f(inp[k])] for k, label, f in fields
+                             if inp.get(k) is not None and k not in hide])
+        if unfilled:
+            doc.para('The log reader did not report its record counts, duration or path length '
+                     'for this run; the scan count above is the filter\'s.', cls='note')
     algo = [(label, run[k]) for k, label in (('algorithm', 'algorithm'), ('particles', 'particles'),
                                               ('seed', 'seed'), ('odometry_mode', 'odometry'),
                                               ('tool', 'tool'), ('version', 'version'),

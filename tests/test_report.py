@@ -145,3 +145,5 @@ def test_unfilled_reader_metadata_falls_back_to_filter_counts(tmp_path):
     assert '| **402** | scans |' in md
     assert 'log duration' not in md and 'distance driven' not in md      # unknown, not "0"
     assert 'At 0:35–0:39' in md
+    details = md[md.index('Input log'):]
+    assert '| scans | 0 |' not in details and 'did not report its record counts' in details
