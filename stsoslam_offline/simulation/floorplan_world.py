@@ -355,9 +355,10 @@ def _readme(log: SimulatedLog, files: dict[str, str], duration_s: float | None) 
              + (', '.join(f'({a:.1f}, {b:.1f}, {f:.2f})' for a, b, f in log.slip_stretches) or 'none'),
              'no-return beams are written as range = range_max; laser at the robot origin.',
              '', 'files:']
-    lines += [f'  {k}: {v}' for k, v in files.items()]
+    lines += [f'  {k}: {Path(v).name}' for k, v in files.items()]
     lines += ['', f'regenerate: stsoslam-offline simulate --world {w.name} --seed {log.seed} -o DIR'
-              + ('' if duration_s is None else f' --duration {duration_s}')]
+              + ('' if duration_s is None else f' --duration {duration_s:g}')
+              + ' (file names there: <world>.<ext>, floorplan.geojson, groundtruth.tum)']
     return '\n'.join(lines) + '\n'
 
 

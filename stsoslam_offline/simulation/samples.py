@@ -78,10 +78,11 @@ def _readme(out: Path, samples: tuple[Sample, ...]) -> str:
         '',
         'Each log is the same recording in four formats: CARMEN (`.clf`, ROBOTLASER1 + ODOM lines),',
         'ROS 1 bag (`.bag`), ROS 2 bag (`_ros2/` folder) and MCAP (`.mcap`), all with `/scan`',
-        '(sensor_msgs/LaserScan) and `/odom` (nav_msgs/Odometry). Beside it: the floor plan with',
-        'the surveyed spans and the start pose (`.floorplan.geojson`, /work/shared/FLOORPLAN.md',
-        'format), the true robot poses at the scan stamps (`.groundtruth.tum`) and the simulation',
-        'parameters (`.README.txt`: laser, odometry noise, wheel-slip stretches).',
+        '(sensor_msgs/LaserScan) and `/odom` (nav_msgs/Odometry; the bags add `/tf_static`).',
+        'Beside each log: its floor plan (`.floorplan.geojson`: GeoJSON in metres with `wall`',
+        'features, the surveyed `distance` spans with `name` and `surveyed_mm`, and the `start`',
+        'pose), the true robot poses at the scan stamps (`.groundtruth.tum`, TUM format) and the',
+        'simulation parameters (`.README.txt`: laser, odometry noise, wheel-slip stretches).',
         '',
         'The data are simulated, not recorded: ranges are exact ray casts against the plan\'s walls',
         'plus Gaussian noise, dropouts (written as range_max, i.e. no return) and, in the mine,',
@@ -102,9 +103,9 @@ def _readme(out: Path, samples: tuple[Sample, ...]) -> str:
             total += size
             lines.append(f'| `{p.relative_to(out)}` | {size} | `{_sha256(p)[:16]}…` |')
     lines += ['', f'Total: {total / 1e6:.2f} MB.', '',
-              'ROS 2 bag and MCAP containers embed write-time metadata, so their bytes (not their',
-              'messages) may differ between regenerations; the CARMEN text, plans and ground truth',
-              'are byte-identical for the same seeds.', '']
+              'Regenerating gives byte-identical CARMEN logs, ROS 1 bags, MCAP files, plans and',
+              'ground truth (checked by comparing SHA-256 sums of two generations); the ROS 2 bag',
+              "folder's storage file carries a name chosen by the writer, so its name may differ.", '']
     return '\n'.join(lines)
 
 

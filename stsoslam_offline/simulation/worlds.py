@@ -121,13 +121,13 @@ def mine_world() -> World:
     c0 = crosscuts[0] / 2
     c1 = ys[0] + ph + crosscuts[1] / 2
     spans = _spans(walls, [
-        ('A', (e0, 20.0), 0.0),        # entry 0 width
-        ('B', (e1, 12.0), 0.0),        # entry 1 width
+        ('A', (e0, 8.0), 0.0),         # entry 0 width, near the start
+        ('B', (e1, 10.0), 0.0),        # entry 1 width
         ('C', (e2, 25.0), 0.0),        # entry 2 width
         ('D', (12.0, c0), 90.0),       # crosscut 0 width
         ('E', (40.0, c1), 90.0),       # crosscut 1 width
-        ('F', (18.0, c1), 90.0),       # crosscut 1 width near the rubble
-        ('G', (e1, 20.0), 90.0),       # entry 1 length, crosscut-0 rib to crosscut-1... (wall to wall)
+        ('F', (36.0, c0), 90.0),       # crosscut 0 width, east of the first pillar
+        ('G', (e1, 20.0), 90.0),       # entry 1 length, boundary rib to boundary rib
         ('H', (30.0, c0), 0.0),        # crosscut 0 length, boundary to boundary
     ])
     path = np.array([[e0, 10.0], [e0, c0], [e2, c0], [e2, c1], [e0, c1], [e0, c0 + 3.0],
