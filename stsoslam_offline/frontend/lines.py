@@ -233,6 +233,37 @@ def _fit(x: F64, y: F64, beam_dir: F64, starts: I64, ends: I64, sigma_r: float) 
     return dict(rho=rho, alpha=alpha, cov=cov, endpoints=ends_pts, rms=rms)
 
 
+def _refine_boundaries(x: F64, y: F64, run_id: I64, s: I64, e: I64, fit: dict, half: int = 3) -> bool:
+    """Move the cut between touching pieces to where the points change line (in place).
+
+    The end-point fit cuts at the point farthest from the chord, which near a corner may be
+    the first point of the next wall; each point within ``half`` of the cut goes to the piece
+    whose fitted line it is closer to. Returns whether any cut moved.
+    """
+    adj = np.flatnonzero((e[:-1] == s[1:]) & (run_id[s[:-1]] == run_id[s[1:]]))
+    if adj.size == 0:
+        return False
+    ra, aa = fit['rho'][adj], fit['alpha'][adj]
+    rb, ab = fit['rho'][adj + 1], fit['alpha'][adj + 1]
+    k = s[adj + 1]
+    idx = k[:, None] + np.arange(-half, half)                       # (P, 2 half)
+    idx = np.clip(idx, s[adj][:, None], e[adj + 1][:, None] - 1)
+    px, py = x[idx], y[idx]
+    res_a = np.abs(px * np.cos(aa)[:, None] + py * np.sin(aa)[:, None] - ra[:, None])
+    res_b = np.abs(px * np.cos(ab)[:, None] + py * np.sin(ab)[:, None] - rb[:, None])
+    to_b = res_b < res_a
+    # the first point (from the left) that belongs to B becomes B's first point
+    first = np.where(to_b.any(1), idx[np.arange(adj.size), np.argmax(to_b, 1)], idx[:, -1] + 1)
+    # keep both pieces at least 2 points long
+    first = np.clip(first, s[adj] + 2, e[adj + 1] - 2)
+    moved = first != k
+    if not moved.any():
+        return False
+    e[adj] = first
+    s[adj + 1] = first
+    return True
+
+
 def _merge(x: F64, y: F64, run_id: I64, starts: I64, ends: I64, thr: float) -> tuple[I64, I64]:
     """Join adjacent pieces of the same breakpoint run while their joint fit stays within ``thr``."""
     while starts.shape[0] > 1:
@@ -359,6 +390,8 @@ def _lines_flat(scans: Sequence[Scan], cfg: FrontendConfig):
     s, e = _split(x, y, run_s, run_e, thr, min_pts)
     s, e = _merge(x, y, run_id, s, e, thr)
     fit = _fit(x, y, ang, s, e, cfg.range_sigma_m)
+    if _refine_boundaries(x, y, run_id, s, e, fit):
+        fit = _fit(x, y, ang, s, e, cfg.range_sigma_m)
     ep = fit['endpoints']
     length = np.hypot(ep[:, 1, 0] - ep[:, 0, 0], ep[:, 1, 1] - ep[:, 0, 1])
     n = e - s
