@@ -260,17 +260,38 @@ class RosbagReader(ReaderBase):
 
 
 # ---------------------------------------------------------------------------------------------
+ROS_TIME_MAX_S = 2**31     # rosbags serialises Time.sec as int32
+
+
 def _ns(stamp: float) -> int:
-    return int(round(stamp * 1e9)) if stamp >= 0 else 0
+    """ROS time [ns] of a stamp [s]; FormatError outside 0 .. 2**31 - 1 s (what bags can hold)."""
+    if not (0.0 <= stamp < ROS_TIME_MAX_S):
+        raise FormatError(f'stamp {stamp!r} s cannot be written as ROS time (0 .. {ROS_TIME_MAX_S} s)')
+    return int(round(stamp * 1e9))
+
+
+_STORES: dict[int, object] = {}
+
+
+def typestore(ros_version: int):
+    """The ROS 1 Noetic (+ tf2_msgs, which it lacks) or ROS 2 Humble typestore, built once."""
+    ts = _STORES.get(ros_version)
+    if ts is None:
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+        ts = get_typestore(Stores.ROS1_NOETIC if ros_version == 1 else Stores.ROS2_HUMBLE)
+        if 'tf2_msgs/msg/TFMessage' not in ts.types:
+            ts.register(get_types_from_msg('geometry_msgs/TransformStamped[] transforms',
+                                           'tf2_msgs/msg/TFMessage'))
+        _STORES[ros_version] = ts
+    return ts
 
 
 class RosMessageFactory:
     """Builds typestore messages (ROS 1 Noetic or ROS 2 Humble) for records; shared by writers."""
 
     def __init__(self, ros_version: int, odom_frame: str = 'odom', base_frame: str = 'base_link') -> None:
-        from rosbags.typesys import Stores, get_typestore
         self.ros_version = ros_version
-        self.ts = get_typestore(Stores.ROS1_NOETIC if ros_version == 1 else Stores.ROS2_HUMBLE)
+        self.ts = typestore(ros_version)
         self.odom_frame, self.base_frame = odom_frame, base_frame
         T = self.ts.types
         self.Header, self.Time = T['std_msgs/msg/Header'], T['builtin_interfaces/msg/Time']
