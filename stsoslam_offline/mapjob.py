@@ -227,9 +227,9 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     timings['render_s'] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    write_tum(work / 'trajectory.tum', result.best_trajectory)
-    write_tum(work / 'trajectory_filtered.tum', result.trajectory)
-    write_tum(work / 'odometry.tum', result.odometry)
+    write_tum(result.best_trajectory, work / 'trajectory.tum')
+    write_tum(result.trajectory, work / 'trajectory_filtered.tum')
+    write_tum(result.odometry, work / 'odometry.tum')
     (work / 'config.yaml').write_text(dump_yaml(cfg))
     np.savez_compressed(work / 'diagnostics.npz', update_stamps=result.update_stamps,
                         ess=result.ess, fading=result.fading, pose_std=result.pose_std,
