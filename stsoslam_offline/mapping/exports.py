@@ -40,6 +40,12 @@ def _kind_name(kind: int) -> str:
     return 'line' if int(kind) == LandmarkKind.LINE else 'corner'
 
 
+def _json_num(v: float) -> float | None:
+    """A float for JSON, None for NaN/inf (JSON has neither)."""
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
 def _finite_segment(seg: F64) -> bool:
     return bool(np.all(np.isfinite(seg)))
 
@@ -108,7 +114,7 @@ def landmarks_geojson(lms: MapLandmarks) -> dict:
     feats = []
     for i in range(len(lms)):
         kind = _kind_name(lms.kind[i])
-        p1, p2 = (float(v) for v in lms.means[i])
+        p1, p2 = (_json_num(v) for v in lms.means[i])
         props: dict = {'id': int(lms.ids[i]), 'kind': kind}
         if kind == 'line':
             props.update(rho=p1, alpha=p2)
@@ -117,8 +123,9 @@ def landmarks_geojson(lms: MapLandmarks) -> dict:
                     if _finite_segment(seg) else None)
         else:
             props.update(x=p1, y=p2)
-            geom = {'type': 'Point', 'coordinates': [p1, p2]}
-        props['covariance'] = np.asarray(lms.covs[i], float).tolist()
+            geom = ({'type': 'Point', 'coordinates': [p1, p2]}
+                    if p1 is not None and p2 is not None else None)
+        props['covariance'] = [[_json_num(v) for v in row] for row in np.asarray(lms.covs[i], float)]
         props['seen'] = int(lms.seen[i])
         feats.append({'type': 'Feature', 'id': int(lms.ids[i]), 'geometry': geom,
                       'properties': props})

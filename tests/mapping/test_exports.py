@@ -244,3 +244,50 @@ def test_atomic_files_get_umask_permissions(tmp_path):
         fh.write('x')
     assert os.stat(tmp_path / 'atomic.txt').st_mode & 0o777 == \
         os.stat(plain).st_mode & 0o777 == 0o666 & ~atomic._UMASK
+
+
+def test_geojson_non_finite_values_become_null(tmp_path):
+    import dataclasses
+    lms = make_landmarks()
+    covs = lms.covs.copy()
+    covs[3, 0, 0] = np.nan
+    means = lms.means.copy()
+    means[4] = np.inf
+    bad = dataclasses.replace(lms, covs=covs, means=means)
+    doc = json.loads(exports.write_landmarks_geojson(tmp_path / 'l.geojson', bad).read_text())
+    assert doc['features'][3]['properties']['covariance'][0][0] is None
+    assert doc['features'][4]['geometry'] is None
+
+
+def test_library_writer_failure_mid_write_leaves_no_temp(tmp_path, monkeypatch):
+    import ezdxf.document
+    def half_then_fail(self, filename, *a, **kw):
+        Path(filename).write_text('0\nSECTION\n')          # a partial DXF, then the disk fills
+        raise OSError(28, 'No space left on device')
+    monkeypatch.setattr(ezdxf.document.Drawing, 'saveas', half_then_fail)
+    res = make_result()
+    with pytest.raises(OutputError, match=r'map\.dxf: cannot write output file: No space left'):
+        exports.write_dxf(tmp_path / 'map.dxf', res.landmarks, res.trajectory, None, MapConfig())
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pgm_round_trip_property(tmp_path_factory):
+    from hypothesis import given, settings, strategies as st
+    from hypothesis.extra.numpy import arrays
+    from stsoslam_offline.mapping.occupancy import OCCUPIED, FREE, classify_cells
+
+    @settings(max_examples=25, deadline=None)
+    @given(arrays(np.float64, st.tuples(st.integers(1, 12), st.integers(1, 12)),
+                  elements=st.floats(-10, 10)),
+           st.floats(0.01, 1.0))
+    def check(lo, res):
+        out = tmp_path_factory.mktemp('pgm')
+        grid = OccupancyGrid(lo, res, np.array([1.5, -2.0, 0.0]), None)
+        cfg = MapConfig()
+        _, yml = exports.write_pgm_yaml(out, grid, cfg)
+        meta, occ = read_map_server(yml)
+        cls = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh)
+        expect = np.where(cls == OCCUPIED, 100, np.where(cls == FREE, 0, -1))
+        np.testing.assert_array_equal(occ, expect)
+        assert meta['resolution'] == res
+    check()
