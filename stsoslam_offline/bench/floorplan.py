@@ -1,0 +1,218 @@
+"""Surveyed-distance study in the floor-plan simulator: the paper's Table 1 (section 5), simulated.
+
+For each world and seed one log is simulated and every algorithm maps the *same* log (paired);
+each map (occupancy grid rendered along the best particle's path, plus its line landmarks) is
+checked against the world's floor plan with :func:`~stsoslam_offline.evaluation.floorplan.check_floorplan`.
+Two references bracket the algorithms: the map rendered along the raw odometry (dead reckoning)
+and along the true poses (what the grid itself costs).
+
+Run: ``python -m stsoslam_offline.bench.floorplan benchmarks/floorplan [--quick]``; writes
+``spans.csv`` (every span of every run), ``summary.csv`` (per world × algorithm) and
+``SECTION.md``. Numbers are measured, nothing is filled in.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import math
+import os
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from stsoslam_offline.config import SlamConfig
+from stsoslam_offline.evaluation.floorplan import check_floorplan, occupied_cell_centres
+from stsoslam_offline.geometry import compose, inverse, transform_points
+from stsoslam_offline.types import LandmarkKind
+
+ALGORITHMS = ('stsoslam', 'cdfastslam', 'fastslam2', 'fastslam1')
+REFERENCES = ('odometry', 'truth')
+
+
+def _atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _ate(est_xy: np.ndarray, true_poses: np.ndarray) -> float:
+    """RMSE of positions after aligning the first poses (the map frame is the first pose)."""
+    return float(np.sqrt(np.mean(np.sum((est_xy - true_poses[:, :2]) ** 2, axis=1))))
+
+
+def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: int,
+            duration_s: float | None = None) -> list[dict]:
+    """Simulate one log and map/check it with every algorithm and both references.
+
+    Returns:
+        one dict per (algorithm, span) with the run's summary fields repeated.
+    """
+    from stsoslam_offline.mapping.occupancy import render_occupancy
+    from stsoslam_offline.pipeline import run_slam
+    from stsoslam_offline.simulation.floorplan_world import simulate
+    from stsoslam_offline.simulation.worlds import make_world
+
+    w = make_world(world_name)
+    log = simulate(w, seed, duration_s)
+    plan = w.floorplan()
+    odo_at = {o.stamp: o.pose for o in log.odometry}
+    pairs = [(s, odo_at[s.stamp]) for s in log.scans]        # simulated scans share odometry stamps
+    odo_poses = np.array([p for _, p in pairs])
+    base = SlamConfig()
+    rows: list[dict] = []
+    for name in (*algorithms, *REFERENCES):
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        segs = np.zeros((0, 2, 2))
+        if name == 'truth':
+            poses = compose(inverse(log.truth.poses[0]), log.truth.poses)   # map frame = first pose
+        elif name == 'odometry':
+            poses = compose(inverse(odo_poses[0]), odo_poses)
+        else:
+            cfg = dataclasses.replace(base, filter=dataclasses.replace(
+                base.filter, algorithm=name, num_particles=particles, seed=seed))
+            res = run_slam(iter(pairs), cfg)
+            poses = res.best_trajectory.poses
+            lm = res.landmarks
+            segs = lm.segments[lm.kind == LandmarkKind.LINE]
+        grid = render_occupancy(log.scans, poses, base.map)
+        rep = check_floorplan(segs, occupied_cell_centres(grid), poses[0], plan,
+                              resolution_m=grid.resolution)
+        wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
+        # trajectory error in the plan frame, through the first pose
+        est_plan = transform_points(compose(log.truth.poses[0], inverse(poses[0])), poses[:, :2])
+        run = {'world': world_name, 'seed': seed, 'algorithm': name, 'scans': len(log.scans),
+               'found': rep.found, 'total': rep.total, 'rmse_mm': rep.rmse_mm,
+               'mean_error_mm': rep.mean_error_mm, 'max_abs_error_mm': rep.max_abs_error_mm,
+               'scale': rep.scale, 'rmse_scale_removed_mm': rep.rmse_scale_removed_mm,
+               'ate_m': _ate(est_plan, log.truth.poses), 'wall_s': wall, 'cpu_s': cpu}
+        for c in rep.checks:
+            rows.append({**run, 'span': c.name, 'surveyed_mm': c.surveyed_mm,
+                         'measured_mm': c.measured_mm, 'error_mm': c.error_mm, 'span_found': c.found})
+    return rows
+
+
+def _f(v, nd=1) -> str:
+    return '' if v is None or (isinstance(v, float) and not math.isfinite(v)) else f'{v:.{nd}f}'
+
+
+def summarise_rows(rows: list[dict]) -> list[dict]:
+    """Per world × algorithm: means over seeds of the run summaries (runs = seeds)."""
+    runs: dict[tuple, dict] = {}
+    for r in rows:
+        runs.setdefault((r['world'], r['algorithm'], r['seed']), r)
+    out = []
+    keys = sorted({(w, a) for (w, a, _) in runs}, key=lambda k: (k[0], (ALGORITHMS + REFERENCES).index(k[1])
+                                                               if k[1] in ALGORITHMS + REFERENCES else 99))
+    for w, a in keys:
+        rs = [v for (ww, aa, _), v in runs.items() if ww == w and aa == a]
+
+        def mean(key):
+            vals = [x[key] for x in rs if x[key] is not None]
+            return float(np.mean(vals)) if vals else None
+        out.append({'world': w, 'algorithm': a, 'runs': len(rs),
+                    'found': sum(x['found'] for x in rs), 'total': sum(x['total'] for x in rs),
+                    'rmse_mm': mean('rmse_mm'), 'mean_error_mm': mean('mean_error_mm'),
+                    'max_abs_error_mm': mean('max_abs_error_mm'), 'scale': mean('scale'),
+                    'rmse_scale_removed_mm': mean('rmse_scale_removed_mm'), 'ate_m': mean('ate_m'),
+                    'wall_s': mean('wall_s'), 'cpu_s': mean('cpu_s')})
+    return out
+
+
+def _csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator='\n')
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (_f(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def section_markdown(rows: list[dict], summary: list[dict], command: str, particles: int) -> str:
+    lines = ['## Surveyed distances in simulated floor-plan worlds (Table 1, simulated)', '',
+             f'Produced by `{command}` (stsoslam_offline/bench/floorplan.py). Every algorithm maps the '
+             f'same simulated log per seed ({particles} particles, default config); the map (occupancy grid '
+             'rendered along the best particle\'s path, 5 cm cells, plus line landmarks) is checked against '
+             'the world\'s floor plan: each span is measured in the map between the wall surfaces found '
+             'near its ends (evaluation/floorplan.py). `odometry` is the map rendered along raw odometry, '
+             '`truth` along the true poses (the grid\'s own measurement error). Errors are signed '
+             '(measured − surveyed); `scale` is the least-squares factor measured/surveyed.', '']
+    worlds = sorted({r['world'] for r in rows})
+    for w in worlds:
+        seeds = sorted({r['seed'] for r in rows if r['world'] == w})
+        s0 = seeds[0]
+        algs = [a for a in (*ALGORITHMS, *REFERENCES) if any(r['algorithm'] == a and r['world'] == w for r in rows)]
+        spans = [r['span'] for r in rows if r['world'] == w and r['seed'] == s0 and r['algorithm'] == algs[0]]
+        lines += [f'### {w}, seed {s0}: measured span lengths (mm)', '',
+                  '| | ' + ' | '.join(spans) + ' |', '|-|' + '-:|' * len(spans)]
+        sv = {r['span']: r['surveyed_mm'] for r in rows if r['world'] == w and r['seed'] == s0}
+        lines.append('| surveyed | ' + ' | '.join(f'{sv[s]:.0f}' for s in spans) + ' |')
+        for a in algs:
+            m = {r['span']: r['measured_mm'] for r in rows
+                 if r['world'] == w and r['seed'] == s0 and r['algorithm'] == a}
+            lines.append(f'| {a} | ' + ' | '.join('not found' if m[s] is None else f'{m[s]:.0f}'
+                                                   for s in spans) + ' |')
+        lines.append('')
+    lines += ['### Summary over seeds (means of per-run statistics)', '',
+              '| world | algorithm | runs | spans found | RMSE (mm) | bias (mm) | max abs (mm) | scale | '
+              'RMSE scale removed (mm) | ATE (m) | wall (s) | CPU (s) |',
+              '|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|']
+    for s in summary:
+        lines.append(f"| {s['world']} | {s['algorithm']} | {s['runs']} | {s['found']}/{s['total']} | "
+                     f"{_f(s['rmse_mm'])} | {_f(s['mean_error_mm'])} | {_f(s['max_abs_error_mm'])} | "
+                     f"{_f(s['scale'], 4)} | {_f(s['rmse_scale_removed_mm'])} | {_f(s['ate_m'], 3)} | "
+                     f"{_f(s['wall_s'])} | {_f(s['cpu_s'])} |")
+    lines += ['', 'Wall times on the shared 2-core development machine (other jobs running); CPU time '
+              'beside them. The references (odometry, truth) only render and check.', '']
+    return '\n'.join(lines)
+
+
+def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('office', 'mine'),
+                        seeds: Sequence[int] = (1, 2, 3), algorithms: Sequence[str] = ALGORITHMS,
+                        particles: int = 30, duration_s: float | None = None,
+                        command: str = 'python -m stsoslam_offline.bench.floorplan benchmarks/floorplan'
+                        ) -> dict:
+    """Run the study and write ``spans.csv``, ``summary.csv`` and ``SECTION.md`` into ``out_dir``.
+
+    Returns:
+        ``{'rows': [...], 'summary': [...], 'files': [paths]}``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    for w in worlds:
+        for s in seeds:
+            rows += run_one(w, s, algorithms, particles, duration_s)
+    summary = summarise_rows(rows)
+    files = [out / 'spans.csv', out / 'summary.csv', out / 'SECTION.md']
+    _atomic(files[0], _csv(rows))
+    _atomic(files[1], _csv(summary))
+    _atomic(files[2], section_markdown(rows, summary, command, particles))
+    return {'rows': rows, 'summary': summary, 'files': files}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog='python -m stsoslam_offline.bench.floorplan')
+    ap.add_argument('out', type=Path)
+    ap.add_argument('--quick', action='store_true', help='office only, one seed')
+    ap.add_argument('--seeds', type=int, default=3)
+    ap.add_argument('--particles', type=int, default=30)
+    args = ap.parse_args(argv)
+    if args.quick:
+        run_floorplan_bench(args.out, worlds=('office',), seeds=(1,), particles=args.particles,
+                            command=f'python -m stsoslam_offline.bench.floorplan {args.out} --quick')
+    else:
+        run_floorplan_bench(args.out, seeds=tuple(range(1, args.seeds + 1)), particles=args.particles,
+                            command=f'python -m stsoslam_offline.bench.floorplan {args.out} '
+                                    f'--seeds {args.seeds}')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
