@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stsoslam_offline.filters.framework import ParticleFilter, _wrap
+from stsoslam_offline.filters.framework import ParticleFilter, _wrap, gauss_loglik
 from stsoslam_offline.filters.sigma_points import inv2, psd_sqrt3, sym
 from stsoslam_offline.types import ControlInput
 
@@ -46,7 +46,7 @@ class FastSLAM2(ParticleFilter):
         Hm = model.jac_landmark(xbar, mu)
         return zh, Hx @ P @ _T(Hx, -1, -2), Hm @ Sig @ _T(Hm, -1, -2)
 
-    def _proposal_update(self, xbar, P, mu, Sig, z, R, model):
+    def _proposal_update(self, xbar, P, mu, Sig, z, R, R_sqrt, model):
         zh = model.h(xbar, mu)
         Hx = model.jac_pose(xbar, mu)
         Hm = model.jac_landmark(xbar, mu)
@@ -61,7 +61,7 @@ class FastSLAM2(ParticleFilter):
         x[..., 2] = _wrap(x[..., 2])
         IKH = np.eye(3) - K @ Hx
         P_new = IKH @ P @ _T(IKH, -1, -2) + K @ Rm @ _T(K, -1, -2)          # eq. 29 (Joseph form)
-        return x, sym(P_new), zh, S
+        return x, sym(P_new), gauss_loglik(nu, Sinv, S)
 
     def _sample(self, xbar, P, rng):
         xi = rng.standard_normal(xbar.shape)
@@ -69,7 +69,7 @@ class FastSLAM2(ParticleFilter):
         x[..., 2] = _wrap(x[..., 2])
         return x
 
-    def _landmark_update(self, pose, mu, Sig, z, R, model):
+    def _landmark_update(self, pose, mu, Sig, z, R, R_sqrt, model):
         zh = model.h(pose, mu)
         Hm = model.jac_landmark(pose, mu)
         SHt = Sig @ _T(Hm, -1, -2)
@@ -81,7 +81,7 @@ class FastSLAM2(ParticleFilter):
         mu_new = model.wrap_landmark(mu + np.einsum('...ij,...j->...i', K, nu))
         IKH = np.eye(2) - K @ Hm
         Sig_new = IKH @ Sig @ _T(IKH, -1, -2) + K @ R @ _T(K, -1, -2)
-        return mu_new, sym(Sig_new), zh, S
+        return mu_new, sym(Sig_new), gauss_loglik(nu, Sinv, S)
 
     def _landmark_init(self, pose, z, R, model):
         Gz = model.jac_g_z(pose, z, normalise=False)

@@ -78,9 +78,12 @@ class ParticleFilter(abc.ABC):
 
     - ``_predict(poses (P,3), U (P,3,3), u, rng) -> (poses, U)``
     - ``_innovation(xbar, U, mu, Sigma, model) -> (z_hat, Pzz_x, Pzz_m)``
-    - ``_proposal_update(xbar, U, mu, Sigma, z, R, model) -> (xbar, U, z_hat, S)``
+    - ``_proposal_update(xbar, U, mu, Sigma, z, R, R_sqrt, model) -> (xbar, U, log_lik)``
     - ``_sample(xbar, U, rng) -> poses``
-    - ``_landmark_update(pose, mu, Sigma, z, R, model) -> (mu, Sigma, z_hat, S)``
+    - ``_landmark_update(pose, mu, Sigma, z, R, R_sqrt, model) -> (mu, Sigma, log_lik)``
+
+    ``log_lik`` is log N(wrap(z − ẑ); 0, S) with S the innovation covariance of the update
+    (eq. 36, evaluated before the update).
     - ``_landmark_init(pose, z, R, model) -> (mu, Sigma)``
     """
 
@@ -116,9 +119,22 @@ class ParticleFilter(abc.ABC):
 
     def estimate(self, state: FilterState) -> F64:
         """(3,) weighted mean pose; circular mean for θ."""
-        w = np.exp(state.log_weights)
-        x, y, c, s = w @ _pose_trig(state.poses)
+        x, y, c, s = self._weights(state.log_weights) @ _pose_trig(state.poses)
         return np.array([x, y, math.atan2(s, c)])
+
+    def _weights(self, log_w: F64) -> F64:
+        """exp(log_w), cached for the array object (states between observations share it)."""
+        c = self.__dict__.get('_w_cache')
+        if c is None or c[0] is not log_w:
+            w = np.exp(log_w)
+            c = (log_w, w, float(1.0 / np.dot(w, w)))
+            self._w_cache = c
+        return c[1]
+
+    def _ess(self, log_w: F64) -> float:
+        """N_eff of normalised log weights (cached like ``_weights``)."""
+        self._weights(log_w)
+        return self._w_cache[2]
 
     def materialise(self, state: FilterState) -> FilterState:
         """The state with any deferred prediction formed (this filter defers none: unchanged)."""
@@ -136,7 +152,7 @@ class ParticleFilter(abc.ABC):
             covs = U @ np.swapaxes(U, -1, -2) if self.sqrt_form else U
             new = FilterState(xbar, covs, state.log_weights, state.landmarks, state.step + 1,
                               state.stf_v, U if self.sqrt_form else None)
-            return new, StepInfo(effective_sample_size(state.log_weights), False, 0, 0, 0, 1.0, None)
+            return new, StepInfo(self._ess(state.log_weights), False, 0, 0, 0, 1.0, None)
         return self._observe(state, xbar, U, obs, rng)
 
     # ------------------------------------------------------------------ observation step
@@ -151,6 +167,7 @@ class ParticleFilter(abc.ABC):
                 raise FilterError(f'observations of kind {LandmarkKind(int(k)).name} at t={obs.stamp:.3f} s '
                                   f'but the filter has no observation model for them')
         lm = mutable_copy(ensure_free(state.landmarks, M))
+        R_sqrt = chol2(obs.R)                                               # (M, 2, 2), once per step
         ar = np.arange(P)
         log_w = state.log_weights.copy()
 
@@ -184,11 +201,15 @@ class ParticleFilter(abc.ABC):
                     continue
                 model = self.models[LandmarkKind(int(obs.kind[j]))]
                 mu, Sig = self._gather(lm, slot[:, j], mask, xbar, obs.z[j], model)
-                xn, Un, zh, S = self._proposal_update(xbar, U, mu, Sig, obs.z[j], obs.R[j], model)
-                ll = self._log_lik(obs.z[j], zh, S, model)                # eq. 36, before the update
-                xbar = np.where(mask[:, None], xn, xbar)
-                U = np.where(mask[:, None, None], Un, U)
-                log_w += np.where(mask, ll, 0.0)
+                xn, Un, ll = self._proposal_update(xbar, U, mu, Sig, obs.z[j], obs.R[j], R_sqrt[j],
+                                                   model)                   # ll: eq. 36, before the update
+                if mask.all():
+                    xbar, U = xn, Un
+                    log_w += ll
+                else:
+                    xbar = np.where(mask[:, None], xn, xbar)
+                    U = np.where(mask[:, None, None], Un, U)
+                    log_w += np.where(mask, ll, 0.0)
 
         # ---- sample the pose; its uncertainty becomes zero (§4 steps 1, 4)
         poses = self._sample(xbar, U, rng)
@@ -207,10 +228,9 @@ class ParticleFilter(abc.ABC):
                 stand_in = model.g(poses[:, None, :], obs.z[J][None], normalise=False)
                 mu = np.where(m_has[..., None], mu, stand_in)
                 Sig = np.where(m_has[..., None, None], Sig, np.eye(2))
-                mu_n, Sig_n, zh, S = self._landmark_update(poses[:, None, :], mu, Sig, obs.z[J][None],
-                                                           obs.R[J][None], model)
+                mu_n, Sig_n, ll = self._landmark_update(poses[:, None, :], mu, Sig, obs.z[J][None],
+                                                        obs.R[J][None], R_sqrt[J][None], model)
                 if not self.uses_proposal:
-                    ll = self._log_lik(obs.z[J][None], zh, S, model)
                     log_w += np.where(confirmed[:, J], ll, 0.0).sum(axis=1)
                 pp, jj = np.nonzero(m_has)
                 lm.means[pp, sl[pp, jj]] = mu_n[pp, jj]
@@ -296,18 +316,6 @@ class ParticleFilter(abc.ABC):
             mu = np.where(mask[:, None], mu, model.g(xbar, z[None], normalise=False))
             Sig = np.where(mask[:, None, None], Sig, np.eye(2))
         return mu, Sig
-
-    @staticmethod
-    def _log_lik(z: F64, zh: F64, S: F64, model) -> F64:
-        """log N(wrap(z − ẑ); 0, S) (eq. 36), closed-form 2×2."""
-        nu = z - zh
-        nu[..., 1] = _wrap(nu[..., 1])
-        det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
-        # νᵀ S⁻¹ ν with the 2×2 adjugate
-        q = (S[..., 1, 1] * nu[..., 0] ** 2 - (S[..., 0, 1] + S[..., 1, 0]) * nu[..., 0] * nu[..., 1]
-             + S[..., 0, 0] * nu[..., 1] ** 2) / det
-        with np.errstate(invalid='ignore', divide='ignore'):
-            return -0.5 * q - _LOG_2PI - 0.5 * np.log(det)
 
     @staticmethod
     def _segment_coords(poses: F64, endpoints: F64, lines: F64) -> F64:
@@ -423,22 +431,30 @@ class ParticleFilter(abc.ABC):
         """Predicted observation ẑ and its covariance parts (P_zzˣ from the pose, P_zzᵐ from the landmark)."""
 
     @abc.abstractmethod
-    def _proposal_update(self, xbar: F64, U: F64, mu: F64, Sig: F64, z: F64, R: F64, model
-                         ) -> tuple[F64, F64, F64, F64]:
-        """Condition the pose proposal on one observation: (x̄⁺, U⁺, ẑ, S)."""
+    def _proposal_update(self, xbar: F64, U: F64, mu: F64, Sig: F64, z: F64, R: F64, R_sqrt: F64,
+                         model) -> tuple[F64, F64, F64]:
+        """Condition the pose proposal on one observation: (x̄⁺, U⁺, log-likelihood before it)."""
 
     @abc.abstractmethod
     def _sample(self, xbar: F64, U: F64, rng: np.random.Generator) -> F64:
         """Draw each particle's pose from its proposal."""
 
     @abc.abstractmethod
-    def _landmark_update(self, pose: F64, mu: F64, Sig: F64, z: F64, R: F64, model
-                         ) -> tuple[F64, F64, F64, F64]:
-        """Landmark posterior given the (fixed) pose: (μ⁺, Σ⁺, ẑ, S)."""
+    def _landmark_update(self, pose: F64, mu: F64, Sig: F64, z: F64, R: F64, R_sqrt: F64, model
+                         ) -> tuple[F64, F64, F64]:
+        """Landmark posterior given the (fixed) pose: (μ⁺, Σ⁺, log-likelihood before it)."""
 
     @abc.abstractmethod
     def _landmark_init(self, pose: F64, z: F64, R: F64, model) -> tuple[F64, F64]:
         """A new landmark's mean and covariance from the inverse model."""
+
+
+def gauss_loglik(nu: F64, Sinv: F64, S: F64) -> F64:
+    """log N(ν; 0, S) for (..., 2) innovations, given S⁻¹ (closed form) and S (eq. 36)."""
+    q = np.einsum('...i,...ij,...j->...', nu, Sinv, nu)
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+    with np.errstate(invalid='ignore', divide='ignore'):
+        return -0.5 * q - _LOG_2PI - 0.5 * np.log(det)
 
 
 def _trace2(C: F64) -> F64:
@@ -486,12 +502,12 @@ class SigmaPointParticleFilter(ParticleFilter):
             new = FilterState(poses, self._nan_covs(state.num_particles), state.log_weights,
                               state.landmarks, state.step + 1, state.stf_v, state.pose_sqrt,
                               pending, base)
-            return new, StepInfo(effective_sample_size(state.log_weights), False, 0, 0, 0, 1.0, None)
+            return new, StepInfo(self._ess(state.log_weights), False, 0, 0, 0, 1.0, None)
         xbar, S = self._predict_composed(state, pending)
         if obs.count == 0:
             new = FilterState(xbar, S @ np.swapaxes(S, -1, -2), state.log_weights, state.landmarks,
                               state.step + 1, state.stf_v, S)
-            return new, StepInfo(effective_sample_size(state.log_weights), False, 0, 0, 0, 1.0, None)
+            return new, StepInfo(self._ess(state.log_weights), False, 0, 0, 0, 1.0, None)
         return self._observe(state, xbar, S, obs, rng)
 
     def materialise(self, state: FilterState) -> FilterState:
@@ -585,17 +601,17 @@ class SigmaPointParticleFilter(ParticleFilter):
         Pzm = factor_cov(Z1[..., 3:], None if Z2 is None else Z2[..., 3:])
         return zh, Pzx, Pzm
 
-    def _proposal_update(self, xbar, S, mu, Sig, z, R, model):
+    def _proposal_update(self, xbar, S, mu, Sig, z, R, R_sqrt, model):
         """Eqs. 26–29 in square-root form (sigma_points.sr_measurement_update)."""
         zh, Z1, Z2 = self._joint_moments(xbar, S, mu, Sig, model)
-        K, Szz, _, S_new = sr_measurement_update(
+        K, Szz, Sinv, S_new = sr_measurement_update(
             S, Z1[..., :3], Z1[..., 3:], None if Z2 is None else Z2[..., :3],
-            None if Z2 is None else Z2[..., 3:], chol2(R))
+            None if Z2 is None else Z2[..., 3:], R_sqrt)
         nu = z - zh
         nu[..., 1] = _wrap(nu[..., 1])
         x_new = xbar + np.einsum('...ij,...j->...i', K, nu)                # eq. 28
         x_new[..., 2] = _wrap(x_new[..., 2])
-        return x_new, S_new, zh, Szz
+        return x_new, S_new, gauss_loglik(nu, Sinv, Szz)
 
     def _sample(self, xbar, S, rng):
         """x = x̄ + S̄ ξ, ξ ~ N(0, I) (§4 step 4)."""
@@ -604,18 +620,17 @@ class SigmaPointParticleFilter(ParticleFilter):
         x[..., 2] = _wrap(x[..., 2])
         return x
 
-    def _landmark_update(self, pose, mu, Sig, z, R, model):
+    def _landmark_update(self, pose, mu, Sig, z, R, R_sqrt, model):
         """Eqs. 30–35: landmark-only set (N = 2, 5 points) with the pose fixed, square-root form."""
         Sm = chol2(Sig)
         Xm = sigma_points(mu, Sm, self.h)                                   # (..., 5, 2)
         Z = model.h(pose[..., None, :], Xm)
         zh, Z1, Z2 = dd_moments(Z, self.h, self.order, model.z_angle)
-        K, Szz, _, Sm_new = sr_measurement_update(Sm, Z1, None, Z2, None,
-                                                  chol2(np.broadcast_to(R, Sig.shape)))
+        K, Szz, Sinv, Sm_new = sr_measurement_update(Sm, Z1, None, Z2, None, R_sqrt)
         nu = z - zh
         nu[..., 1] = _wrap(nu[..., 1])
         mu_new = model.wrap_landmark(mu + np.einsum('...ij,...j->...i', K, nu))
-        return mu_new, Sm_new @ np.swapaxes(Sm_new, -1, -2), zh, Szz
+        return mu_new, Sm_new @ np.swapaxes(Sm_new, -1, -2), gauss_loglik(nu, Sinv, Szz)
 
     def _landmark_init(self, pose, z, R, model):
         """μ = g(x, z); Σ = DD covariance of g(x, z + v), v ~ N(0, R) (N = 2, 5 points)."""
