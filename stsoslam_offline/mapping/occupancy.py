@@ -243,7 +243,7 @@ class OccupancyBuilder:
 
         order = np.argsort(-n_samp, kind='stable')                     # longest rays first
         n_sorted = n_samp[order]
-        miss_parts: list[NDArray[np.int64]] = []
+        miss_parts: list[NDArray[np.int32]] = []
         a, nb = 0, order.shape[0]
         while a < nb and n_sorted[a] > 0:
             w = int(n_sorted[a])
@@ -254,9 +254,9 @@ class OccupancyBuilder:
             px += sx0[idx, None]                                        # (n, w) cells
             py = dy32[idx, None] * k
             py += sy0[idx, None]
-            lin = py.astype(np.int64)
-            lin *= bw
-            lin += px.astype(np.int64)
+            lin = py.astype(np.int32)                                   # size < 2**31 checked
+            lin *= np.int32(bw)
+            lin += px.astype(np.int32)
             keep = k < n_sorted[a:b, None]
             miss_parts.append(lin[keep])
             a = b
