@@ -338,7 +338,8 @@ def write_log(path: Path, fmt: str, records: list, options: dict | None = None) 
             w.write(r)
 
 
-def _readme(log: SimulatedLog, files: dict[str, str], duration_s: float | None) -> str:
+def _readme(log: SimulatedLog, files: dict[str, str], duration_s: float | None,
+            sample: bool = False) -> str:
     w = log.world
     lines = [f'Simulated {w.name} world (stsoslam_offline.simulation.floorplan_world), seed {log.seed}.',
              '', w.description, '',
@@ -359,6 +360,8 @@ def _readme(log: SimulatedLog, files: dict[str, str], duration_s: float | None) 
     lines += ['', f'regenerate: stsoslam-offline simulate --world {w.name} --seed {log.seed} -o DIR'
               + ('' if duration_s is None else f' --duration {duration_s:g}')
               + ' (file names there: <world>.<ext>, floorplan.geojson, groundtruth.tum)']
+    if sample:
+        lines.append('the bundled samples: python -m stsoslam_offline.simulation.samples')
     return '\n'.join(lines) + '\n'
 
 
@@ -412,7 +415,7 @@ def simulate_world(world: str, seed: int, out_dir: str | os.PathLike,
     files['groundtruth'] = str(gt)
     rd = out / f'{prefix}README.txt'
     files['readme'] = str(rd)
-    _atomic_text(rd, _readme(log, files, duration_s))
+    _atomic_text(rd, _readme(log, files, duration_s, sample=bool(prefix)))
     return {**files, 'scans': len(log.scans), 'odometry': len(log.odometry),
             'duration_s': round(float(log.truth.stamps[-1] - log.truth.stamps[0]), 3),
             'path_length_m': round(log.path_length_m, 2), 'seed': seed, 'world': w.name}
