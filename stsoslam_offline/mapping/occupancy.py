@@ -53,6 +53,7 @@ F64 = NDArray[np.float64]
 _FLUSH_BEAMS = 50_000          # beams buffered before the grid is updated (~280 Intel scans)
 _BLOCK_SAMPLES = 131_072       # padded samples per vectorised block (keeps arrays in cache)
 _GROW_MARGIN_M = 10.0          # extra room added on each side when the grid must grow
+_MAX_CELLS = 300_000_000       # ~1.5 GB of grid: beyond it a pose is surely wild, not a mine
 
 OCCUPIED, FREE, UNKNOWN = 1, 0, -1
 
@@ -87,7 +88,6 @@ class OccupancyBuilder:
         self._obs: NDArray[np.bool_] | None = None         # (H, W) observed
         self._i0 = 0                                       # world cell index of column 0
         self._j0 = 0                                       # world cell index of row 0
-        # buffered beams (world frame): origin x, y; direction angle; free length; hit range
         self._buf: list[tuple] = []      # per scan: origin x, y, angle_min (world), increment,
         self._buf_beams = 0              #   range_min, range_max, ranges (N,)
 
@@ -117,7 +117,6 @@ class OccupancyBuilder:
     def add_many(self, scans: Iterable[Scan], robot_poses: ArrayLike) -> None:
         """``add`` for each (scan, pose) pair; ``robot_poses`` is (T, 3) with one pose per scan."""
         poses = np.asarray(robot_poses, dtype=float)
-        n = 0
         for n, scan in enumerate(scans):
             if n >= poses.shape[0]:
                 raise StsoslamError(f'{scan.source}: occupancy: more scans than poses '
@@ -148,12 +147,20 @@ class OccupancyBuilder:
         return OccupancyGrid(lo.astype(np.float64), self.res, origin, obs.copy())
 
     # ------------------------------------------------------------------ internals
+    def _check_size(self, h: int, w: int) -> None:
+        if h * w > _MAX_CELLS:
+            raise StsoslamError(
+                f'occupancy: the map would span {w * self.res:.0f} m x {h * self.res:.0f} m at '
+                f'{self.res} m per cell (more than {_MAX_CELLS:,} cells); a robot pose is '
+                'probably far off the rest (check the trajectory), or raise map.resolution_m')
+
     def _ensure(self, i_lo: int, j_lo: int, i_hi: int, j_hi: int) -> None:
         """Grow the grid so world cells [i_lo, i_hi) × [j_lo, j_hi) are inside it."""
         if self._lo is None:
             m = int(np.ceil(_GROW_MARGIN_M / self.res))
             self._i0, self._j0 = i_lo - m, j_lo - m
             shape = (j_hi - j_lo + 2 * m, i_hi - i_lo + 2 * m)
+            self._check_size(*shape)
             self._lo = np.zeros(shape, np.float32)
             self._obs = np.zeros(shape, bool)
             return
@@ -166,6 +173,7 @@ class OccupancyBuilder:
         nj0 = min(self._j0, j_lo - m - (H // 2 if j_lo < self._j0 else 0))
         ni1 = max(self._i0 + W, i_hi + m + (W // 2 if i_hi > self._i0 + W else 0))
         nj1 = max(self._j0 + H, j_hi + m + (H // 2 if j_hi > self._j0 + H else 0))
+        self._check_size(nj1 - nj0, ni1 - ni0)
         lo = np.zeros((nj1 - nj0, ni1 - ni0), np.float32)
         obs = np.zeros(lo.shape, bool)
         dr, dc = self._j0 - nj0, self._i0 - ni0

@@ -190,3 +190,20 @@ def test_noreturn_beams_can_be_ignored():
     rows, cols = np.nonzero(g.log_odds < 0)
     xc, yc = g.origin[0] + (cols + 0.5) * 0.1, g.origin[1] + (rows + 0.5) * 0.1
     assert np.hypot(xc, yc).max() < 1.1        # only the 1 m hit beam's ray, no 8 m clearing
+
+
+def test_wild_pose_is_a_clear_error_not_a_memory_blowup():
+    b = OccupancyBuilder(MapConfig(resolution_m=0.05))
+    b.add(room_scan((0.0, 0.0, 0.0), n=90), [0.0, 0.0, 0.0])
+    b.grid()
+    b.add(room_scan((0.0, 0.0, 0.0), n=90), [2.0e5, 0.0, 0.0])        # 200 km away
+    with pytest.raises(StsoslamError, match=r'map would span .* robot pose is probably far off'):
+        b.grid()
+
+
+def test_wild_pose_in_first_batch_is_a_clear_error():
+    b = OccupancyBuilder(MapConfig(resolution_m=0.05))
+    b.add(room_scan((0.0, 0.0, 0.0), n=90), [0.0, 0.0, 0.0])
+    b.add(room_scan((0.0, 0.0, 0.0), n=90), [0.0, -3.0e5, 0.0])
+    with pytest.raises(StsoslamError, match=r'map would span'):
+        b.grid()
