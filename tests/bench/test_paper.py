@@ -149,3 +149,17 @@ def test_quick_paper_bench_with_the_real_filters(tmp_path):
     _, rows = _read(tmp_path / 'runs.csv')
     assert all(r['failed'] == '' for r in rows)
     assert all(0.0 < float(r['rmse_m']) < 10.0 for r in rows)
+
+
+@needs_filters
+def test_task_cache_resumes_without_rerunning(tmp_path):
+    from stsoslam_offline.bench.paper import Task, run_tasks
+    world = generated_world(0)
+    tasks = [Task(world, paper_config(max_steps=200), i, 'fastslam1', 5, key=('fastslam1', i)) for i in range(2)]
+    lines: list[str] = []
+    first, _ = run_tasks(tasks, jobs=1, progress=lines.append, cache_dir=tmp_path)
+    assert len(lines) == 2 and len(list(tmp_path.glob('*.pkl'))) == 2
+    lines.clear()
+    again, _ = run_tasks(tasks, jobs=1, progress=lines.append, cache_dir=tmp_path)
+    assert lines == []
+    assert [again[k].rmse_m for k in sorted(again)] == [first[k].rmse_m for k in sorted(first)]
