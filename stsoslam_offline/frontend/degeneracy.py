@@ -17,8 +17,9 @@ scan alone could give along it. A scan is *degenerate* when sigma_weak exceeds
 ``FrontendConfig.degeneracy_max_sigma_m`` (default 0.5 m): e.g. two tunnel walls 1 deg off
 parallel with sigma_rho = 2 cm give sigma_along ~ 1.6 m -> degenerate; a single corner
 (sigma ~ 3 cm) or a cross wall makes it well constrained. When a travel direction is given,
-``sigma_along_travel_m`` (marginal std along it) decides instead, so that a corridor only seen
-side-on while turning on the spot is not flagged.
+``sigma_along_travel_m`` (marginal std along it, with a weak 10 m prior on each axis so that
+it stays finite: an unconstrained travel direction reads ~10 m) decides instead, so that a
+corridor only seen side-on while turning on the spot is not flagged.
 """
 from __future__ import annotations
 
@@ -30,6 +31,8 @@ from numpy.typing import ArrayLike, NDArray
 from stsoslam_offline.types import LandmarkKind, LandmarkObservations
 
 F64 = NDArray[np.float64]
+
+_PRIOR_SIGMA_M = 10.0    # regulariser of the travel-direction marginal (see below)
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,9 +108,10 @@ def degenerate_directions(obs: LandmarkObservations, travel_direction: ArrayLike
         if nu > 0:
             u = u / nu
             proj = (v.T @ u) ** 2                   # (2,) weights on the eigen-directions
-            with np.errstate(divide='ignore', invalid='ignore'):
-                var = np.where(proj > 1e-12, proj / np.where(w > 1e-12, w, 0.0), 0.0)
-            sigma_travel = float(np.sqrt(var.sum())) if np.all(np.isfinite(var)) else float('inf')
+            # Regularised by a 10 m prior: without it, the slight non-parallelism of two fitted
+            # corridor walls couples the free axis into the marginal of the constrained one.
+            var = proj / (w + 1.0 / _PRIOR_SIGMA_M ** 2)
+            sigma_travel = float(np.sqrt(var.sum()))
     decisive = sigma_travel if sigma_travel is not None else sigma_weak
     return DegeneracyInfo(degenerate=bool(decisive > max_sigma_m), info_xy=Ixy, eigenvalues=w,
                           weak_direction=v[:, 0].copy(), sigma_weak_m=sigma_weak,

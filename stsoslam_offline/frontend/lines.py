@@ -9,9 +9,10 @@ round handling every segment of the scan at once):
    between the two beams, lambda the worst incidence angle accepted on a wall). A run of
    invalid beams (no return, beyond ``max_range_m``) is always a breakpoint.
 2. Split — iterative end-point fit: a segment is cut at its point farthest from the chord
-   through its end points while that distance exceeds the threshold.
+   through its end points while that distance exceeds max(split_threshold_m, 4 sigma_r).
 3. Merge — adjacent pieces of one breakpoint run are joined while their joint total-least-
-   squares fit keeps every point within the threshold.
+   squares fit keeps every point within max(that threshold, 5 sigma_r); the cut between
+   pieces that still touch is then moved to where the points change line.
 4. Fit — total least squares in Hessian normal form ``x cos(alpha) + y sin(alpha) = rho``
    (rho >= 0), with the closed-form first-order covariance of (rho, alpha) from per-point
    noise perpendicular to the line (Pfister, Roumeliotis & Burdick, "Weighted line fitting
@@ -130,7 +131,7 @@ def _first_per_segment(mask: NDArray[np.bool_], seg: I64) -> I64:
 
 
 def _split(x: F64, y: F64, starts: I64, ends: I64, thr: float, min_pts: int) -> tuple[I64, I64]:
-    """Iterative end-point fit over all segments at once; drops pieces shorter than ``min_pts``."""
+    """Iterative end-point fit over all segments at once; pieces under ``min_pts`` are not cut."""
     keep_s: list[I64] = []
     keep_e: list[I64] = []
     s, e = starts, ends
@@ -163,7 +164,11 @@ def _split(x: F64, y: F64, starts: I64, ends: I64, thr: float, min_pts: int) -> 
         sc, ec, kc = s[cut], e[cut], k[cut]
         ns = np.stack((sc, kc), 1).ravel()
         ne = np.stack((kc, ec), 1).ravel()
+        # Pieces too short to be a line are not split further but kept: the merge step may
+        # give their points back to a neighbouring wall (e.g. the last points before a corner).
         big = (ne - ns) >= min_pts
+        keep_s.append(ns[~big])
+        keep_e.append(ne[~big])
         s, e = ns[big], ne[big]
     s = np.concatenate(keep_s)
     e = np.concatenate(keep_e)
@@ -385,10 +390,11 @@ def _lines_flat(scans: Sequence[Scan], cfg: FrontendConfig):
     if run_s.shape[0] == 0:
         return None
     run_id = np.concatenate(([0], np.cumsum(bp)))          # (K,) breakpoint run of each return
-    # A threshold below the noise would cut every wall into pieces: never under 3 sigma_r.
-    thr = max(cfg.split_threshold_m, 3.0 * cfg.range_sigma_m)
+    # A threshold near the noise would cut every wall into pieces (the largest of 100 Gaussian
+    # residuals is ~3 sigma): split above 4 sigma_r, merge while every residual is under 5 sigma_r.
+    thr = max(cfg.split_threshold_m, 4.0 * cfg.range_sigma_m)
     s, e = _split(x, y, run_s, run_e, thr, min_pts)
-    s, e = _merge(x, y, run_id, s, e, thr)
+    s, e = _merge(x, y, run_id, s, e, max(thr, 5.0 * cfg.range_sigma_m))
     fit = _fit(x, y, ang, s, e, cfg.range_sigma_m)
     if _refine_boundaries(x, y, run_id, s, e, fit):
         fit = _fit(x, y, ang, s, e, cfg.range_sigma_m)
