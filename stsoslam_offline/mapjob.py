@@ -189,7 +189,6 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
               relations, groundtruth, floorplan) -> dict:
     from stsoslam_offline.evaluation.trajectory import write_tum
     from stsoslam_offline.mapping.exports import write_map_products
-    from stsoslam_offline.mapping.occupancy import OccupancyBuilder
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -205,25 +204,7 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     # Second pass over the log for the occupancy grid and the point cloud: streaming keeps
     # memory flat (no scan is kept from the first pass).
     t0 = time.perf_counter()
-    builder = OccupancyBuilder(cfg.map)
-    poses = result.best_trajectory.poses
-    cloud_cap = 2_000_000
-    cloud: list[np.ndarray] = []
-    n_cloud = 0
-    from stsoslam_offline import geometry
-    for i, (scan, _pose) in enumerate(_pairs(log_path, cfg)):
-        if should_stop is not None and should_stop():
-            from stsoslam_offline.errors import Interrupted
-            raise Interrupted('interrupted while rendering the map')
-        if i >= len(poses):
-            break
-        builder.add(scan, poses[i])
-        if n_cloud < cloud_cap:
-            pts = geometry.transform_points(poses[i], scan.points('robot'))
-            cloud.append(pts)
-            n_cloud += len(pts)
-    grid = builder.grid()
-    scan_points = np.concatenate(cloud) if cloud else np.zeros((0, 2))
+    grid, scan_points = render_grid(log_path, cfg, result.best_trajectory.poses, should_stop)
     timings['render_s'] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -260,11 +241,38 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         write_check_outputs(work, report)
         summary['distance_checks'] = report.to_dict() if hasattr(report, 'to_dict') else report
     timings['export_s'] = time.perf_counter() - t0
-    _write_report(work, summary, result)
+    write_run_report(work, summary, result)
     return summary
 
 
-def _write_report(work: Path, summary: dict, result) -> None:
+def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
+                should_stop: Callable[[], bool] | None = None,
+                cloud_cap: int = 2_000_000) -> tuple:
+    """Stream the log again: the occupancy grid along ``poses`` (one per scan) and the
+    scan points in the map frame (at most ``cloud_cap``) for ``cloud.ply``."""
+    from stsoslam_offline import geometry
+    from stsoslam_offline.errors import Interrupted
+    from stsoslam_offline.mapping.occupancy import OccupancyBuilder
+
+    builder = OccupancyBuilder(cfg.map)
+    cloud: list[np.ndarray] = []
+    n_cloud = 0
+    for i, (scan, _pose) in enumerate(_pairs(log_path, cfg)):
+        if should_stop is not None and should_stop():
+            raise Interrupted('interrupted while rendering the map')
+        if i >= len(poses):
+            break
+        builder.add(scan, poses[i])
+        if n_cloud < cloud_cap:
+            pts = geometry.transform_points(poses[i], scan.points('robot'))
+            cloud.append(pts)
+            n_cloud += len(pts)
+    points = np.concatenate(cloud)[:cloud_cap] if cloud else np.zeros((0, 2))
+    return builder.grid(), points
+
+
+def write_run_report(work: Path, summary: dict, result) -> None:
+    """``uncertainty.png`` and ``report.html`` / ``report.md`` for a run folder."""
     from stsoslam_offline.plotting import plot_uncertainty
     from stsoslam_offline.report import write_report
 
