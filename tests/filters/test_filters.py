@@ -160,3 +160,41 @@ def test_errors():
                                     np.full((1, 2, 2), np.nan))
     with pytest.raises(FilterError, match='LINE'):
         f.step(state, ControlInput(np.array([1.0, 0.0]), 0.1), line_obs, np.random.default_rng(0))
+
+
+def test_clutter_landmark_stays_tentative_and_is_pruned():
+    run = tw.point_world(seed=8, known=False, T=200)
+    # one clutter sighting at step 40, 6 m ahead: nothing is there afterwards
+    u, obs = run.steps[39]
+    clutter = np.array([[6.0, 0.05]])
+    z = np.vstack((obs.z, clutter))
+    run.steps[39] = (u, LandmarkObservations.points(obs.stamp, z, np.tile(obs.R[:1], (z.shape[0], 1, 1))))
+    f = make_filter(FilterConfig(algorithm='stsoslam', association=Association.UNKNOWN,
+                                 gate_reject=9.0, gate_augment=30.0, landmark_min_seen=2,
+                                 landmark_prune_missed=3, sensor_max_range_m=15.0,
+                                 sensor_fov_deg=180.0), tw.car())
+    rng = np.random.default_rng(0)
+    state = f.initial_state(8, run.truth[0])
+    for k, (u, o) in enumerate(run.steps):
+        state, info = f.step(state, u, o, rng)
+        if k == 39:
+            pose = run.truth[40]
+            world = pose[:2] + 6.0 * np.array([np.cos(pose[2] + 0.05), np.sin(pose[2] + 0.05)])
+            lm = state.landmarks
+            near = lm.active & (np.linalg.norm(lm.means - world, axis=-1) < 1.5)
+            assert near.any(axis=1).all()                      # created in every particle ...
+            assert np.all(lm.seen[near] == 1)                  # ... as tentative
+    lm = state.landmarks
+    near = lm.active & (np.linalg.norm(lm.means - world, axis=-1) < 1.5)
+    assert not near.any()                                     # pruned after repeated misses
+    assert len(best_particle_landmarks(state)) <= len(run.landmarks)
+
+
+def test_fastslam1_weights_come_from_the_map():
+    run = tw.point_world(seed=9, T=120)
+    f = _filter('fastslam1')
+    _, state, infos = tw.run_filter(f, run, P=30, seed=1)
+    obs_infos = [i for i in infos if i.num_observations]
+    assert any(i.ess < 30 - 1e-6 for i in obs_infos)          # observations change the weights
+    assert all(i.fading_mean == 1.0 for i in obs_infos)
+    assert np.allclose(state.pose_covs, 0)
