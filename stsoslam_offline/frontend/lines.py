@@ -245,7 +245,9 @@ def _refine_boundaries(x: F64, y: F64, run_id: I64, s: I64, e: I64, fit: dict, h
     the first point of the next wall; each point within ``half`` of the cut goes to the piece
     whose fitted line it is closer to. Returns whether any cut moved.
     """
-    adj = np.flatnonzero((e[:-1] == s[1:]) & (run_id[s[:-1]] == run_id[s[1:]]))
+    lens = e - s
+    adj = np.flatnonzero((e[:-1] == s[1:]) & (run_id[s[:-1]] == run_id[s[1:]])
+                         & (lens[:-1] >= 2 * half) & (lens[1:] >= 2 * half))
     if adj.size == 0:
         return False
     ra, aa = fit['rho'][adj], fit['alpha'][adj]
