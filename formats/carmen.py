@@ -371,8 +371,17 @@ class CarmenReader(ReaderBase):
         self.ignored = {}
         self.bytes_read = 0
         orderer = TimeOrderer(self.reorder_window_s, self.skips)
-        yield from ordered(self._raw_records(), orderer)
+        n = 0
+        for rec in ordered(self._raw_records(), orderer):
+            n += 1
+            yield rec
         self.reordered = orderer.reordered
+        if n == 0 and not self.params and not self.ignored:
+            what = 'the file is empty' if self.bytes_read == 0 else 'no CARMEN record found'
+            err = FormatError(f'{self.path}:{max(self.lines_read, 1)}: {what} (no ODOM, FLASER, RLASER, '
+                              'ROBOTLASER1 or PARAM lines)', path=str(self.path), line=max(self.lines_read, 1))
+            if not self.lenient or self.skips.total == 0:
+                raise err
 
     def metadata(self) -> LogMetadata:
         meta = self._base_metadata()

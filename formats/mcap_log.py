@@ -73,8 +73,9 @@ class McapReader(ReaderBase):
             try:
                 self.summary = self._reader.get_summary()
             except Exception as err:    # library boundary: truncated / corrupt summary
-                raise _err(self.path, 'the summary section is unreadable (truncated or corrupt file)',
-                           err) from err
+                size = self.path.stat().st_size
+                raise _err(self.path, f'the summary section is unreadable ({size} bytes; truncated or '
+                           'corrupt file?)', err) from err
             if self.summary is not None:
                 chans = self.summary.channels
                 schemas = self.summary.schemas

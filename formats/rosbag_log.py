@@ -80,7 +80,8 @@ class RosbagReader(ReaderBase):
             reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
             reader.open()
         except Exception as err:    # library boundary: ReaderError, OSError, struct errors, ...
-            raise _err(self.path, 'cannot open the bag', err) from err
+            size = path_size(self.path)
+            raise _err(self.path, f'cannot open the bag ({size} bytes; truncated or damaged?)', err) from err
         self._reader = reader
         self.topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
         try:
