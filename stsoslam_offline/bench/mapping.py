@@ -80,7 +80,8 @@ def _render_row(name: str, scans, poses, read_s: float, res: float, k: int) -> d
             'resolution_m': res, 'every_k': k, 'scans_rendered': b.scans_used,
             'cells': int(grid.log_odds.size), 'grid_mb': round(grid.log_odds.nbytes / 1e6, 1),
             'read_s': round(read_s, 2), 'render_wall_s': round(wall, 2),
-            'render_cpu_s': round(cpu, 2), 'us_per_beam': round(1e6 * wall / max(b.beams_used, 1), 3)}
+            'render_cpu_s': round(cpu, 2),
+            'cpu_us_per_beam': round(1e6 * cpu / max(b.beams_used, 1), 3)}
 
 
 def _csv_text(columns: list[str], rows: list[dict]) -> str:
@@ -102,6 +103,7 @@ def run_mapping_bench(out_dir: Path, data_dir: Path, *, resolutions=(0.05, 0.1),
     out_dir.mkdir(parents=True, exist_ok=True)
     intel = Path(data_dir) / 'intel-lab'
     render_rows = []
+    load = os.getloadavg()[0] if hasattr(os, 'getloadavg') else float('nan')
     (scans, poses), read_s, _ = _timed(lambda: load_scans_with_odometry(intel / 'intel.orig.bag'))
     for res in resolutions:
         for k in every_k:
@@ -146,7 +148,7 @@ def run_mapping_bench(out_dir: Path, data_dir: Path, *, resolutions=(0.05, 0.1),
     with atomic_open(out_dir / 'exports.csv', 'w', newline='') as fh:
         fh.write(_csv_text(EXPORT_COLUMNS, export_rows))
     with atomic_open(out_dir / 'SECTION.md', 'w') as fh:
-        fh.write(_section(render_rows, export_rows, grid, pts.shape[0]))
+        fh.write(_section(render_rows, export_rows, grid, pts.shape[0], load))
     return {'render': render_rows, 'exports': export_rows}
 
 
@@ -171,23 +173,25 @@ def _corrected(path: Path):
     return scans, np.asarray(poses, float).reshape(-1, 3)
 
 
-def _section(render_rows: list[dict], export_rows: list[dict], grid, n_points: int) -> str:
+def _section(render_rows: list[dict], export_rows: list[dict], grid, n_points: int,
+             load: float) -> str:
     lines = ['## Map products: occupancy rendering and exports',
              '',
              'Produced by `python -m stsoslam_offline.bench.mapping ../shared/data benchmarks/mapping` '
              '(stsoslam_offline/bench/mapping.py) on the shared 2-core development machine '
-             '(other jobs running: wall times are indicative, CPU time beside them).',
+             f'(1-minute load average {load:.1f} when it started: wall times are inflated by '
+             'the other jobs; the CPU times are the better measure).',
              '',
              'Occupancy rendering (vectorised DDA ray casting, log-odds, clamped; no-returns clear '
              'to 30 m). `read_s` is reading the log with `formats.open_log`, not part of the render.',
              '',
              '| log | scans | beams | resolution [m] | every k | rendered | grid cells | read [s] '
-             '| render wall [s] | render CPU [s] | µs / beam |',
+             '| render wall [s] | render CPU [s] | CPU µs / beam |',
              '|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|']
     for r in render_rows:
         lines.append(f"| {r['log']} | {r['scans']:,} | {r['beams']:,} | {r['resolution_m']} | "
                      f"{r['every_k']} | {r['scans_rendered']:,} | {r['cells']:,} | {r['read_s']} | "
-                     f"{r['render_wall_s']} | {r['render_cpu_s']} | {r['us_per_beam']} |")
+                     f"{r['render_wall_s']} | {r['render_cpu_s']} | {r['cpu_us_per_beam']} |")
     lines += ['',
               f'Exports of the corrected Intel map ({grid.log_odds.shape[1]}×{grid.log_odds.shape[0]} '
               f'cells at 0.05 m, {n_points:,} scan points):',
