@@ -291,7 +291,8 @@ class LocalMap:
     def query(self, q: F64, gate: float) -> tuple[F64, NDArray[np.int64]]:
         if self.tree is None:
             return np.full(q.shape[0], np.inf), np.zeros(q.shape[0], np.int64)
-        return self.tree.query(q, distance_upper_bound=gate)
+        d, j = self.tree.query(q, distance_upper_bound=gate)
+        return d, np.where(d < np.inf, j, 0)             # misses come back as index len(points)
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
