@@ -158,7 +158,7 @@ class _Doc:
     def para(self, text: str, cls: str | None = None) -> None:
         c = f' class="{cls}"' if cls else ''
         self.h.append(f'<p{c}>{html.escape(text)}</p>')
-        self.m.append(f'{"_" + text + "_" if cls == "note" else text}\n')
+        self.m.append(f'{"> " + text if cls == "note" else text}\n')   # no italics: names have _
 
     def box(self, lines: list[str], kind: str = 'warn') -> None:
         items = ''.join(f'<li>{html.escape(s)}</li>' for s in lines)
