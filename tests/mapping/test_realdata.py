@@ -54,3 +54,22 @@ def test_intel_corrected_map_is_consistent_with_its_scans(intel_corrected, tmp_p
     pgm, yml = write_pgm_yaml(tmp_path, grid, cfg)
     h, w = grid.log_odds.shape
     assert pgm.stat().st_size > h * w
+
+
+@pytest.mark.slow
+def test_full_intel_bag_streams_into_a_map_sized_grid(shared_data):
+    from stsoslam_offline.bench.mapping import load_scans_with_odometry
+    scans, poses = load_scans_with_odometry(shared_data / 'intel-lab' / 'intel.orig.bag')
+    assert len(scans) == 13631
+    b = OccupancyBuilder(MapConfig())
+    for s, p in zip(scans, poses):
+        b.add(s, p)
+    grid = b.grid()
+    assert b.scans_used == 13631 and b.beams_used == 13631 * 180
+    # bounded by the (drifting raw-odometry) map's extent plus the 30 m clearing range,
+    # not by the log: 2.45 M beams went into a few million cells
+    h, w = grid.log_odds.shape
+    assert h * w < 12_000_000
+    assert np.abs(grid.log_odds).max() <= MapConfig().log_odds_clamp
+    occ = classify_cells(grid, 0.65, 0.196) == OCCUPIED
+    assert occ.sum() > 10_000
