@@ -24,6 +24,7 @@ _WRITE_FLAGS = os.O_WRONLY | os.O_RDWR | os.O_APPEND | os.O_TRUNC | os.O_CREAT
 
 
 def _sample() -> tuple[Path, Path | None, Path | None]:
+    """The smallest CARMEN sample log, its floor plan and ground truth (when present)."""
     logs = sorted(SAMPLES.glob('*.clf'), key=lambda p: p.stat().st_size) if SAMPLES.is_dir() else []
     if not logs:
         pytest.skip(f'no CARMEN sample log in {SAMPLES} yet')
@@ -40,7 +41,17 @@ def inputs(tmp_path_factory):
     log, fp, gt = _sample()
     d = tmp_path_factory.mktemp('inputs')
     copies = {'log': d / log.name}
-    shutil.copy2(log, copies['log'])
+    # the first 80 scans (CARMEN is line-oriented, so this is a valid log): every command
+    # still has real work to do, in a fraction of the time
+    lines, n = [], 0
+    with open(log, encoding='utf-8') as fh:
+        for line in fh:
+            if line.startswith(('ROBOTLASER1', 'FLASER')):
+                n += 1
+                if n > 80:
+                    break
+            lines.append(line)
+    copies['log'].write_text(''.join(lines), encoding='utf-8')
     for key, src in (('floorplan', fp), ('groundtruth', gt)):
         if src is not None:
             copies[key] = d / src.name

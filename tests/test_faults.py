@@ -13,7 +13,6 @@ import io
 import builtins
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -33,11 +32,23 @@ SAMPLES = REPO / 'sample_logs'
 STOP_BUDGET_S = 1.5
 
 
-def _sample_clf() -> Path:
+def short_sample_copy(dst_dir: Path, scans: int = 60) -> Path:
+    """The first ``scans`` scans of the smallest CARMEN sample log, written to ``dst_dir``
+    (a valid log: CARMEN is line-oriented); keeps each run to a second or two."""
     logs = sorted(SAMPLES.glob('*.clf'), key=lambda p: p.stat().st_size) if SAMPLES.is_dir() else []
     if not logs:
         pytest.skip(f'no CARMEN sample log in {SAMPLES} yet')
-    return logs[0]
+    out, n = [], 0
+    with open(logs[0], encoding='utf-8') as fh:
+        for line in fh:
+            if line.startswith(('ROBOTLASER1', 'FLASER')):
+                n += 1
+                if n > scans:
+                    break
+            out.append(line)
+    dst = dst_dir / logs[0].name
+    dst.write_text(''.join(out), encoding='utf-8')
+    return dst
 
 
 def _sha(p: Path) -> str:
@@ -46,11 +57,8 @@ def _sha(p: Path) -> str:
 
 @pytest.fixture
 def log_copy(tmp_path) -> Path:
-    src = _sample_clf()
-    dst = tmp_path / 'in' / src.name
-    dst.parent.mkdir()
-    shutil.copy2(src, dst)
-    return dst
+    (tmp_path / 'in').mkdir()
+    return short_sample_copy(tmp_path / 'in')
 
 
 def _env() -> dict:
@@ -90,6 +98,8 @@ def _sigterm_and_time(proc: subprocess.Popen) -> tuple[int, float, str]:
 
 
 SLOW = ['--set', 'filter.num_particles=400']   # keeps a small sample log busy for seconds
+# reruns need not write every product: skipping PLY/DXF saves the open3d import (~5 s)
+FAST = ['--set', 'map.exports=pgm,png,geojson,csv,report']
 
 
 def test_sigterm_during_map_leaves_partial_and_rerun_completes(tmp_path, log_copy):
@@ -106,9 +116,9 @@ def test_sigterm_during_map_leaves_partial_and_rerun_completes(tmp_path, log_cop
     assert (tmp_path / 'out.partial' / mapjob.PARTIAL_MARKER).is_file()
     assert 'PARTIAL' in err or 'interrupted' in err
     assert _sha(log_copy) == sha0
-    # the rerun (same command, no --force) completes it
+    # a rerun (no --force; default particles to keep the test short) completes it
     r = subprocess.run([sys.executable, '-m', 'stsoslam_offline', '-q', 'map', str(log_copy),
-                        '-o', str(out)], cwd=tmp_path, env=_env(), capture_output=True, text=True,
+                        '-o', str(out), *FAST], cwd=tmp_path, env=_env(), capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr
     assert mapjob.is_complete(out) and (out / 'trajectory.tum').is_file()
@@ -132,7 +142,7 @@ def test_sigterm_during_batch_leaves_partial_and_rerun_completes(tmp_path, log_c
     rows = json.loads((root / 'index.json').read_text())['rows']
     assert [r['status'] for r in rows] == ['failed'] and 'interrupted' in rows[0]['error']
     r = subprocess.run([sys.executable, '-m', 'stsoslam_offline', '-q', 'batch', str(log_copy),
-                        '-o', str(root), '--jobs', '1'], cwd=tmp_path, env=_env(),
+                        '-o', str(root), '--jobs', '1', *FAST], cwd=tmp_path, env=_env(),
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert mapjob.is_complete(run)
@@ -180,7 +190,7 @@ def test_full_disk_on_rename_is_a_clear_error(tmp_path, log_copy, capsys, monkey
         return real_replace(src, dst, *a, **k)
 
     monkeypatch.setattr(os, 'replace', full)
-    rc = cli.main(['-q', 'map', str(log_copy), '-o', str(out)])
+    rc = cli.main(['-q', 'map', str(log_copy), '-o', str(out), *FAST])
     err = _one_line_error(capsys)
     assert rc == 2, err
     assert 'No space left on device' in err
@@ -204,7 +214,7 @@ def test_full_disk_on_write_is_a_clear_error(tmp_path, log_copy, capsys, monkeyp
 
     monkeypatch.setattr(builtins, 'open', full_open)
     monkeypatch.setattr(io, 'open', full_open)
-    rc = cli.main(['-q', 'map', str(log_copy), '-o', str(out)])
+    rc = cli.main(['-q', 'map', str(log_copy), '-o', str(out), *FAST])
     err = _one_line_error(capsys)
     assert rc == 2, err
     assert 'No space left on device' in err
