@@ -51,7 +51,7 @@ from stsoslam_offline.types import OccupancyGrid, Scan
 F64 = NDArray[np.float64]
 
 _FLUSH_BEAMS = 50_000          # beams buffered before the grid is updated (~280 Intel scans)
-_BLOCK_SAMPLES = 131_072       # padded samples per vectorised block (keeps arrays in cache)
+_BLOCK_SAMPLES = 65_536        # padded samples per vectorised block (keeps arrays in cache)
 _GROW_MARGIN_M = 10.0          # extra room added on each side when the grid must grow
 _MAX_CELLS = 300_000_000       # ~1.5 GB of grid: beyond it a pose is surely wild, not a mine
 
