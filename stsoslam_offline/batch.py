@@ -39,6 +39,7 @@ from stsoslam_offline.errors import Interrupted, OutputError, StsoslamError
 TaskFn = Callable[[dict], dict]
 
 MAX_ATTEMPTS = 3          # a log whose worker died this many times is reported failed
+CONNECT_TIMEOUT_S = 15.0  # giving up on an unreachable --scheduler address
 _POLL_S = 0.2             # how often the parent looks at should_stop and finished futures
 
 
@@ -359,9 +360,10 @@ def _dask_client(scheduler: str, jobs: int):
                                silence_logs=logging.ERROR)
         return Client(cluster), cluster
     try:
-        return Client(scheduler, timeout=30), None
-    except (OSError, TimeoutError, ValueError) as err:
-        raise StsoslamError(f'--scheduler {scheduler}: cannot reach the Dask scheduler: {err}') from err
+        return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
+    except (OSError, TimeoutError, ValueError, TypeError) as err:
+        raise StsoslamError(f'--scheduler {scheduler}: cannot reach the Dask scheduler '
+                            f'({type(err).__name__}: {_one_line(str(err))})') from err
 
 
 def _run_dask(specs: list[dict], task: TaskFn, jobs: int, scheduler: str, tracker: _Tracker,

@@ -493,3 +493,27 @@ def test_cli_batch_exit_code_and_index_with_one_bad_log(tmp_path, capsys):
     rc = cli.main(['-q', 'batch', str(good), '-o', str(root)])
     assert rc == 0
     assert 'batch: 1/1 ok, 1 reused' in capsys.readouterr().out
+
+
+def test_scheduler_local_starts_and_closes_its_own_cluster(tmp_path):
+    pytest.importorskip('distributed')
+    logs = _logs(tmp_path, {'a.clf': '1\n2\n', 'b.clf': 'bad\n'})
+    lines: list[str] = []
+    res = batch.run_batch(logs, tmp_path / 'root', SlamConfig(), jobs=1, scheduler='local',
+                          task=fake_task, progress=lines.append)
+    assert [r['status'] for r in res['rows']] == ['ok', 'failed']
+    assert 'Dask (local)' in lines[0]
+    assert len({r['pid'] for r in res['rows']}) == 1       # one worker process did both
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path, monkeypatch):
+    pytest.importorskip('distributed')
+    import socket
+    monkeypatch.setattr(batch, 'CONNECT_TIMEOUT_S', 1.0)
+    with socket.socket() as s:           # a loopback port nobody listens on
+        s.bind(('127.0.0.1', 0))
+        port = s.getsockname()[1]
+    (log,) = _logs(tmp_path, {'a.clf': '1\n'})
+    with pytest.raises(StsoslamError, match=rf'--scheduler tcp://127\.0\.0\.1:{port}: cannot reach'):
+        batch.run_batch([log], tmp_path / 'root', SlamConfig(), scheduler=f'tcp://127.0.0.1:{port}',
+                        task=fake_task)
