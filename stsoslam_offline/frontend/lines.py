@@ -200,7 +200,7 @@ def _moments(x: F64, y: F64, starts: I64, ends: I64):
     # rho >= 0: flip the normal (alpha + pi) where the fit came out on the far side
     sign = np.where(neg, -1.0, 1.0)
     ca, sa, rho = ca * sign, sa * sign, rho * sign
-    alpha = np.arctan2(sa, ca)
+    alpha = (np.arctan2(sa, ca) + np.pi) % (2.0 * np.pi) - np.pi     # wrapped to [-pi, pi)
     e = dx * ca[seg] + dy * sa[seg]                              # perpendicular residuals
     return idx, seg, offsets, n, mx, my, dx, dy, alpha, ca, sa, rho, e
 

@@ -1,0 +1,266 @@
+"""Front-end benchmark on the Intel Research Lab log: extraction cost and yield, ICP odometry cost
+and accuracy (relations metric, Kümmerle et al. 2009), numpy vs open3d registration cost.
+
+    python -m stsoslam_offline.bench.frontend --data ../shared/data -o benchmarks/frontend
+
+Writes ``extraction.csv``, ``icp.csv``, ``registration.csv`` and ``SECTION.md`` (Markdown for
+BENCHMARKS.md). Times are measured on the machine that runs it: CPU time of this process
+(``time.process_time``) and wall time; on a shared machine the wall time includes waiting.
+Library code: no prints; the ``main`` entry point reports to stderr only what it wrote.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stsoslam_offline.config import FrontendConfig
+from stsoslam_offline.evaluation.relations import evaluate_relations
+from stsoslam_offline.frontend.degeneracy import degenerate_directions
+from stsoslam_offline.frontend.extract import (extract_features, extract_features_batch,
+                                               features_to_observations)
+from stsoslam_offline.frontend.scanmatch import (GridMap, IcpOdometry, LocalMap, icp_point_to_line,
+                                                 scan_normals, scan_points)
+from stsoslam_offline.geometry import between, transform_points
+from stsoslam_offline.sync import odometry_at
+from stsoslam_offline.types import Scan, Trajectory
+
+
+def load_intel(data: Path):
+    """Scans (time order), their stamps and raw odometry at the scan stamps."""
+    from formats import open_log       # only the benchmark reads files; the core never imports formats
+    scans, ot, op = [], [], []
+    with open_log(data / 'intel-lab' / 'intel.orig.bag') as reader:
+        for rec in reader.records():
+            if isinstance(rec, Scan):
+                scans.append(rec)
+            else:
+                ot.append(rec.stamp)
+                op.append(rec.pose)
+    stamps = np.array([s.stamp for s in scans])
+    odo, ok = odometry_at(stamps, np.asarray(ot), np.asarray(op))
+    if not ok.all():
+        raise RuntimeError(f'{int((~ok).sum())} scans without odometry')
+    return scans, stamps, odo
+
+
+def _timed(fn):
+    c, w = time.process_time(), time.perf_counter()
+    out = fn()
+    return out, time.process_time() - c, time.perf_counter() - w
+
+
+def bench_extraction(scans, cfg: FrontendConfig) -> list[dict]:
+    rows = []
+    n = len(scans)
+    feats, cpu, wall = _timed(lambda: [extract_features(s, cfg) for s in scans])
+    rows.append({'mode': 'per scan (extract_features)', 'scans': n, 'cpu_us_per_scan': 1e6 * cpu / n,
+                 'wall_us_per_scan': 1e6 * wall / n})
+    for b in (64, 256):
+        fb, cpu, wall = _timed(lambda: [f for i in range(0, n, b)
+                                        for f in extract_features_batch(scans[i:i + b], cfg)])
+        rows.append({'mode': f'batches of {b} (extract_features_batch)', 'scans': n,
+                     'cpu_us_per_scan': 1e6 * cpu / n, 'wall_us_per_scan': 1e6 * wall / n})
+    nl = np.array([len(f.lines) for f in feats])
+    nc = np.array([len(f.corners) for f in feats])
+    deg = np.array([degenerate_directions(features_to_observations(f, cfg),
+                                          max_sigma_m=cfg.degeneracy_max_sigma_m).degenerate
+                    for f in feats])
+    lengths = np.concatenate([f.lines.length for f in feats])
+    npts = np.concatenate([f.lines.n_points for f in feats])
+    stats = {'lines_per_scan_mean': nl.mean(), 'lines_per_scan_p5': np.percentile(nl, 5),
+             'lines_per_scan_p95': np.percentile(nl, 95), 'scans_with_a_line': (nl > 0).mean(),
+             'corners_per_scan_mean': nc.mean(), 'scans_with_a_corner': (nc > 0).mean(),
+             'line_length_median_m': float(np.median(lengths)),
+             'line_points_median': float(np.median(npts)),
+             'degenerate_scans': deg.mean()}
+    for r in rows:
+        r.update(stats)
+    return rows
+
+
+def _rel_row(name, traj, rel_path, extra):
+    r = evaluate_relations(traj, rel_path)
+    row = {'odometry': name}
+    row.update(extra)
+    for part in ('all', 'short', 'long'):
+        d = r if part == 'all' else r[part]
+        row[f'{part}_trans_mean_m'] = d['translational_m']['mean']
+        row[f'{part}_trans_std_m'] = d['translational_m']['std']
+        row[f'{part}_rot_mean_deg'] = d['rotational_deg']['mean']
+        row[f'{part}_rot_std_deg'] = d['rotational_deg']['std']
+        row[f'{part}_n'] = d['relations_used']
+    return row
+
+
+def bench_icp(scans, stamps, odo, rel_path, variants: dict[str, dict]) -> list[dict]:
+    rows = [_rel_row('raw', Trajectory(stamps, odo), rel_path, {'cpu_s': 0.0, 'wall_s': 0.0})]
+    for name, kw in variants.items():
+        cfg = dataclasses.replace(FrontendConfig(), **kw)
+        icp = IcpOdometry(cfg)
+        out, cpu, wall = _timed(lambda: np.array([icp.update(s, p) for s, p in zip(scans, odo)]))
+        st = icp.stats.as_dict()
+        rows.append(_rel_row(name, Trajectory(stamps, out), rel_path,
+                             {'cpu_s': cpu, 'wall_s': wall, 'matched': st['matched'],
+                              'rejected': st['rejected_inliers'] + st['rejected_correction'],
+                              'keyframes': st['keyframes'], 'median_rmse_m': st['median_rmse_m'],
+                              'settings': ' '.join(f'{k}={v}' for k, v in kw.items()) or 'defaults'}))
+    return rows
+
+
+def bench_registration(scans, odo, pairs: int = 300) -> list[dict]:
+    """Scan-to-previous-scan registration cost: numpy point-to-line (grid, k-d tree) vs open3d."""
+    rows = []
+    idx = np.linspace(1, len(scans) - 1, pairs).astype(int)
+    jobs = []
+    for k in idx:
+        ref = scan_points(scans[k - 1], 30.0)
+        src = scan_points(scans[k], 30.0)
+        if ref.shape[0] < 40 or src.shape[0] < 40:
+            continue
+        jobs.append((ref, src, between(odo[k - 1], odo[k])))
+    res = {}
+    for kind in ('grid', 'kdtree'):
+        maps = []
+        for ref, _, _ in jobs:
+            m = GridMap(1, 0.1) if kind == 'grid' else LocalMap(1)
+            nrm, good = scan_normals(ref)
+            m.add(ref[good], nrm[good])
+            maps.append(m)
+        out, cpu, wall = _timed(lambda: [icp_point_to_line(src, m, init).pose
+                                         for (ref, src, init), m in zip(jobs, maps)])
+        res[kind] = np.array(out)
+        rows.append({'method': f'numpy point-to-line ({kind} map)', 'pairs': len(jobs),
+                     'cpu_ms_per_match': 1e3 * cpu / len(jobs), 'wall_ms_per_match': 1e3 * wall / len(jobs)})
+    try:
+        import open3d as o3d
+    except ImportError:        # pragma: no cover - open3d is a dependency of the package
+        o3d = None
+    if o3d is not None:
+        reg = o3d.pipelines.registration
+
+        def run():
+            poses = []
+            for ref, src, init in jobs:
+                a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack((src, np.zeros(len(src))))))
+                b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack((ref, np.zeros(len(ref))))))
+                c, s = np.cos(init[2]), np.sin(init[2])
+                T = np.eye(4)
+                T[:2, :2] = [[c, -s], [s, c]]
+                T[:2, 3] = init[:2]
+                r = reg.registration_icp(a, b, 0.5, T, reg.TransformationEstimationPointToPoint(),
+                                         reg.ICPConvergenceCriteria(max_iteration=15))
+                M = r.transformation
+                poses.append((M[0, 3], M[1, 3], np.arctan2(M[1, 0], M[0, 0])))
+            return poses
+        out, cpu, wall = _timed(run)
+        out = np.array(out)
+        d = between(res['grid'], out)
+        rows.append({'method': 'open3d point-to-point (registration_icp, 3-D with z = 0)',
+                     'pairs': len(jobs), 'cpu_ms_per_match': 1e3 * cpu / len(jobs),
+                     'wall_ms_per_match': 1e3 * wall / len(jobs),
+                     'median_diff_to_numpy_m': float(np.median(np.hypot(d[:, 0], d[:, 1])))})
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    fd, tmp = tempfile.mkstemp(prefix='.' + path.name, dir=path.parent)
+    with os.fdopen(fd, 'w', newline='') as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f'{v:.6g}' if isinstance(v, float) else v) for k, v in r.items()})
+    os.replace(tmp, path)
+
+
+def _section(ext, icp, regs, n_scans, load_s) -> str:
+    e0 = ext[0]
+    out = ['## Front end on the Intel Research Lab log', '',
+           f'Produced by `python -m stsoslam_offline.bench.frontend` ({platform.machine()}, '
+           f'Python {platform.python_version()}, {os.cpu_count()} cores shared with other jobs: '
+           'CPU time is the process\'s own, wall time includes waiting). '
+           f'{n_scans} scans of 180 beams; reading the bag took {load_s:.1f} s (wall).', '',
+           '### Line and corner extraction (default FrontendConfig)', '',
+           '| mode | CPU µs/scan | wall µs/scan |', '| --- | ---: | ---: |']
+    for r in ext:
+        out.append(f"| {r['mode']} | {r['cpu_us_per_scan']:.0f} | {r['wall_us_per_scan']:.0f} |")
+    out += ['', f"Lines per scan: mean {e0['lines_per_scan_mean']:.2f} (5–95 %: "
+            f"{e0['lines_per_scan_p5']:.0f}–{e0['lines_per_scan_p95']:.0f}); scans with a line "
+            f"{100 * e0['scans_with_a_line']:.1f} %; corners per scan {e0['corners_per_scan_mean']:.2f} "
+            f"(scans with a corner {100 * e0['scans_with_a_corner']:.1f} %); median line "
+            f"{e0['line_length_median_m']:.2f} m / {e0['line_points_median']:.0f} points; scans flagged "
+            f"degenerate (sigma_weak > 0.5 m) {100 * e0['degenerate_scans']:.1f} %.", '',
+            '### Odometry: raw vs ICP (relations metric, mean ± std)', '',
+            '| odometry | settings | CPU s | wall s | matched | all: trans m | all: rot deg | '
+            'short (≤ 30 s): trans m | short: rot deg | long: trans m | long: rot deg |',
+            '| --- | --- | ---: | ---: | ---: | --- | --- | --- | --- | --- | --- |']
+    for r in icp:
+        def f(p):
+            return (f"{r[f'{p}_trans_mean_m']:.3f} ± {r[f'{p}_trans_std_m']:.3f}",
+                    f"{r[f'{p}_rot_mean_deg']:.2f} ± {r[f'{p}_rot_std_deg']:.2f}")
+        a, s, lg = f('all'), f('short'), f('long')
+        out.append(f"| {r['odometry']} | {r.get('settings', '')} | {r['cpu_s']:.1f} | {r['wall_s']:.1f} | "
+                   f"{r.get('matched', '')} | {a[0]} | {a[1]} | {s[0]} | {s[1]} | {lg[0]} | {lg[1]} |")
+    out += ['', f"Relations: {icp[0]['all_n']} ({icp[0]['short_n']} short, {icp[0]['long_n']} long).", '',
+            '### Registration cost, one scan against the previous one', '',
+            '| method | pairs | CPU ms/match | wall ms/match |', '| --- | ---: | ---: | ---: |']
+    for r in regs:
+        out.append(f"| {r['method']} | {r['pairs']} | {r['cpu_ms_per_match']:.2f} | {r['wall_ms_per_match']:.2f} |")
+    o3 = [r for r in regs if 'median_diff_to_numpy_m' in r]
+    if o3:
+        out += ['', f"open3d's result differs from the numpy grid match by {o3[0]['median_diff_to_numpy_m']:.3f} m "
+                "(median). open3d's point-to-plane is 3-D and rank-deficient on planar scans (z, roll, "
+                "pitch unconstrained), so only its point-to-point variant is timed; the numpy "
+                "point-to-line matcher with a grid local map is what `IcpOdometry` uses."]
+    return '\n'.join(out) + '\n'
+
+
+def run(data: Path, out_dir: Path, variants: dict[str, dict] | None = None) -> dict[str, Path]:
+    """Run all front-end benchmarks and write CSV + SECTION.md into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (scans, stamps, odo), _, load_s = _timed(lambda: load_intel(data))
+    cfg = FrontendConfig()
+    ext = bench_extraction(scans, cfg)
+    if variants is None:
+        variants = {'icp': {},
+                    'icp every scan': {'icp_min_distance_m': 0.0, 'icp_min_angle_deg': 0.0},
+                    'icp k-d tree map, every scan': {'icp_min_distance_m': 0.0, 'icp_min_angle_deg': 0.0,
+                                                     'icp_map': 'kdtree'}}
+    icp = bench_icp(scans, stamps, odo, data / 'intel-lab' / 'intel.relations', variants)
+    regs = bench_registration(scans, odo)
+    paths = {'extraction': out_dir / 'extraction.csv', 'icp': out_dir / 'icp.csv',
+             'registration': out_dir / 'registration.csv', 'section': out_dir / 'SECTION.md'}
+    _write_csv(paths['extraction'], ext)
+    _write_csv(paths['icp'], icp)
+    _write_csv(paths['registration'], regs)
+    text = _section(ext, icp, regs, len(scans), load_s)
+    fd, tmp = tempfile.mkstemp(prefix='.SECTION', dir=out_dir)
+    with os.fdopen(fd, 'w') as fh:
+        fh.write(text)
+    os.replace(tmp, paths['section'])
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--data', type=Path, default=Path(__file__).resolve().parents[2].parent / 'shared' / 'data')
+    ap.add_argument('-o', '--out', type=Path, default=Path('benchmarks/frontend'))
+    a = ap.parse_args(argv)
+    paths = run(a.data, a.out)
+    sys.stderr.write('wrote ' + ', '.join(str(p) for p in paths.values()) + '\n')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
