@@ -121,8 +121,10 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
     """Maximum-likelihood association for all particles.
 
     Candidates per (particle, observation) are the ``num_candidates`` same-kind landmarks with the
-    smallest R-normalised innovation at the mean pose (a cheap pre-selection); these get the full
-    Mahalanobis test with the filter's own innovation covariance.
+    smallest R-normalised innovation at the mean pose (a cheap pre-selection over all L
+    landmarks); only these get the extent check (lines) and the full Mahalanobis test with the
+    filter's own innovation covariance. A collinear wall elsewhere may take a candidate place, so
+    keep ``num_candidates`` ≥ 2 where lines repeat.
 
     Args:
         xbar: (P, 3) predicted pose means.
@@ -133,11 +135,12 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         models: {LandmarkKind: observation model}.
         innovation: the filter's predicted-observation function.
     Returns:
-        assoc (P, M) and d2 (P, M, L) (inf where not a candidate).
+        assoc (P, M) and d2 (P, M, L) (inf where not a candidate or failing a check).
     """
     P, L = lm.active.shape
     M = obs.count
     d2 = np.full((P, M, L), np.inf)
+    pidx = np.arange(P)[:, None, None]
     for kind in np.unique(obs.kind):
         model = models[LandmarkKind(int(kind))]
         J = np.flatnonzero(obs.kind == kind)
@@ -149,20 +152,20 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         zh0 = model.h(xbar[:, None, :], lm.means)                              # (P, L, 2)
         nu0 = z[None, :, None, :] - zh0[:, None, :, :]                         # (P, Mk, L, 2)
         nu0[..., 1] = (nu0[..., 1] + np.pi) % _TWO_PI - np.pi
-        var = np.stack((R[:, 0, 0], R[:, 1, 1]), axis=-1)[None, :, None, :]   # (1, Mk, 1, 2)
-        score = (nu0 * nu0 / var).sum(axis=-1)
-        ok = np.broadcast_to(cand[:, None, :], score.shape)
-        if model.kind == LandmarkKind.LINE:
-            ok = ok & line_extent_ok(xbar, obs.endpoints[J], lm.means, lm.extents, extent_gap)
-        score = np.where(ok, score, np.inf)
+        w = 1.0 / np.stack((R[:, 0, 0], R[:, 1, 1]), axis=-1)[None, :, None, :]  # (1, Mk, 1, 2)
+        score = np.einsum('pmlk,pmlk,xmyk->pml', nu0, nu0, w)
+        score[~np.broadcast_to(cand[:, None, :], score.shape)] = np.inf
         K = min(num_candidates, L)
-        top = np.argpartition(score, K - 1, axis=-1)[..., :K] if K < L else \
-            np.broadcast_to(np.arange(L), score.shape[:-1] + (L,))
-        top_score = np.take_along_axis(score, top, axis=-1)                    # (P, Mk, K)
-        pidx = np.arange(P)[:, None, None]
+        if K < L:
+            top = np.argpartition(score, K - 1, axis=-1)[..., :K]             # (P, Mk, K)
+        else:
+            top = np.broadcast_to(np.arange(L), score.shape[:-1] + (L,))
+        finite = np.isfinite(np.take_along_axis(score, top, axis=-1))
         mu = lm.means[pidx, top]                                               # (P, Mk, K, 2)
         Sig = lm.covs[pidx, top]
-        finite = np.isfinite(top_score)
+        if model.kind == LandmarkKind.LINE:
+            finite &= line_extent_ok_candidates(xbar, obs.endpoints[J], mu, lm.extents[pidx, top],
+                                                extent_gap)
         # Harmless stand-ins where there is no candidate, so no NaN is formed.
         safe_mu = np.where(finite[..., None], mu, model.g(xbar[:, None, None, :],
                                                           z[None, :, None, :], normalise=False))
@@ -179,3 +182,24 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         np.put_along_axis(sub, top, dd, axis=-1)
         d2[:, J, :] = sub
     return greedy_assign(d2, gate_reject, gate_augment), d2
+
+
+def line_extent_ok_candidates(poses: F64, endpoints: F64, cand_means: F64, cand_extents: F64,
+                              gap: float) -> NDArray[np.bool_]:
+    """``line_extent_ok`` for per-observation candidate lines.
+
+    Args:
+        poses: (P, 3); endpoints: (M, 2, 2) robot frame; cand_means, cand_extents: (P, M, K, 2).
+    Returns:
+        (P, M, K) bool (NaN endpoints or extents pass).
+    """
+    world = transform_points(poses[:, None, :], endpoints.reshape(1, -1, 2)
+                             ).reshape(poses.shape[0], -1, 1, 2, 2)          # (P, M, 1, 2, 2)
+    t = line_coordinate(cand_means[..., None, :], world)                       # (P, M, K, 2)
+    lo = t.min(axis=-1)
+    hi = t.max(axis=-1)
+    tmin = cand_extents[..., 0]
+    tmax = cand_extents[..., 1]
+    with np.errstate(invalid='ignore'):
+        ok = (hi >= tmin - gap) & (lo <= tmax + gap)
+    return ok | np.isnan(lo) | np.isnan(tmin) | np.isnan(tmax)
