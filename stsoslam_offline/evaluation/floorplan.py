@@ -840,7 +840,7 @@ def _render_overlay(report: CheckReport, map_grid: OccupancyGrid | None, plan: F
     if map_grid is not None:
         pts = transform_points(transform, occupied_cell_centres(map_grid))
         if pts.size:
-            ax.scatter(pts[:, 0], pts[:, 1], s=0.6, c='k', marker='s', lw=0, zorder=2)
+            ax.scatter(pts[:, 0], pts[:, 1], s=1.2, c='k', marker='s', lw=0, zorder=2)
     for c, sp in zip(report.checks, plan.spans):
         if c.found:
             color = 'tab:green' if c.passed else 'tab:red'
