@@ -42,9 +42,9 @@ from stsoslam_offline.config import Association, FilterConfig
 from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import IGNORE, NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
-from stsoslam_offline.filters.sigma_points import (chol2, dd_moments, dd_weights, factor_cov,
-                                                   psd_sqrt3, sigma_points, sr_measurement_update,
-                                                   sym)
+from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments,
+                                                   factor_cov, sigma_points, sr_measurement_update,
+                                                   sym, triag)
 from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
                                                  systematic_resample)
 from stsoslam_offline.geometry import transform_points
@@ -544,56 +544,21 @@ class SigmaPointParticleFilter(ParticleFilter):
         differenced with wrapping), S_t|t−1 = triag([Y₁, Y₂]).
         """
         h = self.h
-        k = len(controls)
         Qs = [self.motion.Q_sqrt(c.u, c.dt) for c in controls]              # (r, r) each
         r = Qs[0].shape[0]
-        N = 3 + r * k
-        P = poses.shape[0]
-        X = np.empty((P, 2 * N + 1, 3))
-        X[:] = poses[:, None, :]
-        hS = h * np.swapaxes(S, -1, -2)                                     # (P, 3, 3) rows = columns
-        X[:, 1:4] += hS
-        X[:, N + 1:N + 4] -= hS
-        for i, c in enumerate(controls):
-            V = np.zeros((2 * N + 1, r))
-            a = 4 + r * i
-            V[a:a + r] = h * Qs[i].T
-            V[N + a:N + a + r] = -h * Qs[i].T
-            X = self.motion.f(X, c.u, V, c.dt)                              # (P, 2N+1, 3)
-        Y = X
-        d = Y[:, 1:] - Y[:, :1]
-        d[..., 2] = (d[..., 2] + np.pi) % _TWO_PI - np.pi
-        _, wim, wc1, wc2 = dd_weights(N, h)
-        dp = d[:, :N]
-        dm = d[:, N:]
-        if self.order == 1:
-            mean = Y[:, 0].copy()
-            A = np.sqrt(wc1) * (dp - dm)                                    # (P, N, 3) = Y₁ᵀ
-        else:
-            s = dp + dm
-            mean = Y[:, 0] + wim * s.sum(axis=1)
-            mean[:, 2] = (mean[:, 2] + np.pi) % _TWO_PI - np.pi
-            A = np.concatenate((np.sqrt(wc1) * (dp - dm), np.sqrt(wc2) * s), axis=1)  # [Y₁, Y₂]ᵀ
-        return mean, psd_sqrt3(np.swapaxes(A, -1, -2) @ A)                  # triag([Y₁, Y₂])
+        zero = np.zeros(r)
+        X, *V = augmented_points([poses] + [zero] * len(controls), [S] + Qs, h)
+        for Vi, c in zip(V, controls):
+            X = self.motion.f(X, c.u, Vi, c.dt)                             # (P, 2N+1, 3)
+        mean, Y1, Y2 = dd_moments(X, h, self.order, self._POSE_ANGLES)
+        return mean, triag(Y1 if Y2 is None else np.concatenate((Y1, Y2), axis=-1))
 
     def _joint_moments(self, xbar: F64, S: F64, mu: F64, Sig: F64, model
                        ) -> tuple[F64, F64, F64 | None]:
         """DD moments of h over the pose ⊕ landmark set (N = 5, 11 points, eqs. 18–21)."""
-        h = self.h
-        lead = np.broadcast(xbar[..., 0], mu[..., 0]).shape
-        Sm = chol2(Sig)
-        Xp = np.empty(lead + (11, 3))
-        Xp[...] = xbar[..., None, :]
-        hS = h * np.swapaxes(S, -1, -2)
-        Xp[..., 1:4, :] += hS
-        Xp[..., 6:9, :] -= hS
-        Xm = np.empty(lead + (11, 2))
-        Xm[...] = mu[..., None, :]
-        hSm = h * np.swapaxes(Sm, -1, -2)
-        Xm[..., 4:6, :] += hSm
-        Xm[..., 9:11, :] -= hSm
+        Xp, Xm = augmented_points([xbar, mu], [S, chol2(Sig)], self.h)
         Z = model.h(Xp, Xm)
-        return dd_moments(Z, h, self.order, model.z_angle)
+        return dd_moments(Z, self.h, self.order, model.z_angle)
 
     def _innovation(self, xbar, S, mu, Sig, model):
         zh, Z1, Z2 = self._joint_moments(xbar, S, mu, Sig, model)

@@ -51,6 +51,36 @@ def sigma_points(mean: F64, S: F64, h: float) -> F64:
     return np.concatenate((c, c + hS, c - hS), axis=-2)
 
 
+def augmented_points(means: list[F64], factors: list[F64], h: float) -> list[F64]:
+    """Eq. 13 for a block-diagonal augmented variable [x₁; x₂; …] ~ N(x̄, blkdiag(S₁S₁ᵀ, …)).
+
+    The joint set is formed block by block, so each block keeps its own leading shape (e.g. the
+    pose per particle, a control noise shared by all particles) and no block-diagonal matrix is
+    built. Point i perturbs direction i of the joint set; block b is perturbed only in its own
+    n_b directions, elsewhere it sits at its mean.
+
+    Args:
+        means: per block (..., n_b) means (may broadcast against each other).
+        factors: per block (..., n_b, n_b) square-root factors.
+        h: Stirling step.
+    Returns:
+        per block (..., 2N+1, n_b) points, N = Σ n_b, ordered as ``sigma_points``.
+    """
+    N = sum(m.shape[-1] for m in means)
+    out = []
+    o = 0
+    for m, S in zip(means, factors):
+        n = m.shape[-1]
+        X = np.empty(np.broadcast(m[..., :1], S[..., :1, 0]).shape[:-1] + (2 * N + 1, n))
+        X[...] = m[..., None, :]
+        hS = h * np.swapaxes(S, -1, -2)
+        X[..., 1 + o:1 + o + n, :] += hS
+        X[..., 1 + N + o:1 + N + o + n, :] -= hS
+        out.append(X)
+        o += n
+    return out
+
+
 def dd_moments(Y: F64, h: float, order: int, angle_mask: tuple[bool, ...] | None = None
                ) -> tuple[F64, F64, F64 | None]:
     """DD1/DD2 mean and covariance factors of pushed points (eqs. 15–16).
