@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stsoslam_offline.filters.sigma_points import (chol2, dd_moments, dd_weights, factor_cov, inv2,
+from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments, dd_weights, factor_cov, inv2,
                                                    psd_sqrt3, sigma_points, sr_measurement_update,
                                                    triag, triag_qr)
 from stsoslam_offline.geometry import wrap_angle
@@ -163,3 +163,20 @@ def test_inv2_closed_form():
     inv, det = inv2(C)
     np.testing.assert_allclose(inv, np.linalg.inv(C), rtol=1e-10)
     np.testing.assert_allclose(det, np.linalg.det(C), rtol=1e-10)
+
+
+def test_augmented_points_equal_the_joint_set():
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(4, 3))
+    Sx = np.linalg.cholesky(np.stack([_rand_cov(rng, 3) for _ in range(4)]))
+    v = np.zeros(2)
+    Sv = np.diag([0.3, 0.05])
+    X, V = augmented_points([x, v], [Sx, Sv], H)
+    assert X.shape == (4, 11, 3) and V.shape == (11, 2)
+    for p in range(4):
+        S = np.zeros((5, 5))
+        S[:3, :3] = Sx[p]
+        S[3:, 3:] = Sv
+        J = sigma_points(np.concatenate((x[p], v)), S, H)
+        np.testing.assert_allclose(X[p], J[:, :3])
+        np.testing.assert_allclose(V, J[:, 3:])
