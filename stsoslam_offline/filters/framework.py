@@ -162,8 +162,9 @@ class ParticleFilter(abc.ABC):
         cfg = self.cfg
         P = state.num_particles
         M = obs.count
-        for k in np.unique(obs.kind):
-            if LandmarkKind(int(k)) not in self.models:
+        groups = [(int(k), np.flatnonzero(obs.kind == k)) for k in np.unique(obs.kind)]
+        for k, _ in groups:
+            if LandmarkKind(k) not in self.models:
                 raise FilterError(f'observations of kind {LandmarkKind(int(k)).name} at t={obs.stamp:.3f} s '
                                   f'but the filter has no observation model for them')
         lm = mutable_copy(ensure_free(state.landmarks, M))
@@ -190,7 +191,7 @@ class ParticleFilter(abc.ABC):
         lam = np.ones(P)
         stf_v = state.stf_v
         if self.stf and confirmed.any():
-            lam, stf_v = self._fading(xbar, U, lm, obs, slot, confirmed, stf_v)
+            lam, stf_v = self._fading(xbar, U, lm, obs, slot, confirmed, stf_v, groups)
             U = self._inflate(U, lam)
 
         # ---- proposal: fold the confirmed observations in one after another (eqs. 18–29)
@@ -215,11 +216,9 @@ class ParticleFilter(abc.ABC):
         poses = self._sample(xbar, U, rng)
 
         # ---- landmark updates with the sampled pose, all pairs at once (eqs. 30–35)
-        kinds = obs.kind
         num_new = np.zeros(P, int)
-        for k in np.unique(kinds):
-            model = self.models[LandmarkKind(int(k))]
-            J = np.flatnonzero(kinds == k)
+        for k, J in groups:
+            model = self.models[LandmarkKind(k)]
             m_has = has[:, J]
             if m_has.any():
                 sl = slot[:, J]
@@ -246,9 +245,8 @@ class ParticleFilter(abc.ABC):
         new_mask = assoc == NEW
         if new_mask.any():
             new_slot = allocate_slots(lm.active, new_mask)
-            for k in np.unique(kinds):
-                model = self.models[LandmarkKind(int(k))]
-                J = np.flatnonzero(kinds == k)
+            for k, J in groups:
+                model = self.models[LandmarkKind(k)]
                 nm = new_mask[:, J]
                 if not nm.any():
                     continue
@@ -351,8 +349,8 @@ class ParticleFilter(abc.ABC):
     # ------------------------------------------------------------------ STF (§3)
 
     def _fading(self, xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
-                slot: NDArray[np.intp], confirmed: NDArray[np.bool_], stf_v: F64 | None
-                ) -> tuple[F64, F64]:
+                slot: NDArray[np.intp], confirmed: NDArray[np.bool_], stf_v: F64 | None,
+                groups: list | None = None) -> tuple[F64, F64]:
         """Per-particle fading factor λ (eqs. 6, 10) from this step's confirmed residuals.
 
         The residual statistic is one scalar per particle normalised per observation,
@@ -370,12 +368,13 @@ class ParticleFilter(abc.ABC):
         sum_e2 = np.zeros(P)
         sum_n = np.zeros(P)
         sum_m = np.zeros(P)
-        for k in np.unique(obs.kind):
-            J = np.flatnonzero(obs.kind == k)
+        if groups is None:
+            groups = [(int(k), np.flatnonzero(obs.kind == k)) for k in np.unique(obs.kind)]
+        for k, J in groups:
             c = confirmed[:, J]
             if not c.any():
                 continue
-            model = self.models[LandmarkKind(int(k))]
+            model = self.models[LandmarkKind(k)]
             z = obs.z[J][None]                                              # (1, Mk, 2)
             R = obs.R[J][None]                                              # (1, Mk, 2, 2)
             mu = lm.means[ar[:, None], slot[:, J]]
