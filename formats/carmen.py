@@ -301,7 +301,9 @@ class CarmenReader(ReaderBase):
             v = self._floats(tokens[2:n + 8] + tokens[n + 9:n + 11], spath, line_no, kw)
             ranges = v[:n]
             tail = v[n:]
-            if not np.isfinite(tail).all():
+            total = v.sum()
+            checked = n > 0 and total - total == 0.0 and ranges.min() >= 0.0   # all finite, none < 0
+            if not checked and not np.isfinite(tail).all():
                 raise FormatError(f'{spath}:{line_no}: {kw} pose or stamp is not finite', path=spath, line=line_no)
             odom = tail[3:6].copy()
             odom[2] = (odom[2] + math.pi) % _TWO_PI - math.pi
@@ -351,10 +353,11 @@ class CarmenReader(ReaderBase):
             odom = np.array([robot_pose[0], robot_pose[1], float(wrap_angle(robot_pose[2]))])
             if not rmax > 0:
                 rmax = self.range_max
+            checked = False
         src = source_at_line(spath, line_no)
         scan = make_scan(stamp, ranges, amin, inc, self.range_min, rmax, sensor, src, intens, logger,
                          'rear_laser' if rear else 'laser')
-        if not check_scan_values(scan, False, self.skips):
+        if not checked and not check_scan_values(scan, False, self.skips):
             return
         if want_odom:
             yield make_odometry(stamp, odom, src, logger)

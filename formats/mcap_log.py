@@ -24,6 +24,7 @@ from stsoslam_offline.types import OdometryPose, Scan
 from .base import LogMetadata, Record
 from .common import DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered
 from .errors import FormatError
+from .ros_batch import BATCH, convert_batch
 from .ros_convert import RosConverter
 from .ros_messages import make_decoder
 from .rosbag_log import RosMessageFactory, _ns
@@ -148,31 +149,16 @@ class McapReader(ReaderBase):
         for topic in want:
             kind = 'scan' if topic == ch.scan else ('odom' if ch.odom_kind == 'odom' else 'tf')
             for cid, enc, schema in by_topic.get(topic, []):
-                decoders[cid] = (kind, self._decoder(kind, enc, schema), topic)
+                decoders[cid] = (kind, self._decoder(kind, enc, schema), topic, enc)
         index = {cid: 0 for cid in decoders}
-        conv_scan, conv_odom, conv_tf = conv.scan, conv.odometry, conv.tf_odometry
+        buf: list = []
+        path = str(self.path)
         for _schema, chan, m in self._iter(want):
-            cid = chan.id
-            kind, dec, topic = decoders[cid]
-            i = index[cid]
-            index[cid] = i + 1
-            try:
-                fields = dec(m.data)
-            except Exception as err:    # generic decoder failed too
-                e = FormatError(f"{self.path}: topic '{topic}' message #{i} (t={m.log_time * 1e-9:.3f} s): "
-                                f'cannot decode {kind}: {type(err).__name__}: {err}', path=str(self.path))
-                self.skips.bad(e, f"{self.path}: topic '{topic}' message #{i}")
-                continue
-            if kind == 'odom':
-                rec = conv_odom(fields, topic, i)
-                if rec is not None:
-                    yield rec
-            elif kind == 'scan':
-                rec = conv_scan(fields, topic, i)
-                if rec is not None:
-                    yield rec
-            else:
-                yield from conv_tf(fields, topic, i)
+            buf.append((chan.id, m.log_time, m.data))
+            if len(buf) >= BATCH:
+                yield from convert_batch(conv, buf, decoders, index, self.skips, path)
+                buf = []
+        yield from convert_batch(conv, buf, decoders, index, self.skips, path)
 
     def _iter(self, topics: list[str]):
         """iter_messages with library errors wrapped (lenient: the unreadable rest ends the log)."""

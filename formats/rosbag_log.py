@@ -28,6 +28,7 @@ from .base import LogMetadata, Record
 from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered,
                      path_size)
 from .errors import FormatError
+from .ros_batch import BATCH, convert_batch
 from .ros_convert import RosConverter
 from .ros_messages import make_decoder
 from .topics import TopicChoice, choose_topics, normalise_type
@@ -146,44 +147,31 @@ class RosbagReader(ReaderBase):
         decoders = {}
         for c in conns:
             kind = 'scan' if c.topic == ch.scan else ('odom' if ch.odom_kind == 'odom' else 'tf')
-            decoders[c.id] = (kind, self._decoder(kind, c.msgtype), c.topic)
+            decoders[c.id] = (kind, self._decoder(kind, c.msgtype), c.topic, self.encoding)
         index = {c.id: 0 for c in conns}
-        # the hot loop (one pass per message): kept flat, library errors wrapped around next()
+        # raw messages are decoded in batches (formats.ros_batch); library errors wrapped around next()
         it = self._reader.messages(connections=conns)
-        conv_scan, conv_odom, conv_tf = conv.scan, conv.odometry, conv.tf_odometry
+        buf: list = []
         item = None
+        path = str(self.path)
         while True:
             try:
-                item = c, _t, raw = next(it)
+                item = c, t, raw = next(it)
             except StopIteration:
-                return
+                break
             except Exception as err:   # library boundary: truncated chunk, bad index, ...
                 last = ('the first message' if item is None else
                         f"topic '{item[0].topic}' message at t={item[1] * 1e-9:.3f} s")
                 e = _err(self.path, f'bag data unreadable after {last}', err)
+                yield from convert_batch(conv, buf, decoders, index, self.skips, path)
+                buf = []
                 self.skips.bad(e, f'{self.path}: after {last}')
                 return
-            cid = c.id
-            kind, dec, topic = decoders[cid]
-            i = index[cid]
-            index[cid] = i + 1
-            try:
-                fields = dec(raw)
-            except Exception as err:    # generic deserialiser failed too
-                e = FormatError(f"{self.path}: topic '{topic}' message #{i} (t={_t * 1e-9:.3f} s): "
-                                f'cannot decode {kind}: {type(err).__name__}: {err}', path=str(self.path))
-                self.skips.bad(e, f"{self.path}: topic '{topic}' message #{i}")
-                continue
-            if kind == 'odom':
-                rec = conv_odom(fields, topic, i)
-                if rec is not None:
-                    yield rec
-            elif kind == 'scan':
-                rec = conv_scan(fields, topic, i)
-                if rec is not None:
-                    yield rec
-            else:
-                yield from conv_tf(fields, topic, i)
+            buf.append((c.id, t, raw))
+            if len(buf) >= BATCH:
+                yield from convert_batch(conv, buf, decoders, index, self.skips, path)
+                buf = []
+        yield from convert_batch(conv, buf, decoders, index, self.skips, path)
 
     def records(self) -> Iterator[Record]:
         """Scans and odometry in header-stamp order."""

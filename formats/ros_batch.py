@@ -1,0 +1,222 @@
+"""Vectorised decoding of a batch of ROS messages (the fast path of both ROS readers).
+
+Readers collect up to ``BATCH`` raw messages, then decode each topic's share at once: when every
+message of a topic in the batch has the same byte length and the same string lengths (the normal
+case: fixed frame names, fixed beam count), the fixed layout of ``nav_msgs/Odometry`` /
+``sensor_msgs/LaserScan`` is read with one ``np.frombuffer`` over the joined bytes (ROS 1 or
+little-endian CDR) and validated with array operations. Anything else -- different lengths, a
+non-finite pose, a negative or NaN range, big-endian CDR, TF messages -- goes message by message
+through ``ros_messages`` / ``RosConverter``, which give the located error messages. Records come
+out in the order the messages arrived, exactly as the per-message path would give them.
+"""
+from __future__ import annotations
+
+import math
+from typing import Iterator
+
+import numpy as np
+
+from .common import make_odometry, make_scan, source_at_message
+from .ros_messages import _ODOM_TAIL, _align
+
+BATCH = 256
+_TWO_PI = 2.0 * math.pi
+
+
+def _u32col(arr: np.ndarray, off: int) -> np.ndarray:
+    return arr[:, off:off + 4].copy().view('<u4').ravel()
+
+
+def _same(col: np.ndarray) -> bool:
+    return bool((col == col[0]).all())
+
+
+def odometry_layout(arr: np.ndarray, cdr: bool):
+    """(stamps (k,), x, y, qx, qy, qz, qw, child bytes) for k equal-length Odometry messages, or None."""
+    k, L = arr.shape
+    if L < 24:
+        return None
+    if cdr and not ((arr[:, 0] == 0).all() and (arr[:, 1] == 1).all()):
+        return None
+    n1 = _u32col(arr, 12)
+    if not _same(n1):
+        return None
+    n1 = int(n1[0])
+    p2 = _align(16 + n1, 4) if cdr else 16 + n1
+    if p2 + 4 > L:
+        return None
+    n2 = _u32col(arr, p2)
+    if not _same(n2):
+        return None
+    n2 = int(n2[0])
+    end = p2 + 4 + n2
+    off = _align(end, 8) if cdr else end
+    if off + _ODOM_TAIL != L:
+        return None
+    child = arr[0, p2 + 4:end]
+    if n2 and not (arr[:, p2 + 4:end] == child).all():
+        return None
+    t = arr[:, 4:12].copy()
+    sec = t[:, :4].copy().view('<i4' if cdr else '<u4').ravel().astype(np.float64)
+    nsec = t[:, 4:].copy().view('<u4').ravel().astype(np.float64)
+    v = arr[:, off:off + 56].copy().view('<f8').reshape(k, 7)
+    child_s = bytes(child[:-1] if cdr and n2 else child).decode('utf-8', 'replace')
+    return sec + nsec * 1e-9, v, child_s
+
+
+def scan_layout(arr: np.ndarray, cdr: bool):
+    """Fields of k equal-length LaserScan messages with equal frame and beam counts, or None."""
+    k, L = arr.shape
+    if L < 24:
+        return None
+    if cdr and not ((arr[:, 0] == 0).all() and (arr[:, 1] == 1).all()):
+        return None
+    n1 = _u32col(arr, 12)
+    if not _same(n1):
+        return None
+    n1 = int(n1[0])
+    pos = _align(16 + n1, 4) if cdr else 16 + n1
+    if pos + 36 > L:
+        return None
+    frame = arr[0, 16:16 + n1]
+    if n1 and not (arr[:, 16:16 + n1] == frame).all():
+        return None
+    n = _u32col(arr, pos + 28)
+    if not _same(n):
+        return None
+    n = int(n[0])
+    rpos = pos + 32
+    mpos = rpos + 4 * n
+    if mpos + 4 > L:
+        return None
+    m = _u32col(arr, mpos)
+    if not _same(m):
+        return None
+    m = int(m[0])
+    end = mpos + 4 + 4 * m
+    if not (end == L or (cdr and end <= L <= end + 3)):
+        return None
+    t = arr[:, 4:12].copy()
+    sec = t[:, :4].copy().view('<i4' if cdr else '<u4').ravel().astype(np.float64)
+    nsec = t[:, 4:].copy().view('<u4').ravel().astype(np.float64)
+    f7 = arr[:, pos:pos + 28].copy().view('<f4').reshape(k, 7).astype(np.float64)
+    ranges = arr[:, rpos:mpos].copy().view('<f4').reshape(k, n)
+    intens = arr[:, mpos + 4:end].copy().view('<f4').reshape(k, m) if m else None
+    frame_s = bytes(frame[:-1] if cdr and n1 else frame).decode('utf-8', 'replace')
+    return sec + nsec * 1e-9, frame_s, f7, ranges, intens
+
+
+def _stack(raws: list[bytes]) -> np.ndarray | None:
+    L = len(raws[0])
+    for r in raws:
+        if len(r) != L:
+            return None
+    return np.frombuffer(b''.join(raws), np.uint8).reshape(len(raws), L)
+
+
+def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, path: str) -> Iterator:
+    """Records of the raw messages ``buf`` [(channel id, log time ns, raw)], in order.
+
+    ``decoders[cid] = (kind, per-message decoder, topic, encoding)``; ``index[cid]`` is the running
+    message index per channel (updated).
+    """
+    from .errors import FormatError
+    by_cid: dict[int, list[int]] = {}
+    for j, item in enumerate(buf):
+        by_cid.setdefault(item[0], []).append(j)
+    out: list = [None] * len(buf)       # record, or None (skipped), or _SLOW
+    slow = []
+    for cid, js in by_cid.items():
+        kind, _dec, topic, enc = decoders[cid]
+        base = index[cid]
+        index[cid] = base + len(js)
+        done = False
+        if kind in ('odom', 'scan') and enc in ('ros1', 'cdr') and len(js) > 1:
+            arr = _stack([bytes(buf[j][2]) if not isinstance(buf[j][2], bytes) else buf[j][2] for j in js])
+            if arr is not None:
+                done = (_odom_batch if kind == 'odom' else _scan_batch)(conv, arr, enc == 'cdr', js, base,
+                                                                     topic, out, slow)
+        if not done:
+            slow.extend((j, base + q) for q, j in enumerate(js))
+    slow_idx = dict(slow)
+    for j, item in enumerate(buf):
+        if j in slow_idx:
+            cid, t, raw = item
+            kind, dec, topic, _enc = decoders[cid]
+            i = slow_idx[j]
+            try:
+                fields = dec(raw)
+            except Exception as err:    # generic deserialiser failed too
+                e = FormatError(f"{path}: topic '{topic}' message #{i} (t={t * 1e-9:.3f} s): "
+                                f'cannot decode {kind}: {type(err).__name__}: {err}', path=path)
+                skips.bad(e, f"{path}: topic '{topic}' message #{i}")
+                continue
+            if kind == 'odom':
+                rec = conv.odometry(fields, topic, i)
+                if rec is not None:
+                    yield rec
+            elif kind == 'scan':
+                rec = conv.scan(fields, topic, i)
+                if rec is not None:
+                    yield rec
+            else:
+                yield from conv.tf_odometry(fields, topic, i)
+        else:
+            rec = out[j]
+            if rec is not None:
+                yield rec
+
+
+def _odom_batch(conv, arr, cdr, js, base, topic, out, slow) -> bool:
+    lay = odometry_layout(arr, cdr)
+    if lay is None:
+        return False
+    stamps, v, child = lay
+    x, y = v[:, 0], v[:, 1]
+    qx, qy, qz, qw = v[:, 3], v[:, 4], v[:, 5], v[:, 6]
+    yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    yaw = (yaw + math.pi) % _TWO_PI - math.pi
+    poses = np.column_stack((x, y, yaw))
+    ok = np.isfinite(poses).all(axis=1) & np.isfinite(stamps)
+    if not ok.all():
+        return False            # the per-message path reports the bad one
+    if conv.base_frame is None:
+        conv.set_base_from_odometry(child)
+    path = conv.path
+    st = stamps.tolist()
+    for q, j in enumerate(js):
+        out[j] = make_odometry(st[q], poses[q], source_at_message(path, topic, base + q), None)
+    return True
+
+
+def _scan_batch(conv, arr, cdr, js, base, topic, out, slow) -> bool:
+    lay = scan_layout(arr, cdr)
+    if lay is None:
+        return False
+    stamps, frame, f7, ranges, intens = lay
+    amin, amax, inc, rmin_, rmax_ = f7[:, 0], f7[:, 1], f7[:, 2], f7[:, 5], f7[:, 6]
+    n = ranges.shape[1]
+    with np.errstate(all='ignore'):
+        ok = (np.isfinite(stamps) & np.isfinite(amin) & np.isfinite(amax) & np.isfinite(inc) & (inc != 0)
+              & np.isfinite(rmin_) & np.isfinite(rmax_) & (rmax_ > 0))
+        if n > 1:
+            ok &= np.abs((amax - amin) / inc + 1.0 - n) <= 1.01
+        ok &= ranges.min(axis=1) >= 0.0 if n else False      # NaN / negative: per message
+    if n == 0 or not ok.all():
+        return False
+    cached = conv._frame_cache.get(frame)
+    if cached is None:
+        cached = conv._frame_cache[frame] = (conv.sensor_pose(frame), frame.lstrip('/') or 'laser')
+        conv.scan_frames.add(frame)
+    sensor, frame_name = cached
+    path = conv.path
+    st = stamps.tolist()
+    a0, dinc, r0, r1 = amin.tolist(), inc.tolist(), rmin_.tolist(), rmax_.tolist()
+    r64 = ranges.astype(np.float64)
+    i64 = intens.astype(np.float64) if intens is not None and intens.shape[1] == n else None
+    for q, j in enumerate(js):
+        # rows are copied so that a kept scan does not pin the whole batch in memory
+        out[j] = make_scan(st[q], r64[q].copy(), a0[q], dinc[q], r0[q], r1[q], sensor,
+                           source_at_message(path, topic, base + q),
+                           None if i64 is None else i64[q].copy(), None, frame_name)
+    return True

@@ -1,0 +1,392 @@
+"""Reading benchmark: each reader's throughput on the real logs against the raw library baseline.
+
+``run_reading_bench(out_dir, data_dir)`` measures, in one run:
+
+- the Intel ROS 1 bag (bz2 chunks), and copies of it written by our writers into a temp dir:
+  ROS 2 bag (sqlite3), ROS 2 bag (mcap storage), MCAP (CDR), MCAP (ROS 1 encoding), CARMEN text
+  (ROBOTLASER1 + ODOM, and FLASER + ODOM);
+- the real CARMEN logs (Intel corrected, the seven Radish logs);
+- for each: our reader's time for every record (decode, checks, time ordering) against the time the
+  container library needs merely to iterate the raw messages of the topics used (decompression
+  included) -- rosbags ``AnyReader.messages`` for bags, ``mcap`` ``iter_messages`` for MCAP, plain
+  line iteration of the (decompressed) text for CARMEN -- and the ratio; best of ``repeats`` runs,
+  baseline and reader interleaved so both see the same machine load;
+- for MCAP the two generic decoders the fast path replaces (mcap_ros2's and rosbags'
+  ``deserialize_cdr``), timed over the same messages;
+- peak memory (ru_maxrss of a fresh subprocess reading the log) and the flat-memory check: the
+  Intel bag and its CARMEN copy concatenated 10x with time shifts, peak RSS 10x vs 1x.
+
+Writes ``out_dir/reading.csv`` and ``out_dir/SECTION.md``. (The bench imports ``formats``: it is
+the formats' benchmark; the core modules still never do.)
+"""
+from __future__ import annotations
+
+import csv
+import gzip
+import json
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _best(fn, repeats: int) -> tuple[float, object]:
+    best, out = float('inf'), None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def _interleaved(base_fn, ours_fn, repeats: int) -> tuple[float, float, object]:
+    """Best-of-n for a baseline and our reader, alternating runs (same load for both)."""
+    b = o = float('inf')
+    out = None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        base_fn()
+        b = min(b, time.perf_counter() - t)
+        t = time.perf_counter()
+        out = ours_fn()
+        o = min(o, time.perf_counter() - t)
+    return b, o, out
+
+
+def _read_all(path, **kw) -> dict:
+    import formats
+    from stsoslam_offline.types import Scan
+    n = s = 0
+    with formats.open_log(path, **kw) as r:
+        for rec in r.records():
+            n += 1
+            s += isinstance(rec, Scan)
+    return {'records': n, 'scans': s}
+
+
+def _bag_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> int:
+    from rosbags.highlevel import AnyReader
+    n = 0
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if c.topic in topics]
+        for _ in r.messages(connections=conns):
+            n += 1
+    return n
+
+
+def _bag_deserialise(path: Path) -> int:
+    from rosbags.highlevel import AnyReader
+    n = 0
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if c.topic in ('/scan', '/odom')]
+        for c, _t, raw in r.messages(connections=conns):
+            r.deserialize(raw, c.msgtype)
+            n += 1
+    return n
+
+
+def _mcap_raw(path: Path) -> int:
+    from mcap.reader import make_reader
+    n = 0
+    with open(path, 'rb') as f:
+        for _ in make_reader(f).iter_messages(topics=['/scan', '/odom'], log_time_order=True):
+            n += 1
+    return n
+
+
+def _mcap_generic(path: Path, which: str) -> int:
+    """Iterate and decode every message with a generic decoder: 'mcap_ros2' | 'mcap_ros1' | 'rosbags'."""
+    from mcap.reader import make_reader
+    from formats.rosbag_log import typestore
+    n = 0
+    cache = {}
+    with open(path, 'rb') as f:
+        for schema, ch, m in make_reader(f).iter_messages(topics=['/scan', '/odom'], log_time_order=True):
+            dec = cache.get(ch.id)
+            if dec is None:
+                if which == 'rosbags':
+                    ts = typestore(2 if ch.message_encoding == 'cdr' else 1)
+                    name = schema.name if '/msg/' in schema.name else schema.name.replace('/', '/msg/')
+                    fn = ts.deserialize_cdr if ch.message_encoding == 'cdr' else ts.deserialize_ros1
+                    dec = (lambda fn_, nm: lambda d: fn_(d, nm))(fn, name)
+                else:
+                    if which == 'mcap_ros2':
+                        from mcap_ros2.decoder import DecoderFactory
+                    else:
+                        from mcap_ros1.decoder import DecoderFactory
+                    dec = DecoderFactory().decoder_for(ch.message_encoding, schema)
+                cache[ch.id] = dec
+            dec(m.data)
+            n += 1
+    return n
+
+
+def _text_lines(path: Path) -> int:
+    n = 0
+    opener = gzip.open if path.read_bytes()[:2] == b'\x1f\x8b' else open
+    with opener(path, 'rb') as f:
+        for _ in f:
+            n += 1
+    return n
+
+
+def _uncompressed_size(path: Path) -> int:
+    with open(path, 'rb') as f:
+        magic = f.read(2)
+    if magic != b'\x1f\x8b':
+        return path.stat().st_size
+    n = 0
+    with gzip.open(path, 'rb') as f:
+        while True:
+            b = f.read(1 << 20)
+            if not b:
+                return n
+            n += len(b)
+
+
+_RSS_SNIPPET = r'''
+import json, resource, sys, time
+import formats
+from stsoslam_offline.types import Scan
+kw = json.loads(sys.argv[2])
+t = time.perf_counter()
+n = 0
+with formats.open_log(sys.argv[1], **kw) as r:
+    for rec in r.records():
+        n += 1
+dt = time.perf_counter() - t
+print(json.dumps({'records': n, 'seconds': dt,
+                  'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+'''
+
+_IMPORT_SNIPPET = r'''
+import json, resource
+import formats, numpy, rosbags.highlevel, mcap.reader
+print(json.dumps({'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+'''
+
+
+def _subprocess_json(code: str, *args: str) -> dict:
+    out = subprocess.run([sys.executable, '-c', code, *args], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _peak_rss(path: Path, **kw) -> dict:
+    return _subprocess_json(_RSS_SNIPPET, str(path), json.dumps(kw))
+
+
+def _write_copies(bag: Path, tmp: Path) -> dict[str, Path]:
+    import formats
+    targets = {
+        'rosbag2-sqlite3': (tmp / 'intel_ros2', {}),
+        'rosbag2-mcap': (tmp / 'intel_ros2m', {'storage': 'mcap'}),
+        'mcap-cdr': (tmp / 'intel.mcap', {}),
+        'mcap-ros1': (tmp / 'intel_ros1.mcap', {'encoding': 'ros1'}),
+        'carmen-robotlaser': (tmp / 'intel_rl.clf', {}),
+    }
+    writers = {k: formats.open_writer(p, **o) for k, (p, o) in targets.items()}
+    for w in writers.values():
+        w.__enter__()
+    try:
+        with formats.open_log(bag) as r:
+            for rec in r.records():
+                for w in writers.values():
+                    w.write(rec)
+    finally:
+        for w in writers.values():
+            w.__exit__(None, None, None)
+    out = {k: p for k, (p, _o) in targets.items()}
+    # an old-style copy too (FLASER + ODOM lines, what raw CARMEN logs hold)
+    flaser = tmp / 'intel_flaser.clf'
+    rl = out['carmen-robotlaser']
+    with open(rl) as src, open(flaser, 'w') as dst:
+        for line in src:
+            if line.startswith('ROBOTLASER1 '):
+                t = line.split()
+                n = int(t[8])
+                rest = t[9 + n + 1:]           # n_rem = 0: laser pose, robot pose, 5 values, ts host ts
+                dst.write(' '.join(['FLASER', str(n)] + t[9:9 + n] + rest[0:6] + rest[11:14]) + '\n')
+            else:
+                dst.write(line)
+    out['carmen-flaser'] = flaser
+    return out
+
+
+def _repeat_bag(bag: Path, dst: Path, times: int) -> None:
+    """The Intel bag ``times`` times end to end, header stamps and log times shifted by whole spans."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1 import Writer
+    with AnyReader([bag]) as r:
+        span_s = int((r.end_time - r.start_time) // 1_000_000_000) + 10
+        with Writer(dst) as w:
+            conns = {}
+            for c in r.connections:
+                conns[c.id] = w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+            for k in range(times):
+                for c, t, raw in r.messages():
+                    b = bytearray(raw)
+                    shift = k * span_s
+                    if c.msgtype == 'tf2_msgs/msg/TFMessage':
+                        n = struct.unpack_from('<I', b, 0)[0]
+                        pos = 4
+                        for _ in range(n):      # each TransformStamped's header stamp
+                            struct.pack_into('<I', b, pos + 4, struct.unpack_from('<I', b, pos + 4)[0] + shift)
+                            ln = struct.unpack_from('<I', b, pos + 12)[0]
+                            pos += 16 + ln
+                            ln = struct.unpack_from('<I', b, pos)[0]
+                            pos += 4 + ln + 56
+                        if c.topic.endswith('tf_static') and k > 0:
+                            continue
+                    else:
+                        struct.pack_into('<I', b, 4, struct.unpack_from('<I', b, 4)[0] + shift)
+                    w.write(conns[c.id], t + shift * 1_000_000_000, bytes(b))
+
+
+def _repeat_carmen(src: Path, dst: Path, times: int, span_s: float) -> None:
+    """A CARMEN text log ``times`` times, every IPC and logger stamp shifted by whole spans."""
+    with open(dst, 'w') as out:
+        for k in range(times):
+            shift = k * span_s
+            with open(src) as f:
+                for line in f:
+                    if line.startswith(('ODOM ', 'ROBOTLASER1 ', 'FLASER ')):
+                        t = line.split()
+                        t[-3] = repr(float(t[-3]) + shift)
+                        t[-1] = repr(float(t[-1]) + shift)
+                        out.write(' '.join(t) + '\n')
+                    elif k == 0:
+                        out.write(line)
+
+
+def run_reading_bench(out_dir: Path, data_dir: Path, repeats: int = 3, flat_memory: bool = True) -> dict:
+    """Run the reading benchmark (module docstring); returns {'rows': [...], 'memory': {...}}.
+
+    Args:
+        out_dir: where reading.csv and SECTION.md go (e.g. benchmarks/reading).
+        data_dir: ../shared/data (intel-lab/, radish-corrected-logs/).
+        repeats: best of this many runs per measurement.
+        flat_memory: also run the 10x flat-memory check (two large temp logs).
+    """
+    out_dir = Path(out_dir)
+    data_dir = Path(data_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    bag = data_dir / 'intel-lab' / 'intel.orig.bag'
+
+    def row(log, fmt, base_name, base_s, ours_s, res, size_bytes, note=''):
+        rows.append({
+            'log': log, 'format': fmt, 'records': res['records'], 'scans': res['scans'],
+            'baseline': base_name, 'baseline_s': round(base_s, 4), 'reader_s': round(ours_s, 4),
+            'ratio': round(ours_s / base_s, 3) if base_s > 0 else '',
+            'scans_per_s': round(res['scans'] / ours_s, 1), 'mb_per_s': round(size_bytes / 1e6 / ours_s, 2),
+            'size_mb': round(size_bytes / 1e6, 3), 'peak_rss_mb': '', 'note': note})
+
+    with tempfile.TemporaryDirectory(prefix='reading_bench_') as td:
+        tmp = Path(td)
+        # -- bags and MCAP ----------------------------------------------------------------
+        b, o, res = _interleaved(lambda: _bag_raw(bag), lambda: _read_all(bag), repeats)
+        row('intel.orig.bag', 'rosbag1 (bz2)', 'rosbags AnyReader.messages', b, o, res, bag.stat().st_size)
+        d, _ = _best(lambda: _bag_deserialise(bag), 1)
+        rows[-1]['note'] = f'rosbags iterate+deserialise: {d:.3f} s'
+        copies = _write_copies(bag, tmp)
+        for key in ('rosbag2-sqlite3', 'rosbag2-mcap'):
+            p = copies[key]
+            b, o, res = _interleaved(lambda: _bag_raw(p), lambda: _read_all(p), repeats)
+            size = sum(f.stat().st_size for f in p.iterdir())
+            row(f'intel copy ({key})', key, 'rosbags AnyReader.messages', b, o, res, size)
+        for key in ('mcap-cdr', 'mcap-ros1'):
+            p = copies[key]
+            b, o, res = _interleaved(lambda: _mcap_raw(p), lambda: _read_all(p), repeats)
+            g1, _ = _best(lambda: _mcap_generic(p, 'mcap_ros2' if key == 'mcap-cdr' else 'mcap_ros1'), 1)
+            g2, _ = _best(lambda: _mcap_generic(p, 'rosbags'), 1)
+            row(f'intel copy ({key})', key, 'mcap iter_messages', b, o, res, p.stat().st_size,
+                note=(f"generic decode of the same messages: {'mcap_ros2' if key == 'mcap-cdr' else 'mcap_ros1'} "
+                      f'{g1:.3f} s, rosbags {g2:.3f} s'))
+        # -- CARMEN -----------------------------------------------------------------------
+        for key in ('carmen-robotlaser', 'carmen-flaser'):
+            p = copies[key]
+            b, o, res = _interleaved(lambda: _text_lines(p), lambda: _read_all(p, odometry='odom'), repeats)
+            row(f'intel copy ({key})', 'carmen text', 'line iteration', b, o, res, p.stat().st_size)
+        carmen_logs = [data_dir / 'intel-lab' / 'intel-corrected.log.gz'] + sorted(
+            (data_dir / 'radish-corrected-logs').glob('*.gz'))
+        for p in carmen_logs:
+            b, o, res = _interleaved(lambda: _text_lines(p), lambda: _read_all(p, odometry='laser'), repeats)
+            row(p.name, 'carmen text (gz)', 'gzip line iteration', b, o, res, _uncompressed_size(p),
+                note="odometry='laser'; MB/s of decompressed text")
+        # -- memory -----------------------------------------------------------------------
+        base_rss = _subprocess_json(_IMPORT_SNIPPET)['peak_rss_mb']
+        for r_ in rows:
+            name = r_['log']
+            path = {'intel.orig.bag': bag}.get(name)
+            for key, p in copies.items():
+                if name == f'intel copy ({key})':
+                    path = p
+            for p in carmen_logs:
+                if name == p.name:
+                    path = p
+            kw = {'odometry': 'odom'} if name.startswith('intel copy (carmen') else (
+                {'odometry': 'laser'} if name.endswith('.gz') else {})
+            r_['peak_rss_mb'] = round(_peak_rss(path, **kw)['peak_rss_mb'], 1)
+        memory = {'imports_only_rss_mb': round(base_rss, 1)}
+        if flat_memory:
+            big_bag = tmp / 'intel_x10.bag'
+            _repeat_bag(bag, big_bag, 10)
+            one, ten = _peak_rss(bag), _peak_rss(big_bag)
+            memory['bag_1x'] = one
+            memory['bag_10x'] = ten
+            span = 2700.0
+            big_txt = tmp / 'intel_x10.clf'
+            _repeat_carmen(copies['carmen-robotlaser'], big_txt, 10, span)
+            one_t = _peak_rss(copies['carmen-robotlaser'], odometry='odom')
+            ten_t = _peak_rss(big_txt, odometry='odom')
+            memory['carmen_1x'] = one_t
+            memory['carmen_10x'] = ten_t
+            memory['bag_10x_size_mb'] = round(big_bag.stat().st_size / 1e6, 1)
+            memory['carmen_10x_size_mb'] = round(big_txt.stat().st_size / 1e6, 1)
+    _write_outputs(out_dir, rows, memory)
+    return {'rows': rows, 'memory': memory}
+
+
+def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
+    fields = list(rows[0].keys())
+    tmp = out_dir / '.reading.csv.tmp'
+    with open(tmp, 'w', newline='') as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, out_dir / 'reading.csv')
+    lines = ['## Reading logs', '',
+             'Measured by `stsoslam_offline.bench.reading.run_reading_bench` (best of 3 interleaved runs; '
+             'the machine is shared, so absolute times vary between runs, the ratios less). '
+             '*ratio* = our reader (every record decoded, checked, time-ordered) / the container '
+             "library merely iterating the raw messages of the topics used (decompression included); "
+             'for CARMEN the baseline is iterating the text lines. The ROS 2 / MCAP / CARMEN copies of '
+             'the Intel bag were written by our writers into a temp dir.', '',
+             '| log | format | records | scans | baseline [s] | reader [s] | ratio | scans/s | MB/s | peak RSS [MB] | note |',
+             '| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |']
+    for r in rows:
+        lines.append(f"| {r['log']} | {r['format']} | {r['records']} | {r['scans']} | {r['baseline_s']} | "
+                     f"{r['reader_s']} | {r['ratio']} | {r['scans_per_s']} | {r['mb_per_s']} | "
+                     f"{r['peak_rss_mb']} | {r['note']} |")
+    lines += ['', f"Peak RSS of a process that only imports the readers: {memory.get('imports_only_rss_mb')} MB."]
+    if 'bag_10x' in memory:
+        b1, b10 = memory['bag_1x'], memory['bag_10x']
+        c1, c10 = memory['carmen_1x'], memory['carmen_10x']
+        lines += ['', '**Flat memory (10x log).** The Intel bag repeated 10x with shifted stamps '
+                  f"({memory['bag_10x_size_mb']} MB): peak RSS {b10['peak_rss_mb']:.1f} MB vs "
+                  f"{b1['peak_rss_mb']:.1f} MB for 1x ({b10['records']} vs {b1['records']} records, "
+                  f"{b10['seconds']:.1f} s vs {b1['seconds']:.1f} s). "
+                  f"Its CARMEN copy repeated 10x ({memory['carmen_10x_size_mb']} MB): "
+                  f"{c10['peak_rss_mb']:.1f} MB vs {c1['peak_rss_mb']:.1f} MB "
+                  f"({c10['records']} vs {c1['records']} records)."]
+    tmp = out_dir / '.SECTION.md.tmp'
+    tmp.write_text('\n'.join(lines) + '\n')
+    os.replace(tmp, out_dir / 'SECTION.md')
+
+
+if __name__ == '__main__':     # python -m stsoslam_offline.bench.reading OUT DATA
+    res = run_reading_bench(Path(sys.argv[1]), Path(sys.argv[2]))
+    sys.stdout.write(json.dumps(res['memory'], indent=1) + '\n')
