@@ -19,8 +19,11 @@ Each stage runs in its own subprocess (``python -m stsoslam_offline.bench.longlo
 its peak RSS is the child's ``ru_maxrss`` from ``os.wait4``. Stages:
 
 - ``read``: stream every record of the log through ``formats.open_log``;
-- ``slam``: ``pipeline.run_slam`` over the paired stream (no map products);
-- ``map``: the whole ``mapjob.run_map`` (SLAM, occupancy grid, exports, report).
+- ``map``: the whole ``mapjob.run_map`` (SLAM, occupancy grid, exports, report); a
+  thread in the child samples VmRSS every 50 ms, and the samples are split into
+  run_map's stages (checksum, slam, render, export+report) by the durations run.json
+  records, giving ``map/<stage>`` rows;
+- ``slam`` (not run by default): ``pipeline.run_slam`` alone over the paired stream.
 """
 from __future__ import annotations
 
@@ -41,7 +44,7 @@ import numpy as np
 from stsoslam_offline import geometry
 
 INTEL_BAG = Path('intel-lab') / 'intel.orig.bag'
-STAGES = ('read', 'slam', 'map')
+STAGES = ('read', 'map')       # 'slam' (run_slam alone) is available too
 RSS_RATIO_LIMIT = 1.5
 
 # --------------------------------------------------------------------------- repeated bag
@@ -197,9 +200,16 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
         info.update(scans=int(res.counts.get('scans', 0)), updates=int(res.counts.get('updates', 0)))
     elif stage == 'map':
         from stsoslam_offline.mapjob import run_map
-        summary = run_map(log, out, cfg, force=True)
+        sampler = _RssSampler()
+        sampler.start()
+        t_run = time.monotonic()
+        try:
+            summary = run_map(log, out, cfg, force=True)
+        finally:
+            sampler.stop()
         info.update(scans=summary['counts']['scans'], updates=summary['counts'].get('updates'),
-                    timings_s=summary['timings_s'])
+                    timings_s=summary['timings_s'],
+                    stage_peaks_mib=_stage_peaks(sampler.samples, t_run, summary['timings_s']))
     elif stage == 'profile':
         import cProfile
         import pstats
@@ -223,46 +233,96 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
     os.replace(tmp, result)
 
 
+class _RssSampler:
+    """Samples this process's resident set size (``/proc/self/status`` VmRSS) every 50 ms
+    in a daemon thread, so the peak can be split by stage afterwards."""
+
+    def __init__(self, period_s: float = 0.05) -> None:
+        import threading
+        self.period_s = period_s
+        self.samples: list[tuple[float, float]] = []     # (monotonic s, MiB)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @staticmethod
+    def rss_mib() -> float:
+        with open('/proc/self/status', encoding='ascii') as fh:
+            for line in fh:
+                if line.startswith('VmRSS:'):
+                    return int(line.split()[1]) / 1024.0
+        return float('nan')
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.samples.append((time.monotonic(), self.rss_mib()))
+            self._stop.wait(self.period_s)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.samples.append((time.monotonic(), self.rss_mib()))
+
+
+# run_map's stages in the order they run, as named in run.json timings_s
+_MAP_STAGES = (('checksum', 'checksum_s'), ('slam', 'slam_s'), ('render', 'render_s'),
+               ('export+report', 'export_s'))
+
+
+def _stage_peaks(samples: list[tuple[float, float]], t_run: float, timings: dict) -> dict:
+    """Peak sampled RSS [MiB] inside each stage's time window (windows laid end to end
+    from the run's start using the durations in ``timings``; the last one runs to the end)."""
+    out: dict[str, float] = {}
+    t = t_run
+    for i, (name, key) in enumerate(_MAP_STAGES):
+        t_end = t + float(timings.get(key, 0.0)) if i < len(_MAP_STAGES) - 1 else math.inf
+        vals = [m for ts, m in samples if t <= ts < t_end]
+        out[name] = max(vals) if vals else float('nan')
+        t = t_end
+    return out
+
+
 def _trim_profile(text: str) -> str:
     root = str(Path(__file__).resolve().parents[2])
     return text.replace(root + os.sep, '')
 
 
-# Module path fragments → stage of the breakdown (first match wins).
+# Entry points of each part of a run: (label, file fragment, function names). A part's
+# time is the cumulative time of its entry functions over calls from outside the set, so
+# nested or recursive calls are not counted twice. Parts nest where the code does: the
+# filter step contains association; reading is the log pass of both SLAM and rendering.
 PROFILE_GROUPS = (
-    ('reading', ('/formats/', '/sync.py', '/rosbags/', '/mcap')),
-    ('extraction', ('/frontend/lines.py', '/frontend/corners.py', '/frontend/extract.py',
-                    '/frontend/degeneracy.py', '/frontend/scanmatch.py')),
-    ('association', ('/filters/association.py', '/frontend/association.py')),
-    ('filter', ('/filters/', '/models/')),
-    ('rendering', ('/mapping/occupancy.py',)),
-    ('export', ('/mapping/exports.py', '/report.py', '/plotting.py', '/evaluation/',
-                '/matplotlib/', '/ezdxf/', '/open3d/')),
+    ('reading (log → paired scans, both passes)', 'mapjob.py', ('_pairs',)),
+    ('extraction (lines, corners)', 'frontend/extract.py', ('extract_observations',)),
+    ('filter step (incl. association)', 'filters/', ('step',)),
+    ('association', 'filters/association.py', ('associate_unknown', 'associate_known')),
+    ('rendering (occupancy grid)', 'mapping/occupancy.py', ('add', 'grid')),
+    ('export (map products)', 'mapping/exports.py', ('write_map_products',)),
+    ('report and plots', 'mapjob.py', ('_write_report',)),
+    ('trajectory files', 'evaluation/trajectory.py', ('write_tum',)),
 )
 
 
-def _group_of(filename: str) -> str | None:
-    for name, frags in PROFILE_GROUPS:
-        if any(f in filename for f in frags):
-            return name
-    return None
-
-
 def profile_groups(stats: dict) -> dict[str, float]:
-    """Inclusive time [s] spent in each stage's code, from ``pstats.Stats.stats``.
+    """Time [s] of each part of a run (``PROFILE_GROUPS``) from ``pstats.Stats.stats``.
 
-    A group's time is the cumulative time of its functions summed over the call edges
-    that enter the group from outside it (so nested calls inside a group are not counted
-    twice). Groups nest (the filter calls association), so they are inclusive.
+    ``stats`` maps (file, line, function) → (cc, nc, tottime, cumtime, callers), callers
+    mapping (file, line, function) → (cc, nc, tottime, cumtime) per call edge.
     """
-    out: dict[str, float] = {name: 0.0 for name, _ in PROFILE_GROUPS}
-    for (fname, _line, _func), (_cc, _nc, _tt, _ct, callers) in stats.items():
-        g = _group_of(fname)
-        if g is None:
-            continue
-        for (cfile, _cl, _cf), edge in callers.items():
-            if _group_of(cfile) != g:
-                out[g] += edge[3]
+    out: dict[str, float] = {}
+    for label, frag, names in PROFILE_GROUPS:
+        members = {k for k in stats if frag in k[0].replace(os.sep, '/') and k[2] in names}
+        total = 0.0
+        for key in members:
+            callers = stats[key][4]
+            if not callers:                     # a root of the profile
+                total += stats[key][3]
+            for caller, edge in callers.items():
+                if caller not in members:
+                    total += edge[3]
+        out[label] = total
     return out
 
 
@@ -303,31 +363,70 @@ def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None
 
 def run_longlog_bench(out_dir: Path, data_dir: Path, *, copies: int = 10,
                       overrides: list[str] | None = None, stages: tuple[str, ...] = STAGES,
-                      work_dir: Path | None = None, profile: bool = True) -> dict:
+                      work_dir: Path | None = None, profile: bool = True,
+                      profile_overrides: list[str] | None = None,
+                      source: Path | None = None) -> dict:
     """Peak RSS of each stage on the Intel log ×1 and ×``copies``; cProfile of one run.
 
+    The two parts also run alone (``run_memory_part``, ``run_profile_part``); each saves
+    its JSON in ``out_dir`` and ``write_section`` composes ``SECTION.md`` from what exists.
+
     Args:
-        out_dir: where ``longlog.csv``, ``profile.txt`` and ``SECTION.md`` go.
+        out_dir: where ``longlog.csv``, ``longlog.json``, ``profile.txt``, ``profile.json``
+            and ``SECTION.md`` go.
         data_dir: ``../shared/data`` (holds ``intel-lab/intel.orig.bag``).
         copies: repetitions of the long log.
-        overrides: ``--set`` style config overrides for every stage (same for both lengths).
+        overrides: ``--set`` style config overrides for the memory runs (same for both lengths).
         stages: which stages to measure.
         work_dir: scratch folder (default: a temporary folder, removed afterwards).
         profile: also run the cProfile stage on one copy.
+        profile_overrides: overrides for the profiled run (default: none, the default config).
+        source: another ROS 1 bag instead of the Intel log (smoke runs).
 
     Returns:
-        ``{'rows': [...], 'ratios': {stage: rss_N / rss_1}, 'profile': {...} | None}``.
+        ``{'memory': {...}, 'profile': {...} | None}``.
     """
-    import shutil
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    src = Path(data_dir) / INTEL_BAG
+    mem = run_memory_part(out_dir, data_dir, copies=copies, overrides=overrides, stages=stages,
+                          work_dir=work_dir, source=source)
+    prof = (run_profile_part(out_dir, data_dir, overrides=profile_overrides, work_dir=work_dir,
+                             source=source) if profile else None)
+    write_section(out_dir)
+    return {'memory': mem, 'profile': prof}
+
+
+def _src(data_dir: Path, source: Path | None) -> Path:
+    src = Path(source) if source is not None else Path(data_dir) / INTEL_BAG
     if not src.is_file():
         raise FileNotFoundError(f'{src}: the Intel bag is needed for the long-log benchmark')
-    tmp_ctx = tempfile.TemporaryDirectory(prefix='longlog-') if work_dir is None else None
-    work = Path(tmp_ctx.name) if tmp_ctx is not None else Path(work_dir)
-    try:
-        long_bag = work / f'intel-x{copies}.bag'
+    return src
+
+
+class _Work:
+    def __init__(self, work_dir: Path | None) -> None:
+        self.tmp = tempfile.TemporaryDirectory(prefix='longlog-') if work_dir is None else None
+        self.path = Path(self.tmp.name) if self.tmp is not None else Path(work_dir)
+        self.path.mkdir(parents=True, exist_ok=True)
+
+    def __enter__(self) -> Path:
+        return self.path
+
+    def __exit__(self, *exc) -> None:
+        if self.tmp is not None:
+            self.tmp.cleanup()
+
+
+def run_memory_part(out_dir: Path, data_dir: Path, *, copies: int = 10,
+                    overrides: list[str] | None = None, stages: tuple[str, ...] = STAGES,
+                    work_dir: Path | None = None, source: Path | None = None) -> dict:
+    """Peak RSS per stage, ×1 and ×``copies``; writes ``longlog.csv`` and ``longlog.json``."""
+    import shutil
+
+    from stsoslam_offline.mapjob import atomic_write_text
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    src = _src(data_dir, source)
+    with _Work(work_dir) as work:
+        long_bag = work / f'{src.stem}-x{copies}.bag'
         if long_bag.exists():
             long_bag.unlink()
         t0 = time.perf_counter()
@@ -340,62 +439,103 @@ def run_longlog_bench(out_dir: Path, data_dir: Path, *, copies: int = 10,
                 rows.append({'copies': n, 'stage': stage, 'scans': info.get('scans'),
                              'updates': info.get('updates'), 'wall_s': round(info['wall_s'], 2),
                              'peak_rss_mib': round(info['peak_rss_mib'], 1)})
+                for sub, peak in (info.get('stage_peaks_mib') or {}).items():
+                    secs = (info.get('timings_s') or {}).get(dict(_MAP_STAGES)[sub])
+                    rows.append({'copies': n, 'stage': f'map/{sub}', 'scans': info.get('scans'),
+                                 'updates': info.get('updates'),
+                                 'wall_s': None if secs is None else round(secs, 2),
+                                 'peak_rss_mib': None if math.isnan(peak) else round(peak, 1)})
                 shutil.rmtree(work / f'x{n}' / f'run-{stage}', ignore_errors=True)
-        ratios = {}
-        for stage in stages:
-            r1 = next(r for r in rows if r['copies'] == 1 and r['stage'] == stage)
-            rn = next(r for r in rows if r['copies'] == copies and r['stage'] == stage)
+        long_bag.unlink(missing_ok=True)
+    ratios = {}
+    for stage in dict.fromkeys(r['stage'] for r in rows):
+        r1 = next(r for r in rows if r['copies'] == 1 and r['stage'] == stage)
+        rn = next(r for r in rows if r['copies'] == copies and r['stage'] == stage)
+        if r1['peak_rss_mib'] and rn['peak_rss_mib']:
             ratios[stage] = rn['peak_rss_mib'] / r1['peak_rss_mib']
-        prof = None
-        if profile:
-            prof = measure_stage('profile', src, work / 'profile', overrides)
-            shutil.copyfile(work / 'profile' / 'profile.txt', out_dir / 'profile.txt')
-        _write_outputs(out_dir, rows, ratios, prof, bag_info, copies, overrides or [])
-        return {'rows': rows, 'ratios': ratios, 'profile': prof, 'bag': bag_info}
-    finally:
-        if tmp_ctx is not None:
-            tmp_ctx.cleanup()
-
-
-def _write_outputs(out_dir: Path, rows, ratios, prof, bag_info, copies, overrides) -> None:
-    from stsoslam_offline.mapjob import atomic_write_text
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=['copies', 'stage', 'scans', 'updates', 'wall_s',
                                         'peak_rss_mib', 'rss_ratio_vs_1x'], lineterminator='\n')
     w.writeheader()
     for r in rows:
-        ratio = ratios[r['stage']] if r['copies'] != 1 else 1.0
-        w.writerow({**r, 'rss_ratio_vs_1x': f'{ratio:.3f}'})
+        ratio = ratios.get(r['stage']) if r['copies'] != 1 else 1.0
+        w.writerow({**r, 'rss_ratio_vs_1x': '' if ratio is None else f'{ratio:.3f}'})
     atomic_write_text(out_dir / 'longlog.csv', buf.getvalue())
+    res = {'source': src.name, 'copies': copies, 'overrides': overrides or [], 'bag': bag_info,
+           'rows': rows, 'ratios': ratios}
+    atomic_write_text(out_dir / 'longlog.json', json.dumps(res, indent=1))
+    return res
 
-    cfg_note = ', '.join(f'`{o}`' for o in overrides) if overrides else 'the default config'
-    md = ['## Long logs: memory and where the time goes', '',
-          f'Intel Research Lab (`intel.orig.bag`, {rows[0]["scans"] if rows else "?"} scans) against '
-          f'the same log repeated {copies}× ({bag_info["scans"]} scans, {bag_info["span_s"] / 3600:.1f} h '
-          f'of driving; odometry continued across copies, time shifted), {cfg_note}. '
-          'Each stage ran in its own process; peak RSS is the child\'s `ru_maxrss`. '
-          'Produced by `stsoslam_offline.bench.longlog.run_longlog_bench` '
-          f'(the {copies}× bag, {bag_info["bytes"] / 1e6:.0f} MB, took {bag_info["write_s"]:.0f} s to write).', '',
-          '| stage | copies | scans | wall time [s] | peak RSS [MiB] | RSS vs 1× |',
-          '| --- | ---: | ---: | ---: | ---: | ---: |']
-    for r in rows:
-        ratio = ratios[r['stage']] if r['copies'] != 1 else 1.0
-        md.append(f"| {r['stage']} | {r['copies']} | {r['scans']} | {r['wall_s']:.1f} | "
-                  f"{r['peak_rss_mib']:.0f} | {ratio:.2f} |")
-    md.append('')
-    verdict = ', '.join(f'{s}: {v:.2f}×' for s, v in ratios.items())
-    ok = all(v < RSS_RATIO_LIMIT for v in ratios.values())
-    md.append(f'Peak RSS ratio {copies}× / 1×: {verdict} — '
-              + ('below' if ok else '**not** below') + f' the {RSS_RATIO_LIMIT}× target.')
-    md.append('')
+
+def run_profile_part(out_dir: Path, data_dir: Path, *, overrides: list[str] | None = None,
+                     work_dir: Path | None = None, source: Path | None = None) -> dict:
+    """cProfile of one whole ``map`` run; writes ``profile.txt`` and ``profile.json``."""
+    import shutil
+
+    from stsoslam_offline.mapjob import atomic_write_text
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    src = _src(data_dir, source)
+    with _Work(work_dir) as work:
+        prof = measure_stage('profile', src, work / 'profile', overrides)
+        shutil.copyfile(work / 'profile' / 'profile.txt', out_dir / 'profile.txt')
+        shutil.rmtree(work / 'profile' / 'run-profile', ignore_errors=True)
+    prof.update(source=src.name, overrides=overrides or [])
+    atomic_write_text(out_dir / 'profile.json', json.dumps(prof, indent=1))
+    return prof
+
+
+def write_section(out_dir: Path) -> Path:
+    """Compose ``SECTION.md`` from ``longlog.json`` and ``profile.json`` (whichever exist)."""
+    out_dir = Path(out_dir)
+    mem = json.loads((out_dir / 'longlog.json').read_text()) if (out_dir / 'longlog.json').is_file() else None
+    prof = json.loads((out_dir / 'profile.json').read_text()) if (out_dir / 'profile.json').is_file() else None
+    _write_outputs(out_dir, mem, prof)
+    return out_dir / 'SECTION.md'
+
+
+def _write_outputs(out_dir: Path, mem: dict | None, prof: dict | None) -> None:
+    from stsoslam_offline.mapjob import atomic_write_text
+    md = ['## Long logs: memory and where the time goes', '']
+    if mem is not None:
+        rows, ratios, bag_info, copies = mem['rows'], mem['ratios'], mem['bag'], mem['copies']
+        cfg_note = (', '.join(f'`{o}`' for o in mem['overrides']) + ' (both lengths)'
+                    if mem['overrides'] else 'the default config')
+        md += [f'`{mem["source"]}` ({rows[0]["scans"] if rows else "?"} scans) against the same '
+               f'log repeated {copies}× ({bag_info["scans"]} scans, {bag_info["span_s"] / 3600:.1f} h '
+               f'of driving; odometry continued across copies, time shifted), {cfg_note}. '
+               "Each stage ran in its own process; peak RSS is the child's `ru_maxrss`; the "
+               '`map/...` rows split the `map` run by stage from VmRSS sampled every 50 ms. '
+               'Produced by `stsoslam_offline.bench.longlog.run_longlog_bench` '
+               f'(the {copies}× bag, {bag_info["bytes"] / 1e6:.0f} MB, took '
+               f'{bag_info["write_s"]:.0f} s to write). Wall times were measured on a shared, '
+               'busy 2-core machine: read them as rough.', '',
+               '| stage | copies | scans | wall time [s] | peak RSS [MiB] | RSS vs 1× |',
+               '| --- | ---: | ---: | ---: | ---: | ---: |']
+        for r in rows:
+            ratio = ratios.get(r['stage']) if r['copies'] != 1 else 1.0
+            wall = '' if r['wall_s'] is None else f"{r['wall_s']:.1f}"
+            peak = '' if r['peak_rss_mib'] is None else f"{r['peak_rss_mib']:.0f}"
+            md.append(f"| {r['stage']} | {r['copies']} | {r['scans']} | {wall} | {peak} | "
+                      + ('' if ratio is None else f'{ratio:.2f}') + ' |')
+        md.append('')
+        main = {k: v for k, v in ratios.items() if '/' not in k}
+        verdict = ', '.join(f'{s}: {v:.2f}×' for s, v in main.items())
+        ok = all(v < RSS_RATIO_LIMIT for v in main.values())
+        md.append(f'Peak RSS ratio {copies}× / 1×: {verdict} — '
+                  + ('below' if ok else '**not** below') + f' the {RSS_RATIO_LIMIT}× target.')
+        md.append('')
     if prof is not None:
         t = prof.get('timings_s', {})
         total = t.get('total_s') or prof['wall_s']
-        md += ['### Profile of one `map` run on Intel', '',
-               f'cProfile of `run_map` ({prof.get("scans")} scans; profiling overhead included; '
-               f'{prof["wall_s"]:.1f} s under the profiler). Groups are inclusive: the filter\'s '
-               'time contains association. Full listing by cumulative time: `profile.txt`.', '',
-               '| part (cProfile, by module) | time [s] | share |', '| --- | ---: | ---: |']
+        cfg_note = ', '.join(f'`{o}`' for o in prof.get('overrides', [])) or 'default config'
+        md += [f'### Profile of one `map` run on `{prof.get("source", "?")}`', '',
+               f'cProfile of `run_map` ({prof.get("scans")} scans, {cfg_note}; '
+               f'{prof["wall_s"]:.1f} s under the profiler, which slows Python-heavy code more '
+               'than numpy-heavy code). Groups are inclusive: the filter\'s time contains '
+               'association. Full listing by cumulative time: `profile.txt`.', '',
+               '| part (cProfile, by module) | time [s] | share of the run |',
+               '| --- | ---: | ---: |']
         for name, secs in prof['groups'].items():
             md.append(f'| {name} | {secs:.1f} | {100 * secs / prof["wall_s"]:.0f}% |')
         md += ['', '| stage (run.json `timings_s`) | time [s] |', '| --- | ---: |']

@@ -103,20 +103,22 @@ def test_repeated_bag_shifts_time_and_continues_odometry(tmp_path):
 
 def test_profile_groups_count_entry_edges_only():
     # pstats layout: key -> (cc, nc, tottime, cumtime, callers{caller_key: (cc, nc, tt, ct)})
-    main = ('/x/mapjob.py', 1, 'run')
-    step = ('/x/filters/stsoslam.py', 1, 'step')
-    inner = ('/x/filters/resampling.py', 1, 'resample')
-    assoc = ('/x/filters/association.py', 1, 'associate')
-    read = ('/x/formats/carmen.py', 1, 'records')
+    run = ('/x/stsoslam_offline/mapjob.py', 1, 'run_map')
+    slam = ('/x/stsoslam_offline/pipeline.py', 1, 'run_slam')
+    step = ('/x/stsoslam_offline/filters/framework.py', 1, 'step')
+    inner = ('/x/stsoslam_offline/filters/stsoslam.py', 1, 'step')      # nested step: not twice
+    assoc = ('/x/stsoslam_offline/filters/association.py', 1, 'associate_unknown')
+    pairs = ('/x/stsoslam_offline/mapjob.py', 2, '_pairs')
     stats = {
-        main: (1, 1, 0.1, 10.0, {}),
-        step: (5, 5, 1.0, 6.0, {main: (5, 5, 1.0, 6.0)}),
-        inner: (5, 5, 1.0, 1.0, {step: (5, 5, 1.0, 1.0)}),     # nested in the same group
-        assoc: (5, 5, 2.0, 2.0, {step: (5, 5, 2.0, 2.0)}),
-        read: (9, 9, 3.0, 3.0, {main: (9, 9, 3.0, 3.0)}),
+        run: (1, 1, 0.1, 10.0, {}),
+        slam: (1, 1, 0.1, 8.0, {run: (1, 1, 0.1, 8.0)}),
+        step: (5, 5, 1.0, 6.0, {slam: (5, 5, 1.0, 6.0)}),
+        inner: (5, 5, 1.0, 4.0, {step: (5, 5, 1.0, 4.0)}),
+        assoc: (5, 5, 2.0, 2.0, {inner: (5, 5, 2.0, 2.0)}),
+        pairs: (2, 2, 0.5, 3.0, {slam: (1, 1, 0.2, 1.0), run: (1, 1, 0.3, 2.0)}),
     }
     g = profile_groups(stats)
-    assert g['filter'] == pytest.approx(6.0)
+    assert g['filter step (incl. association)'] == pytest.approx(6.0)
     assert g['association'] == pytest.approx(2.0)
-    assert g['reading'] == pytest.approx(3.0)
-    assert g['rendering'] == 0.0
+    assert g['reading (log → paired scans, both passes)'] == pytest.approx(3.0)
+    assert g['rendering (occupancy grid)'] == 0.0
