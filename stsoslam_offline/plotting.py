@@ -133,7 +133,7 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
         if lines.any():
             from matplotlib.collections import LineCollection
             ax.add_collection(LineCollection(lms.segments[lines], colors='tab:purple',
-                                             linewidths=1.8, zorder=4,
+                                             linewidths=1.4, zorder=4, alpha=0.9,
                                              label=f'walls (line landmarks: {int(lines.sum())})'))
         corners = lms.kind == LandmarkKind.POINT
         if corners.any():
@@ -151,9 +151,12 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
         length = float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum()) if n > 1 else 0.0
         title = f'stsoslam-offline map: {n} scans, path {length:.1f} m'
     ax.set_title(title)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc='upper right', fontsize=8, framealpha=0.85)
-    fig.tight_layout()
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        # below the axes, so it never hides a part of the map
+        fig.legend(handles, labels, loc='lower center', ncol=min(len(handles), 4), fontsize=8,
+                   frameon=False)
+    fig.tight_layout(rect=(0.0, 0.06 if handles else 0.0, 1.0, 1.0))
     return _save(fig, out_png, dpi)
 
 

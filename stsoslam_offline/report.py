@@ -312,7 +312,7 @@ def _headline(doc: _Doc, run: dict) -> None:
     dur = _log_duration(run)
     if dur is not None:
         facts.append((_duration(dur), 'log duration (m:s)', ''))
-        if _num(inp.get('path_length_m')) is not None:
+        if (_num(inp.get('path_length_m')) or 0.0) > 0.0:      # 0: not computed by the reader
             facts.append((_fmt(inp.get('path_length_m'), 0, 'm'), 'distance driven (odometry)', ''))
     for key, label in (('landmarks_line', 'walls (line landmarks)'),
                        ('landmarks_point', 'corners'),

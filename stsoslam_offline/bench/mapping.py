@@ -31,6 +31,31 @@ RENDER_COLUMNS = ['log', 'scans', 'beams', 'resolution_m', 'every_k', 'scans_ren
                   'cells', 'grid_mb', 'read_s', 'render_wall_s', 'render_cpu_s',
                   'us_per_beam']
 EXPORT_COLUMNS = ['product', 'wall_s', 'cpu_s', 'bytes']
+CONSISTENCY_COLUMNS = ['noreturn_beams', 'occupied_cells', 'free_cells',
+                       'returns_on_occupied', 'returns_within_1_cell']
+
+
+def map_consistency(grid, scans, poses, cfg: MapConfig, every: int = 10) -> dict:
+    """How well a grid agrees with its own scans: the share of the returns (every
+    ``every``-th scan) that fall on an occupied cell, or within one cell (8-neighbourhood)."""
+    from stsoslam_offline.mapping.occupancy import FREE, OCCUPIED, classify_cells, scan_points_world
+
+    cls = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh)
+    occ = cls == OCCUPIED
+    near = occ.copy()
+    near[1:] |= occ[:-1]
+    near[:-1] |= occ[1:]
+    near2 = near.copy()
+    near2[:, 1:] |= near[:, :-1]
+    near2[:, :-1] |= near[:, 1:]
+    pts = scan_points_world(scans[::every], poses[::every])
+    r = np.floor((pts[:, 1] - grid.origin[1]) / grid.resolution).astype(np.int64)
+    c = np.floor((pts[:, 0] - grid.origin[0]) / grid.resolution).astype(np.int64)
+    ok = (r >= 0) & (r < occ.shape[0]) & (c >= 0) & (c < occ.shape[1])
+    r, c = r[ok], c[ok]
+    return {'occupied_cells': int(occ.sum()), 'free_cells': int((cls == FREE).sum()),
+            'returns_on_occupied': round(float(occ[r, c].sum() / len(pts)), 4),
+            'returns_within_1_cell': round(float(near2[r, c].sum() / len(pts)), 4)}
 
 
 def _timed(fn):
@@ -123,6 +148,13 @@ def run_mapping_bench(out_dir: Path, data_dir: Path, *, resolutions=(0.05, 0.1),
                          np.zeros(0, np.int32), np.zeros((0, 2, 2)), np.zeros(0, np.int64))
     result = SlamResult(traj, traj, traj, empty, np.zeros(0), np.zeros(0), np.zeros(0),
                         np.zeros(len(traj)), [], {}, {})
+    consistency = [{'noreturn_beams': 'clear (default)', **map_consistency(grid, cs, cp, cfg)}]
+    cfg_ign = MapConfig(noreturn_beams='ignore')
+    b_ign = OccupancyBuilder(cfg_ign)
+    for s, p in zip(cs, cp):
+        b_ign.add(s, p)
+    consistency.append({'noreturn_beams': 'ignore',
+                        **map_consistency(b_ign.grid(), cs, cp, cfg_ign)})
     pts, pts_s, _ = _timed(lambda: scan_points_world(cs, cp))
     export_rows = [{'product': 'scan points (world frame)', 'wall_s': round(pts_s, 3),
                     'cpu_s': '', 'bytes': ''}]
@@ -147,9 +179,11 @@ def run_mapping_bench(out_dir: Path, data_dir: Path, *, resolutions=(0.05, 0.1),
         fh.write(_csv_text(RENDER_COLUMNS, render_rows))
     with atomic_open(out_dir / 'exports.csv', 'w', newline='') as fh:
         fh.write(_csv_text(EXPORT_COLUMNS, export_rows))
+    with atomic_open(out_dir / 'consistency.csv', 'w', newline='') as fh:
+        fh.write(_csv_text(CONSISTENCY_COLUMNS, consistency))
     with atomic_open(out_dir / 'SECTION.md', 'w') as fh:
-        fh.write(_section(render_rows, export_rows, grid, pts.shape[0], load))
-    return {'render': render_rows, 'exports': export_rows}
+        fh.write(_section(render_rows, export_rows, grid, pts.shape[0], load, consistency))
+    return {'render': render_rows, 'exports': export_rows, 'consistency': consistency}
 
 
 def _corrected(path: Path):
@@ -174,7 +208,7 @@ def _corrected(path: Path):
 
 
 def _section(render_rows: list[dict], export_rows: list[dict], grid, n_points: int,
-             load: float) -> str:
+             load: float, consistency: list[dict]) -> str:
     lines = ['## Map products: occupancy rendering and exports',
              '',
              'Produced by `python -m stsoslam_offline.bench.mapping ../shared/data benchmarks/mapping` '

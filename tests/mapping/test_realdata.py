@@ -6,9 +6,8 @@ import pytest
 
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.mapping.exports import write_pgm_yaml
-from stsoslam_offline.mapping.occupancy import (FREE, OCCUPIED, OccupancyBuilder, classify_cells,
-                                                scan_points_world)
-from stsoslam_offline.bench.mapping import _corrected
+from stsoslam_offline.mapping.occupancy import FREE, OCCUPIED, OccupancyBuilder, classify_cells
+from stsoslam_offline.bench.mapping import _corrected, map_consistency
 
 pytestmark = pytest.mark.realdata
 
@@ -29,24 +28,14 @@ def test_intel_corrected_map_is_consistent_with_its_scans(intel_corrected, tmp_p
     grid = b.grid()
     cls = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh)
     res, (x0, y0) = grid.resolution, grid.origin[:2]
-
-    def cells(xy):
-        return (np.floor((xy[:, 1] - y0) / res).astype(int), np.floor((xy[:, 0] - x0) / res).astype(int))
-
     # the robot drove through free space: its own cells are free
-    r, c = cells(poses[:, :2])
+    r = np.floor((poses[:, 1] - y0) / res).astype(int)
+    c = np.floor((poses[:, 0] - x0) / res).astype(int)
     assert np.mean(cls[r, c] == FREE) > 0.95
     # the scans' returns land on walls: within one cell of an occupied cell
-    pts = scan_points_world(scans[::10], poses[::10])
+    cons = map_consistency(grid, scans, poses, cfg)
+    assert cons['returns_within_1_cell'] > 0.9
     occ = cls == OCCUPIED
-    near = occ.copy()
-    near[1:] |= occ[:-1]
-    near[:-1] |= occ[1:]
-    near2 = near.copy()
-    near2[:, 1:] |= near[:, :-1]
-    near2[:, :-1] |= near[:, 1:]
-    r, c = cells(pts)
-    assert np.mean(near2[r, c]) > 0.9
     # the Intel lab is about 39 m x 29 m: occupied cells span that, not the 80 m sensor range
     rows, cols = np.nonzero(occ)
     span = (np.ptp(cols) * res, np.ptp(rows) * res)
