@@ -66,8 +66,8 @@ class FrontendConfig:
     # alone locate the robot along it worse than this (1 sigma)
     degeneracy_max_sigma_m: float = 0.5
     # ICP odometry (frontend.scanmatch, used with odometry: icp)
-    icp_min_distance_m: float = 0.05           # match only after moving this far (odometry) ...
-    icp_min_angle_deg: float = 1.5             # ... or turning this much since the last match,
+    icp_min_distance_m: float = 0.02           # match only after moving this far (odometry) ...
+    icp_min_angle_deg: float = 0.5             # ... or turning this much since the last match,
     icp_burst_gap_s: float = 0.02              # ... or when stamped this soon after the previous scan
     icp_keyframe_distance_m: float = 0.5       # new keyframe after this much refined motion ...
     icp_keyframe_angle_deg: float = 15.0       # ... or rotation

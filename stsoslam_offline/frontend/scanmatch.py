@@ -14,10 +14,12 @@ Budget: one match costs ~1-2 ms with numpy + scipy's cKDTree, so matching all 13
 would cost ~20 s. Matches are therefore made only after ``icp_min_distance_m`` /
 ``icp_min_angle_deg`` of odometry motion; in between, the refined pose follows odometry from the
 last refined pose (short odometry increments are accurate; it is their accumulation that drifts).
-Why not open3d's registration: it is 3-D point-to-plane, whose z / roll / pitch are
-unconstrained by a planar scan (rank-deficient normal equations), and per-call overhead of
-building open3d point clouds exceeds the whole numpy match on 180-point scans (measured in
-``stsoslam_offline.bench.frontend``).
+Why not open3d's registration: its point-to-plane estimator is 3-D, and a planar scan leaves
+z / roll / pitch unconstrained (rank-deficient normal equations); its point-to-point ICP is about
+as fast as this matcher on 180-point scans (0.6 vs 0.7 ms per scan pair, measured in
+``stsoslam_offline.bench.frontend``) but point-to-point converges worse along walls and has
+no degeneracy handling. scipy's cKDTree local map (``icp_map: kdtree``) is kept for comparison;
+the grid map is twice as fast and was more accurate on Intel (same benchmark).
 
 A match is rejected (the pose falls back to the odometry guess) when it has fewer than
 ``icp_min_inliers`` correspondences within the final gate, or when it moves the guess by more
@@ -47,6 +49,7 @@ _RESIDUAL_SIGMA_M = 0.03   # scale of the residuals against the prior
 # an eigen-direction of the data information below this is "unconstrained" (1/(5 cm)^2 with the
 # residual sigma of 3 cm, i.e. the scan locates the robot worse than 5 cm along it)
 _MIN_INFORMATION = 1.0 / 0.05 ** 2
+_KEYFRAME_MAX_RMSE_M = 0.02   # a scan becomes a keyframe only if it matched at least this well
 _STOP_M = 5e-4             # converged when a step moves less than this ...
 _STOP_RAD = np.deg2rad(0.03)   # ... and turns less than this
 
@@ -403,11 +406,12 @@ class IcpOdometry:
         self.map = (GridMap(cfg.icp_local_map_keyframes, cfg.icp_cell_m) if cfg.icp_map == 'grid'
                     else LocalMap(cfg.icp_local_map_keyframes))
         self.stats = IcpStats()
-        self._last_odom: F64 | None = None
+        self._last_odom: tuple | None = None
         self._last_stamp = -np.inf
-        self._last_refined: F64 | None = None
-        self._last_match_odom: F64 | None = None
-        self._last_keyframe: F64 | None = None
+        self._last_refined: tuple | None = None
+        self._last_match_odom: tuple | None = None
+        self._last_keyframe: tuple | None = None
+        self._dirs: dict = {}
         self.last_result: IcpResult | None = None
 
     def _add_keyframe(self, pose: F64, pts: F64) -> None:
@@ -415,68 +419,106 @@ class IcpOdometry:
         c, s = math.cos(pose[2]), math.sin(pose[2])
         nw = nrm[good] @ np.array([[c, s], [-s, c]])
         self.map.add(transform_points(pose, pts[good]), nw)
-        self._last_keyframe = pose.copy()
+        self._last_keyframe = tuple(float(v) for v in pose)
         self.stats.keyframes += 1
+
+    def _points(self, scan: Scan) -> F64:
+        """Robot-frame returns, with the beam directions cached per scanner geometry."""
+        key = (scan.ranges.shape[0], scan.angle_min, scan.angle_increment, *scan.sensor_pose.tolist())
+        dirs = self._dirs.get(key)
+        if dirs is None:
+            a = scan.angles + scan.sensor_pose[2]
+            dirs = np.column_stack((np.cos(a), np.sin(a)))
+            self._dirs = {key: dirs}          # one scanner per log; keep the cache at one entry
+        r = scan.ranges
+        with np.errstate(invalid='ignore'):
+            ok = (r >= scan.range_min) & (r < scan.range_max) & (r <= self.cfg.max_range_m)
+        pts = r[ok, None] * dirs[ok]
+        if scan.sensor_pose[0] or scan.sensor_pose[1]:
+            pts += scan.sensor_pose[:2]
+        return pts
 
     def update(self, scan: Scan, odom_pose: ArrayLike) -> F64:
         """Refined pose of the robot at ``scan`` (3,) given its raw-odometry pose (3,)."""
         cfg = self.cfg
-        odom = np.asarray(odom_pose, float).copy()
+        odom = tuple(float(v) for v in odom_pose)
         self.stats.scans += 1
         self.last_result = None
         if self._last_odom is None:
             self._last_stamp = scan.stamp
             self._last_odom = odom
-            self._last_refined = odom.copy()
-            self._last_match_odom = odom.copy()
-            pts = scan_points(scan, cfg.max_range_m)
+            self._last_refined = odom
+            self._last_match_odom = odom
+            pts = self._points(scan)
             if pts.shape[0] >= cfg.icp_min_inliers:
-                self._add_keyframe(odom, pts)
-            return odom.copy()
-        guess = compose(self._last_refined, between(self._last_odom, odom))
+                self._add_keyframe(np.array(odom), pts)
+            return np.array(odom)
+        guess = _compose3(self._last_refined, _between3(self._last_odom, odom))
         self._last_odom = odom
-        moved = between(self._last_match_odom, odom)
+        moved = _between3(self._last_match_odom, odom)
         gap = scan.stamp - self._last_stamp
         self._last_stamp = scan.stamp
         # A scan stamped within icp_burst_gap_s of the previous one belongs to a burst of late
         # stamps: odometry at its stamp says "no motion" while the robot did move, so it is
         # always matched.
         if (gap >= cfg.icp_burst_gap_s
-                and np.hypot(moved[0], moved[1]) < cfg.icp_min_distance_m
-                and abs(moved[2]) < np.deg2rad(cfg.icp_min_angle_deg)):
+                and math.hypot(moved[0], moved[1]) < cfg.icp_min_distance_m
+                and abs(moved[2]) < math.radians(cfg.icp_min_angle_deg)):
             self.stats.skipped_small_motion += 1
             self._last_refined = guess
-            return guess.copy()
-        self._last_match_odom = odom.copy()
-        pts = scan_points(scan, cfg.max_range_m)
+            return np.array(guess)
+        self._last_match_odom = odom
+        pts = self._points(scan)
         if len(self.map) == 0:
-            refined = guess
             if pts.shape[0] >= cfg.icp_min_inliers:
-                self._add_keyframe(refined, pts)
-            self._last_refined = refined
-            return refined.copy()
+                self._add_keyframe(np.array(guess), pts)
+            self._last_refined = guess
+            return np.array(guess)
         res = icp_point_to_line(pts, self.map, guess, cfg.icp_max_iterations,
                                 cfg.icp_max_correspondence_m)
         self.last_result = res
-        corr = between(guess, res.pose)
+        found = (float(res.pose[0]), float(res.pose[1]), float(res.pose[2]))
+        corr = _between3(guess, found)
         if res.inliers < cfg.icp_min_inliers:
             self.stats.rejected_inliers += 1
             refined = guess
-        elif (np.hypot(corr[0], corr[1]) > cfg.icp_max_correction_m
-              or abs(corr[2]) > np.deg2rad(cfg.icp_max_correction_deg)):
+        elif (math.hypot(corr[0], corr[1]) > cfg.icp_max_correction_m
+              or abs(corr[2]) > math.radians(cfg.icp_max_correction_deg)):
             self.stats.rejected_correction += 1
             refined = guess
         else:
             self.stats.matched += 1
             self.stats.rmse_m.append(res.rmse_m)
-            refined = res.pose
+            refined = found
         self._last_refined = refined
-        kf = between(self._last_keyframe, refined) if self._last_keyframe is not None else None
-        if kf is None or (np.hypot(kf[0], kf[1]) >= cfg.icp_keyframe_distance_m
-                          or abs(kf[2]) >= np.deg2rad(cfg.icp_keyframe_angle_deg)):
-            if pts.shape[0] >= cfg.icp_min_inliers:
-                self._add_keyframe(refined, pts)
-        return refined.copy()
+        kf = _between3(self._last_keyframe, refined) if self._last_keyframe is not None else None
+        far = kf is None or (math.hypot(kf[0], kf[1]) >= cfg.icp_keyframe_distance_m
+                             or abs(kf[2]) >= math.radians(cfg.icp_keyframe_angle_deg))
+        # A poorly fitting scan (people walking by, a wrong match) would corrupt the local map
+        # for the next N keyframes: wait for a good one unless the map is getting out of sight.
+        good = refined is found and res.rmse_m <= _KEYFRAME_MAX_RMSE_M
+        very_far = kf is None or (math.hypot(kf[0], kf[1]) >= 2 * cfg.icp_keyframe_distance_m
+                                  or abs(kf[2]) >= 2 * math.radians(cfg.icp_keyframe_angle_deg))
+        if far and (good or very_far) and pts.shape[0] >= cfg.icp_min_inliers:
+            self._add_keyframe(np.array(refined), pts)
+        return np.array(refined)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _compose3(a: tuple, b: tuple) -> tuple[float, float, float]:
+    """a ⊕ b on Python floats (geometry.compose without numpy's per-call cost)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], _wrap(a[2] + b[2]))
+
+
+def _between3(a: tuple, b: tuple) -> tuple[float, float, float]:
+    """⊖a ⊕ b on Python floats (geometry.between)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return (c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2]))
 
 
 def refine_odometry(scans, odom_poses: F64, cfg: FrontendConfig) -> tuple[F64, dict]:
