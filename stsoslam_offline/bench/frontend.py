@@ -235,6 +235,7 @@ def run(data: Path, out_dir: Path, variants: dict[str, dict] | None = None) -> d
     if variants is None:
         variants = {'icp': {},
                     'icp every scan': {'icp_min_distance_m': 0.0, 'icp_min_angle_deg': 0.0},
+                    'icp sparse': {'icp_min_distance_m': 0.1, 'icp_min_angle_deg': 3.0},
                     'icp k-d tree map, every scan': {'icp_min_distance_m': 0.0, 'icp_min_angle_deg': 0.0,
                                                      'icp_map': 'kdtree'}}
     icp = bench_icp(scans, stamps, odo, data / 'intel-lab' / 'intel.relations', variants)
