@@ -29,7 +29,7 @@ from stsoslam_offline.types import MapLandmarks, SlamResult, Trajectory
 
 RENDER_COLUMNS = ['log', 'scans', 'beams', 'resolution_m', 'every_k', 'scans_rendered',
                   'cells', 'grid_mb', 'read_s', 'render_wall_s', 'render_cpu_s',
-                  'us_per_beam']
+                  'cpu_us_per_beam']
 EXPORT_COLUMNS = ['product', 'wall_s', 'cpu_s', 'bytes']
 CONSISTENCY_COLUMNS = ['noreturn_beams', 'occupied_cells', 'free_cells',
                        'returns_on_occupied', 'returns_within_1_cell']
