@@ -239,7 +239,21 @@ def _section(render_rows: list[dict], export_rows: list[dict], grid, n_points: i
               'Each first use imports its library inside the writer (matplotlib for map.png, '
               'ezdxf for map.dxf, open3d for cloud.ply — open3d alone is about 1.5 s of CPU), '
               'and that import is included in the time above.',
-              '', '![Intel lab, corrected poses](intel_corrected_map.png)', '']
+              '',
+              'No-return beams (Intel: ≈ 81.83 m readings, 2.8 % of the beams) clear space up to '
+              '`map.max_range_m` by default. On the corrected Intel log, with its own poses, the '
+              'grid agrees better with its own scans when they are ignored '
+              '(`map.noreturn_beams: ignore`): many of them are dropouts that pass "through" '
+              'walls and erase wall cells.',
+              '',
+              '| no-return beams | occupied cells | free cells | returns on an occupied cell '
+              '| returns within 1 cell of one |',
+              '|---|---:|---:|---:|---:|']
+    for r in consistency:
+        lines.append(f"| {r['noreturn_beams']} | {r['occupied_cells']:,} | {r['free_cells']:,} | "
+                     f"{100 * r['returns_on_occupied']:.1f} % | "
+                     f"{100 * r['returns_within_1_cell']:.1f} % |")
+    lines += ['', '![Intel lab, corrected poses](intel_corrected_map.png)', '']
     return '\n'.join(lines)
 
 

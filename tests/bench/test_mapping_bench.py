@@ -44,3 +44,4 @@ def test_rows_csv_and_section_agree():
     assert '| synthetic | 3 | 540 | 0.1 | 1 | 3 |' in md
     assert '| map.pgm + map.yaml | 0.1 | 0.05 | 1,234 |' in md
     assert 'load average 1.5' in md
+    assert '| clear | ' in md and 'returns within 1 cell' in md
