@@ -340,7 +340,8 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                     particle_counts: Sequence[int] | None = None,
                     sweep_algorithms: Sequence[str] | None = None, sweep_runs: int | None = None,
                     max_steps: int | None = None, factory: FilterFactory | None = None,
-                    progress: Callable[[str], None] | None = None, cache_dir: Path | None = None) -> dict:
+                    progress: Callable[[str], None] | None = None, cache_dir: Path | None = None,
+                    sweep_particles: dict[str, Sequence[int]] | None = None) -> dict:
     """Reproduce the paper's Figs. 8-12 on the ACFR simulator and judge its claims.
 
     Args:
@@ -360,6 +361,8 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
         factory: filter constructor (tests inject a stand-in); default ``filters.make_filter``.
         progress: called with one line per finished task.
         cache_dir: resumable per-task result cache (:func:`run_tasks`); None = no cache.
+        sweep_particles: per-algorithm particle counts overriding ``particle_counts`` in the sweep
+            (e.g. the full 10..80 for STSOSLAM, fewer for the others to save time).
     Returns:
         A dict: 'files' (written paths), 'rmse_by_noise' / 'rmse_by_particles' / 'runtime' (the CSV
         rows), 'claims' (name -> verdict string), 'counts' (simulation counts), 'world', 'wall_s'.
@@ -387,8 +390,9 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
             for i in range(runs):
                 tasks.append(Task(world, sim, i, alg, base_P, factory, key=(alg, lvl[0], lvl[1], base_P, i)))
     sim0 = paper_config(*default_level, max_steps=max_steps)
-    for P in pcounts:
-        for alg in sweep_algs:
+    by_alg = {alg: sorted(set((sweep_particles or {}).get(alg, pcounts))) for alg in sweep_algs}
+    for alg in sweep_algs:
+        for P in by_alg[alg]:
             for i in range(sweep_runs):
                 key = (alg, default_level[0], default_level[1], P, i)
                 if P == base_P and alg in algorithms:
@@ -404,14 +408,13 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
     noise_rows = [rmse_row(alg, lvl, base_P, rm(alg, lvl, base_P, runs)) for lvl in levels for alg in algorithms]
     write_csv(out_dir / 'rmse_by_noise.csv', RMSE_COLUMNS, noise_rows)
     # ---- Figs. 10-11: RMSE by particle count (first sweep_runs runs, so every count is paired)
-    sweep_P = sorted(set(pcounts) | ({base_P} if base_P in pcounts else set()))
     part_rows = [rmse_row(alg, default_level, P, rm(alg, default_level, P, sweep_runs))
-                 for alg in sweep_algs for P in sweep_P]
+                 for alg in sweep_algs for P in by_alg[alg]]
     write_csv(out_dir / 'rmse_by_particles.csv', RMSE_COLUMNS, part_rows)
     # ---- Fig. 12: runtime
     rt_rows = []
     for alg in sweep_algs:
-        for P in sweep_P:
+        for P in by_alg[alg]:
             rs = [results[(alg, default_level[0], default_level[1], P, i)] for i in range(sweep_runs)]
             rt_rows.append({'algorithm': alg, 'particles': P, 'steps': rs[0].steps,
                             'wall_s': float(np.mean([r.wall_s for r in rs])),
@@ -424,7 +427,7 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
     for alg in algorithms:
         err_rows += error_rows(alg, base_P, [results[(alg, *default_level, base_P, i)] for i in range(runs)], dt)
     for alg in sweep_algs:
-        for P in sweep_P:
+        for P in by_alg[alg]:
             if P == base_P and alg in algorithms:
                 continue
             err_rows += error_rows(alg, P, [results[(alg, *default_level, P, i)] for i in range(sweep_runs)], dt)
@@ -454,7 +457,7 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                                     'error_over_time.csv', 'comparisons.csv', 'runs.csv')]
     files += _paper_plots(out_dir, algorithms, sweep_algs, levels, noise_rows, part_rows, rt_rows, err_rows,
                           base_P, default_level)
-    claims, md = _paper_summary(world, counts, runs, sweep_runs, levels, algorithms, sweep_algs, sweep_P,
+    claims, md = _paper_summary(world, counts, runs, sweep_runs, levels, algorithms, sweep_algs, by_alg,
                                 noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm, base_P,
                                 default_level, quick, max_steps, time.perf_counter() - t_start, jobs)
     _atomic_write(out_dir / 'summary.md', md)
@@ -603,7 +606,7 @@ def _equal_accuracy(rt_rows: list[dict], sweep_algs: Sequence[str]) -> tuple[flo
 
 
 def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, levels, algorithms, sweep_algs,
-                   sweep_P, noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm, base_P,
+                   by_alg, noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm, base_P,
                    default_level, quick, max_steps, wall_s, jobs) -> tuple[dict, str]:
     L = LABELS
     claims: dict[str, str] = {}
@@ -669,13 +672,15 @@ def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, level
     # Fig. 10
     md += ['', f'## Figs. 10–11 — RMSE against particle count, (σr, σb) = ({default_level[0]} m, {default_level[1]}°)', '',
            '| particles | ' + ' | '.join(L.get(a, a) for a in sweep_algs) + ' |', '|---|' + '---|' * len(sweep_algs)]
-    for P in sweep_P:
+    all_P = sorted({P for ps in by_alg.values() for P in ps})
+    for P in all_P:
         cells = []
         for alg in sweep_algs:
-            r = next(r for r in part_rows if r['algorithm'] == alg and r['particles'] == P)
-            cells.append(f"{r['rmse_mean_m']:.3f} ± {r['rmse_std_m']:.3f}")
+            r = next((r for r in part_rows if r['algorithm'] == alg and r['particles'] == P), None)
+            cells.append(f"{r['rmse_mean_m']:.3f} ± {r['rmse_std_m']:.3f}" if r else '—')
         md.append(f'| {P} | ' + ' | '.join(cells) + ' |')
     alg10 = 'stsoslam' if 'stsoslam' in sweep_algs else sweep_algs[0]
+    sweep_P = by_alg[alg10]
     if len(sweep_P) >= 3:
         lo, hi = min(sweep_P), max(sweep_P)
         mid = 40 if 40 in sweep_P and lo < 40 < hi else sweep_P[len(sweep_P) // 2]
