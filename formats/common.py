@@ -1,12 +1,12 @@
 """Pieces every reader shares: time ordering with a bounded heap, skip bookkeeping, the
 library-exception boundary, atomic output paths.
 
-Time-order policy (all formats): records are released in stamp order through a min-heap
-that holds at most ``reorder_window_s`` seconds of log. A record that arrives late by less
-than the window is put back in place and counted in ``LogMetadata.reordered``; a record
-older than one already released (late by more than the window) is a time reversal: an
-error naming its line / message, or, with ``lenient=True``, skipped and located like any
-bad record. Memory stays bounded by the window, not by the log's length.
+Time-order policy (all formats): records are released in stamp order through a buffer that
+holds ``reorder_window_s`` seconds of log (a heap; per batch a sort for the ROS readers). A record
+that arrives late -- older than the newest record so far -- by at most the window is put back in
+place and counted in ``LogMetadata.reordered``; late by more than the window it is a time
+reversal: an error naming its line / message and the newest record, or, with ``lenient=True``,
+skipped and located like any bad record. Memory stays bounded by the window, not the log length.
 """
 from __future__ import annotations
 
@@ -66,23 +66,19 @@ class TimeOrderer:
         self.counter = 0
         self.max_in = -math.inf
         self.last_out = -math.inf
-        self.last_out_rec: Record | None = None
+        self.max_rec: Record | None = None
         self.reordered = 0
 
     def push(self, rec: Record) -> Iterator[Record]:
         s = rec.stamp
-        if s < self.last_out:
-            err = FormatError(
-                f'{where_of(rec)}: timestamp {s:.6f} s goes back {self.last_out - s:.6f} s behind '
-                f'{where_of(self.last_out_rec)} ({self.last_out:.6f} s), more than the reorder window of '
-                f'{self.window:g} s (lenient=True skips such records)',
-                path=rec.source.path, line=rec.source.line, offset=rec.source.offset)
-            self.skips.bad(err, where_of(rec))
+        if s < self.max_in - self.window:
+            self.reversal(rec)
             return
         if s < self.max_in:
             self.reordered += 1
         else:
             self.max_in = s
+            self.max_rec = rec
         heapq.heappush(self.heap, (s, self.counter, rec))
         self.counter += 1
         limit = self.max_in - self.window
@@ -90,14 +86,23 @@ class TimeOrderer:
         while heap and heap[0][0] <= limit:
             out = heapq.heappop(heap)[2]
             self.last_out = out.stamp
-            self.last_out_rec = out
             yield out
+
+    def reversal(self, rec: Record) -> None:
+        """Raise (strict) or record (lenient) a record late by more than the window."""
+        s = rec.stamp
+        newest = self.max_rec
+        err = FormatError(
+            f'{where_of(rec)}: timestamp {s:.6f} s goes back {self.max_in - s:.6f} s behind '
+            f'{where_of(newest) if newest is not None else "an earlier record"} ({self.max_in:.6f} s), '
+            f'more than the reorder window of {self.window:g} s (lenient=True skips such records)',
+            path=rec.source.path, line=rec.source.line, offset=rec.source.offset)
+        self.skips.bad(err, where_of(rec))
 
     def flush(self) -> Iterator[Record]:
         while self.heap:
             out = heapq.heappop(self.heap)[2]
             self.last_out = out.stamp
-            self.last_out_rec = out
             yield out
 
 
@@ -112,34 +117,74 @@ def ordered(raw: Iterator[Record], orderer: TimeOrderer) -> Iterator[Record]:
     window = orderer.window
     counter = orderer.counter
     max_in = orderer.max_in
-    last_out = orderer.last_out
     reordered = 0
     try:
         for rec in raw:
             s = rec.stamp
-            if s < last_out:
-                orderer.last_out = last_out
-                for _ in orderer.push(rec):   # raises or records the reversal; yields nothing
-                    pass
-                continue
             if s < max_in:
+                if s < max_in - window:
+                    orderer.max_in = max_in
+                    orderer.reversal(rec)
+                    continue
                 reordered += 1
             else:
                 max_in = s
+                orderer.max_rec = rec
             push(heap, (s, counter, rec))
             counter += 1
             limit = max_in - window
             while heap[0][0] <= limit:
-                out = pop(heap)[2]
-                last_out = out.stamp
-                orderer.last_out_rec = out
-                yield out
+                yield pop(heap)[2]
                 if not heap:
                     break
-        orderer.last_out = last_out
         yield from orderer.flush()
     finally:
         orderer.counter, orderer.max_in = counter, max_in
+        orderer.reordered += reordered
+
+
+def ordered_batches(batches: Iterator[list[Record]], orderer: TimeOrderer) -> Iterator[Record]:
+    """``ordered`` for readers that decode in batches (the ROS readers): the same policy, with the
+    release step once per batch -- held records plus the new batch are sorted (stable: equal stamps
+    keep arrival order; Timsort is near-linear on almost sorted input) and everything at or before
+    ``newest - window`` is released. Cheaper than a heap push and pop per record, which matters
+    against the fast raw iteration of sqlite3 / MCAP storage."""
+    from bisect import bisect_right
+    from operator import attrgetter
+    stamp_of = attrgetter('stamp')
+    window = orderer.window
+    held: list[Record] = [r for _s, _c, r in sorted(orderer.heap)]
+    orderer.heap.clear()
+    max_in = orderer.max_in
+    reordered = 0
+    try:
+        for batch in batches:
+            keep = []
+            for rec in batch:
+                s = rec.stamp
+                if s < max_in:
+                    if s < max_in - window:
+                        orderer.max_in = max_in
+                        orderer.reversal(rec)
+                        continue
+                    reordered += 1
+                else:
+                    max_in = s
+                    orderer.max_rec = rec
+                keep.append(rec)
+            if not keep:
+                continue
+            held.extend(keep)
+            held.sort(key=stamp_of)
+            cut = bisect_right([r.stamp for r in held], max_in - window)
+            if cut:
+                out = held[:cut]
+                del held[:cut]
+                yield from out
+        out, held = held, []
+        yield from out
+    finally:
+        orderer.max_in = max_in
         orderer.reordered += reordered
 
 

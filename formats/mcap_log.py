@@ -22,7 +22,7 @@ import numpy as np
 from stsoslam_offline.types import OdometryPose, Scan
 
 from .base import LogMetadata, Record
-from .common import DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered
+from .common import DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered_batches
 from .errors import FormatError
 from .ros_batch import BATCH, convert_batch
 from .ros_convert import RosConverter
@@ -156,9 +156,9 @@ class McapReader(ReaderBase):
         for _schema, chan, m in self._iter(want):
             buf.append((chan.id, m.log_time, m.data))
             if len(buf) >= BATCH:
-                yield from convert_batch(conv, buf, decoders, index, self.skips, path)
+                yield convert_batch(conv, buf, decoders, index, self.skips, path)
                 buf = []
-        yield from convert_batch(conv, buf, decoders, index, self.skips, path)
+        yield convert_batch(conv, buf, decoders, index, self.skips, path)
 
     def _iter(self, topics: list[str]):
         """iter_messages with library errors wrapped (lenient: the unreadable rest ends the log)."""
@@ -187,7 +187,7 @@ class McapReader(ReaderBase):
         self._conv = RosConverter(str(self.path), self.skips, odom_frame=self.odom_frame,
                                   base_frame=self.base_frame)
         orderer = TimeOrderer(self.reorder_window_s, self.skips)
-        yield from ordered(self._raw_records(), orderer)
+        yield from ordered_batches(self._raw_records(), orderer)
         self.reordered = orderer.reordered
 
     def metadata(self) -> LogMetadata:

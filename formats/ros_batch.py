@@ -12,8 +12,6 @@ out in the order the messages arrived, exactly as the per-message path would giv
 from __future__ import annotations
 
 import math
-from typing import Iterator
-
 import numpy as np
 
 from .common import make_odometry, make_scan, source_at_message
@@ -114,7 +112,7 @@ def _stack(raws: list[bytes]) -> np.ndarray | None:
     return np.frombuffer(b''.join(raws), np.uint8).reshape(len(raws), L)
 
 
-def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, path: str) -> Iterator:
+def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, path: str) -> list:
     """Records of the raw messages ``buf`` [(channel id, log time ns, raw)], in order.
 
     ``decoders[cid] = (kind, per-message decoder, topic, encoding)``; ``index[cid]`` is the running
@@ -138,7 +136,10 @@ def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, pa
                                                                      topic, out, slow)
         if not done:
             slow.extend((j, base + q) for q, j in enumerate(js))
+    if not slow:
+        return [r for r in out if r is not None]
     slow_idx = dict(slow)
+    res = []
     for j, item in enumerate(buf):
         if j in slow_idx:
             cid, t, raw = item
@@ -153,18 +154,16 @@ def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, pa
                 continue
             if kind == 'odom':
                 rec = conv.odometry(fields, topic, i)
-                if rec is not None:
-                    yield rec
             elif kind == 'scan':
                 rec = conv.scan(fields, topic, i)
-                if rec is not None:
-                    yield rec
             else:
-                yield from conv.tf_odometry(fields, topic, i)
+                res.extend(conv.tf_odometry(fields, topic, i))
+                continue
         else:
             rec = out[j]
-            if rec is not None:
-                yield rec
+        if rec is not None:
+            res.append(rec)
+    return res
 
 
 def _odom_batch(conv, arr, cdr, js, base, topic, out, slow) -> bool:

@@ -25,7 +25,7 @@ from stsoslam_offline.geometry import yaw_to_quaternion
 from stsoslam_offline.types import OdometryPose, Scan
 
 from .base import LogMetadata, Record
-from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered,
+from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered_batches,
                      path_size)
 from .errors import FormatError
 from .ros_batch import BATCH, convert_batch
@@ -163,15 +163,15 @@ class RosbagReader(ReaderBase):
                 last = ('the first message' if item is None else
                         f"topic '{item[0].topic}' message at t={item[1] * 1e-9:.3f} s")
                 e = _err(self.path, f'bag data unreadable after {last}', err)
-                yield from convert_batch(conv, buf, decoders, index, self.skips, path)
+                yield convert_batch(conv, buf, decoders, index, self.skips, path)
                 buf = []
                 self.skips.bad(e, f'{self.path}: after {last}')
                 return
             buf.append((c.id, t, raw))
             if len(buf) >= BATCH:
-                yield from convert_batch(conv, buf, decoders, index, self.skips, path)
+                yield convert_batch(conv, buf, decoders, index, self.skips, path)
                 buf = []
-        yield from convert_batch(conv, buf, decoders, index, self.skips, path)
+        yield convert_batch(conv, buf, decoders, index, self.skips, path)
 
     def records(self) -> Iterator[Record]:
         """Scans and odometry in header-stamp order."""
@@ -182,7 +182,7 @@ class RosbagReader(ReaderBase):
         self._conv = RosConverter(str(self.path), self.skips, odom_frame=self.odom_frame,
                                   base_frame=self.base_frame)
         orderer = TimeOrderer(self.reorder_window_s, self.skips)
-        yield from ordered(self._raw_records(), orderer)
+        yield from ordered_batches(self._raw_records(), orderer)
         self.reordered = orderer.reordered
 
     # -- metadata ---------------------------------------------------------------------------

@@ -161,8 +161,8 @@ def test_bag_stamps_going_backwards(tmp_path):
             ns = int(r.stamp * 1e9)
             w._w.add_message(w._chan['odom'], log_time=ns, publish_time=ns,
                              data=bytes(w.fac.ts.serialize_cdr(msg, 'nav_msgs/msg/Odometry')))
-    one_error(p, r"back\.mcap: topic '/odom' message #6: timestamp .* goes back 3\.0+ s behind "
-                 r".*topic '/odom' message #")
+    one_error(p, r"back\.mcap: topic '/odom' message #6: timestamp .* goes back 4\.0+ s behind "
+                 r".*topic '/odom' message #5 \(1005\.0+ s\)")
     recs2, meta = read_all(p, lenient=True)
     assert len(recs2) == len(recs) - 1 and meta.skipped_total == 1
 
