@@ -43,8 +43,8 @@ from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import IGNORE, NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
 from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments,
-                                                   factor_cov, sigma_points, sr_measurement_update,
-                                                   sym, triag)
+                                                   factor_cov, other_columns, sigma_points,
+                                                   sr_measurement_update, sym, triag)
 from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
                                                  systematic_resample)
 from stsoslam_offline.geometry import transform_points
@@ -568,9 +568,7 @@ class SigmaPointParticleFilter(ParticleFilter):
     def _proposal_update(self, xbar, S, mu, Sig, z, R, R_sqrt, model):
         """Eqs. 26–29 in square-root form (sigma_points.sr_measurement_update)."""
         zh, Z1, Z2 = self._joint_moments(xbar, S, mu, Sig, model)
-        K, Szz, Sinv, S_new = sr_measurement_update(
-            S, Z1[..., :3], Z1[..., 3:], None if Z2 is None else Z2[..., :3],
-            None if Z2 is None else Z2[..., 3:], R_sqrt)
+        K, Szz, Sinv, S_new = sr_measurement_update(S, Z1[..., :3], other_columns(Z1, Z2, 3, R_sqrt))
         nu = z - zh
         nu[..., 1] = _wrap(nu[..., 1])
         x_new = xbar + np.einsum('...ij,...j->...i', K, nu)                # eq. 28
@@ -590,7 +588,7 @@ class SigmaPointParticleFilter(ParticleFilter):
         Xm = sigma_points(mu, Sm, self.h)                                   # (..., 5, 2)
         Z = model.h(pose[..., None, :], Xm)
         zh, Z1, Z2 = dd_moments(Z, self.h, self.order, model.z_angle)
-        K, Szz, Sinv, Sm_new = sr_measurement_update(Sm, Z1, None, Z2, None, R_sqrt)
+        K, Szz, Sinv, Sm_new = sr_measurement_update(Sm, Z1, other_columns(Z1, Z2, 2, R_sqrt))
         nu = z - zh
         nu[..., 1] = _wrap(nu[..., 1])
         mu_new = model.wrap_landmark(mu + np.einsum('...ij,...j->...i', K, nu))

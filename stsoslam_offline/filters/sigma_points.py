@@ -226,35 +226,38 @@ def sym(C: F64) -> F64:
 
 # --------------------------------------------------------------------------- square-root updates
 
-def sr_measurement_update(S: F64, Z1x: F64, Z1m: F64 | None, Z2x: F64 | None, Z2m: F64 | None,
-                          R_sqrt: F64) -> tuple[F64, F64, F64, F64]:
+def sr_measurement_update(S: F64, Z1x: F64, Zo: F64) -> tuple[F64, F64, F64, F64]:
     """Square-root Kalman update of the state factor with a sigma-point observation (ALGORITHM §2).
 
-    The observation factors are split into the columns of the state's own directions (ˣ) and of
-    the other directions (ᵐ: landmark or noise). Implements eqs. 26–29 in factor form:
+    The observation factor columns are split into those of the state's own directions (Z₁ˣ, first
+    order) and all others, ``Zo = [Z₁ᵐ, Z₂ˣ, Z₂ᵐ, chol R]`` (landmark or noise directions, the
+    second-order columns, the sensor noise factor; their order does not matter). Implements
+    eqs. 26–29 in factor form:
 
-        S_zz Sᵀ_zz = Z₁ˣZ₁ˣᵀ + Z₁ᵐZ₁ᵐᵀ + Z₂ˣZ₂ˣᵀ + Z₂ᵐZ₂ᵐᵀ + R,   P_xz = S Z₁ˣᵀ,   K = P_xz S_zz⁻¹,
-        S⁺ = triag([S − K Z₁ˣ, K Z₁ᵐ, K Z₂ˣ, K Z₂ᵐ, K chol R])  ( = P − K S_zz Kᵀ ).
+        S_zz = Z₁ˣZ₁ˣᵀ + Zo Zoᵀ,   P_xz = S Z₁ˣᵀ (eq. 21),   K = P_xz S_zz⁻¹ (eq. 27),
+        S⁺ = triag([S − K Z₁ˣ, K Zo])  ( = P − K S_zz Kᵀ, eq. 29 ).
 
     Args:
         S: (..., n, n) state factor.
-        Z1x, Z2x: (..., 2, n) first/second-order factors of the state directions (Z2x None: DD1).
-        Z1m, Z2m: (..., 2, q) factors of the other directions, or None.
-        R_sqrt: (..., 2, 2) lower factor of the observation noise.
+        Z1x: (..., 2, n) first-order factor of the state directions.
+        Zo: (..., 2, q) every other column.
     Returns:
         K (..., n, 2), innovation covariance Szz (..., 2, 2), its inverse (..., 2, 2), S⁺ (..., n, n).
     """
-    Szz = Z1x @ np.swapaxes(Z1x, -1, -2) + R_sqrt @ np.swapaxes(R_sqrt, -1, -2)
-    for F in (Z1m, Z2x, Z2m):
-        if F is not None:
-            Szz = Szz + F @ np.swapaxes(F, -1, -2)
-    Pxz = S @ np.swapaxes(Z1x, -1, -2)                      # eq. 21 (factor form)
+    Szz = Z1x @ np.swapaxes(Z1x, -1, -2) + Zo @ np.swapaxes(Zo, -1, -2)
+    Pxz = S @ np.swapaxes(Z1x, -1, -2)
     Sinv, _ = inv2(Szz)
-    K = Pxz @ Sinv                                          # eq. 27
-    blocks = [S - K @ Z1x]
-    for F in (Z1m, Z2x, Z2m):
-        if F is not None:
-            blocks.append(K @ F)
-    blocks.append(K @ R_sqrt)
-    S_new = triag(np.concatenate(blocks, axis=-1))          # eq. 29 in square-root form
-    return K, Szz, Sinv, S_new
+    K = Pxz @ Sinv
+    A = np.concatenate((S - K @ Z1x, K @ Zo), axis=-1)
+    return K, Szz, Sinv, triag(A)
+
+
+def other_columns(Z1: F64, Z2: F64 | None, n: int, R_sqrt: F64) -> F64:
+    """``Zo`` of ``sr_measurement_update``: [Z₁ᵐ, Z₂ (all), chol R] for a set whose first n
+    directions are the state's (R_sqrt broadcast to the batch)."""
+    R_sqrt = np.broadcast_to(R_sqrt, Z1.shape[:-1] + (2,))
+    parts = [Z1[..., n:]] if Z1.shape[-1] > n else []
+    if Z2 is not None:
+        parts.append(Z2)
+    parts.append(R_sqrt)
+    return np.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]

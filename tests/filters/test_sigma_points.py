@@ -4,9 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments, dd_weights, factor_cov, inv2,
-                                                   psd_sqrt3, sigma_points, sr_measurement_update,
-                                                   triag, triag_qr)
+from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments, dd_weights,
+                                                   factor_cov, inv2, other_columns, psd_sqrt3,
+                                                   sigma_points, sr_measurement_update, triag,
+                                                   triag_qr)
 from stsoslam_offline.geometry import wrap_angle
 from stsoslam_offline.models.motion import CarModel
 from stsoslam_offline.models.observation import RangeBearingModel
@@ -147,7 +148,9 @@ def test_square_root_update_equals_plain_update(rank2):
     Z2x = 0.1 * rng.normal(size=(2, 3))
     Z2m = 0.1 * rng.normal(size=(2, 2))
     Rs = np.linalg.cholesky(np.diag([0.16, 0.0076]))
-    K, Szz, Sinv, S_new = sr_measurement_update(S, Z1x, Z1m, Z2x, Z2m, Rs)
+    Z1 = np.concatenate((Z1x, Z1m), axis=-1)
+    Z2 = np.concatenate((Z2x, Z2m), axis=-1)
+    K, Szz, Sinv, S_new = sr_measurement_update(S, Z1x, other_columns(Z1, Z2, 3, Rs))
     Szz_plain = factor_cov(Z1x, Z1m, Z2x, Z2m) + Rs @ Rs.T
     np.testing.assert_allclose(Szz, Szz_plain, atol=1e-14)
     np.testing.assert_allclose(Sinv @ Szz, np.eye(2), atol=1e-10)
