@@ -43,8 +43,8 @@ from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import IGNORE, NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
 from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments,
-                                                   factor_cov, other_columns, sigma_points,
-                                                   sr_measurement_update, sym, triag)
+                                                   factor_cov, noise_points, other_columns,
+                                                   sigma_points, sr_measurement_update, sym, triag)
 from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
                                                  systematic_resample)
 from stsoslam_offline.geometry import transform_points
@@ -545,8 +545,9 @@ class SigmaPointParticleFilter(ParticleFilter):
         h = self.h
         Qs = [self.motion.Q_sqrt(c.u, c.dt) for c in controls]              # (r, r) each
         r = Qs[0].shape[0]
-        zero = np.zeros(r)
-        X, *V = augmented_points([poses] + [zero] * len(controls), [S] + Qs, h)
+        N = 3 + r * len(controls)
+        X, = augmented_points([poses], [S], h, total_dims=N)
+        V = noise_points(Qs, h, N, offset=3)                                # (k, 2N+1, r)
         for Vi, c in zip(V, controls):
             X = self.motion.f(X, c.u, Vi, c.dt)                             # (P, 2N+1, 3)
         mean, Y1, Y2 = dd_moments(X, h, self.order, self._POSE_ANGLES)

@@ -51,7 +51,8 @@ def sigma_points(mean: F64, S: F64, h: float) -> F64:
     return np.concatenate((c, c + hS, c - hS), axis=-2)
 
 
-def augmented_points(means: list[F64], factors: list[F64], h: float) -> list[F64]:
+def augmented_points(means: list[F64], factors: list[F64], h: float,
+                     total_dims: int | None = None) -> list[F64]:
     """Eq. 13 for a block-diagonal augmented variable [x₁; x₂; …] ~ N(x̄, blkdiag(S₁S₁ᵀ, …)).
 
     The joint set is formed block by block, so each block keeps its own leading shape (e.g. the
@@ -63,10 +64,12 @@ def augmented_points(means: list[F64], factors: list[F64], h: float) -> list[F64
         means: per block (..., n_b) means (may broadcast against each other).
         factors: per block (..., n_b, n_b) square-root factors.
         h: Stirling step.
+        total_dims: N of the whole set when the given blocks are only its first directions
+            (the rest, e.g. control noises, made by ``noise_points``); default Σ n_b.
     Returns:
-        per block (..., 2N+1, n_b) points, N = Σ n_b, ordered as ``sigma_points``.
+        per block (..., 2N+1, n_b) points, ordered as ``sigma_points``.
     """
-    N = sum(m.shape[-1] for m in means)
+    N = sum(m.shape[-1] for m in means) if total_dims is None else total_dims
     out = []
     o = 0
     for m, S in zip(means, factors):
@@ -79,6 +82,28 @@ def augmented_points(means: list[F64], factors: list[F64], h: float) -> list[F64
         out.append(X)
         o += n
     return out
+
+
+def noise_points(factors: list[F64], h: float, total_dims: int, offset: int) -> F64:
+    """Zero-mean blocks of an augmented set (control noises v₁ … v_k), as one array.
+
+    Args:
+        factors: k (r, r) square-root factors (chol Q of each step).
+        h: Stirling step.
+        total_dims: N of the whole set.
+        offset: index of the first noise direction (the state's dimension).
+    Returns:
+        (k, 2N+1, r): block i is ±h chol Qᵢ in its own r directions and 0 elsewhere.
+    """
+    k = len(factors)
+    r = factors[0].shape[0]
+    N = total_dims
+    V = np.zeros((k, 2 * N + 1, r))
+    for i, F in enumerate(factors):
+        a = 1 + offset + r * i
+        V[i, a:a + r] = h * F.T
+        V[i, N + a:N + a + r] = -h * F.T
+    return V
 
 
 def dd_moments(Y: F64, h: float, order: int, angle_mask: tuple[bool, ...] | None = None

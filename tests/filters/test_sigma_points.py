@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments, dd_weights,
-                                                   factor_cov, inv2, other_columns, psd_sqrt3,
-                                                   sigma_points, sr_measurement_update, triag,
-                                                   triag_qr)
+                                                   factor_cov, inv2, noise_points, other_columns,
+                                                   psd_sqrt3, sigma_points, sr_measurement_update,
+                                                   triag, triag_qr)
 from stsoslam_offline.geometry import wrap_angle
 from stsoslam_offline.models.motion import CarModel
 from stsoslam_offline.models.observation import RangeBearingModel
@@ -183,3 +183,16 @@ def test_augmented_points_equal_the_joint_set():
         J = sigma_points(np.concatenate((x[p], v)), S, H)
         np.testing.assert_allclose(X[p], J[:, :3])
         np.testing.assert_allclose(V, J[:, 3:])
+
+
+def test_noise_points_complete_the_augmented_set():
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=(2, 3))
+    Sx = np.linalg.cholesky(np.stack([_rand_cov(rng, 3) for _ in range(2)]))
+    Q1, Q2 = np.diag([0.3, 0.05]), np.array([[0.2, 0.0], [0.1, 0.04]])
+    X, = augmented_points([x], [Sx], H, total_dims=7)
+    V = noise_points([Q1, Q2], H, 7, offset=3)
+    X_ref, V1, V2 = augmented_points([x, np.zeros(2), np.zeros(2)], [Sx, Q1, Q2], H)
+    np.testing.assert_allclose(X, X_ref)
+    np.testing.assert_allclose(V[0], V1)
+    np.testing.assert_allclose(V[1], V2)
