@@ -124,6 +124,16 @@ class MotionConfig:
     sigma_v_mps: float = 0.3
     sigma_g_deg: float = 3.0
 
+    def __post_init__(self) -> None:
+        if self.model not in ('odometry', 'car'):
+            raise ConfigError(f"motion.model must be 'odometry' or 'car', got {self.model!r}")
+        for key in ('alpha_trans_per_m', 'alpha_trans_per_rad', 'alpha_rot_per_m', 'alpha_rot_per_rad',
+                    'min_sigma_xy_m', 'min_sigma_theta_deg', 'sigma_v_mps', 'sigma_g_deg'):
+            if getattr(self, key) < 0:
+                raise ConfigError(f'motion.{key} must be >= 0, got {getattr(self, key)}')
+        if self.wheelbase_m <= 0:
+            raise ConfigError(f'motion.wheelbase_m must be > 0, got {self.wheelbase_m}')
+
 
 @dataclass(frozen=True)
 class FilterConfig:

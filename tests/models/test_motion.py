@@ -75,4 +75,8 @@ def test_make_motion_model():
     assert isinstance(odo, OdometryModel)
     assert odo.min_sigma_theta_rad == pytest.approx(np.deg2rad(1.0))
     with pytest.raises(ConfigError, match="motion.model"):
-        make_motion_model(MotionConfig(model='bicycle'))
+        MotionConfig(model='bicycle')
+    with pytest.raises(ConfigError, match="motion.alpha_rot_per_m must be >= 0"):
+        MotionConfig(alpha_rot_per_m=-0.1)
+    with pytest.raises(ConfigError, match="motion.wheelbase_m"):
+        MotionConfig(wheelbase_m=0.0)
