@@ -23,6 +23,10 @@ mean is propagated and the control is queued in ``state.pending``; ``state.poses
 ``f.materialise(state)`` returns the state with the exact predicted poses and covariances (use it
 before reading ``pose_covs``, e.g. for NEES); ``filter.compose_max_steps = 1`` predicts every step.
 
+Real logs (unknown association, lines and corners): the landmark life cycle prunes landmarks that
+are repeatedly expected in view but not seen only when ``filter.sensor_max_range_m`` is set (and
+``filter.sensor_fov_deg``); occlusion is not modelled, so keep ``landmark_prune_missed`` generous.
+
 ``FILTERS = {'fastslam1', 'fastslam2', 'cdfastslam', 'stsoslam'}`` maps names to classes with the
 constructor ``Cls(filter_cfg, motion_model, observation_models=None)``; ``make_filter`` looks up
 ``filter_cfg.algorithm``. Association: ``FilterConfig.association == KNOWN`` uses
