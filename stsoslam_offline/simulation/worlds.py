@@ -127,8 +127,8 @@ def mine_world() -> World:
         ('D', (12.0, c0), 90.0),       # crosscut 0 width
         ('E', (40.0, c1), 90.0),       # crosscut 1 width
         ('F', (36.0, c0), 90.0),       # crosscut 0 width, east of the first pillar
-        ('G', (e1, 20.0), 90.0),       # entry 1 length, boundary rib to boundary rib
-        ('H', (30.0, c0), 0.0),        # crosscut 0 length, boundary to boundary
+        ('G', (e0, 30.0), 0.0),        # entry 0 width near crosscut 1
+        ('H', (30.0, c0), 0.0),        # crosscut 0 length, boundary to boundary (80 m)
     ])
     path = np.array([[e0, 10.0], [e0, c0], [e2, c0], [e2, c1], [e0, c1], [e0, c0 + 3.0],
                      [e0, c0], [e1, c0], [e1, c1], [e1 + 6.0, c1]], float)
