@@ -84,7 +84,9 @@ def run_filter_steps_bench(out_dir: Path, algorithms: Sequence[str] | None = Non
     algs = list(algorithms) if algorithms is not None else list(FILTERS)
     world = default_world(data_dir)
     sim = simulate(world, paper_config(max_steps=max_steps), seed)
+    load0 = os.getloadavg()[0] if hasattr(os, 'getloadavg') else float('nan')
     rows = [time_run(sim, a, P, seed) for a in algs for P in particles]
+    load1 = os.getloadavg()[0] if hasattr(os, 'getloadavg') else float('nan')
     lines = [','.join(COLUMNS)]
     for r in rows:
         lines.append(','.join(f'{r[c]:.6g}' if isinstance(r[c], float) else str(r[c]) for c in COLUMNS))
@@ -92,7 +94,9 @@ def run_filter_steps_bench(out_dir: Path, algorithms: Sequence[str] | None = Non
     md = [f'### Filter step cost (`stsoslam_offline/bench/filter_steps.py`)', '',
           f'One simulated run of {world.source.split(" (")[0]}: {rows[0]["steps"]} control steps, '
           f'{rows[0]["observation_steps"]} observation steps, {rows[0]["sightings"]} sightings, known '
-          'association; each `step` + `estimate` call timed. Wall and CPU time (shared 2-core machine).',
+          'association; each `step` + `estimate` call timed. Wall and CPU time (shared 2-core machine; '
+          f'1-minute load average {load0:.1f} at the start, {load1:.1f} at the end — with the machine '
+          'shared, CPU time is the comparable figure).',
           '', '| algorithm | particles | total wall [s] | total CPU [s] | predict-only step [µs] (CPU) '
           '| observation step [ms] (CPU) | RMSE [m] |', '|---|---|---|---|---|---|---|']
     for r in rows:
