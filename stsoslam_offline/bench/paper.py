@@ -225,7 +225,8 @@ def run_tasks(tasks: Sequence[Task], jobs: int = 2, progress: Callable[[str], No
     change in the filters invalidates the cache. Tasks with an injected factory are not cached.
     """
     import pickle
-    order = sorted(tasks, key=lambda t: -t.cost)
+    # expensive first; then run-major, so that an interrupted study has whole runs at every setting
+    order = sorted(tasks, key=lambda t: (-t.cost, t.run))
     out: dict[tuple, EstimatorRun] = {}
     counts: dict = {}
     done = 0
