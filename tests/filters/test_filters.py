@@ -198,3 +198,32 @@ def test_fastslam1_weights_come_from_the_map():
     assert any(i.ess < 30 - 1e-6 for i in obs_infos)          # observations change the weights
     assert all(i.fading_mean == 1.0 for i in obs_infos)
     assert np.allclose(state.pose_covs, 0)
+
+
+def test_fading_rises_under_model_mismatch():
+    """STSOSLAM's λ rises when the controls are 4× noisier than the filter assumes.
+
+    Even with matched noise λ is often > 1: the trace ratio divides the fluctuation of εᵀε
+    (of the order of tr R) by tr P_zzˣ, which is small next to R here, and eq. 10 with ρ = 0.95
+    gives the newest residual half the weight. So the test compares medians, not λ to 1.
+    """
+    med = {}
+    for scale in (1.0, 4.0):
+        lam = []
+        for seed in (11, 12):
+            run = tw.point_world(seed=seed, control_noise_scale=scale, obs_every=8)
+            _, _, infos = tw.run_filter(_filter('stsoslam'), run, P=10, seed=seed)
+            lam += [i.fading_mean for i in infos if i.num_observations]
+        med[scale] = float(np.median(lam))
+        assert max(lam) <= 10.0 and min(lam) >= 1.0
+    assert med[4.0] > 2.0 * med[1.0], med
+    assert med[1.0] < 2.0, med
+
+
+@pytest.mark.parametrize('order', [1, 2])
+def test_cdfastslam_orders(order):
+    f = _filter('cdfastslam', cd_order=order)
+    assert f.order == order
+    run = tw.point_world(seed=13, T=150)
+    est, state, _ = tw.run_filter(f, run, P=10, seed=1)
+    assert tw.ate(est, run.truth) < 0.8

@@ -34,7 +34,7 @@ def car() -> CarModel:
     return CarModel(WHEELBASE, SIGMA_V, SIGMA_G)
 
 
-def _drive(T: int, rng: np.random.Generator, noise: bool):
+def _drive(T: int, rng: np.random.Generator, noise: bool, scale: float = 1.0):
     model = car()
     V, G = 2.0, np.arctan(WHEELBASE / 12.0)         # circle of radius ~12 m
     truth = np.zeros((T + 1, 3))
@@ -43,17 +43,20 @@ def _drive(T: int, rng: np.random.Generator, noise: bool):
     for t in range(T):
         u = np.array([V, G])
         truth[t + 1] = model.f(truth[t], u, None, DT)
-        un = u + (rng.normal(size=2) * [SIGMA_V, SIGMA_G] if noise else 0.0)
+        un = u + (rng.normal(size=2) * [SIGMA_V, SIGMA_G] * scale if noise else 0.0)
         controls.append(ControlInput(un, DT))
     return truth, controls
 
 
 def point_world(seed: int = 0, T: int = 300, obs_every: int = 4, noise: bool = True,
-                max_range: float = 15.0, known: bool = True) -> ToyRun:
+                max_range: float = 15.0, known: bool = True, control_noise_scale: float = 1.0
+                ) -> ToyRun:
+    """Point landmarks; ``control_noise_scale`` > 1 makes the true control noise larger than the
+    filters assume (model mismatch)."""
     rng = np.random.default_rng(seed)
     ang = np.linspace(-np.pi, np.pi, 12, endpoint=False)
     lms = np.column_stack((np.cos(ang), np.sin(ang))) * np.where(np.arange(12) % 2, 8.0, 16.0)[:, None]
-    truth, controls = _drive(T, rng, noise)
+    truth, controls = _drive(T, rng, noise, control_noise_scale)
     rb = RangeBearingModel()
     R = np.diag([SIGMA_R ** 2, SIGMA_B ** 2])
     steps = []
