@@ -227,3 +227,26 @@ def test_cdfastslam_orders(order):
     run = tw.point_world(seed=13, T=150)
     est, state, _ = tw.run_filter(f, run, P=10, seed=1)
     assert tw.ate(est, run.truth) < 0.8
+
+
+def test_fused_composed_prediction_equals_the_plain_augmented_set():
+    from stsoslam_offline.filters.sigma_points import (augmented_points, dd_moments, noise_points,
+                                                       triag)
+    for mm, us in ((tw.car(), [np.array([3.0, 0.1 * k]) for k in range(5)]),
+                   (OdometryModel(), [np.array([0.3, 0.02 * k, 0.1]) for k in range(5)])):
+        f = make_filter(FilterConfig(algorithm='stsoslam'), mm)
+        rng = np.random.default_rng(0)
+        x = rng.normal(size=(4, 3))
+        S = np.linalg.cholesky(np.stack([np.diag(rng.uniform(0.01, 0.1, 3)) for _ in range(4)]))
+        ctrl = tuple(ControlInput(u, 0.1) for u in us)
+        mean, Sn = f._predict_many(x, S, ctrl)
+        Qs = [mm.Q_sqrt(c.u, c.dt) for c in ctrl]
+        N = 3 + Qs[0].shape[0] * len(ctrl)
+        X, = augmented_points([x], [S], f.h, total_dims=N)
+        for Vi, c in zip(noise_points(Qs, f.h, N, offset=3), ctrl):
+            X = mm.f(X, c.u, Vi, c.dt)
+        m_ref, Y1, Y2 = dd_moments(X, f.h, 2, (False, False, True))
+        S_ref = triag(np.concatenate((Y1, Y2), axis=-1))
+        np.testing.assert_allclose(mean, m_ref, atol=1e-12)
+        np.testing.assert_allclose(Sn @ np.swapaxes(Sn, -1, -2), S_ref @ np.swapaxes(S_ref, -1, -2),
+                                   atol=1e-12)
