@@ -66,8 +66,9 @@ class FrontendConfig:
     # alone locate the robot along it worse than this (1 sigma)
     degeneracy_max_sigma_m: float = 0.5
     # ICP odometry (frontend.scanmatch, used with odometry: icp)
-    icp_min_distance_m: float = 0.02           # match only after moving this far (odometry) ...
-    icp_min_angle_deg: float = 0.5             # ... or turning this much since the last match,
+    icp_min_distance_m: float = 0.0            # match only after moving this far (odometry) ...
+    icp_min_angle_deg: float = 0.0             # ... or turning this much since the last match
+                                               # (0/0: every scan; the most accurate on Intel)
     icp_burst_gap_s: float = 0.02              # ... or when stamped this soon after the previous scan
     icp_keyframe_distance_m: float = 0.5       # new keyframe after this much refined motion ...
     icp_keyframe_angle_deg: float = 15.0       # ... or rotation
@@ -153,6 +154,7 @@ class FilterConfig:
     stf_whiten: bool = False           # whiten residuals by R^-1/2 before the traces
     landmark_min_seen: int = 2         # tentative until seen this many times
     landmark_prune_missed: int = 5     # pruned when missed this many more times than seen
+    landmark_prune_confirmed: bool = False  # prune confirmed landmarks too (occlusion is not modelled)
     landmark_capacity: int = 16        # initial landmark slots per particle (grows by doubling)
     association_candidates: int = 3    # nearest landmarks per observation given the full Mahalanobis test
     line_extent_gap_m: float = 1.0     # a line observation must overlap the landmark's extent within this

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from stsoslam_offline.config import FrontendConfig
-from stsoslam_offline.evaluation.relations import evaluate_relations
+from stsoslam_offline.evaluation.relations import evaluate_relations, read_relations, relation_errors
 from stsoslam_offline.frontend.degeneracy import degenerate_directions
 from stsoslam_offline.frontend.extract import (extract_features, extract_features_batch,
                                                features_to_observations)
@@ -61,14 +61,17 @@ def _timed(fn):
 def bench_extraction(scans, cfg: FrontendConfig) -> list[dict]:
     rows = []
     n = len(scans)
-    feats, cpu, wall = _timed(lambda: [extract_features(s, cfg) for s in scans])
-    rows.append({'mode': 'per scan (extract_features)', 'scans': n, 'cpu_us_per_scan': 1e6 * cpu / n,
-                 'wall_us_per_scan': 1e6 * wall / n})
+    m = min(n, 3000)             # the single-scan path is slow; time it on the first 3000 scans
+    _, cpu, wall = _timed(lambda: [extract_features(s, cfg) for s in scans[:m]])
+    rows.append({'mode': f'per scan (extract_features), first {m} scans', 'scans': m,
+                 'cpu_us_per_scan': 1e6 * cpu / m, 'wall_us_per_scan': 1e6 * wall / m})
+    feats = None
     for b in (64, 256):
         fb, cpu, wall = _timed(lambda: [f for i in range(0, n, b)
                                         for f in extract_features_batch(scans[i:i + b], cfg)])
         rows.append({'mode': f'batches of {b} (extract_features_batch)', 'scans': n,
                      'cpu_us_per_scan': 1e6 * cpu / n, 'wall_us_per_scan': 1e6 * wall / n})
+        feats = fb
     nl = np.array([len(f.lines) for f in feats])
     nc = np.array([len(f.corners) for f in feats])
     deg = np.array([degenerate_directions(features_to_observations(f, cfg),
@@ -89,7 +92,12 @@ def bench_extraction(scans, cfg: FrontendConfig) -> list[dict]:
 
 def _rel_row(name, traj, rel_path, extra):
     r = evaluate_relations(traj, rel_path)
-    row = {'odometry': name}
+    err = relation_errors(traj, read_relations(rel_path))
+    rel = read_relations(rel_path)
+    short = err['used'] & (np.abs(rel.t2 - rel.t1) <= 30.0)
+    row = {'odometry': name,
+           'short_trans_median_m': float(np.median(err['trans_m'][short])),
+           'short_rot_median_deg': float(np.median(err['rot_deg'][short]))}
     row.update(extra)
     for part in ('all', 'short', 'long'):
         d = r if part == 'all' else r[part]
@@ -203,15 +211,16 @@ def _section(ext, icp, regs, n_scans, load_s) -> str:
             f"degenerate (sigma_weak > 0.5 m) {100 * e0['degenerate_scans']:.1f} %.", '',
             '### Odometry: raw vs ICP (relations metric, mean ± std)', '',
             '| odometry | settings | CPU s | wall s | matched | all: trans m | all: rot deg | '
-            'short (≤ 30 s): trans m | short: rot deg | long: trans m | long: rot deg |',
-            '| --- | --- | ---: | ---: | ---: | --- | --- | --- | --- | --- | --- |']
+            'short (≤ 30 s): trans m | short: rot deg | short median: m / deg | long: trans m | long: rot deg |',
+            '| --- | --- | ---: | ---: | ---: | --- | --- | --- | --- | --- | --- | --- |']
     for r in icp:
         def f(p):
             return (f"{r[f'{p}_trans_mean_m']:.3f} ± {r[f'{p}_trans_std_m']:.3f}",
                     f"{r[f'{p}_rot_mean_deg']:.2f} ± {r[f'{p}_rot_std_deg']:.2f}")
         a, s, lg = f('all'), f('short'), f('long')
         out.append(f"| {r['odometry']} | {r.get('settings', '')} | {r['cpu_s']:.1f} | {r['wall_s']:.1f} | "
-                   f"{r.get('matched', '')} | {a[0]} | {a[1]} | {s[0]} | {s[1]} | {lg[0]} | {lg[1]} |")
+                   f"{r.get('matched', '')} | {a[0]} | {a[1]} | {s[0]} | {s[1]} | "
+                   f"{r['short_trans_median_m']:.3f} / {r['short_rot_median_deg']:.2f} | {lg[0]} | {lg[1]} |")
     out += ['', f"Relations: {icp[0]['all_n']} ({icp[0]['short_n']} short, {icp[0]['long_n']} long).", '',
             '### Registration cost, one scan against the previous one', '',
             '| method | pairs | CPU ms/match | wall ms/match |', '| --- | ---: | ---: | ---: |']
@@ -233,11 +242,10 @@ def run(data: Path, out_dir: Path, variants: dict[str, dict] | None = None) -> d
     cfg = FrontendConfig()
     ext = bench_extraction(scans, cfg)
     if variants is None:
-        variants = {'icp': {},
-                    'icp every scan': {'icp_min_distance_m': 0.0, 'icp_min_angle_deg': 0.0},
-                    'icp sparse': {'icp_min_distance_m': 0.1, 'icp_min_angle_deg': 3.0},
-                    'icp k-d tree map, every scan': {'icp_min_distance_m': 0.0, 'icp_min_angle_deg': 0.0,
-                                                     'icp_map': 'kdtree'}}
+        variants = {'icp (every scan)': {},
+                    'icp, skip near-stationary': {'icp_min_distance_m': 0.02, 'icp_min_angle_deg': 0.5},
+                    'icp, sparse': {'icp_min_distance_m': 0.1, 'icp_min_angle_deg': 3.0},
+                    'icp, k-d tree map': {'icp_map': 'kdtree'}}
     icp = bench_icp(scans, stamps, odo, data / 'intel-lab' / 'intel.relations', variants)
     regs = bench_registration(scans, odo)
     paths = {'extraction': out_dir / 'extraction.csv', 'icp': out_dir / 'icp.csv',

@@ -352,6 +352,8 @@ def lines_flat(scans: Sequence[Scan], cfg: FrontendConfig) -> tuple[LineSegments
 
 def _lines_flat(scans: Sequence[Scan], cfg: FrontendConfig):
     """Segments of all scans as flat arrays sorted by (scan, beam), or None when there are none."""
+    if len(scans) == 0:
+        return None
     min_pts = max(int(cfg.min_line_points), 2)
     rs, angs, beams, sids, sxs, sys_, sths = [], [], [], [], [], [], []
     gofs = []            # global beam offset of each scan: a jump > 1 marks the boundary

@@ -156,3 +156,4 @@ def test_batch_equals_single(rng):
         np.testing.assert_allclose(single.corners.xy, f.corners.xy)
         np.testing.assert_array_equal(single.corners.lines, f.corners.lines)
     assert len(batch[2]) == 0
+    assert extract_lines_batch([], CFG) == [] and extract_features_batch([], CFG) == []
