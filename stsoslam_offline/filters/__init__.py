@@ -25,7 +25,8 @@ before reading ``pose_covs``, e.g. for NEES); ``filter.compose_max_steps = 1`` p
 
 Real logs (unknown association, lines and corners): the landmark life cycle prunes landmarks that
 are repeatedly expected in view but not seen only when ``filter.sensor_max_range_m`` is set (and
-``filter.sensor_fov_deg``); occlusion is not modelled, so keep ``landmark_prune_missed`` generous.
+``filter.sensor_fov_deg``); occlusion is not modelled, so by default only tentative landmarks
+(seen fewer than ``landmark_min_seen`` times) are pruned — ``landmark_prune_confirmed`` widens it.
 
 ``FILTERS = {'fastslam1', 'fastslam2', 'cdfastslam', 'stsoslam'}`` maps names to classes with the
 constructor ``Cls(filter_cfg, motion_model, observation_models=None)``; ``make_filter`` looks up

@@ -26,7 +26,9 @@ enter the weight through a confirmed landmark (new, tentative, ignored) contribu
 new-feature likelihood log p₀ = −½ gate_augment − log 2π − ½ log|R|, so that all particles
 receive one factor per observation. Landmarks expected in view (range and field of view from
 ``sensor_max_range_m``/``sensor_fov_deg``; lines by their extent's midpoint) but not associated
-gain a miss; a landmark is pruned when misses − sightings ≥ ``landmark_prune_missed``. Under known
+gain a miss; a landmark is pruned when misses − sightings ≥ ``landmark_prune_missed``. Occlusion
+is not modelled (a wall behind another is "expected"), so by default only tentative landmarks are
+pruned (clutter); ``landmark_prune_confirmed`` applies the rule to every landmark. Under known
 association (simulation) every landmark is confirmed at once and none is pruned; a new
 landmark's constant factor is the same in every particle, so it is left out of the weights (§4 step 5).
 """
@@ -344,6 +346,9 @@ class ParticleFilter(abc.ABC):
         miss = expected & ~hit
         lm.missed[miss] += 1
         prune = lm.active & (lm.missed - lm.seen >= cfg.landmark_prune_missed)
+        if not cfg.landmark_prune_confirmed:
+            # a confirmed wall hidden behind another is "expected" but unseen: keep it
+            prune &= lm.seen < cfg.landmark_min_seen
         lm.active[prune] = False
 
     # ------------------------------------------------------------------ STF (§3)

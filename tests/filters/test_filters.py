@@ -250,3 +250,22 @@ def test_fused_composed_prediction_equals_the_plain_augmented_set():
         np.testing.assert_allclose(mean, m_ref, atol=1e-12)
         np.testing.assert_allclose(Sn @ np.swapaxes(Sn, -1, -2), S_ref @ np.swapaxes(S_ref, -1, -2),
                                    atol=1e-12)
+
+
+@pytest.mark.parametrize('prune_confirmed', [False, True])
+def test_life_cycle_prunes_tentative_and_optionally_confirmed(prune_confirmed):
+    from stsoslam_offline.types import LandmarkSet
+    f = make_filter(FilterConfig(algorithm='fastslam2', landmark_min_seen=2, landmark_prune_missed=5,
+                                 sensor_max_range_m=20.0, sensor_fov_deg=180.0,
+                                 landmark_prune_confirmed=prune_confirmed), tw.car())
+    lm = LandmarkSet.empty(1, 4)
+    lm.active[0, :3] = True
+    lm.means[0, :3] = [[5.0, 0.0], [6.0, 1.0], [-5.0, 0.0]]     # two ahead, one behind (not in view)
+    lm.seen[0, :3] = [3, 1, 1]
+    lm.missed[0, :3] = [7, 5, 50]
+    has = np.zeros((1, 0), bool)
+    f._life_cycle(lm, np.zeros((1, 3)), has, np.zeros((1, 0), np.intp))
+    np.testing.assert_array_equal(lm.missed[0, :3], [8, 6, 50])     # only landmarks in view miss
+    assert lm.active[0, 0] == (not prune_confirmed)                  # confirmed: 8 - 3 >= 5
+    assert not lm.active[0, 1]                                       # tentative: 6 - 1 >= 5
+    assert lm.active[0, 2]                                           # never expected: kept
