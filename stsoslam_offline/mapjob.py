@@ -223,7 +223,10 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         'algorithm': cfg.filter.algorithm, 'particles': cfg.filter.num_particles,
         'seed': cfg.filter.seed, 'odometry_mode': cfg.frontend.odometry,
         'config': to_dict(cfg), 'config_sha256': config_checksum(cfg),
-        'counts': result.counts,
+        'counts': {**result.counts,
+                   'landmarks_line': int((result.landmarks.kind == 1).sum()),
+                   'landmarks_point': int((result.landmarks.kind == 0).sum())},
+        'first_stamp_s': float(result.trajectory.stamps[0]) if len(result.trajectory) else None,
         'degenerate_stretches': [list(s) for s in result.degenerate],
         'timings_s': timings,
         'trajectory': 'best particle path (trajectory.tum); weighted mean in trajectory_filtered.tum',
@@ -246,29 +249,23 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
 
 
 def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
-                should_stop: Callable[[], bool] | None = None,
-                cloud_cap: int = 2_000_000) -> tuple:
+                should_stop: Callable[[], bool] | None = None) -> tuple:
     """Stream the log again: the occupancy grid along ``poses`` (one per scan) and the
-    scan points in the map frame (at most ``cloud_cap``) for ``cloud.ply``."""
-    from stsoslam_offline import geometry
+    scan points in the map frame (evenly thinned to ``map.cloud_max_points``) for ``cloud.ply``."""
     from stsoslam_offline.errors import Interrupted
+    from stsoslam_offline.mapping.cloud import PointCloudAccumulator
     from stsoslam_offline.mapping.occupancy import OccupancyBuilder
 
     builder = OccupancyBuilder(cfg.map)
-    cloud: list[np.ndarray] = []
-    n_cloud = 0
+    cloud = PointCloudAccumulator(cfg.map.cloud_max_points)
     for i, (scan, _pose) in enumerate(_pairs(log_path, cfg)):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while rendering the map')
         if i >= len(poses):
             break
         builder.add(scan, poses[i])
-        if n_cloud < cloud_cap:
-            pts = geometry.transform_points(poses[i], scan.points('robot'))
-            cloud.append(pts)
-            n_cloud += len(pts)
-    points = np.concatenate(cloud)[:cloud_cap] if cloud else np.zeros((0, 2))
-    return builder.grid(), points
+        cloud.add(scan, poses[i])
+    return builder.grid(), cloud.points()
 
 
 def write_run_report(work: Path, summary: dict, result) -> None:
@@ -281,7 +278,8 @@ def write_run_report(work: Path, summary: dict, result) -> None:
         images['map'] = work / 'map.png'
     unc = work / 'uncertainty.png'
     plot_uncertainty(unc, result.trajectory.stamps, result.pose_std, result.update_stamps,
-                     result.ess, result.fading, result.degenerate)
+                     result.ess, result.fading, result.degenerate,
+                     num_particles=summary.get('particles'))
     images['uncertainty'] = unc
     if (work / 'floorplan_overlay.png').exists():
         images['floorplan'] = work / 'floorplan_overlay.png'

@@ -15,6 +15,8 @@ Scans between filter updates get the pose of the last update composed with the
 """
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -93,7 +95,16 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         from stsoslam_offline.frontend.scanmatch import IcpOdometry
         icp = IcpOdometry(fcfg)
 
-    slam = make_filter(cfg.filter, make_motion_model(cfg.motion))
+    pairs = iter(pairs)
+    first = next(pairs, None)
+    if first is None:
+        raise ConfigError('the log has no scans paired with odometry: nothing to map')
+    slam = make_filter(_filter_config_for(cfg, first[0]), make_motion_model(cfg.motion))
+    closer = None
+    if getattr(fcfg, 'loop_closure', False):
+        from stsoslam_offline.frontend.loop_closure import LoopCloser
+        closer = LoopCloser(fcfg)
+    pairs = itertools.chain([first], pairs)
     rng = np.random.default_rng(cfg.filter.seed)
     timer = _Timer()
     min_d = fcfg.min_update_distance_m
@@ -151,6 +162,10 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
                 # observations with zero motion so the first landmarks exist.
                 u = np.zeros(3)
             dt = 0.0 if last_stamp is None else max(scan.stamp - last_stamp, 0.0)
+            if closer is not None:
+                t1 = time.perf_counter()
+                state = closer.correct(slam, state, u, obs, rng)
+                timer.add('loop_closure_s', time.perf_counter() - t1)
             state, info = slam.step(state, ControlInput(u, dt), obs, rng)
             timer.add('filter_s', time.perf_counter() - t0)
             degenerate_flags.append(bool(degenerate_directions(obs).degenerate))
@@ -204,6 +219,19 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         ess=np.asarray(ess), fading=np.asarray(fading), update_stamps=np.asarray(upd_stamps),
         pose_std=np.asarray(pose_std_upd)[su],
         degenerate=degenerate, counts=counts, timings_s=dict(timer.totals))
+
+
+def _filter_config_for(cfg: SlamConfig, scan: Scan):
+    """The filter section with the sensor's range and field of view filled in where unset,
+    so the landmark life cycle knows where a landmark should have been seen (pruning)."""
+    fc = cfg.filter
+    changes = {}
+    if fc.sensor_max_range_m is None:
+        changes['sensor_max_range_m'] = float(min(cfg.frontend.max_range_m, scan.range_max))
+    if fc.sensor_fov_deg >= 360.0:
+        fov = math.degrees(abs(scan.angle_increment) * max(scan.ranges.shape[0] - 1, 1))
+        changes['sensor_fov_deg'] = float(min(max(fov, 1.0), 360.0))
+    return dataclasses.replace(fc, **changes) if changes else fc
 
 
 def _trace_ancestry(poses: list[NDArray], parents: list[NDArray | None], last: int) -> NDArray:
