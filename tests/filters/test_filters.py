@@ -262,10 +262,10 @@ def test_life_cycle_prunes_tentative_and_optionally_confirmed(prune_confirmed):
     lm.active[0, :3] = True
     lm.means[0, :3] = [[5.0, 0.0], [6.0, 1.0], [-5.0, 0.0]]     # two ahead, one behind (not in view)
     lm.seen[0, :3] = [3, 1, 1]
-    lm.missed[0, :3] = [7, 5, 50]
+    lm.missed[0, :3] = [7, 5, 5]
     has = np.zeros((1, 0), bool)
     f._life_cycle(lm, np.zeros((1, 3)), has, np.zeros((1, 0), np.intp))
-    np.testing.assert_array_equal(lm.missed[0, :3], [8, 6, 50])     # only landmarks in view miss
+    np.testing.assert_array_equal(lm.missed[0, :3], [8, 6, 5])      # only landmarks in view miss
     assert lm.active[0, 0] == (not prune_confirmed)                  # confirmed: 8 - 3 >= 5
     assert not lm.active[0, 1]                                       # tentative: 6 - 1 >= 5
-    assert lm.active[0, 2]                                           # never expected: kept
+    assert lm.active[0, 2]                               # not in view: no miss, 5 - 1 < 5, kept
