@@ -147,8 +147,23 @@ def _uncompressed_size(path: Path) -> int:
             n += len(b)
 
 
-_RSS_SNIPPET = r'''
-import json, resource, sys, time
+# Peak RSS is the process's VmHWM (/proc/self/status): ru_maxrss is not usable in a child, since
+# Linux carries the parent's high-water mark across fork + exec into RUSAGE_SELF.
+_HWM = r'''
+def peak_rss_mb():
+    try:
+        with open('/proc/self/status') as f:
+            for line in f:
+                if line.startswith('VmHWM:'):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+'''
+
+_RSS_SNIPPET = _HWM + r'''
+import json, sys, time
 import formats
 from stsoslam_offline.types import Scan
 kw = json.loads(sys.argv[2])
@@ -158,14 +173,13 @@ with formats.open_log(sys.argv[1], **kw) as r:
     for rec in r.records():
         n += 1
 dt = time.perf_counter() - t
-print(json.dumps({'records': n, 'seconds': dt,
-                  'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+print(json.dumps({'records': n, 'seconds': dt, 'peak_rss_mb': peak_rss_mb()}))
 '''
 
-_IMPORT_SNIPPET = r'''
-import json, resource
+_IMPORT_SNIPPET = _HWM + r'''
+import json
 import formats, numpy, rosbags.highlevel, mcap.reader
-print(json.dumps({'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+print(json.dumps({'peak_rss_mb': peak_rss_mb()}))
 '''
 
 
@@ -330,7 +344,8 @@ def run_reading_bench(out_dir: Path, data_dir: Path, repeats: int = 3, flat_memo
             kw = {'odometry': 'odom'} if name.startswith('intel copy (carmen') else (
                 {'odometry': 'laser'} if name.endswith('.gz') else {})
             r_['peak_rss_mb'] = round(_peak_rss(path, **kw)['peak_rss_mb'], 1)
-        memory = {'imports_only_rss_mb': round(base_rss, 1)}
+        memory = {'imports_only_rss_mb': round(base_rss, 1),
+                  'loadavg': ' / '.join(f'{x:.1f}' for x in os.getloadavg())}
         if flat_memory:
             big_bag = tmp / 'intel_x10.bag'
             _repeat_bag(bag, big_bag, 10)
@@ -371,7 +386,9 @@ def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
         lines.append(f"| {r['log']} | {r['format']} | {r['records']} | {r['scans']} | {r['baseline_s']} | "
                      f"{r['reader_s']} | {r['ratio']} | {r['scans_per_s']} | {r['mb_per_s']} | "
                      f"{r['peak_rss_mb']} | {r['note']} |")
-    lines += ['', f"Peak RSS of a process that only imports the readers: {memory.get('imports_only_rss_mb')} MB."]
+    lines += ['', f"Peak RSS (VmHWM of a fresh process reading the whole log) of a process that only imports the "
+              f"readers: {memory.get('imports_only_rss_mb')} MB. Load average during the run: "
+              f"{memory.get('loadavg')} (2 cores shared with other jobs)."]
     if 'bag_10x' in memory:
         b1, b10 = memory['bag_1x'], memory['bag_10x']
         c1, c10 = memory['carmen_1x'], memory['carmen_10x']

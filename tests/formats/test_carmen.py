@@ -203,3 +203,29 @@ def test_unknown_option_is_an_error(write_carmen):
     p = write_carmen([odom(1.0)])
     with pytest.raises(FormatError, match='unknown CARMEN reader option'):
         formats.open_log(p, odometry_mode='x')
+
+
+def test_writer_turns_ros_no_returns_into_range_max(tmp_path):
+    s = Scan(stamp=5.0, ranges=np.array([1.0, np.inf, np.nan, 2.5]), angle_min=-0.3, angle_increment=0.2,
+             range_min=0.1, range_max=30.0)
+    p = tmp_path / 'inf.log'
+    with formats.open_writer(p) as w:
+        w.write(s)
+    (b,), _ = read(p, odometry='odom')
+    np.testing.assert_array_equal(b.ranges, [1.0, 30.0, 30.0, 2.5])
+    assert b.valid.tolist() == [True, False, False, True]
+
+
+@pytest.mark.parametrize('name,key', [('a.clf', 'carmen'), ('a.log', 'carmen'), ('a.log.gz', 'carmen'),
+                                      ('a.txt', 'carmen'), ('a.bag', 'rosbag'), ('a.db3', 'rosbag'),
+                                      ('a.mcap', 'mcap')])
+def test_detect_format(name, key):
+    assert formats.detect_format(name) == key
+
+
+def test_detect_format_folder(tmp_path):
+    (tmp_path / 'bag2').mkdir()
+    with pytest.raises(FormatError, match='without metadata.yaml'):
+        formats.detect_format(tmp_path / 'bag2')
+    (tmp_path / 'bag2' / 'metadata.yaml').write_text('x')
+    assert formats.detect_format(tmp_path / 'bag2') == 'rosbag'
