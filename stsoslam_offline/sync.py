@@ -125,9 +125,24 @@ def _interp(a: OdometryPose, b: OdometryPose, t: float) -> np.ndarray:
     return np.array((pa[0] + f * (pb[0] - pa[0]), pa[1] + f * (pb[1] - pa[1]), th))
 
 
+class Pairer:
+    """The iterator ``pair_scans_with_odometry`` returns: (scan, pose) pairs, plus ``.stats``
+    (a ``PairingStats`` filled while it runs, complete once it is exhausted)."""
+
+    def __init__(self, gen: Iterator[tuple[Scan, np.ndarray]], stats: PairingStats) -> None:
+        self._gen = gen
+        self.stats = stats
+
+    def __iter__(self) -> 'Pairer':
+        return self
+
+    def __next__(self) -> tuple[Scan, np.ndarray]:
+        return next(self._gen)
+
+
 def pair_scans_with_odometry(records: Iterable[Scan | OdometryPose], hold_s: float = DEFAULT_HOLD_S,
                              max_gap_s: float = math.inf, max_pending: int = 10000,
-                             stats: PairingStats | None = None) -> Iterator[tuple[Scan, np.ndarray]]:
+                             stats: PairingStats | None = None) -> Pairer:
     """Stream (scan, odometry pose (3,)) pairs from a time-ordered merged record stream.
 
     A scan is held until the first odometry record at or after its stamp arrives (so the buffer holds
@@ -141,11 +156,18 @@ def pair_scans_with_odometry(records: Iterable[Scan | OdometryPose], hold_s: flo
         hold_s, max_gap_s: module docstring.
         max_pending: scans held at most while no odometry arrives; beyond it the oldest are
             resolved at once (held or dropped), so memory stays bounded on logs without odometry.
-        stats: filled in place.
+        stats: filled in place (also available as the returned iterator's ``.stats``).
+    Returns:
+        a ``Pairer``: iterate it for (scan, pose (3,)) pairs.
     Raises:
         SyncError: a record is older than its predecessor (the stream is not time-ordered).
     """
     st = stats if stats is not None else PairingStats()
+    return Pairer(_pair(records, hold_s, max_gap_s, max_pending, st), st)
+
+
+def _pair(records, hold_s: float, max_gap_s: float, max_pending: int,
+          st: PairingStats) -> Iterator[tuple[Scan, np.ndarray]]:
     prev: OdometryPose | None = None
     pending: deque[Scan] = deque()
     last_t = -math.inf
@@ -236,4 +258,4 @@ def pair_scans_with_odometry(records: Iterable[Scan | OdometryPose], hold_s: flo
             drop(s, 'after_last')
 
 
-__all__ = ['DEFAULT_HOLD_S', 'PairingStats', 'SyncError', 'odometry_at', 'pair_scans_with_odometry']
+__all__ = ['DEFAULT_HOLD_S', 'Pairer', 'PairingStats', 'SyncError', 'odometry_at', 'pair_scans_with_odometry']

@@ -53,8 +53,9 @@ def test_gap_limit():
 
 def test_streaming_drops_and_counts_scans_before_first_odometry():
     recs = [scan(0.0), scan(0.8), odo(1.0, 0), scan(1.5), odo(2.0, 1.0), scan(2.3), scan(2.9)]
-    st_ = PairingStats()
-    out = list(pair_scans_with_odometry(recs, hold_s=0.5, stats=st_))
+    pairer = pair_scans_with_odometry(recs, hold_s=0.5)
+    out = list(pairer)
+    st_ = pairer.stats
     assert [s.stamp for s, _ in out] == [0.8, 1.5, 2.3]
     np.testing.assert_allclose(out[0][1], [0, 0, 0])
     np.testing.assert_allclose(out[1][1], [0.5, 0, 0])
