@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from stsoslam_offline.bench.paper import (LABELS, PAPER_ALGORITHMS, QUICK_STEPS, RMSE_COLUMNS, FilterFactory,
-                                          Task, _atomic_write, mean_ci, run_tasks, save_figure, provenance, section_markdown,
+                                          Task, _atomic_write, mean_ci, run_tasks, save_figure, load_estimators, section_markdown,
                                           write_csv)
 from stsoslam_offline.bench.stats import nees_bounds, paired_ci
 from stsoslam_offline.simulation.acfr import SimConfig, default_world, paper_config
@@ -70,6 +70,7 @@ def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs:
         dict with 'files', 'rmse' rows, 'nees' rows, 'comparisons', 'claims', 'world'.
     """
     t0 = time.perf_counter()
+    code = load_estimators(factory)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     world = default_world(data_dir)
@@ -144,7 +145,7 @@ def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs:
     files = [out_dir / n for n in ('mismatch_rmse.csv', 'mismatch_nees.csv', 'nees_over_time.csv', 'comparisons.csv')]
     files += _plots(out_dir, names, algorithms, rmse_rows, nees_time_rows, nees_rows)
     claims, md = _summary(world, counts, names, algorithms, runs, particles, rmse_rows, nees_rows, comp_rows,
-                          results, quick, max_steps, time.perf_counter() - t0, jobs)
+                          results, quick, max_steps, time.perf_counter() - t0, jobs, code)
     _atomic_write(out_dir / 'summary.md', md)
     _atomic_write(out_dir / 'SECTION.md', section_markdown(md, 'benchmarks/mismatch', files))
     files += [out_dir / 'summary.md', out_dir / 'SECTION.md']
@@ -194,7 +195,7 @@ def _plots(out_dir, names, algorithms, rmse_rows, nees_time_rows, nees_rows) -> 
 
 
 def _summary(world, counts, names, algorithms, runs, particles, rmse_rows, nees_rows, comp_rows, results, quick,
-             max_steps, wall_s, jobs) -> tuple[dict, str]:
+             max_steps, wall_s, jobs, code='') -> tuple[dict, str]:
     L = LABELS
     md = ['# Model mismatch and consistency (beyond the paper)', '']
     md.append(f'- World: **{world.source}**' + (' — not the paper map' if world.generated else ''))
@@ -203,7 +204,7 @@ def _summary(world, counts, names, algorithms, runs, particles, rmse_rows, nees_
               + f'; {runs} paired runs per scenario, {particles} particles, σr 0.4 m, σb 5°, known association. '
               + ('QUICK MODE: too few runs for conclusions. ' if quick else '')
               + f'Study wall time {wall_s / 60:.1f} min on {jobs} worker(s).')
-    md.append(f'- Code: {provenance()} (at the end of the study).')
+    md.append(f'- Code: {code} (estimators loaded once at the start of the study).')
     failed = [r for r in results.values() if r.failed]
     if failed:
         md.append(f'- **{len(failed)} of {len(results)} runs failed** (excluded). First: {failed[0].algorithm} '

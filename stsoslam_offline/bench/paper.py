@@ -369,6 +369,7 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
         rows), 'claims' (name -> verdict string), 'counts' (simulation counts), 'world', 'wall_s'.
     """
     t_start = time.perf_counter()
+    code = load_estimators(factory)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     world = default_world(data_dir)
@@ -460,7 +461,7 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                           base_P, default_level)
     claims, md = _paper_summary(world, counts, runs, sweep_runs, levels, algorithms, sweep_algs, by_alg,
                                 noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm, base_P,
-                                default_level, quick, max_steps, time.perf_counter() - t_start, jobs)
+                                default_level, quick, max_steps, time.perf_counter() - t_start, jobs, code)
     _atomic_write(out_dir / 'summary.md', md)
     _atomic_write(out_dir / 'SECTION.md', section_markdown(md, 'benchmarks/paper', files))
     files += [out_dir / 'summary.md', out_dir / 'SECTION.md']
@@ -478,6 +479,16 @@ def section_markdown(summary: str, rel_dir: str, files: Sequence[Path]) -> str:
     if pngs:
         lines += [''] + [f'![{p[:-4]}]({rel_dir}/{p})' for p in pngs]
     return '\n'.join(lines) + '\n'
+
+
+def load_estimators(factory: FilterFactory | None) -> str:
+    """Import the estimators in this process before any worker is forked, so that every task of a
+    study runs the same code even while the files change on disk; returns its :func:`provenance`."""
+    if factory is None:
+        import stsoslam_offline.filters  # noqa: F401
+        import stsoslam_offline.models.motion  # noqa: F401
+        return provenance()
+    return f'injected factory {getattr(factory, "__qualname__", factory)!s}'
 
 
 def provenance() -> str:
@@ -608,7 +619,7 @@ def _equal_accuracy(rt_rows: list[dict], sweep_algs: Sequence[str]) -> tuple[flo
 
 def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, levels, algorithms, sweep_algs,
                    by_alg, noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm, base_P,
-                   default_level, quick, max_steps, wall_s, jobs) -> tuple[dict, str]:
+                   default_level, quick, max_steps, wall_s, jobs, code='') -> tuple[dict, str]:
     L = LABELS
     claims: dict[str, str] = {}
     md = ['# The paper\'s simulation study (Figs. 8-12), reproduced', '']
@@ -627,7 +638,7 @@ def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, level
               f'particle count; run i = `SeedSequence(i)` for the noise, the same filter seed for every '
               f'algorithm. {"QUICK MODE (CI smoke test): too few runs and steps for conclusions. " if quick else ""}'
               f'Wall time of the study: {wall_s / 60:.1f} min on {jobs} worker(s) of a shared 2-core machine.')
-    md.append(f'- Code: {provenance()} (at the end of the study).')
+    md.append(f'- Code: {code} (estimators loaded once at the start of the study).')
     failed = [r for r in results.values() if r.failed]
     if failed:
         md.append(f'- **{len(failed)} of {len(results)} estimator runs failed** (excluded from means; paired '

@@ -1,0 +1,99 @@
+"""Configuration sweep on the Intel Research Lab log, scored by the relations metric.
+
+    python -m stsoslam_offline.bench.intel_sweep "frontend.odometry=icp" \
+        "frontend.odometry=icp,filter.num_particles=60" --csv benchmarks/intel/sweep.csv
+
+Each positional spec is a comma-separated list of ``KEY=VALUE`` overrides (``--set`` syntax of
+``stsoslam-offline map``). For every spec the full pipeline (``pipeline.run_slam``) runs over
+``intel.orig.bag`` and both trajectories are scored against ``intel.relations`` (Kümmerle et al.
+2009): mean translational [m] and rotational [deg] error over all relations, and the translational
+error of the short (<= 30 s apart) and long relations. One CSV row per spec is appended (the file is
+rewritten atomically each time), and one JSON line per spec goes to stdout: this is a benchmark
+entry point, not library code. CPU time is this process's ``time.process_time``; wall time includes
+waiting for the shared machine's cores.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+FIELDS = ['spec', 'wall_s', 'cpu_s', 'loop_closure_s', 'landmarks', 'updates',
+          'best_all_trans_m', 'best_all_rot_deg', 'best_short_trans_m', 'best_long_trans_m',
+          'mean_all_trans_m', 'mean_all_rot_deg', 'mean_short_trans_m', 'mean_long_trans_m',
+          'loop_corrections', 'seed']
+
+
+def run_spec(spec: str, log: Path, relations: Path) -> dict:
+    """Run the pipeline once with the overrides in ``spec`` and score it.
+
+    Returns:
+        One row (keys of ``FIELDS``): errors in metres / degrees, times in seconds.
+    """
+    from stsoslam_offline.config import load_config
+    from stsoslam_offline.evaluation.relations import evaluate_relations
+    from stsoslam_offline.mapjob import _pairs
+    from stsoslam_offline.pipeline import run_slam
+
+    overrides = [o for o in spec.split(',') if o]
+    cfg = load_config(overrides=overrides)
+    t = time.perf_counter()
+    pc = time.process_time()
+    res = run_slam(_pairs(log, cfg), cfg)
+    row = {'spec': spec, 'wall_s': round(time.perf_counter() - t, 1),
+           'cpu_s': round(time.process_time() - pc, 1),
+           'loop_closure_s': round(res.timings_s.get('loop_closure_s', 0.0), 2),
+           'landmarks': res.counts['landmarks'], 'updates': res.counts['updates'],
+           'loop_corrections': res.counts.get('loop_corrections', ''), 'seed': cfg.filter.seed}
+    for name, tr in (('best', res.best_trajectory), ('mean', res.trajectory)):
+        r = evaluate_relations(tr, relations)
+        row[f'{name}_all_trans_m'] = round(r['translational_m']['mean'], 4)
+        row[f'{name}_all_rot_deg'] = round(r['rotational_deg']['mean'], 3)
+        row[f'{name}_short_trans_m'] = round(r['short']['translational_m']['mean'], 4)
+        row[f'{name}_long_trans_m'] = round(r['long']['translational_m']['mean'], 4)
+    return row
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    rows = []
+    if path.exists():
+        with path.open(newline='') as fh:
+            rows = list(csv.DictReader(fh))
+    rows.append({k: row.get(k, '') for k in FIELDS})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix='.tmp')
+    with os.fdopen(fd, 'w', newline='') as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, '') for k in FIELDS})
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('specs', nargs='+', help='comma-separated KEY=VALUE overrides per run')
+    ap.add_argument('--data', type=Path, default=Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data')
+    ap.add_argument('--csv', type=Path, default=None, help='append one row per spec to this CSV')
+    args = ap.parse_args(argv)
+    log = args.data / 'intel-lab' / 'intel.orig.bag'
+    rel = args.data / 'intel-lab' / 'intel.relations'
+    if not log.exists() or not rel.exists():
+        sys.stderr.write(f'Intel log or relations not found under {args.data}\n')
+        return 2
+    for spec in args.specs:
+        row = run_spec(spec, log, rel)
+        if args.csv is not None:
+            _append_csv(args.csv, row)
+        sys.stdout.write(json.dumps(row) + '\n')
+        sys.stdout.flush()
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
