@@ -474,8 +474,9 @@ class IcpOdometry:
                 self._add_keyframe(np.array(guess), pts)
             self._last_refined = guess
             return np.array(guess)
+        min_info = 1.0 / cfg.icp_degenerate_sigma_m ** 2
         res = icp_point_to_line(pts, self.map, guess, cfg.icp_max_iterations,
-                                cfg.icp_max_correspondence_m)
+                                cfg.icp_max_correspondence_m, min_information=min_info)
         self.last_result = res
         found = (float(res.pose[0]), float(res.pose[1]), float(res.pose[2]))
         corr = _between3(guess, found)
