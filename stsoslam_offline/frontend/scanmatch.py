@@ -3,23 +3,31 @@
 Point-to-line ICP (the 2-D case of point-to-plane: Chen & Medioni 1992; Censi's PLICP,
 ICRA 2008, uses the same residual), against a bounded local map made of the last
 ``icp_local_map_keyframes`` keyframe scans (KISS-ICP's idea of registering to a local map
-rather than to the previous scan: Vizzo et al., RA-L 2023). Each map point carries a normal from
-a PCA of its 6 nearest map neighbours; the residual of a scan point p (world frame, pose x) and
-its nearest map point q with normal n is r = n . (p - q), with the Jacobian
-dr/d(t_x, t_y, theta) = (n_x, n_y, n . perp(p - t)). A Gauss-Newton step uses Huber weights and
-a weak prior on the odometry guess, so that in a featureless corridor the unconstrained direction
-stays with odometry instead of sliding.
+rather than to the previous scan: Vizzo et al., RA-L 2023). The map (``GridMap``) is a grid of
+``icp_cell_m`` cells, each a small line element: the centroid of its points and their mean
+normal (normals from a PCA over 5 neighbours in scan order). The residual of a scan point p
+(map frame, pose x) and the element q with normal n near it is r = n . (p - q), with the
+Jacobian dr/d(t_x, t_y, theta) = (n_x, n_y, n . perp(R s)). Gauss-Newton steps use Huber
+weights and a weak prior on the odometry guess; afterwards, eigen-directions of the data
+information weaker than 1 / ``icp_degenerate_sigma_m``^2 are reset to the guess (a corridor's
+axis stays with odometry instead of sliding). A scan becomes a keyframe after
+``icp_keyframe_distance_m`` / ``icp_keyframe_angle_deg`` of refined motion, and only when it
+matched with an RMS residual under 2 cm (unless the map would fall out of sight), so that a
+bad match does not corrupt the map for the following scans.
 
-Budget: one match costs ~1-2 ms with numpy + scipy's cKDTree, so matching all 13,631 Intel scans
-would cost ~20 s. Matches are therefore made only after ``icp_min_distance_m`` /
-``icp_min_angle_deg`` of odometry motion; in between, the refined pose follows odometry from the
-last refined pose (short odometry increments are accurate; it is their accumulation that drifts).
+Budget (measured on Intel, ``stsoslam_offline.bench.frontend``, on a 2-core machine shared with
+other jobs): ~0.7 ms CPU per match, ~13 s CPU to match all 13,631 scans. Matching every scan is
+the default because Intel's scan stamps come in bursts (34 % of consecutive gaps < 20 ms): the
+odometry at a late stamp is wrong while turning, and only a match recovers the scan's pose.
+``icp_min_distance_m`` / ``icp_min_angle_deg`` > 0 skip scans after little odometry motion (their
+pose follows odometry from the last refined pose; a scan stamped within ``icp_burst_gap_s`` of
+the previous one is always matched): 0.1 m / 3 deg saves ~27 % of the time at a cost in accuracy.
 Why not open3d's registration: its point-to-plane estimator is 3-D, and a planar scan leaves
 z / roll / pitch unconstrained (rank-deficient normal equations); its point-to-point ICP is about
-as fast as this matcher on 180-point scans (0.6 vs 0.7 ms per scan pair, measured in
-``stsoslam_offline.bench.frontend``) but point-to-point converges worse along walls and has
-no degeneracy handling. scipy's cKDTree local map (``icp_map: kdtree``) is kept for comparison;
-the grid map is twice as fast and was more accurate on Intel (same benchmark).
+as fast as this matcher on 180-point scans (0.6 vs 0.7 ms per scan pair) but point-to-point
+converges worse along walls and has no degeneracy handling. scipy's cKDTree local map
+(``icp_map: kdtree``, k-NN normals) is kept for comparison; the grid map is twice as fast and
+was more accurate on Intel (same benchmark).
 
 A match is rejected (the pose falls back to the odometry guess) when it has fewer than
 ``icp_min_inliers`` correspondences within the final gate, or when it moves the guess by more
@@ -36,7 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from stsoslam_offline.config import FrontendConfig
-from stsoslam_offline.geometry import between, compose, transform_points, wrap_angle
+from stsoslam_offline.geometry import transform_points
 from stsoslam_offline.types import Scan
 
 F64 = NDArray[np.float64]
