@@ -222,15 +222,27 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
         buf = io.StringIO()
         st = pstats.Stats(prof, stream=buf)
         st.sort_stats('cumulative').print_stats(45)
+        prof.dump_stats(str(result.parent / 'profile.pstats'))
         (result.parent / 'profile.txt').write_text(_trim_profile(buf.getvalue()))
         info.update(scans=summary['counts']['scans'], timings_s=summary['timings_s'],
                     groups=profile_groups(st.stats))
     else:
         raise ValueError(f'unknown stage {stage!r}')
     info['wall_s'] = time.perf_counter() - t0
+    # This process's own high-water mark (reset at exec). The parent's ru_maxrss from
+    # wait4 is not: with vfork/exec the child inherits the parent's peak.
+    info['vmhwm_mib'] = _proc_status_mib('VmHWM')
     tmp = result.with_name(result.name + '.tmp')
     tmp.write_text(json.dumps(info, indent=1))
     os.replace(tmp, result)
+
+
+def _proc_status_mib(field: str) -> float:
+    with open('/proc/self/status', encoding='ascii') as fh:
+        for line in fh:
+            if line.startswith(field + ':'):
+                return int(line.split()[1]) / 1024.0
+    return float('nan')
 
 
 class _RssSampler:
@@ -246,11 +258,7 @@ class _RssSampler:
 
     @staticmethod
     def rss_mib() -> float:
-        with open('/proc/self/status', encoding='ascii') as fh:
-            for line in fh:
-                if line.startswith('VmRSS:'):
-                    return int(line.split()[1]) / 1024.0
-        return float('nan')
+        return _proc_status_mib('VmRSS')
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -298,9 +306,10 @@ PROFILE_GROUPS = (
     ('extraction (lines, corners)', 'frontend/extract.py', ('extract_observations',)),
     ('filter step (incl. association)', 'filters/', ('step',)),
     ('association', 'filters/association.py', ('associate_unknown', 'associate_known')),
-    ('rendering (occupancy grid)', 'mapping/occupancy.py', ('add', 'grid')),
+    ('rendering (occupancy grid ray casting)', 'mapping/occupancy.py', ('add', 'grid')),
+    ('render pass (second log pass + grid)', 'mapjob.py', ('render_grid',)),
     ('export (map products)', 'mapping/exports.py', ('write_map_products',)),
-    ('report and plots', 'mapjob.py', ('_write_report',)),
+    ('report and plots', 'mapjob.py', ('_write_report', 'write_run_report')),
     ('trajectory files', 'evaluation/trajectory.py', ('write_tum',)),
 )
 
@@ -311,9 +320,12 @@ def profile_groups(stats: dict) -> dict[str, float]:
     ``stats`` maps (file, line, function) → (cc, nc, tottime, cumtime, callers), callers
     mapping (file, line, function) → (cc, nc, tottime, cumtime) per call edge.
     """
-    out: dict[str, float] = {}
+    out: dict[str, float | None] = {}
     for label, frag, names in PROFILE_GROUPS:
         members = {k for k in stats if frag in k[0].replace(os.sep, '/') and k[2] in names}
+        if not members:             # the code has no such entry point (any more): say so
+            out[label] = None
+            continue
         total = 0.0
         for key in members:
             callers = stats[key][4]
@@ -327,6 +339,15 @@ def profile_groups(stats: dict) -> dict[str, float]:
 
 
 # --------------------------------------------------------------------------- parent side
+
+def _saved_result(work: Path, stage: str) -> dict | None:
+    """The newest result JSON a previous ``measure_stage`` left in ``work`` (or None)."""
+    found = sorted(work.glob(f'{stage}-*.json'), key=lambda p: p.stat().st_mtime)
+    if not found:
+        return None
+    info = json.loads(found[-1].read_text())
+    return _with_peak(info)
+
 
 def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None = None,
                   timeout_s: float = 7200.0) -> dict:
@@ -357,7 +378,21 @@ def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None
         tail = (work / f'{stage}.stderr').read_text()[-1500:]
         raise RuntimeError(f'stage {stage} on {log} failed (exit {proc.returncode}): {tail}')
     info = json.loads(result.read_text())
-    info['peak_rss_mib'] = usage.ru_maxrss / 1024.0      # Linux: KiB
+    info['ru_maxrss_mib'] = usage.ru_maxrss / 1024.0      # Linux: KiB; includes the parent's peak
+    return _with_peak(info)
+
+
+def _with_peak(info: dict) -> dict:
+    """``peak_rss_mib`` from the best measurement the child left: its own VmHWM, else the
+    maximum of its 50 ms VmRSS samples, else (inflated by the parent) ``ru_maxrss``."""
+    peaks = [v for v in (info.get('stage_peaks_mib') or {}).values()
+             if isinstance(v, (int, float)) and not math.isnan(v)]
+    if isinstance(info.get('vmhwm_mib'), (int, float)) and not math.isnan(info['vmhwm_mib']):
+        info['peak_rss_mib'], info['peak_source'] = info['vmhwm_mib'], 'VmHWM'
+    elif peaks:
+        info['peak_rss_mib'], info['peak_source'] = max(peaks), 'max VmRSS sample'
+    else:
+        info['peak_rss_mib'], info['peak_source'] = info.get('ru_maxrss_mib'), 'ru_maxrss'
     return info
 
 
@@ -417,8 +452,13 @@ class _Work:
 
 def run_memory_part(out_dir: Path, data_dir: Path, *, copies: int = 10,
                     overrides: list[str] | None = None, stages: tuple[str, ...] = STAGES,
-                    work_dir: Path | None = None, source: Path | None = None) -> dict:
-    """Peak RSS per stage, ×1 and ×``copies``; writes ``longlog.csv`` and ``longlog.json``."""
+                    work_dir: Path | None = None, source: Path | None = None,
+                    reuse: bool = False) -> dict:
+    """Peak RSS per stage, ×1 and ×``copies``; writes ``longlog.csv`` and ``longlog.json``.
+
+    With ``reuse`` (and a ``work_dir``), results and the repeated bag left there by an
+    earlier call are used instead of being measured again (only what is missing runs).
+    """
     import shutil
 
     from stsoslam_offline.mapjob import atomic_write_text
@@ -427,26 +467,35 @@ def run_memory_part(out_dir: Path, data_dir: Path, *, copies: int = 10,
     src = _src(data_dir, source)
     with _Work(work_dir) as work:
         long_bag = work / f'{src.stem}-x{copies}.bag'
-        if long_bag.exists():
-            long_bag.unlink()
-        t0 = time.perf_counter()
-        bag_info = write_repeated_bag(src, long_bag, copies)
-        bag_info['write_s'] = time.perf_counter() - t0
+        bag_json = work / f'{src.stem}-x{copies}.json'
+        if reuse and long_bag.exists() and bag_json.exists():
+            bag_info = json.loads(bag_json.read_text())
+        else:
+            long_bag.unlink(missing_ok=True)
+            t0 = time.perf_counter()
+            bag_info = write_repeated_bag(src, long_bag, copies)
+            bag_info['write_s'] = time.perf_counter() - t0
+            bag_json.write_text(json.dumps(bag_info))
         rows = []
         for n, log in ((1, src), (copies, long_bag)):
             for stage in stages:
-                info = measure_stage(stage, log, work / f'x{n}', overrides)
+                info = _saved_result(work / f'x{n}', stage) if reuse else None
+                if info is None:
+                    info = measure_stage(stage, log, work / f'x{n}', overrides)
                 rows.append({'copies': n, 'stage': stage, 'scans': info.get('scans'),
                              'updates': info.get('updates'), 'wall_s': round(info['wall_s'], 2),
-                             'peak_rss_mib': round(info['peak_rss_mib'], 1)})
+                             'peak_rss_mib': round(info['peak_rss_mib'], 1),
+                             'peak_source': info.get('peak_source')})
                 for sub, peak in (info.get('stage_peaks_mib') or {}).items():
                     secs = (info.get('timings_s') or {}).get(dict(_MAP_STAGES)[sub])
                     rows.append({'copies': n, 'stage': f'map/{sub}', 'scans': info.get('scans'),
                                  'updates': info.get('updates'),
                                  'wall_s': None if secs is None else round(secs, 2),
-                                 'peak_rss_mib': None if math.isnan(peak) else round(peak, 1)})
+                                 'peak_rss_mib': None if math.isnan(peak) else round(peak, 1),
+                                 'peak_source': 'max VmRSS sample in the stage'})
                 shutil.rmtree(work / f'x{n}' / f'run-{stage}', ignore_errors=True)
-        long_bag.unlink(missing_ok=True)
+        if not reuse:
+            long_bag.unlink(missing_ok=True)
     ratios = {}
     for stage in dict.fromkeys(r['stage'] for r in rows):
         r1 = next(r for r in rows if r['copies'] == 1 and r['stage'] == stage)
@@ -455,7 +504,8 @@ def run_memory_part(out_dir: Path, data_dir: Path, *, copies: int = 10,
             ratios[stage] = rn['peak_rss_mib'] / r1['peak_rss_mib']
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=['copies', 'stage', 'scans', 'updates', 'wall_s',
-                                        'peak_rss_mib', 'rss_ratio_vs_1x'], lineterminator='\n')
+                                        'peak_rss_mib', 'peak_source', 'rss_ratio_vs_1x'],
+                       lineterminator='\n')
     w.writeheader()
     for r in rows:
         ratio = ratios.get(r['stage']) if r['copies'] != 1 else 1.0
@@ -479,6 +529,7 @@ def run_profile_part(out_dir: Path, data_dir: Path, *, overrides: list[str] | No
     with _Work(work_dir) as work:
         prof = measure_stage('profile', src, work / 'profile', overrides)
         shutil.copyfile(work / 'profile' / 'profile.txt', out_dir / 'profile.txt')
+        shutil.copyfile(work / 'profile' / 'profile.pstats', out_dir / 'profile.pstats')
         shutil.rmtree(work / 'profile' / 'run-profile', ignore_errors=True)
     prof.update(source=src.name, overrides=overrides or [])
     atomic_write_text(out_dir / 'profile.json', json.dumps(prof, indent=1))
@@ -504,8 +555,11 @@ def _write_outputs(out_dir: Path, mem: dict | None, prof: dict | None) -> None:
         md += [f'`{mem["source"]}` ({rows[0]["scans"] if rows else "?"} scans) against the same '
                f'log repeated {copies}× ({bag_info["scans"]} scans, {bag_info["span_s"] / 3600:.1f} h '
                f'of driving; odometry continued across copies, time shifted), {cfg_note}. '
-               "Each stage ran in its own process; peak RSS is the child's `ru_maxrss`; the "
-               '`map/...` rows split the `map` run by stage from VmRSS sampled every 50 ms. '
+               "Each stage ran in its own process; peak RSS is that process's own high-water "
+               'mark (`VmHWM`) where recorded, else the largest of its VmRSS samples taken every '
+               "50 ms (column `peak_source` in `longlog.csv`; the parent's `ru_maxrss` is not used "
+               "because a vfork/exec child inherits the parent's peak). The `map/...` rows split "
+               'the `map` run by stage from those samples. '
                'Produced by `stsoslam_offline.bench.longlog.run_longlog_bench` '
                f'(the {copies}× bag, {bag_info["bytes"] / 1e6:.0f} MB, took '
                f'{bag_info["write_s"]:.0f} s to write). Wall times were measured on a shared, '
@@ -537,7 +591,10 @@ def _write_outputs(out_dir: Path, mem: dict | None, prof: dict | None) -> None:
                '| part (cProfile, by module) | time [s] | share of the run |',
                '| --- | ---: | ---: |']
         for name, secs in prof['groups'].items():
-            md.append(f'| {name} | {secs:.1f} | {100 * secs / prof["wall_s"]:.0f}% |')
+            if secs is None:
+                md.append(f'| {name} | not in this profile | |')
+            else:
+                md.append(f'| {name} | {secs:.1f} | {100 * secs / prof["wall_s"]:.0f}% |')
         md += ['', '| stage (run.json `timings_s`) | time [s] |', '| --- | ---: |']
         for k, v in t.items():
             if isinstance(v, (int, float)):

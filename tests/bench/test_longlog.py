@@ -121,4 +121,4 @@ def test_profile_groups_count_entry_edges_only():
     assert g['filter step (incl. association)'] == pytest.approx(6.0)
     assert g['association'] == pytest.approx(2.0)
     assert g['reading (log → paired scans, both passes)'] == pytest.approx(3.0)
-    assert g['rendering (occupancy grid)'] == 0.0
+    assert g['rendering (occupancy grid ray casting)'] is None      # no such function here
