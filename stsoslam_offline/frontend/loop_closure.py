@@ -1,0 +1,383 @@
+"""Loop closure as a per-particle proposal aid: register the current line observations to the
+particle's *old* landmarks and move the particle by the registration before the filter step.
+
+Why: on a revisit a particle's accumulated drift (metres, degrees) puts the predicted
+observations of the landmarks it mapped long ago far outside the Mahalanobis gates of the normal
+association (``filter.gate_reject`` / ``gate_augment``, ALGORITHM §2), so the filter creates
+duplicate landmarks and keeps the drift. ``LoopCloser.correct`` runs before ``slam.step`` (hook in
+``pipeline.run_slam``): for each particle it predicts the pose (``compose(pose, u)``), takes the
+confirmed line landmarks of that particle's map that were last associated long ago and lie within
+sensor range plus the search window, and looks for a rigid correction (δx, δy, δθ) of the
+predicted pose that makes the observed lines coincide with them:
+
+1. candidate pairs (observation i, old landmark j): line directions within ±``loop_window_deg``
+   (lines are undirected; the landmark's (ρ, α) is flipped to (−ρ, α + π) when that faces the
+   observation) and the needed normal shift within ±``loop_window_m``;
+2. hypotheses from two pairs with non-parallel walls (RANSAC-like, all combinations up to a cap):
+   δθ is the mean of their direction differences, (δx, δy) solves the two ρ equations
+   ``cos α_j δx + sin α_j δy = ρ_j − ρ'_i − x cos α_j − y sin α_j`` (the Hessian line model
+   ``h`` of ALGORITHM §1 read backwards, linear in the translation once α is fixed);
+3. each hypothesis is scored by the number of observations with an inlier pair (direction within
+   ``loop_inlier_deg``, ρ residual within ``loop_inlier_m``, the corrected segment overlapping
+   the landmark's known extent within ``loop_extent_gap_m`` — so a collinear wall of another room
+   does not count);
+4. the best hypothesis is refined by least squares over its inliers and accepted only with at
+   least ``loop_min_inliers`` observations whose walls span two directions, a margin of
+   ``loop_margin`` inliers over the best *different* hypothesis (ambiguous registrations, e.g. a
+   corridor seen only along its walls, are rejected) and over the uncorrected pose.
+
+The correction is a world-frame rigid motion T applied on the left of the particle's pose (and of
+``base_poses`` when the sigma-point filters defer their prediction, ``state.pending``), so the
+deferred composition stays consistent; the pose square-root factor / covariance is rotated by δθ.
+Only the particles whose registration succeeds move; their weights then come from the filter's
+normal observation likelihood in the step that follows (the correction is part of the proposal).
+
+Bookkeeping of "last associated" per (particle, slot) is kept here: the filter increments
+``LandmarkSet.seen`` of the slots it associates and copies whole particles on resampling
+(``LandmarkSet.take``), so at each call every particle's parent before the previous step is found
+as the old particle whose ``seen`` counts differ least (true parents differ by at most one per
+associated or new slot), and slots whose count rose are stamped with the previous update's time.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stsoslam_offline import geometry
+from stsoslam_offline.types import FilterState, LandmarkKind, LandmarkObservations
+
+F64 = NDArray[np.float64]
+_HALF_PI = 0.5 * np.pi
+
+
+def _wrap_half(a: F64) -> F64:
+    """Wrap line-direction differences to [-pi/2, pi/2) (lines are undirected)."""
+    return (a + _HALF_PI) % np.pi - _HALF_PI
+
+
+@dataclasses.dataclass(frozen=True)
+class Registration:
+    """Result of registering one particle's observed lines to its old landmarks.
+
+    ``correction`` is (δx [m], δy [m], δθ [rad]) to add to the predicted pose (world frame,
+    rotation about the robot's position); ``inliers`` the number of observations matched at it,
+    ``runner_up`` the inliers of the best clearly different hypothesis, ``identity`` the inliers
+    without correction.
+    """
+    accepted: bool
+    correction: F64
+    inliers: int
+    runner_up: int
+    identity: int
+    reason: str
+
+
+def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents: F64, *,
+                   window_m: float, window_rad: float, inlier_m: float, inlier_rad: float,
+                   extent_gap_m: float, min_inliers: int, margin: int, min_spread: float,
+                   max_hypotheses: int, min_correction_m: float, min_correction_rad: float,
+                   rng: np.random.Generator) -> Registration:
+    """Register observed lines (robot frame) to map lines (world frame) around a predicted pose.
+
+    Args:
+        pose: (3,) predicted robot pose [m, m, rad].
+        z: (M, 2) observed lines (ρ' [m] ≥ 0, α' [rad]) in the robot frame.
+        endpoints: (M, 2, 2) observed segment ends in the robot frame [m].
+        lm_means: (K, 2) map lines (ρ [m], α [rad]) in the world frame (ρ of either sign).
+        lm_extents: (K, 2) [t_min, t_max] along (−sin α, cos α) [m] (NaN: unknown, passes).
+        window_m, window_rad: search window of the correction (translation along each wall
+            normal, rotation).
+        inlier_m, inlier_rad: inlier tolerances of the ρ residual and the direction.
+        extent_gap_m: allowed gap between a corrected observed segment and the landmark extent.
+        min_inliers: observations that must match at the accepted correction.
+        margin: inliers the best hypothesis needs over the runner-up and over no correction.
+        min_spread: least eigenvalue of Σ n nᵀ over the inlier wall normals (0.25: two walls at
+            30°; 1: two perpendicular walls) — both translation directions must be fixed.
+        max_hypotheses: cap on two-pair hypotheses (a random subset above it).
+        min_correction_m, min_correction_rad: smaller corrections are not applied (the normal
+            association handles them).
+        rng: for the hypothesis subset.
+    Returns:
+        The Registration (``accepted`` False with a ``reason`` when rejected).
+    """
+    none = np.zeros(3)
+    M, K = z.shape[0], lm_means.shape[0]
+    if M < 2 or K < 2:
+        return Registration(False, none, 0, 0, 0, 'too few lines')
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+    a_obs = geometry.wrap_angle(th + z[:, 1])                                   # (M,) world normal
+    # pair every observation with every landmark; flip the landmark to face the observation
+    d_raw = geometry.wrap_angle(lm_means[None, :, 1] - a_obs[:, None])          # (M, K)
+    flip = np.abs(d_raw) > _HALF_PI
+    a_lm = np.where(flip, lm_means[None, :, 1] - np.pi, lm_means[None, :, 1])   # (M, K)
+    r_lm = np.where(flip, -lm_means[None, :, 0], lm_means[None, :, 0])
+    d_a = _wrap_half(d_raw)                                                     # (M, K)
+    ca, sa = np.cos(a_lm), np.sin(a_lm)
+    b = r_lm - z[:, None, 0] - x * ca - y * sa                                  # (M, K) needed shift
+    ok = (np.abs(d_a) <= window_rad) & (np.abs(b) <= window_m)
+    ii, jj = np.nonzero(ok)
+    C = ii.size
+    if C < 2:
+        return Registration(False, none, 0, 0, 0, 'no candidate pairs')
+    pa, pca, psa, pb = d_a[ii, jj], ca[ii, jj], sa[ii, jj], b[ii, jj]
+    # hypotheses from two pairs: distinct observations and landmarks, non-parallel walls,
+    # direction differences that agree
+    c1, c2 = np.triu_indices(C, k=1)
+    det = pca[c1] * psa[c2] - psa[c1] * pca[c2]                                 # sin of the angle
+    good = ((ii[c1] != ii[c2]) & (jj[c1] != jj[c2]) & (np.abs(det) >= math.sqrt(min_spread))
+            & (np.abs(pa[c1] - pa[c2]) <= 2.0 * inlier_rad))
+    c1, c2, det = c1[good], c2[good], det[good]
+    if c1.size == 0:
+        return Registration(False, none, 0, 0, 0, 'no non-parallel pair of pairs')
+    if c1.size > max_hypotheses:
+        pick = rng.choice(c1.size, size=max_hypotheses, replace=False)
+        c1, c2, det = c1[pick], c2[pick], det[pick]
+    dth = 0.5 * (pa[c1] + pa[c2])
+    dx = (pb[c1] * psa[c2] - psa[c1] * pb[c2]) / det                            # Cramer's rule
+    dy = (pca[c1] * pb[c2] - pb[c1] * pca[c2]) / det
+    hyp = np.stack((dx, dy, dth), axis=-1)                                      # (H, 3)
+    hyp = hyp[(np.hypot(dx, dy) <= window_m)]
+    if hyp.shape[0] == 0:
+        return Registration(False, none, 0, 0, 0, 'hypotheses outside the window')
+    hyp = np.vstack((none[None, :], hyp))                                       # row 0: identity
+    pair = (ii, jj, pa, pca, psa, pb)
+    inl = _inliers(hyp, pair, pose, endpoints, lm_means, lm_extents, inlier_m, inlier_rad,
+                   extent_gap_m)                                                # (H, C)
+    counts = _obs_counts(inl, ii, M)                                            # (H,)
+    identity = int(counts[0])
+    best = int(np.argmax(counts[1:])) + 1
+    h = _refine(hyp[best], inl[best], pair)
+    inl_h = _inliers(h[None], pair, pose, endpoints, lm_means, lm_extents, inlier_m, inlier_rad,
+                     extent_gap_m)[0]
+    n_best = int(_obs_counts(inl_h[None], ii, M)[0])
+    if n_best < int(counts[best]):            # refinement made it worse: keep the raw hypothesis
+        h, inl_h, n_best = hyp[best], inl[best], int(counts[best])
+    # runner-up: best hypothesis clearly different from the winner (not the same solution again)
+    diff = ((np.hypot(hyp[:, 0] - h[0], hyp[:, 1] - h[1]) > 2.0 * inlier_m + 0.1)
+            | (np.abs(hyp[:, 2] - h[2]) > 2.0 * inlier_rad))
+    diff[0] = False
+    runner = int(counts[diff].max()) if diff.any() else 0
+    if n_best < min_inliers:
+        return Registration(False, h, n_best, runner, identity, 'too few inliers')
+    # the inlier walls must fix both translation directions
+    sel = _first_inlier_per_obs(inl_h, ii)
+    n = np.stack((pca[sel], psa[sel]), axis=-1)
+    lam_min = float(np.linalg.eigvalsh(n.T @ n)[0]) if sel.size else 0.0
+    if lam_min < min_spread:
+        return Registration(False, h, n_best, runner, identity, 'inliers along one direction only')
+    if n_best < runner + margin:
+        return Registration(False, h, n_best, runner, identity, 'ambiguous')
+    if n_best < identity + margin:
+        return Registration(False, h, n_best, runner, identity, 'no better than no correction')
+    if math.hypot(h[0], h[1]) < min_correction_m and abs(h[2]) < min_correction_rad:
+        return Registration(False, h, n_best, runner, identity, 'correction too small')
+    return Registration(True, h, n_best, runner, identity, 'accepted')
+
+
+def _inliers(hyp: F64, pair: tuple, pose: F64, endpoints: F64, lm_means: F64, lm_extents: F64,
+             inlier_m: float, inlier_rad: float, extent_gap_m: float) -> NDArray[np.bool_]:
+    """(H, C) inlier flags of the candidate pairs under each correction hypothesis (H, 3)."""
+    ii, jj, pa, pca, psa, pb = pair
+    e_a = _wrap_half(pa[None, :] - hyp[:, 2:3])                                 # (H, C)
+    e_r = pb[None, :] - (pca[None, :] * hyp[:, 0:1] + psa[None, :] * hyp[:, 1:2])
+    ok = (np.abs(e_a) <= inlier_rad) & (np.abs(e_r) <= inlier_m)
+    # extent: observed segment ends at the corrected pose, projected on the stored landmark line
+    cp = _corrected_poses(pose, hyp)                                            # (H, 3)
+    H = hyp.shape[0]
+    pts = np.broadcast_to(endpoints[ii].reshape(1, -1, 2), (H, 2 * ii.size, 2))
+    ends = geometry.transform_points(cp, pts).reshape(H, ii.size, 2, 2)         # (H, C, 2, 2)
+    m = lm_means[jj]                                                            # (C, 2)
+    t = -ends[..., 0] * np.sin(m[None, :, None, 1]) + ends[..., 1] * np.cos(m[None, :, None, 1])
+    lo, hi = t.min(axis=-1), t.max(axis=-1)                                     # (H, C)
+    tmin, tmax = lm_extents[jj, 0][None], lm_extents[jj, 1][None]
+    with np.errstate(invalid='ignore'):
+        ext = (hi >= tmin - extent_gap_m) & (lo <= tmax + extent_gap_m)
+    ext |= np.isnan(lo) | np.isnan(tmin) | np.isnan(tmax)
+    return ok & ext
+
+
+def _obs_counts(inl: NDArray[np.bool_], ii: NDArray[np.intp], M: int) -> NDArray[np.int64]:
+    """(H,) number of distinct observations with at least one inlier pair."""
+    per_obs = np.zeros((inl.shape[0], M), bool)
+    for m in range(M):                       # M is a handful of lines per scan
+        per_obs[:, m] = inl[:, ii == m].any(axis=1)
+    return per_obs.sum(axis=1)
+
+
+def _first_inlier_per_obs(inl: NDArray[np.bool_], ii: NDArray[np.intp]) -> NDArray[np.intp]:
+    """Indices of one inlier pair per matched observation (the first)."""
+    idx = np.flatnonzero(inl)
+    _, first = np.unique(ii[idx], return_index=True)
+    return idx[first]
+
+
+def _refine(h: F64, inl: NDArray[np.bool_], pair: tuple) -> F64:
+    """Least-squares correction over one inlier pair per observation (δθ: mean, then δx, δy)."""
+    ii, jj, pa, pca, psa, pb = pair
+    sel = _first_inlier_per_obs(inl, ii)
+    if sel.size < 2:
+        return h
+    dth = h[2] + float(np.mean(_wrap_half(pa[sel] - h[2])))
+    A = np.stack((pca[sel], psa[sel]), axis=-1)
+    sol, *_ = np.linalg.lstsq(A, pb[sel], rcond=None)
+    return np.array([sol[0], sol[1], dth])
+
+
+def _corrected_poses(pose: F64, hyp: F64) -> F64:
+    """(H, 3) predicted pose moved by each correction (δx, δy, δθ)."""
+    out = np.empty((hyp.shape[0], 3))
+    out[:, 0] = pose[0] + hyp[:, 0]
+    out[:, 1] = pose[1] + hyp[:, 1]
+    out[:, 2] = geometry.wrap_angle(pose[2] + hyp[:, 2])
+    return out
+
+
+class LoopCloser:
+    """Per-particle loop closure before each filter step (see the module docstring).
+
+    Args:
+        cfg: the front-end section (``FrontendConfig``: ``loop_*`` fields, ``max_range_m``).
+    """
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        self._seen: NDArray[np.int32] | None = None      # (P, L) seen counts after the last call
+        self._last: F64 | None = None                    # (P, L) stamp last associated [s]
+        self._stamp: float | None = None                 # stamp of the previous call
+        self._calls = 0
+        self.corrections = 0                             # particle corrections applied
+        self.checks = 0                                  # particle registrations attempted
+        self.log: list[tuple[float, int, F64, int, int]] = []   # (stamp, particle, corr, inl, runner)
+
+    # ------------------------------------------------------------------ bookkeeping
+
+    def _update_bookkeeping(self, state: FilterState) -> F64:
+        """(P, L) stamp each slot was last associated (NaN: never / slot inactive)."""
+        lm = state.landmarks
+        P, L = lm.active.shape
+        seen = lm.seen.astype(np.int32)
+        if self._seen is None or self._seen.shape[0] != P:
+            last = np.full((P, L), np.nan)
+            last[lm.active] = -np.inf if self._stamp is None else self._stamp
+        else:
+            old_seen, old_last = self._seen, self._last
+            if old_seen.shape[1] < L:                      # the filter grew its capacity
+                pad = L - old_seen.shape[1]
+                old_seen = np.pad(old_seen, ((0, 0), (0, pad)))
+                old_last = np.pad(old_last, ((0, 0), (0, pad)), constant_values=np.nan)
+            # parent of each particle: the old particle whose counts differ least (rises of at
+            # most one per slot are expected, drops are not)
+            diff = seen[:, None, :] - old_seen[None, :, :]                      # (P, P, L)
+            cost = (np.abs(diff) + 100 * (diff < 0) + 100 * (diff > 1)).sum(axis=-1)
+            parent = np.argmin(cost, axis=1)
+            last = old_last[parent].copy()
+            rose = seen > old_seen[parent]
+            last[rose] = self._stamp
+            last[~lm.active] = np.nan
+        self._seen = seen
+        self._last = last
+        return last
+
+    # ------------------------------------------------------------------ the hook
+
+    def correct(self, slam, state: FilterState, u: F64, obs: LandmarkObservations,
+                rng: np.random.Generator) -> FilterState:
+        """Move particles whose lines register to their old landmarks; others unchanged.
+
+        Args:
+            slam: the filter (unused but for its protocol; poses are corrected rigidly so the
+                deferred prediction of the sigma-point filters stays valid).
+            state: the state before ``slam.step``; poses at the previous update.
+            u: (3,) odometry increment to the current scan (robot frame) [m, m, rad].
+            obs: this scan's observations (robot frame).
+            rng: the run's generator.
+        Returns:
+            The state with the corrected particles moved (same shapes; a new FilterState).
+        """
+        cfg = self.cfg
+        last = self._update_bookkeeping(state)
+        self._calls += 1
+        prev_stamp, self._stamp = self._stamp, obs.stamp
+        del prev_stamp
+        lines = np.flatnonzero(obs.kind == int(LandmarkKind.LINE))
+        if lines.size < cfg.loop_min_inliers or (self._calls - 1) % cfg.loop_check_every != 0:
+            return state
+        lm = state.landmarks
+        old = (lm.active & (lm.kind == int(LandmarkKind.LINE)) & (lm.seen >= cfg.loop_min_seen)
+               & (last <= obs.stamp - cfg.loop_min_age_s))                      # (P, L)
+        if not old.any():
+            return state
+        xbar = geometry.compose(state.poses, np.asarray(u, float)[None, :])      # (P, 3)
+        near = old & self._in_reach(xbar, lm.means, lm.extents)
+        z, ends = obs.z[lines], obs.endpoints[lines]
+        T = np.zeros((state.num_particles, 3))
+        moved = np.zeros(state.num_particles, bool)
+        for p in np.flatnonzero(near.sum(axis=1) >= cfg.loop_min_inliers):
+            # sequential per particle: each has its own map and candidate set (a few lines each)
+            sl = np.flatnonzero(near[p])
+            self.checks += 1
+            reg = register_lines(
+                xbar[p], z, ends, lm.means[p, sl], lm.extents[p, sl],
+                window_m=cfg.loop_window_m, window_rad=math.radians(cfg.loop_window_deg),
+                inlier_m=cfg.loop_inlier_m, inlier_rad=math.radians(cfg.loop_inlier_deg),
+                extent_gap_m=cfg.loop_extent_gap_m, min_inliers=cfg.loop_min_inliers,
+                margin=cfg.loop_margin, min_spread=cfg.loop_min_spread,
+                max_hypotheses=cfg.loop_max_hypotheses, min_correction_m=cfg.loop_min_correction_m,
+                min_correction_rad=math.radians(cfg.loop_min_correction_deg), rng=rng)
+            if reg.accepted:
+                target = _corrected_poses(xbar[p], reg.correction[None])[0]
+                T[p] = geometry.compose(target, geometry.inverse(xbar[p]))       # T ⊕ xbar = target
+                moved[p] = True
+                self.log.append((obs.stamp, int(p), reg.correction, reg.inliers, reg.runner_up))
+        if not moved.any():
+            return state
+        self.corrections += int(moved.sum())
+        return apply_world_correction(state, T, moved)
+
+    def _in_reach(self, xbar: F64, means: F64, extents: F64) -> NDArray[np.bool_]:
+        """(P, L) lines whose known extent passes within sensor range + window of the pose."""
+        cfg = self.cfg
+        reach = cfg.max_range_m + cfg.loop_window_m
+        ca, sa = np.cos(means[..., 1]), np.sin(means[..., 1])
+        # robot position projected on each line: signed distance and coordinate along it
+        d = means[..., 0] - (xbar[:, None, 0] * ca + xbar[:, None, 1] * sa)
+        t = -xbar[:, None, 0] * sa + xbar[:, None, 1] * ca
+        with np.errstate(invalid='ignore'):
+            along = np.where(np.isnan(extents[..., 0]), 0.0,
+                             np.maximum(np.maximum(extents[..., 0] - t, t - extents[..., 1]), 0.0))
+        return np.hypot(d, along) <= reach
+
+
+def apply_world_correction(state: FilterState, T: F64, mask: NDArray[np.bool_]) -> FilterState:
+    """Apply world-frame rigid motions T (P, 3) on the left of the masked particles' poses.
+
+    ``poses`` and ``base_poses`` (deferred prediction) move alike, so composing the pending
+    controls later gives T ⊕ (the uncorrected propagation); pose covariances and square-root
+    factors are rotated by T's angle (a rigid motion maps a Gaussian to a Gaussian).
+    """
+    poses = state.poses.copy()
+    poses[mask] = geometry.compose(T[mask], poses[mask])
+    changes = {'poses': poses}
+    if state.base_poses is not None:
+        base = state.base_poses.copy()
+        base[mask] = geometry.compose(T[mask], base[mask])
+        changes['base_poses'] = base
+    c, s = np.cos(T[:, 2]), np.sin(T[:, 2])
+    J = np.zeros((T.shape[0], 3, 3))
+    J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1], J[:, 2, 2] = c, -s, s, c, 1.0
+    if state.pose_covs is not None:
+        covs = state.pose_covs.copy()
+        covs[mask] = J[mask] @ covs[mask] @ np.swapaxes(J[mask], -1, -2)
+        changes['pose_covs'] = covs
+    if state.pose_sqrt is not None:
+        sq = state.pose_sqrt.copy()
+        sq[mask] = J[mask] @ sq[mask]
+        changes['pose_sqrt'] = sq
+    return dataclasses.replace(state, **changes)
+
+
+__all__ = ['LoopCloser', 'Registration', 'register_lines', 'apply_world_correction']

@@ -1,0 +1,214 @@
+"""Loop closure: registration of observed lines to a particle's old landmarks (synthetic maps)."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from stsoslam_offline import geometry
+from stsoslam_offline.config import FrontendConfig, load_config
+from stsoslam_offline.errors import ConfigError
+from stsoslam_offline.frontend.loop_closure import (LoopCloser, apply_world_correction,
+                                                    register_lines)
+from stsoslam_offline.models.observation import LineModel, line_coordinate
+from stsoslam_offline.types import FilterState, LandmarkKind, LandmarkObservations, LandmarkSet
+
+MODEL = LineModel()
+
+
+def _segment_line(a, b):
+    """World (ρ ≥ 0, α) and extent [t_min, t_max] of the segment a→b."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = b - a
+    alpha = math.atan2(d[1], d[0]) + math.pi / 2
+    rho = a[0] * math.cos(alpha) + a[1] * math.sin(alpha)
+    if rho < 0:
+        rho, alpha = -rho, alpha + math.pi
+    m = np.array([rho, geometry.wrap_angle(alpha)])
+    t = line_coordinate(m[None], np.stack((a, b)))
+    return m, np.array([t.min(), t.max()])
+
+
+def _map(segments):
+    pairs = [_segment_line(a, b) for a, b in segments]
+    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+
+def _observe(pose, segments, max_range=15.0):
+    """Observed lines (robot frame) and segment ends of the world segments within range."""
+    z, ends = [], []
+    for a, b in segments:
+        m, _ = _segment_line(a, b)
+        mid = 0.5 * (np.asarray(a) + np.asarray(b))
+        if np.hypot(*(mid - pose[:2])) > max_range:
+            continue
+        z.append(MODEL.h(pose, m))
+        inv = geometry.inverse(pose)
+        ends.append(geometry.transform_points(inv, np.array([a, b], float)))
+    return np.array(z), np.array(ends)
+
+
+ROOM = [((0, 0), (8, 0)), ((8, 0), (8, 6)), ((8, 6), (0, 6)), ((0, 6), (0, 0)),
+        ((3, 2), (5, 2)), ((5, 2), (5, 4))]          # a room with a free-standing L-shaped pillar
+
+KW = dict(window_m=3.0, window_rad=math.radians(15), inlier_m=0.1, inlier_rad=math.radians(3),
+          extent_gap_m=0.5, min_inliers=3, margin=2, min_spread=0.25, max_hypotheses=2000,
+          min_correction_m=0.05, min_correction_rad=math.radians(0.5))
+
+
+def _offset_pose(true, d):
+    """Predicted pose = true pose moved by (dx, dy) and turned by dθ about its position."""
+    return np.array([true[0] + d[0], true[1] + d[1], geometry.wrap_angle(true[2] + d[2])])
+
+
+@pytest.mark.parametrize('offset', [(0.8, -0.5, math.radians(6)), (-1.5, 1.2, math.radians(-12)),
+                                    (0.3, 0.2, 0.0)])
+def test_registration_recovers_the_offset(offset, rng):
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    z, ends = _observe(true, ROOM)
+    pred = _offset_pose(true, offset)
+    reg = register_lines(pred, z, ends, means, extents, rng=rng, **KW)
+    assert reg.accepted, reg.reason
+    corrected = _offset_pose(pred, reg.correction)
+    assert np.hypot(*(corrected[:2] - true[:2])) < 1e-6
+    assert abs(geometry.wrap_angle(corrected[2] - true[2])) < 1e-6
+    assert reg.inliers == len(z)
+
+
+def test_noisy_observations_give_a_close_correction(rng):
+    means, extents = _map(ROOM)
+    true = np.array([6.0, 1.5, 2.0])
+    z, ends = _observe(true, ROOM)
+    z = z + rng.normal(scale=[0.01, math.radians(0.3)], size=z.shape)
+    pred = _offset_pose(true, (1.0, 0.7, math.radians(8)))
+    reg = register_lines(pred, z, ends, means, extents, rng=rng, **KW)
+    assert reg.accepted, reg.reason
+    corrected = _offset_pose(pred, reg.correction)
+    assert np.hypot(*(corrected[:2] - true[:2])) < 0.05
+    assert abs(geometry.wrap_angle(corrected[2] - true[2])) < math.radians(1.0)
+
+
+def test_corridor_along_its_walls_is_rejected(rng):
+    """Two parallel walls fix only the cross-corridor translation: no correction."""
+    corridor = [((0, 0), (30, 0)), ((0, 2), (30, 2))]
+    means, extents = _map(corridor)
+    true = np.array([10.0, 1.0, 0.0])
+    z, ends = _observe(true, [((5, 0), (15, 0)), ((5, 2), (15, 2))])
+    pred = _offset_pose(true, (1.0, 0.4, math.radians(3)))
+    reg = register_lines(pred, z, ends, means, extents, rng=rng, **dict(KW, min_inliers=2))
+    assert not reg.accepted
+
+
+def test_identical_rooms_side_by_side_are_ambiguous(rng):
+    """The same room twice, 2.5 m apart: both registrations fit equally well → rejected."""
+    room_b = [(tuple(np.add(a, (2.5, 0))), tuple(np.add(b, (2.5, 0)))) for a, b in ROOM]
+    small = [((0, 0), (2, 0)), ((2, 0), (2, 1.5)), ((0, 1.5), (0, 0)), ((0, 1.5), (1.0, 1.5))]
+    room_b = [(tuple(np.add(a, (2.5, 0))), tuple(np.add(b, (2.5, 0)))) for a, b in small]
+    means, extents = _map(small + room_b)
+    true = np.array([1.0, 0.7, 0.0])
+    z, ends = _observe(true, small)
+    pred = _offset_pose(true, (1.2, 0.0, 0.0))               # halfway between the two copies
+    reg = register_lines(pred, z, ends, means, extents, rng=rng, **KW)
+    assert not reg.accepted
+    assert reg.reason == 'ambiguous'
+
+
+def test_collinear_wall_of_another_room_does_not_count(rng):
+    """A wall collinear with an observed one but elsewhere along it is excluded by its extent."""
+    # the map holds only a far collinear copy of the observed long wall, plus the two short walls
+    mapped = [((20, 0), (28, 0)), ((8, 0), (8, 6)), ((0, 6), (0, 0))]
+    means, extents = _map(mapped)
+    true = np.array([4.0, 3.0, 0.0])
+    observed = [((0, 0), (8, 0)), ((8, 0), (8, 6)), ((0, 6), (0, 0))]
+    z, ends = _observe(true, observed)
+    pred = _offset_pose(true, (0.5, 0.6, 0.0))
+    reg = register_lines(pred, z, ends, means, extents, rng=rng, **KW)
+    # without the extent check the far wall would make a third inlier fixing y; with it, the two
+    # vertical walls fix only x: rejected
+    assert not reg.accepted
+    reg_no_ext = register_lines(pred, z, ends, means, extents, rng=rng,
+                                **dict(KW, extent_gap_m=100.0))
+    assert reg_no_ext.accepted
+
+
+def _state(poses, means, extents, seen=10):
+    P, L = poses.shape[0], means.shape[0]
+    lm = LandmarkSet.empty(P, L)
+    lm.means[:] = means[None]
+    lm.extents[:] = extents[None]
+    lm.active[:] = True
+    lm.kind[:] = int(LandmarkKind.LINE)
+    lm.seen[:] = seen
+    lm.covs[:] = np.eye(2) * 1e-4
+    return FilterState(poses.copy(), np.zeros((P, 3, 3)), np.full(P, -math.log(P)), lm,
+                       pose_sqrt=np.zeros((P, 3, 3)))
+
+
+def _obs(stamp, z, ends):
+    M = z.shape[0]
+    R = np.tile(np.diag([0.02 ** 2, math.radians(0.5) ** 2]), (M, 1, 1))
+    return LandmarkObservations(stamp, z, R, np.full(M, int(LandmarkKind.LINE), np.int8),
+                                np.full(M, -1, np.int64), ends)
+
+
+def test_loop_closer_moves_only_drifted_particles(rng):
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    u = np.array([0.3, 0.0, 0.05])
+    prev_true = geometry.compose(true, geometry.inverse(u))
+    drift = geometry.compose(np.array([[0.9, -0.6, math.radians(7)]]), prev_true[None])[0]
+    poses = np.stack((drift, prev_true, drift))
+    state = _state(poses, means, extents)
+    z, ends = _observe(true, ROOM)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0)
+    closer = LoopCloser(cfg)
+    out = closer.correct(None, state, u, _obs(100.0, z, ends), rng)
+    pred = geometry.compose(out.poses, u[None])
+    assert np.allclose(pred[[0, 2], :2], true[:2], atol=1e-6)
+    assert np.allclose(geometry.wrap_angle(pred[[0, 2], 2] - true[2]), 0.0, atol=1e-6)
+    assert np.array_equal(out.poses[1], state.poses[1])       # already right: untouched
+    assert closer.corrections == 2
+    assert out.landmarks is state.landmarks and out.log_weights is state.log_weights
+
+
+def test_recently_seen_landmarks_are_not_loop_candidates(rng):
+    """Landmarks associated in the last loop_min_age_s are the filter's business, not ours."""
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    u = np.zeros(3)
+    drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
+    state = _state(drift[None], means, extents)
+    z, ends = _observe(true, ROOM)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0)
+    closer = LoopCloser(cfg)
+    closer.correct(None, state, u, LandmarkObservations.empty(100.0), rng)   # first call at t=100
+    seen_state = dataclasses.replace(state, landmarks=dataclasses.replace(
+        state.landmarks, seen=state.landmarks.seen + 1))          # the filter associated them all
+    out = closer.correct(None, seen_state, u, _obs(110.0, z, ends), rng)
+    assert np.array_equal(out.poses, seen_state.poses)
+    out = closer.correct(None, out, u, _obs(141.0, z, ends), rng)   # 31 s after: old again
+    assert np.allclose(out.poses[0, :2], true[:2], atol=1e-6)
+
+
+def test_world_correction_commutes_with_deferred_prediction():
+    """T ⊕ compose(base, u) == compose(T ⊕ base, u): the pending controls stay valid."""
+    base = np.array([[1.0, 2.0, 0.4], [-3.0, 0.5, -2.0]])
+    u = np.array([0.7, -0.1, 0.2])
+    poses = geometry.compose(base, u[None])
+    lm = LandmarkSet.empty(2, 4)
+    st = FilterState(poses, np.full((2, 3, 3), np.nan), np.log([0.5, 0.5]), lm,
+                     pose_sqrt=np.zeros((2, 3, 3)), pending=('u',), base_poses=base)
+    T = np.array([[0.5, -0.3, 0.1], [0.0, 0.0, 0.0]])
+    out = apply_world_correction(st, T, np.array([True, False]))
+    assert np.allclose(geometry.compose(out.base_poses, u[None]), out.poses)
+    assert np.allclose(out.poses[1], poses[1]) and np.allclose(out.base_poses[1], base[1])
+    assert not np.allclose(out.poses[0], poses[0])
+
+
+def test_loop_config_validation():
+    assert load_config(overrides=['frontend.loop_closure=true']).frontend.loop_closure
+    with pytest.raises(ConfigError, match='loop_window_m'):
+        load_config(overrides=['frontend.loop_window_m=0'])
