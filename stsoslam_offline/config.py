@@ -80,23 +80,6 @@ class FrontendConfig:
     icp_cell_m: float = 0.1                    # grid cell size [m]
     icp_max_correction_m: float = 0.5          # match moving the increment more than this ...
     icp_max_correction_deg: float = 20.0       # ... or turning it more than this: rejected
-    # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
-    loop_closure: bool = False                 # off by default (see benchmarks/intel)
-    loop_check_every: int = 1                  # try every N-th filter update
-    loop_min_seen: int = 5                     # "old" landmark: associated at least this often ...
-    loop_min_age_s: float = 30.0               # ... and last associated at least this long ago
-    loop_window_m: float = 3.0                 # search window: translation ...
-    loop_window_deg: float = 15.0              # ... and rotation of the correction
-    loop_inlier_m: float = 0.1                 # inlier: rho residual ...
-    loop_inlier_deg: float = 3.0               # ... and direction difference
-    loop_extent_gap_m: float = 0.5             # corrected segment must overlap the landmark extent
-    loop_min_inliers: int = 3                  # observed lines matching at the correction
-    loop_margin: int = 2                       # inliers needed over the runner-up and no correction
-    loop_min_spread: float = 0.25              # least eigenvalue of sum n n^T of inlier normals
-    loop_max_hypotheses: int = 2000            # two-pair hypotheses per particle (random subset)
-    loop_min_correction_m: float = 0.05        # smaller corrections are left to the filter ...
-    loop_min_correction_deg: float = 0.5       # ... (translation and rotation)
-
     icp_degenerate_sigma_m: float = 0.05       # directions the scan fixes worse than this keep odometry
     # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
     loop_closure: bool = False                 # off by default (see benchmarks/intel)
@@ -142,16 +125,6 @@ class FrontendConfig:
         for key in ('icp_local_map_keyframes', 'icp_max_iterations', 'icp_min_inliers'):
             if getattr(self, key) < 1:
                 raise ConfigError(f'frontend.{key} must be >= 1, got {getattr(self, key)}')
-        for key in ('loop_check_every', 'loop_min_inliers', 'loop_max_hypotheses'):
-            if getattr(self, key) < 1:
-                raise ConfigError(f'frontend.{key} must be >= 1, got {getattr(self, key)}')
-        for key in ('loop_window_m', 'loop_window_deg', 'loop_inlier_m', 'loop_inlier_deg'):
-            if getattr(self, key) <= 0:
-                raise ConfigError(f'frontend.{key} must be > 0, got {getattr(self, key)}')
-        for key in ('loop_min_seen', 'loop_min_age_s', 'loop_extent_gap_m', 'loop_margin',
-                    'loop_min_spread', 'loop_min_correction_m', 'loop_min_correction_deg'):
-            if getattr(self, key) < 0:
-                raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
         for key in ('loop_check_every', 'loop_min_inliers', 'loop_max_hypotheses'):
             if getattr(self, key) < 1:
                 raise ConfigError(f'frontend.{key} must be >= 1, got {getattr(self, key)}')
