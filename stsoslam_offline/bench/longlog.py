@@ -177,6 +177,17 @@ def write_repeated_bag(src: Path, dst: Path, copies: int, gap_s: float = 1.0) ->
 
 # --------------------------------------------------------------------------- stages (child side)
 
+def _bag_info(path: Path, copies: int) -> dict:
+    """``write_repeated_bag``'s summary read back from an existing bag's index."""
+    from rosbags.highlevel import AnyReader
+    with AnyReader([Path(path)]) as reader:
+        return {'copies': copies, 'messages': sum(c.msgcount for c in reader.connections),
+                'scans': sum(c.msgcount for c in reader.connections
+                             if c.msgtype == 'sensor_msgs/msg/LaserScan'),
+                'span_s': (reader.end_time - reader.start_time) / 1e9,
+                'bytes': Path(path).stat().st_size, 'write_s': None}
+
+
 def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list[str]) -> None:
     """Run one stage in this (child) process and write its result JSON to ``result``."""
     from stsoslam_offline.config import load_config
@@ -470,6 +481,8 @@ def run_memory_part(out_dir: Path, data_dir: Path, *, copies: int = 10,
         bag_json = work / f'{src.stem}-x{copies}.json'
         if reuse and long_bag.exists() and bag_json.exists():
             bag_info = json.loads(bag_json.read_text())
+        elif reuse and long_bag.exists():
+            bag_info = _bag_info(long_bag, copies)     # from the bag's index; write time unknown
         else:
             long_bag.unlink(missing_ok=True)
             t0 = time.perf_counter()
@@ -561,8 +574,9 @@ def _write_outputs(out_dir: Path, mem: dict | None, prof: dict | None) -> None:
                "because a vfork/exec child inherits the parent's peak). The `map/...` rows split "
                'the `map` run by stage from those samples. '
                'Produced by `stsoslam_offline.bench.longlog.run_longlog_bench` '
-               f'(the {copies}× bag, {bag_info["bytes"] / 1e6:.0f} MB, took '
-               f'{bag_info["write_s"]:.0f} s to write). Wall times were measured on a shared, '
+               f'(the {copies}× bag, {bag_info["bytes"] / 1e6:.0f} MB'
+               + (f', took {bag_info["write_s"]:.0f} s to write' if bag_info.get('write_s') else '')
+               + '). Wall times were measured on a shared, '
                'busy 2-core machine: read them as rough.', '',
                '| stage | copies | scans | wall time [s] | peak RSS [MiB] | RSS vs 1× |',
                '| --- | ---: | ---: | ---: | ---: | ---: |']
