@@ -29,7 +29,7 @@ from stsoslam_offline.frontend.extract import (extract_features, extract_feature
                                                features_to_observations)
 from stsoslam_offline.frontend.scanmatch import (GridMap, IcpOdometry, LocalMap, icp_point_to_line,
                                                  scan_normals, scan_points)
-from stsoslam_offline.geometry import between, transform_points
+from stsoslam_offline.geometry import between
 from stsoslam_offline.sync import odometry_at
 from stsoslam_offline.types import Scan, Trajectory
 
@@ -87,6 +87,30 @@ def bench_extraction(scans, cfg: FrontendConfig) -> list[dict]:
              'degenerate_scans': deg.mean()}
     for r in rows:
         r.update(stats)
+    return rows
+
+
+def bench_extraction_361(data: Path, cfg: FrontendConfig) -> list[dict]:
+    """Extraction cost on 361-beam scans (Radish seattle-corrected, 0.5 deg steps)."""
+    from formats import open_log
+    path = data / 'radish-corrected-logs' / 'seattle-corrected.log.gz'
+    if not path.is_file():
+        return []
+    # lenient: the log's stamps restart at 0 in a few places (the reader skips and counts those)
+    with open_log(path, lenient=True) as reader:
+        scans = list(reader.scans())
+    n = len(scans)
+    rows = []
+    feats, cpu, wall = _timed(lambda: [extract_features(s, cfg) for s in scans])
+    rows.append({'mode': 'seattle, 361 beams: per scan (extract_features)', 'scans': n,
+                 'cpu_us_per_scan': 1e6 * cpu / n, 'wall_us_per_scan': 1e6 * wall / n,
+                 'lines_per_scan_mean': float(np.mean([len(f.lines) for f in feats])),
+                 'corners_per_scan_mean': float(np.mean([len(f.corners) for f in feats]))})
+    _, cpu, wall = _timed(lambda: extract_features_batch(scans, cfg))
+    rows.append({'mode': f'seattle, 361 beams: one batch of {n} (extract_features_batch)', 'scans': n,
+                 'cpu_us_per_scan': 1e6 * cpu / n, 'wall_us_per_scan': 1e6 * wall / n,
+                 'lines_per_scan_mean': rows[0]['lines_per_scan_mean'],
+                 'corners_per_scan_mean': rows[0]['corners_per_scan_mean']})
     return rows
 
 
@@ -192,7 +216,7 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
-def _section(ext, icp, regs, n_scans, load_s) -> str:
+def _section(ext, icp, regs, n_scans, load_s, ext361=()) -> str:
     e0 = ext[0]
     out = ['## Front end on the Intel Research Lab log', '',
            f'Produced by `python -m stsoslam_offline.bench.frontend` ({platform.machine()}, '
@@ -201,14 +225,16 @@ def _section(ext, icp, regs, n_scans, load_s) -> str:
            f'{n_scans} scans of 180 beams; reading the bag took {load_s:.1f} s (wall).', '',
            '### Line and corner extraction (default FrontendConfig)', '',
            '| mode | CPU µs/scan | wall µs/scan |', '| --- | ---: | ---: |']
-    for r in ext:
+    for r in list(ext) + list(ext361):
         out.append(f"| {r['mode']} | {r['cpu_us_per_scan']:.0f} | {r['wall_us_per_scan']:.0f} |")
     out += ['', f"Lines per scan: mean {e0['lines_per_scan_mean']:.2f} (5–95 %: "
             f"{e0['lines_per_scan_p5']:.0f}–{e0['lines_per_scan_p95']:.0f}); scans with a line "
             f"{100 * e0['scans_with_a_line']:.1f} %; corners per scan {e0['corners_per_scan_mean']:.2f} "
             f"(scans with a corner {100 * e0['scans_with_a_corner']:.1f} %); median line "
             f"{e0['line_length_median_m']:.2f} m / {e0['line_points_median']:.0f} points; scans flagged "
-            f"degenerate (sigma_weak > 0.5 m) {100 * e0['degenerate_scans']:.1f} %.", '',
+            f"degenerate (sigma_weak > 0.5 m) {100 * e0['degenerate_scans']:.1f} %."
+            + (f" Seattle (361 beams): {ext361[0]['lines_per_scan_mean']:.2f} lines and "
+               f"{ext361[0]['corners_per_scan_mean']:.2f} corners per scan." if ext361 else ''), '',
             '### Odometry: raw vs ICP (relations metric, mean ± std)', '',
             '| odometry | settings | CPU s | wall s | matched | all: trans m | all: rot deg | '
             'short (≤ 30 s): trans m | short: rot deg | short median: m / deg | long: trans m | long: rot deg |',
@@ -241,6 +267,7 @@ def run(data: Path, out_dir: Path, variants: dict[str, dict] | None = None) -> d
     (scans, stamps, odo), _, load_s = _timed(lambda: load_intel(data))
     cfg = FrontendConfig()
     ext = bench_extraction(scans, cfg)
+    ext361 = bench_extraction_361(data, cfg)
     if variants is None:
         variants = {'icp (every scan)': {},
                     'icp, skip near-stationary': {'icp_min_distance_m': 0.02, 'icp_min_angle_deg': 0.5},
@@ -250,10 +277,10 @@ def run(data: Path, out_dir: Path, variants: dict[str, dict] | None = None) -> d
     regs = bench_registration(scans, odo)
     paths = {'extraction': out_dir / 'extraction.csv', 'icp': out_dir / 'icp.csv',
              'registration': out_dir / 'registration.csv', 'section': out_dir / 'SECTION.md'}
-    _write_csv(paths['extraction'], ext)
+    _write_csv(paths['extraction'], ext + ext361)
     _write_csv(paths['icp'], icp)
     _write_csv(paths['registration'], regs)
-    text = _section(ext, icp, regs, len(scans), load_s)
+    text = _section(ext, icp, regs, len(scans), load_s, ext361)
     fd, tmp = tempfile.mkstemp(prefix='.SECTION', dir=out_dir)
     with os.fdopen(fd, 'w') as fh:
         fh.write(text)
