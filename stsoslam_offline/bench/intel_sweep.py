@@ -26,7 +26,7 @@ from pathlib import Path
 FIELDS = ['spec', 'wall_s', 'cpu_s', 'loop_closure_s', 'landmarks', 'updates',
           'best_all_trans_m', 'best_all_rot_deg', 'best_short_trans_m', 'best_long_trans_m',
           'mean_all_trans_m', 'mean_all_rot_deg', 'mean_short_trans_m', 'mean_long_trans_m',
-          'loop_corrections', 'seed']
+          'loop_checks', 'loop_corrections', 'seed']
 
 
 def run_spec(spec: str, log: Path, relations: Path) -> dict:
@@ -40,16 +40,31 @@ def run_spec(spec: str, log: Path, relations: Path) -> dict:
     from stsoslam_offline.mapjob import _pairs
     from stsoslam_offline.pipeline import run_slam
 
+    from stsoslam_offline.frontend import loop_closure
+
     overrides = [o for o in spec.split(',') if o]
     cfg = load_config(overrides=overrides)
+    # the pipeline builds its own LoopCloser; keep a handle on it to report its counters
+    closers = []
+    orig_init = loop_closure.LoopCloser.__init__
+
+    def _init(self, fcfg):
+        orig_init(self, fcfg)
+        closers.append(self)
+
+    loop_closure.LoopCloser.__init__ = _init
     t = time.perf_counter()
     pc = time.process_time()
-    res = run_slam(_pairs(log, cfg), cfg)
+    try:
+        res = run_slam(_pairs(log, cfg), cfg)
+    finally:
+        loop_closure.LoopCloser.__init__ = orig_init
     row = {'spec': spec, 'wall_s': round(time.perf_counter() - t, 1),
            'cpu_s': round(time.process_time() - pc, 1),
            'loop_closure_s': round(res.timings_s.get('loop_closure_s', 0.0), 2),
            'landmarks': res.counts['landmarks'], 'updates': res.counts['updates'],
-           'loop_corrections': res.counts.get('loop_corrections', ''), 'seed': cfg.filter.seed}
+           'loop_corrections': closers[0].corrections if closers else '',
+           'loop_checks': closers[0].checks if closers else '', 'seed': cfg.filter.seed}
     for name, tr in (('best', res.best_trajectory), ('mean', res.trajectory)):
         r = evaluate_relations(tr, relations)
         row[f'{name}_all_trans_m'] = round(r['translational_m']['mean'], 4)
@@ -75,12 +90,33 @@ def _append_csv(path: Path, row: dict) -> None:
     os.replace(tmp, path)
 
 
+def section_table(csv_path: Path) -> str:
+    """Markdown table of the sweep CSV (one row per run, measured figures only)."""
+    with csv_path.open(newline='') as fh:
+        rows = list(csv.DictReader(fh))
+    head = ('| overrides | best: all m | all deg | short m | long m | mean: all m | long m '
+            '| landmarks | loop checks / corrections | CPU s | wall s |')
+    lines = [head, '|' + '---|' * 11]
+    for r in rows:
+        spec = r['spec'].replace('frontend.odometry=icp', 'icp').replace(',', ', ') or '(defaults)'
+        lc = f"{r.get('loop_checks') or '-'} / {r.get('loop_corrections') or '-'}"
+        lines.append(f"| `{spec}` | {r['best_all_trans_m']} | {r['best_all_rot_deg']} | "
+                     f"{r['best_short_trans_m']} | {r['best_long_trans_m']} | {r['mean_all_trans_m']} | "
+                     f"{r['mean_long_trans_m']} | {r['landmarks']} | {lc} | {r['cpu_s']} | {r['wall_s']} |")
+    return '\n'.join(lines) + '\n'
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    ap.add_argument('specs', nargs='+', help='comma-separated KEY=VALUE overrides per run')
+    ap.add_argument('specs', nargs='*', help='comma-separated KEY=VALUE overrides per run')
     ap.add_argument('--data', type=Path, default=Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data')
     ap.add_argument('--csv', type=Path, default=None, help='append one row per spec to this CSV')
+    ap.add_argument('--table', action='store_true',
+                    help='print the Markdown table of --csv and exit (no runs)')
     args = ap.parse_args(argv)
+    if args.table:
+        sys.stdout.write(section_table(args.csv))
+        return 0
     log = args.data / 'intel-lab' / 'intel.orig.bag'
     rel = args.data / 'intel-lab' / 'intel.relations'
     if not log.exists() or not rel.exists():

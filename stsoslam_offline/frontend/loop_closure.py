@@ -269,11 +269,11 @@ class LoopCloser:
                 pad = L - old_seen.shape[1]
                 old_seen = np.pad(old_seen, ((0, 0), (0, pad)))
                 old_last = np.pad(old_last, ((0, 0), (0, pad)), constant_values=np.nan)
-            # parent of each particle: the old particle whose counts differ least (rises of at
-            # most one per slot are expected, drops are not)
-            diff = seen[:, None, :] - old_seen[None, :, :]                      # (P, P, L)
-            cost = (np.abs(diff) + 100 * (diff < 0) + 100 * (diff > 1)).sum(axis=-1)
-            parent = np.argmin(cost, axis=1)
+            d_same = seen - old_seen
+            if ((d_same >= 0) & (d_same <= 1)).all():
+                parent = np.arange(P)                      # no resampling (the usual case)
+            else:
+                parent = self._parents(seen, old_seen)
             last = old_last[parent].copy()
             rose = seen > old_seen[parent]
             last[rose] = self._stamp
@@ -281,6 +281,24 @@ class LoopCloser:
         self._seen = seen
         self._last = last
         return last
+
+    @staticmethod
+    def _parents(seen: NDArray[np.int32], old_seen: NDArray[np.int32], max_slots: int = 256
+                 ) -> NDArray[np.intp]:
+        """(P,) the old particle each particle descends from: the one whose counts differ least.
+
+        A true parent differs by rises of at most one per slot (associated or new), never by a
+        drop. Only slots whose old counts differ between particles can tell parents apart; at most
+        ``max_slots`` of them (evenly spaced) are compared, to bound the (P, P, slots) work.
+        """
+        varying = np.flatnonzero((old_seen != old_seen[:1]).any(axis=0))
+        if varying.size == 0:
+            return np.zeros(seen.shape[0], np.intp)        # all old particles alike: any will do
+        if varying.size > max_slots:
+            varying = varying[np.linspace(0, varying.size - 1, max_slots).astype(np.intp)]
+        diff = seen[:, None, varying] - old_seen[None, :, varying]             # (P, P, S)
+        cost = (np.abs(diff) + 100 * (diff < 0) + 100 * (diff > 1)).sum(axis=-1)
+        return np.argmin(cost, axis=1)
 
     # ------------------------------------------------------------------ the hook
 

@@ -212,3 +212,24 @@ def test_loop_config_validation():
     assert load_config(overrides=['frontend.loop_closure=true']).frontend.loop_closure
     with pytest.raises(ConfigError, match='loop_window_m'):
         load_config(overrides=['frontend.loop_window_m=0'])
+
+
+def test_bookkeeping_follows_particles_through_resampling(rng):
+    """Last-associated stamps travel with a particle when resampling reorders particles."""
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
+    state = _state(np.stack((drift, drift)), means, extents)
+    state.landmarks.seen[0] = np.arange(10, 10 + means.shape[0])    # particles tell apart
+    z, ends = _observe(true, ROOM)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0)
+    closer = LoopCloser(cfg)
+    closer.correct(None, state, np.zeros(3), LandmarkObservations.empty(90.0), rng)
+    lm = state.landmarks
+    seen = lm.seen.copy()
+    seen[1] += 1                                   # the filter associated particle 1's landmarks
+    lm = dataclasses.replace(lm, seen=seen).take(np.array([1, 0]))   # ... then resampled: swap
+    out = closer.correct(None, dataclasses.replace(state, landmarks=lm), np.zeros(3),
+                         _obs(100.0, z, ends), rng)
+    assert np.array_equal(out.poses[0], drift)                      # its landmarks are recent
+    assert np.allclose(out.poses[1, :2], true[:2], atol=1e-6)       # old ones: loop closed
