@@ -183,6 +183,16 @@ print(json.dumps({'peak_rss_mb': peak_rss_mb()}))
 '''
 
 
+_LIBRARY_OPEN_SNIPPET = _HWM + r'''
+import json, sys
+from pathlib import Path
+from rosbags.highlevel import AnyReader
+with AnyReader([Path(sys.argv[1])]) as r:
+    pass
+print(json.dumps({'peak_rss_mb': peak_rss_mb()}))
+'''
+
+
 def _subprocess_json(code: str, *args: str) -> dict:
     out = subprocess.run([sys.executable, '-c', code, *args], check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -352,6 +362,10 @@ def run_reading_bench(out_dir: Path, data_dir: Path, repeats: int = 3, flat_memo
             one, ten = _peak_rss(bag), _peak_rss(big_bag)
             memory['bag_1x'] = one
             memory['bag_10x'] = ten
+            # what rosbags alone holds after opening (its per-message index of a ROS 1 bag)
+            memory['bag_library_open_1x_mb'] = round(_subprocess_json(_LIBRARY_OPEN_SNIPPET, str(bag))['peak_rss_mb'], 1)
+            memory['bag_library_open_10x_mb'] = round(
+                _subprocess_json(_LIBRARY_OPEN_SNIPPET, str(big_bag))['peak_rss_mb'], 1)
             span = 2700.0
             big_txt = tmp / 'intel_x10.clf'
             _repeat_carmen(copies['carmen-robotlaser'], big_txt, 10, span)
@@ -395,7 +409,12 @@ def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
         lines += ['', '**Flat memory (10x log).** The Intel bag repeated 10x with shifted stamps '
                   f"({memory['bag_10x_size_mb']} MB): peak RSS {b10['peak_rss_mb']:.1f} MB vs "
                   f"{b1['peak_rss_mb']:.1f} MB for 1x ({b10['records']} vs {b1['records']} records, "
-                  f"{b10['seconds']:.1f} s vs {b1['seconds']:.1f} s). "
+                  f"{b10['seconds']:.1f} s vs {b1['seconds']:.1f} s). Merely opening the bag with rosbags "
+                  f"(which loads the per-message index of a ROS 1 bag) takes "
+                  f"{memory['bag_library_open_10x_mb']} MB vs {memory['bag_library_open_1x_mb']} MB, so the "
+                  f"growth is the library's index; the reader's own share is "
+                  f"{b10['peak_rss_mb'] - memory['bag_library_open_10x_mb']:.1f} MB vs "
+                  f"{b1['peak_rss_mb'] - memory['bag_library_open_1x_mb']:.1f} MB. "
                   f"Its CARMEN copy repeated 10x ({memory['carmen_10x_size_mb']} MB): "
                   f"{c10['peak_rss_mb']:.1f} MB vs {c1['peak_rss_mb']:.1f} MB "
                   f"({c10['records']} vs {c1['records']} records)."]
