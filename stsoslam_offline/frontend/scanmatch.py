@@ -253,6 +253,7 @@ class GridMap:
         grid[target[o[first]]] = src[o[first]]
         self._grid = grid
         self._shape = (H, W)
+        self._hi = np.array([H - 1, W - 1], np.int64)
 
     def query(self, q: F64, gate: float) -> tuple[F64, NDArray[np.int64]]:
         """Map element near each query point (Q, 2): the nearest to its cell's centre.
@@ -265,11 +266,13 @@ class GridMap:
             return np.full(q.shape[0], np.inf), np.zeros(q.shape[0], np.int64)
         H, W = self._shape
         ij = ((q - self._origin) * (1.0 / self.cell)).astype(np.int64)
-        np.clip(ij, 0, (H - 1, W - 1), out=ij)
-        k = self._grid[ij @ np.array([W, 1])]
+        # ufuncs rather than np.clip, whose Python-level checks cost more than the clipping
+        np.maximum(ij, 0, out=ij)
+        np.minimum(ij, self._hi, out=ij)
+        k = self._grid[ij[:, 0] * W + ij[:, 1]]
         kk = np.maximum(k, 0)
         diff = self.points[kk] - q
-        d = np.sqrt(np.einsum('ij,ij->i', diff, diff))
+        d = np.hypot(diff[:, 0], diff[:, 1])
         d[(k < 0) | (d > gate)] = np.inf
         return d, kk
 
@@ -352,7 +355,7 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         diff = q - mp[j]
         J[:, 0:2] = n
         np.subtract(rot[:, 0] * n[:, 1], rot[:, 1] * n[:, 0], out=J[:, 2])
-        np.einsum('ij,ij->i', n, diff, out=J[:, 3])
+        np.add(n[:, 0] * diff[:, 0], n[:, 1] * diff[:, 1], out=J[:, 3])
         use = (d < np.inf) & (np.abs(J[:, 3]) <= gate)
         inl = int(np.count_nonzero(use))
         if inl < 3:
@@ -389,9 +392,15 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         # Solution remapping (Zhang, Kaess & Singh, "On degeneracy of optimization-based state
         # estimation problems", ICRA 2016): along eigen-directions the scan does not constrain,
         # keep the prior (odometry) instead of whatever the correspondences drifted to.
-        w_eig, V = np.linalg.eigh(info)
-        weakm = w_eig < min_information
-        weak = int(weakm.sum())
+        # eigh only when needed: all eigenvalues exceed the threshold iff info - thr I is SPD
+        t_ = min_information
+        if _solve_spd3(info[0, 0] - t_, info[0, 1], info[0, 2], info[1, 1] - t_, info[1, 2],
+                       info[2, 2] - t_, 0.0, 0.0, 0.0) is not None:
+            weakm = None
+        else:
+            w_eig, V = np.linalg.eigh(info)
+            weakm = w_eig < min_information
+            weak = int(weakm.sum())
         if weak:
             dlt = pose - (xp, yp, tp)
             dlt[2] = (dlt[2] + math.pi) % (2 * math.pi) - math.pi
