@@ -330,8 +330,12 @@ def cmd_map(args) -> int:
 
 def _print_checks_summary(d: dict) -> None:
     s = d.get('summary', d)
-    print(f"distance checks: {s.get('found')}/{s.get('total')} found, RMSE {s.get('rmse_mm', float('nan')):.0f} mm, "
-          f"bias {s.get('mean_error_mm', float('nan')):+.0f} mm, scale {s.get('scale', float('nan')):.4f}")
+
+    def num(key: str, spec: str) -> str:
+        v = s.get(key)
+        return '-' if v is None else format(v, spec)
+    print(f"distance checks: {s.get('found')}/{s.get('total')} found, RMSE {num('rmse_mm', '.0f')} mm, "
+          f"bias {num('mean_error_mm', '+.0f')} mm, scale {num('scale', '.4f')}")
 
 
 def cmd_render(args) -> int:

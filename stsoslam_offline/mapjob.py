@@ -156,6 +156,13 @@ def run_map(log_path: Path, out: Path, cfg: SlamConfig, *, force: bool = False,
         atomic_write_text(work / 'run.json', json.dumps(summary, indent=2, default=_json_default))
         finish_output(work, out)
         return summary
+    except OSError as err:
+        # A full disk or a vanished folder while writing the run: one clear line, never a
+        # traceback; the unfinished folder keeps its PARTIAL marker.
+        mark_partial(work, f'{type(err).__name__}: {err}')
+        where = err.filename or work
+        verb = 'cannot write' if str(where).startswith(str(work)) else 'cannot read'
+        raise OutputError(f'{where}: {verb}: {err.strerror or err}') from err
     except BaseException as err:  # noqa: BLE001 - the marker must say why, whatever stopped us
         mark_partial(work, f'{type(err).__name__}: {err}')
         raise
