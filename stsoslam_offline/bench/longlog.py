@@ -599,10 +599,10 @@ def _write_outputs(out_dir: Path, mem: dict | None, prof: dict | None) -> None:
         cfg_note = ', '.join(f'`{o}`' for o in prof.get('overrides', [])) or 'default config'
         md += [f'### Profile of one `map` run on `{prof.get("source", "?")}`', '',
                f'cProfile of `run_map` ({prof.get("scans")} scans, {cfg_note}; '
-               f'{prof["wall_s"]:.1f} s under the profiler, which slows Python-heavy code more '
-               'than numpy-heavy code). Groups are inclusive: the filter\'s time contains '
+               f'{prof["wall_s"]:.1f} s wall clock under the profiler on the shared machine; '
+               'the profiler slows Python-heavy code more than numpy-heavy code). Groups are inclusive: the filter\'s time contains '
                'association. Full listing by cumulative time: `profile.txt`.', '',
-               '| part (cProfile, by module) | time [s] | share of the run |',
+               '| part (cProfile, entry functions) | time [s] | share of the run |',
                '| --- | ---: | ---: |']
         for name, secs in prof['groups'].items():
             if secs is None:
