@@ -16,15 +16,15 @@ matched with an RMS residual under 2 cm (unless the map would fall out of sight)
 bad match does not corrupt the map for the following scans.
 
 Budget (measured on Intel, ``stsoslam_offline.bench.frontend``, on a 2-core machine shared with
-other jobs): ~0.7 ms CPU per match, ~13 s CPU to match all 13,631 scans. Matching every scan is
+other jobs): ~0.55 ms CPU per registration, ~11 s CPU to match all 13,631 scans. Matching every scan is
 the default because Intel's scan stamps come in bursts (34 % of consecutive gaps < 20 ms): the
 odometry at a late stamp is wrong while turning, and only a match recovers the scan's pose.
 ``icp_min_distance_m`` / ``icp_min_angle_deg`` > 0 skip scans after little odometry motion (their
 pose follows odometry from the last refined pose; a scan stamped within ``icp_burst_gap_s`` of
-the previous one is always matched): 0.1 m / 3 deg saves ~27 % of the time at a cost in accuracy.
+the previous one is always matched): 0.1 m / 3 deg saves ~30 % of the time at a cost in accuracy.
 Why not open3d's registration: its point-to-plane estimator is 3-D, and a planar scan leaves
 z / roll / pitch unconstrained (rank-deficient normal equations); its point-to-point ICP is about
-as fast as this matcher on 180-point scans (0.6 vs 0.7 ms per scan pair) but point-to-point
+as fast as this matcher on 180-point scans (0.60 vs 0.54 ms per scan pair) but point-to-point
 converges worse along walls and has no degeneracy handling. scipy's cKDTree local map
 (``icp_map: kdtree``, k-NN normals) is kept for comparison; the grid map is twice as fast and
 was more accurate on Intel (same benchmark).
