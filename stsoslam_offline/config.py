@@ -94,7 +94,7 @@ class FrontendConfig:
     loop_min_inliers: int = 3                  # observed lines matching at the correction
     loop_margin: int = 2                       # inliers needed over the runner-up and no correction
     loop_min_spread: float = 0.25              # least eigenvalue of sum n n^T of inlier normals
-    loop_max_hypotheses: int = 2000            # two-pair hypotheses per particle (random subset)
+    loop_max_hypotheses: int = 400             # two-pair hypotheses per particle (random draw above)
     loop_min_correction_m: float = 0.05        # smaller corrections are left to the filter ...
     loop_min_correction_deg: float = 0.5       # ... (translation and rotation)
 

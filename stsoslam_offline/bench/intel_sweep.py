@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import sys
 import tempfile
@@ -29,7 +30,8 @@ FIELDS = ['spec', 'wall_s', 'cpu_s', 'loop_closure_s', 'landmarks', 'updates',
           'loop_checks', 'loop_corrections', 'seed']
 
 
-def run_spec(spec: str, log: Path, relations: Path) -> dict:
+def run_spec(spec: str, log: Path, relations: Path, progress=None, loop_log: Path | None = None
+             ) -> dict:
     """Run the pipeline once with the overrides in ``spec`` and score it.
 
     Returns:
@@ -56,7 +58,7 @@ def run_spec(spec: str, log: Path, relations: Path) -> dict:
     t = time.perf_counter()
     pc = time.process_time()
     try:
-        res = run_slam(_pairs(log, cfg), cfg)
+        res = run_slam(_pairs(log, cfg), cfg, progress=progress)
     finally:
         loop_closure.LoopCloser.__init__ = orig_init
     row = {'spec': spec, 'wall_s': round(time.perf_counter() - t, 1),
@@ -65,6 +67,11 @@ def run_spec(spec: str, log: Path, relations: Path) -> dict:
            'landmarks': res.counts['landmarks'], 'updates': res.counts['updates'],
            'loop_corrections': closers[0].corrections if closers else '',
            'loop_checks': closers[0].checks if closers else '', 'seed': cfg.filter.seed}
+    if loop_log is not None and closers:
+        rows = [{'stamp': t, 'particle': p, 'dx_m': c[0], 'dy_m': c[1], 'dtheta_deg': math.degrees(c[2]),
+                 'inliers': n, 'runner_up': r} for t, p, c, n, r in closers[0].log]
+        _write_rows(loop_log, rows, ['stamp', 'particle', 'dx_m', 'dy_m', 'dtheta_deg', 'inliers',
+                                     'runner_up'])
     for name, tr in (('best', res.best_trajectory), ('mean', res.trajectory)):
         r = evaluate_relations(tr, relations)
         row[f'{name}_all_trans_m'] = round(r['translational_m']['mean'], 4)
@@ -72,6 +79,16 @@ def run_spec(spec: str, log: Path, relations: Path) -> dict:
         row[f'{name}_short_trans_m'] = round(r['short']['translational_m']['mean'], 4)
         row[f'{name}_long_trans_m'] = round(r['long']['translational_m']['mean'], 4)
     return row
+
+
+def _write_rows(path: Path, rows: list[dict], fields: list[str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix='.tmp')
+    with os.fdopen(fd, 'w', newline='') as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
 
 
 def _append_csv(path: Path, row: dict) -> None:
@@ -111,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('specs', nargs='*', help='comma-separated KEY=VALUE overrides per run')
     ap.add_argument('--data', type=Path, default=Path(__file__).resolve().parents[2] / '..' / 'shared' / 'data')
     ap.add_argument('--csv', type=Path, default=None, help='append one row per spec to this CSV')
+    ap.add_argument('--loop-log', type=Path, default=None,
+                    help='write the accepted loop corrections of spec k to STEM_k.csv')
     ap.add_argument('--table', action='store_true',
                     help='print the Markdown table of --csv and exit (no runs)')
     args = ap.parse_args(argv)
@@ -122,8 +141,15 @@ def main(argv: list[str] | None = None) -> int:
     if not log.exists() or not rel.exists():
         sys.stderr.write(f'Intel log or relations not found under {args.data}\n')
         return 2
-    for spec in args.specs:
-        row = run_spec(spec, log, rel)
+    def progress(n: int, stamp: float) -> None:
+        if n % 1000 == 1:
+            sys.stderr.write(f'{n} scans, t={stamp:.1f}, cpu={time.process_time():.0f}s\n')
+            sys.stderr.flush()
+
+    for k, spec in enumerate(args.specs):
+        loop_log = None if args.loop_log is None else args.loop_log.with_name(
+            f'{args.loop_log.stem}_{k}{args.loop_log.suffix}')
+        row = run_spec(spec, log, rel, progress=progress, loop_log=loop_log)
         if args.csv is not None:
             _append_csv(args.csv, row)
         sys.stdout.write(json.dumps(row) + '\n')

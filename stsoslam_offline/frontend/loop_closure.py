@@ -80,7 +80,8 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
                    window_m: float, window_rad: float, inlier_m: float, inlier_rad: float,
                    extent_gap_m: float, min_inliers: int, margin: int, min_spread: float,
                    max_hypotheses: int, min_correction_m: float, min_correction_rad: float,
-                   rng: np.random.Generator) -> Registration:
+                   rng: np.random.Generator, num_rotation_modes: int = 2,
+                   full_checks: int = 12) -> Registration:
     """Register observed lines (robot frame) to map lines (world frame) around a predicted pose.
 
     Args:
@@ -98,6 +99,9 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         min_spread: least eigenvalue of Σ n nᵀ over the inlier wall normals (0.25: two walls at
             30°; 1: two perpendicular walls) — both translation directions must be fixed.
         max_hypotheses: cap on two-pair hypotheses (a random subset above it).
+        num_rotation_modes: rotations (modes of the direction-difference vote) whose pairs make
+            hypotheses; two, so that a second plausible rotation competes for the runner-up.
+        full_checks: hypotheses (best by residuals alone) given the extent check.
         min_correction_m, min_correction_rad: smaller corrections are not applied (the normal
             association handles them).
         rng: for the hypothesis subset.
@@ -124,19 +128,38 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
     if C < 2:
         return Registration(False, none, 0, 0, 0, 'no candidate pairs')
     pa, pca, psa, pb = d_a[ii, jj], ca[ii, jj], sa[ii, jj], b[ii, jj]
-    # hypotheses from two pairs: distinct observations and landmarks, non-parallel walls,
-    # direction differences that agree
-    c1, c2 = np.triu_indices(C, k=1)
+    # ii is sorted (np.nonzero is row-major): the pairs of observation m are one run
+    starts = np.flatnonzero(np.r_[True, ii[1:] != ii[:-1]])
+    # rotation first: vote over the direction differences in bins of inlier_rad, one vote per
+    # observation and bin, summed over three neighbouring bins (a mode may straddle a bin edge)
+    nb = max(int(math.ceil(2.0 * window_rad / inlier_rad)), 1) + 2
+    bins = np.clip(((pa + window_rad) / inlier_rad).astype(np.intp) + 1, 1, nb - 2)
+    first = np.unique(bins * M + ii) // M                          # distinct (bin, observation)
+    votes = np.bincount(first, minlength=nb).astype(float)
+    smooth = votes + np.r_[0.0, votes[:-1]] + np.r_[votes[1:], 0.0]
+    in_mode = np.zeros(C, bool)
+    for _ in range(num_rotation_modes):
+        k = int(np.argmax(smooth))
+        if smooth[k] <= 0:
+            break
+        in_mode |= np.abs(bins - k) <= 1
+        smooth[max(k - 2, 0):k + 3] = 0.0                          # next mode elsewhere
+    # hypotheses from two pairs of one mode: distinct observations and landmarks, non-parallel
+    # walls, direction differences that agree; all combinations when few, else a random draw
+    cm = np.flatnonzero(in_mode)
+    if cm.size * (cm.size - 1) // 2 <= max_hypotheses:
+        u1, u2 = np.triu_indices(cm.size, k=1)
+    else:
+        u1 = rng.integers(0, cm.size, size=4 * max_hypotheses)
+        u2 = rng.integers(0, cm.size, size=4 * max_hypotheses)
+    c1, c2 = cm[u1], cm[u2]
     det = pca[c1] * psa[c2] - psa[c1] * pca[c2]                                 # sin of the angle
     good = ((ii[c1] != ii[c2]) & (jj[c1] != jj[c2]) & (np.abs(det) >= math.sqrt(min_spread))
-            & (np.abs(pa[c1] - pa[c2]) <= 2.0 * inlier_rad))
-    c1, c2, det = c1[good], c2[good], det[good]
+            & (np.abs(_wrap_half(pa[c1] - pa[c2])) <= 2.0 * inlier_rad))
+    c1, c2, det = c1[good][:max_hypotheses], c2[good][:max_hypotheses], det[good][:max_hypotheses]
     if c1.size == 0:
         return Registration(False, none, 0, 0, 0, 'no non-parallel pair of pairs')
-    if c1.size > max_hypotheses:
-        pick = rng.choice(c1.size, size=max_hypotheses, replace=False)
-        c1, c2, det = c1[pick], c2[pick], det[pick]
-    dth = 0.5 * (pa[c1] + pa[c2])
+    dth = pa[c1] + 0.5 * _wrap_half(pa[c2] - pa[c1])
     dx = (pb[c1] * psa[c2] - psa[c1] * pb[c2]) / det                            # Cramer's rule
     dy = (pca[c1] * pb[c2] - pb[c1] * pca[c2]) / det
     hyp = np.stack((dx, dy, dth), axis=-1)                                      # (H, 3)
@@ -145,20 +168,25 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         return Registration(False, none, 0, 0, 0, 'hypotheses outside the window')
     hyp = np.vstack((none[None, :], hyp))                                       # row 0: identity
     pair = (ii, jj, pa, pca, psa, pb)
+    # cheap score (residuals only) for all; the extent check only for the best few
+    cheap = _obs_counts(_residual_ok(hyp, pair, inlier_m, inlier_rad), starts)  # (H,)
+    cheap[0] = cheap.max() + 1                                                  # keep identity
+    top = np.argsort(-cheap, kind='stable')[:max(int(full_checks), 2) + 1]
+    hyp = hyp[top]
     inl = _inliers(hyp, pair, pose, endpoints, lm_means, lm_extents, inlier_m, inlier_rad,
-                   extent_gap_m)                                                # (H, C)
-    counts = _obs_counts(inl, ii, M)                                            # (H,)
+                   extent_gap_m)                                                # (K, C)
+    counts = _obs_counts(inl, starts)                                           # (K,)
     identity = int(counts[0])
     best = int(np.argmax(counts[1:])) + 1
     h = _refine(hyp[best], inl[best], pair)
     inl_h = _inliers(h[None], pair, pose, endpoints, lm_means, lm_extents, inlier_m, inlier_rad,
                      extent_gap_m)[0]
-    n_best = int(_obs_counts(inl_h[None], ii, M)[0])
+    n_best = int(_obs_counts(inl_h[None], starts)[0])
     if n_best < int(counts[best]):            # refinement made it worse: keep the raw hypothesis
         h, inl_h, n_best = hyp[best], inl[best], int(counts[best])
     # runner-up: best hypothesis clearly different from the winner (not the same solution again)
     diff = ((np.hypot(hyp[:, 0] - h[0], hyp[:, 1] - h[1]) > 2.0 * inlier_m + 0.1)
-            | (np.abs(hyp[:, 2] - h[2]) > 2.0 * inlier_rad))
+            | (np.abs(_wrap_half(hyp[:, 2] - h[2])) > 2.0 * inlier_rad))
     diff[0] = False
     runner = int(counts[diff].max()) if diff.any() else 0
     if n_best < min_inliers:
@@ -178,13 +206,19 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
     return Registration(True, h, n_best, runner, identity, 'accepted')
 
 
-def _inliers(hyp: F64, pair: tuple, pose: F64, endpoints: F64, lm_means: F64, lm_extents: F64,
-             inlier_m: float, inlier_rad: float, extent_gap_m: float) -> NDArray[np.bool_]:
-    """(H, C) inlier flags of the candidate pairs under each correction hypothesis (H, 3)."""
+def _residual_ok(hyp: F64, pair: tuple, inlier_m: float, inlier_rad: float) -> NDArray[np.bool_]:
+    """(H, C) pairs whose direction and ρ residuals are within tolerance under each hypothesis."""
     ii, jj, pa, pca, psa, pb = pair
     e_a = _wrap_half(pa[None, :] - hyp[:, 2:3])                                 # (H, C)
     e_r = pb[None, :] - (pca[None, :] * hyp[:, 0:1] + psa[None, :] * hyp[:, 1:2])
-    ok = (np.abs(e_a) <= inlier_rad) & (np.abs(e_r) <= inlier_m)
+    return (np.abs(e_a) <= inlier_rad) & (np.abs(e_r) <= inlier_m)
+
+
+def _inliers(hyp: F64, pair: tuple, pose: F64, endpoints: F64, lm_means: F64, lm_extents: F64,
+             inlier_m: float, inlier_rad: float, extent_gap_m: float) -> NDArray[np.bool_]:
+    """(H, C) inlier flags of the candidate pairs under each correction hypothesis (H, 3)."""
+    ii, jj = pair[0], pair[1]
+    ok = _residual_ok(hyp, pair, inlier_m, inlier_rad)
     # extent: observed segment ends at the corrected pose, projected on the stored landmark line
     cp = _corrected_poses(pose, hyp)                                            # (H, 3)
     H = hyp.shape[0]
@@ -200,12 +234,12 @@ def _inliers(hyp: F64, pair: tuple, pose: F64, endpoints: F64, lm_means: F64, lm
     return ok & ext
 
 
-def _obs_counts(inl: NDArray[np.bool_], ii: NDArray[np.intp], M: int) -> NDArray[np.int64]:
-    """(H,) number of distinct observations with at least one inlier pair."""
-    per_obs = np.zeros((inl.shape[0], M), bool)
-    for m in range(M):                       # M is a handful of lines per scan
-        per_obs[:, m] = inl[:, ii == m].any(axis=1)
-    return per_obs.sum(axis=1)
+def _obs_counts(inl: NDArray[np.bool_], starts: NDArray[np.intp]) -> NDArray[np.int64]:
+    """(H,) number of distinct observations with at least one inlier pair.
+
+    ``starts``: first pair index of each observation's run (pairs sorted by observation).
+    """
+    return np.logical_or.reduceat(inl, starts, axis=1).sum(axis=1)
 
 
 def _first_inlier_per_obs(inl: NDArray[np.bool_], ii: NDArray[np.intp]) -> NDArray[np.intp]:
@@ -334,7 +368,7 @@ class LoopCloser:
         z, ends = obs.z[lines], obs.endpoints[lines]
         T = np.zeros((state.num_particles, 3))
         moved = np.zeros(state.num_particles, bool)
-        for p in np.flatnonzero(near.sum(axis=1) >= cfg.loop_min_inliers):
+        for p in np.flatnonzero(self._worth_trying(xbar, z, lm.means, near)):
             # sequential per particle: each has its own map and candidate set (a few lines each)
             sl = np.flatnonzero(near[p])
             self.checks += 1
@@ -355,6 +389,29 @@ class LoopCloser:
             return state
         self.corrections += int(moved.sum())
         return apply_world_correction(state, T, moved)
+
+    def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_]
+                      ) -> NDArray[np.bool_]:
+        """(P,) particles where a registration could be accepted (a cheap test for all at once).
+
+        An accepted correction needs ``loop_min_inliers`` observations with a candidate pair in
+        the window and ``loop_margin`` more than match without correction; the count without
+        correction here skips the extent check (it can only be higher than the full count), so a
+        particle is skipped a little more often than strictly needed.
+        """
+        cfg = self.cfg
+        a_obs = xbar[:, None, 2] + z[None, :, 1]                                 # (P, M)
+        d_a = _wrap_half(means[:, None, :, 1] - a_obs[:, :, None])               # (P, M, L)
+        ca, sa = np.cos(means[:, None, :, 1]), np.sin(means[:, None, :, 1])
+        rho_pred = means[:, None, :, 0] - xbar[:, None, None, 0] * ca - xbar[:, None, None, 1] * sa
+        # |ρ| comparison: the landmark's ρ sign depends on its branch, the observed ρ' ≥ 0
+        b = np.abs(rho_pred) - z[None, :, None, 0]
+        nearb = near[:, None, :]
+        cand = (nearb & (np.abs(d_a) <= math.radians(cfg.loop_window_deg))
+                & (np.abs(b) <= cfg.loop_window_m)).any(axis=-1).sum(axis=-1)  # (P,)
+        ident = (nearb & (np.abs(d_a) <= math.radians(cfg.loop_inlier_deg))
+                 & (np.abs(b) <= cfg.loop_inlier_m)).any(axis=-1).sum(axis=-1)
+        return (cand >= cfg.loop_min_inliers) & (cand >= ident + cfg.loop_margin)
 
     def _in_reach(self, xbar: F64, means: F64, extents: F64) -> NDArray[np.bool_]:
         """(P, L) lines whose known extent passes within sensor range + window of the pose."""

@@ -54,7 +54,7 @@ ROOM = [((0, 0), (8, 0)), ((8, 0), (8, 6)), ((8, 6), (0, 6)), ((0, 6), (0, 0)),
         ((3, 2), (5, 2)), ((5, 2), (5, 4))]          # a room with a free-standing L-shaped pillar
 
 KW = dict(window_m=3.0, window_rad=math.radians(15), inlier_m=0.1, inlier_rad=math.radians(3),
-          extent_gap_m=0.5, min_inliers=3, margin=2, min_spread=0.25, max_hypotheses=2000,
+          extent_gap_m=0.5, min_inliers=3, margin=2, min_spread=0.25, max_hypotheses=400,
           min_correction_m=0.05, min_correction_rad=math.radians(0.5))
 
 
