@@ -296,16 +296,27 @@ def wrap_library_errors(path: Path, what: str, fn: Callable[[], object]) -> obje
 
 
 class AtomicTarget:
-    """A temporary sibling of ``final`` (file or directory) renamed into place on commit."""
+    """A temporary sibling of ``final`` (file or directory) renamed into place on commit.
+
+    A directory target (a ROS 2 bag) is built as ``.<name>.XXXX.tmp/<name>``: rosbags names
+    the storage file after its folder, so the folder must already carry its final name for
+    ``<name>.mcap`` / ``<name>.db3`` and ``metadata.yaml`` to be right once moved into place.
+    """
 
     def __init__(self, final: str | os.PathLike, is_dir: bool = False, suffix: str = '') -> None:
         self.final = Path(final)
         self.final.parent.mkdir(parents=True, exist_ok=True)
+        self.is_dir = is_dir
+        self._holder: Path | None = None
+        if is_dir:
+            self._holder = Path(tempfile.mkdtemp(prefix=f'.{self.final.name}.', suffix='.tmp',
+                                                 dir=self.final.parent))
+            self.tmp = self._holder / self.final.name      # absent: rosbags creates it
+            return
         fd, tmp = tempfile.mkstemp(prefix=f'.{self.final.name}.', suffix='.tmp' + suffix,
                                    dir=self.final.parent)
         os.close(fd)
         self.tmp = Path(tmp)
-        self.is_dir = is_dir
         # writers that create the target themselves (rosbags) need it absent
         os.unlink(self.tmp)
 
@@ -313,9 +324,13 @@ class AtomicTarget:
         if self.is_dir and self.final.is_dir():
             shutil.rmtree(self.final)
         os.replace(self.tmp, self.final)
+        if self._holder is not None:
+            shutil.rmtree(self._holder, ignore_errors=True)
 
     def abort(self) -> None:
-        if self.tmp.is_dir():
+        if self._holder is not None:
+            shutil.rmtree(self._holder, ignore_errors=True)
+        elif self.tmp.is_dir():
             shutil.rmtree(self.tmp, ignore_errors=True)
         elif self.tmp.exists():
             self.tmp.unlink()

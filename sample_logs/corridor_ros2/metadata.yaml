@@ -8,12 +8,12 @@ rosbag2_bagfile_information:
   - duration:
       nanoseconds: 80349999872
     message_count: 2011
-    path: .corridor_ros2.ph0wgbwb.tmp.mcap
+    path: corridor_ros2.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
   message_count: 2011
   relative_file_paths:
-  - .corridor_ros2.ph0wgbwb.tmp.mcap
+  - corridor_ros2.mcap
   ros_distro: rosbags
   starting_time:
     nanoseconds_since_epoch: 1700000000000000000

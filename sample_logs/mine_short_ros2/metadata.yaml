@@ -8,12 +8,12 @@ rosbag2_bagfile_information:
   - duration:
       nanoseconds: 40000000000
     message_count: 1003
-    path: .mine_short_ros2.dn24b95a.tmp.mcap
+    path: mine_short_ros2.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
   message_count: 1003
   relative_file_paths:
-  - .mine_short_ros2.dn24b95a.tmp.mcap
+  - mine_short_ros2.mcap
   ros_distro: rosbags
   starting_time:
     nanoseconds_since_epoch: 1700000000000000000

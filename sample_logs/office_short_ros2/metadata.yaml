@@ -8,12 +8,12 @@ rosbag2_bagfile_information:
   - duration:
       nanoseconds: 60000000000
     message_count: 1503
-    path: .office_short_ros2.x7qtei11.tmp.mcap
+    path: office_short_ros2.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
   message_count: 1503
   relative_file_paths:
-  - .office_short_ros2.x7qtei11.tmp.mcap
+  - office_short_ros2.mcap
   ros_distro: rosbags
   starting_time:
     nanoseconds_since_epoch: 1700000000000000000
