@@ -105,7 +105,7 @@ def run_mismatch_bench(out_dir: Path, runs: int = 10, quick: bool = False, jobs:
     for sc in names:
         for alg in algorithms:
             rs = [results[(sc, alg, particles, i)] for i in range(runs)]
-            ok = [r for r in rs if not r.failed and r.nees.size]
+            ok = [r for r in rs if not r.failed and r.nees.size and np.all(np.isfinite(r.nees))]
             if not ok:
                 continue
             n = min(r.nees.size for r in ok)

@@ -98,6 +98,18 @@ class EstimatorRun:
     failed: str = ''
 
 
+def _own_covs(state: Any) -> F64 | None:
+    """Each particle's own pose covariance, or None when the filter does not expose a finite one
+    (the deferred-prediction state keeps ``pose_covs`` NaN; square-root filters carry ``pose_sqrt``)."""
+    covs = getattr(state, 'pose_covs', None)
+    if covs is not None and np.all(np.isfinite(covs)):
+        return covs
+    U = getattr(state, 'pose_sqrt', None)
+    if U is not None and np.all(np.isfinite(U)):
+        return U @ np.swapaxes(U, -1, -2)
+    return None
+
+
 def filter_seed(run: int) -> int:
     """The filter seed of run i, shared by every algorithm (common random numbers)."""
     return int(np.random.SeedSequence([run, 0xF17]).generate_state(1)[0])
@@ -144,7 +156,7 @@ def run_estimator(sim: SimRun, algorithm: str, particles: int, run: int, *,
                 fading.append(info.fading_mean)
                 resamples += int(info.resampled)
             if nees_every and (t + 1) % nees_every == 0:
-                mean, cov = cloud_moments(state.poses, state.log_weights, state.pose_covs)
+                mean, cov = cloud_moments(state.poses, state.log_weights, _own_covs(state))
                 e = sim.true_poses[t + 1] - mean
                 e[2] = wrap_angle(e[2])
                 nees_vals.append(float(nees(e[None], cov[None])[0]))
