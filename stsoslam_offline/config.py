@@ -93,6 +93,7 @@ class FrontendConfig:
     loop_extent_gap_m: float = 0.5             # corrected segment must overlap the landmark extent
     loop_min_inliers: int = 3                  # observed lines matching at the correction
     loop_margin: int = 2                       # inliers needed over the runner-up and no correction
+    loop_min_inlier_fraction: float = 0.0      # ... and this share of the lines with candidates
     loop_min_spread: float = 0.25              # least eigenvalue of sum n n^T of inlier normals
     loop_max_hypotheses: int = 400             # two-pair hypotheses per particle (random draw above)
     loop_min_correction_m: float = 0.05        # smaller corrections are left to the filter ...
@@ -132,7 +133,8 @@ class FrontendConfig:
             if getattr(self, key) <= 0:
                 raise ConfigError(f'frontend.{key} must be > 0, got {getattr(self, key)}')
         for key in ('loop_min_seen', 'loop_min_age_s', 'loop_extent_gap_m', 'loop_margin',
-                    'loop_min_spread', 'loop_min_correction_m', 'loop_min_correction_deg'):
+                    'loop_min_spread', 'loop_min_correction_m', 'loop_min_correction_deg',
+                    'loop_min_inlier_fraction'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
 

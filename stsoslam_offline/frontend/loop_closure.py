@@ -81,7 +81,7 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
                    extent_gap_m: float, min_inliers: int, margin: int, min_spread: float,
                    max_hypotheses: int, min_correction_m: float, min_correction_rad: float,
                    rng: np.random.Generator, num_rotation_modes: int = 2,
-                   full_checks: int = 12) -> Registration:
+                   full_checks: int = 12, min_inlier_fraction: float = 0.0) -> Registration:
     """Register observed lines (robot frame) to map lines (world frame) around a predicted pose.
 
     Args:
@@ -102,6 +102,8 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         num_rotation_modes: rotations (modes of the direction-difference vote) whose pairs make
             hypotheses; two, so that a second plausible rotation competes for the runner-up.
         full_checks: hypotheses (best by residuals alone) given the extent check.
+        min_inlier_fraction: inliers needed as a fraction of the observations that have any
+            candidate pair (lines of unmapped space do not count).
         min_correction_m, min_correction_rad: smaller corrections are not applied (the normal
             association handles them).
         rng: for the hypothesis subset.
@@ -189,7 +191,7 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
             | (np.abs(_wrap_half(hyp[:, 2] - h[2])) > 2.0 * inlier_rad))
     diff[0] = False
     runner = int(counts[diff].max()) if diff.any() else 0
-    if n_best < min_inliers:
+    if n_best < min_inliers or n_best < min_inlier_fraction * starts.size:
         return Registration(False, h, n_best, runner, identity, 'too few inliers')
     # the inlier walls must fix both translation directions
     sel = _first_inlier_per_obs(inl_h, ii)
@@ -379,7 +381,8 @@ class LoopCloser:
                 extent_gap_m=cfg.loop_extent_gap_m, min_inliers=cfg.loop_min_inliers,
                 margin=cfg.loop_margin, min_spread=cfg.loop_min_spread,
                 max_hypotheses=cfg.loop_max_hypotheses, min_correction_m=cfg.loop_min_correction_m,
-                min_correction_rad=math.radians(cfg.loop_min_correction_deg), rng=rng)
+                min_correction_rad=math.radians(cfg.loop_min_correction_deg), rng=rng,
+                min_inlier_fraction=cfg.loop_min_inlier_fraction)
             if reg.accepted:
                 target = _corrected_poses(xbar[p], reg.correction[None])[0]
                 T[p] = geometry.compose(target, geometry.inverse(xbar[p]))       # T ⊕ xbar = target
