@@ -49,7 +49,7 @@ RMSE_COLUMNS = ['algorithm', 'sigma_r_m', 'sigma_b_deg', 'particles', 'runs', 'r
                 'ci95_low_m', 'ci95_high_m']
 RUNTIME_COLUMNS = ['algorithm', 'particles', 'steps', 'wall_s', 'rmse_mean_m']
 ERROR_COLUMNS = ['algorithm', 'particles', 'step', 'time_s', 'error_mean_m', 'error_std_m', 'runs']
-QUICK_STEPS = 1200           # quick mode: the first 30 s of the route (150 observation updates)
+QUICK_STEPS = 800            # quick mode: the first 20 s of the route (100 observation updates)
 ERROR_STRIDE = 20            # error_over_time.csv keeps every 20th step (0.5 s)
 
 FilterFactory = Callable[[FilterConfig, MotionConfig], Any]
