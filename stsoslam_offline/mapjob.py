@@ -51,16 +51,9 @@ def config_checksum(cfg: SlamConfig) -> str:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f'.{path.name}.tmp-{os.getpid()}')
-    try:
-        with open(tmp, 'w', encoding='utf-8') as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as err:
-        tmp.unlink(missing_ok=True)
-        raise OutputError(f'{path}: cannot write: {err.strerror or err}') from err
+    from stsoslam_offline.atomic import atomic_open
+    with atomic_open(path, 'w') as fh:
+        fh.write(text)
 
 
 def prepare_output(out: Path, force: bool) -> Path:

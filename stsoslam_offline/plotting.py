@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from stsoslam_offline.config import MapConfig
-from stsoslam_offline.mapping.atomic import atomic_path
+from stsoslam_offline.atomic import atomic_path
 from stsoslam_offline.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, classify_cells
 from stsoslam_offline.types import LandmarkKind, OccupancyGrid, SlamResult
 

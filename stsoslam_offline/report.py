@@ -65,7 +65,7 @@ from typing import Any
 import yaml
 
 from stsoslam_offline.errors import OutputError
-from stsoslam_offline.mapping.atomic import atomic_open
+from stsoslam_offline.atomic import atomic_open
 
 _MAX_LISTED = 10      # warnings list at most this many locations each
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from stsoslam_offline.config import MapConfig
-from stsoslam_offline.mapping.atomic import atomic_open
+from stsoslam_offline.atomic import atomic_open
 from stsoslam_offline.types import MapLandmarks, SlamResult, Trajectory
 
 RENDER_COLUMNS = ['log', 'scans', 'beams', 'resolution_m', 'every_k', 'scans_rendered',

@@ -760,17 +760,9 @@ def check_run_folder(out_dir: str | os.PathLike, plan_path: str | os.PathLike,
 # --------------------------------------------------------------------------- writers
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temporary file beside ``path`` (default permissions), then ``os.replace``."""
-    from stsoslam_offline.errors import OutputError
-    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
-    try:
-        with open(tmp, 'wb') as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except OSError as err:
-        if tmp.exists():
-            tmp.unlink()
-        raise OutputError(f'{path}: cannot write: {err.strerror or err}', path=str(path)) from err
+    from stsoslam_offline.atomic import atomic_open
+    with atomic_open(path, 'wb') as fh:
+        fh.write(data)
 
 
 def _fmt(v: float | None, nd: int = 1) -> str:

@@ -18,14 +18,12 @@ evo (M. Grupp, github.com/MichaelGrupp/evo) conventions reproduced here for plan
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from stsoslam_offline.errors import EvaluationError, OutputError
+from stsoslam_offline.errors import EvaluationError
 from stsoslam_offline.geometry import between, compose, inverse, quaternion_to_yaw, wrap_angle, yaw_to_quaternion
 from stsoslam_offline.types import Trajectory
 
@@ -90,19 +88,10 @@ def write_tum(traj: Trajectory, path: str | Path) -> Path:
     Raises:
         OutputError: the file cannot be written.
     """
+    from stsoslam_offline.atomic import atomic_open
     path = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix='.' + path.name, suffix='.tmp', dir=path.parent)
-    except OSError as err:
-        raise OutputError(f'{path}: cannot write trajectory: {err.strerror or err}', path=str(path)) from err
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as fh:
-            fh.write(format_tum(traj))
-        os.replace(tmp, path)
-    except OSError as err:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise OutputError(f'{path}: cannot write trajectory: {err.strerror or err}', path=str(path)) from err
+    with atomic_open(path, 'w') as fh:
+        fh.write(format_tum(traj))
     return path
 
 

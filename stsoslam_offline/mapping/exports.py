@@ -1,6 +1,6 @@
 """Map products: PGM/YAML (ROS map_server), PNG, GeoJSON, CSV, DXF, PLY.
 
-Every writer is atomic (``mapping.atomic``: temp file in the same folder, then
+Every writer is atomic (``stsoslam_offline.atomic``: temp file in the same folder, then
 ``os.replace``) and raises ``OutputError`` naming the file when it cannot write.
 ``write_map_products`` writes whichever of ``cfg.exports`` are enabled.
 
@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.errors import OutputError
-from stsoslam_offline.mapping.atomic import atomic_open, atomic_path
+from stsoslam_offline.atomic import atomic_open, atomic_path
 from stsoslam_offline.mapping.occupancy import FREE, OCCUPIED, classify_cells, occupied_points
 from stsoslam_offline.types import LandmarkKind, MapLandmarks, OccupancyGrid, SlamResult, Trajectory
 

@@ -12,7 +12,7 @@ import pytest
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.errors import OutputError
 from stsoslam_offline.mapping import exports
-from stsoslam_offline.mapping.atomic import atomic_open
+from stsoslam_offline.atomic import atomic_open
 from stsoslam_offline.types import LandmarkKind, OccupancyGrid
 
 from .conftest import make_landmarks, make_result
@@ -237,7 +237,7 @@ def test_write_map_products_writes_enabled_exports(tmp_path):
 
 def test_atomic_files_get_umask_permissions(tmp_path):
     import os
-    from stsoslam_offline.mapping import atomic
+    from stsoslam_offline import atomic
     plain = tmp_path / 'plain.txt'
     plain.write_text('x')
     with atomic_open(tmp_path / 'atomic.txt') as fh:
