@@ -13,7 +13,6 @@ writes; the payloads are serialised by rosbags' typestore, shared with the bag w
 """
 from __future__ import annotations
 
-import io
 from pathlib import Path
 from typing import Iterator
 

@@ -16,7 +16,7 @@ from typing import Iterator
 
 import numpy as np
 
-from stsoslam_offline.geometry import compose, wrap_angle
+from stsoslam_offline.geometry import compose
 from stsoslam_offline.types import OdometryPose, Scan, SourceRef
 
 from .common import SkipLog, check_scan_values, make_odometry, make_scan, source_at_message

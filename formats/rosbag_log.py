@@ -14,8 +14,6 @@ them from the index: ``backward_pairs`` (consecutive scan pairs going back in fi
 """
 from __future__ import annotations
 
-import math
-import os
 from pathlib import Path
 from typing import Iterator
 

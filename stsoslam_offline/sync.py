@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import StsoslamError
-from .geometry import interpolate_pose, wrap_angle
+from .geometry import interpolate_pose
 from .types import OdometryPose, Scan
 
 DEFAULT_HOLD_S = 0.5

@@ -11,7 +11,6 @@ EKF of FastSLAM 2.0. Q: control noise; R: observation noise; pose covariance sta
 """
 from __future__ import annotations
 
-import numpy as np
 
 from stsoslam_offline.filters.fastslam2 import FastSLAM2
 from stsoslam_offline.types import ControlInput

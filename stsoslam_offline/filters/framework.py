@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 
 from stsoslam_offline.config import Association, FilterConfig
 from stsoslam_offline.errors import FilterError
-from stsoslam_offline.filters.association import IGNORE, NEW, associate_unknown, known_slots
+from stsoslam_offline.filters.association import NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
 from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments,
                                                    factor_cov, noise_points, other_columns,
