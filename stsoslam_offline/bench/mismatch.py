@@ -18,9 +18,7 @@ stays inside it about 95 % of the time.
 """
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
 

@@ -86,6 +86,8 @@ def test_quick_mismatch_and_speed_benches(tmp_path):
                              algorithms=('fastslam2', 'stsoslam'))
     header, rows = _read(tmp_path / 'mm' / 'mismatch_rmse.csv')
     assert header[0] == 'scenario' and header[1:] == RMSE_COLUMNS
+    assert set(res['claims']) == {'noise_x2_stsoslam_best', 'wheel_slip_stsoslam_best', 'outliers_stsoslam_best'}
+    assert all(v == 'not shown' for v in res['claims'].values())     # identical estimators cannot differ
     rm = {(r['scenario'], r['algorithm']): float(r['rmse_mean_m']) for r in rows}
     # dead reckoning is hurt by doubled control noise and by slip, not by observation outliers
     assert rm[('noise_x2', 'stsoslam')] > rm[('matched', 'stsoslam')]
