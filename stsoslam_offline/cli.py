@@ -177,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_input_options(p)
 
     p = sub.add_parser('simulate', help='simulated survey logs (all four formats) with plan and ground truth')
-    p.add_argument('--world', choices=['corridor', 'mine', 'office', 'webmap'], required=True)
+    p.add_argument('--world', choices=['corridor', 'mine', 'office'], required=True)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('-o', '--out', type=Path, required=True)
     p.add_argument('--duration', type=float, default=None, help='seconds of driving (default: the whole path)')
@@ -418,12 +418,8 @@ def cmd_convert(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    if args.world == 'webmap':
-        from stsoslam_offline.simulation.acfr import write_webmap_run
-        res = write_webmap_run(args.out, seed=args.seed)
-    else:
-        from stsoslam_offline.simulation.floorplan_world import simulate_world
-        res = simulate_world(args.world, args.seed, args.out, duration_s=args.duration)
+    from stsoslam_offline.simulation.floorplan_world import simulate_world
+    res = simulate_world(args.world, args.seed, args.out, duration_s=args.duration)
     print(f'simulated {args.world} (seed {args.seed}) -> {args.out}/')
     for k, v in (res or {}).items():
         if isinstance(v, (str, int, float, Path)):
