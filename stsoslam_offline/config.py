@@ -91,9 +91,9 @@ class FrontendConfig:
     loop_inlier_m: float = 0.1                 # inlier: rho residual ...
     loop_inlier_deg: float = 3.0               # ... and direction difference
     loop_extent_gap_m: float = 0.5             # corrected segment must overlap the landmark extent
-    loop_min_inliers: int = 3                  # observed lines matching at the correction
-    loop_margin: int = 2                       # inliers needed over the runner-up and no correction
-    loop_min_inlier_fraction: float = 0.0      # ... and this share of the lines with candidates
+    loop_min_inliers: int = 4                  # observed lines matching at the correction
+    loop_margin: int = 3                       # inliers needed over the runner-up and no correction
+    loop_min_inlier_fraction: float = 0.7      # ... and this share of the lines with candidates
     loop_min_spread: float = 0.25              # least eigenvalue of sum n n^T of inlier normals
     loop_max_hypotheses: int = 400             # two-pair hypotheses per particle (random draw above)
     loop_min_correction_m: float = 0.05        # smaller corrections are left to the filter ...

@@ -58,6 +58,11 @@ KW = dict(window_m=3.0, window_rad=math.radians(15), inlier_m=0.1, inlier_rad=ma
           min_correction_m=0.05, min_correction_rad=math.radians(0.5))
 
 
+# the small test room has a 6-vs-4-inlier runner-up; the run defaults (4 inliers, margin 3) are
+# tuned for Intel's scans, so the hook tests use the looser acceptance
+LOOSE = dict(loop_min_inliers=3, loop_margin=2, loop_min_inlier_fraction=0.0)
+
+
 def _offset_pose(true, d):
     """Predicted pose = true pose moved by (dx, dy) and turned by dθ about its position."""
     return np.array([true[0] + d[0], true[1] + d[1], geometry.wrap_angle(true[2] + d[2])])
@@ -163,7 +168,7 @@ def test_loop_closer_moves_only_drifted_particles(rng):
     poses = np.stack((drift, prev_true, drift))
     state = _state(poses, means, extents)
     z, ends = _observe(true, ROOM)
-    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0, **LOOSE)
     closer = LoopCloser(cfg)
     out = closer.correct(None, state, u, _obs(100.0, z, ends), rng)
     pred = geometry.compose(out.poses, u[None])
@@ -182,7 +187,7 @@ def test_recently_seen_landmarks_are_not_loop_candidates(rng):
     drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
     state = _state(drift[None], means, extents)
     z, ends = _observe(true, ROOM)
-    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0, **LOOSE)
     closer = LoopCloser(cfg)
     closer.correct(None, state, u, LandmarkObservations.empty(100.0), rng)   # first call at t=100
     seen_state = dataclasses.replace(state, landmarks=dataclasses.replace(
@@ -222,7 +227,7 @@ def test_bookkeeping_follows_particles_through_resampling(rng):
     state = _state(np.stack((drift, drift)), means, extents)
     state.landmarks.seen[0] = np.arange(10, 10 + means.shape[0])    # particles tell apart
     z, ends = _observe(true, ROOM)
-    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0, **LOOSE)
     closer = LoopCloser(cfg)
     closer.correct(None, state, np.zeros(3), LandmarkObservations.empty(90.0), rng)
     lm = state.landmarks
@@ -233,3 +238,18 @@ def test_bookkeeping_follows_particles_through_resampling(rng):
                          _obs(100.0, z, ends), rng)
     assert np.array_equal(out.poses[0], drift)                      # its landmarks are recent
     assert np.allclose(out.poses[1, :2], true[:2], atol=1e-6)       # old ones: loop closed
+
+
+def test_inlier_fraction_counts_lines_with_candidates(rng):
+    """A spurious line near a mapped wall direction lowers the inlier share (6 of 7)."""
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    z, ends = _observe(true, ROOM)
+    zs, es = _observe(true, [((0, 1.0), (8, 1.0))])        # no such wall in the map
+    z, ends = np.vstack((z, zs)), np.concatenate((ends, es))
+    pred = _offset_pose(true, (0.8, -0.5, math.radians(6)))
+    ok = register_lines(pred, z, ends, means, extents, rng=rng, **dict(KW, min_inlier_fraction=0.8))
+    assert ok.accepted and ok.inliers == 6
+    strict = register_lines(pred, z, ends, means, extents, rng=rng,
+                            **dict(KW, min_inlier_fraction=0.9))
+    assert not strict.accepted and strict.reason == 'too few inliers'
