@@ -70,9 +70,14 @@ def _fake_run_map(log_path, out, cfg, *, force=False, progress=None, should_stop
 
 
 def fake_task(spec: dict) -> dict:
-    """The real map_task with run_map faked (patched in this worker process only)."""
+    """The real map_task with run_map faked for this call only (Dask workers live on across
+    tests: a lasting patch would fake the real-log runs that follow)."""
+    real = mapjob.run_map
     mapjob.run_map = _fake_run_map
-    return batch.map_task(spec)
+    try:
+        return batch.map_task(spec)
+    finally:
+        mapjob.run_map = real
 
 
 def dying_task(spec: dict) -> dict:
