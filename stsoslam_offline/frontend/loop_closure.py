@@ -13,23 +13,27 @@ predicted pose that makes the observed lines coincide with them:
 1. candidate pairs (observation i, old landmark j): line directions within ±``loop_window_deg``
    (lines are undirected; the landmark's (ρ, α) is flipped to (−ρ, α + π) when that faces the
    observation) and the needed normal shift within ±``loop_window_m``;
-2. hypotheses from two pairs with non-parallel walls (RANSAC-like, all combinations up to a cap):
-   δθ is the mean of their direction differences, (δx, δy) solves the two ρ equations
+2. rotation by voting: direction differences binned at ``loop_inlier_deg``, one vote per
+   observation and bin; the pairs of the two strongest modes go on;
+   hypotheses from two pairs with non-parallel walls (RANSAC-like: all combinations when few, a
+   random draw of ``loop_max_hypotheses`` otherwise): δθ is the mean of their direction
+   differences, (δx, δy) solves the two ρ equations
    ``cos α_j δx + sin α_j δy = ρ_j − ρ'_i − x cos α_j − y sin α_j`` (the Hessian line model
    ``h`` of ALGORITHM §1 read backwards, linear in the translation once α is fixed);
 3. each hypothesis is scored by the number of observations with an inlier pair (direction within
-   ``loop_inlier_deg``, ρ residual within ``loop_inlier_m``, the corrected segment overlapping
-   the landmark's known extent within ``loop_extent_gap_m`` — so a collinear wall of another room
-   does not count);
+   ``loop_inlier_deg``, ρ residual within ``loop_inlier_m``); the best dozen by that score are
+   rescored with the corrected segment required to overlap the landmark's known extent within
+   ``loop_extent_gap_m`` — so a collinear wall of another room does not count;
 4. the best hypothesis is refined by least squares over its inliers and accepted only with at
-   least ``loop_min_inliers`` observations whose walls span two directions, a margin of
+   least ``loop_min_inliers`` observations (and ``loop_min_inlier_fraction`` of those with any
+   candidate pair) whose walls span two directions, a margin of
    ``loop_margin`` inliers over the best *different* hypothesis (ambiguous registrations, e.g. a
    corridor seen only along its walls, are rejected) and over the uncorrected pose.
 
 The correction is a world-frame rigid motion T applied on the left of the particle's pose (and of
 ``base_poses`` when the sigma-point filters defer their prediction, ``state.pending``), so the
 deferred composition stays consistent; the pose square-root factor / covariance is rotated by δθ.
-Only the particles whose registration succeeds move; their weights then come from the filter's
+Measured on Intel: benchmarks/intel/SECTION.md. Only the particles whose registration succeeds move; their weights then come from the filter's
 normal observation likelihood in the step that follows (the correction is part of the proposal).
 
 Bookkeeping of "last associated" per (particle, slot) is kept here: the filter increments
@@ -41,7 +45,6 @@ associated or new slot), and slots whose count rose are stamped with the previou
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 
 import numpy as np
