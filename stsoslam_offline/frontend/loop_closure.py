@@ -358,8 +358,7 @@ class LoopCloser:
         cfg = self.cfg
         last = self._update_bookkeeping(state)
         self._calls += 1
-        prev_stamp, self._stamp = self._stamp, obs.stamp
-        del prev_stamp
+        self._stamp = obs.stamp                  # slots associated in the coming step get it
         lines = np.flatnonzero(obs.kind == int(LandmarkKind.LINE))
         if lines.size < cfg.loop_min_inliers or (self._calls - 1) % cfg.loop_check_every != 0:
             return state
