@@ -211,6 +211,9 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         'resamples': int(sum(p is not None for p in upd_parents)),
         'degenerate_updates': int(sum(degenerate_flags)),
     }
+    if closer is not None:
+        counts['loop_checks'] = int(getattr(closer, 'checks', 0))
+        counts['loop_corrections'] = int(getattr(closer, 'corrections', 0))
     return SlamResult(
         trajectory=Trajectory(stamps, mean_traj),
         best_trajectory=Trajectory(stamps, best_traj),
