@@ -54,7 +54,7 @@ class FrontendConfig:
     corner_max_gap_m: float = 0.3              # segment endpoints must meet within this distance
     min_update_distance_m: float = 0.2         # GMapping-style linear update threshold
     min_update_angle_deg: float = 10.0         # ... and angular
-    odometry: str = 'raw'                      # 'raw' | 'icp'
+    odometry: str = 'icp'                      # 'raw' | 'icp' (scan-matched; see benchmarks/intel)
     # Observation noise floors added to the fitted covariances in extract_observations:
     # the closed-form (rho, alpha) covariance only knows range noise, not walls that are not
     # quite straight, so a 100-point fit would claim mm accuracy. Set 0 to use the fits as is.

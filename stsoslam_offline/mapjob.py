@@ -100,7 +100,7 @@ def is_complete(out: Path) -> bool:
     return (Path(out) / COMPLETE_MARKER).is_file() and not (Path(out) / PARTIAL_MARKER).exists()
 
 
-def _pairs(log_path: Path, cfg: SlamConfig, meta_out: dict | None = None):
+def paired_scans(log_path: Path, cfg: SlamConfig, meta_out: dict | None = None):
     """Open the log and yield (scan, odometry pose) pairs; fills ``meta_out['metadata']`` at the end."""
     import formats
     from stsoslam_offline.sync import pair_scans_with_odometry
@@ -197,7 +197,7 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
 
     meta: dict = {}
     t0 = time.perf_counter()
-    result = run_slam(_pairs(log_path, cfg, meta), cfg, progress=progress, should_stop=should_stop)
+    result = run_slam(paired_scans(log_path, cfg, meta), cfg, progress=progress, should_stop=should_stop)
     timings['slam_s'] = time.perf_counter() - t0
     timings.update({f'slam.{k}': v for k, v in result.timings_s.items()})
 
@@ -258,7 +258,7 @@ def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
 
     builder = OccupancyBuilder(cfg.map)
     cloud = PointCloudAccumulator(cfg.map.cloud_max_points)
-    for i, (scan, _pose) in enumerate(_pairs(log_path, cfg)):
+    for i, (scan, _pose) in enumerate(paired_scans(log_path, cfg)):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while rendering the map')
         if i >= len(poses):

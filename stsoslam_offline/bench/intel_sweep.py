@@ -39,7 +39,7 @@ def run_spec(spec: str, log: Path, relations: Path, progress=None, loop_log: Pat
     """
     from stsoslam_offline.config import load_config
     from stsoslam_offline.evaluation.relations import evaluate_relations
-    from stsoslam_offline.mapjob import _pairs
+    from stsoslam_offline.mapjob import paired_scans
     from stsoslam_offline.pipeline import run_slam
 
     from stsoslam_offline.frontend import loop_closure
@@ -58,7 +58,7 @@ def run_spec(spec: str, log: Path, relations: Path, progress=None, loop_log: Pat
     t = time.perf_counter()
     pc = time.process_time()
     try:
-        res = run_slam(_pairs(log, cfg), cfg, progress=progress)
+        res = run_slam(paired_scans(log, cfg), cfg, progress=progress)
     finally:
         loop_closure.LoopCloser.__init__ = orig_init
     row = {'spec': spec, 'wall_s': round(time.perf_counter() - t, 1),

@@ -205,9 +205,9 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
                     n_odom += 1
         info.update(scans=n_scans, odometry=n_odom)
     elif stage == 'slam':
-        from stsoslam_offline.mapjob import _pairs
+        from stsoslam_offline.mapjob import paired_scans
         from stsoslam_offline.pipeline import run_slam
-        res = run_slam(_pairs(log, cfg), cfg)
+        res = run_slam(paired_scans(log, cfg), cfg)
         info.update(scans=int(res.counts.get('scans', 0)), updates=int(res.counts.get('updates', 0)))
     elif stage == 'map':
         from stsoslam_offline.mapjob import run_map
@@ -313,7 +313,7 @@ def _trim_profile(text: str) -> str:
 # nested or recursive calls are not counted twice. Parts nest where the code does: the
 # filter step contains association; reading is the log pass of both SLAM and rendering.
 PROFILE_GROUPS = (
-    ('reading (log → paired scans, both passes)', 'mapjob.py', ('_pairs',)),
+    ('reading (log → paired scans, both passes)', 'mapjob.py', ('paired_scans',)),
     ('extraction (lines, corners)', 'frontend/extract.py', ('extract_observations',)),
     ('filter step (incl. association)', 'filters/', ('step',)),
     ('association', 'filters/association.py', ('associate_unknown', 'associate_known')),
