@@ -108,7 +108,7 @@ def test_profile_groups_count_entry_edges_only():
     step = ('/x/stsoslam_offline/filters/framework.py', 1, 'step')
     inner = ('/x/stsoslam_offline/filters/stsoslam.py', 1, 'step')      # nested step: not twice
     assoc = ('/x/stsoslam_offline/filters/association.py', 1, 'associate_unknown')
-    pairs = ('/x/stsoslam_offline/mapjob.py', 2, '_pairs')
+    pairs = ('/x/stsoslam_offline/mapjob.py', 2, 'paired_scans')
     stats = {
         run: (1, 1, 0.1, 10.0, {}),
         slam: (1, 1, 0.1, 8.0, {run: (1, 1, 0.1, 8.0)}),
