@@ -21,10 +21,10 @@ import numpy as np
 from stsoslam_offline.types import OdometryPose, Scan
 
 from .base import LogMetadata, Record
-from .common import DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered_batches
+from .common import DEFAULT_REORDER_WINDOW_S, AtomicTarget
 from .errors import FormatError
 from .ros_batch import BATCH, convert_batch
-from .ros_convert import RosConverter
+from .ros_convert import RosConverter, RosReaderBase
 from .ros_messages import make_decoder
 from .rosbag_log import RosMessageFactory, _ns
 from .topics import TopicChoice, choose_topics, normalise_type
@@ -36,7 +36,7 @@ def _err(path, what: str, err: Exception) -> FormatError:
     return FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path))
 
 
-class McapReader(ReaderBase):
+class McapReader(RosReaderBase):
     """Streaming MCAP reader. Options as ``RosbagReader`` (scan_topic, odom_topic, lenient, ...)."""
 
     format_name = 'mcap'
@@ -176,18 +176,6 @@ class McapReader(ReaderBase):
                 return
             last = item
             yield item
-
-    def records(self) -> Iterator[Record]:
-        """Scans and odometry in header-stamp order."""
-        if not self._open:
-            raise FormatError(f'{self.path}: reader is not open (use it as a context manager)',
-                              path=str(self.path))
-        self._new_skips()
-        self._conv = RosConverter(str(self.path), self.skips, odom_frame=self.odom_frame,
-                                  base_frame=self.base_frame)
-        orderer = TimeOrderer(self.reorder_window_s, self.skips)
-        yield from ordered_batches(self._raw_records(), orderer)
-        self.reordered = orderer.reordered
 
     def metadata(self) -> LogMetadata:
         meta = self._base_metadata()

@@ -19,7 +19,9 @@ import numpy as np
 from stsoslam_offline.geometry import compose
 from stsoslam_offline.types import OdometryPose, Scan, SourceRef
 
-from .common import SkipLog, check_scan_values, make_odometry, make_scan, source_at_message
+from .base import Record
+from .common import (ReaderBase, SkipLog, TimeOrderer, check_scan_values, make_odometry, make_scan,
+                     ordered_batches, source_at_message)
 from .errors import FormatError
 from .ros_messages import PoseFields, ScanFields
 
@@ -159,3 +161,20 @@ class _Prefixed:
         head, _, tail = str(err).partition(': ')
         msg = f'{where} (t={self.stamp:.3f} s): LaserScan {str(err)[len(where) + 2:]}'
         self.skips.bad(FormatError(msg, path=err.path), where)
+
+
+class RosReaderBase(ReaderBase):
+    """What the ROS 1/2 bag and MCAP readers share: batches of decoded records from
+    ``_raw_records()``, converted once (``RosConverter``) and released in stamp order."""
+
+    def records(self) -> Iterator[Record]:
+        """Scans and odometry in header-stamp order."""
+        if not self._open:
+            raise FormatError(f'{self.path}: reader is not open (use it as a context manager)',
+                              path=str(self.path))
+        self._new_skips()
+        self._conv = RosConverter(str(self.path), self.skips, odom_frame=self.odom_frame,
+                                  base_frame=self.base_frame)
+        orderer = TimeOrderer(self.reorder_window_s, self.skips)
+        yield from ordered_batches(self._raw_records(), orderer)
+        self.reordered = orderer.reordered

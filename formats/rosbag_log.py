@@ -23,11 +23,11 @@ from stsoslam_offline.geometry import yaw_to_quaternion
 from stsoslam_offline.types import OdometryPose, Scan
 
 from .base import LogMetadata, Record
-from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget, ReaderBase, TimeOrderer, ordered_batches,
+from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget,
                      path_size)
 from .errors import FormatError
 from .ros_batch import BATCH, convert_batch
-from .ros_convert import RosConverter
+from .ros_convert import RosConverter, RosReaderBase
 from .ros_messages import make_decoder
 from .topics import TopicChoice, choose_topics, normalise_type
 
@@ -36,7 +36,7 @@ def _err(path, what: str, err: Exception) -> FormatError:
     return FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path))
 
 
-class RosbagReader(ReaderBase):
+class RosbagReader(RosReaderBase):
     """A ROS 1 ``.bag`` file or a ROS 2 bag folder (``metadata.yaml``; a ``.db3``/``.mcap`` file
     inside one names its folder).
 
@@ -170,18 +170,6 @@ class RosbagReader(ReaderBase):
                 yield convert_batch(conv, buf, decoders, index, self.skips, path)
                 buf = []
         yield convert_batch(conv, buf, decoders, index, self.skips, path)
-
-    def records(self) -> Iterator[Record]:
-        """Scans and odometry in header-stamp order."""
-        if not self._open:
-            raise FormatError(f'{self.path}: reader is not open (use it as a context manager)',
-                              path=str(self.path))
-        self._new_skips()
-        self._conv = RosConverter(str(self.path), self.skips, odom_frame=self.odom_frame,
-                                  base_frame=self.base_frame)
-        orderer = TimeOrderer(self.reorder_window_s, self.skips)
-        yield from ordered_batches(self._raw_records(), orderer)
-        self.reordered = orderer.reordered
 
     # -- metadata ---------------------------------------------------------------------------
     def file_order_stats(self) -> tuple[int, int]:
