@@ -82,7 +82,7 @@ class FrontendConfig:
     icp_max_correction_deg: float = 20.0       # ... or turning it more than this: rejected
     icp_degenerate_sigma_m: float = 0.05       # directions the scan fixes worse than this keep odometry
     # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
-    loop_closure: bool = True                 # per-particle line registration to old landmarks (benchmarks/intel)
+    loop_closure: bool = False                # off: false corrections in repetitive worlds (benchmarks/intel_acceptance)
     loop_check_every: int = 1                  # try every N-th filter update
     loop_min_seen: int = 5                     # "old" landmark: associated at least this often ...
     loop_min_age_s: float = 30.0               # ... and last associated at least this long ago

@@ -1,6 +1,6 @@
 """The Intel Research Lab log end to end, scored by the SLAM benchmark's relations (issue 4).
 
-Runs the default pipeline (STSOSLAM, ICP odometry, loop closure) on the whole ROS 1 bag and
+Runs the default pipeline (STSOSLAM, ICP odometry) with loop closure switched on on the whole ROS 1 bag and
 checks the relations error of the best particle's path against a bound a little looser than
 the benchmarked figure (benchmarks/intel: 0.154 m seed 0, 0.180 m seed 1), with every one
 of the 2,984 relations matched to a scan stamp.
@@ -20,7 +20,7 @@ from stsoslam_offline.pipeline import run_slam
 def test_intel_relations_within_bound(shared_data):
     log = shared_data / 'intel-lab' / 'intel.orig.bag'
     rel = shared_data / 'intel-lab' / 'intel.relations'
-    cfg = load_config()
+    cfg = load_config(overrides=['frontend.loop_closure=true'])
     res = run_slam(paired_scans(log, cfg), cfg)
     assert res.counts['scans'] == 13631
     score = evaluate_relations(res.best_trajectory, rel)
