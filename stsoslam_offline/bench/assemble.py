@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 ORDER = ('intel_acceptance', 'intel', 'reading', 'speed', 'filters', 'paper', 'mismatch', 'frontend', 'mapping',
-         'floorplan', 'longlog')
+         'floorplan', 'floorplan_raw_odometry', 'longlog')
 
 
 def assemble(root: Path) -> str:
