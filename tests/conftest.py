@@ -15,6 +15,27 @@ def shared_data_path() -> Path | None:
     return SHARED_DATA if SHARED_DATA.is_dir() else None
 
 
+def short_sample_copy(dst_dir: Path, scans: int = 60) -> Path:
+    """The first ``scans`` scans of the smallest CARMEN sample log, written to ``dst_dir``
+    (a valid log: CARMEN is line-oriented); keeps each run to a second or two."""
+    samples = REPO_ROOT / 'sample_logs'
+    logs = sorted(samples.glob('*.clf'), key=lambda p: p.stat().st_size) if samples.is_dir() else []
+    if not logs:
+        pytest.skip(f'no CARMEN sample log in {samples} yet')
+    out, n = [], 0
+    with open(logs[0], encoding='utf-8') as fh:
+        for line in fh:
+            if line.startswith(('ROBOTLASER1', 'FLASER')):
+                n += 1
+                if n > scans:
+                    break
+            out.append(line)
+    dst_dir.mkdir(parents=True, exist_ok=True)
+    dst = dst_dir / logs[0].name
+    dst.write_text(''.join(out), encoding='utf-8')
+    return dst
+
+
 @pytest.fixture(scope='session')
 def shared_data() -> Path:
     """The real public logs (../shared/data); skips with a reason when absent."""

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import short_sample_copy
 
 from stsoslam_offline import batch, mapjob
 from stsoslam_offline.batch_inputs import collect_items, read_manifest, relations_for, run_name_for
@@ -432,28 +433,8 @@ def test_dask_stop_request_reaches_running_tasks(tmp_path, dask_client):
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _short_sample(dst_dir: Path, scans: int = 60) -> Path:
-    """The first ``scans`` scans of the smallest CARMEN sample log, as a log in ``dst_dir``."""
-    d = REPO / 'sample_logs'
-    logs = sorted(d.glob('*.clf'), key=lambda p: p.stat().st_size) if d.is_dir() else []
-    if not logs:
-        pytest.skip(f'no CARMEN sample log in {d} yet')
-    out, n = [], 0
-    with open(logs[0], encoding='utf-8') as fh:
-        for line in fh:
-            if line.startswith(('ROBOTLASER1', 'FLASER')):
-                n += 1
-                if n > scans:
-                    break
-            out.append(line)
-    dst_dir.mkdir(parents=True, exist_ok=True)
-    dst = dst_dir / logs[0].name
-    dst.write_text(''.join(out), encoding='utf-8')
-    return dst
-
-
 def test_real_log_local_dask_and_direct_runs_are_byte_identical(tmp_path, dask_client):
-    log = _short_sample(tmp_path / 'in')
+    log = short_sample_copy(tmp_path / 'in')
     cfg = SlamConfig()
     res_l = batch.run_batch([log], tmp_path / 'local', cfg, jobs=1)
     res_d = batch.run_batch([log], tmp_path / 'dask', cfg, dask_client=dask_client)
@@ -479,7 +460,7 @@ def test_real_log_local_dask_and_direct_runs_are_byte_identical(tmp_path, dask_c
 
 def test_cli_batch_exit_code_and_index_with_one_bad_log(tmp_path, capsys):
     from stsoslam_offline import cli
-    good = _short_sample(tmp_path / 'in')
+    good = short_sample_copy(tmp_path / 'in')
     src = good
     bad = tmp_path / 'in' / 'broken.clf'
     bad.write_text('FLASER 180 1.0 2.0\nODOM x y\n')

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import short_sample_copy
 
 from stsoslam_offline import cli, mapjob
 from stsoslam_offline.batch_inputs import run_name_for
@@ -30,25 +31,6 @@ SAMPLES = REPO / 'sample_logs'
 # SIGTERM → exit: the run polls once per scan; the interpreter then unwinds and exits.
 # The issue asks for "within a second"; 1.5 s leaves room for a loaded 2-core CI machine.
 STOP_BUDGET_S = 1.5
-
-
-def short_sample_copy(dst_dir: Path, scans: int = 60) -> Path:
-    """The first ``scans`` scans of the smallest CARMEN sample log, written to ``dst_dir``
-    (a valid log: CARMEN is line-oriented); keeps each run to a second or two."""
-    logs = sorted(SAMPLES.glob('*.clf'), key=lambda p: p.stat().st_size) if SAMPLES.is_dir() else []
-    if not logs:
-        pytest.skip(f'no CARMEN sample log in {SAMPLES} yet')
-    out, n = [], 0
-    with open(logs[0], encoding='utf-8') as fh:
-        for line in fh:
-            if line.startswith(('ROBOTLASER1', 'FLASER')):
-                n += 1
-                if n > scans:
-                    break
-            out.append(line)
-    dst = dst_dir / logs[0].name
-    dst.write_text(''.join(out), encoding='utf-8')
-    return dst
 
 
 def _sha(p: Path) -> str:
