@@ -61,6 +61,7 @@ DEFAULT_RANGE_MAX_M = 80.0
 DEFAULT_RANGE_MIN_M = 0.1
 _TWO_PI = 2.0 * math.pi
 NL = b'\n'
+BAD_LINE = '\x00 not ASCII text'    # placeholder of a line that is not ASCII text (formats.carmen._blocks)
 _FRONT = {'FLASER', 'ROBOTLASER1'}
 _REAR = {'RLASER', 'ROBOTLASER2'}
 
@@ -171,50 +172,71 @@ class CarmenReader(ReaderBase):
         skips = self.skips
         line_no = 0
         geo_cache = self._geo_cache
-        for line_no, line in self._lines():
-            tokens = line.split()
-            if not tokens:
-                continue
-            kw = tokens[0]
-            try:
-                if kw == 'ODOM':
-                    if want_odom:
-                        # fast path for the commonest line (CARMEN text >= 20 MB/s)
-                        if len(tokens) == 10:
-                            try:
-                                x, y, th = float(tokens[1]), float(tokens[2]), float(tokens[3])
-                                st, lg = float(tokens[7]), float(tokens[9])
-                            except ValueError:
-                                x = math.nan
-                            if (x - x == 0.0 and y - y == 0.0 and th - th == 0.0 and st - st == 0.0
-                                    and lg - lg == 0.0):
-                                yield make_odometry(st, np.array((x, y, (th + math.pi) % _TWO_PI - math.pi)),
-                                                    source_at_line(spath, line_no), lg)
-                                continue
+        ignored = self.ignored
+        for first, lines, bad in self._blocks():
+            for line_no, line in enumerate(lines, start=first + 1):
+                if line.startswith('ODOM '):
+                    # fast path for the commonest line (CARMEN text >= 20 MB/s)
+                    if not want_odom:
+                        continue
+                    tokens = line.split()
+                    if len(tokens) == 10:
+                        try:
+                            x, y, th = float(tokens[1]), float(tokens[2]), float(tokens[3])
+                            st, lg = float(tokens[7]), float(tokens[9])
+                        except ValueError:
+                            x = math.nan
+                        if (x - x == 0.0 and y - y == 0.0 and th - th == 0.0 and st - st == 0.0
+                                and lg - lg == 0.0):
+                            yield make_odometry(st, np.array((x, y, (th + math.pi) % _TWO_PI - math.pi)),
+                                                source_at_line(spath, line_no), lg)
+                            continue
+                    try:
                         yield self._odom(tokens, spath, line_no)
-                elif kw in kinds:
-                    yield from self._laser(kw, tokens, spath, line_no, want_laser_odom)
-                elif kw[0] == '#':
+                    except FormatError as err:
+                        skips.bad(err, f'{path}:{line_no}')
                     continue
-                elif kw == 'PARAM':
-                    if len(tokens) < 3:
-                        raise FormatError(f'{path}:{line_no}: PARAM needs a name and a value, '
-                                          f'got {len(tokens) - 1} field(s)', path=spath, line=line_no)
-                    self.params[tokens[1]] = tokens[2]
-                    geo_cache.clear()
-                elif _is_name(kw) and kw.upper() == kw:
-                    self.ignored[kw] = self.ignored.get(kw, 0) + 1
-                else:
-                    shown = kw if len(kw) <= 20 else kw[:20] + '...'
-                    raise FormatError(f'{path}:{line_no}: not a CARMEN record (starts with {shown!r})',
-                                      path=spath, line=line_no)
-            except FormatError as err:
-                skips.bad(err, f'{path}:{line_no}')
+                head = line.split(None, 1)
+                if not head:
+                    continue
+                kw = head[0]
+                if line is BAD_LINE:
+                    skips.bad(bad[line_no], f'{path}:{line_no}')
+                    continue
+                if kw in ignored:               # NEFF, TRUEPOS, SYNC, ...: counted, not split further
+                    ignored[kw] += 1
+                    continue
+                if kw[0] == '#':
+                    continue
+                tokens = line.split()
+                try:
+                    if kw == 'ODOM':
+                        if want_odom:
+                            yield self._odom(tokens, spath, line_no)
+                    elif kw in kinds:
+                        yield from self._laser(kw, tokens, spath, line_no, want_laser_odom)
+                    elif kw == 'PARAM':
+                        if len(tokens) < 3:
+                            raise FormatError(f'{path}:{line_no}: PARAM needs a name and a value, '
+                                              f'got {len(tokens) - 1} field(s)', path=spath, line=line_no)
+                        self.params[tokens[1]] = tokens[2]
+                        geo_cache.clear()
+                    elif _is_name(kw) and kw.upper() == kw:
+                        ignored[kw] = 1
+                    else:
+                        shown = kw if len(kw) <= 20 else kw[:20] + '...'
+                        raise FormatError(f'{path}:{line_no}: not a CARMEN record (starts with {shown!r})',
+                                          path=spath, line=line_no)
+                except FormatError as err:
+                    skips.bad(err, f'{path}:{line_no}')
         self.lines_read = line_no
 
-    def _lines(self) -> Iterator[tuple[int, str]]:
-        """(line number, text) pairs, read in 1 MiB blocks (flat memory, no per-line I/O calls)."""
-        path, spath, skips = self.path, str(self.path), self.skips
+    def _blocks(self) -> Iterator[tuple[int, list[str], dict]]:
+        """(number of the block's first line - 1, its lines, bad lines) per 1 MiB block of the file
+        (flat memory, no per-line I/O calls or generator steps). A line that is not ASCII text comes
+        as ``BAD_LINE`` with its FormatError in the dict under its line number, so that errors are
+        still met in line order."""
+        path, spath = self.path, str(self.path)
         try:
             f = _open_binary(path)
         except OSError as err:
@@ -247,22 +269,30 @@ class CarmenReader(ReaderBase):
                     lines = text.splitlines()
                 except UnicodeDecodeError:
                     lines = None
-                if lines is not None and len(lines) == data.count(NL) + (not data.endswith(NL)):
-                    for line in lines:
-                        line_no += 1
-                        yield line_no, line
-                else:           # non-ASCII bytes or stray CR/FF separators: line by line
+                bad: dict = {}
+                if lines is None or len(lines) != data.count(NL) + (not data.endswith(NL)):
+                    # non-ASCII bytes or stray CR/FF separators: line by line
                     body = data[:-1] if data.endswith(NL) else data
-                    for raw in body.split(NL):
-                        line_no += 1
+                    lines = []
+                    for k, raw in enumerate(body.split(NL), start=line_no + 1):
                         try:
-                            yield line_no, raw.decode('ascii')
+                            lines.append(raw.decode('ascii'))
                         except UnicodeDecodeError as err:
-                            e = FormatError(f'{path}:{line_no}: not CARMEN text (non-ASCII byte at '
-                                            f'column {err.start + 1})', path=spath, line=line_no)
-                            skips.bad(e, f'{path}:{line_no}')
+                            lines.append(BAD_LINE)
+                            bad[k] = FormatError(f'{path}:{k}: not CARMEN text (non-ASCII byte at '
+                                                 f'column {err.start + 1})', path=spath, line=k)
+                yield line_no, lines, bad
+                line_no += len(lines)
                 if not block:
                     break
+
+    def _lines(self) -> Iterator[tuple[int, str]]:
+        """(line number, text) pairs (``BAD_LINE`` for a non-ASCII line, recorded as skipped)."""
+        for first, lines, bad in self._blocks():
+            for line_no, line in enumerate(lines, start=first + 1):
+                if line is BAD_LINE:
+                    self.skips.bad(bad[line_no], f'{self.path}:{line_no}')
+                yield line_no, line
 
     @staticmethod
     def _floats(tokens: list[str], spath: str, line_no: int, kw: str) -> np.ndarray:
@@ -328,14 +358,20 @@ class CarmenReader(ReaderBase):
             if len(tokens) != expected:
                 raise FormatError(f'{spath}:{line_no}: {kw} with {n} readings and {nr} remissions needs '
                                   f'{expected} fields, got {len(tokens)}', path=spath, line=line_no)
-            head = self._floats(tokens[2:7], spath, line_no, kw)        # start fov res max_range accuracy
-            vals = self._floats(tokens[9:9 + n] + tokens[10 + n:10 + n + nr]
-                                + tokens[10 + n + nr:10 + n + nr + 11]
-                                + tokens[10 + n + nr + 11:10 + n + nr + 12]
-                                + tokens[10 + n + nr + 13:10 + n + nr + 14], spath, line_no, kw)
-            if not np.isfinite(head).all() or not np.isfinite(vals[n:]).all():
-                raise FormatError(f'{spath}:{line_no}: {kw} has a non-finite number', path=spath, line=line_no)
-            amin, fov, inc, rmax = float(head[0]), float(head[1]), float(head[2]), float(head[3])
+            # one parse of every numeric field: the host becomes a copy of the IPC stamp and the
+            # two fields that were never numbers by contract (laser type, remission mode) zeros
+            q = 10 + n + nr                       # first field after the remissions: laser x
+            tokens[q + 12] = tokens[q + 11]
+            tokens[1] = tokens[7] = '0'
+            v = self._floats(tokens[1:], spath, line_no, kw)     # v[i - 1] is field i
+            total = v.sum()
+            finite = total - total == 0.0
+            if not finite:
+                rest = v[9 + n:]
+                if not (np.isfinite(v[1:6]).all() and np.isfinite(rest).all()):
+                    raise FormatError(f'{spath}:{line_no}: {kw} has a non-finite number', path=spath,
+                                      line=line_no)
+            amin, fov, inc, rmax = float(v[1]), float(v[2]), float(v[3]), float(v[4])
             if not inc > 0:
                 raise FormatError(f'{spath}:{line_no}: {kw} angular resolution {inc} must be > 0',
                                   path=spath, line=line_no)
@@ -343,16 +379,19 @@ class CarmenReader(ReaderBase):
             if n > 1 and abs(n - want_n) > 1.01:
                 raise FormatError(f'{spath}:{line_no}: {kw} has {n} readings but fov {fov:.6g} rad at '
                                   f'{inc:.6g} rad steps implies {want_n:.1f}', path=spath, line=line_no)
-            ranges = vals[:n]
-            intens = vals[n:n + nr] if nr == n and nr > 0 else None
-            p = vals[n + nr:]
-            laser_pose, robot_pose = p[0:3], p[3:6]
-            stamp, logger = float(p[11]), float(p[12])
-            sensor = between(robot_pose, laser_pose)
-            odom = np.array([robot_pose[0], robot_pose[1], float(wrap_angle(robot_pose[2]))])
+            ranges = v[8:8 + n]
+            intens = v[9 + n:9 + n + nr] if nr == n and nr > 0 else None
+            lx, ly, lth, rx, ry, rth = v[q - 1:q + 5].tolist()
+            stamp, logger = float(v[q + 10]), float(v[q + 12])
+            # sensor = between(robot, laser), in scalars (geometry.between's formula)
+            c, s_ = math.cos(rth), math.sin(rth)
+            dx, dy = lx - rx, ly - ry
+            sensor = np.array((c * dx + s_ * dy, -s_ * dx + c * dy,
+                               (lth - rth + math.pi) % _TWO_PI - math.pi))
+            odom = np.array((rx, ry, (rth + math.pi) % _TWO_PI - math.pi))
             if not rmax > 0:
                 rmax = self.range_max
-            checked = False
+            checked = finite and n > 0 and ranges.min() >= 0.0
         src = source_at_line(spath, line_no)
         scan = make_scan(stamp, ranges, amin, inc, self.range_min, rmax, sensor, src, intens, logger,
                          'rear_laser' if rear else 'laser')
