@@ -29,10 +29,14 @@ from .errors import FormatError
 from .ros_batch import BATCH, convert_batch
 from .ros_convert import RosConverter, RosReaderBase
 from .ros_messages import make_decoder
+from .rosbag1_chunks import Ros1BagFile, is_ros1_bag
 from .topics import TopicChoice, choose_topics, normalise_type
 
 
 def _err(path, what: str, err: Exception) -> FormatError:
+    if isinstance(err, FormatError):     # ours (formats.rosbag1_chunks): already located
+        return FormatError(f'{path}: {what}: {str(err).removeprefix(f"{path}: ")}', path=str(path),
+                           offset=err.offset)
     return FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path))
 
 
@@ -75,12 +79,23 @@ class RosbagReader(RosReaderBase):
         if self.path.is_dir() and not (self.path / 'metadata.yaml').is_file():
             raise FormatError(f'{self.path}: a folder but not a ROS 2 bag (no metadata.yaml)',
                               path=str(self.path))
-        try:
-            reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-            reader.open()
-        except Exception as err:    # library boundary: ReaderError, OSError, struct errors, ...
-            size = path_size(self.path)
-            raise _err(self.path, f'cannot open the bag ({size} bytes; truncated or damaged?)', err) from err
+        if self.path.is_file() and is_ros1_bag(self.path):
+            # ROS 1: our streaming chunk reader (formats.rosbag1_chunks): flat memory, exact offsets
+            reader = Ros1BagFile(self.path)
+            try:
+                reader.open()
+            except FormatError as err:
+                size = path_size(self.path)
+                raise FormatError(f'{self.path}: cannot open the bag ({size} bytes; truncated or damaged?): '
+                                  f'{str(err).removeprefix(f"{self.path}: ")}', path=str(self.path),
+                                  offset=err.offset) from err
+        else:
+            try:
+                reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+                reader.open()
+            except Exception as err:    # library boundary: ReaderError, OSError, struct errors, ...
+                size = path_size(self.path)
+                raise _err(self.path, f'cannot open the bag ({size} bytes; truncated or damaged?)', err) from err
         self._reader = reader
         self.topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
         try:
@@ -180,6 +195,8 @@ class RosbagReader(RosReaderBase):
         r = self._reader
         if r is None or r.is2:
             return 0, 0
+        if isinstance(r, Ros1BagFile):
+            return r.file_order_stats({c.id for c in r.connections if c.topic == self.choice.scan})
         back = moved = 0
         for sub in getattr(r, 'readers', []):
             indexes = getattr(sub, 'indexes', None)

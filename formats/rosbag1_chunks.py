@@ -1,0 +1,430 @@
+"""A streaming ROS 1 bag (v2.0) container reader: chunk by chunk, in log-time order, flat memory.
+
+Why not ``rosbags.rosbag1.Reader`` alone: on ``open()`` it reads every chunk's index records into
+one ``IndexData`` tuple per message (the Intel bag repeated 10x: 141 MB just to open it, against
+38 MB for one copy), so memory grows with the log. This reader keeps what the bag's summary holds
+-- the connection records and one ``CHUNK_INFO`` per chunk (position, time span, message counts)
+-- and nothing per message:
+
+- ``messages(conn_ids)`` visits only the chunks that hold one of the wanted connections (the
+  counts in ``CHUNK_INFO``), decompresses each once (bz2 / lz4 / none; the decompressors rosbags
+  itself uses) and walks its records in file order. Messages come out in log-time order, exactly
+  as rosbags gives them: chunks are loaded in start-time order and a message is released only when
+  no unloaded chunk can start before it (ties broken by chunk position, then offset, rosbags'
+  order). Memory is bounded by the chunks whose time spans overlap.
+- Payloads are still deserialised by rosbags (``deserialize``, a typestore built from the bag's own
+  message definitions, as ``AnyReader`` builds it) where the fast layout decoders do not apply.
+- Every error names the exact byte offset: of the record in the file, or of the chunk in the file
+  plus the offset inside its decompressed data (the same as a file offset for uncompressed chunks).
+- ``file_order_stats`` reads the index records of the scan connection only when asked
+  (``metadata()``), into temporary arrays (16 bytes per scan), as the rosbags-based version did
+  from rosbags' index.
+
+Interface: the subset of ``rosbags.highlevel.AnyReader`` the bag reader uses (``connections``,
+``is2``, ``messages(connections=...)``, ``deserialize``, ``start_time``, ``end_time``, ``close``).
+"""
+from __future__ import annotations
+
+import bz2
+import heapq
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rosbags.typesys.msg import normalize_msgtype
+
+from .errors import FormatError
+
+MAGIC = b'#ROSBAG V2.0\n'
+OP_MSG, OP_BAG, OP_INDEX, OP_CHUNK, OP_CHUNK_INFO, OP_CONN = 2, 3, 4, 5, 6, 7
+_U32 = struct.Struct('<I')
+_U64 = struct.Struct('<Q')
+_TIME = struct.Struct('<II')
+
+
+@dataclass
+class BagConnection:
+    """A connection record (``rosbags`` ``Connection`` field names where they overlap)."""
+    id: int
+    topic: str
+    msgtype: str                  # ROS 2 style: sensor_msgs/msg/LaserScan
+    md5sum: str
+    msgdef_text: str
+    msgcount: int = 0
+    latching: int | None = None
+
+    @property
+    def digest(self) -> str:
+        return self.md5sum
+
+
+@dataclass
+class ChunkInfo:
+    pos: int                      # file offset of the CHUNK record
+    start_time: int               # ns, first message
+    end_time: int                 # ns, last message
+    counts: dict[int, int] = field(default_factory=dict)     # connection id -> messages
+
+
+def _decompressor(name: str):
+    if name == 'none':
+        return lambda b: b
+    if name == 'bz2':
+        return bz2.decompress
+    if name == 'lz4':
+        from lz4.frame import decompress
+        return decompress
+    return None
+
+
+def parse_header(buf, at: int, end: int, where) -> dict[str, bytes]:
+    """Fields ``name=value`` of a record header occupying ``buf[at:end]``; ``where(pos)`` names a
+    position for errors."""
+    out: dict[str, bytes] = {}
+    pos = at
+    while pos < end:
+        if pos + 4 > end:
+            raise FormatError(f'{where(pos)}: record header field length cut off')
+        n = _U32.unpack_from(buf, pos)[0]
+        pos += 4
+        if n > end - pos:
+            raise FormatError(f'{where(pos - 4)}: record header field of {n} bytes runs past its header')
+        name, sep, value = bytes(buf[pos:pos + n]).partition(b'=')
+        if not sep:
+            raise FormatError(f"{where(pos)}: record header field without '='")
+        out[name.decode('ascii', 'replace')] = value
+        pos += n
+    return out
+
+
+def _u(fields: dict, name: str, st: struct.Struct, where: str) -> int:
+    v = fields.get(name)
+    if v is None or len(v) != st.size:
+        raise FormatError(f"{where}: record header field '{name}' missing or not {st.size} bytes")
+    return st.unpack(v)[0]
+
+
+def _time(fields: dict, name: str, where: str) -> int:
+    v = fields.get(name)
+    if v is None or len(v) != 8:
+        raise FormatError(f"{where}: record header field '{name}' missing or not 8 bytes")
+    s, ns = _TIME.unpack(v)
+    return s * 1_000_000_000 + ns
+
+
+class Ros1BagFile:
+    """Streaming reader of one ROS 1 bag file (module docstring)."""
+
+    is2 = False
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.size = 0
+        self._f = None
+        self.connections: list[BagConnection] = []
+        self.chunks: list[ChunkInfo] = []
+        self._store = None
+
+    # -- opening ----------------------------------------------------------------------------
+    def open(self) -> None:
+        p = self.path
+        try:
+            self._f = open(p, 'rb')
+            self.size = os.fstat(self._f.fileno()).st_size
+        except OSError as err:
+            raise FormatError(f'{p}: cannot open: {err}', path=str(p)) from err
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _fail(self, offset: int, msg: str) -> FormatError:
+        return FormatError(f'{self.path}: byte {offset}: {msg}', path=str(self.path), offset=offset)
+
+    def _read_at(self, pos: int, n: int, what: str) -> bytes:
+        self._f.seek(pos)
+        b = self._f.read(n)
+        if len(b) != n:
+            raise self._fail(pos, f'{what}: needs {n} bytes, the file ends after {len(b)} '
+                                  f'({self.size} bytes; truncated?)')
+        return b
+
+    def _record(self, pos: int, what: str) -> tuple[dict, int, int]:
+        """(header fields, data offset, data length) of the file record at ``pos``."""
+        hl = _U32.unpack(self._read_at(pos, 4, f'{what} header length'))[0]
+        if hl > self.size - pos - 4:
+            raise self._fail(pos, f'{what}: header length {hl} runs past the end of the file '
+                                  f'({self.size} bytes; truncated or damaged?)')
+        hb = self._read_at(pos + 4, hl, f'{what} header')
+        fields = parse_header(hb, 0, hl, lambda q: f'{self.path}: byte {pos + 4 + q}: {what}')
+        dpos = pos + 4 + hl
+        dl = _U32.unpack(self._read_at(dpos, 4, f'{what} data length'))[0]
+        if dl > self.size - dpos - 4:
+            raise self._fail(dpos, f'{what}: data length {dl} runs past the end of the file '
+                                   f'({self.size} bytes; truncated or damaged?)')
+        return fields, dpos + 4, dl
+
+    def _op(self, fields: dict, pos: int, want: int, what: str) -> None:
+        op = fields.get('op')
+        if op is None or len(op) != 1 or op[0] != want:
+            got = 'none' if op is None else (op[0] if len(op) == 1 else repr(op))
+            raise self._fail(pos, f'expected a {what} record (op {want:#04x}), found op {got}')
+
+    def _open(self) -> None:
+        head = self._f.read(len(MAGIC))
+        if head != MAGIC:
+            if not head:
+                raise self._fail(0, 'the file is empty (not a ROS 1 bag)')
+            raise self._fail(0, f'not a ROS 1 bag v2.0 (magic {head[:13]!r})')
+        pos = len(MAGIC)
+        fields, _d, _n = self._record(pos, 'bag header')
+        self._op(fields, pos, OP_BAG, 'bag header')
+        where = f'{self.path}: byte {pos}: bag header'
+        index_pos = _u(fields, 'index_pos', _U64, where)
+        conn_count = _u(fields, 'conn_count', _U32, where)
+        chunk_count = _u(fields, 'chunk_count', _U32, where)
+        if fields.get('encryptor'):
+            raise self._fail(pos, f"encrypted bag ({fields['encryptor'].decode('ascii', 'replace')}) "
+                                  'is not supported')
+        if index_pos == 0:
+            raise self._fail(pos, 'the bag is not indexed (index_pos = 0; interrupted recording? '
+                                  'run rosbag reindex)')
+        if chunk_count == 0:
+            return
+        if index_pos >= self.size:
+            raise self._fail(index_pos, f'the bag index should start at byte {index_pos} but the file '
+                                        f'has {self.size} bytes (truncated?)')
+        pos = index_pos
+        for _ in range(conn_count):
+            pos = self._read_connection(pos)
+        for _ in range(chunk_count):
+            pos = self._read_chunk_info(pos)
+        self.chunks.sort(key=lambda c: c.pos)
+        counts: dict[int, int] = {}
+        for ci in self.chunks:
+            for cid, n in ci.counts.items():
+                counts[cid] = counts.get(cid, 0) + n
+        known = {c.id for c in self.connections}
+        for ci in self.chunks:
+            for cid in ci.counts:
+                if cid not in known:
+                    raise self._fail(ci.pos, f'chunk info names connection {cid}, which the bag '
+                                             'does not define')
+        for c in self.connections:
+            c.msgcount = counts.get(c.id, 0)
+
+    def _read_connection(self, pos: int) -> int:
+        fields, dpos, dl = self._record(pos, 'connection')
+        self._op(fields, pos, OP_CONN, 'connection')
+        where = f'{self.path}: byte {pos}: connection'
+        cid = _u(fields, 'conn', _U32, where)
+        data = self._read_at(dpos, dl, 'connection data')
+        d = parse_header(data, 0, dl, lambda q: f'{self.path}: byte {dpos + q}: connection data')
+        topic = fields.get('topic', d.get('topic', b'')).decode('utf-8', 'replace')
+        typ = d.get('type', b'').decode('utf-8', 'replace')
+        if not topic or '/' not in typ:
+            raise self._fail(pos, f'connection {cid} without a topic or message type')
+        lat = d.get('latching', b'').decode('ascii', 'replace').strip()
+        self.connections.append(BagConnection(
+            cid, _normalize_topic(topic), normalize_msgtype(typ),
+            d.get('md5sum', b'').decode('ascii', 'replace'),
+            d.get('message_definition', b'').decode('utf-8', 'replace'),
+            latching=int(lat) if lat.isdigit() else None))
+        return dpos + dl
+
+    def _read_chunk_info(self, pos: int) -> int:
+        fields, dpos, dl = self._record(pos, 'chunk info')
+        self._op(fields, pos, OP_CHUNK_INFO, 'chunk info')
+        where = f'{self.path}: byte {pos}: chunk info'
+        ver = _u(fields, 'ver', _U32, where)
+        if ver != 1:
+            raise self._fail(pos, f'chunk info version {ver} is not supported')
+        cpos = _u(fields, 'chunk_pos', _U64, where)
+        count = _u(fields, 'count', _U32, where)
+        if dl != 8 * count:
+            raise self._fail(dpos, f'chunk info data of {dl} bytes for {count} connections')
+        if cpos >= self.size:
+            raise self._fail(pos, f'chunk info points at byte {cpos}, past the end of the file '
+                                  f'({self.size} bytes)')
+        raw = np.frombuffer(self._read_at(dpos, dl, 'chunk info data'), '<u4').reshape(count, 2)
+        start = _time(fields, 'start_time', where) if count else 0
+        end = _time(fields, 'end_time', where) if count else 0
+        self.chunks.append(ChunkInfo(cpos, start, end, {int(a): int(b) for a, b in raw}))
+        return dpos + dl
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+    # -- summary ----------------------------------------------------------------------------
+    @property
+    def start_time(self) -> int:
+        s = [c.start_time for c in self.chunks if c.counts]
+        if not s:
+            raise ValueError('empty bag')
+        return min(s)
+
+    @property
+    def end_time(self) -> int:
+        """ns after the last message (rosbags' convention: end + 1)."""
+        s = [c.end_time for c in self.chunks if c.counts]
+        if not s:
+            raise ValueError('empty bag')
+        return max(s) + 1
+
+    # -- chunks -----------------------------------------------------------------------------
+    def _chunk_data(self, ci: ChunkInfo) -> tuple[bytes, int, int]:
+        """(decompressed chunk data, file offset of the chunk's data, index records' offset)."""
+        fields, dpos, dl = self._record(ci.pos, 'chunk')
+        self._op(fields, ci.pos, OP_CHUNK, 'chunk')
+        comp = fields.get('compression', b'').decode('ascii', 'replace')
+        dec = _decompressor(comp)
+        if dec is None:
+            raise self._fail(ci.pos, f"chunk compression '{comp}' is not supported (none, bz2, lz4)")
+        size = _u(fields, 'size', _U32, f'{self.path}: byte {ci.pos}: chunk')
+        raw = self._read_at(dpos, dl, f'chunk ({comp})')
+        try:
+            data = dec(raw)
+        except Exception as err:    # library boundary: bz2 / lz4 errors
+            raise self._fail(dpos, f'chunk at byte {ci.pos}: {comp} data cannot be decompressed '
+                                   f'({type(err).__name__}: {err})') from err
+        if len(data) != size:
+            raise self._fail(dpos, f'chunk at byte {ci.pos}: decompressed to {len(data)} bytes, its header '
+                                   f'says {size}')
+        return data, dpos, dpos + dl
+
+    def _chunk_messages(self, ci: ChunkInfo, want: dict) -> list[tuple]:
+        """(time ns, chunk pos, offset, connection, data) of the wanted messages in one chunk."""
+        data, dpos, _ = self._chunk_data(ci)
+        n = len(data)
+        out = []
+        pos = 0
+        unpack = _U32.unpack_from
+        path = self.path
+
+        def where(q: int) -> str:
+            return f'{path}: chunk at byte {ci.pos}, byte {q} of its data'
+
+        while pos < n:
+            if pos + 4 > n:
+                raise FormatError(f'{where(pos)}: record cut off at the end of the chunk', path=str(path),
+                                  offset=ci.pos)
+            hl = unpack(data, pos)[0]
+            hend = pos + 4 + hl
+            if hend + 4 > n:
+                raise FormatError(f'{where(pos)}: record header of {hl} bytes runs past the chunk '
+                                  f'({n} bytes)', path=str(path), offset=ci.pos)
+            fields = parse_header(data, pos + 4, hend, where)
+            dl = unpack(data, hend)[0]
+            dstart = hend + 4
+            if dl > n - dstart:
+                raise FormatError(f'{where(pos)}: record data of {dl} bytes runs past the chunk '
+                                  f'({n} bytes)', path=str(path), offset=ci.pos)
+            op = fields.get('op')
+            if op == b'\x02':
+                cv = fields.get('conn')
+                tv = fields.get('time')
+                if cv is None or len(cv) != 4 or tv is None or len(tv) != 8:
+                    raise FormatError(f"{where(pos)}: message record without a valid 'conn' / 'time'",
+                                      path=str(path), offset=ci.pos)
+                cid = unpack(cv, 0)[0]
+                conn = want.get(cid)
+                if conn is not None:
+                    s, ns = _TIME.unpack(tv)
+                    out.append((s * 1_000_000_000 + ns, ci.pos, pos, conn, data[dstart:dstart + dl]))
+            elif op != b'\x07':
+                raise FormatError(f'{where(pos)}: unexpected record (op {op!r}) inside a chunk',
+                                  path=str(path), offset=ci.pos)
+            pos = dstart + dl
+        return out
+
+    def messages(self, connections=()):
+        """(connection, log time ns, raw bytes) of the given connections (all if empty), in
+        log-time order (module docstring); raises FormatError at the first unreadable chunk."""
+        conns = list(connections) or self.connections
+        want = {c.id: c for c in conns}
+        todo = sorted((ci for ci in self.chunks if any(cid in want for cid in ci.counts)),
+                      key=lambda c: (c.start_time, c.pos))
+        heap: list[tuple] = []
+        push, pop = heapq.heappush, heapq.heappop
+        i, n = 0, len(todo)
+        while i < n or heap:
+            if not heap:
+                for m in self._chunk_messages(todo[i], want):
+                    push(heap, m)
+                i += 1
+                continue
+            while i < n and todo[i].start_time <= heap[0][0]:
+                for m in self._chunk_messages(todo[i], want):
+                    push(heap, m)
+                i += 1
+            limit = todo[i].start_time if i < n else None
+            while heap and (limit is None or heap[0][0] < limit):
+                t, _p, _o, conn, raw = pop(heap)
+                yield conn, t, raw
+
+    # -- deserialisation --------------------------------------------------------------------
+    def deserialize(self, raw, msgtype: str):
+        """rosbags' ROS 1 deserialiser, with the types of the bag's own message definitions."""
+        if self._store is None:
+            from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+            store = get_typestore(Stores.EMPTY)
+            types = {}
+            for c in self.connections:
+                if c.msgdef_text:
+                    types.update(get_types_from_msg(c.msgdef_text, c.msgtype))
+            if not types:
+                from .rosbag_log import typestore
+                store = typestore(1)
+            else:
+                store.register(types)
+            self._store = store
+        return self._store.deserialize_ros1(bytes(raw), msgtype)
+
+    # -- file-order statistics --------------------------------------------------------------
+    def file_order_stats(self, conn_ids: set[int]) -> tuple[int, int]:
+        """(backward pairs in file order, messages delivered earlier than their file position) of
+        the given connections, from the index records that follow each chunk."""
+        times, keys = [], []
+        for ci in self.chunks:
+            if not any(c in conn_ids for c in ci.counts):
+                continue
+            fields, dpos, dl = self._record(ci.pos, 'chunk')
+            pos = dpos + dl
+            for _ in range(len(ci.counts)):
+                f, ip, il = self._record(pos, 'index data')
+                self._op(f, pos, OP_INDEX, 'index data')
+                cid = _u(f, 'conn', _U32, f'{self.path}: byte {pos}: index data')
+                if cid in conn_ids and il % 12 == 0:
+                    e = np.frombuffer(self._read_at(ip, il, 'index data'), '<u4').reshape(-1, 3)
+                    times.append(e[:, 0].astype(np.int64) * 1_000_000_000 + e[:, 1])
+                    keys.append(ci.pos * (1 << 32) + e[:, 2].astype(np.int64))
+                pos = ip + il
+        if not times:
+            return 0, 0
+        t = np.concatenate(times)
+        key = np.concatenate(keys)
+        file_order = np.argsort(key, kind='stable')
+        back = int((np.diff(t[file_order]) < 0).sum())
+        tord = np.lexsort((key, t))          # rosbags' delivery order: time, chunk, offset
+        k = key[tord]
+        moved = int((k < np.maximum.accumulate(k)).sum())
+        return back, moved
+
+
+def _normalize_topic(name: str) -> str:
+    """rosbags' topic normalisation: one leading '/' kept, repeated '/' collapsed."""
+    return ('/' if name.startswith('/') else '') + '/'.join(x for x in name.split('/') if x)
+
+
+def is_ros1_bag(path: Path) -> bool:
+    try:
+        with open(path, 'rb') as f:
+            return f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
