@@ -241,7 +241,11 @@ class RosbagReader(RosReaderBase):
                 meta.duration_s = meta.end_s - meta.start_s
             except Exception:   # noqa: BLE001 - empty bags have no times
                 pass
-            back, moved = self.file_order_stats()
+            try:
+                back, moved = self.file_order_stats()
+            except FormatError as err:      # a damaged index: the stats are unknown, the read stands
+                back = moved = 0
+                meta.anomalies.append(f'file-order statistics unavailable: {err}')
             meta.backward_pairs = back
             meta.reordered = self.reordered + moved
             meta.extra['reordered_by_index'] = moved

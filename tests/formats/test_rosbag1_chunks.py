@@ -1,0 +1,159 @@
+"""The streaming ROS 1 bag container (formats.rosbag1_chunks): same messages in the same order as
+rosbags, bounded memory, exact byte offsets in errors."""
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import formats
+from formats import FormatError
+from formats.rosbag1_chunks import MAGIC, Ros1BagFile, parse_header
+from formats.rosbag_log import RosMessageFactory
+from stsoslam_offline.types import OdometryPose
+
+from fmt_helpers import make_records
+
+
+def rosbags_messages(path: Path, topics=None):
+    from rosbags.highlevel import AnyReader
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if topics is None or c.topic in topics]
+        return [(c.topic, t, bytes(raw)) for c, t, raw in r.messages(connections=conns)]
+
+
+def our_messages(path: Path, topics=None):
+    f = Ros1BagFile(path)
+    f.open()
+    try:
+        conns = [c for c in f.connections if topics is None or c.topic in topics]
+        return [(c.topic, t, bytes(raw)) for c, t, raw in f.messages(conns)]
+    finally:
+        f.close()
+
+
+def shuffled_bag(path: Path, compression: str | None, n: int = 400, threshold: int = 4000, seed: int = 0):
+    """Odometry messages written with log times out of order (up to 0.8 s late) in small chunks,
+    so chunk time spans overlap: the case where the order is decided across chunks."""
+    from rosbags.rosbag1 import Writer
+    fac = RosMessageFactory(1)
+    rng = np.random.default_rng(seed)
+    t = 1000.0 + 0.05 * np.arange(n)
+    t_log = t + rng.uniform(0.0, 0.8, n) * (rng.random(n) < 0.3)
+    w = Writer(path)
+    if compression:
+        w.set_compression(Writer.CompressionFormat[compression.upper()])
+    w.chunk_threshold = threshold
+    with w:
+        c = w.add_connection('/odom', 'nav_msgs/msg/Odometry', typestore=fac.ts)
+        c2 = w.add_connection('/other', 'nav_msgs/msg/Odometry', typestore=fac.ts)
+        for k in range(n):
+            msg = fac.odometry(OdometryPose(float(t[k]), np.array([0.01 * k, 0.0, 0.0])))
+            raw = fac.ts.serialize_ros1(msg, 'nav_msgs/msg/Odometry')
+            w.write(c if k % 3 else c2, int(t_log[k] * 1e9), raw)
+    return path
+
+
+@pytest.mark.parametrize('compression', [None, 'bz2', 'lz4'])
+def test_same_messages_same_order_as_rosbags(tmp_path, compression):
+    p = shuffled_bag(tmp_path / 'sh.bag', compression)
+    f = Ros1BagFile(p)
+    f.open()
+    assert len(f.chunks) > 5                     # several chunks with overlapping time spans
+    spans = sorted((c.start_time, c.end_time) for c in f.chunks)
+    assert any(b[0] <= a[1] for a, b in zip(spans, spans[1:]))
+    f.close()
+    want = rosbags_messages(p)
+    got = our_messages(p)
+    assert got == want and len(got) == 400
+    assert our_messages(p, {'/odom'}) == rosbags_messages(p, {'/odom'})
+    times = [t for _, t, _ in got]
+    assert times == sorted(times)
+
+
+def test_truncated_bag_names_the_index_offset(tmp_path):
+    p = tmp_path / 'ok.bag'
+    with formats.open_writer(p) as w:
+        for rec in make_records():
+            w.write(rec)
+    data = p.read_bytes()
+    hl = struct.unpack_from('<I', data, len(MAGIC))[0]
+    head = parse_header(data, len(MAGIC) + 4, len(MAGIC) + 4 + hl, str)
+    index_pos = struct.unpack('<Q', head['index_pos'])[0]
+    cut = tmp_path / 'cut.bag'
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    with pytest.raises(FormatError, match=r'cut\.bag: cannot open the bag \(\d+ bytes; truncated or damaged\?\): '
+                                          r'byte (\d+): the bag index should start at byte \1') as ei:
+        with formats.open_log(cut):
+            pass
+    assert ei.value.offset == index_pos > len(data) * 0.6
+
+
+def _chunk_data_span(path: Path) -> tuple[int, int, int]:
+    """(chunk record offset, its data offset, data length) of the first chunk."""
+    f = Ros1BagFile(path)
+    f.open()
+    try:
+        ci = f.chunks[0]
+        _fields, dpos, dl = f._record(ci.pos, 'chunk')
+        return ci.pos, dpos, dl
+    finally:
+        f.close()
+
+
+def test_corrupt_bz2_chunk_names_chunk_and_offset(tmp_path):
+    p = tmp_path / 'z.bag'
+    with formats.open_writer(p, compression='bz2') as w:
+        for rec in make_records():
+            w.write(rec)
+    cpos, dpos, dl = _chunk_data_span(p)
+    b = bytearray(p.read_bytes())
+    b[dpos + dl // 2] ^= 0xFF
+    bad = tmp_path / 'zbad.bag'
+    bad.write_bytes(bytes(b))
+    with pytest.raises(FormatError, match=rf'zbad\.bag: bag data unreadable after the first message: byte {dpos}: '
+                                          rf'chunk at byte {cpos}: bz2 data cannot be decompressed') as ei:
+        with formats.open_log(bad) as r:
+            list(r.records())
+    assert ei.value.offset == dpos
+    with formats.open_log(bad, lenient=True) as r:      # lenient: the unreadable rest ends the log
+        list(r.records())
+        meta = r.metadata()
+    # the chunk holds /tf_static too: its pass and the scan/odometry pass each meet it once
+    assert meta.skipped_total == 2 and all(f'chunk at byte {cpos}' in s.reason for s in meta.skipped)
+
+
+def test_corrupt_record_in_uncompressed_chunk_names_its_byte(tmp_path):
+    p = tmp_path / 'u.bag'
+    with formats.open_writer(p) as w:
+        for rec in make_records():
+            w.write(rec)
+    cpos, dpos, dl = _chunk_data_span(p)
+    data = p.read_bytes()
+    # walk the chunk's records to the third one and give it an impossible header length
+    q = 0
+    for _ in range(2):
+        hl = struct.unpack_from('<I', data, dpos + q)[0]
+        q += 4 + hl
+        q += 4 + struct.unpack_from('<I', data, dpos + q)[0]
+    b = bytearray(data)
+    struct.pack_into('<I', b, dpos + q, 10**8)
+    bad = tmp_path / 'ubad.bag'
+    bad.write_bytes(bytes(b))
+    with pytest.raises(FormatError, match=rf'ubad\.bag: .*chunk at byte {cpos}, byte {q} of its data: record '
+                                          r'header of 100000000 bytes runs past the chunk'):
+        with formats.open_log(bad) as r:
+            list(r.records())
+
+
+def test_not_a_bag_and_empty(tmp_path):
+    e = tmp_path / 'empty.bag'
+    e.write_bytes(b'')
+    with pytest.raises(FormatError, match=r'empty\.bag: cannot open the bag'):
+        formats.open_log(e).__enter__()
+    g = tmp_path / 'g.bag'
+    g.write_bytes(MAGIC + b'\xff' * 40)
+    with pytest.raises(FormatError, match=r'g\.bag: cannot open the bag .*byte 13: bag header: header length'):
+        formats.open_log(g).__enter__()
