@@ -181,6 +181,9 @@ class FilterConfig:
     stf_lambda_max: float = 10.0
     stf_statistic: StfStatistic = StfStatistic.PER_PARTICLE_SCALAR
     stf_whiten: bool = False           # whiten residuals by R^-1/2 before the traces
+    # STF: N also subtracts the excess that a matched filter's V reaches with probability alpha
+    # (its sampling spread, ALGORITHM §3); None = the literal eqs. 6-8 (lambda ~ 5 on the webmap)
+    stf_alpha: float | None = 0.01
     landmark_min_seen: int = 2         # tentative until seen this many times
     landmark_prune_missed: int = 5     # pruned when missed this many more times than seen
     landmark_prune_confirmed: bool = False  # prune confirmed landmarks too (occlusion is not modelled)
@@ -207,6 +210,8 @@ class FilterConfig:
             raise ConfigError(f'filter.stf_softening must be >= 1, got {self.stf_softening}')
         if self.stf_lambda_max < 1.0:
             raise ConfigError(f'filter.stf_lambda_max must be >= 1, got {self.stf_lambda_max}')
+        if self.stf_alpha is not None and not 0.0 < self.stf_alpha < 1.0:
+            raise ConfigError(f'filter.stf_alpha must be in (0, 1) or null, got {self.stf_alpha}')
         if self.landmark_capacity < 1:
             raise ConfigError(f'filter.landmark_capacity must be >= 1, got {self.landmark_capacity}')
         if self.association_candidates < 1:

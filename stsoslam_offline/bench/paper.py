@@ -228,17 +228,22 @@ def _cache_name(task: Task, code: str) -> str:
 
 
 def run_tasks(tasks: Sequence[Task], jobs: int = 2, progress: Callable[[str], None] | None = None,
-              cache_dir: Path | None = None) -> tuple[dict[tuple, EstimatorRun], dict]:
-    """Run tasks on ``jobs`` processes (expensive first); returns results by task key and the
+              cache_dir: Path | None = None, deadline: float | None = None
+              ) -> tuple[dict[tuple, EstimatorRun], dict]:
+    """Run tasks on ``jobs`` processes, run-major; returns results by task key and the
     simulation counts of the first run seen.
 
-    With ``cache_dir``, each finished task is pickled there under a hash of the task and of the
-    estimator code (:func:`provenance`), so an interrupted study resumes where it stopped and a
-    change in the filters invalidates the cache. Tasks with an injected factory are not cached.
+    Tasks are taken run by run (all settings of run 0, then of run 1, ...; expensive first within a
+    run), so a study stopped early has whole runs at every setting. With ``cache_dir``, each
+    finished task is pickled there under a hash of the task and of the estimator code
+    (:func:`provenance`), so an interrupted study resumes where it stopped and a change in the
+    filters invalidates the cache. Tasks with an injected factory are not cached.
+    ``deadline`` (``time.time()`` epoch seconds): no task is started after it and the workers are
+    stopped when it passes; the results then hold what finished (cached ones included), and the
+    caller summarises the complete runs (:func:`complete_runs`).
     """
     import pickle
-    # expensive first; then run-major, so that an interrupted study has whole runs at every setting
-    order = sorted(tasks, key=lambda t: (-t.cost, t.run))
+    order = sorted(tasks, key=lambda t: (t.run, -t.cost))
     out: dict[tuple, EstimatorRun] = {}
     counts: dict = {}
     done = 0
@@ -271,18 +276,39 @@ def run_tasks(tasks: Sequence[Task], jobs: int = 2, progress: Callable[[str], No
             progress(f'[{done}/{len(tasks)}] {res.algorithm} P={res.particles} run {res.run} '
                      f'{key[1:3] if len(key) > 2 else ""}: {status}, {res.wall_s:.1f} s')
 
-    if not order:
+    def _late() -> bool:
+        return deadline is not None and time.time() >= deadline
+
+    if not order or _late():
         pass
     elif jobs <= 1 or len(order) <= 1:
         for t in order:
+            if _late():
+                break
             _collect(_run_task(t))
     else:
         methods = mp.get_all_start_methods()
         ctx = mp.get_context('fork' if 'fork' in methods else 'spawn')
         with ctx.Pool(processes=min(jobs, len(order))) as pool:
-            for item in pool.imap_unordered(_run_task, order, chunksize=1):
+            it = pool.imap_unordered(_run_task, order, chunksize=1)
+            remaining = len(order)
+            while remaining:
+                if deadline is None:
+                    item = it.next()
+                else:
+                    try:
+                        item = it.next(timeout=max(deadline - time.time(), 0.0) + 0.01)
+                    except mp.TimeoutError:
+                        break                   # the pool's exit terminates the workers
                 _collect(item)
+                remaining -= 1
     return out, counts
+
+
+def complete_runs(results: dict[tuple, EstimatorRun], keys_of_run: Callable[[int], Iterable[tuple]],
+                  runs: int) -> list[int]:
+    """Run indices < ``runs`` for which every key of ``keys_of_run(i)`` has a result."""
+    return [i for i in range(runs) if all(k in results for k in keys_of_run(i))]
 
 
 # --------------------------------------------------------------------------- files
@@ -354,7 +380,8 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                     sweep_algorithms: Sequence[str] | None = None, sweep_runs: int | None = None,
                     max_steps: int | None = None, factory: FilterFactory | None = None,
                     progress: Callable[[str], None] | None = None, cache_dir: Path | None = None,
-                    sweep_particles: dict[str, Sequence[int]] | None = None) -> dict:
+                    sweep_particles: dict[str, Sequence[int]] | None = None,
+                    deadline: float | None = None) -> dict:
     """Reproduce the paper's Figs. 8-12 on the ACFR simulator and judge its claims.
 
     Args:
@@ -376,6 +403,10 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
         cache_dir: resumable per-task result cache (:func:`run_tasks`); None = no cache.
         sweep_particles: per-algorithm particle counts overriding ``particle_counts`` in the sweep
             (e.g. the full 10..80 for STSOSLAM, fewer for the others to save time).
+        deadline: ``time.time()`` after which no estimator run is started (:func:`run_tasks`);
+            the files then summarise the runs i for which every setting finished, and
+            ``summary.md`` states how many of the planned runs that is. With ``cache_dir``, a
+            deadline already past summarises the cached results only.
     Returns:
         A dict: 'files' (written paths), 'rmse_by_noise' / 'rmse_by_particles' / 'runtime' (the CSV
         rows), 'claims' (name -> verdict string), 'counts' (simulation counts), 'world', 'wall_s'.
@@ -412,24 +443,32 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                 if P == base_P and alg in algorithms:
                     continue
                 tasks.append(Task(world, sim0, i, alg, P, factory, key=key))
-    results, counts = run_tasks(tasks, jobs=jobs, progress=progress, cache_dir=cache_dir)
+    results, counts = run_tasks(tasks, jobs=jobs, progress=progress, cache_dir=cache_dir, deadline=deadline)
+    planned = (runs, sweep_runs)
+    noise_ids = complete_runs(results, lambda i: [(a, lvl[0], lvl[1], base_P, i) for lvl in levels
+                                                  for a in algorithms], runs)
+    sweep_ids = complete_runs(results, lambda i: [(a, default_level[0], default_level[1], P, i)
+                                                  for a in sweep_algs for P in by_alg[a]], sweep_runs)
+    if not noise_ids or not sweep_ids:
+        raise StsoslamError(f'paper study: no run finished at every setting before the deadline '
+                            f'({len(results)} of {len(tasks)} estimator runs done)')
 
-    def rm(alg: str, lvl: tuple[float, float], P: int, n: int) -> F64:
-        return np.array([results[(alg, lvl[0], lvl[1], P, i)].rmse_m for i in range(n)])
+    def rm(alg: str, lvl: tuple[float, float], P: int, ids: Sequence[int]) -> F64:
+        return np.array([results[(alg, lvl[0], lvl[1], P, i)].rmse_m for i in ids])
 
     files: list[Path] = []
     # ---- Fig. 9: RMSE by noise level
-    noise_rows = [rmse_row(alg, lvl, base_P, rm(alg, lvl, base_P, runs)) for lvl in levels for alg in algorithms]
+    noise_rows = [rmse_row(alg, lvl, base_P, rm(alg, lvl, base_P, noise_ids)) for lvl in levels for alg in algorithms]
     write_csv(out_dir / 'rmse_by_noise.csv', RMSE_COLUMNS, noise_rows)
     # ---- Figs. 10-11: RMSE by particle count (first sweep_runs runs, so every count is paired)
-    part_rows = [rmse_row(alg, default_level, P, rm(alg, default_level, P, sweep_runs))
+    part_rows = [rmse_row(alg, default_level, P, rm(alg, default_level, P, sweep_ids))
                  for alg in sweep_algs for P in by_alg[alg]]
     write_csv(out_dir / 'rmse_by_particles.csv', RMSE_COLUMNS, part_rows)
     # ---- Fig. 12: runtime
     rt_rows = []
     for alg in sweep_algs:
         for P in by_alg[alg]:
-            rs = [results[(alg, default_level[0], default_level[1], P, i)] for i in range(sweep_runs)]
+            rs = [results[(alg, default_level[0], default_level[1], P, i)] for i in sweep_ids]
             rt_rows.append({'algorithm': alg, 'particles': P, 'steps': rs[0].steps,
                             'wall_s': float(np.mean([r.wall_s for r in rs])),
                             'rmse_mean_m': mean_ci([r.rmse_m for r in rs]).mean,
@@ -439,12 +478,12 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
     dt = sim0.dt_s
     err_rows: list[dict] = []
     for alg in algorithms:
-        err_rows += error_rows(alg, base_P, [results[(alg, *default_level, base_P, i)] for i in range(runs)], dt)
+        err_rows += error_rows(alg, base_P, [results[(alg, *default_level, base_P, i)] for i in noise_ids], dt)
     for alg in sweep_algs:
         for P in by_alg[alg]:
             if P == base_P and alg in algorithms:
                 continue
-            err_rows += error_rows(alg, P, [results[(alg, *default_level, P, i)] for i in range(sweep_runs)], dt)
+            err_rows += error_rows(alg, P, [results[(alg, *default_level, P, i)] for i in sweep_ids], dt)
     write_csv(out_dir / 'error_over_time.csv', ERROR_COLUMNS, err_rows)
     # ---- paired comparisons
     comp_rows = []
@@ -453,7 +492,7 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
         for other in algorithms:
             if other == target:
                 continue
-            c = paired_ci(rm(target, lvl, base_P, runs), rm(other, lvl, base_P, runs))
+            c = paired_ci(rm(target, lvl, base_P, noise_ids), rm(other, lvl, base_P, noise_ids))
             comp_rows.append({'a': target, 'b': other, 'sigma_r_m': lvl[0], 'sigma_b_deg': lvl[1],
                               'particles': base_P, 'mean_diff_m': c.mean_diff, 'ci95_low_m': c.low,
                               'ci95_high_m': c.high, 'n': c.n, 'p_value': c.p_value, 'wins_a': c.wins,
@@ -471,15 +510,17 @@ def run_paper_bench(out_dir: Path, runs: int = 30, quick: bool = False, jobs: in
                                     'error_over_time.csv', 'comparisons.csv', 'runs.csv')]
     files += _paper_plots(out_dir, algorithms, sweep_algs, levels, noise_rows, part_rows, rt_rows, err_rows,
                           base_P, default_level)
-    claims, md = _paper_summary(world, counts, runs, sweep_runs, levels, algorithms, sweep_algs, by_alg,
+    claims, md = _paper_summary(world, counts, noise_ids, sweep_ids, levels, algorithms, sweep_algs, by_alg,
                                 noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm, base_P,
-                                default_level, quick, max_steps, time.perf_counter() - t_start, jobs, code)
+                                default_level, quick, max_steps, time.perf_counter() - t_start, jobs, code,
+                                planned, len(tasks))
     _atomic_write(out_dir / 'summary.md', md)
     _atomic_write(out_dir / 'SECTION.md', section_markdown(md, 'benchmarks/paper', files))
     files += [out_dir / 'summary.md', out_dir / 'SECTION.md']
     return {'files': files, 'rmse_by_noise': noise_rows, 'rmse_by_particles': part_rows, 'runtime': rt_rows,
             'comparisons': comp_rows, 'claims': claims, 'counts': counts, 'world': world.source,
-            'wall_s': time.perf_counter() - t_start}
+            'wall_s': time.perf_counter() - t_start, 'runs_complete': len(noise_ids),
+            'sweep_runs_complete': len(sweep_ids)}
 
 
 def section_markdown(summary: str, rel_dir: str, files: Sequence[Path]) -> str:
@@ -629,10 +670,13 @@ def _equal_accuracy(rt_rows: list[dict], sweep_algs: Sequence[str]) -> tuple[flo
     return target, pick
 
 
-def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, levels, algorithms, sweep_algs,
-                   by_alg, noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm, base_P,
-                   default_level, quick, max_steps, wall_s, jobs, code='') -> tuple[dict, str]:
+def _paper_summary(world: World, counts: dict, noise_ids: Sequence[int], sweep_ids: Sequence[int], levels,
+                   algorithms, sweep_algs, by_alg, noise_rows, part_rows, rt_rows, err_rows, comp_rows, results, rm,
+                   base_P, default_level, quick, max_steps, wall_s, jobs, code='',
+                   planned: tuple[int, int] | None = None, num_tasks: int = 0) -> tuple[dict, str]:
     L = LABELS
+    runs, sweep_runs = len(noise_ids), len(sweep_ids)
+    planned = planned or (runs, sweep_runs)
     claims: dict[str, str] = {}
     md = ['# The paper\'s simulation study (Figs. 8-12), reproduced', '']
     md.append(f'- World: **{world.source}**' + (' — NOT the paper\'s map (example_webmap.mat was not found); '
@@ -649,7 +693,11 @@ def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, level
     md.append(f'- Runs: **{runs}** paired Monte Carlo runs per noise level (the paper: 30), {sweep_runs} per '
               f'particle count; run i = `SeedSequence(i)` for the noise, the same filter seed for every '
               f'algorithm. {"QUICK MODE (CI smoke test): too few runs and steps for conclusions. " if quick else ""}'
-              f'Wall time of the study: {wall_s / 60:.1f} min on {jobs} worker(s) of a shared 2-core machine.')
+              + (f'**Stopped at its deadline: {runs} of {planned[0]} planned runs per noise level and '
+                 f'{sweep_runs} of {planned[1]} per particle count finished at every setting** '
+                 f'({len(results)} of {num_tasks} estimator runs done; only whole runs are summarised). '
+                 if (runs, sweep_runs) != tuple(planned) else '')
+              + f'Wall time of the study: {wall_s / 60:.1f} min on {jobs} worker(s) of a shared 2-core machine.')
     md.append(f'- Code: {code} (estimators loaded once at the start of the study).')
     failed = [r for r in results.values() if r.failed]
     if failed:
@@ -678,8 +726,9 @@ def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, level
     lam = [r.mean_fading for r in results.values() if r.algorithm == 'stsoslam' and not r.failed]
     if lam:
         md += ['', f'STSOSLAM\'s fading factor λ averaged {np.mean(lam):.2f} over its observation updates '
-                   f'(range of run means {np.min(lam):.2f}–{np.max(lam):.2f}; λ_max = 10), although the noise model '
-                   'is matched here.']
+                   f'(range of run means {np.min(lam):.2f}–{np.max(lam):.2f}; λ_max = 10, '
+                   f'stf_alpha = {FilterConfig().stf_alpha}); the noise model is matched here, where a '
+                   'strong tracking filter should stay near 1 (ALGORITHM §3).']
     if any_comp:
         claims['fig9_stsoslam_lowest_at_every_level'] = 'holds' if lowest_all else 'not shown'
         md += ['', f"**Claim (Fig. 9): STSOSLAM has the lowest RMSE at every noise level — "
@@ -708,8 +757,8 @@ def _paper_summary(world: World, counts: dict, runs: int, sweep_runs: int, level
     if len(sweep_P) >= 3:
         lo, hi = min(sweep_P), max(sweep_P)
         mid = 40 if 40 in sweep_P and lo < 40 < hi else sweep_P[len(sweep_P) // 2]
-        a = paired_ci(rm(alg10, default_level, lo, sweep_runs), rm(alg10, default_level, mid, sweep_runs))
-        b = paired_ci(rm(alg10, default_level, mid, sweep_runs), rm(alg10, default_level, hi, sweep_runs))
+        a = paired_ci(rm(alg10, default_level, lo, sweep_ids), rm(alg10, default_level, mid, sweep_ids))
+        b = paired_ci(rm(alg10, default_level, mid, sweep_ids), rm(alg10, default_level, hi, sweep_ids))
         slope_a = a.mean_diff / (mid - lo)
         slope_b = b.mean_diff / (hi - mid)
         knee = a.verdict == 'higher' and slope_b < slope_a

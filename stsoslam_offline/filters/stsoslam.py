@@ -22,7 +22,52 @@ and landmark directions, V the residual statistic, λ the fading factor.
 """
 from __future__ import annotations
 
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import gammaincinv
+
 from stsoslam_offline.filters.framework import SigmaPointParticleFilter
+from stsoslam_offline.filters.sigma_points import chol2
+from stsoslam_offline.types import LandmarkKind, LandmarkObservations, LandmarkSet
+
+F64 = NDArray[np.float64]
+_TWO_PI = 2.0 * np.pi
+
+
+def _trace2(C: F64) -> F64:
+    return C[..., 0, 0] + C[..., 1, 1]
+
+
+def _frob2(C: F64) -> F64:
+    """tr(C Cᵀ) = ‖C‖²_F of (..., 2, 2)."""
+    return (C * C).sum(axis=(-1, -2))
+
+
+def _inv_lower2(L: F64) -> F64:
+    out = np.zeros_like(L)
+    out[..., 0, 0] = 1.0 / L[..., 0, 0]
+    out[..., 1, 1] = 1.0 / L[..., 1, 1]
+    out[..., 1, 0] = -L[..., 1, 0] / (L[..., 0, 0] * L[..., 1, 1])
+    return out
+
+
+def sampling_excess(mean: F64, var: F64, alpha: float) -> F64:
+    """δ: how far a matched filter's residual statistic V exceeds its mean with probability α.
+
+    V is modelled as a scaled χ² with the same mean and variance (moment matching,
+    V ≈ (s/ν) χ²_ν with ν = 2 s² / Var V); δ = s (χ²_ν,1−α / ν − 1) ≥ 0.
+
+    Args:
+        mean: (P,) E₀[V] = per-observation mean of tr(R + P_zzᵐ + P_zzˣ) [m² + rad²].
+        var: (P,) Var₀[V] under a matched model (same units squared).
+        alpha: one-sided level in (0, 1).
+    Returns:
+        (P,) δ ≥ 0 (0 where mean or var is not positive).
+    """
+    ok = (mean > 0) & (var > 0)
+    nu = np.where(ok, 2.0 * mean * mean / np.where(ok, var, 1.0), 1.0)
+    q = 2.0 * gammaincinv(nu / 2.0, 1.0 - alpha) / nu                  # χ²_ν,1−α / ν
+    return np.where(ok, mean * np.maximum(q - 1.0, 0.0), 0.0)
 
 
 class STSOSLAM(SigmaPointParticleFilter):
@@ -31,3 +76,89 @@ class STSOSLAM(SigmaPointParticleFilter):
     name = 'stsoslam'
     order = 2
     stf = True
+
+    def _fading(self, xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
+                slot: NDArray[np.intp], confirmed: NDArray[np.bool_], stf_v: F64 | None,
+                groups: list | None = None) -> tuple[F64, F64]:
+        """Per-particle fading factor λ (eqs. 6–10) from this step's confirmed residuals.
+
+        v_t = (ρ v_{t−1} + x_t) / (1 + ρ), x_t = (1/m) Σⱼ εⱼᵀεⱼ (eq. 10, per-observation scalar,
+        ``StfStatistic.PER_PARTICLE_SCALAR``; v₁ = x₁), εⱼ = wrap(zⱼ − n̂ⱼ) from the un-faded
+        (x̄, P_t|t−1) (eqs. 18–20);
+        tr N = v − β·mean tr(R + P_zzᵐ) − δ (eq. 7), tr M = mean tr P_zzˣ (eq. 8),
+        λ = clip(tr N / tr M, 1, λ_max) (eq. 6).
+
+        δ (``stf_alpha``; None → δ = 0, the literal eq. 7) is the excess over its mean that v
+        reaches with probability α when the model is matched (:func:`sampling_excess`): under
+        H₀ the εⱼ ~ N(0, Sⱼ), Sⱼ = R + P_zzᵐ + P_zzˣ, so E x = mean tr Sⱼ, Var x = (2/m²) Σⱼ
+        tr Sⱼ² (observations independent), and eq. 10's weights give Var v = Var x / (1 + 2ρ)
+        in the steady state (Var x at the first update). Without δ, tr M ≪ tr S (0.2 % on the
+        webmap: after sampling P is one observation interval of Q) makes tr N / tr M pure noise
+        (sd ≈ 400) and the clip at 1 and λ_max turns it into λ ≈ 5 with a matched model.
+
+        Returns:
+            λ (P,), updated v (P,) (unchanged, λ = 1 for particles without confirmed observations).
+        """
+        cfg = self.cfg
+        P = xbar.shape[0]
+        ar = np.arange(P)
+        sum_e2 = np.zeros(P)
+        sum_n = np.zeros(P)
+        sum_m = np.zeros(P)
+        sum_s = np.zeros(P)
+        sum_s2 = np.zeros(P)
+        if groups is None:
+            groups = [(int(k), np.flatnonzero(obs.kind == k)) for k in np.unique(obs.kind)]
+        for k, J in groups:
+            c = confirmed[:, J]
+            if not c.any():
+                continue
+            model = self.models[LandmarkKind(k)]
+            z = obs.z[J][None]                                              # (1, Mk, 2)
+            R = obs.R[J][None]                                              # (1, Mk, 2, 2)
+            mu = lm.means[ar[:, None], slot[:, J]]
+            Sig = lm.covs[ar[:, None], slot[:, J]]
+            mu = np.where(c[..., None], mu, model.g(xbar[:, None, :], z, normalise=False))
+            Sig = np.where(c[..., None, None], Sig, np.eye(2))
+            zh, Pzx, Pzm = self._innovation(xbar[:, None, :], U[:, None], mu, Sig, model)
+            eps = z - zh
+            eps[..., 1] = (eps[..., 1] + np.pi) % _TWO_PI - np.pi
+            Rb = np.broadcast_to(R, Pzx.shape)
+            if cfg.stf_whiten:
+                W = _inv_lower2(chol2(Rb))                                  # R^(-1/2)
+                eps = np.einsum('...ij,...j->...i', W, eps)
+                Wt = np.swapaxes(W, -1, -2)
+                Pzm_w = W @ Pzm @ Wt
+                Pzx_w = W @ Pzx @ Wt
+                tr_n = 2.0 + _trace2(Pzm_w)
+                tr_m = _trace2(Pzx_w)
+                S_tot = np.eye(2) + Pzm_w + Pzx_w
+            else:
+                tr_n = _trace2(Rb + Pzm)
+                tr_m = _trace2(Pzx)
+                S_tot = Rb + Pzm + Pzx
+            e2 = (eps * eps).sum(axis=-1)
+            sum_e2 += np.where(c, e2, 0.0).sum(axis=1)
+            sum_n += np.where(c, cfg.stf_softening * tr_n, 0.0).sum(axis=1)
+            sum_m += np.where(c, tr_m, 0.0).sum(axis=1)
+            if cfg.stf_alpha is not None:
+                sum_s += np.where(c, _trace2(S_tot), 0.0).sum(axis=1)
+                sum_s2 += np.where(c, 2.0 * _frob2(S_tot), 0.0).sum(axis=1)
+        m = confirmed.sum(axis=1)
+        any_obs = m > 0
+        mm = np.maximum(m, 1)
+        x_t = sum_e2 / mm
+        v_prev = np.full(P, np.nan) if stf_v is None else stf_v
+        first = np.isnan(v_prev)
+        rho = cfg.stf_forgetting
+        v_new = np.where(first, x_t, (rho * np.nan_to_num(v_prev) + x_t) / (1.0 + rho))
+        v = np.where(any_obs, v_new, v_prev)                                # eq. 10
+        N = v - sum_n / mm                                                  # eq. 7
+        if cfg.stf_alpha is not None:
+            var_v = sum_s2 / (mm * mm) * np.where(first, 1.0, 1.0 / (1.0 + 2.0 * rho))
+            N = N - sampling_excess(sum_s / mm, var_v, cfg.stf_alpha)
+        Mt = sum_m / mm                                                     # eq. 8
+        with np.errstate(divide='ignore', invalid='ignore'):
+            lam0 = np.where(Mt > 0, N / np.where(Mt > 0, Mt, 1.0), 1.0)     # eq. 6
+        lam = np.where(any_obs, np.clip(lam0, 1.0, cfg.stf_lambda_max), 1.0)
+        return lam, v

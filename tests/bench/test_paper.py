@@ -165,3 +165,31 @@ def test_task_cache_resumes_without_rerunning(tmp_path):
     again, _ = run_tasks(tasks, jobs=1, progress=lines.append, cache_dir=tmp_path)
     assert lines == []
     assert [again[k].rmse_m for k in sorted(again)] == [first[k].rmse_m for k in sorted(first)]
+
+
+def test_deadline_summarises_the_whole_runs_that_finished(tmp_path, monkeypatch):
+    """Run-major order + deadline: with time for exactly the tasks of run 0, the files hold run 0
+    only and summary.md says 1 of 2 planned runs."""
+    import types
+    import time as _time
+    from stsoslam_offline.bench import paper
+    per_run = 4 * 3 + 2 * 3          # quick: 4 levels x 3 estimators at 20 particles + 10 and 40 particles
+    calls = {'n': 0}
+
+    def fake_time():
+        calls['n'] += 1
+        return 0.0 if calls['n'] <= per_run + 1 else 1e12
+
+    monkeypatch.setattr(paper, 'time', types.SimpleNamespace(time=fake_time, perf_counter=_time.perf_counter,
+                                                             process_time=_time.process_time))
+    res = run_paper_bench(tmp_path, runs=2, quick=True, jobs=1, factory=standin_factory, deadline=1.0)
+    assert res['runs_complete'] == 1 and res['sweep_runs_complete'] == 1
+    _, rows = _read(tmp_path / 'rmse_by_noise.csv')
+    assert {r['runs'] for r in rows} == {'1'}
+    assert 'Stopped at its deadline: 1 of 2 planned runs' in (tmp_path / 'summary.md').read_text()
+
+
+def test_deadline_already_past_without_results_is_an_error(tmp_path):
+    from stsoslam_offline.errors import StsoslamError
+    with pytest.raises(StsoslamError, match='no run finished'):
+        run_paper_bench(tmp_path, runs=2, quick=True, jobs=1, factory=standin_factory, deadline=0.0)

@@ -201,23 +201,25 @@ def test_fastslam1_weights_come_from_the_map():
 
 
 def test_fading_rises_under_model_mismatch():
-    """STSOSLAM's λ rises when the controls are 4× noisier than the filter assumes.
+    """STSOSLAM's λ stays near 1 with matched noise and rises when the controls are 4× noisier
+    than the filter assumes.
 
-    Even with matched noise λ is often > 1: the trace ratio divides the fluctuation of εᵀε
-    (of the order of tr R) by tr P_zzˣ, which is small next to R here, and eq. 10 with ρ = 0.95
-    gives the newest residual half the weight. So the test compares medians, not λ to 1.
+    With the literal eq. 7 (``stf_alpha=None``) λ is often > 1 even when matched: the trace ratio
+    divides the fluctuation of εᵀε (of the order of tr R) by tr P_zzˣ, small next to R here. The
+    default subtracts the sampling excess δ of V (ALGORITHM §3), so matched residuals give λ ≈ 1
+    (measured: mean 1.02 here, literal 2.75; ×4 control noise: mean 2.83).
     """
-    med = {}
+    mean = {}
     for scale in (1.0, 4.0):
         lam = []
         for seed in (11, 12):
             run = tw.point_world(seed=seed, control_noise_scale=scale, obs_every=8)
             _, _, infos = tw.run_filter(_filter('stsoslam'), run, P=10, seed=seed)
             lam += [i.fading_mean for i in infos if i.num_observations]
-        med[scale] = float(np.median(lam))
+        mean[scale] = float(np.mean(lam))
         assert max(lam) <= 10.0 and min(lam) >= 1.0
-    assert med[4.0] > 2.0 * med[1.0], med
-    assert med[1.0] < 2.0, med
+    assert mean[1.0] < 1.3, mean
+    assert mean[4.0] > 2.0 * mean[1.0], mean
 
 
 @pytest.mark.parametrize('order', [1, 2])
