@@ -9,8 +9,11 @@ Implements (paper numbering, clean forms in ALGORITHM §2–§4):
 - eqs. 13–17: Stirling points (h = √3) and DD2 weights;
 - eqs. 14–16: prediction, S_t|t−1 = triag([Y₁, Y₂]);
 - eqs. 6–10, 22: strong tracking fading factor λ = clip(tr N / tr M, 1, λ_max) with
-  N = V − β(R + P_zzᵐ), M = P_zzˣ, V carried per particle (per-observation scalar, eq. 10 with
-  forgetting ρ), applied once per step as S_t|t−1 ← √λ S_t|t−1 before the proposal update;
+  N = V − β(R + P_zzᵐ) − δ, M = P_zzˣ, V carried per particle (per-observation scalar, eq. 10 with
+  forgetting ρ), applied once per step as S_t|t−1 ← √λ S_t|t−1 before the proposal update.
+  δ (``FilterConfig.stf_alpha``, default 0.01; None = the literal eq. 7) is the excess of V over
+  its expectation that a matched filter reaches with probability α (:meth:`STSOSLAM._fading`):
+  without it the clip of a pure-noise ratio gives λ ≈ 5 on the webmap with matched noise;
 - eqs. 18–21, 23–29: proposal update with the pose ⊕ landmark set (N = 5, 11 points), P_xz from
   the pose rows of the factor (eq. 21 with Sᵢ), square-root gain and factor update;
 - eq. 36: importance weight N(ν; 0, S) before each update, S the faded innovation covariance;
