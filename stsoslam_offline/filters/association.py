@@ -30,6 +30,7 @@ F64 = NDArray[np.float64]
 NEW = -1
 IGNORE = -2
 _TWO_PI = 2.0 * np.pi
+_INV_TWO_PI = 1.0 / _TWO_PI
 
 # innovation(xbar (..., 3), U (..., 3, 3), mu (..., 2), Sigma (..., 2, 2), model)
 #   -> (z_hat (..., 2), Pzz_x (..., 2, 2), Pzz_m (..., 2, 2))
@@ -114,10 +115,81 @@ def mahalanobis2(nu: F64, S: F64) -> tuple[F64, F64]:
     return d2, det
 
 
+def greedy_assign_candidates(slots: NDArray[np.intp], d2: F64, gate_reject: float,
+                             gate_augment: float, rounds: int | None = None) -> NDArray[np.intp]:
+    """``greedy_assign`` on per-observation candidate lists instead of the dense (P, M, L) table.
+
+    Identical result to ``greedy_assign`` on the dense table holding ``d2`` at ``slots`` and inf
+    elsewhere, provided each row's candidates are sorted by slot (then the first minimum in
+    (observation, candidate) order is the first in (observation, slot) order, the dense tie-break).
+
+    Args:
+        slots: (P, M, K) candidate landmark slots, ascending within a row; −1 pads (d2 = inf there).
+        d2: (P, M, K) squared Mahalanobis distances of the candidates (inf: impossible).
+        gate_reject, gate_augment: as ``greedy_assign``.
+        rounds: at most this many greedy rounds (default min(M, K·M), the dense loop's bound
+            min(M, L) is never smaller than the number of assignable pairs).
+    Returns:
+        (P, M) slot, ``NEW`` or ``IGNORE``.
+    """
+    P, M, K = d2.shape
+    assoc = np.full((P, M), IGNORE, np.intp)
+    best = d2.min(axis=-1) if K else np.full((P, M), np.inf)
+    assoc[best >= gate_augment] = NEW
+    if K == 0 or M == 0:
+        return assoc
+    ok_pair = d2 < gate_reject
+    if not ok_pair.any():
+        return assoc
+    D = np.where(ok_pair, d2, np.inf)
+    flat = D.reshape(P, M * K)
+    n_rounds = M if rounds is None else rounds
+    # only particles with a pair inside the gate take part; each round assigns one pair in each
+    live = np.flatnonzero(ok_pair.reshape(P, -1).any(axis=1))
+    for _ in range(n_rounds):
+        sub = flat[live]
+        k = sub.argmin(axis=1)
+        ok = np.isfinite(sub[np.arange(live.size), k])
+        if not ok.any():
+            break
+        p = live[ok]
+        j, c = np.divmod(k[ok], K)
+        l = slots[p, j, c]
+        assoc[p, j] = l
+        D[p, j, :] = np.inf
+        D[p] = np.where(slots[p] == l[:, None, None], np.inf, D[p])
+        live = p
+    return assoc
+
+
+def _k_smallest(score: F64, K: int) -> NDArray[np.intp]:
+    """(..., K) indices of the K smallest entries along the last axis and their values (any
+    order; inf entries may fill rows with fewer than K finite values, possibly repeated); values
+    None when K covers the whole row (then the indices are simply 0..C−1).
+
+    For the few candidates the association keeps, K rounds of argmin are several times cheaper
+    than ``argpartition`` over the whole row. ``score`` is modified (the picks set to inf).
+    """
+    C = score.shape[-1]
+    if K >= C:
+        return np.broadcast_to(np.arange(C), score.shape[:-1] + (C,)).copy(), None
+    flat = score.reshape(-1, C)
+    rows = np.arange(flat.shape[0])
+    picks = np.empty((flat.shape[0], K), np.intp)
+    vals = np.empty((flat.shape[0], K))
+    for k in range(K):
+        i = flat.argmin(axis=1)
+        picks[:, k] = i
+        vals[:, k] = flat[rows, i]
+        flat[rows, i] = np.inf
+    return picks.reshape(score.shape[:-1] + (K,)), vals.reshape(score.shape[:-1] + (K,))
+
+
 def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
                       models: dict, innovation: InnovationFn, gate_reject: float,
                       gate_augment: float, num_candidates: int = 3, extent_gap: float = 1.0,
-                      min_rho_sigmas: float = 3.0) -> tuple[NDArray[np.intp], F64]:
+                      min_rho_sigmas: float = 3.0, return_d2: bool = True
+                      ) -> tuple[NDArray[np.intp], F64 | None]:
     """Maximum-likelihood association for all particles.
 
     Candidates per (particle, observation) are the ``num_candidates`` same-kind landmarks with the
@@ -125,6 +197,10 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
     landmarks); only these get the extent check (lines) and the full Mahalanobis test with the
     filter's own innovation covariance. A collinear wall elsewhere may take a candidate place, so
     keep ``num_candidates`` ≥ 2 where lines repeat.
+
+    Cost: the pre-selection runs over the landmark slots some particle holds of the kind (not the
+    whole capacity); the filter's innovation is evaluated only for candidates that pass the
+    cheap checks; the greedy assignment works on the (P, M, K) candidate lists.
 
     Args:
         xbar: (P, 3) predicted pose means.
@@ -134,54 +210,103 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         obs: observations (M rows).
         models: {LandmarkKind: observation model}.
         innovation: the filter's predicted-observation function.
+        return_d2: also build the dense (P, M, L) table (tests, diagnostics); the filter
+            passes False.
     Returns:
-        assoc (P, M) and d2 (P, M, L) (inf where not a candidate or failing a check).
+        assoc (P, M) and d2 (P, M, L) (inf where not a candidate or failing a check), or None
+        for d2 when ``return_d2`` is False.
     """
     P, L = lm.active.shape
     M = obs.count
-    d2 = np.full((P, M, L), np.inf)
-    pidx = np.arange(P)[:, None, None]
-    for kind in np.unique(obs.kind):
+    Kmax = min(int(num_candidates), L)
+    slots = np.full((P, M, Kmax), -1, np.intp)
+    d2c = np.full((P, M, Kmax), np.inf)
+    kinds = obs.kind
+    for kind in np.unique(kinds):
         model = models[LandmarkKind(int(kind))]
-        J = np.flatnonzero(obs.kind == kind)
+        J = np.flatnonzero(kinds == kind)
         cand = lm.active & (lm.kind == kind)                                   # (P, L)
-        if not cand.any():
+        cols = np.flatnonzero(cand.any(axis=0))
+        if cols.size == 0:
             continue
         z = obs.z[J]                                                           # (Mk, 2)
         R = obs.R[J]
-        zh0 = model.h(xbar[:, None, :], lm.means)                              # (P, L, 2)
-        nu0 = z[None, :, None, :] - zh0[:, None, :, :]                         # (P, Mk, L, 2)
-        nu0[..., 1] = (nu0[..., 1] + np.pi) % _TWO_PI - np.pi
-        w = 1.0 / np.stack((R[:, 0, 0], R[:, 1, 1]), axis=-1)[None, :, None, :]  # (1, Mk, 1, 2)
-        score = np.einsum('pmlk,pmlk,xmyk->pml', nu0, nu0, w)
-        score[~np.broadcast_to(cand[:, None, :], score.shape)] = np.inf
-        K = min(num_candidates, L)
-        if K < L:
-            top = np.argpartition(score, K - 1, axis=-1)[..., :K]             # (P, Mk, K)
-        else:
-            top = np.broadcast_to(np.arange(L), score.shape[:-1] + (L,))
-        finite = np.isfinite(np.take_along_axis(score, top, axis=-1))
-        mu = lm.means[pidx, top]                                               # (P, Mk, K, 2)
-        Sig = lm.covs[pidx, top]
-        if model.kind == LandmarkKind.LINE:
-            finite &= line_extent_ok_candidates(xbar, obs.endpoints[J], mu, lm.extents[pidx, top],
-                                                extent_gap)
-        # Harmless stand-ins where there is no candidate, so no NaN is formed.
-        safe_mu = np.where(finite[..., None], mu, model.g(xbar[:, None, None, :],
-                                                          z[None, :, None, :], normalise=False))
-        zh, Pzx, Pzm = innovation(xbar[:, None, None, :], U[:, None, None, :, :], safe_mu,
-                                  np.where(finite[..., None, None], Sig, np.eye(2)), model)
-        S = Pzx + Pzm + R[None, :, None]
-        nu = z[None, :, None, :] - zh
-        nu[..., 1] = (nu[..., 1] + np.pi) % _TWO_PI - np.pi
-        dd, _ = mahalanobis2(nu, S)
+        full = cols.size == L
+        means_c = lm.means if full else lm.means[:, cols]                      # (P, C, 2)
+        cand_c = cand if full else cand[:, cols]
+        zh0 = model.h(xbar[:, None, :], means_c)                               # (P, C, 2)
+        # R-normalised squared innovation at the mean pose, (P, Mk, C); the bearing difference
+        # wrapped by rounding (cheaper than the remainder; the score only ranks candidates)
+        d0 = z[None, :, None, 0] - zh0[:, None, :, 0]
+        d1 = z[None, :, None, 1] - zh0[:, None, :, 1]
+        t = d1 * _INV_TWO_PI
+        np.rint(t, out=t)
+        t *= _TWO_PI
+        d1 -= t
+        d0 *= d0
+        d0 *= (1.0 / R[:, 0, 0])[None, :, None]
+        d1 *= d1
+        d1 *= (1.0 / R[:, 1, 1])[None, :, None]
+        score = d0
+        score += d1
+        if not cand_c.all():
+            score += np.where(cand_c, 0.0, np.inf)[:, None, :]                  # not a candidate: inf
+        C = cols.size
+        K = min(Kmax, C)
+        top, vals = _k_smallest(score, K)                                      # (P, Mk, K)
+        finite = np.isfinite(np.take_along_axis(score, top, axis=-1) if vals is None else vals)
+        # slots, −1 where no candidate; ascending within each row: the dense table's tie-break
+        # in greedy_assign
+        top = np.where(finite, cols[top], -1)
+        top.sort(axis=-1)
+        finite = top >= 0
+        pp, jj, kk = np.nonzero(finite)
+        if pp.size and model.kind == LandmarkKind.LINE:
+            sl = top[pp, jj, kk]
+            ok = _extent_ok_pairs(xbar[pp], obs.endpoints[J][jj], lm.means[pp, sl],
+                                  lm.extents[pp, sl], extent_gap)
+            pp, jj, kk = pp[ok], jj[ok], kk[ok]
+        ks = np.arange(K)
+        slots[:, J[:, None], ks[None, :]] = top
+        if pp.size == 0:
+            continue
+        sl = top[pp, jj, kk]
+        mu = lm.means[pp, sl]                                                  # (n, 2)
+        zh, Pzx, Pzm = innovation(xbar[pp], U[pp], mu, lm.covs[pp, sl], model)
+        Rn = R[jj]
+        zn = z[jj]
+        S00 = Pzx[:, 0, 0] + Pzm[:, 0, 0] + Rn[:, 0, 0]
+        S01 = Pzx[:, 0, 1] + Pzm[:, 0, 1] + Rn[:, 0, 1]
+        S10 = Pzx[:, 1, 0] + Pzm[:, 1, 0] + Rn[:, 1, 0]
+        S11 = Pzx[:, 1, 1] + Pzm[:, 1, 1] + Rn[:, 1, 1]
+        n0 = zn[:, 0] - zh[:, 0]
+        n1 = (zn[:, 1] - zh[:, 1] + np.pi) % _TWO_PI - np.pi
+        det = S00 * S11 - S01 * S10
+        dd = (S11 * n0 * n0 - (S01 + S10) * n0 * n1 + S00 * n1 * n1) / det
         if isinstance(model, LineModel):
-            finite &= ~model.too_close(xbar[:, None, None, :], safe_mu, S[..., 0, 0], min_rho_sigmas)
-        dd = np.where(finite, dd, np.inf)
-        sub = np.full((P, J.size, L), np.inf)
-        np.put_along_axis(sub, top, dd, axis=-1)
-        d2[:, J, :] = sub
-    return greedy_assign(d2, gate_reject, gate_augment), d2
+            dd = np.where(model.too_close(xbar[pp], mu, S00, min_rho_sigmas), np.inf, dd)
+        d2c[pp, J[jj], kk] = dd
+    assoc = greedy_assign_candidates(slots, d2c, gate_reject, gate_augment, rounds=min(M, L))
+    if not return_d2:
+        return assoc, None
+    d2 = np.full((P, M, L), np.inf)
+    pp, jj, kk = np.nonzero(slots >= 0)
+    d2[pp, jj, slots[pp, jj, kk]] = d2c[pp, jj, kk]
+    return assoc, d2
+
+
+def _extent_ok_pairs(poses: F64, endpoints: F64, means: F64, extents: F64, gap: float
+                     ) -> NDArray[np.bool_]:
+    """``line_extent_ok`` for (n,) paired poses (n, 3), segments (n, 2, 2), lines and extents (n, 2)."""
+    world = transform_points(poses, endpoints)                                # (n, 2, 2)
+    t = line_coordinate(means[:, None, :], world)                              # (n, 2)
+    lo = np.minimum(t[:, 0], t[:, 1])
+    hi = np.maximum(t[:, 0], t[:, 1])
+    tmin = extents[:, 0]
+    tmax = extents[:, 1]
+    with np.errstate(invalid='ignore'):
+        ok = (hi >= tmin - gap) & (lo <= tmax + gap)
+    return ok | np.isnan(lo) | np.isnan(tmin) | np.isnan(tmax)
 
 
 def line_extent_ok_candidates(poses: F64, endpoints: F64, cand_means: F64, cand_extents: F64,

@@ -181,7 +181,7 @@ class ParticleFilter(abc.ABC):
             assoc, _ = associate_unknown(xbar, U, lm, obs, self.models, self._innovation,
                                          cfg.gate_reject, cfg.gate_augment,
                                          cfg.association_candidates, cfg.line_extent_gap_m,
-                                         cfg.line_min_rho_sigmas)
+                                         cfg.line_min_rho_sigmas, return_d2=False)
         has = assoc >= 0
         slot = np.where(has, assoc, 0)                                      # (P, M)
         if self.known:

@@ -1,0 +1,349 @@
+"""Record the filter's inputs on a real log once, then replay them through ``filter.step`` alone.
+
+The filter hot path (association, proposal, landmark updates) is what a speed change touches;
+timing it inside the whole ``map`` run mixes it with reading, ICP and extraction, and checking
+that a change leaves the results identical needs the same inputs every time. So:
+
+1. ``record_inputs(log, out_npz, cfg)`` runs ``pipeline.run_slam`` once on the log (by default the
+   default config: ICP odometry, loop closure off) with the estimator wrapped, so each
+   ``step`` call's control ``u``, ``dt`` and ``LandmarkObservations`` are saved to an ``.npz``
+   (flat arrays with per-step offsets), together with the effective filter and motion config and
+   the pipeline's best-particle trajectory.
+2. ``replay(npz, ...)`` rebuilds the estimator from the recorded config and feeds it the recorded
+   steps with ``np.random.default_rng(seed)`` (the pipeline's own generator; nothing else draws
+   from it with loop closure off), timing every ``step`` (wall and CPU) and, optionally, the main
+   stages (association, proposal, landmark updates, life cycle, prediction, STF) by wrapping them.
+   It returns per-step particle poses and log weights and the final best-particle map, which
+   ``compare`` checks against a reference replay (bitwise, or max |Δ|).
+
+Command line (prints, being a bench script)::
+
+    python -m stsoslam_offline.bench.replay record  BAG /tmp/intel_inputs.npz
+    python -m stsoslam_offline.bench.replay run     /tmp/intel_inputs.npz /tmp/out.npz [--stages]
+    python -m stsoslam_offline.bench.replay compare /tmp/ref.npz /tmp/out.npz
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stsoslam_offline.config import FilterConfig, MotionConfig, SlamConfig, load_config
+from stsoslam_offline.types import ControlInput, LandmarkObservations
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, (tuple, list)):
+        return [_jsonable(o) for o in obj]
+    return obj
+
+
+def _cfg_json(section) -> str:
+    return json.dumps({f.name: _jsonable(getattr(section, f.name)) for f in dataclasses.fields(section)})
+
+
+def _cfg_from_json(cls, text: str):
+    d = json.loads(text)
+    types = {f.name: f.type for f in dataclasses.fields(cls)}
+    out = {}
+    defaults = cls()
+    for k, v in d.items():
+        cur = getattr(defaults, k)
+        if isinstance(cur, enum.Enum):
+            v = type(cur)(v)
+        elif isinstance(cur, tuple):
+            v = tuple(v)
+        out[k] = v
+    del types
+    return cls(**out)
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix='.tmp.npz')
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class _Recorder:
+    """Wraps an estimator; records each ``step``'s inputs, delegates everything."""
+
+    def __init__(self, inner) -> None:
+        self._inner = inner
+        self.steps: list[tuple[np.ndarray, float, LandmarkObservations]] = []
+        self.initial: tuple | None = None
+
+    def initial_state(self, num_particles, pose=None):
+        self.initial = (int(num_particles), None if pose is None else np.asarray(pose, float).copy())
+        return self._inner.initial_state(num_particles, pose)
+
+    def step(self, state, u, obs, rng):
+        self.steps.append((np.asarray(u.u, float).copy(), float(u.dt), obs))
+        return self._inner.step(state, u, obs, rng)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+def record_inputs(log_path: Path, out_npz: Path, cfg: SlamConfig | None = None) -> dict:
+    """Run the pipeline on ``log_path`` once and save every filter step's inputs to ``out_npz``.
+
+    Args:
+        log_path: a log any reader opens (e.g. ``intel.orig.bag``).
+        out_npz: where to write (atomically).
+        cfg: the run's config (default ``load_config()``: the shipped defaults).
+    Returns:
+        {'steps', 'observations', 'wall_s', 'cpu_s'} of the recording run.
+    """
+    import stsoslam_offline.filters as filters_pkg
+    from stsoslam_offline.mapjob import paired_scans
+    from stsoslam_offline.pipeline import run_slam
+
+    cfg = load_config() if cfg is None else cfg
+    holder: dict = {}
+    real = filters_pkg.make_filter
+
+    def recording_make_filter(fcfg, motion, models=None):
+        rec = _Recorder(real(fcfg, motion, models))
+        holder['rec'] = rec
+        holder['fcfg'] = fcfg
+        return rec
+
+    w0, c0 = time.perf_counter(), time.process_time()
+    filters_pkg.make_filter = recording_make_filter
+    try:
+        res = run_slam(paired_scans(Path(log_path), cfg), cfg)
+    finally:
+        filters_pkg.make_filter = real
+    w1, c1 = time.perf_counter(), time.process_time()
+    rec: _Recorder = holder['rec']
+    counts = [o.count for _, _, o in rec.steps]
+    off = np.concatenate(([0], np.cumsum(counts))).astype(np.int64)
+
+    def cat(name, shape, dtype):
+        parts = [getattr(o, name) for _, _, o in rec.steps]
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros((0,) + shape, dtype)
+
+    P, pose0 = rec.initial
+    _atomic_savez(
+        Path(out_npz), u=np.array([s[0] for s in rec.steps]), dt=np.array([s[1] for s in rec.steps]),
+        stamp=np.array([o.stamp for _, _, o in rec.steps]), offsets=off,
+        z=cat('z', (2,), float), R=cat('R', (2, 2), float), kind=cat('kind', (), np.int8),
+        ids=cat('ids', (), np.int64), endpoints=cat('endpoints', (2, 2), float),
+        num_particles=np.int64(P), pose0=np.zeros(3) if pose0 is None else pose0,
+        seed=np.int64(cfg.filter.seed), filter_cfg=np.array(_cfg_json(holder['fcfg'])),
+        motion_cfg=np.array(_cfg_json(cfg.motion)),
+        pipeline_best_stamps=res.best_trajectory.stamps, pipeline_best_poses=res.best_trajectory.poses,
+        record_wall_s=np.float64(w1 - w0), record_cpu_s=np.float64(c1 - c0))
+    return {'steps': len(rec.steps), 'observations': int(off[-1]), 'wall_s': w1 - w0, 'cpu_s': c1 - c0}
+
+
+def load_inputs(npz: Path) -> dict:
+    """The recorded inputs as Python objects: configs, controls and observations per step."""
+    d = np.load(npz)
+    off = d['offsets']
+    steps = []
+    for k in range(d['u'].shape[0]):
+        a, b = off[k], off[k + 1]
+        obs = LandmarkObservations(float(d['stamp'][k]), d['z'][a:b], d['R'][a:b], d['kind'][a:b],
+                                   d['ids'][a:b], d['endpoints'][a:b])
+        steps.append((ControlInput(d['u'][k], float(d['dt'][k])), obs))
+    return {'steps': steps, 'filter_cfg': _cfg_from_json(FilterConfig, str(d['filter_cfg'])),
+            'motion_cfg': _cfg_from_json(MotionConfig, str(d['motion_cfg'])),
+            'num_particles': int(d['num_particles']), 'pose0': d['pose0'], 'seed': int(d['seed']),
+            'pipeline_best': (d['pipeline_best_stamps'], d['pipeline_best_poses'])}
+
+
+# Stages timed with ``stages=True``: (owner, attribute) pairs wrapped for the run.
+_STAGES = {
+    'associate': ('framework_module', 'associate_unknown'),
+    'proposal': ('filter', '_proposal_update'),
+    'landmark_update': ('filter', '_landmark_update'),
+    'landmark_init': ('filter', '_landmark_init'),
+    'life_cycle': ('filter', '_life_cycle'),
+    'fading': ('filter', '_fading'),
+    'predict': ('filter', '_predict_many'),
+    'sample': ('filter', '_sample'),
+}
+
+
+def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = None,
+           max_steps: int | None = None, stages: bool = False, inputs: dict | None = None) -> dict:
+    """Feed the recorded steps through a fresh estimator; time them and keep the outputs.
+
+    Args:
+        npz: from ``record_inputs``.
+        algorithm, num_particles: override the recorded ones (default: as recorded).
+        max_steps: replay only the first steps.
+        stages: also time the main stages (wrapping adds a little overhead per call).
+        inputs: ``load_inputs(npz)`` already done.
+    Returns:
+        dict with ``poses`` (T, P, 3), ``log_weights`` (T, P), ``landmarks`` (best particle's
+        ``MapLandmarks`` fields), ``wall_s`` / ``cpu_s`` (sum over steps), per-stage
+        ``stage_wall_s`` / ``stage_cpu_s`` and call counts, ``obs_steps``.
+    """
+    import stsoslam_offline.filters.framework as fw
+    from stsoslam_offline.filters import best_particle_landmarks, make_filter
+    from stsoslam_offline.models.motion import make_motion_model
+
+    d = load_inputs(npz) if inputs is None else inputs
+    fcfg = d['filter_cfg']
+    if algorithm is not None:
+        fcfg = dataclasses.replace(fcfg, algorithm=algorithm)
+    P = d['num_particles'] if num_particles is None else int(num_particles)
+    f = make_filter(fcfg, make_motion_model(d['motion_cfg']))
+    steps = d['steps'] if max_steps is None else d['steps'][:max_steps]
+    st_wall: dict[str, float] = {}
+    st_cpu: dict[str, float] = {}
+    st_n: dict[str, int] = {}
+    restore = []
+    if stages:
+        perf, proc = time.perf_counter, time.process_time
+
+        def wrap(name, fn):
+            def timed(*a, **k):
+                w0, c0 = perf(), proc()
+                try:
+                    return fn(*a, **k)
+                finally:
+                    st_wall[name] = st_wall.get(name, 0.0) + perf() - w0
+                    st_cpu[name] = st_cpu.get(name, 0.0) + proc() - c0
+                    st_n[name] = st_n.get(name, 0) + 1
+            return timed
+
+        for name, (owner, attr) in _STAGES.items():
+            if owner == 'framework_module':
+                restore.append((fw, attr, getattr(fw, attr)))
+                setattr(fw, attr, wrap(name, getattr(fw, attr)))
+            elif hasattr(f, attr):
+                setattr(f, attr, wrap(name, getattr(f, attr)))
+    rng = np.random.default_rng(d['seed'])
+    state = f.initial_state(P, d['pose0'])
+    T = len(steps)
+    poses = np.empty((T, P, 3))
+    logw = np.empty((T, P))
+    wall = cpu = 0.0
+    obs_wall = obs_cpu = 0.0
+    n_obs = 0
+    perf, proc = time.perf_counter, time.process_time
+    try:
+        for t, (u, obs) in enumerate(steps):
+            w0, c0 = perf(), proc()
+            state, _ = f.step(state, u, obs, rng)
+            w1, c1 = perf(), proc()
+            wall += w1 - w0
+            cpu += c1 - c0
+            if obs.count:
+                obs_wall += w1 - w0
+                obs_cpu += c1 - c0
+                n_obs += 1
+            poses[t] = state.poses
+            logw[t] = state.log_weights
+    finally:
+        for mod, attr, fn in restore:
+            setattr(mod, attr, fn)
+    lm = best_particle_landmarks(f.materialise(state))
+    return {'poses': poses, 'log_weights': logw,
+            'landmarks': {k: getattr(lm, k) for k in ('kind', 'means', 'covs', 'seen', 'segments', 'ids')},
+            'wall_s': wall, 'cpu_s': cpu, 'obs_wall_s': obs_wall, 'obs_cpu_s': obs_cpu,
+            'obs_steps': n_obs, 'steps': T, 'particles': P, 'algorithm': fcfg.algorithm,
+            'stage_wall_s': st_wall, 'stage_cpu_s': st_cpu, 'stage_calls': st_n}
+
+
+def save_replay(out: dict, path: Path) -> None:
+    """Write a replay's outputs (poses, weights, map, timings) to an ``.npz``."""
+    arrays = {'poses': out['poses'], 'log_weights': out['log_weights']}
+    arrays.update({f'lm_{k}': v for k, v in out['landmarks'].items()})
+    meta = {k: out[k] for k in ('wall_s', 'cpu_s', 'obs_wall_s', 'obs_cpu_s', 'obs_steps', 'steps',
+                                'particles', 'algorithm', 'stage_wall_s', 'stage_cpu_s', 'stage_calls')}
+    arrays['meta'] = np.array(json.dumps(meta))
+    _atomic_savez(Path(path), **arrays)
+
+
+def compare(ref: Path | dict, new: Path | dict) -> dict:
+    """Per-array equality of two replays: {'identical': bool, name: {'equal', 'max_abs_diff'}}."""
+    def arrays(x):
+        if isinstance(x, dict):
+            a = {'poses': x['poses'], 'log_weights': x['log_weights']}
+            a.update({f'lm_{k}': v for k, v in x['landmarks'].items()})
+            return a
+        d = np.load(x)
+        return {k: d[k] for k in d.files if k != 'meta'}
+
+    A, B = arrays(ref), arrays(new)
+    out: dict = {'identical': True}
+    for k in sorted(set(A) | set(B)):
+        if k not in A or k not in B or A[k].shape != B[k].shape:
+            out[k] = {'equal': False, 'max_abs_diff': float('inf'),
+                      'shapes': [None if k not in A else A[k].shape, None if k not in B else B[k].shape]}
+            out['identical'] = False
+            continue
+        eq = bool(np.array_equal(A[k], B[k], equal_nan=A[k].dtype.kind == 'f'))
+        diff = 0.0
+        if not eq and A[k].dtype.kind == 'f':
+            with np.errstate(invalid='ignore'):
+                dd = np.abs(A[k] - B[k])
+            diff = float(np.nanmax(dd)) if np.isfinite(dd).any() else float('inf')
+        elif not eq:
+            diff = float('inf')
+        out[k] = {'equal': eq, 'max_abs_diff': diff}
+        out['identical'] &= eq
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    ap = argparse.ArgumentParser(prog='python -m stsoslam_offline.bench.replay')
+    sub = ap.add_subparsers(dest='cmd', required=True)
+    r = sub.add_parser('record')
+    r.add_argument('log')
+    r.add_argument('out')
+    r.add_argument('--set', action='append', default=[])
+    p = sub.add_parser('run')
+    p.add_argument('inputs')
+    p.add_argument('out', nargs='?')
+    p.add_argument('--algorithm')
+    p.add_argument('--particles', type=int)
+    p.add_argument('--max-steps', type=int)
+    p.add_argument('--stages', action='store_true')
+    c = sub.add_parser('compare')
+    c.add_argument('ref')
+    c.add_argument('new')
+    a = ap.parse_args(argv)
+    if a.cmd == 'record':
+        info = record_inputs(Path(a.log), Path(a.out), load_config(overrides=a.set))
+        print(json.dumps(info))
+    elif a.cmd == 'run':
+        out = replay(Path(a.inputs), a.algorithm, a.particles, a.max_steps, a.stages)
+        if a.out:
+            save_replay(out, Path(a.out))
+        print(json.dumps({k: out[k] for k in ('algorithm', 'particles', 'steps', 'obs_steps', 'wall_s',
+                                                'cpu_s', 'obs_wall_s', 'obs_cpu_s')}))
+        if a.stages:
+            for k in sorted(out['stage_cpu_s'], key=out['stage_cpu_s'].get, reverse=True):
+                print(f"  {k:16s} cpu {out['stage_cpu_s'][k]:8.3f} s  wall {out['stage_wall_s'][k]:8.3f} s"
+                      f"  calls {out['stage_calls'][k]}")
+    else:
+        res = compare(Path(a.ref), Path(a.new))
+        print(json.dumps(res, indent=1, default=str))
+        return 0 if res['identical'] else 1
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
