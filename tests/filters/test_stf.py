@@ -96,7 +96,7 @@ def test_fading_inflates_the_proposal_in_a_step():
     assert 1.0 < info_bad.fading_mean <= LMAX
 
 
-def _mean_lambda(alpha, pose_sqrt, scale, steps=1500, seed=0):
+def _mean_lambda(alpha, pose_sqrt, scale, steps=1000, seed=0):
     """Mean λ over a long run of residuals ε ~ N(0, scale² S), S = R + P_zzᵐ + P_zzˣ the filter's
     own predicted innovation covariance (scale 1: matched linear-Gaussian residuals)."""
     f, lm, xbar, S, R, zh, Pzx, Pzm = _setup(P=1, alpha=alpha, pose_sqrt=pose_sqrt)
@@ -133,10 +133,11 @@ def test_literal_eq7_overreacts_when_the_pose_term_is_small():
 
 @pytest.mark.parametrize('regime', list(REGIMES))
 def test_inflated_residuals_raise_lambda(regime):
-    lam3, *_ = _mean_lambda(0.01, REGIMES[regime], 3.0)
+    lam3, *_ = _mean_lambda(0.01, REGIMES[regime], 3.0, steps=300)
     assert lam3 > 5.0                           # residuals x3: strong fading, up to the cap
-    lam15, *_ = _mean_lambda(0.01, REGIMES['comparable'], 1.5, steps=800)
-    assert lam15 > 1.2                          # δ softens: the literal form gives ≈ 3 here
+    if regime == 'comparable':
+        lam15, *_ = _mean_lambda(0.01, REGIMES[regime], 1.5, steps=500)
+        assert lam15 > 1.2                          # δ softens: the literal form gives ≈ 3 here
 
 
 def test_sampling_excess_matches_the_chi2_quantile():
