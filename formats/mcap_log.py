@@ -13,6 +13,7 @@ writes; the payloads are serialised by rosbags' typestore, shared with the bag w
 """
 from __future__ import annotations
 
+from itertools import islice
 from pathlib import Path
 from typing import Iterator
 
@@ -22,6 +23,7 @@ from stsoslam_offline.types import OdometryPose, Scan
 
 from .base import LogMetadata, Record
 from .common import DEFAULT_REORDER_WINDOW_S, AtomicTarget
+from . import mcap_chunks
 from .errors import FormatError
 from .ros_batch import BATCH, convert_batch
 from .ros_convert import RosConverter, RosReaderBase
@@ -33,6 +35,9 @@ MCAP_MAGIC = b'\x89MCAP0\r\n'
 
 
 def _err(path, what: str, err: Exception) -> FormatError:
+    if isinstance(err, FormatError):     # ours (formats.mcap_chunks): already located
+        return FormatError(f'{path}: {what}: {str(err).removeprefix(f"{path}: ")}', path=str(path),
+                           offset=err.offset)
     return FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path))
 
 
@@ -137,9 +142,13 @@ class McapReader(RosReaderBase):
         for topic in ch.tf_static:
             for cid, enc, schema in by_topic.get(topic, []):
                 dec = self._decoder('tf', enc, schema)
-                for i, (_s, _c, m) in enumerate(self._iter([topic])):
+                if mcap_chunks.usable(self.summary):
+                    payloads = (d for _c, _t, d in self._iter_chunks([cid]))
+                else:
+                    payloads = (m.data for _s, c, m in self._iter([topic]) if c.id == cid)
+                for i, data in enumerate(payloads):
                     try:
-                        conv.add_static(dec(m.data))
+                        conv.add_static(dec(data))
                     except Exception as err:
                         self.skips.bad(_err(self.path, f"topic '{topic}' message #{i}", err),
                                        f"{self.path}: topic '{topic}' message #{i}")
@@ -152,12 +161,51 @@ class McapReader(RosReaderBase):
         index = {cid: 0 for cid in decoders}
         buf: list = []
         path = str(self.path)
+        if mcap_chunks.usable(self.summary):
+            # our chunk walk (formats.mcap_chunks): no per-message objects, same log-time order
+            it = mcap_chunks.iter_messages(self._f, path, self.summary, decoders)
+            last = None
+            while True:
+                try:
+                    buf.extend(islice(it, BATCH))    # a failing chunk keeps what came before it
+                except Exception as err:    # FormatError from the walk; library errors from decompressors
+                    if buf:
+                        last = buf[-1]
+                    where = ('the first message' if last is None else
+                             f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s")
+                    e = _err(self.path, f'data unreadable after {where}', err)
+                    yield convert_batch(conv, buf, decoders, index, self.skips, path)
+                    self.skips.bad(e, f'{self.path}: after {where}')
+                    return
+                if not buf:
+                    return
+                last = buf[-1]
+                yield convert_batch(conv, buf, decoders, index, self.skips, path)
+                buf = []
         for _schema, chan, m in self._iter(want):
             buf.append((chan.id, m.log_time, m.data))
             if len(buf) >= BATCH:
                 yield convert_batch(conv, buf, decoders, index, self.skips, path)
                 buf = []
         yield convert_batch(conv, buf, decoders, index, self.skips, path)
+
+    def _iter_chunks(self, cids):
+        """formats.mcap_chunks.iter_messages with errors wrapped (lenient: the unreadable rest ends the log)."""
+        it = mcap_chunks.iter_messages(self._f, str(self.path), self.summary, cids)
+        last = None
+        while True:
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            except Exception as err:    # FormatError from the walk; decompressor errors
+                where = ('the first message' if last is None else
+                         f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s")
+                e = _err(self.path, f'data unreadable after {where}', err)
+                self.skips.bad(e, f'{self.path}: after {where}')
+                return
+            last = item
+            yield item
 
     def _iter(self, topics: list[str]):
         """iter_messages with library errors wrapped (lenient: the unreadable rest ends the log)."""

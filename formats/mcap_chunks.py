@@ -1,0 +1,126 @@
+"""Fast message iteration over an indexed MCAP file: chunk by chunk, in log-time order.
+
+``mcap``'s ``iter_messages`` builds a ``Message`` dataclass per message and merges through its
+message queue; with the readers' batch decoding (``formats.ros_batch``) that was over half of the
+MCAP reading time. Here the summary section ``mcap`` parsed (``Summary.chunk_indexes``) drives a
+plain walk: only chunks indexing a wanted channel are read, each is decompressed once (zstd / lz4,
+the modules ``mcap`` itself uses), its Message records are sliced out with ``struct`` (no per-message
+objects beyond a tuple), and messages leave in log-time order -- chunks are loaded in start-time
+order and a message is released only when no unloaded chunk can start before it (ties: chunk
+position, then offset in the chunk, i.e. file order). Memory is bounded by the chunks whose time
+spans overlap.
+
+Files without a summary or without chunk indexes (e.g. written unchunked) are left to ``mcap``'s
+iterator.
+Errors name the chunk's byte offset in the file and the offset inside its decompressed records.
+"""
+from __future__ import annotations
+
+import heapq
+import struct
+from typing import Iterator
+
+from .errors import FormatError
+
+OP_MESSAGE = 0x05
+OP_CHUNK = 0x06
+_REC = struct.Struct('<BQ')               # opcode, record length
+_MSG = struct.Struct('<HIQQ')             # channel id, sequence, log time, publish time
+_CHUNK_HEAD = struct.Struct('<QQQII')     # start, end, uncompressed size, crc, compression length
+
+
+def usable(summary) -> bool:
+    """True when the summary indexes every chunk (the fast path applies)."""
+    return summary is not None and bool(summary.chunk_indexes)
+
+
+def _decompress(comp: str, data: bytes, size: int):
+    if comp == '':
+        return data
+    if comp == 'zstd':
+        import zstandard
+        return zstandard.decompress(data, size)
+    if comp == 'lz4':
+        import lz4.frame
+        return lz4.frame.decompress(data)
+    return None
+
+
+def _chunk_messages(f, path: str, ci, want: set[int]) -> list[tuple]:
+    """(log time, chunk offset, record offset, channel id, data) of the wanted messages of a chunk."""
+    pos = ci.chunk_start_offset
+    f.seek(pos)
+    raw = f.read(ci.chunk_length)
+    if len(raw) != ci.chunk_length or len(raw) < 9 + _CHUNK_HEAD.size:
+        raise FormatError(f'{path}: byte {pos}: chunk of {ci.chunk_length} bytes cut off at the end of the '
+                          f'file (truncated?)', path=path, offset=pos)
+    op, ln = _REC.unpack_from(raw, 0)
+    if op != OP_CHUNK or 9 + ln > len(raw):
+        raise FormatError(f'{path}: byte {pos}: the chunk index points at a record of op {op:#04x} and '
+                          f'{ln} bytes, not a chunk', path=path, offset=pos)
+    _s, _e, usize, _crc, clen = _CHUNK_HEAD.unpack_from(raw, 9)
+    q = 9 + _CHUNK_HEAD.size
+    comp = raw[q:q + clen].decode('utf-8', 'replace')
+    q += clen
+    if q + 8 > 9 + ln:
+        raise FormatError(f'{path}: byte {pos}: chunk header runs past the chunk', path=path, offset=pos)
+    dlen = struct.unpack_from('<Q', raw, q)[0]
+    q += 8
+    if q + dlen > 9 + ln:
+        raise FormatError(f'{path}: byte {pos}: chunk records of {dlen} bytes run past the chunk',
+                          path=path, offset=pos)
+    try:
+        data = _decompress(comp, raw[q:q + dlen], usize)
+    except Exception as err:    # library boundary: zstandard / lz4 errors
+        raise FormatError(f'{path}: byte {pos + q}: chunk at byte {pos}: {comp} data cannot be decompressed '
+                          f'({type(err).__name__}: {err})', path=path, offset=pos + q) from err
+    if data is None:
+        raise FormatError(f"{path}: byte {pos}: chunk compression '{comp}' is not supported (zstd, lz4, none)",
+                          path=path, offset=pos)
+    n = len(data)
+    out = []
+    p = 0
+    rec, msg = _REC.unpack_from, _MSG.unpack_from
+    while p < n:
+        if p + 9 > n:
+            raise FormatError(f'{path}: chunk at byte {pos}, byte {p} of its records: record cut off',
+                              path=path, offset=pos)
+        op, ln = rec(data, p)
+        end = p + 9 + ln
+        if end > n:
+            raise FormatError(f'{path}: chunk at byte {pos}, byte {p} of its records: record of {ln} bytes '
+                              f'runs past the chunk ({n} bytes)', path=path, offset=pos)
+        if op == OP_MESSAGE:
+            if ln < _MSG.size:
+                raise FormatError(f'{path}: chunk at byte {pos}, byte {p} of its records: message record '
+                                  f'of {ln} bytes', path=path, offset=pos)
+            cid, _seq, t, _pt = msg(data, p + 9)
+            if cid in want:
+                out.append((t, pos, p, cid, data[p + 9 + _MSG.size:end]))
+        p = end
+    return out
+
+
+def iter_messages(f, path: str, summary, channel_ids) -> Iterator[tuple[int, int, bytes]]:
+    """(channel id, log time ns, payload) of the given channels in log-time order (module docstring)."""
+    want = set(channel_ids)
+    todo = sorted((ci for ci in summary.chunk_indexes
+                   if not ci.message_index_offsets or any(c in want for c in ci.message_index_offsets)),
+                  key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    heap: list[tuple] = []
+    push, pop = heapq.heappush, heapq.heappop
+    i, n = 0, len(todo)
+    while i < n or heap:
+        if not heap:
+            for m in _chunk_messages(f, path, todo[i], want):
+                push(heap, m)
+            i += 1
+            continue
+        while i < n and todo[i].message_start_time <= heap[0][0]:
+            for m in _chunk_messages(f, path, todo[i], want):
+                push(heap, m)
+            i += 1
+        limit = todo[i].message_start_time if i < n else None
+        while heap and (limit is None or heap[0][0] < limit):
+            t, _c, _o, cid, data = pop(heap)
+            yield cid, t, data

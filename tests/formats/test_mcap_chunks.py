@@ -1,0 +1,102 @@
+"""The MCAP chunk walk (formats.mcap_chunks): mcap's messages in mcap's log-time order, and
+errors that name the chunk's byte offset."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import formats
+import formats.mcap_chunks as mc
+from formats import FormatError
+from formats.rosbag_log import RosMessageFactory
+from stsoslam_offline.types import OdometryPose
+
+from fmt_helpers import make_records
+
+
+def shuffled_mcap(path, compression: str = 'zstd', n: int = 300, seed: int = 0):
+    """Odometry with log times up to 0.8 s out of order, in small chunks whose spans overlap."""
+    from mcap.writer import CompressionType, Writer
+    fac = RosMessageFactory(2)
+    rng = np.random.default_rng(seed)
+    t = 1000.0 + 0.05 * np.arange(n)
+    t_log = t + rng.uniform(0.0, 0.8, n) * (rng.random(n) < 0.3)
+    with open(path, 'wb') as f:
+        w = Writer(f, chunk_size=2000, compression={'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
+                                                    'none': CompressionType.NONE}[compression])
+        w.start(profile='ros2', library='test')
+        text, _ = fac.ts.generate_msgdef('nav_msgs/msg/Odometry', ros_version=2)
+        sid = w.register_schema(name='nav_msgs/msg/Odometry', encoding='ros2msg', data=text.encode())
+        ch = [w.register_channel(topic=tp, message_encoding='cdr', schema_id=sid) for tp in ('/odom', '/other')]
+        for k in range(n):
+            raw = bytes(fac.ts.serialize_cdr(fac.odometry(OdometryPose(float(t[k]), np.array([0.01 * k, 0, 0]))),
+                                             'nav_msgs/msg/Odometry'))
+            ns = int(t_log[k] * 1e9)
+            w.add_message(ch[k % 2], log_time=ns, data=raw, publish_time=ns, sequence=k)
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize('compression', ['zstd', 'lz4', 'none'])
+def test_same_messages_and_order_as_mcap(tmp_path, compression):
+    from mcap.reader import make_reader
+    p = shuffled_mcap(tmp_path / 's.mcap', compression)
+    with open(p, 'rb') as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        assert len(summary.chunk_indexes) > 5
+        spans = sorted((c.message_start_time, c.message_end_time) for c in summary.chunk_indexes)
+        assert any(b[0] <= a[1] for a, b in zip(spans, spans[1:]))       # overlapping chunks
+        want = [(ch.id, m.log_time, bytes(m.data)) for _s, ch, m in r.iter_messages(log_time_order=True)]
+        got = [(c, t, bytes(d)) for c, t, d in mc.iter_messages(f, str(p), summary, summary.channels)]
+        odom = [c for c, ch in summary.channels.items() if ch.topic == '/odom']
+        only = [(c, t, bytes(d)) for c, t, d in mc.iter_messages(f, str(p), summary, odom)]
+    assert got == want and len(got) == 300
+    assert only == [x for x in want if x[0] in odom]
+
+
+def _first_chunk(path):
+    from mcap.reader import make_reader
+    with open(path, 'rb') as f:
+        return make_reader(f).get_summary().chunk_indexes[0]
+
+
+def test_corrupt_chunk_names_its_offset(tmp_path):
+    p = tmp_path / 'ok.mcap'
+    with formats.open_writer(p) as w:
+        for rec in make_records(n_scans=3):
+            w.write(rec)
+    ci = _first_chunk(p)
+    b = bytearray(p.read_bytes())
+    mid = ci.chunk_start_offset + ci.chunk_length - 20
+    b[mid:mid + 8] = b'\xff' * 8
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(bytes(b))
+    with pytest.raises(FormatError, match=rf'bad\.mcap: data unreadable after the first message: byte \d+: '
+                                          rf'chunk at byte {ci.chunk_start_offset}: zstd data cannot be decompressed') as ei:
+        with formats.open_log(bad) as r:
+            list(r.records())
+    assert ci.chunk_start_offset < ei.value.offset < ci.chunk_start_offset + ci.chunk_length
+    with formats.open_log(bad, lenient=True) as r:
+        list(r.records())
+        assert r.metadata().skipped_total >= 1
+
+
+def test_fast_path_equals_mcap_iterator(tmp_path, monkeypatch):
+    p = tmp_path / 'a.mcap'
+    recs_in = make_records(n_scans=40)
+    with formats.open_writer(p) as w:
+        for rec in recs_in:
+            w.write(rec)
+    with formats.open_log(p) as r:
+        fast = list(r.records())
+    monkeypatch.setattr(mc, 'usable', lambda s: False)
+    with formats.open_log(p) as r:
+        slow = list(r.records())
+    assert len(fast) == len(slow) == len(recs_in)
+    for a, b in zip(fast, slow):
+        assert type(a) is type(b) and a.stamp == b.stamp and a.source == b.source
+        if hasattr(a, 'ranges'):
+            np.testing.assert_array_equal(a.ranges, b.ranges)
+        else:
+            np.testing.assert_array_equal(a.pose, b.pose)
