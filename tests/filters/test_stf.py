@@ -141,11 +141,12 @@ def test_inflated_residuals_raise_lambda(regime):
 
 
 def test_sampling_excess_matches_the_chi2_quantile():
-    from scipy.stats import chi2
+    from scipy.special import gammaincc
     from stsoslam_offline.filters.stsoslam import sampling_excess
     nu = np.array([1.0, 4.0, 30.0])
     s = np.array([2.0, 0.5, 1.0])
     var = 2 * s * s / nu                          # V = (s/ν) χ²_ν exactly
     d = sampling_excess(s, var, 0.05)
-    np.testing.assert_allclose(d, s * (chi2.ppf(0.95, nu) / nu - 1), rtol=1e-9)
+    x = nu * (s + d) / s                          # the threshold s + δ in χ²_ν units
+    np.testing.assert_allclose(gammaincc(nu / 2, x / 2), 0.05, rtol=1e-9)   # P(χ²_ν > x) = α
     assert np.all(sampling_excess(np.array([0.0, 1.0]), np.array([1.0, 0.0]), 0.05) == 0.0)
