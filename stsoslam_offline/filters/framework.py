@@ -325,31 +325,51 @@ class ParticleFilter(abc.ABC):
 
     def _life_cycle(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
                     slot: NDArray[np.intp]) -> None:
-        """Count misses of landmarks expected in view but not associated; prune (in place)."""
+        """Count misses of landmarks expected in view but not associated; prune (in place).
+
+        Works on the slots up to the last one in use (slots fill from the lowest free one), and
+        per kind on the columns some particle holds of that kind, not on the whole capacity.
+        """
         cfg = self.cfg
         if cfg.sensor_max_range_m is None:
             return
-        P, L = lm.active.shape
-        hit = np.zeros((P, L), bool)
+        used = np.flatnonzero(lm.active.any(axis=0))
+        if used.size == 0:
+            return
+        C = int(used[-1]) + 1
+        P = lm.active.shape[0]
+        act = lm.active[:, :C]
+        kind_c = lm.kind[:, :C]
+        half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
+        expected = np.zeros((P, C), bool)
+        for kind, model in self.models.items():
+            sel = act & (kind_c == int(kind))
+            cols = np.flatnonzero(sel.any(axis=0))
+            if cols.size == 0:
+                continue
+            if cols.size == C:
+                means, ext = lm.means[:, :C], lm.extents[:, :C]
+            else:
+                means, ext = lm.means[:, cols], lm.extents[:, cols]
+                sel = sel[:, cols]
+            with np.errstate(invalid='ignore'):
+                ev = model.expected_in_view(poses[:, None, :], means, ext,
+                                            cfg.sensor_max_range_m, half_fov)
+            if cols.size == C:
+                expected |= sel & ev
+            else:
+                expected[:, cols] |= sel & ev
+        hit = np.zeros((P, C), bool)
         pp, jj = np.nonzero(has)
         hit[pp, slot[pp, jj]] = True
-        half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
-        expected = np.zeros((P, L), bool)
-        for kind, model in self.models.items():
-            sel = lm.active & (lm.kind == int(kind))
-            if not sel.any():
-                continue
-            with np.errstate(invalid='ignore'):
-                ev = model.expected_in_view(poses[:, None, :], lm.means, lm.extents,
-                                            cfg.sensor_max_range_m, half_fov)
-            expected |= sel & ev
         miss = expected & ~hit
-        lm.missed[miss] += 1
-        prune = lm.active & (lm.missed - lm.seen >= cfg.landmark_prune_missed)
+        missed = lm.missed[:, :C]                        # views: updated in place
+        missed[miss] += 1
+        prune = act & (missed - lm.seen[:, :C] >= cfg.landmark_prune_missed)
         if not cfg.landmark_prune_confirmed:
             # a confirmed wall hidden behind another is "expected" but unseen: keep it
-            prune &= lm.seen < cfg.landmark_min_seen
-        lm.active[prune] = False
+            prune &= lm.seen[:, :C] < cfg.landmark_min_seen
+        act[prune] = False
 
     # ------------------------------------------------------------------ STF (§3)
 

@@ -30,6 +30,22 @@ def _wrap(a: F64) -> F64:
     return (a + np.pi) % _TWO_PI - np.pi
 
 
+def _in_view(dx: F64, dy: F64, theta: F64, max_range: float, half_fov: float) -> NDArray[np.bool_]:
+    """Within ``max_range`` of the pose and within ±``half_fov`` of its heading θ, elementwise.
+
+    The same test as hypot(dx, dy) < max_range and |wrap(atan2(dy, dx) − θ)| ≤ half_fov, without
+    the arc tangent: the angle to the heading is at most half_fov exactly when
+    (dx, dy)·(cos θ, sin θ) ≥ cos(half_fov)·‖(dx, dy)‖ (cos decreases on [0, π]); θ is only
+    as large as the poses (it broadcasts), so its cosine is cheap.
+    """
+    d2 = dx * dx + dy * dy
+    out = d2 < max_range * max_range
+    if half_fov < np.pi:
+        dot = dx * np.cos(theta) + dy * np.sin(theta)
+        out &= dot >= np.cos(half_fov) * np.sqrt(d2)
+    return out
+
+
 @dataclass(frozen=True)
 class RangeBearingModel:
     """Range-bearing to a point landmark."""
@@ -98,8 +114,9 @@ class RangeBearingModel:
     def expected_in_view(self, pose: F64, m: F64, extents: F64, max_range: float,
                          half_fov: float) -> NDArray[np.bool_]:
         """(...,) True where the point lies within ``max_range`` and ±``half_fov`` of the heading."""
-        z = self.h(pose, m)
-        return (z[..., 0] < max_range) & (np.abs(z[..., 1]) <= half_fov)
+        dx = m[..., 0] - pose[..., 0]
+        dy = m[..., 1] - pose[..., 1]
+        return _in_view(dx, dy, pose[..., 2], max_range, half_fov)
 
 
 @dataclass(frozen=True)
@@ -198,8 +215,7 @@ class LineModel:
         py = m[..., 0] * sa + t * ca
         dx = px - pose[..., 0]
         dy = py - pose[..., 1]
-        b = _wrap(np.arctan2(dy, dx) - pose[..., 2])
-        return (np.hypot(dx, dy) < max_range) & (np.abs(b) <= half_fov)
+        return _in_view(dx, dy, pose[..., 2], max_range, half_fov)
 
 
 ObservationModel = RangeBearingModel | LineModel
