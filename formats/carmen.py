@@ -331,7 +331,7 @@ class CarmenReader(ReaderBase):
             ranges = v[:n]
             tail = v[n:]
             total = v.sum()
-            checked = n > 0 and total - total == 0.0 and ranges.min() >= 0.0   # all finite, none < 0
+            checked = n > 0 and math.isfinite(total) and ranges.min() >= 0.0   # all finite, none < 0
             if not checked and not np.isfinite(tail).all():
                 raise FormatError(f'{spath}:{line_no}: {kw} pose or stamp is not finite', path=spath, line=line_no)
             odom = tail[3:6].copy()
@@ -365,7 +365,7 @@ class CarmenReader(ReaderBase):
             tokens[1] = tokens[7] = '0'
             v = self._floats(tokens[1:], spath, line_no, kw)     # v[i - 1] is field i
             total = v.sum()
-            finite = total - total == 0.0
+            finite = math.isfinite(total)
             if not finite:
                 rest = v[9 + n:]
                 if not (np.isfinite(v[1:6]).all() and np.isfinite(rest).all()):

@@ -46,8 +46,9 @@ def _decompress(comp: str, data: bytes, size: int):
     return None
 
 
-def _chunk_messages(f, path: str, ci, want: set[int]) -> list[tuple]:
-    """(log time, chunk offset, record offset, channel id, data) of the wanted messages of a chunk."""
+def _chunk_messages(f, path: str, ci, want: dict) -> list[tuple]:
+    """(log time, chunk offset, record offset, want[channel id], data) of the wanted messages of a
+    chunk, sorted."""
     pos = ci.chunk_start_offset
     f.seek(pos)
     raw = f.read(ci.chunk_length)
@@ -95,32 +96,51 @@ def _chunk_messages(f, path: str, ci, want: set[int]) -> list[tuple]:
                 raise FormatError(f'{path}: chunk at byte {pos}, byte {p} of its records: message record '
                                   f'of {ln} bytes', path=path, offset=pos)
             cid, _seq, t, _pt = msg(data, p + 9)
-            if cid in want:
-                out.append((t, pos, p, cid, data[p + 9 + _MSG.size:end]))
+            key = want.get(cid)
+            if key is not None:
+                out.append((t, pos, p, key, data[p + 9 + _MSG.size:end]))
         p = end
+    out.sort()
     return out
 
 
-def iter_messages(f, path: str, summary, channel_ids) -> Iterator[tuple[int, int, bytes]]:
-    """(channel id, log time ns, payload) of the given channels in log-time order (module docstring)."""
-    want = set(channel_ids)
+def iter_messages(f, path: str, summary, channel_ids) -> Iterator[tuple]:
+    """(key, log time ns, payload) of the given channels in log-time order (module docstring).
+
+    ``channel_ids``: a mapping channel id -> the key to yield (e.g. a connection id), or an
+    iterable of channel ids (yielded as they are)."""
+    want = dict(channel_ids) if isinstance(channel_ids, dict) else {c: c for c in channel_ids}
     todo = sorted((ci for ci in summary.chunk_indexes
                    if not ci.message_index_offsets or any(c in want for c in ci.message_index_offsets)),
                   key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    return merge_chunks(todo, lambda ci: _chunk_messages(f, path, ci, want),
+                        lambda ci: ci.message_start_time)
+
+
+def merge_chunks(todo: list, load, start_of) -> Iterator[tuple]:
+    """Log-time merge of chunks sorted by start time: ``load(chunk)`` gives its messages sorted as
+    (time, chunk pos, offset, key, data); yields (key, time, data). A message leaves only when no
+    unloaded chunk can start before it; a chunk that ends before the next one starts goes
+    straight through (no heap), the common case of a file written in time order."""
     heap: list[tuple] = []
     push, pop = heapq.heappush, heapq.heappop
     i, n = 0, len(todo)
     while i < n or heap:
         if not heap:
-            for m in _chunk_messages(f, path, todo[i], want):
-                push(heap, m)
+            msgs = load(todo[i])
             i += 1
+            if msgs and (i == n or start_of(todo[i]) > msgs[-1][0]):
+                for t, _c, _o, key, data in msgs:
+                    yield key, t, data
+                continue
+            for m in msgs:
+                push(heap, m)
             continue
-        while i < n and todo[i].message_start_time <= heap[0][0]:
-            for m in _chunk_messages(f, path, todo[i], want):
+        while i < n and start_of(todo[i]) <= heap[0][0]:
+            for m in load(todo[i]):
                 push(heap, m)
             i += 1
-        limit = todo[i].message_start_time if i < n else None
+        limit = start_of(todo[i]) if i < n else None
         while heap and (limit is None or heap[0][0] < limit):
-            t, _c, _o, cid, data = pop(heap)
-            yield cid, t, data
+            t, _c, _o, key, data = pop(heap)
+            yield key, t, data

@@ -163,7 +163,7 @@ class McapReader(RosReaderBase):
         path = str(self.path)
         if mcap_chunks.usable(self.summary):
             # our chunk walk (formats.mcap_chunks): no per-message objects, same log-time order
-            it = mcap_chunks.iter_messages(self._f, path, self.summary, decoders)
+            it = mcap_chunks.iter_messages(self._f, path, self.summary, list(decoders))
             last = None
             while True:
                 try:

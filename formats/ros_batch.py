@@ -173,8 +173,9 @@ def _odom_batch(conv, arr, cdr, js, base, topic, out, slow) -> bool:
     stamps, v, child = lay
     x, y = v[:, 0], v[:, 1]
     qx, qy, qz, qw = v[:, 3], v[:, 4], v[:, 5], v[:, 6]
-    yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    yaw = (yaw + math.pi) % _TWO_PI - math.pi
+    with np.errstate(all='ignore'):      # corrupt quaternions: non-finite yaw, checked below
+        yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        yaw = (yaw + math.pi) % _TWO_PI - math.pi
     poses = np.column_stack((x, y, yaw))
     ok = np.isfinite(poses).all(axis=1) & np.isfinite(stamps)
     if not ok.all():

@@ -26,7 +26,6 @@ Interface: the subset of ``rosbags.highlevel.AnyReader`` the bag reader uses (``
 from __future__ import annotations
 
 import bz2
-import heapq
 import os
 import struct
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ import numpy as np
 from rosbags.typesys.msg import normalize_msgtype
 
 from .errors import FormatError
+from .mcap_chunks import merge_chunks
 
 MAGIC = b'#ROSBAG V2.0\n'
 OP_MSG, OP_BAG, OP_INDEX, OP_CHUNK, OP_CHUNK_INFO, OP_CONN = 2, 3, 4, 5, 6, 7
@@ -299,7 +299,7 @@ class Ros1BagFile:
         return data, dpos, dpos + dl
 
     def _chunk_messages(self, ci: ChunkInfo, want: dict) -> list[tuple]:
-        """(time ns, chunk pos, offset, connection, data) of the wanted messages in one chunk."""
+        """(time ns, chunk pos, offset, want[connection id], data) of the wanted messages in one chunk."""
         data, dpos, _ = self._chunk_data(ci)
         n = len(data)
         out = []
@@ -341,32 +341,24 @@ class Ros1BagFile:
                 raise FormatError(f'{where(pos)}: unexpected record (op {op!r}) inside a chunk',
                                   path=str(path), offset=ci.pos)
             pos = dstart + dl
+        out.sort()
         return out
 
     def messages(self, connections=()):
         """(connection, log time ns, raw bytes) of the given connections (all if empty), in
         log-time order (module docstring); raises FormatError at the first unreadable chunk."""
         conns = list(connections) or self.connections
-        want = {c.id: c for c in conns}
+        by_id = {c.id: c for c in conns}
+        for cid, t, raw in self.messages_ids(conns):
+            yield by_id[cid], t, raw
+
+    def messages_ids(self, connections=()):
+        """``messages`` with the connection id in place of the connection."""
+        conns = list(connections) or self.connections
+        want = {c.id: c.id for c in conns}
         todo = sorted((ci for ci in self.chunks if any(cid in want for cid in ci.counts)),
                       key=lambda c: (c.start_time, c.pos))
-        heap: list[tuple] = []
-        push, pop = heapq.heappush, heapq.heappop
-        i, n = 0, len(todo)
-        while i < n or heap:
-            if not heap:
-                for m in self._chunk_messages(todo[i], want):
-                    push(heap, m)
-                i += 1
-                continue
-            while i < n and todo[i].start_time <= heap[0][0]:
-                for m in self._chunk_messages(todo[i], want):
-                    push(heap, m)
-                i += 1
-            limit = todo[i].start_time if i < n else None
-            while heap and (limit is None or heap[0][0] < limit):
-                t, _p, _o, conn, raw = pop(heap)
-                yield conn, t, raw
+        return merge_chunks(todo, lambda ci: self._chunk_messages(ci, want), lambda ci: ci.start_time)
 
     # -- deserialisation --------------------------------------------------------------------
     def deserialize(self, raw, msgtype: str):

@@ -14,6 +14,7 @@ them from the index: ``backward_pairs`` (consecutive scan pairs going back in fi
 """
 from __future__ import annotations
 
+from itertools import islice
 from pathlib import Path
 from typing import Iterator
 
@@ -25,6 +26,7 @@ from stsoslam_offline.types import OdometryPose, Scan
 from .base import LogMetadata, Record
 from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget,
                      path_size)
+from . import mcap_chunks
 from .errors import FormatError
 from .ros_batch import BATCH, convert_batch
 from .ros_convert import RosConverter, RosReaderBase
@@ -127,9 +129,10 @@ class RosbagReader(RosReaderBase):
         return make_decoder(kind, self.encoding, lambda buf: r.deserialize(buf, msgtype))
 
     def _messages(self, conns, what: str) -> Iterator[tuple]:
-        """(connection, log time ns, raw) with library errors wrapped (lenient: end of log)."""
+        """(connection id, log time ns, raw) with library errors wrapped (lenient: end of log)."""
         item = None
-        it = self._reader.messages(connections=conns)
+        it = self._message_source(conns)
+        topic_of = {c.id: c.topic for c in conns}
         while True:
             try:
                 item = yield_item = next(it)
@@ -137,7 +140,7 @@ class RosbagReader(RosReaderBase):
                 return
             except Exception as err:   # library boundary
                 last = ('the first message' if item is None else
-                        f"topic '{item[0].topic}' message at t={item[1] * 1e-9:.3f} s")
+                        f"topic '{topic_of[item[0]]}' message at t={item[1] * 1e-9:.3f} s")
                 e = _err(self.path, f'bag data unreadable after {last}', err)
                 self.skips.bad(e, f'{self.path}: after {last}')
                 return
@@ -162,29 +165,76 @@ class RosbagReader(RosReaderBase):
             kind = 'scan' if c.topic == ch.scan else ('odom' if ch.odom_kind == 'odom' else 'tf')
             decoders[c.id] = (kind, self._decoder(kind, c.msgtype), c.topic, self.encoding)
         index = {c.id: 0 for c in conns}
-        # raw messages are decoded in batches (formats.ros_batch); library errors wrapped around next()
-        it = self._reader.messages(connections=conns)
+        # raw messages are decoded in batches (formats.ros_batch); container errors end the log
+        # (lenient) after the batch read so far
+        src = self._message_source(conns)
+        topic_of = {c.id: c.topic for c in conns}
         buf: list = []
-        item = None
+        last = None
         path = str(self.path)
         while True:
             try:
-                item = c, t, raw = next(it)
-            except StopIteration:
-                break
+                buf.extend(islice(src, BATCH))   # items read before a failure stay in buf
             except Exception as err:   # library boundary: truncated chunk, bad index, ...
-                last = ('the first message' if item is None else
-                        f"topic '{item[0].topic}' message at t={item[1] * 1e-9:.3f} s")
-                e = _err(self.path, f'bag data unreadable after {last}', err)
+                if buf:
+                    last = buf[-1]
+                where = ('the first message' if last is None else
+                         f"topic '{topic_of[last[0]]}' message at t={last[1] * 1e-9:.3f} s")
+                e = _err(self.path, f'bag data unreadable after {where}', err)
                 yield convert_batch(conv, buf, decoders, index, self.skips, path)
-                buf = []
-                self.skips.bad(e, f'{self.path}: after {last}')
+                self.skips.bad(e, f'{self.path}: after {where}')
                 return
-            buf.append((c.id, t, raw))
-            if len(buf) >= BATCH:
-                yield convert_batch(conv, buf, decoders, index, self.skips, path)
-                buf = []
-        yield convert_batch(conv, buf, decoders, index, self.skips, path)
+            if not buf:
+                return
+            last = buf[-1]
+            yield convert_batch(conv, buf, decoders, index, self.skips, path)
+            buf = []
+
+    def _message_source(self, conns) -> Iterator[tuple]:
+        """(connection id, log time ns, raw) of ``conns`` in log-time order: our ROS 1 chunk reader,
+        our MCAP chunk walk for ROS 2 bags in (uncompressed-file) mcap storage, else rosbags."""
+        r = self._reader
+        if isinstance(r, Ros1BagFile):
+            return r.messages_ids(conns)
+        files = self._mcap_storage(conns)
+        if files is not None:
+            return self._mcap_messages(files)
+        return ((c.id, t, raw) for c, t, raw in r.messages(connections=conns))
+
+    def _mcap_storage(self, conns):
+        """[(file, summary, {channel id: connection id})] when the ROS 2 bag is stored as indexed,
+        uncompressed-file MCAP and every wanted topic maps to one connection; else None."""
+        import yaml
+        from mcap.reader import make_reader
+        try:
+            info = yaml.safe_load((self.path / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+            if info.get('storage_identifier') != 'mcap' or info.get('compression_format'):
+                return None
+            names = [self.path / Path(x).name for x in info['relative_file_paths']]
+        except Exception:   # noqa: BLE001 - rosbags has read it already; any doubt: its path
+            return None
+        by_topic: dict[str, list[int]] = {}
+        for c in conns:
+            by_topic.setdefault(c.topic, []).append(c.id)
+        if any(len(v) != 1 for v in by_topic.values()):
+            return None
+        out = []
+        for name in names:
+            try:
+                with open(name, 'rb') as f:
+                    summary = make_reader(f).get_summary()
+            except Exception:   # noqa: BLE001 - unreadable summary: rosbags' path reports it
+                return None
+            if not mcap_chunks.usable(summary):
+                return None
+            cmap = {cid: by_topic[ch.topic][0] for cid, ch in summary.channels.items() if ch.topic in by_topic}
+            out.append((name, summary, cmap))
+        return out
+
+    def _mcap_messages(self, files) -> Iterator[tuple]:
+        for name, summary, cmap in files:
+            with open(name, 'rb') as f:
+                yield from mcap_chunks.iter_messages(f, str(name), summary, cmap)
 
     # -- metadata ---------------------------------------------------------------------------
     def file_order_stats(self) -> tuple[int, int]:

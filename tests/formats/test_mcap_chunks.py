@@ -48,7 +48,7 @@ def test_same_messages_and_order_as_mcap(tmp_path, compression):
         spans = sorted((c.message_start_time, c.message_end_time) for c in summary.chunk_indexes)
         assert any(b[0] <= a[1] for a, b in zip(spans, spans[1:]))       # overlapping chunks
         want = [(ch.id, m.log_time, bytes(m.data)) for _s, ch, m in r.iter_messages(log_time_order=True)]
-        got = [(c, t, bytes(d)) for c, t, d in mc.iter_messages(f, str(p), summary, summary.channels)]
+        got = [(c, t, bytes(d)) for c, t, d in mc.iter_messages(f, str(p), summary, list(summary.channels))]
         odom = [c for c, ch in summary.channels.items() if ch.topic == '/odom']
         only = [(c, t, bytes(d)) for c, t, d in mc.iter_messages(f, str(p), summary, odom)]
     assert got == want and len(got) == 300
@@ -98,5 +98,28 @@ def test_fast_path_equals_mcap_iterator(tmp_path, monkeypatch):
         assert type(a) is type(b) and a.stamp == b.stamp and a.source == b.source
         if hasattr(a, 'ranges'):
             np.testing.assert_array_equal(a.ranges, b.ranges)
+        else:
+            np.testing.assert_array_equal(a.pose, b.pose)
+
+
+def test_ros2_bag_in_mcap_storage_fast_path_equals_rosbags(tmp_path, monkeypatch):
+    import formats.rosbag_log as rl
+    p = tmp_path / 'b2m'
+    recs_in = make_records(n_scans=40)
+    with formats.open_writer(p, storage='mcap') as w:
+        for rec in recs_in:
+            w.write(rec)
+    with formats.open_log(p) as r:
+        assert r._mcap_storage(r._conns(['/scan', '/odom'])) is not None     # the fast path applies
+        fast = list(r.records())
+    monkeypatch.setattr(rl.RosbagReader, '_mcap_storage', lambda self, conns: None)
+    with formats.open_log(p) as r:
+        slow = list(r.records())
+    assert len(fast) == len(slow) == len(recs_in)
+    for a, b in zip(fast, slow):
+        assert type(a) is type(b) and a.stamp == b.stamp and a.source == b.source
+        if hasattr(a, 'ranges'):
+            np.testing.assert_array_equal(a.ranges, b.ranges)
+            np.testing.assert_array_equal(a.sensor_pose, b.sensor_pose)
         else:
             np.testing.assert_array_equal(a.pose, b.pose)
