@@ -81,6 +81,7 @@ class FrontendConfig:
     icp_max_correction_m: float = 0.5          # match moving the increment more than this ...
     icp_max_correction_deg: float = 20.0       # ... or turning it more than this: rejected
     icp_degenerate_sigma_m: float = 0.05       # directions the scan fixes worse than this keep odometry
+    icp_oriented_normals: bool = True          # map normals face the sensor; match facing walls only
     # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
     loop_closure: bool = False                # off: false corrections in repetitive worlds (benchmarks/intel_acceptance)
     loop_check_every: int = 1                  # try every N-th filter update

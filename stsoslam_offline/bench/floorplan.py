@@ -3,8 +3,10 @@
 For each world and seed one log is simulated and every algorithm maps the *same* log (paired);
 each map (occupancy grid rendered along the best particle's path, plus its line landmarks) is
 checked against the world's floor plan with :func:`~stsoslam_offline.evaluation.floorplan.check_floorplan`.
-Two references bracket the algorithms: the map rendered along the raw odometry (dead reckoning)
-and along the true poses (what the grid itself costs).
+References: the map rendered along the raw odometry (dead reckoning), along the ICP-refined
+odometry that the filters take as their control by default (``frontend.scanmatch``; what the
+filter adds over its own input), and along the true poses (what the grid and the measurement
+themselves cost).
 
 Run: ``python -m stsoslam_offline.bench.floorplan benchmarks/floorplan [--quick]``; writes
 ``spans.csv`` (every span of every run), ``summary.csv`` (per world × algorithm) and
@@ -30,7 +32,9 @@ from stsoslam_offline.geometry import compose, inverse, transform_points
 from stsoslam_offline.types import LandmarkKind
 
 ALGORITHMS = ('stsoslam', 'cdfastslam', 'fastslam2', 'fastslam1')
-REFERENCES = ('odometry', 'truth')
+REFERENCES = ('odometry', 'icp_odometry', 'truth')
+OFFICE_TARGET_RMSE_MM = 40.0      # issue 5: STSOSLAM <= 40 mm RMSE on the simulated office
+MINE_TARGET_REL_PCT = 0.5         # ... and <= 0.5 % relative error on the mine's spans
 
 
 def _atomic(path: Path, text: str) -> None:
@@ -54,6 +58,7 @@ def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: in
     from stsoslam_offline.mapping.occupancy import render_occupancy
     from stsoslam_offline.pipeline import run_slam
     from stsoslam_offline.simulation.floorplan_world import simulate
+    from stsoslam_offline.frontend.scanmatch import refine_odometry
     from stsoslam_offline.simulation.worlds import make_world
 
     w = make_world(world_name)
@@ -72,6 +77,9 @@ def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: in
             poses = compose(inverse(log.truth.poses[0]), log.truth.poses)   # map frame = first pose
         elif name == 'odometry':
             poses = compose(inverse(odo_poses[0]), odo_poses)
+        elif name == 'icp_odometry':
+            icp_poses, _ = refine_odometry(log.scans, odo_poses, base.frontend)
+            poses = compose(inverse(icp_poses[0]), icp_poses)
         else:
             cfg = dataclasses.replace(base, filter=dataclasses.replace(
                 base.filter, algorithm=name, num_particles=particles, seed=seed))
@@ -87,7 +95,7 @@ def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: in
         # trajectory error in the plan frame, through the first pose
         est_plan = transform_points(compose(log.truth.poses[0], inverse(poses[0])), poses[:, :2])
         run = {'world': world_name, 'seed': seed, 'algorithm': name, 'scans': len(log.scans),
-               'found': rep.found, 'total': rep.total, 'rmse_mm': rep.rmse_mm,
+               'found': rep.found, 'total': rep.total, 'rmse_mm': rep.rmse_mm, 'mae_mm': rep.mae_mm,
                'mean_error_mm': rep.mean_error_mm, 'max_abs_error_mm': rep.max_abs_error_mm,
                'scale': rep.scale, 'rmse_scale_removed_mm': rep.rmse_scale_removed_mm,
                'ate_m': _ate(est_plan, log.truth.poses), 'wall_s': wall, 'cpu_s': cpu}
@@ -102,26 +110,68 @@ def _f(v, nd=1) -> str:
 
 
 def summarise_rows(rows: list[dict]) -> list[dict]:
-    """Per world × algorithm: means over seeds of the run summaries (runs = seeds)."""
+    """Per world × algorithm: means over seeds of the run summaries (runs = seeds), the median
+    run RMSE, and the relative span errors |error| / surveyed [%] pooled over all found spans of
+    all runs (mean, max, and the share within ``MINE_TARGET_REL_PCT``)."""
+    order = ALGORITHMS + REFERENCES
     runs: dict[tuple, dict] = {}
     for r in rows:
         runs.setdefault((r['world'], r['algorithm'], r['seed']), r)
     out = []
-    keys = sorted({(w, a) for (w, a, _) in runs}, key=lambda k: (k[0], (ALGORITHMS + REFERENCES).index(k[1])
-                                                               if k[1] in ALGORITHMS + REFERENCES else 99))
+    keys = sorted({(w, a) for (w, a, _) in runs}, key=lambda k: (k[0], order.index(k[1])
+                                                               if k[1] in order else 99))
     for w, a in keys:
         rs = [v for (ww, aa, _), v in runs.items() if ww == w and aa == a]
+        rel = np.array([abs(r['error_mm']) / r['surveyed_mm'] * 100.0 for r in rows
+                        if r['world'] == w and r['algorithm'] == a and r['span_found']])
 
         def mean(key):
             vals = [x[key] for x in rs if x[key] is not None]
             return float(np.mean(vals)) if vals else None
+        rm = [x['rmse_mm'] for x in rs if x['rmse_mm'] is not None]
         out.append({'world': w, 'algorithm': a, 'runs': len(rs),
                     'found': sum(x['found'] for x in rs), 'total': sum(x['total'] for x in rs),
-                    'rmse_mm': mean('rmse_mm'), 'mean_error_mm': mean('mean_error_mm'),
-                    'max_abs_error_mm': mean('max_abs_error_mm'), 'scale': mean('scale'),
+                    'rmse_mm': mean('rmse_mm'), 'rmse_median_mm': float(np.median(rm)) if rm else None,
+                    'mae_mm': mean('mae_mm'), 'mean_error_mm': mean('mean_error_mm'),
+                    'max_abs_error_mm': mean('max_abs_error_mm'),
+                    'rel_mean_pct': float(rel.mean()) if rel.size else None,
+                    'rel_max_pct': float(rel.max()) if rel.size else None,
+                    'rel_within_target_pct': float(np.mean(rel <= MINE_TARGET_REL_PCT) * 100.0)
+                    if rel.size else None,
+                    'scale': mean('scale'),
                     'rmse_scale_removed_mm': mean('rmse_scale_removed_mm'), 'ate_m': mean('ate_m'),
                     'wall_s': mean('wall_s'), 'cpu_s': mean('cpu_s')})
     return out
+
+
+def targets_markdown(summary: list[dict]) -> list[str]:
+    """Plain statement of the issue-5 targets against the STSOSLAM rows of ``summary``."""
+    by = {(s['world'], s['algorithm']): s for s in summary}
+    lines = ['### Targets (issue 5)', '']
+    o = by.get(('office', 'stsoslam'))
+    if o is not None and o['rmse_mm'] is not None:
+        met = o['rmse_mm'] <= OFFICE_TARGET_RMSE_MM
+        lines.append(f"- Office, STSOSLAM ≤ {OFFICE_TARGET_RMSE_MM:.0f} mm RMSE: "
+                     f"**{'met' if met else 'not met'}** — {o['rmse_mm']:.1f} mm (mean of {o['runs']} "
+                     f"runs; median {o['rmse_median_mm']:.1f} mm; MAE {o['mae_mm']:.1f} mm; "
+                     f"{o['found']}/{o['total']} spans found).")
+    m = by.get(('mine', 'stsoslam'))
+    if m is not None and m['rel_mean_pct'] is not None:
+        met_mean = m['rel_mean_pct'] <= MINE_TARGET_REL_PCT
+        met_all = m['rel_max_pct'] <= MINE_TARGET_REL_PCT and m['found'] == m['total']
+        t = by.get(('mine', 'truth'))
+        ref = (f" For reference the map rendered from the true poses gives {t['rel_mean_pct']:.2f} % "
+               f"mean / {t['rel_max_pct']:.2f} % max ({t['rel_within_target_pct']:.0f} % of spans "
+               "within the target): the grid and the measurement alone use most of the budget."
+               if t is not None and t['rel_mean_pct'] is not None else '')
+        lines.append(f"- Mine, STSOSLAM ≤ {MINE_TARGET_REL_PCT} % relative error per span: mean "
+                     f"{m['rel_mean_pct']:.2f} % (**{'met' if met_mean else 'not met'}** as a mean), "
+                     f"max {m['rel_max_pct']:.2f} % (**{'met' if met_all else 'not met'}** for every "
+                     f"span); {m['rel_within_target_pct']:.0f} % of the {m['found']} found spans are "
+                     f"within {MINE_TARGET_REL_PCT} %; RMSE {m['rmse_mm']:.1f} mm, MAE "
+                     f"{m['mae_mm']:.1f} mm.{ref}")
+    lines.append('')
+    return lines
 
 
 def _csv(rows: list[dict]) -> str:
@@ -135,7 +185,10 @@ def _csv(rows: list[dict]) -> str:
 
 
 def section_markdown(rows: list[dict], summary: list[dict], command: str, particles: int) -> str:
-    lines = ['## Surveyed distances in simulated floor-plan worlds (Table 1, simulated)', '',
+    fe = SlamConfig().frontend
+    lines = ['## Surveyed distances in simulated floor-plan worlds (Table 1, simulated) — defaults: '
+             f"{'ICP' if fe.odometry == 'icp' else 'raw wheel'} odometry, loop closure "
+             f"{'on' if fe.loop_closure else 'off'}", '',
              f'Produced by `{command}` (stsoslam_offline/bench/floorplan.py). Every algorithm maps the '
              f'same simulated log per seed ({particles} particles, default config); the map (occupancy grid '
              'rendered along the best particle\'s path, 5 cm cells, plus line landmarks) is checked against '
@@ -159,17 +212,23 @@ def section_markdown(rows: list[dict], summary: list[dict], command: str, partic
             lines.append(f'| {a} | ' + ' | '.join('not found' if m[s] is None else f'{m[s]:.0f}'
                                                    for s in spans) + ' |')
         lines.append('')
-    lines += ['### Summary over seeds (means of per-run statistics)', '',
-              '| world | algorithm | runs | spans found | RMSE (mm) | bias (mm) | max abs (mm) | scale | '
-              'RMSE scale removed (mm) | ATE (m) | wall (s) | CPU (s) |',
-              '|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|']
+    lines += ['### Summary over seeds (means of per-run statistics; relative errors pooled over spans)', '',
+              '| world | algorithm | runs | spans found | RMSE (mm) | RMSE median (mm) | MAE (mm) | '
+              'bias (mm) | max abs (mm) | rel. error mean (%) | rel. error max (%) | spans ≤ 0.5 % | '
+              'scale | RMSE scale removed (mm) | ATE (m) | wall (s) | CPU (s) |',
+              '|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|']
     for s in summary:
+        within = '' if s['rel_within_target_pct'] is None else f"{s['rel_within_target_pct']:.0f} %"
         lines.append(f"| {s['world']} | {s['algorithm']} | {s['runs']} | {s['found']}/{s['total']} | "
-                     f"{_f(s['rmse_mm'])} | {_f(s['mean_error_mm'])} | {_f(s['max_abs_error_mm'])} | "
+                     f"{_f(s['rmse_mm'])} | {_f(s['rmse_median_mm'])} | {_f(s['mae_mm'])} | "
+                     f"{_f(s['mean_error_mm'])} | {_f(s['max_abs_error_mm'])} | "
+                     f"{_f(s['rel_mean_pct'], 2)} | {_f(s['rel_max_pct'], 2)} | {within} | "
                      f"{_f(s['scale'], 4)} | {_f(s['rmse_scale_removed_mm'])} | {_f(s['ate_m'], 3)} | "
                      f"{_f(s['wall_s'])} | {_f(s['cpu_s'])} |")
-    lines += ['', 'Wall times on the shared 2-core development machine (other jobs running); CPU time '
-              'beside them. The references (odometry, truth) only render and check.', '']
+    lines.append('')
+    lines += targets_markdown(summary)
+    lines += ['Wall times on the shared 2-core development machine (other jobs running); CPU time '
+              'beside them. The references (odometry, icp_odometry, truth) only (refine,) render and check.', '']
     return '\n'.join(lines)
 
 
@@ -203,14 +262,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--quick', action='store_true', help='office only, one seed')
     ap.add_argument('--seeds', type=int, default=3)
     ap.add_argument('--particles', type=int, default=30)
+    ap.add_argument('--algorithms', default=','.join(ALGORITHMS),
+                    help='comma-separated filters to run (default: all four)')
     args = ap.parse_args(argv)
+    algs = tuple(a for a in args.algorithms.split(',') if a)
+    bad = [a for a in algs if a not in ALGORITHMS]
+    if bad:
+        ap.error(f"unknown algorithm(s) {', '.join(bad)}; expected some of {', '.join(ALGORITHMS)}")
+    alg_opt = '' if algs == ALGORITHMS else f' --algorithms {args.algorithms}'
     if args.quick:
         run_floorplan_bench(args.out, worlds=('office',), seeds=(1,), particles=args.particles,
-                            command=f'python -m stsoslam_offline.bench.floorplan {args.out} --quick')
+                            algorithms=algs,
+                            command=f'python -m stsoslam_offline.bench.floorplan {args.out} --quick{alg_opt}')
     else:
         run_floorplan_bench(args.out, seeds=tuple(range(1, args.seeds + 1)), particles=args.particles,
+                            algorithms=algs,
                             command=f'python -m stsoslam_offline.bench.floorplan {args.out} '
-                                    f'--seeds {args.seeds}')
+                                    f'--seeds {args.seeds}{alg_opt}')
     return 0
 
 

@@ -57,6 +57,10 @@ _RESIDUAL_SIGMA_M = 0.03   # scale of the residuals against the prior
 # an eigen-direction of the data information below this is "unconstrained" (1/(5 cm)^2 with the
 # residual sigma of 3 cm, i.e. the scan locates the robot worse than 5 cm along it)
 _MIN_INFORMATION = 1.0 / 0.05 ** 2
+# oriented maps: an element whose normal points away from the scanner by more than
+# acos(0.3) ~ 73 deg from the grazing plane ... i.e. n . (q - sensor) / |q - sensor| >= 0.3, is
+# the far face of a wall and is not matched
+_FACING_COS = 0.3
 _KEYFRAME_MAX_RMSE_M = 0.02   # a scan becomes a keyframe only if it matched at least this well
 _STOP_M = 5e-4             # converged when a step moves less than this ...
 _STOP_RAD = np.deg2rad(0.03)   # ... and turns less than this
@@ -157,11 +161,14 @@ def estimate_normals(pts: F64, tree: cKDTree, k: int = _NORMAL_NEIGHBOURS) -> tu
     return nrm, good
 
 
-def scan_normals(pts: F64, half_window: int = 2, max_step_m: float = 0.3) -> tuple[F64, NDArray[np.bool_]]:
+def scan_normals(pts: F64, half_window: int = 2, max_step_m: float = 0.3,
+                 viewpoint: ArrayLike | None = None) -> tuple[F64, NDArray[np.bool_]]:
     """Normals of scan-ordered points (K, 2) by PCA over ±``half_window`` neighbours in scan order.
 
     A window that spans a jump larger than ``max_step_m`` between consecutive points, or that is
     not line-like (smaller scatter eigenvalue above a tenth of the larger), gives no normal.
+    With ``viewpoint`` (2,) (the sensor, same frame as ``pts``) every normal is flipped to face
+    it, so that the two faces of a thin wall get opposite normals; otherwise the sign is arbitrary.
     """
     K = pts.shape[0]
     w = 2 * half_window + 1
@@ -189,6 +196,10 @@ def scan_normals(pts: F64, half_window: int = 2, max_step_m: float = 0.3) -> tup
     nrm[c, 0] = np.cos(ang)
     nrm[c, 1] = np.sin(ang)
     good[c] = ok_w
+    if viewpoint is not None:
+        v = np.asarray(viewpoint, float)[:2] - pts
+        flip = (nrm[:, 0] * v[:, 0] + nrm[:, 1] * v[:, 1]) < 0
+        nrm[flip] *= -1.0
     return nrm, good
 
 
@@ -200,12 +211,16 @@ class GridMap:
     query replaces a KD-tree search (which costs ~2 us per point with scipy here). Cells
     average the normals of their points (estimated once per keyframe in scan order) with the
     doubled-angle mean, so that opposite signs agree; cells whose normals disagree (corners,
-    clutter) are dropped.
+    clutter) are dropped. With ``oriented=True`` the normals given to ``add`` face the sensor
+    that saw them and cells average them as vectors: the two faces of a thin wall (an office
+    partition, a door jamb) stay apart, a cell holding both is dropped, and ``icp_point_to_line``
+    matches a scan point only to elements facing the scanner.
     """
 
-    def __init__(self, max_keyframes: int, cell_m: float = 0.2) -> None:
+    def __init__(self, max_keyframes: int, cell_m: float = 0.2, oriented: bool = False) -> None:
         self.frames: deque[tuple[F64, F64]] = deque(maxlen=max_keyframes)
         self.cell = float(cell_m)
+        self.oriented = bool(oriented)
         self.points = np.zeros((0, 2))
         self.normals = np.zeros((0, 2))
         self._grid = np.zeros(0, np.int64)
@@ -235,7 +250,12 @@ class GridMap:
         keep = np.hypot(c2, s2) > 0.8
         if not keep.any():
             return
-        phi = 0.5 * np.arctan2(s2[keep], c2[keep])
+        phi = 0.5 * np.arctan2(s2, c2)
+        if self.oriented:
+            # the axis from the doubled-angle mean, its sign from the points' normals (majority)
+            side = np.bincount(inv, nrm[:, 0] * np.cos(phi)[inv] + nrm[:, 1] * np.sin(phi)[inv])
+            phi = np.where(side < 0, phi + math.pi, phi)
+        phi = phi[keep]
         self.points = np.column_stack((cx[keep], cy[keep]))
         self.normals = np.column_stack((np.cos(phi), np.sin(phi)))
         ukey = ukey[keep]
@@ -315,13 +335,16 @@ class LocalMap:
 def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike, max_iterations: int = 15,
                       max_correspondence_m: float = 0.5, prior: ArrayLike | None = None,
                       min_correspondence_m: float | None = None,
-                      min_information: float | None = _MIN_INFORMATION) -> IcpResult:
+                      min_information: float | None = _MIN_INFORMATION,
+                      sensor_xy: ArrayLike | None = None) -> IcpResult:
     """Register robot-frame points ``src`` (K, 2) to ``local_map`` starting from pose ``init`` (3,).
 
     The correspondence gate on the point-to-line residual shrinks from ``max_correspondence_m``
     to ``min_correspondence_m`` (default a third of it) over the first three iterations.
     ``prior`` (3,) is the pose the weak prior pulls toward (default: ``init``). Eigen-directions
     of the final data information below ``min_information`` are reset to the prior (None: never).
+    ``sensor_xy`` (2,) is the scanner's position in the robot frame (default the origin); with an
+    oriented map (``GridMap(oriented=True)``) only elements facing it are matched.
     """
     x0, y0, t0 = (float(v) for v in init)
     xp, yp, tp = (x0, y0, t0) if prior is None else (float(v) for v in prior)
@@ -332,6 +355,8 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
     w_res = 1.0 / _RESIDUAL_SIGMA_M ** 2
     gate_final = max_correspondence_m / 3.0 if min_correspondence_m is None else min_correspondence_m
     mp, mn = local_map.points, local_map.normals
+    oriented = bool(getattr(local_map, 'oriented', False))
+    sensor = (0.0, 0.0) if sensor_xy is None else (float(sensor_xy[0]), float(sensor_xy[1]))
     # Euclidean reach of the lookup: a map element may lie anywhere along the wall near the
     # point; the point-to-line residual |r| is what the gate applies to.
     reach = getattr(local_map, 'cell', 0.0) * 1.5
@@ -357,6 +382,13 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         np.subtract(rot[:, 0] * n[:, 1], rot[:, 1] * n[:, 0], out=J[:, 2])
         np.add(n[:, 0] * diff[:, 0], n[:, 1] * diff[:, 1], out=J[:, 3])
         use = (d < np.inf) & (np.abs(J[:, 3]) <= gate)
+        if oriented:
+            # the element must not face away from the scanner: a wall's far face is not what
+            # the beam hit (grazing elements, whose sign is uncertain, are let through)
+            sx = x + c * sensor[0] - s * sensor[1]
+            sy = y + s * sensor[0] + c * sensor[1]
+            vx, vy = q[:, 0] - sx, q[:, 1] - sy
+            use &= (n[:, 0] * vx + n[:, 1] * vy) < _FACING_COS * np.hypot(vx, vy)
         inl = int(np.count_nonzero(use))
         if inl < 3:
             return IcpResult(np.array([x, y, t]), inl, float('nan'), it, False)
@@ -420,7 +452,8 @@ class IcpOdometry:
 
     def __init__(self, cfg: FrontendConfig) -> None:
         self.cfg = cfg
-        self.map = (GridMap(cfg.icp_local_map_keyframes, cfg.icp_cell_m) if cfg.icp_map == 'grid'
+        self.map = (GridMap(cfg.icp_local_map_keyframes, cfg.icp_cell_m, cfg.icp_oriented_normals)
+                    if cfg.icp_map == 'grid'
                     else LocalMap(cfg.icp_local_map_keyframes))
         self.stats = IcpStats()
         self._last_odom: tuple | None = None
@@ -429,10 +462,11 @@ class IcpOdometry:
         self._last_match_odom: tuple | None = None
         self._last_keyframe: tuple | None = None
         self._dirs: dict = {}
+        self._sensor = np.zeros(2)           # scanner position in the robot frame (from the scans)
         self.last_result: IcpResult | None = None
 
     def _add_keyframe(self, pose: F64, pts: F64) -> None:
-        nrm, good = scan_normals(pts)
+        nrm, good = scan_normals(pts, viewpoint=self._sensor)
         c, s = math.cos(pose[2]), math.sin(pose[2])
         nw = nrm[good] @ np.array([[c, s], [-s, c]])
         self.map.add(transform_points(pose, pts[good]), nw)
@@ -459,6 +493,7 @@ class IcpOdometry:
         """Refined pose of the robot at ``scan`` (3,) given its raw-odometry pose (3,)."""
         cfg = self.cfg
         odom = tuple(float(v) for v in odom_pose)
+        self._sensor = scan.sensor_pose[:2]
         self.stats.scans += 1
         self.last_result = None
         if self._last_odom is None:
@@ -493,7 +528,8 @@ class IcpOdometry:
             return np.array(guess)
         min_info = 1.0 / cfg.icp_degenerate_sigma_m ** 2
         res = icp_point_to_line(pts, self.map, guess, cfg.icp_max_iterations,
-                                cfg.icp_max_correspondence_m, min_information=min_info)
+                                cfg.icp_max_correspondence_m, min_information=min_info,
+                                sensor_xy=self._sensor)
         self.last_result = res
         found = (float(res.pose[0]), float(res.pose[1]), float(res.pose[2]))
         corr = _between3(guess, found)

@@ -12,14 +12,42 @@ def test_floorplan_bench_rows_and_files(tmp_path):
     res = run_floorplan_bench(tmp_path, worlds=('office',), seeds=(2,), algorithms=('fastslam2',),
                               particles=5, duration_s=15.0)
     rows = res['rows']
-    assert {r['algorithm'] for r in rows} == {'fastslam2', 'odometry', 'truth'}
-    assert len(rows) == 3 * 8                                  # 8 office spans per map, none dropped
+    assert {r['algorithm'] for r in rows} == {'fastslam2', 'odometry', 'icp_odometry', 'truth'}
+    assert len(rows) == 4 * 8                                  # 8 office spans per map, none dropped
     truth = [r for r in rows if r['algorithm'] == 'truth' and r['span_found']]
     assert truth and all(abs(r['error_mm']) < 50 for r in truth)
     assert all(r['measured_mm'] is None for r in rows if not r['span_found'])
     with open(tmp_path / 'spans.csv') as fh:
         assert len(list(csv.DictReader(fh))) == len(rows)
     summary = list(csv.DictReader(open(tmp_path / 'summary.csv')))
-    assert [s['algorithm'] for s in summary] == ['fastslam2', 'odometry', 'truth']
+    assert [s['algorithm'] for s in summary] == ['fastslam2', 'odometry', 'icp_odometry', 'truth']
+    for s in summary:                      # relative errors recomputed from the span rows
+        rel = [abs(r['error_mm']) / r['surveyed_mm'] * 100 for r in rows
+               if r['algorithm'] == s['algorithm'] and r['span_found']]
+        assert float(s['rel_max_pct']) == pytest.approx(max(rel), abs=1e-3)
+        assert float(s['rel_mean_pct']) == pytest.approx(sum(rel) / len(rel), abs=1e-3)
+        assert float(s['rel_mean_pct']) <= float(s['rel_max_pct'])
     md = (tmp_path / 'SECTION.md').read_text()
     assert '| surveyed | 3970 | 8800 |' in md and '| truth |' in md
+    assert '### Targets (issue 5)' in md
+
+
+def test_targets_statement_says_met_or_not():
+    from stsoslam_offline.bench.floorplan import summarise_rows, targets_markdown
+
+    def run(world, alg, errs, surveyed):
+        return [{'world': world, 'algorithm': alg, 'seed': 1, 'found': len(errs), 'total': len(errs),
+                 'rmse_mm': (sum(e * e for e in errs) / len(errs)) ** 0.5,
+                 'mae_mm': sum(abs(e) for e in errs) / len(errs), 'mean_error_mm': 0.0,
+                 'max_abs_error_mm': max(abs(e) for e in errs), 'scale': 1.0,
+                 'rmse_scale_removed_mm': 0.0, 'ate_m': 0.0, 'wall_s': 0.0, 'cpu_s': 0.0,
+                 'span': str(i), 'surveyed_mm': s, 'measured_mm': s + e, 'error_mm': e,
+                 'span_found': True} for i, (e, s) in enumerate(zip(errs, surveyed))]
+    rows = run('office', 'stsoslam', [30.0, -30.0], [4000, 9000]) \
+        + run('mine', 'stsoslam', [10.0, 40.0], [5000, 5000]) + run('mine', 'truth', [5.0, 5.0], [5000, 5000])
+    md = '\n'.join(targets_markdown(summarise_rows(rows)))
+    assert '≤ 40 mm RMSE: **met** — 30.0 mm' in md
+    # mine: 0.2 % and 0.8 % -> mean 0.5 % met as a mean, not for every span; half within
+    assert 'mean 0.50 % (**met** as a mean), max 0.80 % (**not met** for every span); 50 %' in md
+    rows[0]['rmse_mm'] = rows[1]['rmse_mm'] = 41.0
+    assert '**not met** — 41.0 mm' in '\n'.join(targets_markdown(summarise_rows(rows)))

@@ -126,3 +126,43 @@ def test_scan_normals_on_a_wall(rng):
     nrm, good = scan_normals(pts)
     assert good.sum() >= pts.shape[0] - 4
     np.testing.assert_allclose(np.abs(nrm[good, 0]), 1.0, atol=1e-9)
+
+
+def _wall_points(x0, x1, y, n):
+    xs = np.linspace(x0, x1, n)
+    return np.column_stack((xs, np.full(n, y)))
+
+
+@pytest.mark.parametrize('oriented', [False, True])
+def test_thin_wall_far_face_is_not_matched(oriented):
+    # A 15 cm partition: the local map holds its south face (y = 0, seen from the corridor
+    # below) but not its north face (y = 0.15), which the robot now sees from the room above,
+    # together with the room's north wall (y = 3) and east wall (x = 4), both in the map.
+    # Unsigned normals match the north-face points to the south face (0.15 m < the final gate)
+    # and pull the pose south; oriented normals (facing the sensor that saw them) do not.
+    south = _wall_points(-3, 3, 0.0, 121)
+    north = _wall_points(-3, 3, 3.0, 121)
+    east = np.column_stack((np.full(121, 4.0), np.linspace(0.2, 2.8, 121)))
+    m = GridMap(8, 0.1, oriented=oriented)
+    for pts, view in ((south, (0.0, -1.5)), (np.vstack((north, east)), (0.0, 1.5))):
+        nrm, good = scan_normals(pts, viewpoint=view) if oriented else scan_normals(pts)
+        assert good.sum() > 0.9 * len(pts)
+        m.add(pts[good], nrm[good])
+    true = np.array([0.0, 1.5, 0.0])
+    scan_world = np.vstack((_wall_points(-3, 3, 0.15, 121), north, east))
+    src = scan_world - true[:2]                        # robot frame (heading 0)
+    res = icp_point_to_line(src, m, true, max_iterations=30)
+    err_y = res.pose[1] - true[1]
+    if oriented:
+        assert abs(err_y) < 0.005
+    else:
+        assert err_y < -0.02                         # the unsigned map is pulled toward y = 0
+
+
+def test_oriented_normals_face_the_viewpoint():
+    pts = _wall_points(-2, 2, 1.0, 41)
+    for view, sign in (((0.0, 0.0), -1.0), ((0.0, 3.0), 1.0)):
+        nrm, good = scan_normals(pts, viewpoint=view)
+        assert good[2:-2].all()
+        np.testing.assert_allclose(nrm[good, 1], sign, atol=1e-9)
+
