@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -257,16 +258,60 @@ def test_mutated_valid_logs_only_format_error(tmp_path_factory, suffix):
     check()
 
 
-@pytest.mark.fuzz
-@pytest.mark.parametrize('suffix', SUFFIXES)
-def test_fuzz_campaign(tmp_path_factory, suffix):
-    base = _valid_bytes(tmp_path_factory.mktemp('base'), suffix)
+# The campaign (``pytest -m fuzz``, recorded in benchmarks/fuzz/): 10,000 generated cases per
+# format -- mutated valid logs and arbitrary bytes -- each read strict and lenient; only
+# FormatError may escape. ROS 2 bags are folders: the storage file is the one fuzzed.
+FUZZ_KINDS = ['.clf', '.clf.gz', '.bag', '.mcap', 'ros2-sqlite3', 'ros2-mcap']
 
-    @settings(max_examples=10000, deadline=None, suppress_health_check=list(HealthCheck))
+
+def _fuzz_base(tmp_path, kind):
+    """(valid bytes, path to write a case to, path to read) for one kind."""
+    import gzip
+    if kind in ('.clf', '.bag', '.mcap'):
+        return _valid_bytes(tmp_path, kind), tmp_path / f'z{kind}', tmp_path / f'z{kind}'
+    if kind == '.clf.gz':
+        return gzip.compress((GOOD_CLF * 3).encode()), tmp_path / 'z.clf.gz', tmp_path / 'z.clf.gz'
+    storage = kind.split('-')[1]
+    bag = write(tmp_path / 'zb', make_records(n_scans=3), storage=storage)
+    (f,) = [q for q in bag.iterdir() if q.suffix in ('.db3', '.mcap')]
+    return f.read_bytes(), f, bag
+
+
+def _outcome(path, **kw) -> str:
+    try:
+        read_all(path, **kw)
+    except FormatError:
+        return 'FormatError'
+    return 'read'
+
+
+@pytest.mark.fuzz
+@pytest.mark.parametrize('kind', FUZZ_KINDS)
+def test_fuzz_campaign(tmp_path_factory, kind):
+    """Set FUZZ_REPORT_DIR to record the campaign (cases, outcomes, CPU and wall time) as JSON."""
+    import json
+    import time
+    base, target, read_path = _fuzz_base(tmp_path_factory.mktemp('base'), kind)
+    wal = target.with_name(target.name + '-wal'), target.with_name(target.name + '-shm')
+    tally: dict[str, int] = {}
+
+    @settings(max_examples=int(os.environ.get('FUZZ_EXAMPLES', 10000)), deadline=None,
+              suppress_health_check=list(HealthCheck))
     @given(muts=mutation, raw=st.binary(max_size=3000), use_raw=st.booleans())
     def check(muts, raw, use_raw):
-        p = tmp_path_factory.mktemp('fz') / f'z{suffix}'
-        p.write_bytes(raw if use_raw else _mutate(base, muts))
-        _only_format_errors(p)
-        _only_format_errors(p, lenient=True)
+        for q in wal:                   # sqlite side files of an earlier case
+            if q.exists():
+                q.unlink()
+        target.write_bytes(raw if use_raw else _mutate(base, muts))
+        key = ('raw ' if use_raw else 'mutated ') + _outcome(read_path) + ' / lenient ' + \
+            _outcome(read_path, lenient=True)
+        tally[key] = tally.get(key, 0) + 1
+    t0, c0 = time.perf_counter(), time.process_time()
     check()
+    out = os.environ.get('FUZZ_REPORT_DIR')
+    if out:
+        rec = {'kind': kind, 'cases': sum(tally.values()), 'outcomes': dict(sorted(tally.items())),
+               'wall_s': round(time.perf_counter() - t0, 1), 'cpu_s': round(time.process_time() - c0, 1),
+               'max_examples': int(os.environ.get('FUZZ_EXAMPLES', 10000))}
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / f"fuzz{kind.replace('.', '_')}.json").write_text(json.dumps(rec, indent=1) + '\n')
