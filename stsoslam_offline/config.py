@@ -99,6 +99,13 @@ class FrontendConfig:
     loop_max_hypotheses: int = 400             # two-pair hypotheses per particle (random draw above)
     loop_min_correction_m: float = 0.05        # smaller corrections are left to the filter ...
     loop_min_correction_deg: float = 0.5       # ... (translation and rotation)
+    loop_apply_per_cluster: int = 0            # particles (of those sharing the old landmarks) moved per accepted registration; 0: all
+    loop_drift_per_m: float = 0.08             # correction must be <= loop_drift_m + this * travel since
+    loop_drift_m: float = 0.3                  # ... the landmarks were last seen (0: no check), and
+    loop_drift_deg: float = 3.0                # <= loop_drift_deg + loop_drift_deg_per_m * travel
+    loop_drift_deg_per_m: float = 0.2
+    loop_smoothing: bool = True                # spread accepted corrections back along the best path (trajectory.tum)
+    loop_smooth_angle_weight_m: float = 0.2    # metres of travel one radian of turning counts as there
 
     def __post_init__(self) -> None:
         if self.odometry not in ('raw', 'icp'):
@@ -135,7 +142,9 @@ class FrontendConfig:
                 raise ConfigError(f'frontend.{key} must be > 0, got {getattr(self, key)}')
         for key in ('loop_min_seen', 'loop_min_age_s', 'loop_extent_gap_m', 'loop_margin',
                     'loop_min_spread', 'loop_min_correction_m', 'loop_min_correction_deg',
-                    'loop_min_inlier_fraction'):
+                    'loop_min_inlier_fraction', 'loop_smooth_angle_weight_m', 'loop_drift_per_m',
+                    'loop_drift_m', 'loop_drift_deg', 'loop_drift_deg_per_m',
+                    'loop_apply_per_cluster'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
 

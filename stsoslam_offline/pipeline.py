@@ -10,6 +10,11 @@ Trajectories:
   exported map was built along, so it is what ``trajectory.tum`` holds.
 - ``SlamResult.trajectory`` is the filtered estimate (weighted mean pose at each
   update, circular mean for θ — ALGORITHM §4).
+- With loop closure and ``frontend.loop_smoothing`` (default), ``best_trajectory`` is that
+  path *loop-smoothed*: each accepted loop correction of the best particle's line, a jump in the
+  filtered path, is spread back over the poses since the matched landmarks were last seen
+  (``loop_closure.smooth_path``, proportional to travelled distance). The path as filtered is
+  kept in ``SlamResult.best_trajectory_filtered``; the landmark map is not re-smoothed.
 Scans between filter updates get the pose of the last update composed with the
 (raw or ICP-refined) odometry since then, so every scan of the log has a pose.
 """
@@ -163,9 +168,10 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
                 u = np.zeros(3)
             dt = 0.0 if last_stamp is None else max(scan.stamp - last_stamp, 0.0)
             if closer is not None:
-                t1 = time.perf_counter()
+                t1, c1 = time.perf_counter(), time.process_time()
                 state = closer.correct(slam, state, u, obs, rng)
                 timer.add('loop_closure_s', time.perf_counter() - t1)
+                timer.add('loop_closure_cpu_s', time.process_time() - c1)
             state, info = slam.step(state, ControlInput(u, dt), obs, rng)
             timer.add('filter_s', time.perf_counter() - t0)
             degenerate_flags.append(bool(degenerate_directions(obs).degenerate))
@@ -193,11 +199,21 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
 
     t0 = time.perf_counter()
     best = int(np.argmax(state.log_weights))
-    best_path = _trace_ancestry(upd_poses, upd_parents, best)          # (U, 3)
+    best_path, lineage = _trace_ancestry(upd_poses, upd_parents, best, with_lineage=True)
+    filtered_path = None
+    if closer is not None and getattr(fcfg, 'loop_smoothing', False) and getattr(closer, 'events', None):
+        from stsoslam_offline.frontend.loop_closure import smooth_path
+        t1 = time.perf_counter()
+        filtered_path = best_path
+        best_path = smooth_path(best_path, lineage, closer.events, np.asarray(upd_stamps),
+                                angle_weight_m=fcfg.loop_smooth_angle_weight_m)
+        timer.add('loop_smoothing_s', time.perf_counter() - t1)
     su = np.asarray(scan_update)
     odom_arr = np.asarray(scan_odom)
     rel = geometry.between(np.asarray(upd_odom)[su], odom_arr)          # odometry since the update
     best_traj = geometry.compose(best_path[su], rel)
+    filtered_traj = (None if filtered_path is None
+                     else Trajectory(np.asarray(scan_stamps), geometry.compose(filtered_path[su], rel)))
     mean_traj = geometry.compose(np.asarray(upd_mean)[su], rel)
     stamps = np.asarray(scan_stamps)
     landmarks: MapLandmarks = best_particle_landmarks(state)
@@ -214,6 +230,11 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
     if closer is not None:
         counts['loop_checks'] = int(getattr(closer, 'checks', 0))
         counts['loop_corrections'] = int(getattr(closer, 'corrections', 0))
+        counts['loop_registrations'] = int(getattr(closer, 'checks', 0))
+        counts['loop_corrections_best_path'] = int(
+            sum(1 for e in getattr(closer, 'events', ()) if 0 < e.update < len(lineage)
+                and lineage[e.update] == e.particle))
+        counts['loop_smoothed'] = filtered_path is not None
     return SlamResult(
         trajectory=Trajectory(stamps, mean_traj),
         best_trajectory=Trajectory(stamps, best_traj),
@@ -221,7 +242,8 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         landmarks=landmarks,
         ess=np.asarray(ess), fading=np.asarray(fading), update_stamps=np.asarray(upd_stamps),
         pose_std=np.asarray(pose_std_upd)[su],
-        degenerate=degenerate, counts=counts, timings_s=dict(timer.totals))
+        degenerate=degenerate, counts=counts, timings_s=dict(timer.totals),
+        best_trajectory_filtered=filtered_traj)
 
 
 def _filter_config_for(cfg: SlamConfig, scan: Scan):
@@ -237,21 +259,28 @@ def _filter_config_for(cfg: SlamConfig, scan: Scan):
     return dataclasses.replace(fc, **changes) if changes else fc
 
 
-def _trace_ancestry(poses: list[NDArray], parents: list[NDArray | None], last: int) -> NDArray:
+def _trace_ancestry(poses: list[NDArray], parents: list[NDArray | None], last: int, *,
+                    with_lineage: bool = False):
     """The path of particle ``last`` through the updates, following resampling parents back.
 
     ``parents[k][j]`` is the particle index before update k that particle j after it
     descends from (None: no resampling, identity).
+
+    Returns:
+        (U, 3) the poses; with ``with_lineage`` also (U,) the particle's index *before* each
+        update's step (what a loop correction applied before that step was keyed by).
     """
     U = len(poses)
     out = np.empty((U, 3))
+    lineage = np.empty(U, np.intp)
     j = last
     for k in range(U - 1, -1, -1):
         out[k] = poses[k][j]
         p = parents[k]
         if p is not None:
             j = int(p[j])
-    return out
+        lineage[k] = j
+    return (out, lineage) if with_lineage else out
 
 
 def iter_with_stop(it: Iterable, should_stop: Callable[[], bool]) -> Iterator:

@@ -280,6 +280,8 @@ class SlamResult:
     degenerate: list[tuple[float, float]]   # (t_start, t_end) stretches unconstrained along travel
     counts: dict
     timings_s: dict
+    best_trajectory_filtered: Trajectory | None = None   # the best particle's path as filtered,
+                                        # when best_trajectory is loop-smoothed (else None)
 
 
 @dataclass(frozen=True, slots=True)

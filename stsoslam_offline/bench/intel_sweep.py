@@ -24,10 +24,11 @@ import tempfile
 import time
 from pathlib import Path
 
-FIELDS = ['spec', 'wall_s', 'cpu_s', 'loop_closure_s', 'landmarks', 'updates',
+FIELDS = ['spec', 'wall_s', 'cpu_s', 'loop_closure_s', 'loop_closure_cpu_s', 'landmarks', 'updates',
           'best_all_trans_m', 'best_all_rot_deg', 'best_short_trans_m', 'best_long_trans_m',
           'mean_all_trans_m', 'mean_all_rot_deg', 'mean_short_trans_m', 'mean_long_trans_m',
-          'loop_checks', 'loop_corrections', 'seed']
+          'loop_checks', 'loop_corrections', 'seed', 'filtered_all_trans_m', 'filtered_all_rot_deg',
+          'filtered_short_trans_m', 'filtered_long_trans_m', 'loop_corrections_best_path']
 
 
 def run_spec(spec: str, log: Path, relations: Path, progress=None, loop_log: Path | None = None
@@ -64,15 +65,24 @@ def run_spec(spec: str, log: Path, relations: Path, progress=None, loop_log: Pat
     row = {'spec': spec, 'wall_s': round(time.perf_counter() - t, 1),
            'cpu_s': round(time.process_time() - pc, 1),
            'loop_closure_s': round(res.timings_s.get('loop_closure_s', 0.0), 2),
+           'loop_closure_cpu_s': round(res.timings_s.get('loop_closure_cpu_s', 0.0), 2),
            'landmarks': res.counts['landmarks'], 'updates': res.counts['updates'],
            'loop_corrections': closers[0].corrections if closers else '',
            'loop_checks': closers[0].checks if closers else '', 'seed': cfg.filter.seed}
     if loop_log is not None and closers:
         rows = [{'stamp': t, 'particle': p, 'dx_m': c[0], 'dy_m': c[1], 'dtheta_deg': math.degrees(c[2]),
-                 'inliers': n, 'runner_up': r} for t, p, c, n, r in closers[0].log]
-        _write_rows(loop_log, rows, ['stamp', 'particle', 'dx_m', 'dy_m', 'dtheta_deg', 'inliers',
-                                     'runner_up'])
-    for name, tr in (('best', res.best_trajectory), ('mean', res.trajectory)):
+                 'inliers': n, 'runner_up': r, 'update': e.update, 'anchor_stamp': e.anchor_stamp,
+                 'travelled_m': e.travelled_m}
+                for (t, p, c, n, r), e in zip(closers[0].log, closers[0].events)]
+        _write_rows(loop_log, rows, ['stamp', 'update', 'particle', 'dx_m', 'dy_m', 'dtheta_deg',
+                                     'inliers', 'runner_up', 'anchor_stamp', 'travelled_m'])
+    row['loop_corrections_best_path'] = res.counts.get('loop_corrections_best_path', '')
+    # 'best' is trajectory.tum (loop-smoothed when smoothing ran), 'filtered' the best particle's
+    # path as the filter left it (only when smoothed), 'mean' the weighted mean
+    runs = [('best', res.best_trajectory), ('mean', res.trajectory)]
+    if res.best_trajectory_filtered is not None:
+        runs.append(('filtered', res.best_trajectory_filtered))
+    for name, tr in runs:
         r = evaluate_relations(tr, relations)
         row[f'{name}_all_trans_m'] = round(r['translational_m']['mean'], 4)
         row[f'{name}_all_rot_deg'] = round(r['rotational_deg']['mean'], 3)

@@ -77,6 +77,7 @@ class Registration:
     runner_up: int
     identity: int
     reason: str
+    matched: NDArray[np.intp] | None = None     # indices (into lm_means) of the inlier landmarks
 
 
 def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents: F64, *,
@@ -208,7 +209,7 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         return Registration(False, h, n_best, runner, identity, 'no better than no correction')
     if math.hypot(h[0], h[1]) < min_correction_m and abs(h[2]) < min_correction_rad:
         return Registration(False, h, n_best, runner, identity, 'correction too small')
-    return Registration(True, h, n_best, runner, identity, 'accepted')
+    return Registration(True, h, n_best, runner, identity, 'accepted', np.unique(jj[sel]))
 
 
 def _residual_ok(hyp: F64, pair: tuple, inlier_m: float, inlier_rad: float) -> NDArray[np.bool_]:
@@ -275,6 +276,24 @@ def _corrected_poses(pose: F64, hyp: F64) -> F64:
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class LoopEvent:
+    """One accepted correction of one particle, as the path smoother needs it.
+
+    ``update`` is the index of the filter update the correction was applied before (the pose of
+    update ``update - 1`` moved fully); ``particle`` the particle's index *before* that step;
+    the correction rotates by ``correction[2]`` about ``center`` (the predicted position, world
+    frame [m]) and then translates by ``correction[:2]`` [m]; ``anchor_stamp`` is when the matched
+    landmarks were last associated by this particle's line (the path is taken as right there).
+    """
+    update: int
+    particle: int
+    center: F64
+    correction: F64
+    anchor_stamp: float
+    travelled_m: float = math.nan       # odometry path length since the anchor [m]
+
+
 class LoopCloser:
     """Per-particle loop closure before each filter step (see the module docstring).
 
@@ -289,8 +308,14 @@ class LoopCloser:
         self._stamp: float | None = None                 # stamp of the previous call
         self._calls = 0
         self.corrections = 0                             # particle corrections applied
-        self.checks = 0                                  # particle registrations attempted
+        self.checks = 0                                  # registrations run (one per cluster)
+        self.clusters = 0                                # distinct old-landmark sets tried
         self.log: list[tuple[float, int, F64, int, int]] = []   # (stamp, particle, corr, inl, runner)
+        self.events: list[LoopEvent] = []                # accepted corrections, for the smoother
+        self.rejected_drift = 0                          # accepted registrations beyond the drift bound
+        self._travel = 0.0                               # odometry path length so far [m]
+        self._trav_stamps: list[float] = []              # stamp of every call ...
+        self._trav: list[float] = []                     # ... and the path length up to it [m]
 
     # ------------------------------------------------------------------ bookkeeping
 
@@ -359,6 +384,9 @@ class LoopCloser:
         last = self._update_bookkeeping(state)
         self._calls += 1
         self._stamp = obs.stamp                  # slots associated in the coming step get it
+        self._travel += math.hypot(float(u[0]), float(u[1]))
+        self._trav_stamps.append(obs.stamp)
+        self._trav.append(self._travel)
         lines = np.flatnonzero(obs.kind == int(LandmarkKind.LINE))
         if lines.size < cfg.loop_min_inliers or (self._calls - 1) % cfg.loop_check_every != 0:
             return state
@@ -368,32 +396,92 @@ class LoopCloser:
         if not old.any():
             return state
         xbar = geometry.compose(state.poses, np.asarray(u, float)[None, :])      # (P, 3)
-        near = old & self._in_reach(xbar, lm.means, lm.extents)
+        cols = np.flatnonzero(old.any(axis=0))          # only slots old in some particle
+        near = np.zeros_like(old)
+        near[:, cols] = old[:, cols] & self._in_reach(xbar, lm.means[:, cols], lm.extents[:, cols])
         z, ends = obs.z[lines], obs.endpoints[lines]
         T = np.zeros((state.num_particles, 3))
         moved = np.zeros(state.num_particles, bool)
-        for p in np.flatnonzero(self._worth_trying(xbar, z, lm.means, near)):
-            # sequential per particle: each has its own map and candidate set (a few lines each)
+        window_rad = math.radians(cfg.loop_window_deg)
+        min_corr_rad = math.radians(cfg.loop_min_correction_deg)
+        # particles descended from one ancestor share its old landmarks bit for bit (the filter
+        # leaves landmarks it does not associate untouched): register once per distinct set of
+        # old landmarks in reach and give every member the registered pose. Given the same
+        # inliers the registered pose does not depend on the predicted one (the ρ equations and
+        # the direction mean fix it absolutely), so this is the per-particle result up to
+        # members whose window holds different candidate pairs.
+        clusters: dict[bytes, list[int]] = {}
+        for p in np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, cols], near[:, cols])):
+            sl = np.flatnonzero(near[p])
+            key = sl.tobytes() + lm.means[p, sl].tobytes() + lm.extents[p, sl].tobytes()
+            clusters.setdefault(key, []).append(int(p))
+        self.clusters += len(clusters)
+        for members in clusters.values():
+            p = members[0]
             sl = np.flatnonzero(near[p])
             self.checks += 1
             reg = register_lines(
                 xbar[p], z, ends, lm.means[p, sl], lm.extents[p, sl],
-                window_m=cfg.loop_window_m, window_rad=math.radians(cfg.loop_window_deg),
+                window_m=cfg.loop_window_m, window_rad=window_rad,
                 inlier_m=cfg.loop_inlier_m, inlier_rad=math.radians(cfg.loop_inlier_deg),
                 extent_gap_m=cfg.loop_extent_gap_m, min_inliers=cfg.loop_min_inliers,
                 margin=cfg.loop_margin, min_spread=cfg.loop_min_spread,
                 max_hypotheses=cfg.loop_max_hypotheses, min_correction_m=cfg.loop_min_correction_m,
-                min_correction_rad=math.radians(cfg.loop_min_correction_deg), rng=rng,
+                min_correction_rad=min_corr_rad, rng=rng,
                 min_inlier_fraction=cfg.loop_min_inlier_fraction)
-            if reg.accepted:
-                target = _corrected_poses(xbar[p], reg.correction[None])[0]
-                T[p] = geometry.compose(target, geometry.inverse(xbar[p]))       # T ⊕ xbar = target
-                moved[p] = True
-                self.log.append((obs.stamp, int(p), reg.correction, reg.inliers, reg.runner_up))
+            if not reg.accepted:
+                continue
+            target = _corrected_poses(xbar[p], reg.correction[None])[0]
+            k = cfg.loop_apply_per_cluster
+            if 0 < k < len(members):
+                # move only a few members: the unmoved ones keep the uncorrected hypothesis, and
+                # the observation likelihood of the coming step weighs the two (all moving at
+                # once would leave no particle to fall back on after a false match)
+                members = sorted(int(m) for m in rng.choice(members, size=k, replace=False))
+            for q in members:
+                c = np.array([target[0] - xbar[q, 0], target[1] - xbar[q, 1],
+                              geometry.wrap_angle(target[2] - xbar[q, 2])])
+                if math.hypot(c[0], c[1]) > cfg.loop_window_m or abs(c[2]) > window_rad:
+                    continue
+                if math.hypot(c[0], c[1]) < cfg.loop_min_correction_m and abs(c[2]) < min_corr_rad:
+                    continue
+                anchor = float(np.max(last[q, sl[reg.matched]])) if reg.matched is not None \
+                    and reg.matched.size else -math.inf
+                travelled = self._travelled_since(anchor)
+                if not self._drift_plausible(c, travelled):
+                    self.rejected_drift += 1
+                    continue
+                T[q] = geometry.compose(target, geometry.inverse(xbar[q]))   # T ⊕ xbar = target
+                moved[q] = True
+                self.log.append((obs.stamp, q, c, reg.inliers, reg.runner_up))
+                self.events.append(LoopEvent(self._calls - 1, q, xbar[q, :2].copy(), c, anchor,
+                                             travelled))
         if not moved.any():
             return state
         self.corrections += int(moved.sum())
         return apply_world_correction(state, T, moved)
+
+    def _travelled_since(self, stamp: float) -> float:
+        """Odometry path length [m] from the update at ``stamp`` to the current one."""
+        i = int(np.searchsorted(np.asarray(self._trav_stamps), stamp, side='left'))
+        base = self._trav[i] if i < len(self._trav) else self._travel
+        return self._travel - (base if math.isfinite(stamp) else 0.0)
+
+    def _drift_plausible(self, c: F64, travelled_m: float) -> bool:
+        """Whether a correction (δx, δy, δθ) is drift the odometry can have gathered.
+
+        Bound: ``loop_drift_m + loop_drift_per_m · travelled`` in translation and
+        ``loop_drift_deg + loop_drift_deg_per_m · travelled`` in rotation, ``travelled`` being the
+        odometry path length since the matched landmarks were last associated. A jump larger than
+        that is a look-alike place, not the drift of this particle. ``loop_drift_per_m`` ≤ 0
+        switches the check off.
+        """
+        cfg = self.cfg
+        if cfg.loop_drift_per_m <= 0:
+            return True
+        max_m = cfg.loop_drift_m + cfg.loop_drift_per_m * travelled_m
+        max_rad = math.radians(cfg.loop_drift_deg + cfg.loop_drift_deg_per_m * travelled_m)
+        return math.hypot(c[0], c[1]) <= max_m and abs(c[2]) <= max_rad
 
     def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_]
                       ) -> NDArray[np.bool_]:
@@ -432,6 +520,63 @@ class LoopCloser:
         return np.hypot(d, along) <= reach
 
 
+def smooth_path(path: F64, lineage: NDArray[np.intp], events: list[LoopEvent],
+                update_stamps: F64, angle_weight_m: float = 0.2) -> F64:
+    """Spread each accepted loop correction of one particle's line back along its path.
+
+    A cheap smoother for the reported path, not a map correction: the filter moved the particle
+    by the correction at once (a jump in its path); here the jump is distributed over the poses
+    since the anchor (the update at which the matched landmarks were last associated, taken as
+    right), in proportion to the travelled distance ``|Δp| + angle_weight_m |Δθ|``: the heading
+    correction δθ grows linearly along the stretch and every step's displacement is turned by its
+    share, then the remaining position error at the end is spread the same way. The pose just
+    before the corrected update gets the full correction; poses from the corrected update on are
+    the filter's own. Corrections are applied in time order, so a later one bends a stretch
+    already smoothed by an earlier one.
+
+    Args:
+        path: (U, 3) the particle's pose at each filter update [m, m, rad].
+        lineage: (U,) the particle's index *before* each update's step (its ancestry).
+        events: the LoopCloser's accepted corrections (all particles; others are ignored).
+        update_stamps: (U,) stamps of the updates [s].
+        angle_weight_m: metres of travel one radian of turning counts as.
+    Returns:
+        (U, 3) the smoothed path (a new array).
+    """
+    out = np.array(path, float, copy=True)
+    U = out.shape[0]
+    mine = sorted((e for e in events if 0 < e.update < U and lineage[e.update] == e.particle),
+                  key=lambda e: e.update)
+    for e in mine:
+        k = e.update
+        a = int(np.searchsorted(update_stamps, e.anchor_stamp, side='left'))
+        a = min(max(a, 0), k - 1)
+        seg = out[a:k]                                                          # (n, 3), n ≥ 1
+        end = seg[-1]
+        dth = float(e.correction[2])
+        c, s_ = math.cos(dth), math.sin(dth)
+        rel = end[:2] - e.center
+        target = e.center + np.array([c * rel[0] - s_ * rel[1], s_ * rel[0] + c * rel[1]]) \
+            + e.correction[:2]                                                  # T(end)
+        if seg.shape[0] == 1:
+            out[k - 1, :2] = target
+            out[k - 1, 2] = geometry.wrap_angle(end[2] + dth)
+            continue
+        dp = np.diff(seg[:, :2], axis=0)                                        # (n-1, 2)
+        ds = np.hypot(dp[:, 0], dp[:, 1]) + angle_weight_m * np.abs(
+            geometry.wrap_angle(np.diff(seg[:, 2])))
+        cum = np.r_[0.0, np.cumsum(ds)]
+        f = cum / cum[-1] if cum[-1] > 0 else np.linspace(0.0, 1.0, seg.shape[0])
+        rot = f[1:] * dth                                                       # (n-1,)
+        cr, sr = np.cos(rot), np.sin(rot)
+        dp_rot = np.stack((cr * dp[:, 0] - sr * dp[:, 1], sr * dp[:, 0] + cr * dp[:, 1]), axis=-1)
+        pos = seg[0, :2] + np.vstack((np.zeros((1, 2)), np.cumsum(dp_rot, axis=0)))
+        pos += f[:, None] * (target - pos[-1])[None, :]
+        out[a:k, :2] = pos
+        out[a:k, 2] = geometry.wrap_angle(seg[:, 2] + f * dth)
+    return out
+
+
 def apply_world_correction(state: FilterState, T: F64, mask: NDArray[np.bool_]) -> FilterState:
     """Apply world-frame rigid motions T (P, 3) on the left of the masked particles' poses.
 
@@ -460,4 +605,4 @@ def apply_world_correction(state: FilterState, T: F64, mask: NDArray[np.bool_]) 
     return dataclasses.replace(state, **changes)
 
 
-__all__ = ['LoopCloser', 'Registration', 'register_lines', 'apply_world_correction']
+__all__ = ['LoopCloser', 'LoopEvent', 'Registration', 'smooth_path', 'register_lines', 'apply_world_correction']

@@ -60,7 +60,8 @@ KW = dict(window_m=3.0, window_rad=math.radians(15), inlier_m=0.1, inlier_rad=ma
 
 # the small test room has a 6-vs-4-inlier runner-up; the run defaults (4 inliers, margin 3) are
 # tuned for Intel's scans, so the hook tests use the looser acceptance
-LOOSE = dict(loop_min_inliers=3, loop_margin=2, loop_min_inlier_fraction=0.0)
+LOOSE = dict(loop_min_inliers=3, loop_margin=2, loop_min_inlier_fraction=0.0,
+             loop_apply_per_cluster=0, loop_drift_per_m=0.0)     # no drift bound (its own test)
 
 
 def _offset_pose(true, d):
@@ -253,3 +254,116 @@ def test_inlier_fraction_counts_lines_with_candidates(rng):
     strict = register_lines(pred, z, ends, means, extents, rng=rng,
                             **dict(KW, min_inlier_fraction=0.9))
     assert not strict.accepted and strict.reason == 'too few inliers'
+
+
+def test_particles_sharing_old_landmarks_register_once(rng):
+    """Descendants of one ancestor hold the same old landmarks: one registration serves all."""
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    u = np.array([0.3, 0.0, 0.05])
+    prev_true = geometry.compose(true, geometry.inverse(u))
+    base = geometry.compose(np.array([[0.9, -0.6, math.radians(7)]]), prev_true[None])[0]
+    # four descendants with slightly different poses (the proposal's noise), same map
+    poses = base[None] + np.array([[0, 0, 0], [0.03, -0.02, 0.004], [-0.02, 0.04, -0.003],
+                                   [0.01, 0.01, 0.002]])
+    state = _state(poses, means, extents)
+    z, ends = _observe(true, ROOM)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, **LOOSE)
+    closer = LoopCloser(cfg)
+    out = closer.correct(None, state, u, _obs(100.0, z, ends), rng)
+    assert closer.checks == 1 and closer.corrections == 4
+    pred = geometry.compose(out.poses, u[None])
+    assert np.allclose(pred[:, :2], true[:2], atol=1e-6)
+    # a particle with a different map (one landmark moved) is registered on its own
+    state.landmarks.means[3, 0, 0] += 0.01
+    closer2 = LoopCloser(cfg)
+    closer2.correct(None, state, u, _obs(100.0, z, ends), rng)
+    assert closer2.checks == 2
+    assert len(closer.events) == 4 and all(e.update == 0 for e in closer.events)
+    # loop_apply_per_cluster=1: one member moves per accepted registration; the rest keep the
+    # uncorrected hypothesis
+    state.landmarks.means[3, 0, 0] -= 0.01
+    one = LoopCloser(dataclasses.replace(cfg, loop_apply_per_cluster=1))
+    out = one.correct(None, state, u, _obs(100.0, z, ends), rng)
+    assert one.checks == 1 and one.corrections == 1
+    assert int((np.abs(out.poses - state.poses).sum(axis=1) > 0).sum()) == 1
+
+
+def _drifted_path(n=101, length=20.0, heading_drift=math.radians(6.0)):
+    """True path: straight along x; the estimate's heading error grows linearly to heading_drift."""
+    s = np.linspace(0.0, length, n)
+    true = np.stack((s, np.zeros(n), np.zeros(n)), axis=-1)
+    err = np.linspace(0.0, heading_drift, n)
+    est = np.zeros_like(true)
+    step = length / (n - 1)
+    for i in range(1, n):
+        th = err[i - 1]
+        est[i, :2] = est[i - 1, :2] + step * np.array([math.cos(th), math.sin(th)])
+    est[:, 2] = err
+    return true, est
+
+
+def _event_for(est, true, k, anchor_stamp, particle=0):
+    """The LoopEvent a registration would log when update k's prediction is moved onto truth."""
+    from stsoslam_offline.frontend.loop_closure import LoopEvent
+    pred, target = est[k - 1], true[k - 1]              # zero motion u between k-1 and k
+    c = np.array([target[0] - pred[0], target[1] - pred[1], geometry.wrap_angle(target[2] - pred[2])])
+    return LoopEvent(k, particle, pred[:2].copy(), c, anchor_stamp)
+
+
+def test_smoothing_spreads_the_jump_and_lands_on_the_correction():
+    from stsoslam_offline.frontend.loop_closure import smooth_path
+    true, est = _drifted_path()
+    n = est.shape[0]
+    path = np.vstack((est, true[-1:]))                   # the filter's pose after the correction
+    stamps = np.arange(n + 1, dtype=float)
+    ev = _event_for(est, true, n, anchor_stamp=0.0)
+    out = smooth_path(path, np.zeros(n + 1, np.intp), [ev], stamps)
+    assert np.allclose(out[n - 1], true[n - 1], atol=1e-9)          # full correction at the end
+    assert np.allclose(out[0], est[0]) and np.allclose(out[n], path[n])
+    err_before = np.hypot(*(est[:, :2] - true[:, :2]).T)
+    err_after = np.hypot(*(out[:n, :2] - true[:, :2]).T)
+    assert err_before.max() > 1.0                         # ~2 m of drift at the end ...
+    assert err_after.max() < 0.1 * err_before.max()       # ... spread: every pose much closer
+    # the smoothed steps stay as long as the odometry's (no stretching)
+    d_out = np.hypot(*np.diff(out[:n, :2], axis=0).T)
+    assert np.allclose(d_out, 0.2, atol=0.01)
+
+
+def test_smoothing_ignores_other_particles_and_respects_the_anchor():
+    from stsoslam_offline.frontend.loop_closure import smooth_path
+    true, est = _drifted_path()
+    n = est.shape[0]
+    path = np.vstack((est, true[-1:]))
+    stamps = np.arange(n + 1, dtype=float)
+    lineage = np.zeros(n + 1, np.intp)
+    other = _event_for(est, true, n, 0.0, particle=1)
+    assert np.array_equal(smooth_path(path, lineage, [other], stamps), path)
+    ev = _event_for(est, true, n, anchor_stamp=50.0)       # landmarks last seen at update 50
+    out = smooth_path(path, lineage, [ev], stamps)
+    assert np.array_equal(out[:50], path[:50])             # before the anchor: untouched
+    assert np.allclose(out[n - 1], true[n - 1], atol=1e-9)
+
+
+def test_drift_bound_rejects_jumps_larger_than_the_travel_allows(rng):
+    """A 1.1 m / 7° correction after 2 m of travel is a look-alike place; after 40 m, drift."""
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
+    z, ends = _observe(true, ROOM)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, **dict(
+        LOOSE, loop_drift_per_m=0.05, loop_drift_m=0.2, loop_drift_deg=2.0,
+        loop_drift_deg_per_m=0.25))
+    results = {}
+    for travel in (2.0, 40.0):
+        closer = LoopCloser(cfg)
+        state = _state(drift[None], means, extents)
+        # the landmarks' line: mapped at the start, then `travel` metres of odometry elsewhere
+        closer.correct(None, state, np.zeros(3), LandmarkObservations.empty(0.0), rng)
+        closer.correct(None, state, np.array([travel, 0.0, 0.0]),
+                       LandmarkObservations.empty(50.0), rng)
+        out = closer.correct(None, state, np.zeros(3), _obs(100.0, z, ends), rng)
+        results[travel] = (closer.corrections, closer.rejected_drift, out.poses[0])
+    assert results[2.0][:2] == (0, 1)
+    assert results[40.0][:2] == (1, 0)
+    assert np.allclose(results[40.0][2][:2], true[:2], atol=1e-6)
