@@ -251,7 +251,8 @@ class MapConfig:
     render_every_k: int = 1            # ray-cast only every k-th scan into the occupancy grid
     invalid_beams: str = 'clear'       # NaN / below range_min: 'clear' to max range | 'ignore'
     noreturn_beams: str = 'clear'      # >= range_max: 'clear' to max range | 'ignore' (dropouts)
-    cloud_max_points: int = 2_000_000  # cloud.ply decimated (uniformly at random) to this many
+    cloud_max_points: int = 2_000_000  # cloud.ply: at most this many points (voxel side doubled to fit)
+    cloud_voxel_m: float = 0.02        # cloud.ply voxel filter: one point (centroid) per voxel [m]
     dxf_occupied: bool = True          # OCCUPIED layer in map.dxf (one POINT per occupied cell)
 
     def __post_init__(self) -> None:
@@ -272,6 +273,10 @@ class MapConfig:
             raise ConfigError(f'map.wall_height_m must be > 0, got {self.wall_height_m}')
         if self.render_every_k < 1:
             raise ConfigError(f'map.render_every_k must be >= 1, got {self.render_every_k}')
+        if not self.cloud_voxel_m > 0:
+            raise ConfigError(f'map.cloud_voxel_m must be > 0, got {self.cloud_voxel_m}')
+        if self.cloud_max_points < 1:
+            raise ConfigError(f'map.cloud_max_points must be >= 1, got {self.cloud_max_points}')
         if self.invalid_beams not in ('clear', 'ignore'):
             raise ConfigError(f"map.invalid_beams must be 'clear' or 'ignore', "
                               f'got {self.invalid_beams!r}')

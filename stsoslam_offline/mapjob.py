@@ -204,7 +204,9 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     # Second pass over the log for the occupancy grid and the point cloud: streaming keeps
     # memory flat (no scan is kept from the first pass).
     t0 = time.perf_counter()
-    grid, scan_points = render_grid(log_path, cfg, result.best_trajectory.poses, should_stop)
+    render_stats: dict = {}
+    grid, scan_points = render_grid(log_path, cfg, result.best_trajectory.poses, should_stop,
+                                    stats_out=render_stats)
     timings['render_s'] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -229,6 +231,7 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         'first_stamp_s': float(result.trajectory.stamps[0]) if len(result.trajectory) else None,
         'degenerate_stretches': [list(s) for s in result.degenerate],
         'timings_s': timings,
+        'map_products': render_stats,
         'trajectory': 'best particle path (trajectory.tum); weighted mean in trajectory_filtered.tum',
     }
     if relations is not None:
@@ -237,7 +240,9 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     if groundtruth is not None:
         from stsoslam_offline.evaluation.trajectory import evaluate_groundtruth, read_tum
         summary['groundtruth'] = evaluate_groundtruth(result.best_trajectory, read_tum(Path(groundtruth)))
-    write_map_products(work, result, grid, cfg.map, scan_points=scan_points)
+    write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
+                       stats_out=render_stats)
+    del scan_points, grid          # the report needs neither: free them before it is drawn
     if floorplan is not None:
         from stsoslam_offline.evaluation.floorplan import check_run_folder, write_check_outputs
         report = check_run_folder(work, Path(floorplan))
@@ -249,23 +254,43 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
 
 
 def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
-                should_stop: Callable[[], bool] | None = None) -> tuple:
+                should_stop: Callable[[], bool] | None = None,
+                stats_out: dict | None = None) -> tuple:
     """Stream the log again: the occupancy grid along ``poses`` (one per scan) and the
-    scan points in the map frame (evenly thinned to ``map.cloud_max_points``) for ``cloud.ply``."""
+    scan points in the map frame for ``cloud.ply``, voxel-filtered (one centroid per
+    ``map.cloud_voxel_m`` voxel, at most ``map.cloud_max_points``; ``mapping.cloud``), so
+    memory follows the map's area, not the log's length.
+
+    Args:
+        stats_out: if given, receives ``{'grid': {...}, 'cloud': {...}}`` (rendered scans
+            and beams; returns seen, points kept, final voxel side) for run.json.
+    Returns:
+        (OccupancyGrid, (K, 2) cloud points [m]).
+    """
     from stsoslam_offline.errors import Interrupted
     from stsoslam_offline.mapping.cloud import PointCloudAccumulator
     from stsoslam_offline.mapping.occupancy import OccupancyBuilder
 
     builder = OccupancyBuilder(cfg.map)
-    cloud = PointCloudAccumulator(cfg.map.cloud_max_points)
+    cloud = PointCloudAccumulator(cfg.map.cloud_max_points, cfg.map.cloud_voxel_m)
+    n_poses = len(poses)
     for i, (scan, _pose) in enumerate(paired_scans(log_path, cfg)):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while rendering the map')
-        if i >= len(poses):
+        if i >= n_poses:
             break
-        builder.add(scan, poses[i])
-        cloud.add(scan, poses[i])
-    return builder.grid(), cloud.points()
+        pose = poses[i]
+        builder.add(scan, pose)
+        cloud.add(scan, pose)
+    grid = builder.grid()
+    points = cloud.points()
+    if stats_out is not None:
+        stats_out['grid'] = {'scans_seen': builder.scans_seen, 'scans_rendered': builder.scans_used,
+                             'beams_rendered': builder.beams_used,
+                             'every_k': builder.every_k, 'cells': int(grid.log_odds.size),
+                             'shape': list(grid.log_odds.shape)}
+        stats_out['cloud'] = cloud.summary()
+    return grid, points
 
 
 def write_run_report(work: Path, summary: dict, result) -> None:

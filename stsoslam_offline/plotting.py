@@ -54,19 +54,37 @@ def _scale_bar(ax, x0: float, x1: float, y0: float, y1: float) -> None:
             fontsize=9, zorder=6, bbox={'facecolor': 'white', 'alpha': 0.7, 'lw': 0, 'pad': 1})
 
 
-def _grey_levels(grid: OccupancyGrid, cfg: MapConfig) -> np.ndarray:
-    """(H, W) grey in [0, 1], the same three classes as map.pgm: free white, occupied black,
+_GREY_UNKNOWN = 205                  # map_server's unknown grey (as in map.pgm)
+
+
+def reduce_classes(cls: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
+    """(H, W) cell classes → (out_h, out_w) pixels (out_h ≤ H, out_w ≤ W), each pixel the
+    most telling class of the cells it covers: OCCUPIED if any is occupied, else FREE if
+    any is free, else UNKNOWN — so a wall one cell thick survives the reduction (picking
+    one cell per pixel, as nearest-neighbour resampling does, drops part of it)."""
+    h, w = cls.shape
+    out_h, out_w = max(1, min(int(out_h), h)), max(1, min(int(out_w), w))
+    if (out_h, out_w) == (h, w):
+        return cls
+    prio = (cls + 1).astype(np.uint8)                      # UNKNOWN 0 < FREE 1 < OCCUPIED 2
+    rows = (np.arange(out_h) * h) // out_h                 # first cell row of every pixel row
+    cols = (np.arange(out_w) * w) // out_w
+    red = np.maximum.reduceat(np.maximum.reduceat(prio, rows, axis=0), cols, axis=1)
+    return red.astype(np.int8) - 1
+
+
+def _grey_image(cls: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB, the same three classes as map.pgm: free white, occupied black,
     unknown map_server's 205 grey (cells crossed by only a stray ray or two stay unknown,
     so the picture shows what the map asserts, not every dropout beam)."""
-    cls = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh)
-    grey = np.full(cls.shape, 205.0 / 255.0)
-    grey[cls == FREE] = 1.0
-    grey[cls == OCCUPIED] = 0.0
-    return grey
+    grey = np.full(cls.shape, _GREY_UNKNOWN, np.uint8)
+    grey[cls == FREE] = 255
+    grey[cls == OCCUPIED] = 0
+    return np.repeat(grey[:, :, None], 3, axis=2)
 
 
 def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg: MapConfig,
-             title: str | None = None, dpi: int = 150) -> Path:
+             title: str | None = None, dpi: int = 150, stats_out: dict | None = None) -> Path:
     """``map.png``: the occupancy map with the SLAM trajectory, the raw odometry (faint),
     the wall (line) and corner landmarks, a scale bar in metres, a legend and a title.
 
@@ -76,6 +94,12 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
         result: the run (``trajectory``, ``odometry``, ``landmarks``).
         cfg: ``map`` section (thresholds for the grey levels).
         title: figure title; the default names the scan count and path length.
+        dpi: resolution of the PNG. The grid is drawn only inside the view, and where it
+            has more cells than the axes have pixels it is reduced to about the axes' size
+            (``reduce_classes``: occupied wins, then free), so memory and time follow the
+            figure size, not the grid size.
+        stats_out: if given, receives ``png_cells_per_pixel`` (grid cells per image pixel
+            along x; 1.0 when not reduced).
     Returns:
         ``out_png``.
     """
@@ -86,8 +110,10 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
     # through doorways would otherwise zoom the view out to the sensor's range), the
     # trajectories and the landmarks
     boxes = []
+    cls = None
     if grid is not None and grid.log_odds.size > 1:
-        known = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh) != UNKNOWN
+        cls = classify_cells(grid, cfg.occupied_thresh, cfg.free_thresh)
+        known = cls != UNKNOWN
         if known.any():
             rows, cols = np.flatnonzero(known.any(axis=1)), np.flatnonzero(known.any(axis=0))
             gx0, gy0, res = float(grid.origin[0]), float(grid.origin[1]), grid.resolution
@@ -109,13 +135,29 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
     height = float(np.clip(width * aspect, 4.0, 14.0)) + 0.8
     fig = _figure(width, height)
     ax = fig.add_subplot(1, 1, 1)
-    if grid is not None and grid.log_odds.size > 1:
-        grey = _grey_levels(grid, cfg)
-        h, w = grid.log_odds.shape
+    if cls is not None:
+        # only the cells inside the view
+        res = float(grid.resolution)
         gx0, gy0 = float(grid.origin[0]), float(grid.origin[1])
-        ax.imshow(grey, cmap='gray', vmin=0.0, vmax=1.0, origin='lower', interpolation='nearest',
-                  extent=(gx0, gx0 + w * grid.resolution, gy0, gy0 + h * grid.resolution),
-                  zorder=1)
+        h, w = cls.shape
+        c0 = int(np.clip(np.floor((x0 - gx0) / res), 0, w))
+        c1 = int(np.clip(np.ceil((x1 - gx0) / res), c0, w))
+        r0 = int(np.clip(np.floor((y0 - gy0) / res), 0, h))
+        r1 = int(np.clip(np.ceil((y1 - gy0) / res), r0, h))
+        view = cls[r0:r1, c0:c1]
+        del cls
+        if view.size:
+            # matplotlib needs ~50 bytes per image pixel to draw it: never hand it more
+            # pixels than the axes have (about 0.9 of the figure's width in pixels)
+            scale = min(1.0, 0.9 * width * dpi / max(view.shape))
+            img = _grey_image(reduce_classes(view, int(np.ceil(view.shape[0] * scale)),
+                                             int(np.ceil(view.shape[1] * scale))))
+            if stats_out is not None:
+                stats_out['png_cells_per_pixel'] = round(view.shape[1] / img.shape[1], 3)
+            ax.imshow(img, origin='lower', interpolation='nearest',
+                      extent=(gx0 + c0 * res, gx0 + c1 * res, gy0 + r0 * res, gy0 + r1 * res),
+                      zorder=1)
+            del img, view
     else:
         ax.set_facecolor((0.8, 0.8, 0.8))
     if odom.shape[0] >= 2:

@@ -490,6 +490,40 @@ def _groundtruth_table(doc: _Doc, run: dict) -> None:
         doc.para(f'{_int(gt.get("associated"))} poses associated with the reference.', cls='note')
 
 
+def _products(doc: _Doc, run: dict) -> None:
+    """How the map products were thinned (run.json ``map_products``), so nobody takes the
+    point cloud for every return of the log."""
+    mp = _d(run, 'map_products')
+    if not mp:
+        return
+    grid, cloud = _d(mp, 'grid'), _d(mp, 'cloud')
+    rows = []
+    if grid:
+        shape = grid.get('shape') or []
+        rows.append(['occupancy grid', f"{_int(grid.get('scans_rendered'))} of "
+                     f"{_int(grid.get('scans_seen'))} scans ray-cast (every "
+                     f"{_int(grid.get('every_k'))}), {_int(grid.get('beams_rendered'))} beams"
+                     + (f', {shape[1]} × {shape[0]} cells' if len(shape) == 2 else '')])
+    if cloud:
+        v, v0 = _num(cloud.get('voxel_m')), _num(cloud.get('requested_voxel_m'))
+        text = (f"{_int(cloud.get('points'))} points from {_int(cloud.get('returns'))} returns: "
+                f"one point (the centroid of its returns) per {_fmt(v * 100 if v else None, 0)} cm voxel")
+        if v and v0 and v > v0:
+            text += (f' (the voxel side was doubled from {v0 * 100:.0f} cm to stay within '
+                     f"{_int(cloud.get('max_points'))} points)")
+        rows.append(['cloud.ply', text])
+    if (_num(mp.get('png_cells_per_pixel')) or 0) > 1:
+        rows.append(['map.png', f"grid reduced to {_fmt(mp['png_cells_per_pixel'], 2)} cells per "
+                     'pixel for the picture (a pixel shows occupied if any of its cells is, '
+                     'else free if any is); map.pgm has every cell'])
+    if _num(mp.get('dxf_occupied_points')) is not None:
+        rows.append(['map.dxf', f"{_int(mp['dxf_occupied_points'])} occupied cells as POINTs "
+                     '(layer OCCUPIED)'])
+    if rows:
+        doc.heading('Map products', 3)
+        doc.table(['product', 'what it holds'], rows)
+
+
 def _details(doc: _Doc, run: dict, images: dict[str, Path], md_dir: Path) -> None:
     doc.heading('Details')
     inp = _d(run, 'input')
@@ -529,6 +563,7 @@ def _details(doc: _Doc, run: dict, images: dict[str, Path], md_dir: Path) -> Non
         doc.heading('Counts', 3)
         doc.table(['', 'count'], [[str(k), _fmt(v, 0) if isinstance(v, (int, float)) else str(v)]
                                   for k, v in counts.items()], numeric={1})
+    _products(doc, run)
     timings = _d(run, 'timings_s')
     if timings:
         doc.heading('Timings', 3)

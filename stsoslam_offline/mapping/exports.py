@@ -23,7 +23,8 @@ from numpy.typing import NDArray
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.errors import OutputError
 from stsoslam_offline.atomic import atomic_open, atomic_path
-from stsoslam_offline.mapping.occupancy import FREE, OCCUPIED, classify_cells, occupied_points
+from stsoslam_offline.mapping.occupancy import (FREE, OCCUPIED, classify_cells, occupied_mask,
+                                                occupied_points)
 from stsoslam_offline.types import LandmarkKind, MapLandmarks, OccupancyGrid, SlamResult, Trajectory
 
 F64 = NDArray[np.float64]
@@ -170,6 +171,24 @@ def write_landmarks_csv(path: Path, lms: MapLandmarks) -> Path:
 # --------------------------------------------------------------------------- DXF
 
 DXF_LAYERS = {'WALLS': 1, 'CORNERS': 3, 'TRAJECTORY': 5, 'OCCUPIED': 8}   # name -> ACI colour
+_DXF_CHUNK = 50_000            # bulk entities formatted per write
+
+
+def _dxf_points_text(xy: F64, handles: NDArray[np.int64], owner: str, layer: str) -> str:
+    """DXF tag text of one POINT entity per row of ``xy`` (K, 2) [m], the tags ezdxf writes
+    for R2010 (handle, owner, AcDbEntity, layer, AcDbPoint, location at z = 0)."""
+    head = f'\n330\n{owner}\n100\nAcDbEntity\n  8\n{layer}\n100\nAcDbPoint\n 10\n'
+    return ''.join(f'  0\nPOINT\n  5\n{h:X}{head}{x!r}\n 20\n{y!r}\n 30\n0.0\n'
+                   for h, (x, y) in zip(handles.tolist(), xy.tolist()))
+
+
+def _dxf_lwpolyline_head(handle: int, owner: str, layer: str, n: int) -> str:
+    return (f'  0\nLWPOLYLINE\n  5\n{handle:X}\n330\n{owner}\n100\nAcDbEntity\n  8\n{layer}\n'
+            f'100\nAcDbPolyline\n 90\n{n}\n 70\n0\n')
+
+
+def _dxf_vertices_text(xy: F64) -> str:
+    return ''.join(f' 10\n{x!r}\n 20\n{y!r}\n' for x, y in xy.tolist())
 
 
 def write_dxf(path: Path, lms: MapLandmarks, trajectory: Trajectory | None,
@@ -180,6 +199,13 @@ def write_dxf(path: Path, lms: MapLandmarks, trajectory: Trajectory | None,
     CIRCLE of radius 2σ — at least 5 cm — per corner), TRAJECTORY (one LWPOLYLINE through
     the estimated poses), OCCUPIED (a POINT at the centre of every occupied grid cell, when
     ``cfg.dxf_occupied``).
+
+    The landmark layers are built with ezdxf. The two layers whose size follows the log and
+    the grid — the trajectory's vertices and the occupied cells — are written as DXF tags
+    straight into the ENTITIES section, formatted in bulk from the arrays, with handles
+    reserved from ezdxf's handle generator (so ``$HANDSEED`` stays above every handle and
+    ezdxf reads the file back as if it had written them itself); building one ezdxf entity
+    per cell cost ~0.1 ms each and their Python objects held the memory.
     """
     import ezdxf   # heavy-ish; only when a DXF is wanted
     from ezdxf import units
@@ -200,30 +226,67 @@ def write_dxf(path: Path, lms: MapLandmarks, trajectory: Trajectory | None,
             sigma = math.sqrt(max(float(np.linalg.eigvalsh(lms.covs[i]).max()), 0.0))
             msp.add_point((x, y), dxfattribs={'layer': 'CORNERS'})
             msp.add_circle((x, y), radius=max(2.0 * sigma, 0.05), dxfattribs={'layer': 'CORNERS'})
+    traj = None
     if trajectory is not None and len(trajectory) >= 2:
-        msp.add_lwpolyline(trajectory.poses[:, :2].tolist(), dxfattribs={'layer': 'TRAJECTORY'})
-    if grid is not None and cfg.dxf_occupied:
-        for x, y in occupied_points(grid, cfg.occupied_thresh):
-            msp.add_point((float(x), float(y)), dxfattribs={'layer': 'OCCUPIED'})
-    with atomic_path(path) as tmp:
-        doc.saveas(tmp)
+        traj = np.asarray(trajectory.poses[:, :2], float)
+    occ = (occupied_points(grid, cfg.occupied_thresh) if grid is not None and cfg.dxf_occupied
+           else np.zeros((0, 2)))
+    owner = msp.layout_key                     # the model space's BLOCK_RECORD handle
+    handles = doc.entitydb.handles
+    first = int(str(handles), 16)
+    n_bulk = (traj is not None) + occ.shape[0]
+    handles.reset('%X' % (first + n_bulk))     # ezdxf's own handles continue after ours
+    text = io.StringIO()
+    doc.write(text)
+    text = text.getvalue()
+    start = text.index('  2\nENTITIES\n')
+    end = text.index('  0\nENDSEC\n', start)
+    with atomic_open(path, 'w', newline='\n') as fh:
+        fh.write(text[:end])
+        h = first
+        if traj is not None:
+            fh.write(_dxf_lwpolyline_head(h, owner, 'TRAJECTORY', traj.shape[0]))
+            for a in range(0, traj.shape[0], _DXF_CHUNK):
+                fh.write(_dxf_vertices_text(traj[a:a + _DXF_CHUNK]))
+            h += 1
+        for a in range(0, occ.shape[0], _DXF_CHUNK):
+            part = occ[a:a + _DXF_CHUNK]
+            fh.write(_dxf_points_text(part, np.arange(h + a, h + a + part.shape[0]), owner,
+                                      'OCCUPIED'))
+        fh.write(text[end:])
     return Path(path)
 
 
-# --------------------------------------------------------------------------- PLY (open3d)
+# --------------------------------------------------------------------------- PLY
 
-def _open3d():
-    try:
-        import open3d as o3d
-    except ImportError as err:        # includes a missing system library (OSError is wrapped)
-        raise OutputError(f'PLY export needs open3d, which cannot be imported: {err} '
-                          "(install it with 'pip install open3d', or drop 'ply' from "
-                          'map.exports)') from err
-    except OSError as err:
-        raise OutputError(f'PLY export needs open3d, whose shared library cannot load: {err} '
-                          "(a system library is missing, e.g. libGL / libgomp; or drop 'ply' "
-                          'from map.exports)') from err
-    return o3d
+def _write_ply(path: Path, vertices: np.ndarray, faces: NDArray[np.uint32] | None = None,
+               block_rows: int = 1 << 20) -> Path:
+    """Write a binary little-endian PLY (the layout open3d writes) with numpy, no open3d.
+
+    Args:
+        path: file to write (atomically).
+        vertices: structured array of the vertex properties (little-endian float64 fields,
+            e.g. x, y, z or x, y, z, nx, ny, nz).
+        faces: (F, 3) triangle vertex indices, or None for a point cloud.
+        block_rows: rows written per ``tofile`` call (bounded temporary memory).
+    """
+    names = {'<f8': 'double', '<f4': 'float'}
+    props = ''.join(f'property {names[vertices.dtype[n].str]} {n}\n' for n in vertices.dtype.names)
+    header = ('ply\nformat binary_little_endian 1.0\ncomment Created by stsoslam-offline\n'
+              f'element vertex {vertices.shape[0]}\n{props}')
+    if faces is not None:
+        header += f'element face {faces.shape[0]}\nproperty list uchar uint vertex_indices\n'
+    header += 'end_header\n'
+    with atomic_open(path, 'wb') as fh:
+        fh.write(header.encode('ascii'))
+        for a in range(0, vertices.shape[0], block_rows):
+            fh.write(vertices[a:a + block_rows].tobytes())
+        if faces is not None and faces.shape[0]:
+            rec = np.empty(faces.shape[0], dtype=[('n', 'u1'), ('v', '<u4', (3,))])
+            rec['n'] = 3
+            rec['v'] = faces
+            fh.write(rec.tobytes())
+    return Path(path)
 
 
 def decimate_points(points: F64, max_points: int) -> F64:
@@ -235,19 +298,16 @@ def decimate_points(points: F64, max_points: int) -> F64:
 
 
 def write_cloud_ply(path: Path, points_xy: F64, cfg: MapConfig) -> Path:
-    """Write all scan points (K, 2) in the map frame as a PLY point cloud at z = 0 [m].
+    """Write scan points (K, 2) in the map frame as a PLY point cloud at z = 0 [m]
+    (binary, x/y/z as float64; opens in open3d, CloudCompare, MeshLab).
 
-    Decimated (evenly strided) to ``cfg.cloud_max_points``.
+    The points normally come voxel-filtered from ``mapping.cloud.PointCloudAccumulator``;
+    more than ``cfg.cloud_max_points`` are thinned here (evenly strided).
     """
-    o3d = _open3d()
     pts = decimate_points(np.asarray(points_xy, float).reshape(-1, 2), cfg.cloud_max_points)
-    xyz = np.column_stack((pts, np.zeros(pts.shape[0])))     # sensor height 0
-    pc = o3d.geometry.PointCloud()
-    pc.points = o3d.utility.Vector3dVector(xyz)
-    with atomic_path(path) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), pc, write_ascii=False):
-            raise OutputError(f'{path}: open3d could not write the point cloud', path=str(path))
-    return Path(path)
+    v = np.zeros(pts.shape[0], dtype=[('x', '<f8'), ('y', '<f8'), ('z', '<f8')])  # sensor height 0
+    v['x'], v['y'] = pts[:, 0], pts[:, 1]
+    return _write_ply(path, v)
 
 
 def walls_mesh_arrays(lms: MapLandmarks, height_m: float) -> tuple[F64, NDArray[np.int32]]:
@@ -268,25 +328,27 @@ def walls_mesh_arrays(lms: MapLandmarks, height_m: float) -> tuple[F64, NDArray[
 
 
 def write_walls_ply(path: Path, lms: MapLandmarks, cfg: MapConfig) -> Path:
-    """Write the line landmarks extruded to ``cfg.wall_height_m`` as a PLY triangle mesh."""
-    o3d = _open3d()
+    """Write the line landmarks extruded to ``cfg.wall_height_m`` as a PLY triangle mesh
+    (binary; vertex normals: every quad's horizontal unit normal, (dy, -dx, 0) / length)."""
     verts, tris = walls_mesh_arrays(lms, cfg.wall_height_m)
-    mesh = o3d.geometry.TriangleMesh()
-    mesh.vertices = o3d.utility.Vector3dVector(verts)
-    mesh.triangles = o3d.utility.Vector3iVector(tris)
-    if tris.shape[0]:
-        mesh.compute_vertex_normals()
-    with atomic_path(path) as tmp:
-        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
-            raise OutputError(f'{path}: open3d could not write the wall mesh', path=str(path))
-    return Path(path)
+    v = np.zeros(verts.shape[0], dtype=[(n, '<f8') for n in ('x', 'y', 'z', 'nx', 'ny', 'nz')])
+    v['x'], v['y'], v['z'] = verts[:, 0], verts[:, 1], verts[:, 2]
+    if verts.shape[0]:
+        q = verts.reshape(-1, 4, 3)
+        d = q[:, 1, :2] - q[:, 0, :2]                              # (W, 2) along the wall
+        length = np.hypot(d[:, 0], d[:, 1])
+        with np.errstate(invalid='ignore', divide='ignore'):
+            nrm = np.where(length[:, None] > 0, np.column_stack((d[:, 1], -d[:, 0])) /
+                           length[:, None], 0.0)
+        v['nx'], v['ny'] = np.repeat(nrm[:, 0], 4), np.repeat(nrm[:, 1], 4)
+    return _write_ply(path, v, tris.astype(np.uint32))
 
 
 # --------------------------------------------------------------------------- all products
 
 def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, cfg: MapConfig,
-                       scan_points: np.ndarray | None = None, title: str | None = None
-                       ) -> list[Path]:
+                       scan_points: np.ndarray | None = None, title: str | None = None,
+                       stats_out: dict | None = None) -> list[Path]:
     """Write every product named in ``cfg.exports`` (except 'report') into ``out_dir``.
 
     Args:
@@ -294,9 +356,11 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
         result: the run (trajectory, raw odometry, landmarks).
         grid: the occupancy grid (``OccupancyBuilder.grid()``).
         cfg: the ``map`` config section.
-        scan_points: (K, 2) all scan points in the map frame for ``cloud.ply``
-            (``occupancy.scan_points_world``); without them ``cloud.ply`` is skipped.
+        scan_points: (K, 2) scan points in the map frame for ``cloud.ply`` (voxel-filtered
+            by ``mapping.cloud.PointCloudAccumulator``); without them ``cloud.ply`` is skipped.
         title: headline of ``map.png`` (default: 'stsoslam-offline map').
+        stats_out: if given, receives what run.json records about the products
+            (``png_cells_per_pixel``, ``dxf_occupied_points``, ``cloud_points_written``).
     Returns:
         The paths written, in this order: map.pgm, map.yaml, map.png, landmarks.geojson,
         landmarks.csv, map.dxf, cloud.ply, walls.ply (those enabled).
@@ -312,7 +376,8 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
         written += list(write_pgm_yaml(out_dir, grid, cfg))
     if 'png' in ex and cfg.render_png:
         from stsoslam_offline.plotting import plot_map
-        written.append(plot_map(out_dir / 'map.png', grid, result, cfg, title=title))
+        written.append(plot_map(out_dir / 'map.png', grid, result, cfg, title=title,
+                                stats_out=stats_out))
     if 'geojson' in ex:
         written.append(write_landmarks_geojson(out_dir / 'landmarks.geojson', result.landmarks))
     if 'csv' in ex:
@@ -320,8 +385,12 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
     if 'dxf' in ex:
         written.append(write_dxf(out_dir / 'map.dxf', result.landmarks, result.trajectory,
                                  grid, cfg))
+        if stats_out is not None and cfg.dxf_occupied:
+            stats_out['dxf_occupied_points'] = int(occupied_mask(grid, cfg.occupied_thresh).sum())
     if 'ply' in ex:
         if scan_points is not None:
             written.append(write_cloud_ply(out_dir / 'cloud.ply', scan_points, cfg))
+            if stats_out is not None:
+                stats_out['cloud_points_written'] = int(min(len(scan_points), cfg.cloud_max_points))
         written.append(write_walls_ply(out_dir / 'walls.ply', result.landmarks, cfg))
     return written

@@ -302,23 +302,37 @@ def probabilities(grid: OccupancyGrid) -> F64:
     return 1.0 / (1.0 + np.exp(-np.clip(grid.log_odds, -50.0, 50.0)))
 
 
+def _logit(p: float) -> float:
+    """log(p / (1 - p)): the log-odds of probability p (0 < p < 1)."""
+    return float(np.log(p) - np.log1p(-p))
+
+
 def classify_cells(grid: OccupancyGrid, occupied_thresh: float, free_thresh: float
                    ) -> NDArray[np.int8]:
     """(H, W) ``OCCUPIED`` (1) where p > occupied_thresh, ``FREE`` (0) where p < free_thresh,
-    ``UNKNOWN`` (-1) otherwise and wherever no beam touched the cell (map_server trinary)."""
-    p = probabilities(grid)
-    out = np.full(p.shape, UNKNOWN, np.int8)
-    out[p > occupied_thresh] = OCCUPIED
-    out[p < free_thresh] = FREE
+    ``UNKNOWN`` (-1) otherwise and wherever no beam touched the cell (map_server trinary).
+
+    p is the logistic function of the log-odds, which is strictly increasing, so the
+    thresholds are compared on the log-odds (``l > logit(occupied_thresh)``): the same
+    classes as ``probabilities(grid) > occupied_thresh`` with no (H, W) float temporaries.
+    """
+    lo = grid.log_odds
+    out = np.full(lo.shape, UNKNOWN, np.int8)
+    out[lo > _logit(occupied_thresh)] = OCCUPIED
+    out[lo < _logit(free_thresh)] = FREE
     if grid.observed is not None:
         out[~grid.observed] = UNKNOWN
     return out
 
 
+def occupied_mask(grid: OccupancyGrid, occupied_thresh: float) -> NDArray[np.bool_]:
+    """(H, W) True where p > occupied_thresh (compared on the log-odds, see classify_cells)."""
+    return grid.log_odds > _logit(occupied_thresh)
+
+
 def occupied_points(grid: OccupancyGrid, occupied_thresh: float) -> F64:
-    """(K, 2) world centres [m] of the occupied cells (yaw of the origin applied)."""
-    p = probabilities(grid)
-    rows, cols = np.nonzero(p > occupied_thresh)
+    """(K, 2) world centres [m] of the occupied cells (yaw of the origin applied), row by row."""
+    rows, cols = np.nonzero(occupied_mask(grid, occupied_thresh))
     local = np.column_stack(((cols + 0.5) * grid.resolution, (rows + 0.5) * grid.resolution))
     x0, y0, yaw = (float(v) for v in grid.origin)
     c, s = np.cos(yaw), np.sin(yaw)

@@ -12,6 +12,7 @@ import pytest
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.errors import OutputError
 from stsoslam_offline.mapping import exports
+from stsoslam_offline.mapping.occupancy import occupied_points
 from stsoslam_offline.atomic import atomic_open
 from stsoslam_offline.types import LandmarkKind, OccupancyGrid
 
@@ -175,19 +176,45 @@ def test_ply_cloud_and_walls_reopen_in_open3d(tmp_path):
     assert np.allclose(v[t[2:]].reshape(-1, 3)[:, 1], 5.0)
 
 
-def test_open3d_missing_raises_output_error(monkeypatch, tmp_path):
+def test_ply_written_without_open3d(monkeypatch, tmp_path):
+    """The PLY writers are plain numpy: a machine whose open3d cannot load still gets them."""
     import builtins
     real_import = builtins.__import__
 
     def fake_import(name, *a, **kw):
-        if name == 'open3d':
+        if name == 'open3d' or name.startswith('open3d.'):
             raise ImportError('libGL.so.1: cannot open shared object file')
         return real_import(name, *a, **kw)
 
     monkeypatch.setattr(builtins, '__import__', fake_import)
-    with pytest.raises(OutputError, match=r'open3d.*libGL\.so\.1'):
-        exports.write_walls_ply(tmp_path / 'walls.ply', make_landmarks(), MapConfig())
-    assert not list(tmp_path.iterdir())
+    w = exports.write_walls_ply(tmp_path / 'walls.ply', make_landmarks(), MapConfig())
+    c = exports.write_cloud_ply(tmp_path / 'cloud.ply', np.zeros((3, 2)), MapConfig())
+    assert w.read_bytes().startswith(b'ply\nformat binary_little_endian 1.0\n')
+    head = c.read_bytes()
+    assert b'element vertex 3\n' in head and head.endswith(b'\x00' * 72)   # 3 x (x, y, z) zeros
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['cloud.ply', 'walls.ply']
+
+
+def test_walls_ply_normals_match_open3d(tmp_path):
+    o3d = pytest.importorskip('open3d')
+    lms = make_landmarks()
+    path = exports.write_walls_ply(tmp_path / 'walls.ply', lms, MapConfig())
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    assert mesh.has_vertex_normals()
+    ours = np.asarray(mesh.vertex_normals).copy()
+    mesh.compute_vertex_normals()                  # open3d's own, from the triangles
+    np.testing.assert_allclose(np.abs(ours), np.abs(np.asarray(mesh.vertex_normals)), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(ours, axis=1), 1.0)
+
+
+def test_empty_walls_ply_reopens(tmp_path):
+    o3d = pytest.importorskip('open3d')
+    lms = make_landmarks()
+    none = type(lms)(lms.kind[:0], lms.means[:0], lms.covs[:0], lms.seen[:0], lms.segments[:0],
+                     lms.ids[:0])
+    path = exports.write_walls_ply(tmp_path / 'walls.ply', none, MapConfig())
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    assert np.asarray(mesh.triangles).shape[0] == 0
 
 
 # ---------------------------------------------------------------- atomicity, all products
@@ -260,15 +287,48 @@ def test_geojson_non_finite_values_become_null(tmp_path):
 
 
 def test_library_writer_failure_mid_write_leaves_no_temp(tmp_path, monkeypatch):
-    import ezdxf.document
-    def half_then_fail(self, filename, *a, **kw):
-        Path(filename).write_text('0\nSECTION\n')          # a partial DXF, then the disk fills
+    def fail(*a, **kw):                 # the header is written, then the disk fills
         raise OSError(28, 'No space left on device')
-    monkeypatch.setattr(ezdxf.document.Drawing, 'saveas', half_then_fail)
+    monkeypatch.setattr(exports, '_dxf_vertices_text', fail)
     res = make_result()
     with pytest.raises(OutputError, match=r'map\.dxf: cannot write output file: No space left'):
         exports.write_dxf(tmp_path / 'map.dxf', res.landmarks, res.trajectory, None, MapConfig())
     assert list(tmp_path.iterdir()) == []
+
+
+def test_dxf_bulk_layers_equal_ezdxf_entities(tmp_path):
+    """The OCCUPIED points and the TRAJECTORY polyline, written as bulk tags, read back in
+    ezdxf exactly like entities ezdxf builds itself: same values, unique handles below
+    $HANDSEED, no audit errors."""
+    ezdxf = pytest.importorskip('ezdxf')
+    rng = np.random.default_rng(3)
+    res = make_result(300)
+    lo = np.where(rng.random((40, 60)) < 0.2, 3.0, -2.0)
+    grid = OccupancyGrid(lo, 0.05, np.array([-1.234, 5.678, 0.0]), np.ones((40, 60), bool))
+    cfg = MapConfig()
+    path = exports.write_dxf(tmp_path / 'map.dxf', res.landmarks, res.trajectory, grid, cfg)
+    doc = ezdxf.readfile(path)
+    assert not doc.audit().has_errors
+    msp = doc.modelspace()
+    got = np.array([(e.dxf.location.x, e.dxf.location.y, e.dxf.location.z)
+                    for e in msp.query('POINT[layer=="OCCUPIED"]')])
+    want = occupied_points(grid, cfg.occupied_thresh)
+    assert got.shape == (int((lo > 0).sum()), 3)
+    np.testing.assert_array_equal(got[:, :2], want)          # repr round-trips exactly
+    assert np.all(got[:, 2] == 0.0)
+    (poly,) = msp.query('LWPOLYLINE[layer=="TRAJECTORY"]')
+    np.testing.assert_array_equal(np.array(poly.get_points('xy')), res.trajectory.poses[:, :2])
+    handles = [int(e.dxf.handle, 16) for e in doc.entitydb.values()]
+    assert len(handles) == len(set(handles))
+    assert int(doc.header['$HANDSEED'], 16) > max(handles)
+    # the same entities built by ezdxf itself, for comparison
+    ref = ezdxf.new('R2010')
+    ref.layers.add('OCCUPIED')
+    for x, y in want[:3]:
+        ref.modelspace().add_point((x, y), dxfattribs={'layer': 'OCCUPIED'})
+    ref.saveas(tmp_path / 'ref.dxf')
+    ref_pts = ezdxf.readfile(tmp_path / 'ref.dxf').modelspace().query('POINT')
+    assert [tuple(e.dxf.location) for e in ref_pts] == [tuple(r) for r in got[:3]]
 
 
 def test_pgm_round_trip_property(tmp_path_factory):
