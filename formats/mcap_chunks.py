@@ -5,7 +5,8 @@ message queue; with the readers' batch decoding (``formats.ros_batch``) that was
 MCAP reading time. Here the summary section ``mcap`` parsed (``Summary.chunk_indexes``) drives a
 plain walk: only chunks indexing a wanted channel are read, each is decompressed once (zstd / lz4,
 the modules ``mcap`` itself uses), its Message records are sliced out with ``struct`` (no per-message
-objects beyond a tuple), and messages leave in log-time order -- chunks are loaded in start-time
+objects beyond a tuple; the chunk CRC is checked when the writer stored one), and messages leave
+in log-time order -- chunks are loaded in start-time
 order and a message is released only when no unloaded chunk can start before it (ties: chunk
 position, then offset in the chunk, i.e. file order). Memory is bounded by the chunks whose time
 spans overlap.
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import heapq
 import struct
+import zlib
 from typing import Iterator
 
 from .errors import FormatError
@@ -53,22 +55,22 @@ def _chunk_messages(f, path: str, ci, want: dict) -> list[tuple]:
     f.seek(pos)
     raw = f.read(ci.chunk_length)
     if len(raw) != ci.chunk_length or len(raw) < 9 + _CHUNK_HEAD.size:
-        raise FormatError(f'{path}: byte {pos}: chunk of {ci.chunk_length} bytes cut off at the end of the '
+        raise FormatError(f'{path}: chunk at byte {pos}: its {ci.chunk_length} bytes are cut off at the end of the '
                           f'file (truncated?)', path=path, offset=pos)
     op, ln = _REC.unpack_from(raw, 0)
     if op != OP_CHUNK or 9 + ln > len(raw):
-        raise FormatError(f'{path}: byte {pos}: the chunk index points at a record of op {op:#04x} and '
+        raise FormatError(f'{path}: chunk at byte {pos}: the chunk index points at a record of op {op:#04x} and '
                           f'{ln} bytes, not a chunk', path=path, offset=pos)
-    _s, _e, usize, _crc, clen = _CHUNK_HEAD.unpack_from(raw, 9)
+    _s, _e, usize, crc, clen = _CHUNK_HEAD.unpack_from(raw, 9)
     q = 9 + _CHUNK_HEAD.size
     comp = raw[q:q + clen].decode('utf-8', 'replace')
     q += clen
     if q + 8 > 9 + ln:
-        raise FormatError(f'{path}: byte {pos}: chunk header runs past the chunk', path=path, offset=pos)
+        raise FormatError(f'{path}: chunk at byte {pos}: its header runs past the chunk', path=path, offset=pos)
     dlen = struct.unpack_from('<Q', raw, q)[0]
     q += 8
     if q + dlen > 9 + ln:
-        raise FormatError(f'{path}: byte {pos}: chunk records of {dlen} bytes run past the chunk',
+        raise FormatError(f'{path}: chunk at byte {pos}: its records ({dlen} bytes) run past the chunk',
                           path=path, offset=pos)
     try:
         data = _decompress(comp, raw[q:q + dlen], usize)
@@ -76,8 +78,11 @@ def _chunk_messages(f, path: str, ci, want: dict) -> list[tuple]:
         raise FormatError(f'{path}: byte {pos + q}: chunk at byte {pos}: {comp} data cannot be decompressed '
                           f'({type(err).__name__}: {err})', path=path, offset=pos + q) from err
     if data is None:
-        raise FormatError(f"{path}: byte {pos}: chunk compression '{comp}' is not supported (zstd, lz4, none)",
+        raise FormatError(f"{path}: chunk at byte {pos}: compression '{comp}' is not supported (zstd, lz4, none)",
                           path=path, offset=pos)
+    if crc and zlib.crc32(data) != crc:     # 0: the writer did not compute one
+        raise FormatError(f'{path}: chunk at byte {pos}: decompressed data fails its CRC (corrupt chunk)', path=path,
+                          offset=pos)
     n = len(data)
     out = []
     p = 0
@@ -104,24 +109,35 @@ def _chunk_messages(f, path: str, ci, want: dict) -> list[tuple]:
     return out
 
 
-def iter_messages(f, path: str, summary, channel_ids) -> Iterator[tuple]:
+def iter_messages(f, path: str, summary, channel_ids, on_error=None) -> Iterator[tuple]:
     """(key, log time ns, payload) of the given channels in log-time order (module docstring).
 
     ``channel_ids``: a mapping channel id -> the key to yield (e.g. a connection id), or an
-    iterable of channel ids (yielded as they are)."""
+    iterable of channel ids (yielded as they are). ``on_error(err)``: called with the FormatError
+    of an unreadable chunk, which is then skipped (lenient reading); without it the error is raised."""
     want = dict(channel_ids) if isinstance(channel_ids, dict) else {c: c for c in channel_ids}
     todo = sorted((ci for ci in summary.chunk_indexes
                    if not ci.message_index_offsets or any(c in want for c in ci.message_index_offsets)),
                   key=lambda c: (c.message_start_time, c.chunk_start_offset))
     return merge_chunks(todo, lambda ci: _chunk_messages(f, path, ci, want),
-                        lambda ci: ci.message_start_time)
+                        lambda ci: ci.message_start_time, on_error)
 
 
-def merge_chunks(todo: list, load, start_of) -> Iterator[tuple]:
+def merge_chunks(todo: list, load, start_of, on_error=None) -> Iterator[tuple]:
     """Log-time merge of chunks sorted by start time: ``load(chunk)`` gives its messages sorted as
     (time, chunk pos, offset, key, data); yields (key, time, data). A message leaves only when no
     unloaded chunk can start before it; a chunk that ends before the next one starts goes
-    straight through (no heap), the common case of a file written in time order."""
+    straight through (no heap), the common case of a file written in time order. A chunk whose
+    ``load`` raises FormatError is skipped after ``on_error(err)`` when that is given."""
+    if on_error is not None:
+        raw_load = load
+
+        def load(ci):
+            try:
+                return raw_load(ci)
+            except FormatError as err:
+                on_error(err)
+                return []
     heap: list[tuple] = []
     push, pop = heapq.heappush, heapq.heappop
     i, n = 0, len(todo)

@@ -163,7 +163,8 @@ class McapReader(RosReaderBase):
         path = str(self.path)
         if mcap_chunks.usable(self.summary):
             # our chunk walk (formats.mcap_chunks): no per-message objects, same log-time order
-            it = mcap_chunks.iter_messages(self._f, path, self.summary, list(decoders))
+            it = mcap_chunks.iter_messages(self._f, path, self.summary, list(decoders),
+                                           self._chunk_error if self.lenient else None)
             last = None
             while True:
                 try:
@@ -191,7 +192,8 @@ class McapReader(RosReaderBase):
 
     def _iter_chunks(self, cids):
         """formats.mcap_chunks.iter_messages with errors wrapped (lenient: the unreadable rest ends the log)."""
-        it = mcap_chunks.iter_messages(self._f, str(self.path), self.summary, cids)
+        it = mcap_chunks.iter_messages(self._f, str(self.path), self.summary, cids,
+                                       self._chunk_error if self.lenient else None)
         last = None
         while True:
             try:
@@ -206,6 +208,12 @@ class McapReader(RosReaderBase):
                 return
             last = item
             yield item
+
+    def _chunk_error(self, err: FormatError) -> None:
+        """Lenient reading: an unreadable chunk is skipped, located (the rest of the file is read)."""
+        where = str(err).partition(': ')[2].partition(': ')[0]
+        self.skips.bad(FormatError(f'{err} (chunk skipped)', path=str(self.path), offset=err.offset),
+                       f'{self.path}: {where}')
 
     def _iter(self, topics: list[str]):
         """iter_messages with library errors wrapped (lenient: the unreadable rest ends the log)."""

@@ -352,13 +352,15 @@ class Ros1BagFile:
         for cid, t, raw in self.messages_ids(conns):
             yield by_id[cid], t, raw
 
-    def messages_ids(self, connections=()):
-        """``messages`` with the connection id in place of the connection."""
+    def messages_ids(self, connections=(), on_error=None):
+        """``messages`` with the connection id in place of the connection; ``on_error(err)`` is
+        called with the FormatError of an unreadable chunk, which is then skipped (lenient reading)."""
         conns = list(connections) or self.connections
         want = {c.id: c.id for c in conns}
         todo = sorted((ci for ci in self.chunks if any(cid in want for cid in ci.counts)),
                       key=lambda c: (c.start_time, c.pos))
-        return merge_chunks(todo, lambda ci: self._chunk_messages(ci, want), lambda ci: ci.start_time)
+        return merge_chunks(todo, lambda ci: self._chunk_messages(ci, want), lambda ci: ci.start_time,
+                            on_error)
 
     # -- deserialisation --------------------------------------------------------------------
     def deserialize(self, raw, msgtype: str):

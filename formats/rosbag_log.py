@@ -195,7 +195,7 @@ class RosbagReader(RosReaderBase):
         our MCAP chunk walk for ROS 2 bags in (uncompressed-file) mcap storage, else rosbags."""
         r = self._reader
         if isinstance(r, Ros1BagFile):
-            return r.messages_ids(conns)
+            return r.messages_ids(conns, self._chunk_error if self.lenient else None)
         files = self._mcap_storage(conns)
         if files is not None:
             return self._mcap_messages(files)
@@ -232,9 +232,16 @@ class RosbagReader(RosReaderBase):
         return out
 
     def _mcap_messages(self, files) -> Iterator[tuple]:
+        on_error = self._chunk_error if self.lenient else None
         for name, summary, cmap in files:
             with open(name, 'rb') as f:
-                yield from mcap_chunks.iter_messages(f, str(name), summary, cmap)
+                yield from mcap_chunks.iter_messages(f, str(name), summary, cmap, on_error)
+
+    def _chunk_error(self, err: FormatError) -> None:
+        """Lenient reading: an unreadable chunk is skipped, located (the rest of the bag is read)."""
+        where = str(err).partition(': ')[2].partition(': ')[0]
+        self.skips.bad(FormatError(f'{err} (chunk skipped)', path=str(self.path), offset=err.offset),
+                       f'{self.path}: {where}')
 
     # -- metadata ---------------------------------------------------------------------------
     def file_order_stats(self) -> tuple[int, int]:

@@ -123,3 +123,23 @@ def test_ros2_bag_in_mcap_storage_fast_path_equals_rosbags(tmp_path, monkeypatch
             np.testing.assert_array_equal(a.sensor_pose, b.sensor_pose)
         else:
             np.testing.assert_array_equal(a.pose, b.pose)
+
+
+def test_lenient_skips_a_corrupt_chunk_and_reads_the_rest(tmp_path):
+    from mcap.reader import make_reader
+    p = shuffled_mcap(tmp_path / 's.mcap', 'zstd', n=300)
+    with open(p, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    ci = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[3]
+    b = bytearray(p.read_bytes())
+    mid = ci.chunk_start_offset + ci.chunk_length // 2
+    b[mid:mid + 8] = b'\xff' * 8
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(bytes(b))
+    with open(bad, 'rb') as f:
+        with pytest.raises(FormatError, match=rf'chunk at byte {ci.chunk_start_offset}'):
+            list(mc.iter_messages(f, str(bad), summary, list(summary.channels)))
+        errs = []
+        got = list(mc.iter_messages(f, str(bad), summary, list(summary.channels), errs.append))
+    assert len(errs) == 1 and f'chunk at byte {ci.chunk_start_offset}' in str(errs[0])
+    assert 0 < len(got) < 300

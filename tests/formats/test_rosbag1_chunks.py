@@ -157,3 +157,41 @@ def test_not_a_bag_and_empty(tmp_path):
     g.write_bytes(MAGIC + b'\xff' * 40)
     with pytest.raises(FormatError, match=r'g\.bag: cannot open the bag .*byte 13: bag header: header length'):
         formats.open_log(g).__enter__()
+
+
+def test_lenient_skips_a_corrupt_chunk_and_reads_the_rest(tmp_path):
+    """A damaged chunk in the middle of a bz2 bag: strict names it, lenient skips only it."""
+    from rosbags.rosbag1 import Writer
+    fac = RosMessageFactory(1)
+    p = tmp_path / 'many.bag'
+    w = Writer(p)
+    w.set_compression(Writer.CompressionFormat.BZ2)
+    w.chunk_threshold = 3000
+    recs = make_records(n_scans=30)
+    with w:
+        cs = w.add_connection('/scan', 'sensor_msgs/msg/LaserScan', typestore=fac.ts)
+        co = w.add_connection('/odom', 'nav_msgs/msg/Odometry', typestore=fac.ts)
+        for r in recs:
+            if isinstance(r, OdometryPose):
+                w.write(co, int(r.stamp * 1e9), fac.ts.serialize_ros1(fac.odometry(r), 'nav_msgs/msg/Odometry'))
+            else:
+                w.write(cs, int(r.stamp * 1e9), fac.ts.serialize_ros1(fac.scan(r), 'sensor_msgs/msg/LaserScan'))
+    f = Ros1BagFile(p)
+    f.open()
+    assert len(f.chunks) >= 4
+    ci = f.chunks[2]
+    lost = sum(ci.counts.values())
+    _fields, dpos, dl = f._record(ci.pos, 'chunk')
+    f.close()
+    b = bytearray(p.read_bytes())
+    b[dpos + dl // 2:dpos + dl // 2 + 4] = b'\x00\xff\x00\xff'
+    bad = tmp_path / 'bad.bag'
+    bad.write_bytes(bytes(b))
+    with pytest.raises(FormatError, match=rf'bad\.bag: bag data unreadable after .*chunk at byte {ci.pos}: bz2'):
+        with formats.open_log(bad) as r:
+            list(r.records())
+    with formats.open_log(bad, lenient=True) as r:
+        got = list(r.records())
+        meta = r.metadata()
+    assert len(got) == len(recs) - lost and lost > 0
+    assert meta.skipped_total == 1 and f'chunk at byte {ci.pos}' in meta.skipped[0].reason
