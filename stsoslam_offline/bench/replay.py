@@ -21,6 +21,7 @@ Command line (prints, being a bench script)::
     python -m stsoslam_offline.bench.replay record  BAG /tmp/intel_inputs.npz
     python -m stsoslam_offline.bench.replay run     /tmp/intel_inputs.npz /tmp/out.npz [--stages]
     python -m stsoslam_offline.bench.replay compare /tmp/ref.npz /tmp/out.npz
+    python -m stsoslam_offline.bench.replay bench   /tmp/intel_inputs.npz benchmarks/filters --before COMMIT
 """
 from __future__ import annotations
 
@@ -155,7 +156,8 @@ def record_inputs(log_path: Path, out_npz: Path, cfg: SlamConfig | None = None) 
 
 def load_inputs(npz: Path) -> dict:
     """The recorded inputs as Python objects: configs, controls and observations per step."""
-    d = np.load(npz)
+    with np.load(npz) as f:
+        d = {k: f[k] for k in f.files}           # each NpzFile access re-reads the array: once
     off = d['offsets']
     steps = []
     for k in range(d['u'].shape[0]):
@@ -306,6 +308,121 @@ def compare(ref: Path | dict, new: Path | dict) -> dict:
     return out
 
 
+BENCH_COLUMNS = ['code', 'commit', 'algorithm', 'particles', 'steps', 'wall_s', 'cpu_s',
+                 'cpu_ms_per_update', 'stage', 'stage_cpu_s', 'stage_wall_s', 'stage_calls']
+
+
+def _snapshot(commit: str, repo: Path, dest: Path) -> Path:
+    """``git archive`` of ``commit`` unpacked into ``dest`` (with this replay module added)."""
+    import shutil
+    import subprocess
+    import tarfile
+    import io
+    data = subprocess.run(['git', '-C', str(repo), 'archive', commit], check=True,
+                          capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(data)) as tf:
+        tf.extractall(dest, filter='data')
+    shutil.copy(Path(__file__), dest / 'stsoslam_offline' / 'bench' / 'replay.py')
+    return dest
+
+
+def _replay_in(root: Path | None, inputs: Path, out: Path) -> dict:
+    """Replay with the package under ``root`` (None: this one) in a fresh process; the timings."""
+    import subprocess
+    import sys
+    env = dict(os.environ)
+    if root is not None:
+        env['PYTHONPATH'] = str(root) + os.pathsep + env.get('PYTHONPATH', '')
+    subprocess.run([sys.executable, '-m', 'stsoslam_offline.bench.replay', 'run', str(inputs), str(out),
+                    '--stages'], check=True, env=env, capture_output=True, cwd=tempfile.gettempdir())
+    return json.loads(str(np.load(out)['meta']))
+
+
+def run_replay_bench(inputs: Path, out_dir: Path, before: str, after: str | None = None,
+                     repo: Path | None = None) -> list[dict]:
+    """Before/after figures of the filter on recorded inputs; writes ``replay.csv`` + ``SECTION.md``.
+
+    Replays ``inputs`` (from ``record_inputs``) once with the code of git commit ``before`` and
+    once with the working code, each in its own process with per-stage timing, and compares the
+    outputs (per-update poses and weights, final best-particle map).
+
+    Args:
+        inputs: the recorded ``.npz``.
+        out_dir: where ``replay.csv`` and ``SECTION.md`` go (atomically).
+        before: the commit to measure against.
+        after: the commit to measure (default: the working code, as installed).
+        repo: the git checkout (default: the one this module lives in).
+    Returns:
+        the CSV rows.
+    """
+    from stsoslam_offline.bench.filter_steps import _atomic_write
+    repo = Path(__file__).resolve().parents[2] if repo is None else Path(repo)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    import subprocess
+    head = subprocess.run(['git', '-C', str(repo), 'rev-parse', '--short', 'HEAD'], check=True,
+                          capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(['git', '-C', str(repo), 'status', '--porcelain', '--', 'stsoslam_offline'],
+                           check=True, capture_output=True, text=True).stdout.strip() != ''
+    load0 = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        old_root = _snapshot(before, repo, tmp / 'before')
+        m_old = _replay_in(old_root, Path(inputs), tmp / 'before.npz')
+        new_root = None if after is None else _snapshot(after, repo, tmp / 'after')
+        m_new = _replay_in(new_root, Path(inputs), tmp / 'after.npz')
+        cmp = compare(tmp / 'before.npz', tmp / 'after.npz')
+    load1 = os.getloadavg()[0]
+    rows = []
+    after_name = head + ('+' if dirty else '') if after is None else after
+    for code, commit, m in (('before', before, m_old), ('after', after_name, m_new)):
+        base = {'code': code, 'commit': commit, 'algorithm': m['algorithm'], 'particles': m['particles'],
+                'steps': m['steps'], 'wall_s': m['wall_s'], 'cpu_s': m['cpu_s'],
+                'cpu_ms_per_update': 1e3 * m['cpu_s'] / max(m['obs_steps'], 1)}
+        rows.append({**base, 'stage': 'total', 'stage_cpu_s': m['cpu_s'], 'stage_wall_s': m['wall_s'],
+                     'stage_calls': m['steps']})
+        for k in sorted(m['stage_cpu_s'], key=m['stage_cpu_s'].get, reverse=True):
+            rows.append({**base, 'stage': k, 'stage_cpu_s': m['stage_cpu_s'][k],
+                         'stage_wall_s': m['stage_wall_s'][k], 'stage_calls': m['stage_calls'][k]})
+    lines = [','.join(BENCH_COLUMNS)]
+    for r in rows:
+        lines.append(','.join(f'{r[c]:.4f}' if isinstance(r[c], float) else str(r[c]) for c in BENCH_COLUMNS))
+    _atomic_write(out_dir / 'replay.csv', '\n'.join(lines) + '\n')
+    stages = [k for k in m_old['stage_cpu_s']]
+    stages.sort(key=m_old['stage_cpu_s'].get, reverse=True)
+    md = ['### Filter hot path on the Intel log: replay before / after (`stsoslam_offline/bench/replay.py`)', '',
+          f'The inputs of every filter update of one default `map` run of `intel.orig.bag` (ICP odometry, '
+          f'loop closure off; {m_new["steps"]} updates, {m_new["particles"]} particles, {m_new["algorithm"]}) '
+          'were recorded once (`python -m stsoslam_offline.bench.replay record`) and replayed through '
+          f'`filter.step` alone with the code of commit `{before}` (before) and of `{after_name}` (after), each in '
+          'its own process, same seed. Stage times are inclusive and measured by wrapping the stage '
+          'functions (a few µs per call). Shared 2-core machine, 1-minute load average '
+          f'{load0:.1f} at the start and {load1:.1f} at the end: CPU time is the comparable figure, '
+          'wall time shows the contention.', '',
+          '| stage | calls | before CPU [s] | after CPU [s] | speed-up (CPU) | before wall [s] | after wall [s] |',
+          '|---|---:|---:|---:|---:|---:|---:|']
+    for k in ['total'] + stages:
+        if k == 'total':
+            oc, nc, ow, nw, n = m_old['cpu_s'], m_new['cpu_s'], m_old['wall_s'], m_new['wall_s'], m_new['steps']
+        else:
+            oc, ow, n = m_old['stage_cpu_s'][k], m_old['stage_wall_s'][k], m_old['stage_calls'][k]
+            nc, nw = m_new['stage_cpu_s'].get(k, 0.0), m_new['stage_wall_s'].get(k, 0.0)
+        name = '**whole filter step**' if k == 'total' else k
+        md.append(f'| {name} | {n} | {oc:.2f} | {nc:.2f} | {oc / nc if nc > 0 else float("inf"):.2f}× | '
+                  f'{ow:.2f} | {nw:.2f} |')
+    md += ['', f'CPU per update: {1e3 * m_old["cpu_s"] / max(m_old["obs_steps"], 1):.1f} ms before, '
+           f'{1e3 * m_new["cpu_s"] / max(m_new["obs_steps"], 1):.1f} ms after.', '',
+           'Outputs: ' + ('per-update poses and log weights of every particle and the final best-particle '
+                          'map are **bitwise identical** before and after.' if cmp['identical'] else
+                          'NOT identical: ' + ', '.join(f'{k} max |Δ| {v["max_abs_diff"]:.3g}'
+                                                        for k, v in cmp.items()
+                                                        if k != 'identical' and not v['equal'])),
+           '', f'Command: `python -m stsoslam_offline.bench.replay bench INPUTS.npz benchmarks/filters '
+           f'--before {before}' + ('' if after is None else f' --after {after}') + '`.', '']
+    _atomic_write(out_dir / 'SECTION_replay.md', '\n'.join(md))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
     ap = argparse.ArgumentParser(prog='python -m stsoslam_offline.bench.replay')
@@ -324,6 +441,11 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser('compare')
     c.add_argument('ref')
     c.add_argument('new')
+    b = sub.add_parser('bench')
+    b.add_argument('inputs')
+    b.add_argument('out_dir')
+    b.add_argument('--before', required=True)
+    b.add_argument('--after')
     a = ap.parse_args(argv)
     if a.cmd == 'record':
         info = record_inputs(Path(a.log), Path(a.out), load_config(overrides=a.set))
@@ -338,6 +460,10 @@ def main(argv: list[str] | None = None) -> int:
             for k in sorted(out['stage_cpu_s'], key=out['stage_cpu_s'].get, reverse=True):
                 print(f"  {k:16s} cpu {out['stage_cpu_s'][k]:8.3f} s  wall {out['stage_wall_s'][k]:8.3f} s"
                       f"  calls {out['stage_calls'][k]}")
+    elif a.cmd == 'bench':
+        rows = run_replay_bench(Path(a.inputs), Path(a.out_dir), a.before, a.after)
+        for r in rows:
+            print(r)
     else:
         res = compare(Path(a.ref), Path(a.new))
         print(json.dumps(res, indent=1, default=str))

@@ -16,6 +16,7 @@ Codes in the (P, M) result: slot index ≥ 0, ``NEW`` (−1) or ``IGNORE`` (−2
 """
 from __future__ import annotations
 
+import threading
 from typing import Callable
 
 import numpy as np
@@ -162,6 +163,19 @@ def greedy_assign_candidates(slots: NDArray[np.intp], d2: F64, gate_reject: floa
     return assoc
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch(shape: tuple[int, ...]) -> tuple[F64, F64, F64]:
+    """Three float work arrays of ``shape``, reused between calls (per thread)."""
+    n = int(np.prod(shape))
+    buf = getattr(_SCRATCH, 'buf', None)
+    if buf is None or buf.shape[1] < n:
+        buf = np.empty((3, max(n, 2 * (0 if buf is None else buf.shape[1]))))
+        _SCRATCH.buf = buf
+    return tuple(buf[i, :n].reshape(shape) for i in range(3))
+
+
 def _k_smallest(score: F64, K: int) -> NDArray[np.intp]:
     """(..., K) indices of the K smallest entries along the last axis and their values (any
     order; inf entries may fill rows with fewer than K finite values, possibly repeated); values
@@ -188,7 +202,8 @@ def _k_smallest(score: F64, K: int) -> NDArray[np.intp]:
 def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
                       models: dict, innovation: InnovationFn, gate_reject: float,
                       gate_augment: float, num_candidates: int = 3, extent_gap: float = 1.0,
-                      min_rho_sigmas: float = 3.0, return_d2: bool = True
+                      min_rho_sigmas: float = 3.0, return_d2: bool = True,
+                      line_trig: Callable[[], tuple[F64, F64]] | None = None
                       ) -> tuple[NDArray[np.intp], F64 | None]:
     """Maximum-likelihood association for all particles.
 
@@ -212,6 +227,8 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         innovation: the filter's predicted-observation function.
         return_d2: also build the dense (P, M, L) table (tests, diagnostics); the filter
             passes False.
+        line_trig: returns (cos α, sin α) (P, L) of ``lm.means[..., 1]`` (the filter's
+            ``TrigCache``), so line predictions need no trigonometry of unchanged landmarks.
     Returns:
         assoc (P, M) and d2 (P, M, L) (inf where not a candidate or failing a check), or None
         for d2 when ``return_d2`` is False.
@@ -234,23 +251,30 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         full = cols.size == L
         means_c = lm.means if full else lm.means[:, cols]                      # (P, C, 2)
         cand_c = cand if full else cand[:, cols]
-        zh0 = model.h(xbar[:, None, :], means_c)                               # (P, C, 2)
+        if line_trig is not None and isinstance(model, LineModel):
+            ca, sa = line_trig()
+            trig = (ca, sa) if full else (ca[:, cols], sa[:, cols])
+            zh0 = model.h(xbar[:, None, :], means_c, trig)                     # (P, C, 2)
+        else:
+            zh0 = model.h(xbar[:, None, :], means_c)
         # R-normalised squared innovation at the mean pose, (P, Mk, C); the bearing difference
-        # wrapped by rounding (cheaper than the remainder; the score only ranks candidates)
-        d0 = z[None, :, None, 0] - zh0[:, None, :, 0]
-        d1 = z[None, :, None, 1] - zh0[:, None, :, 1]
-        t = d1 * _INV_TWO_PI
-        np.rint(t, out=t)
-        t *= _TWO_PI
-        d1 -= t
-        d0 *= d0
-        d0 *= (1.0 / R[:, 0, 0])[None, :, None]
-        d1 *= d1
-        d1 *= (1.0 / R[:, 1, 1])[None, :, None]
-        score = d0
-        score += d1
+        # wrapped by rounding (cheaper than the remainder; the score only ranks candidates).
+        # In reused scratch buffers: fresh (P, Mk, C) arrays cost page faults every step.
+        shape = (P, J.size, cols.size)
+        B0, B1, B2 = _scratch(shape)
+        np.subtract(z[None, :, None, 0], np.ascontiguousarray(zh0[..., 0])[:, None, :], out=B0)
+        np.multiply(B0, B0, out=B0)
+        np.multiply(B0, (1.0 / R[:, 0, 0])[None, :, None], out=B0)
+        np.subtract(z[None, :, None, 1], np.ascontiguousarray(zh0[..., 1])[:, None, :], out=B1)
+        np.multiply(B1, _INV_TWO_PI, out=B2)
+        np.rint(B2, out=B2)
+        np.multiply(B2, _TWO_PI, out=B2)
+        np.subtract(B1, B2, out=B1)
+        np.multiply(B1, B1, out=B1)
+        np.multiply(B1, (1.0 / R[:, 1, 1])[None, :, None], out=B1)
+        score = np.add(B0, B1, out=B0)
         if not cand_c.all():
-            score += np.where(cand_c, 0.0, np.inf)[:, None, :]                  # not a candidate: inf
+            np.add(score, np.where(cand_c, 0.0, np.inf)[:, None, :], out=score)  # not a candidate
         C = cols.size
         K = min(Kmax, C)
         top, vals = _k_smallest(score, K)                                      # (P, Mk, K)

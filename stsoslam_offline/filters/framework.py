@@ -50,7 +50,8 @@ from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_m
 from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
                                                  systematic_resample)
 from stsoslam_offline.geometry import transform_points
-from stsoslam_offline.models.observation import default_observation_models, line_coordinate
+from stsoslam_offline.models.observation import (LineModel, TrigCache, default_observation_models,
+                                                 line_coordinate)
 from stsoslam_offline.types import (ControlInput, FilterState, LandmarkKind, LandmarkObservations,
                                     LandmarkSet, StepInfo)
 
@@ -102,6 +103,7 @@ class ParticleFilter(abc.ABC):
                            else observation_models)
         self.h = float(cfg.sigma_h)
         self.known = cfg.association == Association.KNOWN
+        self._line_trig = TrigCache()          # cos/sin of the landmark directions α (lines)
 
     # ------------------------------------------------------------------ protocol
 
@@ -181,7 +183,8 @@ class ParticleFilter(abc.ABC):
             assoc, _ = associate_unknown(xbar, U, lm, obs, self.models, self._innovation,
                                          cfg.gate_reject, cfg.gate_augment,
                                          cfg.association_candidates, cfg.line_extent_gap_m,
-                                         cfg.line_min_rho_sigmas, return_d2=False)
+                                         cfg.line_min_rho_sigmas, return_d2=False,
+                                         line_trig=lambda: self._line_trig.get(lm.means[..., 1]))
         has = assoc >= 0
         slot = np.where(has, assoc, 0)                                      # (P, M)
         if self.known:
@@ -352,9 +355,13 @@ class ParticleFilter(abc.ABC):
             else:
                 means, ext = lm.means[:, cols], lm.extents[:, cols]
                 sel = sel[:, cols]
+            kw = {}
+            if isinstance(model, LineModel):
+                ca, sa = self._line_trig.get(lm.means[..., 1])
+                kw['trig'] = (ca[:, :C], sa[:, :C]) if cols.size == C else (ca[:, cols], sa[:, cols])
             with np.errstate(invalid='ignore'):
                 ev = model.expected_in_view(poses[:, None, :], means, ext,
-                                            cfg.sensor_max_range_m, half_fov)
+                                            cfg.sensor_max_range_m, half_fov, **kw)
             if cols.size == C:
                 expected |= sel & ev
             else:

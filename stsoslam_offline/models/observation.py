@@ -126,14 +126,18 @@ class LineModel:
     z_angle: tuple[bool, bool] = (False, True)
     m_angle: tuple[bool, bool] = (False, True)
 
-    def _raw(self, pose: F64, m: F64) -> tuple[F64, F64]:
-        ca, sa = np.cos(m[..., 1]), np.sin(m[..., 1])
+    def _raw(self, pose: F64, m: F64, trig: tuple[F64, F64] | None = None) -> tuple[F64, F64]:
+        ca, sa = (np.cos(m[..., 1]), np.sin(m[..., 1])) if trig is None else trig
         rho = m[..., 0] - (pose[..., 0] * ca + pose[..., 1] * sa)
         return rho, m[..., 1] - pose[..., 2]
 
-    def h(self, pose: F64, m: F64) -> F64:
-        """(..., 2) (ρ' [m] ≥ 0, α' [rad]) of lines ``m`` (..., 2) seen from poses (..., 3)."""
-        rho, al = self._raw(pose, m)
+    def h(self, pose: F64, m: F64, trig: tuple[F64, F64] | None = None) -> F64:
+        """(..., 2) (ρ' [m] ≥ 0, α' [rad]) of lines ``m`` (..., 2) seen from poses (..., 3).
+
+        ``trig``: (cos α, sin α) of ``m`` already at hand (e.g. ``TrigCache``), same shape as
+        ``m[..., 1]``; the result is the same as without it.
+        """
+        rho, al = self._raw(pose, m, trig)
         neg = rho < 0
         out = np.empty(rho.shape + (2,))
         out[..., 0] = np.abs(rho)
@@ -207,10 +211,11 @@ class LineModel:
         return np.abs(self.signed_rho(pose, m)) < k * np.sqrt(np.maximum(S_rho, 0.0))
 
     def expected_in_view(self, pose: F64, m: F64, extents: F64, max_range: float,
-                         half_fov: float) -> NDArray[np.bool_]:
-        """(...,) True where the midpoint of the known extent is within range and field of view."""
+                         half_fov: float, trig: tuple[F64, F64] | None = None) -> NDArray[np.bool_]:
+        """(...,) True where the midpoint of the known extent is within range and field of view
+        (``trig`` as in ``h``)."""
         t = 0.5 * (extents[..., 0] + extents[..., 1])          # NaN extent: never expected
-        ca, sa = np.cos(m[..., 1]), np.sin(m[..., 1])
+        ca, sa = (np.cos(m[..., 1]), np.sin(m[..., 1])) if trig is None else trig
         px = m[..., 0] * ca - t * sa
         py = m[..., 0] * sa + t * ca
         dx = px - pose[..., 0]
@@ -219,6 +224,37 @@ class LineModel:
 
 
 ObservationModel = RangeBearingModel | LineModel
+
+
+class TrigCache:
+    """cos and sin of a (P, L) table of angles, recomputed only where the angles changed.
+
+    The landmark directions α of the line landmarks change only for the few landmarks a step
+    updates or creates, but the association and the life cycle need cos α and sin α of all of
+    them at every step. ``get(a)`` compares ``a`` with the angles of the last call (exactly,
+    elementwise) and refreshes only the entries that differ, so the values are always those
+    ``np.cos(a)``, ``np.sin(a)`` would give. One instance per filter; any table may be passed.
+    """
+
+    def __init__(self) -> None:
+        self._a: F64 | None = None
+        self._c: F64 | None = None
+        self._s: F64 | None = None
+
+    def get(self, a: F64) -> tuple[F64, F64]:
+        """(cos a, sin a) for the (P, L) angles ``a`` (arrays owned by the cache: do not modify)."""
+        if self._a is None or self._a.shape != a.shape:
+            self._a = np.array(a, copy=True)
+            self._c, self._s = np.cos(self._a), np.sin(self._a)
+            return self._c, self._s
+        diff = self._a != a                                  # NaN entries always refresh
+        if diff.any():
+            i = np.nonzero(diff)
+            v = a[i]
+            self._a[i] = v
+            self._c[i] = np.cos(v)
+            self._s[i] = np.sin(v)
+        return self._c, self._s
 
 
 def default_observation_models() -> dict[LandmarkKind, ObservationModel]:
