@@ -277,6 +277,24 @@ def _fuzz_base(tmp_path, kind):
     return f.read_bytes(), f, bag
 
 
+@pytest.mark.parametrize('kind', ['.clf.gz', 'ros2-sqlite3', 'ros2-mcap'])
+def test_mutated_gzip_and_ros2_only_format_error(tmp_path_factory, kind):
+    """The quick subset for the kinds the two tests above do not cover."""
+    base, target, read_path = _fuzz_base(tmp_path_factory.mktemp('base'), kind)
+    wal = target.with_name(target.name + '-wal'), target.with_name(target.name + '-shm')
+
+    @settings(max_examples=50, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(muts=mutation)
+    def check(muts):
+        for q in wal:
+            if q.exists():
+                q.unlink()
+        target.write_bytes(_mutate(base, muts))
+        _only_format_errors(read_path)
+        _only_format_errors(read_path, lenient=True)
+    check()
+
+
 def _outcome(path, **kw) -> str:
     try:
         read_all(path, **kw)
