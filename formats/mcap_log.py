@@ -1,11 +1,14 @@
 """MCAP files (ROS 2 CDR and ROS 1 encodings) through the ``mcap`` library: reader and writer.
 
-Reading: the ``mcap`` reader walks the chunks (decompression, CRCs off) in log-time order
-(``iter_messages(log_time_order=True)``); payloads are decoded by the fast layout decoders of
-``ros_messages``, with the ``mcap_ros2`` / ``mcap_ros1`` decoders (built from the file's schemas) as
-the generic fallback. Records are then ordered by ``header.stamp`` within the bounded reorder window
+Reading: the ``mcap`` reader parses the header and the summary section; with a chunk index the
+messages are then read by ``formats.mcap_chunks`` (chunk by chunk, log-time order, CRCs checked,
+no per-message objects), otherwise by ``mcap``'s ``iter_messages(log_time_order=True)``. Payloads
+are decoded by the fast layout decoders of ``ros_messages`` / ``ros_batch``, with the
+``mcap_ros2`` / ``mcap_ros1`` decoders (built from the file's schemas) as the generic fallback.
+Records are then ordered by ``header.stamp`` within the bounded reorder window
 (``formats.common``), the same rule as the bag reader. A file without a summary section is read
-linearly (one extra pass to list its channels).
+linearly (one extra pass to list its channels). With ``lenient=True`` an unreadable chunk is
+skipped and located.
 
 Writing: ``mcap.writer.Writer`` with ``ros2msg`` schemas and CDR payloads (the layout mcap-ros2-support
 writes; the payloads are serialised by rosbags' typestore, shared with the bag writer), or with

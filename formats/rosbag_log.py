@@ -1,16 +1,26 @@
-"""ROS 1 bags and ROS 2 bags (sqlite3 and mcap storage) through ``rosbags``: reader and writer.
+"""ROS 1 bags and ROS 2 bags (sqlite3 and mcap storage): reader and writer.
 
-Reading uses ``rosbags.highlevel.AnyReader`` for the container (chunk decompression, indexes) and
-the fast layout decoders of ``ros_messages`` for the payload; the bag's own message definitions
-(or the ROS 2 Humble typestore) serve as the generic fallback. Topic choice: ``formats.topics``.
-Frames and TF: ``formats.ros_convert``. Records come out in header-stamp order (bounded heap,
-``formats.common``).
+Reading, by container:
 
-ROS 1 note: rosbags yields a ROS 1 bag's messages in log-time order (it merges the per-connection
-chunk indexes), so records stored out of time order in the file (the Intel bag has 631 consecutive
-scan pairs going backwards in recording order) arrive already re-sorted. ``metadata()`` reports
-them from the index: ``backward_pairs`` (consecutive scan pairs going back in file order) and
-``reordered`` (messages delivered earlier than their file position, plus any the heap moved).
+- ROS 1 ``.bag``: ``formats.rosbag1_chunks`` walks the chunks itself (rosbags' own reader loads one
+  index entry per message on open, so its memory grows with the log); messages come in rosbags'
+  log-time order, errors name byte offsets, and rosbags' ROS 1 deserialiser (types from the bag's
+  own message definitions) is the generic fallback.
+- ROS 2 bag folders: ``rosbags.highlevel.AnyReader`` (metadata, connections, sqlite3 storage); an
+  mcap storage file with a chunk index is walked by ``formats.mcap_chunks`` instead of rosbags'
+  per-message iteration.
+
+Payloads go through the fast layout decoders of ``ros_messages`` / ``ros_batch``. Topic choice:
+``formats.topics``. Frames and TF: ``formats.ros_convert``. Records come out in header-stamp order
+(bounded reordering, ``formats.common``). With ``lenient=True`` an unreadable chunk is skipped and
+located, and the rest of the bag is read.
+
+ROS 1 note: messages are delivered in log-time order (the chunk walk merges chunks whose time
+spans overlap, as rosbags merges its index), so records stored out of time order in the file (the
+Intel bag has 631 consecutive scan pairs going backwards in recording order) arrive already
+re-sorted. ``metadata()`` reports them from the index records: ``backward_pairs`` (consecutive
+scan pairs going back in file order) and ``reordered`` (messages delivered earlier than their file
+position, plus any the reorder buffer moved).
 """
 from __future__ import annotations
 
