@@ -195,3 +195,41 @@ def test_lenient_skips_a_corrupt_chunk_and_reads_the_rest(tmp_path):
         meta = r.metadata()
     assert len(got) == len(recs) - lost and lost > 0
     assert meta.skipped_total == 1 and f'chunk at byte {ci.pos}' in meta.skipped[0].reason
+
+
+def test_memory_does_not_grow_with_the_bag(tmp_path):
+    """Opening holds the connections and one entry per chunk, iterating one chunk at a time: the
+    Python heap peak of a bag 10x longer stays about the same (rosbags' reader keeps one index
+    tuple per message)."""
+    import tracemalloc
+    from rosbags.rosbag1 import Writer
+    fac = RosMessageFactory(1)
+
+    def make(n, name):
+        p = tmp_path / name
+        w = Writer(p)
+        w.chunk_threshold = 64 * 1024
+        with w:
+            c = w.add_connection('/odom', 'nav_msgs/msg/Odometry', typestore=fac.ts)
+            raw = fac.ts.serialize_ros1(fac.odometry(OdometryPose(1.0, np.zeros(3))), 'nav_msgs/msg/Odometry')
+            for k in range(n):
+                w.write(c, 10**9 + k * 10**7, raw)
+        return p
+
+    def peaks(p):
+        tracemalloc.start()
+        f = Ros1BagFile(p)
+        f.open()
+        open_peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.reset_peak()
+        n = sum(1 for _ in f.messages_ids())
+        iter_peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        f.close()
+        return n, open_peak, iter_peak
+
+    n1, o1, i1 = peaks(make(1000, 'a.bag'))
+    n10, o10, i10 = peaks(make(10000, 'b.bag'))
+    assert (n1, n10) == (1000, 10000)
+    assert o10 < o1 + 100_000      # chunk infos only: 15 vs 59 kB measured (rosbags: 0.17 vs 1.6 MB)
+    assert i10 < 1.5 * i1 + 50_000             # one decompressed chunk and its messages at a time
