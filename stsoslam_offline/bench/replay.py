@@ -339,7 +339,7 @@ def _replay_in(root: Path | None, inputs: Path, out: Path) -> dict:
 
 
 def run_replay_bench(inputs: Path, out_dir: Path, before: str, after: str | None = None,
-                     repo: Path | None = None) -> list[dict]:
+                     repo: Path | None = None, overlay: list[str] | None = None) -> list[dict]:
     """Before/after figures of the filter on recorded inputs; writes ``replay.csv`` + ``SECTION.md``.
 
     Replays ``inputs`` (from ``record_inputs``) once with the code of git commit ``before`` and
@@ -351,6 +351,9 @@ def run_replay_bench(inputs: Path, out_dir: Path, before: str, after: str | None
         out_dir: where ``replay.csv`` and ``SECTION.md`` go (atomically).
         before: the commit to measure against.
         after: the commit to measure (default: the working code, as installed).
+        overlay: instead of ``after``, measure ``before`` with these repository files replaced by
+            their working-tree versions (isolates the change to those files from other work
+            committed in between).
         repo: the git checkout (default: the one this module lives in).
     Returns:
         the CSV rows.
@@ -369,12 +372,20 @@ def run_replay_bench(inputs: Path, out_dir: Path, before: str, after: str | None
         tmp = Path(tmp)
         old_root = _snapshot(before, repo, tmp / 'before')
         m_old = _replay_in(old_root, Path(inputs), tmp / 'before.npz')
-        new_root = None if after is None else _snapshot(after, repo, tmp / 'after')
+        if overlay:
+            import shutil
+            new_root = _snapshot(before, repo, tmp / 'after')
+            for rel in overlay:
+                shutil.copy(repo / rel, new_root / rel)
+        else:
+            new_root = None if after is None else _snapshot(after, repo, tmp / 'after')
         m_new = _replay_in(new_root, Path(inputs), tmp / 'after.npz')
         cmp = compare(tmp / 'before.npz', tmp / 'after.npz')
     load1 = os.getloadavg()[0]
     rows = []
     after_name = head + ('+' if dirty else '') if after is None else after
+    if overlay:
+        after_name = f'{before} + {", ".join(Path(o).name for o in overlay)} of {head}' + ('+' if dirty else '')
     for code, commit, m in (('before', before, m_old), ('after', after_name, m_new)):
         base = {'code': code, 'commit': commit, 'algorithm': m['algorithm'], 'particles': m['particles'],
                 'steps': m['steps'], 'wall_s': m['wall_s'], 'cpu_s': m['cpu_s'],
@@ -418,7 +429,8 @@ def run_replay_bench(inputs: Path, out_dir: Path, before: str, after: str | None
                                                         for k, v in cmp.items()
                                                         if k != 'identical' and not v['equal'])),
            '', f'Command: `python -m stsoslam_offline.bench.replay bench INPUTS.npz benchmarks/filters '
-           f'--before {before}' + ('' if after is None else f' --after {after}') + '`.', '']
+           f'--before {before}' + ('' if after is None else f' --after {after}')
+           + ''.join(f' --overlay {o}' for o in overlay or ()) + '`.', '']
     _atomic_write(out_dir / 'SECTION_replay.md', '\n'.join(md))
     return rows
 
@@ -446,6 +458,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument('out_dir')
     b.add_argument('--before', required=True)
     b.add_argument('--after')
+    b.add_argument('--overlay', action='append', default=[])
     a = ap.parse_args(argv)
     if a.cmd == 'record':
         info = record_inputs(Path(a.log), Path(a.out), load_config(overrides=a.set))
@@ -461,7 +474,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {k:16s} cpu {out['stage_cpu_s'][k]:8.3f} s  wall {out['stage_wall_s'][k]:8.3f} s"
                       f"  calls {out['stage_calls'][k]}")
     elif a.cmd == 'bench':
-        rows = run_replay_bench(Path(a.inputs), Path(a.out_dir), a.before, a.after)
+        rows = run_replay_bench(Path(a.inputs), Path(a.out_dir), a.before, a.after, overlay=a.overlay)
         for r in rows:
             print(r)
     else:
