@@ -104,7 +104,9 @@ class FrontendConfig:
     loop_drift_m: float = 0.3                  # ... the landmarks were last seen (0: no check), and
     loop_drift_deg: float = 3.0                # <= loop_drift_deg + loop_drift_deg_per_m * travel
     loop_drift_deg_per_m: float = 0.2
-    loop_smoothing: bool = True                # spread accepted corrections back along the best path (trajectory.tum)
+    loop_confirmations: int = 2                # apply a correction once this many registrations agree ...
+    loop_confirm_updates: int = 3              # ... within this many updates (1: at once)
+    loop_smoothing: bool = False               # spread accepted corrections back along the best path (Intel: worse, see benchmarks/intel)
     loop_smooth_angle_weight_m: float = 0.2    # metres of travel one radian of turning counts as there
 
     def __post_init__(self) -> None:
@@ -134,7 +136,8 @@ class FrontendConfig:
         for key in ('icp_local_map_keyframes', 'icp_max_iterations', 'icp_min_inliers'):
             if getattr(self, key) < 1:
                 raise ConfigError(f'frontend.{key} must be >= 1, got {getattr(self, key)}')
-        for key in ('loop_check_every', 'loop_min_inliers', 'loop_max_hypotheses'):
+        for key in ('loop_check_every', 'loop_min_inliers', 'loop_max_hypotheses',
+                    'loop_confirmations', 'loop_confirm_updates'):
             if getattr(self, key) < 1:
                 raise ConfigError(f'frontend.{key} must be >= 1, got {getattr(self, key)}')
         for key in ('loop_window_m', 'loop_window_deg', 'loop_inlier_m', 'loop_inlier_deg'):

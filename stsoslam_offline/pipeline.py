@@ -111,6 +111,9 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         closer = LoopCloser(fcfg)
     pairs = itertools.chain([first], pairs)
     rng = np.random.default_rng(cfg.filter.seed)
+    # the loop closer draws from its own stream, so a run whose loop closure corrects nothing is
+    # the run without it, draw for draw
+    loop_rng = np.random.default_rng(np.random.SeedSequence([int(cfg.filter.seed), 1]))
     timer = _Timer()
     min_d = fcfg.min_update_distance_m
     min_a = math.radians(fcfg.min_update_angle_deg)
@@ -169,7 +172,7 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
             dt = 0.0 if last_stamp is None else max(scan.stamp - last_stamp, 0.0)
             if closer is not None:
                 t1, c1 = time.perf_counter(), time.process_time()
-                state = closer.correct(slam, state, u, obs, rng)
+                state = closer.correct(slam, state, u, obs, loop_rng)
                 timer.add('loop_closure_s', time.perf_counter() - t1)
                 timer.add('loop_closure_cpu_s', time.process_time() - c1)
             state, info = slam.step(state, ControlInput(u, dt), obs, rng)

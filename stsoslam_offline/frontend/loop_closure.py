@@ -312,6 +312,8 @@ class LoopCloser:
         self.clusters = 0                                # distinct old-landmark sets tried
         self.log: list[tuple[float, int, F64, int, int]] = []   # (stamp, particle, corr, inl, runner)
         self.events: list[LoopEvent] = []                # accepted corrections, for the smoother
+        self.unconfirmed = 0                             # accepted registrations waiting to repeat
+        self._pending: list[tuple[int, F64]] = []        # (call, world correction T) not yet applied
         self.rejected_drift = 0                          # accepted registrations beyond the drift bound
         self._travel = 0.0                               # odometry path length so far [m]
         self._trav_stamps: list[float] = []              # stamp of every call ...
@@ -432,6 +434,8 @@ class LoopCloser:
             if not reg.accepted:
                 continue
             target = _corrected_poses(xbar[p], reg.correction[None])[0]
+            if cfg.loop_confirmations > 1 and not self._confirmed(xbar[p], target):
+                continue
             k = cfg.loop_apply_per_cluster
             if 0 < k < len(members):
                 # move only a few members: the unmoved ones keep the uncorrected hypothesis, and
@@ -460,6 +464,34 @@ class LoopCloser:
             return state
         self.corrections += int(moved.sum())
         return apply_world_correction(state, T, moved)
+
+    def _confirmed(self, pred: F64, target: F64) -> bool:
+        """Whether an accepted registration repeats an earlier one (``loop_confirmations``).
+
+        A revisit is seen from several consecutive scans and gives the same world-frame
+        correction T each time (the particle's drift hardly changes in a few updates); a match
+        to a look-alike place tends not to repeat. T is kept for ``loop_confirm_updates``
+        updates; a registration is applied once ``loop_confirmations`` of them agree (the
+        corrected poses within ``3 loop_inlier_m`` and ``loop_inlier_deg``). Unconfirmed ones
+        are remembered and not applied.
+        """
+        cfg = self.cfg
+        now = self._calls - 1
+        T = geometry.compose(target, geometry.inverse(pred))
+        self._pending = [(c, t) for c, t in self._pending if now - c <= cfg.loop_confirm_updates]
+        agree = 0
+        for _, t_old in self._pending:
+            moved = geometry.compose(t_old, pred)
+            if (math.hypot(moved[0] - target[0], moved[1] - target[1]) <= 3 * cfg.loop_inlier_m
+                    and abs(geometry.wrap_angle(moved[2] - target[2]))
+                    <= math.radians(cfg.loop_inlier_deg)):
+                agree += 1
+        if agree + 1 >= cfg.loop_confirmations:
+            self._pending = []
+            return True
+        self._pending.append((now, T))
+        self.unconfirmed += 1
+        return False
 
     def _travelled_since(self, stamp: float) -> float:
         """Odometry path length [m] from the update at ``stamp`` to the current one."""

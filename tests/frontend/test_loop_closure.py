@@ -61,7 +61,8 @@ KW = dict(window_m=3.0, window_rad=math.radians(15), inlier_m=0.1, inlier_rad=ma
 # the small test room has a 6-vs-4-inlier runner-up; the run defaults (4 inliers, margin 3) are
 # tuned for Intel's scans, so the hook tests use the looser acceptance
 LOOSE = dict(loop_min_inliers=3, loop_margin=2, loop_min_inlier_fraction=0.0,
-             loop_apply_per_cluster=0, loop_drift_per_m=0.0)     # no drift bound (its own test)
+             loop_apply_per_cluster=0, loop_drift_per_m=0.0,      # no drift bound (its own test)
+             loop_confirmations=1)                                # applied at once (its own test)
 
 
 def _offset_pose(true, d):
@@ -367,3 +368,25 @@ def test_drift_bound_rejects_jumps_larger_than_the_travel_allows(rng):
     assert results[2.0][:2] == (0, 1)
     assert results[40.0][:2] == (1, 0)
     assert np.allclose(results[40.0][2][:2], true[:2], atol=1e-6)
+
+
+def test_confirmation_waits_for_a_repeated_registration(rng):
+    """loop_confirmations=2: the first accepted registration is remembered, the repeat applied."""
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
+    z, ends = _observe(true, ROOM)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True,
+                              **dict(LOOSE, loop_confirmations=2, loop_confirm_updates=3))
+    closer = LoopCloser(cfg)
+    state = _state(drift[None], means, extents)
+    out = closer.correct(None, state, np.zeros(3), _obs(100.0, z, ends), rng)
+    assert np.array_equal(out.poses, state.poses) and closer.unconfirmed == 1
+    out = closer.correct(None, state, np.zeros(3), _obs(101.0, z, ends), rng)
+    assert np.allclose(out.poses[0, :2], true[:2], atol=1e-6) and closer.corrections == 1
+    # a different correction does not confirm an old one
+    other = LoopCloser(cfg)
+    other.correct(None, state, np.zeros(3), _obs(100.0, z, ends), rng)
+    state2 = _state(_offset_pose(true, (-0.8, 0.7, math.radians(-5)))[None], means, extents)
+    out = other.correct(None, state2, np.zeros(3), _obs(101.0, z, ends), rng)
+    assert np.array_equal(out.poses, state2.poses) and other.unconfirmed == 2
