@@ -22,6 +22,7 @@ Command line (prints, being a bench script)::
     python -m stsoslam_offline.bench.replay run     /tmp/intel_inputs.npz /tmp/out.npz [--stages]
     python -m stsoslam_offline.bench.replay compare /tmp/ref.npz /tmp/out.npz
     python -m stsoslam_offline.bench.replay bench   /tmp/intel_inputs.npz benchmarks/filters --before COMMIT
+    python -m stsoslam_offline.bench.replay acfr    /tmp/acfr.npz    # known-association outputs
 """
 from __future__ import annotations
 
@@ -435,6 +436,42 @@ def run_replay_bench(inputs: Path, out_dir: Path, before: str, after: str | None
     return rows
 
 
+def acfr_known_outputs(out: Path, max_steps: int = 4000, particles: int = 20,
+                       data_dir: Path | None = None) -> dict:
+    """Run all four estimators (known association) on the simulated webmap; save their outputs.
+
+    The check that a change of the unknown-association path leaves the simulation study alone:
+    per-step estimates, final log weights and landmark means of each estimator go to ``out``
+    (compare two such files with ``compare``). Returns {algorithm: CPU seconds}.
+    """
+    from stsoslam_offline.config import Association
+    from stsoslam_offline.filters import FILTERS, make_filter
+    from stsoslam_offline.models.motion import make_motion_model
+    from stsoslam_offline.simulation.acfr import default_world, paper_config, simulate
+    sim = simulate(default_world(data_dir), paper_config(max_steps=max_steps), 0)
+    c = sim.config
+    arrays, cpu = {}, {}
+    for alg in FILTERS:
+        f = make_filter(FilterConfig(algorithm=alg, num_particles=particles, seed=0,
+                                     association=Association.KNOWN, resample_ess_ratio=0.75),
+                        make_motion_model(MotionConfig(model='car', wheelbase_m=c.wheelbase_m,
+                                                       sigma_v_mps=c.sigma_v_mps, sigma_g_deg=c.sigma_g_deg)))
+        rng = np.random.default_rng(0)
+        st = f.initial_state(particles, sim.true_poses[0].copy())
+        est = []
+        c0 = time.process_time()
+        for u, obs in sim.steps():
+            st, _ = f.step(st, u, obs, rng)
+            est.append(f.estimate(st))
+        cpu[alg] = time.process_time() - c0
+        arrays[f'{alg}_estimates'] = np.array(est)
+        arrays[f'{alg}_log_weights'] = st.log_weights
+        arrays[f'{alg}_landmark_means'] = st.landmarks.means
+    arrays['meta'] = np.array(json.dumps(cpu))
+    _atomic_savez(Path(out), **arrays)
+    return cpu
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
     ap = argparse.ArgumentParser(prog='python -m stsoslam_offline.bench.replay')
@@ -459,6 +496,10 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument('--before', required=True)
     b.add_argument('--after')
     b.add_argument('--overlay', action='append', default=[])
+    s_ = sub.add_parser('acfr')
+    s_.add_argument('out')
+    s_.add_argument('--steps', type=int, default=4000)
+    s_.add_argument('--particles', type=int, default=20)
     a = ap.parse_args(argv)
     if a.cmd == 'record':
         info = record_inputs(Path(a.log), Path(a.out), load_config(overrides=a.set))
@@ -473,6 +514,8 @@ def main(argv: list[str] | None = None) -> int:
             for k in sorted(out['stage_cpu_s'], key=out['stage_cpu_s'].get, reverse=True):
                 print(f"  {k:16s} cpu {out['stage_cpu_s'][k]:8.3f} s  wall {out['stage_wall_s'][k]:8.3f} s"
                       f"  calls {out['stage_calls'][k]}")
+    elif a.cmd == 'acfr':
+        print(json.dumps(acfr_known_outputs(Path(a.out), a.steps, a.particles)))
     elif a.cmd == 'bench':
         rows = run_replay_bench(Path(a.inputs), Path(a.out_dir), a.before, a.after, overlay=a.overlay)
         for r in rows:
