@@ -74,13 +74,13 @@ def reduce_classes(cls: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
 
 
 def _grey_image(cls: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 RGB, the same three classes as map.pgm: free white, occupied black,
-    unknown map_server's 205 grey (cells crossed by only a stray ray or two stay unknown,
-    so the picture shows what the map asserts, not every dropout beam)."""
+    """(H, W) uint8 grey, the same three classes as map.pgm: free white (255), occupied
+    black (0), unknown map_server's 205 grey (cells crossed by only a stray ray or two stay
+    unknown, so the picture shows what the map asserts, not every dropout beam)."""
     grey = np.full(cls.shape, _GREY_UNKNOWN, np.uint8)
     grey[cls == FREE] = 255
     grey[cls == OCCUPIED] = 0
-    return np.repeat(grey[:, :, None], 3, axis=2)
+    return grey
 
 
 def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg: MapConfig,
@@ -147,14 +147,17 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
         view = cls[r0:r1, c0:c1]
         del cls
         if view.size:
-            # matplotlib needs ~50 bytes per image pixel to draw it: never hand it more
-            # pixels than the axes have (about 0.9 of the figure's width in pixels)
+            # matplotlib's memory follows the image's pixels: never hand it more pixels
+            # than the axes have (about 0.9 of the figure's width in pixels)
             scale = min(1.0, 0.9 * width * dpi / max(view.shape))
             img = _grey_image(reduce_classes(view, int(np.ceil(view.shape[0] * scale)),
                                              int(np.ceil(view.shape[1] * scale))))
             if stats_out is not None:
                 stats_out['png_cells_per_pixel'] = round(view.shape[1] / img.shape[1], 3)
-            ax.imshow(img, origin='lower', interpolation='nearest',
+            # one grey channel resampled as data (~20 bytes per pixel in matplotlib; an RGB
+            # image takes the RGBA path at ~90)
+            ax.imshow(img, cmap='gray', vmin=0, vmax=255, origin='lower', interpolation='nearest',
+                      interpolation_stage='data',
                       extent=(gx0 + c0 * res, gx0 + c1 * res, gy0 + r0 * res, gy0 + r1 * res),
                       zorder=1)
             del img, view

@@ -6,17 +6,17 @@ return keeps one point, the centroid of the returns in it. Memory and output the
 grow with the area the scans cover (the map), not with the number of scans: driving the
 same corridor ten times touches the same voxels and leaves the cloud as it was.
 
-Bound: at most ``max_points`` voxels are held, plus a buffer of at most
-``min(max(_MIN_BUFFER, held voxels), max_points)`` not yet merged points and of at most
-``min(_SCAN_BATCH_BEAMS, max_points)`` beams of queued scans (+ one scan each); when
+Bound: at most ``max_points`` voxels are held (28 bytes each: key, x/y sums, count),
+plus a buffer of at most ``min(_MIN_BUFFER, max_points)`` not yet merged points and of at
+most ``min(_SCAN_BATCH_BEAMS, max_points)`` beams of queued scans (+ one scan each); when
 the voxels would exceed ``max_points`` the voxel side doubles (2×2 voxels merged into
 one, their centroids combined exactly) until they fit, so ``points()`` returns at most
 ``max_points`` points, spread over the whole map. Deterministic (no random draw); the
 points come out sorted by voxel (row by row).
 
-Cost: each merge sorts the held voxels plus the buffer (``np.unique``); since the buffer
-is at least as large as the held set, the total work is O(R log K) for R returns and K
-voxels, independent of the order of the scans.
+Cost: each merge sorts only the buffer (``np.unique``) and finds its voxels among the K
+held ones by binary search; arrays are copied only when new voxels appear (``np.insert``),
+so a log that drives the same place again costs O(R log B) for R returns.
 """
 from __future__ import annotations
 
@@ -29,10 +29,21 @@ from stsoslam_offline.types import Scan
 
 F64 = NDArray[np.float64]
 
-_MIN_BUFFER = 262_144             # points buffered before the first merge
+_MIN_BUFFER = 262_144             # points buffered between merges
 _SCAN_BATCH_BEAMS = 50_000        # beams of queued scans turned into points at once
 _BIAS = 1 << 30                   # voxel index offset: |index| < 2**30 voxels per axis
 _SHIFT = np.int64(31)             # key = (ix + bias) << 31 | (iy + bias)
+
+
+def _reduce(keys: NDArray[np.int64], sums: F64, cnt: NDArray[np.float32]
+            ) -> tuple[NDArray[np.int64], F64, NDArray[np.float32]]:
+    """Group rows by key: (sorted unique keys, summed (x, y), summed counts)."""
+    uniq, inv = np.unique(keys, return_inverse=True)
+    k = uniq.shape[0]
+    out = np.empty((k, 2))
+    out[:, 0] = np.bincount(inv, weights=sums[:, 0], minlength=k)
+    out[:, 1] = np.bincount(inv, weights=sums[:, 1], minlength=k)
+    return uniq, out, np.bincount(inv, weights=cnt, minlength=k).astype(np.float32)
 
 
 def _encode(ix: NDArray[np.int64], iy: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -67,7 +78,7 @@ class PointCloudAccumulator:
         self.total = 0
         self._keys = np.zeros(0, np.int64)           # (K,) sorted voxel keys
         self._sum = np.zeros((0, 2))                 # (K, 2) sum of x, y in each voxel [m]
-        self._cnt = np.zeros(0, np.float64)          # (K,) returns in each voxel
+        self._cnt = np.zeros(0, np.float32)          # (K,) returns per voxel (exact below 2**24)
         self._buf: list[F64] = []                     # world points not merged yet
         self._buffered = 0
         self._scans: list[tuple] = []                 # scans queued: origin, angles, ranges
@@ -135,10 +146,13 @@ class PointCloudAccumulator:
         self.total += n
         self._buf.append(world)
         self._buffered += n
-        if self._buffered >= min(max(_MIN_BUFFER, self._keys.shape[0]), self.max_points):
+        if self._buffered >= min(_MIN_BUFFER, self.max_points):
             self._merge()
 
     def _merge(self) -> None:
+        """Fold the buffered points into the sorted voxel arrays: the buffer is reduced to
+        its own voxels, then added to the voxels already held (``searchsorted``) and the
+        new ones inserted — O(B log B + K), no re-sort of the K voxels held."""
         self._points_from_scans()
         if not self._buf:
             return
@@ -148,27 +162,33 @@ class PointCloudAccumulator:
         iy = np.floor(pts[:, 1] / self.voxel_m).astype(np.int64)
         if ix.size and (np.abs(ix).max() >= _BIAS or np.abs(iy).max() >= _BIAS):
             raise ValueError('cloud: a point lies too far from the origin for the voxel grid')
-        keys = np.concatenate((self._keys, _encode(ix, iy)))
-        sums = np.concatenate((self._sum, pts))
-        cnt = np.concatenate((self._cnt, np.ones(pts.shape[0])))
-        self._reduce(keys, sums, cnt)
+        uk, bsum, bcnt = _reduce(_encode(ix, iy), pts, np.ones(pts.shape[0], np.float32))
+        del pts, ix, iy
+        self._add_sorted(uk, bsum, bcnt)
         while self._keys.shape[0] > self.max_points:
             self._coarsen()
 
-    def _reduce(self, keys: NDArray[np.int64], sums: F64, cnt: NDArray[np.float64]) -> None:
-        uniq, inv = np.unique(keys, return_inverse=True)
-        k = uniq.shape[0]
-        out = np.empty((k, 2))
-        out[:, 0] = np.bincount(inv, weights=sums[:, 0], minlength=k)
-        out[:, 1] = np.bincount(inv, weights=sums[:, 1], minlength=k)
-        self._keys, self._sum = uniq, out
-        self._cnt = np.bincount(inv, weights=cnt, minlength=k)
+    def _add_sorted(self, uk: NDArray[np.int64], bsum: F64, bcnt: NDArray[np.float32]) -> None:
+        """Add voxels (sorted unique keys ``uk``, sums, counts) to the held ones."""
+        k = self._keys.shape[0]
+        pos = np.searchsorted(self._keys, uk)
+        hit = pos < k
+        hit[hit] = self._keys[pos[hit]] == uk[hit]
+        at = pos[hit]                                   # unique: uk has no duplicates
+        self._sum[at] += bsum[hit]
+        self._cnt[at] += bcnt[hit]
+        new = ~hit
+        if new.any():
+            where = pos[new]
+            self._keys = np.insert(self._keys, where, uk[new])
+            self._sum = np.insert(self._sum, where, bsum[new], axis=0)
+            self._cnt = np.insert(self._cnt, where, bcnt[new])
 
     def _coarsen(self) -> None:
         """Double the voxel side: 2×2 voxels become one (sums and counts add up exactly)."""
         ix, iy = _decode(self._keys)
         self.voxel_m *= 2.0
-        self._reduce(_encode(ix >> 1, iy >> 1), self._sum, self._cnt)
+        self._keys, self._sum, self._cnt = _reduce(_encode(ix >> 1, iy >> 1), self._sum, self._cnt)
 
     def points(self) -> F64:
         """(K, 2) voxel centroids [m], K ≤ ``max_points``, sorted by voxel."""
