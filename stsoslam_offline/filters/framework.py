@@ -225,7 +225,23 @@ class ParticleFilter(abc.ABC):
         for k, J in groups:
             model = self.models[LandmarkKind(k)]
             m_has = has[:, J]
-            if m_has.any():
+            if m_has.any() and self.uses_proposal:
+                # only the associated (particle, observation) pairs; each pair's update is
+                # computed alone (its log-likelihood is not used by the proposal filters)
+                pp, jj = np.nonzero(m_has)
+                s_pj = slot[:, J][pp, jj]
+                mu_n, Sig_n, _ = self._landmark_update(poses[pp], lm.means[pp, s_pj],
+                                                       lm.covs[pp, s_pj], obs.z[J][jj],
+                                                       obs.R[J][jj], R_sqrt[J][jj], model)
+                lm.means[pp, s_pj] = mu_n
+                lm.covs[pp, s_pj] = Sig_n
+                lm.seen[pp, s_pj] += 1
+                if model.kind == LandmarkKind.LINE:
+                    t = self._segment_coords(poses[pp], obs.endpoints[J][jj], mu_n)
+                    ext = lm.extents[pp, s_pj]
+                    lm.extents[pp, s_pj, 0] = np.fmin(ext[:, 0], t.min(axis=-1))
+                    lm.extents[pp, s_pj, 1] = np.fmax(ext[:, 1], t.max(axis=-1))
+            elif m_has.any():
                 sl = slot[:, J]
                 mu = lm.means[ar[:, None], sl]
                 Sig = lm.covs[ar[:, None], sl]
