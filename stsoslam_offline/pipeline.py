@@ -176,6 +176,8 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
                 timer.add('loop_closure_s', time.perf_counter() - t1)
                 timer.add('loop_closure_cpu_s', time.process_time() - c1)
             state, info = slam.step(state, ControlInput(u, dt), obs, rng)
+            if closer is not None:
+                closer.after_step(info.parents)
             timer.add('filter_s', time.perf_counter() - t0)
             degenerate_flags.append(bool(degenerate_directions(obs).degenerate))
             mean = slam.estimate(state)

@@ -30,6 +30,26 @@ predicted pose that makes the observed lines coincide with them:
    ``loop_margin`` inliers over the best *different* hypothesis (ambiguous registrations, e.g. a
    corridor seen only along its walls, are rejected) and over the uncorrected pose.
 
+Cost and safety around that registration (``LoopCloser.correct``):
+
+- particles that descend from one ancestor hold its old landmarks bit for bit, so the particles
+  worth trying are grouped by the exact set (slots, means, extents) of old landmarks in reach and
+  one registration is run per group; its registered pose is given to every member (the ρ
+  equations and the direction mean fix it absolutely, whatever the member's predicted pose).
+  On Intel that is ~2,000 registrations instead of ~45,000 (loop-closure CPU ≈ 11 s, was ≈ 100+);
+- drift bound: an accepted correction must be no larger than the odometry can have drifted
+  since the matched landmarks were last associated (``loop_drift_m + loop_drift_per_m ·
+  travel``, likewise in rotation); look-alike places far from the particle are refused;
+- confirmation: a correction is applied only when a second registration within
+  ``loop_confirm_updates`` updates gives the same world-frame correction
+  (``loop_confirmations``; a revisit repeats scan after scan, a look-alike match rarely does);
+- the closer draws from its own random stream (``pipeline.run_slam``), so a run in which it
+  corrects nothing equals the run without it.
+
+``smooth_path`` (optional, ``frontend.loop_smoothing``, off: on Intel it made the relations
+error worse in 2 of 3 runs) spreads each accepted correction of the best particle back along its
+path for the reported trajectory.
+
 The correction is a world-frame rigid motion T applied on the left of the particle's pose (and of
 ``base_poses`` when the sigma-point filters defer their prediction, ``state.pending``), so the
 deferred composition stays consistent; the pose square-root factor / covariance is rotated by δθ.
@@ -307,6 +327,8 @@ class LoopCloser:
         self._last: F64 | None = None                    # (P, L) stamp last associated [s]
         self._stamp: float | None = None                 # stamp of the previous call
         self._calls = 0
+        self._told = False                               # after_step() reported the last step
+        self._step_parents: NDArray[np.intp] | None = None
         self.corrections = 0                             # particle corrections applied
         self.checks = 0                                  # registrations run (one per cluster)
         self.clusters = 0                                # distinct old-landmark sets tried
@@ -336,7 +358,11 @@ class LoopCloser:
                 old_seen = np.pad(old_seen, ((0, 0), (0, pad)))
                 old_last = np.pad(old_last, ((0, 0), (0, pad)), constant_values=np.nan)
             d_same = seen - old_seen
-            if ((d_same >= 0) & (d_same <= 1)).all():
+            if self._step_parents is not None:             # told by the caller (exact)
+                parent = self._step_parents
+            elif self._told and self._step_parents is None:
+                parent = np.arange(P)                      # told: no resampling
+            elif ((d_same >= 0) & (d_same <= 1)).all():
                 parent = np.arange(P)                      # no resampling (the usual case)
             else:
                 parent = self._parents(seen, old_seen)
@@ -346,7 +372,17 @@ class LoopCloser:
             last[~lm.active] = np.nan
         self._seen = seen
         self._last = last
+        self._told, self._step_parents = False, None
         return last
+
+    def after_step(self, parents: NDArray[np.intp] | None) -> None:
+        """Tell the closer the resampling of the step that just ran (``StepInfo.parents``).
+
+        Optional: without it the parents are inferred from the ``seen`` counts (costly for many
+        particles: a (P, P, slots) comparison after every resampling).
+        """
+        self._told = True
+        self._step_parents = None if parents is None else np.asarray(parents, np.intp)
 
     @staticmethod
     def _parents(seen: NDArray[np.int32], old_seen: NDArray[np.int32], max_slots: int = 256

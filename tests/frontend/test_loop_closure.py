@@ -390,3 +390,23 @@ def test_confirmation_waits_for_a_repeated_registration(rng):
     state2 = _state(_offset_pose(true, (-0.8, 0.7, math.radians(-5)))[None], means, extents)
     out = other.correct(None, state2, np.zeros(3), _obs(101.0, z, ends), rng)
     assert np.array_equal(out.poses, state2.poses) and other.unconfirmed == 2
+
+
+def test_told_parents_replace_the_inference(rng):
+    """after_step(parents) gives the exact ancestry: a swap is followed without guessing."""
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
+    state = _state(np.stack((drift, drift)), means, extents)
+    z, ends = _observe(true, ROOM)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0, **LOOSE)
+    closer = LoopCloser(cfg)
+    closer.correct(None, state, np.zeros(3), LandmarkObservations.empty(90.0), rng)
+    lm = state.landmarks
+    seen = lm.seen.copy()
+    seen[1] += 1                                   # particle 1 associated all its landmarks ...
+    lm = dataclasses.replace(lm, seen=seen).take(np.array([1, 1]))   # ... and was copied twice
+    closer.after_step(np.array([1, 1]))
+    out = closer.correct(None, dataclasses.replace(state, landmarks=lm), np.zeros(3),
+                         _obs(100.0, z, ends), rng)
+    assert np.array_equal(out.poses, state.poses)   # both descend from 1: landmarks are recent
