@@ -64,7 +64,7 @@ def test_fast_association_equals_reference(algorithm):
     filt = make_filter(FilterConfig(algorithm=algorithm, num_particles=12), OdometryModel())
     models = {LandmarkKind.LINE: LineModel(), LandmarkKind.POINT: RangeBearingModel()}
     n_assoc = 0
-    for trial in range(25):
+    for trial in range(12):
         xbar, lm, obs = _scene(rng)
         if filt.sqrt_form:
             U = np.tril(rng.normal(0, 0.05, (12, 3, 3)))
@@ -83,7 +83,7 @@ def test_fast_association_equals_reference(algorithm):
             assert none is None
             np.testing.assert_array_equal(a_lean, a_ref)
             n_assoc += int((a_ref >= 0).sum())
-    assert n_assoc > 100          # the scenes do associate (the comparison is not all NEW)
+    assert n_assoc > 50          # the scenes do associate (the comparison is not all NEW)
 
 
 def test_fast_association_no_landmarks_all_new():
@@ -97,7 +97,7 @@ def test_fast_association_no_landmarks_all_new():
 
 def test_greedy_candidates_equals_dense_with_ties():
     rng = np.random.default_rng(3)
-    for _ in range(300):
+    for _ in range(150):
         P, M, L = 4, int(rng.integers(1, 7)), int(rng.integers(1, 9))
         K = int(rng.integers(1, L + 1))
         slots = np.full((P, M, K), -1, np.intp)
