@@ -221,6 +221,8 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
         info.update(scans=summary['counts']['scans'], updates=summary['counts'].get('updates'),
                     timings_s=summary['timings_s'],
                     stage_peaks_mib=_stage_peaks(sampler.samples, t_run, summary['timings_s']))
+    elif stage == 'rerender':
+        info.update(_rerender_child(log, out, overrides))
     elif stage == 'profile':
         import cProfile
         import pstats
@@ -246,6 +248,52 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
     tmp = result.with_name(result.name + '.tmp')
     tmp.write_text(json.dumps(info, indent=1))
     os.replace(tmp, result)
+
+
+def _rerender_child(run: Path, out: Path, overrides: list[str]) -> dict:
+    """The map stages of ``run_map`` again on a finished run folder ``run`` (copied to
+    ``out``): second log pass (occupancy grid + cloud), map products, report — what the
+    ``render`` command does — with VmRSS sampled and CPU time taken per stage. Measures
+    those stages on a long log without running its filter again."""
+    import shutil
+
+    from stsoslam_offline import mapjob
+    from stsoslam_offline.config import load_config
+    from stsoslam_offline.mapping.exports import write_map_products
+    from stsoslam_offline.render import load_run
+
+    shutil.copytree(run, out, dirs_exist_ok=True)
+    summary, result = load_run(out)
+    cfg = load_config(out / 'config.yaml', overrides)
+    sampler = _RssSampler()
+    sampler.start()
+    marks = [time.monotonic()]
+    cpu: dict[str, float] = {}
+    wall: dict[str, float] = {}
+    stats: dict = {}
+    try:
+        c0, w0 = time.process_time(), time.perf_counter()
+        grid, points = mapjob.render_grid(Path(summary['input']['path']), cfg,
+                                          result.best_trajectory.poses, stats_out=stats)
+        cpu['render'], wall['render'] = time.process_time() - c0, time.perf_counter() - w0
+        marks.append(time.monotonic())
+        c0, w0 = time.process_time(), time.perf_counter()
+        write_map_products(out, result, grid, cfg.map, scan_points=points, stats_out=stats)
+        del grid, points
+        mapjob.write_run_report(out, summary, result)
+        cpu['export+report'] = time.process_time() - c0
+        wall['export+report'] = time.perf_counter() - w0
+        marks.append(time.monotonic())
+    finally:
+        sampler.stop()
+    peaks = {}
+    for name, a, b in (('render', marks[0], marks[1]), ('export+report', marks[1], math.inf)):
+        vals = [m for ts, m in sampler.samples if a <= ts < b]
+        peaks[name] = max(vals) if vals else float('nan')
+    return {'scans': len(result.best_trajectory), 'updates': summary.get('counts', {}).get('updates'),
+            'landmarks': summary.get('counts', {}).get('landmarks'),
+            'stage_wall_s': wall, 'stage_cpu_s': cpu, 'stage_peaks_mib': peaks,
+            'map_products': stats, 'source_run': str(run)}
 
 
 def _proc_status_mib(field: str) -> float:
@@ -530,6 +578,107 @@ def run_memory_part(out_dir: Path, data_dir: Path, *, copies: int = 10,
     return res
 
 
+def run_rerender_part(out_dir: Path, runs: dict[int, Path], *, work_dir: Path | None = None,
+                      overrides: list[str] | None = None) -> dict:
+    """Peak RSS and CPU time of the map stages (render pass, products, report) re-run on
+    finished ``map`` run folders of the log ×1 and ×N (``runs``: copies → run folder), each
+    in a fresh process; writes ``rerender.csv`` and ``rerender.json``.
+
+    The filter is not run again (its stage is measured by ``run_memory_part``), so the
+    current render/export code can be measured on a 10× log in minutes.
+    """
+    import shutil
+
+    from stsoslam_offline.mapjob import atomic_write_text
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with _Work(work_dir) as work:
+        for n in sorted(runs):
+            info = measure_stage('rerender', Path(runs[n]), work / f'rerender-x{n}', overrides)
+            base = {'copies': n, 'scans': info['scans'], 'updates': info.get('updates'),
+                    'landmarks': info.get('landmarks')}
+            rows.append({**base, 'stage': 'rerender', 'wall_s': round(info['wall_s'], 2),
+                         'cpu_s': round(sum(info['stage_cpu_s'].values()), 2),
+                         'peak_rss_mib': round(info['peak_rss_mib'], 1),
+                         'peak_source': info['peak_source']})
+            for sub, peak in info['stage_peaks_mib'].items():
+                rows.append({**base, 'stage': f'rerender/{sub}',
+                             'wall_s': round(info['stage_wall_s'][sub], 2),
+                             'cpu_s': round(info['stage_cpu_s'][sub], 2),
+                             'peak_rss_mib': None if math.isnan(peak) else round(peak, 1),
+                             'peak_source': 'max VmRSS sample in the stage'})
+            rows[-1 - len(info['stage_peaks_mib'])]['map_products'] = info.get('map_products')
+            shutil.rmtree(work / f'rerender-x{n}' / 'run-rerender', ignore_errors=True)
+    one = min(runs)
+    ratios = {}
+    for r in rows:
+        r1 = next(x for x in rows if x['copies'] == one and x['stage'] == r['stage'])
+        if r1['peak_rss_mib'] and r['peak_rss_mib']:
+            ratios[(r['copies'], r['stage'])] = r['peak_rss_mib'] / r1['peak_rss_mib']
+    buf = io.StringIO()
+    fields = ['copies', 'stage', 'scans', 'updates', 'landmarks', 'wall_s', 'cpu_s',
+              'peak_rss_mib', 'peak_source', 'rss_ratio_vs_1x']
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator='\n', extrasaction='ignore')
+    w.writeheader()
+    for r in rows:
+        ratio = ratios.get((r['copies'], r['stage']))
+        w.writerow({**r, 'rss_ratio_vs_1x': '' if ratio is None else f'{ratio:.3f}'})
+    atomic_write_text(out_dir / 'rerender.csv', buf.getvalue())
+    res = {'runs': {str(k): str(v) for k, v in runs.items()}, 'overrides': overrides or [],
+           'rows': rows, 'ratios': {f'{c}|{s}': v for (c, s), v in ratios.items()}}
+    atomic_write_text(out_dir / 'rerender.json', json.dumps(res, indent=1))
+    return res
+
+
+def repeat_run_folder(src_run: Path, dst_run: Path, long_log: Path, copies: int,
+                      gap_s: float = 1.0) -> Path:
+    """A run folder for ``long_log`` (``src_run``'s log written ``copies`` times by
+    ``write_repeated_bag``) whose trajectories are ``src_run``'s repeated: the case of a
+    filter that relocalises exactly on every pass, so the map stays the map of one copy.
+
+    Only for measuring the map stages (``rerender``) on a long log without a filter run
+    that takes an hour: the landmarks are ``src_run``'s, the paths are tiled with the time
+    shift of the repeated bag.
+    """
+    import shutil
+
+    from stsoslam_offline.evaluation.trajectory import read_tum, write_tum
+    from stsoslam_offline.types import Trajectory
+
+    src_run, dst_run = Path(src_run), Path(dst_run)
+    if dst_run.exists():
+        shutil.rmtree(dst_run)
+    dst_run.mkdir(parents=True)
+    for name in ('config.yaml', 'landmarks.geojson'):
+        shutil.copyfile(src_run / name, dst_run / name)
+    summary = json.loads((src_run / 'run.json').read_text())
+    span = None
+    for name in ('trajectory.tum', 'trajectory_filtered.tum', 'odometry.tum'):
+        tr = read_tum(src_run / name)
+        if span is None:
+            span = float(tr.stamps[-1] - tr.stamps[0])
+        shift = np.repeat(np.arange(copies) * (span + gap_s), len(tr))
+        write_tum(Trajectory(np.tile(tr.stamps, copies) + shift, np.tile(tr.poses, (copies, 1))),
+                  dst_run / name)
+    d = np.load(src_run / 'diagnostics.npz')
+    ushift = np.repeat(np.arange(copies) * (span + gap_s), len(d['update_stamps']))
+    np.savez_compressed(dst_run / 'diagnostics.npz',
+                        update_stamps=np.tile(d['update_stamps'], copies) + ushift,
+                        ess=np.tile(d['ess'], copies), fading=np.tile(d['fading'], copies),
+                        pose_std=np.tile(d['pose_std'], copies),
+                        stamps=np.tile(d['stamps'], copies) + np.repeat(
+                            np.arange(copies) * (span + gap_s), len(d['stamps'])))
+    summary['input'] = {**summary['input'], 'path': str(long_log), 'sha256': None}
+    summary['counts'] = {**summary['counts'],
+                         'scans': summary['counts']['scans'] * copies,
+                         'updates': summary['counts'].get('updates', 0) * copies}
+    summary['note'] = (f'{src_run.name} repeated {copies}x (trajectories tiled): a stand-in '
+                       'for measuring the map stages, not a filter run')
+    (dst_run / 'run.json').write_text(json.dumps(summary, indent=1))
+    return dst_run
+
+
 def run_profile_part(out_dir: Path, data_dir: Path, *, overrides: list[str] | None = None,
                      work_dir: Path | None = None, source: Path | None = None) -> dict:
     """cProfile of one whole ``map`` run; writes ``profile.txt`` and ``profile.json``."""
@@ -555,7 +704,87 @@ def write_section(out_dir: Path) -> Path:
     mem = json.loads((out_dir / 'longlog.json').read_text()) if (out_dir / 'longlog.json').is_file() else None
     prof = json.loads((out_dir / 'profile.json').read_text()) if (out_dir / 'profile.json').is_file() else None
     _write_outputs(out_dir, mem, prof)
+    extra = []
+    for name, fn in (('maprun.json', _maprun_markdown), ('rerender.json', _rerender_markdown)):
+        if (out_dir / name).is_file():
+            extra += fn(json.loads((out_dir / name).read_text()))
+    if extra:
+        from stsoslam_offline.mapjob import atomic_write_text
+        text = (out_dir / 'SECTION.md').read_text().split('\n')
+        head, rest = text[:2], text[2:]
+        atomic_write_text(out_dir / 'SECTION.md', '\n'.join(head + extra + rest))
     return out_dir / 'SECTION.md'
+
+
+def collect_map_runs(out_dir: Path, results: list[tuple[str, int, Path]]) -> dict:
+    """Rows of ``maprun.csv`` / ``maprun.json`` from result JSONs that ``measure_stage('map')``
+    left (``results``: (code label, copies, JSON path)) — whole-run and per-stage peaks."""
+    from stsoslam_offline.mapjob import atomic_write_text
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    rows = []
+    for label, n, path in results:
+        info = _with_peak(json.loads(Path(path).read_text()))
+        t = info.get('timings_s') or {}
+        rows.append({'code': label, 'copies': n, 'stage': 'map', 'scans': info.get('scans'),
+                     'wall_s': round(info['wall_s'], 1), 'peak_rss_mib': round(info['peak_rss_mib'], 1),
+                     'peak_source': info['peak_source']})
+        for sub, peak in (info.get('stage_peaks_mib') or {}).items():
+            secs = t.get(dict(_MAP_STAGES)[sub])
+            rows.append({'code': label, 'copies': n, 'stage': f'map/{sub}', 'scans': info.get('scans'),
+                         'wall_s': None if secs is None else round(secs, 1),
+                         'peak_rss_mib': None if peak is None or math.isnan(peak) else round(peak, 1),
+                         'peak_source': 'max VmRSS sample in the stage'})
+    for r in rows:
+        one = next((x for x in rows if x['code'] == r['code'] and x['copies'] == 1
+                    and x['stage'] == r['stage']), None)
+        r['rss_ratio_vs_1x'] = (round(r['peak_rss_mib'] / one['peak_rss_mib'], 3)
+                                if one and one['peak_rss_mib'] and r['peak_rss_mib'] else None)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator='\n')
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(Path(out_dir) / 'maprun.csv', buf.getvalue())
+    res = {'rows': rows}
+    atomic_write_text(Path(out_dir) / 'maprun.json', json.dumps(res, indent=1))
+    return res
+
+
+def _fmt_cell(v, nd: int = 0) -> str:
+    return '' if v is None else (f'{v:.{nd}f}' if isinstance(v, (int, float)) else str(v))
+
+
+def _maprun_markdown(res: dict) -> list[str]:
+    md = ['### Whole `map` runs, peak RSS per stage', '',
+          '| code | copies | stage | scans | wall [s] | peak RSS [MiB] | vs 1× |',
+          '| --- | ---: | --- | ---: | ---: | ---: | ---: |']
+    for r in res['rows']:
+        md.append(f"| {r['code']} | {r['copies']} | {r['stage']} | {r['scans']} | "
+                  f"{_fmt_cell(r['wall_s'])} | {_fmt_cell(r['peak_rss_mib'])} | "
+                  f"{_fmt_cell(r['rss_ratio_vs_1x'], 2)} |")
+    return md + ['']
+
+
+def _rerender_markdown(res: dict) -> list[str]:
+    md = ['### Map stages re-run on finished runs (`rerender`: second log pass, products, report)', '',
+          '| copies | stage | scans | landmarks | wall [s] | CPU [s] | peak RSS [MiB] | vs 1× |',
+          '| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |']
+    ratios = res.get('ratios', {})
+    for r in res['rows']:
+        ratio = ratios.get(f"{r['copies']}|{r['stage']}")
+        md.append(f"| {r['copies']} | {r['stage']} | {r['scans']} | {_fmt_cell(r.get('landmarks'))} | "
+                  f"{_fmt_cell(r['wall_s'], 1)} | {_fmt_cell(r['cpu_s'], 1)} | "
+                  f"{_fmt_cell(r['peak_rss_mib'])} | {_fmt_cell(ratio, 2)} |")
+    prods = [(r['copies'], r['map_products']) for r in res['rows'] if r.get('map_products')]
+    if prods:
+        md += ['', '| copies | grid cells | scans ray-cast | cloud returns | cloud points | voxel [m] | '
+               'DXF occupied points | map.png cells/pixel |',
+               '| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |']
+        for n, mp in prods:
+            g, c = mp.get('grid', {}), mp.get('cloud', {})
+            md.append(f"| {n} | {g.get('cells', 0):,} | {g.get('scans_rendered', 0):,} | "
+                      f"{c.get('returns', 0):,} | {c.get('points', 0):,} | {c.get('voxel_m')} | "
+                      f"{mp.get('dxf_occupied_points', 0):,} | {mp.get('png_cells_per_pixel')} |")
+    return md + ['']
 
 
 def _write_outputs(out_dir: Path, mem: dict | None, prof: dict | None) -> None:

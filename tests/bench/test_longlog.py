@@ -122,3 +122,52 @@ def test_profile_groups_count_entry_edges_only():
     assert g['association'] == pytest.approx(2.0)
     assert g['reading (log → paired scans, both passes)'] == pytest.approx(3.0)
     assert g['rendering (occupancy grid ray casting)'] is None      # no such function here
+
+
+def test_rerender_part_measures_the_map_stages_of_finished_runs(tmp_path):
+    """The render pass, products and report of a finished run, re-run in a child process:
+    per-stage peak RSS and CPU time, and the products recorded."""
+    import csv
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from conftest import short_sample_copy
+
+    from stsoslam_offline.bench.longlog import run_rerender_part
+    from stsoslam_offline.config import load_config
+    from stsoslam_offline.mapjob import run_map
+
+    log = short_sample_copy(tmp_path / 'in', scans=30)
+    run_map(log, tmp_path / 'run', load_config(None, ['frontend.odometry=raw']))
+    res = run_rerender_part(tmp_path / 'bench', {1: tmp_path / 'run', 2: tmp_path / 'run'},
+                            work_dir=tmp_path / 'work')
+    stages = [(r['copies'], r['stage']) for r in res['rows']]
+    assert stages == [(n, s) for n in (1, 2)
+                      for s in ('rerender', 'rerender/render', 'rerender/export+report')]
+    for r in res['rows']:
+        assert r['scans'] == 30 and r['cpu_s'] >= 0 and r['peak_rss_mib'] > 10
+    top = res['rows'][0]
+    assert top['map_products']['cloud']['points'] > 0
+    rows = list(csv.DictReader(open(tmp_path / 'bench' / 'rerender.csv')))
+    assert len(rows) == 6 and rows[0]['rss_ratio_vs_1x'] == '1.000'
+    assert (tmp_path / 'run' / 'run.json').is_file()            # the source run is untouched
+
+
+def test_collect_map_runs_and_section(tmp_path):
+    import json as _json
+
+    from stsoslam_offline.bench.longlog import collect_map_runs, write_section
+    res = []
+    for label, n, peak in (('old', 1, 500.0), ('old', 3, 600.0), ('new', 1, 300.0), ('new', 3, 330.0)):
+        p = tmp_path / f'{label}{n}.json'
+        p.write_text(_json.dumps({'scans': 100 * n, 'wall_s': 10.0 * n, 'vmhwm_mib': peak,
+                                  'timings_s': {'checksum_s': 0.1, 'slam_s': 5.0, 'render_s': 2.0,
+                                                'export_s': 1.0},
+                                  'stage_peaks_mib': {'checksum': float('nan'), 'slam': 100.0,
+                                                      'render': 200.0, 'export+report': peak}}))
+        res.append((label, n, p))
+    out = collect_map_runs(tmp_path / 'b', res)
+    top = [r for r in out['rows'] if r['stage'] == 'map']
+    assert [r['rss_ratio_vs_1x'] for r in top] == [1.0, 1.2, 1.0, 1.1]
+    assert next(r for r in out['rows'] if r['stage'] == 'map/checksum')['peak_rss_mib'] is None
+    md = write_section(tmp_path / 'b').read_text()
+    assert '| new | 3 | map | 300 | 30 | 330 | 1.10 |' in md
