@@ -42,18 +42,28 @@ def _best(fn, repeats: int) -> tuple[float, object]:
     return best, out
 
 
-def _interleaved(base_fn, ours_fn, repeats: int) -> tuple[float, float, object]:
-    """Best-of-n for a baseline and our reader, alternating runs (same load for both)."""
-    b = o = float('inf')
+def _interleaved(base_fn, ours_fn, repeats: int) -> tuple[float, float, float, float, object]:
+    """Best-of-n wall and CPU (process) time for a baseline and our reader, alternating runs (same
+    load for both): (base wall, base CPU, ours wall, ours CPU, our result)."""
+    bw = bc = ow = oc = float('inf')
     out = None
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         base_fn()
-        b = min(b, time.perf_counter() - t)
-        t = time.perf_counter()
+        bw, bc = min(bw, time.perf_counter() - t), min(bc, time.process_time() - c)
+        t, c = time.perf_counter(), time.process_time()
         out = ours_fn()
-        o = min(o, time.perf_counter() - t)
-    return b, o, out
+        ow, oc = min(ow, time.perf_counter() - t), min(oc, time.process_time() - c)
+    return bw, bc, ow, oc, out
+
+
+def _best_cpu(fn, repeats: int) -> float:
+    best = float('inf')
+    for _ in range(repeats):
+        c = time.process_time()
+        fn()
+        best = min(best, time.process_time() - c)
+    return best
 
 
 def _read_all(path, **kw) -> dict:
@@ -95,6 +105,27 @@ def _mcap_raw(path: Path) -> int:
         for _ in make_reader(f).iter_messages(topics=['/scan', '/odom'], log_time_order=True):
             n += 1
     return n
+
+
+def _bag1_own_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> int:
+    """Our ROS 1 container (formats.rosbag1_chunks) merely iterating the raw messages."""
+    from formats.rosbag1_chunks import Ros1BagFile
+    f = Ros1BagFile(path)
+    f.open()
+    try:
+        return sum(1 for _ in f.messages_ids([c for c in f.connections if c.topic in topics]))
+    finally:
+        f.close()
+
+
+def _mcap_own_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> int:
+    """Our MCAP chunk walk (formats.mcap_chunks) merely iterating the raw messages."""
+    from mcap.reader import make_reader
+    from formats.mcap_chunks import iter_messages
+    with open(path, 'rb') as f:
+        summary = make_reader(f).get_summary()
+        ids = [cid for cid, ch in summary.channels.items() if ch.topic in topics]
+        return sum(1 for _ in iter_messages(f, str(path), summary, ids))
 
 
 def _mcap_generic(path: Path, which: str) -> int:
@@ -300,46 +331,63 @@ def run_reading_bench(out_dir: Path, data_dir: Path, repeats: int = 3, flat_memo
     rows: list[dict] = []
     bag = data_dir / 'intel-lab' / 'intel.orig.bag'
 
-    def row(log, fmt, base_name, base_s, ours_s, res, size_bytes, note=''):
+    def row(log, fmt, base_name, times, res, size_bytes, note=''):
+        base_s, base_c, ours_s, ours_c = times
         rows.append({
             'log': log, 'format': fmt, 'records': res['records'], 'scans': res['scans'],
             'baseline': base_name, 'baseline_s': round(base_s, 4), 'reader_s': round(ours_s, 4),
             'ratio': round(ours_s / base_s, 3) if base_s > 0 else '',
+            'baseline_cpu_s': round(base_c, 4), 'reader_cpu_s': round(ours_c, 4),
+            'ratio_cpu': round(ours_c / base_c, 3) if base_c > 0 else '',
             'scans_per_s': round(res['scans'] / ours_s, 1), 'mb_per_s': round(size_bytes / 1e6 / ours_s, 2),
+            'mb_per_cpu_s': round(size_bytes / 1e6 / ours_c, 2) if ours_c > 0 else '',
             'size_mb': round(size_bytes / 1e6, 3), 'peak_rss_mb': '', 'note': note})
+
+    def both(base_fn, ours_fn):
+        bw, bc, ow, oc, out = _interleaved(base_fn, ours_fn, repeats)
+        return (bw, bc, ow, oc), out
 
     with tempfile.TemporaryDirectory(prefix='reading_bench_') as td:
         tmp = Path(td)
         # -- bags and MCAP ----------------------------------------------------------------
-        b, o, res = _interleaved(lambda: _bag_raw(bag), lambda: _read_all(bag), repeats)
-        row('intel.orig.bag', 'rosbag1 (bz2)', 'rosbags AnyReader.messages', b, o, res, bag.stat().st_size)
-        d, _ = _best(lambda: _bag_deserialise(bag), 1)
-        rows[-1]['note'] = f'rosbags iterate+deserialise: {d:.3f} s'
+        times, res = both(lambda: _bag_raw(bag), lambda: _read_all(bag))
+        own = _best_cpu(lambda: _bag1_own_raw(bag), repeats)
+        d = _best_cpu(lambda: _bag_deserialise(bag), 1)
+        row('intel.orig.bag', 'rosbag1 (bz2)', 'rosbags AnyReader.messages', times, res, bag.stat().st_size,
+            note=f'CPU: our chunk reader alone iterating {own:.3f} s (reader / that: {times[3] / own:.2f}x); '
+                 f'rosbags iterate+deserialise {d:.3f} s')
         copies = _write_copies(bag, tmp)
         for key in ('rosbag2-sqlite3', 'rosbag2-mcap'):
             p = copies[key]
-            b, o, res = _interleaved(lambda: _bag_raw(p), lambda: _read_all(p), repeats)
+            times, res = both(lambda: _bag_raw(p), lambda: _read_all(p))
             size = sum(f.stat().st_size for f in p.iterdir())
-            row(f'intel copy ({key})', key, 'rosbags AnyReader.messages', b, o, res, size)
+            note = ''
+            if key == 'rosbag2-mcap':
+                (m,) = [f for f in p.iterdir() if f.suffix == '.mcap']
+                own = _best_cpu(lambda: _mcap_own_raw(m), repeats)
+                note = f'CPU: our MCAP chunk walk alone iterating {own:.3f} s (reader / that: {times[3] / own:.2f}x)'
+            row(f'intel copy ({key})', key, 'rosbags AnyReader.messages', times, res, size, note=note)
         for key in ('mcap-cdr', 'mcap-ros1'):
             p = copies[key]
-            b, o, res = _interleaved(lambda: _mcap_raw(p), lambda: _read_all(p), repeats)
-            g1, _ = _best(lambda: _mcap_generic(p, 'mcap_ros2' if key == 'mcap-cdr' else 'mcap_ros1'), 1)
-            g2, _ = _best(lambda: _mcap_generic(p, 'rosbags'), 1)
-            row(f'intel copy ({key})', key, 'mcap iter_messages', b, o, res, p.stat().st_size,
-                note=(f"generic decode of the same messages: {'mcap_ros2' if key == 'mcap-cdr' else 'mcap_ros1'} "
+            times, res = both(lambda: _mcap_raw(p), lambda: _read_all(p))
+            own = _best_cpu(lambda: _mcap_own_raw(p), repeats)
+            g1 = _best_cpu(lambda: _mcap_generic(p, 'mcap_ros2' if key == 'mcap-cdr' else 'mcap_ros1'), 1)
+            g2 = _best_cpu(lambda: _mcap_generic(p, 'rosbags'), 1)
+            row(f'intel copy ({key})', key, 'mcap iter_messages', times, res, p.stat().st_size,
+                note=(f'CPU: our chunk walk alone iterating {own:.3f} s (reader / that: {times[3] / own:.2f}x); '
+                      f"generic decode of the same messages: {'mcap_ros2' if key == 'mcap-cdr' else 'mcap_ros1'} "
                       f'{g1:.3f} s, rosbags {g2:.3f} s'))
         # -- CARMEN -----------------------------------------------------------------------
         for key in ('carmen-robotlaser', 'carmen-flaser'):
             p = copies[key]
-            b, o, res = _interleaved(lambda: _text_lines(p), lambda: _read_all(p, odometry='odom'), repeats)
-            row(f'intel copy ({key})', 'carmen text', 'line iteration', b, o, res, p.stat().st_size)
+            times, res = both(lambda: _text_lines(p), lambda: _read_all(p, odometry='odom'))
+            row(f'intel copy ({key})', 'carmen text', 'line iteration', times, res, p.stat().st_size)
         carmen_logs = [data_dir / 'intel-lab' / 'intel-corrected.log.gz'] + sorted(
             (data_dir / 'radish-corrected-logs').glob('*.gz'))
         for p in carmen_logs:
-            b, o, res = _interleaved(lambda: _text_lines(p), lambda: _read_all(p, odometry='laser'), repeats)
-            row(p.name, 'carmen text (gz)', 'gzip line iteration', b, o, res, _uncompressed_size(p),
-                note="odometry='laser'; MB/s of decompressed text")
+            times, res = both(lambda: _text_lines(p), lambda: _read_all(p, odometry='laser'))
+            row(p.name, 'carmen text (gz)', 'gzip line iteration', times, res, _uncompressed_size(p),
+                note="odometry='laser'; MB/s of decompressed text, gzip decompression included")
         # -- memory -----------------------------------------------------------------------
         base_rss = _subprocess_json(_IMPORT_SNIPPET)['peak_rss_mb']
         for r_ in rows:
@@ -388,17 +436,27 @@ def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
         w.writerows(rows)
     os.replace(tmp, out_dir / 'reading.csv')
     lines = ['## Reading logs', '',
-             'Measured by `stsoslam_offline.bench.reading.run_reading_bench` (best of 3 interleaved runs; '
-             'the machine is shared, so absolute times vary between runs, the ratios less). '
-             '*ratio* = our reader (every record decoded, checked, time-ordered) / the container '
-             "library merely iterating the raw messages of the topics used (decompression included); "
-             'for CARMEN the baseline is iterating the text lines. The ROS 2 / MCAP / CARMEN copies of '
-             'the Intel bag were written by our writers into a temp dir.', '',
-             '| log | format | records | scans | baseline [s] | reader [s] | ratio | scans/s | MB/s | peak RSS [MB] | note |',
+             'Measured by `stsoslam_offline.bench.reading.run_reading_bench` (`python -m '
+             'stsoslam_offline.bench.reading benchmarks/reading ../shared/data`; best of 3 interleaved runs). '
+             'The machine is shared (load average below), so wall times swing between runs; CPU (process) '
+             'times are the steadier figure and are given beside them. *ratio* = our reader (every record '
+             'decoded, checked, time-ordered) / the container library merely iterating the raw messages '
+             'of the topics used, decompression included -- rosbags `AnyReader.messages` for bags, mcap '
+             '`iter_messages(log_time_order=True)` for MCAP, plain line iteration for CARMEN text. That '
+             'baseline is the library\'s own floor, as the issue defines it; for ROS 1 bags, MCAP and ROS 2 '
+             'bags in mcap storage our readers no longer go through that iteration (they walk the chunks '
+             'themselves: `formats/rosbag1_chunks.py`, `formats/mcap_chunks.py`), so a ratio below 1 means '
+             'our container walk is cheaper than the library\'s; the note gives the ratio to our own walk '
+             'alone too (what decoding, checks and ordering add). ROS 2 sqlite3 bags still go through '
+             'rosbags. The ROS 2 / MCAP / CARMEN copies of the Intel bag were written by our writers into a '
+             'temp dir.', '',
+             '| log | format | records | scans | baseline [s] wall / CPU | reader [s] wall / CPU | ratio wall / CPU '
+             '| scans/s | MB/s wall / CPU | peak RSS [MB] | note |',
              '| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |']
     for r in rows:
-        lines.append(f"| {r['log']} | {r['format']} | {r['records']} | {r['scans']} | {r['baseline_s']} | "
-                     f"{r['reader_s']} | {r['ratio']} | {r['scans_per_s']} | {r['mb_per_s']} | "
+        lines.append(f"| {r['log']} | {r['format']} | {r['records']} | {r['scans']} | "
+                     f"{r['baseline_s']} / {r['baseline_cpu_s']} | {r['reader_s']} / {r['reader_cpu_s']} | "
+                     f"{r['ratio']} / {r['ratio_cpu']} | {r['scans_per_s']} | {r['mb_per_s']} / {r['mb_per_cpu_s']} | "
                      f"{r['peak_rss_mb']} | {r['note']} |")
     lines += ['', f"Peak RSS (VmHWM of a fresh process reading the whole log) of a process that only imports the "
               f"readers: {memory.get('imports_only_rss_mb')} MB. Load average during the run: "
@@ -409,12 +467,10 @@ def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
         lines += ['', '**Flat memory (10x log).** The Intel bag repeated 10x with shifted stamps '
                   f"({memory['bag_10x_size_mb']} MB): peak RSS {b10['peak_rss_mb']:.1f} MB vs "
                   f"{b1['peak_rss_mb']:.1f} MB for 1x ({b10['records']} vs {b1['records']} records, "
-                  f"{b10['seconds']:.1f} s vs {b1['seconds']:.1f} s). Merely opening the bag with rosbags "
-                  f"(which loads the per-message index of a ROS 1 bag) takes "
-                  f"{memory['bag_library_open_10x_mb']} MB vs {memory['bag_library_open_1x_mb']} MB, so the "
-                  f"growth is the library's index; the reader's own share is "
-                  f"{b10['peak_rss_mb'] - memory['bag_library_open_10x_mb']:.1f} MB vs "
-                  f"{b1['peak_rss_mb'] - memory['bag_library_open_1x_mb']:.1f} MB. "
+                  f"{b10['seconds']:.1f} s vs {b1['seconds']:.1f} s wall). For comparison, merely opening the "
+                  f"bag with rosbags (which loads one index entry per message of a ROS 1 bag, the reason the "
+                  f"reader walks the chunks itself) takes {memory['bag_library_open_10x_mb']} MB vs "
+                  f"{memory['bag_library_open_1x_mb']} MB. "
                   f"Its CARMEN copy repeated 10x ({memory['carmen_10x_size_mb']} MB): "
                   f"{c10['peak_rss_mb']:.1f} MB vs {c1['peak_rss_mb']:.1f} MB "
                   f"({c10['records']} vs {c1['records']} records)."]
@@ -423,6 +479,56 @@ def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
     os.replace(tmp, out_dir / 'SECTION.md')
 
 
-if __name__ == '__main__':     # python -m stsoslam_offline.bench.reading OUT DATA
-    res = run_reading_bench(Path(sys.argv[1]), Path(sys.argv[2]))
-    sys.stdout.write(json.dumps(res['memory'], indent=1) + '\n')
+def write_fuzz_section(report_dir: Path, out_dir: Path, commit: str = '', notes: list[str] | None = None) -> list[dict]:
+    """benchmarks/fuzz: the JSON records of a full fuzz campaign (``FUZZ_REPORT_DIR=DIR pytest -m fuzz
+    tests/formats/test_corpus.py``, one ``fuzz_<kind>.json`` per format) as fuzz.csv + SECTION.md.
+
+    Args:
+        report_dir: where the campaign wrote its JSON records.
+        out_dir: e.g. benchmarks/fuzz.
+        commit: the commit the campaign ran on (stated in the section).
+        notes: extra lines (failures found and fixed, ...).
+    Returns: the records.
+    """
+    recs = [json.loads(f.read_text()) for f in sorted(Path(report_dir).glob('fuzz*.json'))]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    keys = sorted({k for r in recs for k in r['outcomes']})
+    tmp = out_dir / '.fuzz.csv.tmp'
+    with open(tmp, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['kind', 'cases', 'wall_s', 'cpu_s'] + keys)
+        for r in recs:
+            w.writerow([r['kind'], r['cases'], r['wall_s'], r['cpu_s']] + [r['outcomes'].get(k, 0) for k in keys])
+    os.replace(tmp, out_dir / 'fuzz.csv')
+    lines = ['## Fuzzing the readers', '',
+             'The marked campaign `FUZZ_REPORT_DIR=... pytest -m fuzz tests/formats/test_corpus.py` '
+             '(hypothesis, `max_examples=10000` per format): each case is either a mutated valid log (up to '
+             'four bit flips, cuts, insertions or zeroed runs) or arbitrary bytes (up to 3 kB), read once '
+             'strict and once lenient; the test fails if anything but the project\'s FormatError escapes '
+             '(a record below is written only when the campaign for that format passed). '
+             'ROS 2 bags are folders: the storage file (.db3 / .mcap) is the fuzzed one. The default test '
+             'run keeps a quick subset (200 cases each of arbitrary bytes and of mutations for CARMEN, '
+             'ROS 1 bag and MCAP; 50 mutations for gzip CARMEN and both ROS 2 storages). '
+             + (f'Run on commit {commit}. ' if commit else '')
+             + 'Times are the whole campaign per format on the shared 2-core machine (CPU = process time).', '',
+             '| format | cases | escaped exceptions | wall [s] | CPU [s] | outcomes (strict / lenient) |',
+             '| --- | ---: | ---: | ---: | ---: | --- |']
+    for r in recs:
+        oc = '; '.join(f'{k}: {v}' for k, v in r['outcomes'].items())
+        lines.append(f"| {r['kind']} | {r['cases']} | 0 | {r['wall_s']} | {r['cpu_s']} | {oc} |")
+    lines += [''] + list(notes or [])
+    tmp = out_dir / '.SECTION.md.tmp'
+    tmp.write_text('\n'.join(lines) + '\n')
+    os.replace(tmp, out_dir / 'SECTION.md')
+    return recs
+
+
+if __name__ == '__main__':
+    # python -m stsoslam_offline.bench.reading OUT DATA
+    # python -m stsoslam_offline.bench.reading --fuzz REPORT_DIR OUT [COMMIT]
+    if sys.argv[1] == '--fuzz':
+        write_fuzz_section(Path(sys.argv[2]), Path(sys.argv[3]), sys.argv[4] if len(sys.argv) > 4 else '')
+    else:
+        res = run_reading_bench(Path(sys.argv[1]), Path(sys.argv[2]))
+        sys.stdout.write(json.dumps(res['memory'], indent=1) + '\n')
