@@ -705,6 +705,8 @@ def write_section(out_dir: Path) -> Path:
     prof = json.loads((out_dir / 'profile.json').read_text()) if (out_dir / 'profile.json').is_file() else None
     _write_outputs(out_dir, mem, prof)
     extra = []
+    if (out_dir / 'NOTES.md').is_file():          # hand-written reading of the tables
+        extra += [(out_dir / 'NOTES.md').read_text().rstrip('\n'), '']
     for name, fn in (('maprun.json', _maprun_markdown), ('rerender.json', _rerender_markdown)):
         if (out_dir / name).is_file():
             extra += fn(json.loads((out_dir / name).read_text()))
@@ -712,6 +714,8 @@ def write_section(out_dir: Path) -> Path:
         from stsoslam_offline.mapjob import atomic_write_text
         text = (out_dir / 'SECTION.md').read_text().split('\n')
         head, rest = text[:2], text[2:]
+        if rest and mem is not None:
+            rest = ['### Earlier measurement (previous session, older code)', ''] + rest
         atomic_write_text(out_dir / 'SECTION.md', '\n'.join(head + extra + rest))
     return out_dir / 'SECTION.md'
 

@@ -155,9 +155,15 @@ def run_mapping_bench(out_dir: Path, data_dir: Path, *, resolutions=(0.05, 0.1),
         b_ign.add(s, p)
     consistency.append({'noreturn_beams': 'ignore',
                         **map_consistency(b_ign.grid(), cs, cp, cfg_ign)})
-    pts, pts_s, _ = _timed(lambda: scan_points_world(cs, cp))
-    export_rows = [{'product': 'scan points (world frame)', 'wall_s': round(pts_s, 3),
-                    'cpu_s': '', 'bytes': ''}]
+    def _cloud():
+        from stsoslam_offline.mapping.cloud import PointCloudAccumulator
+        acc = PointCloudAccumulator(cfg.cloud_max_points, cfg.cloud_voxel_m)
+        for s, p in zip(cs, cp):
+            acc.add(s, p)
+        return acc.points()
+    pts, pts_s, pts_cpu = _timed(_cloud)
+    export_rows = [{'product': f'scan points (world frame, {cfg.cloud_voxel_m:g} m voxel filter)',
+                    'wall_s': round(pts_s, 3), 'cpu_s': round(pts_cpu, 3), 'bytes': ''}]
     tmp = out_dir / '.exports'
     tmp.mkdir(exist_ok=True)
     jobs = [('map.pgm + map.yaml', lambda: exports.write_pgm_yaml(tmp, grid, cfg)),
@@ -228,7 +234,7 @@ def _section(render_rows: list[dict], export_rows: list[dict], grid, n_points: i
                      f"{r['render_wall_s']} | {r['render_cpu_s']} | {r['cpu_us_per_beam']} |")
     lines += ['',
               f'Exports of the corrected Intel map ({grid.log_odds.shape[1]}×{grid.log_odds.shape[0]} '
-              f'cells at 0.05 m, {n_points:,} scan points):',
+              f'cells at 0.05 m, {n_points:,} cloud points, one per 2 cm voxel hit by a return):',
               '',
               '| product | wall [s] | CPU [s] | bytes |',
               '|---|---:|---:|---:|']
@@ -237,8 +243,10 @@ def _section(render_rows: list[dict], export_rows: list[dict], grid, n_points: i
         lines.append(f"| {r['product']} | {r['wall_s']} | {r['cpu_s']} | {b} |")
     lines += ['',
               'Each first use imports its library inside the writer (matplotlib for map.png, '
-              'ezdxf for map.dxf, open3d for cloud.ply — open3d alone is about 1.5 s of CPU), '
-              'and that import is included in the time above.',
+              'ezdxf for map.dxf), and that import is included in the time above. The PLY files '
+              'are written with numpy (no open3d import, which alone took about 1.5 s of CPU and '
+              '200 MB of RSS); the DXF\'s OCCUPIED points and trajectory are written as bulk '
+              'DXF tags rather than one ezdxf entity each.',
               '',
               'No-return beams (Intel: ≈ 81.83 m readings, 2.8 % of the beams) clear space up to '
               '`map.max_range_m` by default. On the corrected Intel log, with its own poses, the '
