@@ -83,7 +83,7 @@ class FrontendConfig:
     icp_degenerate_sigma_m: float = 0.05       # directions the scan fixes worse than this keep odometry
     icp_oriented_normals: bool = True          # map normals face the sensor; match facing walls only
     # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
-    loop_closure: bool = False                # off: false corrections in repetitive worlds (benchmarks/intel_acceptance)
+    loop_closure: bool = False                # off: on Intel at HEAD 1.571 -> 2.583 m (seed 0); see benchmarks/intel
     loop_check_every: int = 1                  # try every N-th filter update
     loop_min_seen: int = 5                     # "old" landmark: associated at least this often ...
     loop_min_age_s: float = 30.0               # ... and last associated at least this long ago
