@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from stsoslam_offline import geometry
 from stsoslam_offline.config import SlamConfig
 from stsoslam_offline.errors import ConfigError, Interrupted
+from stsoslam_offline.trajectory_store import SlamTrace
 from stsoslam_offline.types import (
     ControlInput, LandmarkObservations, MapLandmarks, Scan, SlamResult, Trajectory,
 )
@@ -118,19 +119,8 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
     min_d = fcfg.min_update_distance_m
     min_a = math.radians(fcfg.min_update_angle_deg)
 
-    scan_stamps: list[float] = []
-    scan_odom: list[NDArray] = []          # odometry used for control (raw or ICP) at each scan
-    raw_odom: list[NDArray] = []
-    scan_update: list[int] = []            # index of the latest update at or before each scan
-    upd_stamps: list[float] = []
-    upd_odom: list[NDArray] = []
-    upd_mean: list[NDArray] = []
-    upd_poses: list[NDArray] = []          # (P, 3) per update, for the ancestry trace
-    upd_parents: list[NDArray | None] = []
-    ess: list[float] = []
-    fading: list[float] = []
-    pose_std_upd: list[float] = []
-    degenerate_flags: list[bool] = []
+    # per-scan and per-update records in flat growing arrays (memory grows ~100 B per scan)
+    trace = SlamTrace(cfg.filter.num_particles)
     n_obs = n_lines = n_corners = 0
     state = None
     last_odom = None
@@ -142,13 +132,12 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted: the run was stopped before the end of the log')
         odom_pose = np.asarray(odom_pose, float)
-        raw_odom.append(odom_pose)
+        raw_pose = odom_pose
         if icp is not None:
             t0 = time.perf_counter()
             odom_pose = np.asarray(icp.update(scan, odom_pose), float)
             timer.add('scan_matching_s', time.perf_counter() - t0)
-        scan_stamps.append(scan.stamp)
-        scan_odom.append(odom_pose)
+        trace.add_scan(scan.stamp, odom_pose, raw_pose)
 
         if state is None:
             state = slam.initial_state(cfg.filter.num_particles, np.zeros(3))
@@ -179,22 +168,17 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
             if closer is not None:
                 closer.after_step(info.parents)
             timer.add('filter_s', time.perf_counter() - t0)
-            degenerate_flags.append(bool(degenerate_directions(obs).degenerate))
             mean = slam.estimate(state)
-            upd_stamps.append(scan.stamp)
-            upd_odom.append(odom_pose)
-            upd_mean.append(mean)
-            upd_poses.append(state.poses.copy())
-            upd_parents.append(None if info.parents is None else np.asarray(info.parents))
-            ess.append(info.ess)
-            fading.append(info.fading_mean)
             w = np.exp(state.log_weights)
             pos = state.poses[:, :2]
             mu = w @ pos
-            pose_std_upd.append(float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))))
+            trace.add_update(scan.stamp, odom_pose, mean, state.poses, info.parents, info.ess,
+                             info.fading_mean,
+                             float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))),
+                             bool(degenerate_directions(obs).degenerate))
             last_odom = odom_pose
             last_stamp = scan.stamp
-        scan_update.append(len(upd_stamps) - 1)
+        trace.close_scan()
         if progress is not None and (i % 50 == 0):
             progress(i + 1, scan.stamp)
         t_iter = time.perf_counter()
@@ -204,33 +188,34 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
 
     t0 = time.perf_counter()
     best = int(np.argmax(state.log_weights))
-    best_path, lineage = _trace_ancestry(upd_poses, upd_parents, best, with_lineage=True)
+    best_path, lineage = trace.trace_ancestry(best)
+    upd_stamps = trace.upd_stamps.view()
     filtered_path = None
     if closer is not None and getattr(fcfg, 'loop_smoothing', False) and getattr(closer, 'events', None):
         from stsoslam_offline.frontend.loop_closure import smooth_path
         t1 = time.perf_counter()
         filtered_path = best_path
-        best_path = smooth_path(best_path, lineage, closer.events, np.asarray(upd_stamps),
+        best_path = smooth_path(best_path, lineage, closer.events, upd_stamps,
                                 angle_weight_m=fcfg.loop_smooth_angle_weight_m)
         timer.add('loop_smoothing_s', time.perf_counter() - t1)
-    su = np.asarray(scan_update)
-    odom_arr = np.asarray(scan_odom)
-    rel = geometry.between(np.asarray(upd_odom)[su], odom_arr)          # odometry since the update
+    su = trace.scan_update.view()
+    stamps = trace.scan_stamps.to_array()
+    rel = geometry.between(trace.upd_odom.view()[su], trace.scan_odom.view())   # odometry since the update
     best_traj = geometry.compose(best_path[su], rel)
     filtered_traj = (None if filtered_path is None
-                     else Trajectory(np.asarray(scan_stamps), geometry.compose(filtered_path[su], rel)))
-    mean_traj = geometry.compose(np.asarray(upd_mean)[su], rel)
-    stamps = np.asarray(scan_stamps)
+                     else Trajectory(stamps, geometry.compose(filtered_path[su], rel)))
+    mean_traj = geometry.compose(trace.upd_mean.view()[su], rel)
     landmarks: MapLandmarks = best_particle_landmarks(state)
     timer.add('trajectory_s', time.perf_counter() - t0)
 
-    degenerate = _merge_stretches(upd_stamps, degenerate_flags, min_duration_s=2.0)
+    degenerate_flags = trace.degenerate.view()
+    degenerate = _merge_stretches(upd_stamps.tolist(), degenerate_flags.tolist(), min_duration_s=2.0)
     counts = {
-        'scans': len(scan_stamps), 'updates': len(upd_stamps), 'observations': n_obs,
+        'scans': trace.num_scans, 'updates': trace.num_updates, 'observations': n_obs,
         'line_observations': n_lines, 'corner_observations': n_corners,
         'landmarks': len(landmarks), 'particles': cfg.filter.num_particles,
-        'resamples': int(sum(p is not None for p in upd_parents)),
-        'degenerate_updates': int(sum(degenerate_flags)),
+        'resamples': int(trace.upd_resampled.view().sum()),
+        'degenerate_updates': int(degenerate_flags.sum()),
     }
     if closer is not None:
         counts['loop_checks'] = int(getattr(closer, 'checks', 0))
@@ -243,10 +228,10 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
     return SlamResult(
         trajectory=Trajectory(stamps, mean_traj),
         best_trajectory=Trajectory(stamps, best_traj),
-        odometry=Trajectory(stamps, np.asarray(raw_odom)),
+        odometry=Trajectory(stamps, trace.raw_odom.to_array()),
         landmarks=landmarks,
-        ess=np.asarray(ess), fading=np.asarray(fading), update_stamps=np.asarray(upd_stamps),
-        pose_std=np.asarray(pose_std_upd)[su],
+        ess=trace.ess.to_array(), fading=trace.fading.to_array(), update_stamps=upd_stamps.copy(),
+        pose_std=trace.pose_std.view()[su],
         degenerate=degenerate, counts=counts, timings_s=dict(timer.totals),
         best_trajectory_filtered=filtered_traj)
 
