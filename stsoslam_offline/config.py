@@ -81,9 +81,14 @@ class FrontendConfig:
     icp_max_correction_m: float = 0.5          # match moving the increment more than this ...
     icp_max_correction_deg: float = 20.0       # ... or turning it more than this: rejected
     icp_degenerate_sigma_m: float = 0.05       # directions the scan fixes worse than this keep odometry
-    icp_oriented_normals: bool = True          # map normals face the sensor; match facing walls only
+    # map normals face the sensor; match facing walls only. Off: on Intel (loop closure on) it
+    # took the relations error 0.164 -> 2.583 m (seed 0); it helps the thin-walled simulated office
+    # (benchmarks/floorplan) but the office meets its target without it
+    icp_oriented_normals: bool = False
     # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
-    loop_closure: bool = False                # off: on Intel at HEAD 1.571 -> 2.583 m (seed 0); see benchmarks/intel
+    # on: Intel 0.786 -> 0.164 m (seed 0), 0.206 m seed 1; simulated office unchanged (no
+    # correction passes the drift bound and confirmation), mine 382 -> 303 mm span RMSE (3 seeds)
+    loop_closure: bool = True
     loop_check_every: int = 1                  # try every N-th filter update
     loop_min_seen: int = 5                     # "old" landmark: associated at least this often ...
     loop_min_age_s: float = 30.0               # ... and last associated at least this long ago

@@ -1,12 +1,12 @@
 """The Intel Research Lab log end to end, scored by the SLAM benchmark's relations (issue 4).
 
-Runs the default pipeline (STSOSLAM, ICP odometry) with loop closure switched on on the whole
-ROS 1 bag and checks the relations error of the best particle's path against bounds a little
-looser than the benchmarked figures (benchmarks/intel_acceptance, seed 0: 2.583 m all,
-0.040 m short, 6.31 m long), with every one of the 2,984 relations matched to a scan stamp.
-Also checks that loop closure corrected something and stayed cheap (10-12 s CPU measured).
-Single Intel runs move a lot with small code changes (0.72-2.58 m for the same loop-closure
-code in this session), so the bounds only guard against a breakdown.
+Runs the default pipeline (STSOSLAM, ICP odometry, loop closure) on the whole ROS 1 bag and
+checks the relations error of the best particle's path against bounds a little looser than the
+benchmarked figures (benchmarks/intel_acceptance, seed 0: 0.164 m all, 0.033 m short, 0.356 m
+long; seed 1: 0.206 m), with every one of the 2,984 relations matched to a scan stamp. Also
+checks that loop closure corrected something and stayed cheap (10 s CPU measured). Single
+Intel runs move with small code changes (0.16-2.58 m for the same loop-closure code with
+another ICP setting), so a breach of these bounds means: measure before changing them.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from stsoslam_offline.evaluation.relations import evaluate_relations
 from stsoslam_offline.mapjob import paired_scans
 from stsoslam_offline.pipeline import run_slam
 
-ALL_M, SHORT_M, LONG_M = 3.0, 0.05, 7.0
+ALL_M, SHORT_M, LONG_M = 0.25, 0.05, 0.6
 
 
 @pytest.mark.realdata
@@ -25,8 +25,8 @@ ALL_M, SHORT_M, LONG_M = 3.0, 0.05, 7.0
 def test_intel_relations_within_bound(shared_data):
     log = shared_data / 'intel-lab' / 'intel.orig.bag'
     rel = shared_data / 'intel-lab' / 'intel.relations'
-    cfg = load_config(overrides=['frontend.loop_closure=true'])
-    assert cfg.frontend.odometry == 'icp'
+    cfg = load_config()
+    assert cfg.frontend.odometry == 'icp' and cfg.frontend.loop_closure
     res = run_slam(paired_scans(log, cfg), cfg)
     assert res.counts['scans'] == 13631
     score = evaluate_relations(res.best_trajectory, rel)
@@ -36,4 +36,4 @@ def test_intel_relations_within_bound(shared_data):
     # raw odometry scores 7.4 m on the same metric
     assert score['long']['translational_m']['mean'] < LONG_M, score['long']['translational_m']
     assert res.counts['loop_corrections'] > 0
-    assert res.timings_s['loop_closure_cpu_s'] < 40.0     # measured 10-12 s
+    assert res.timings_s['loop_closure_cpu_s'] < 40.0     # measured 10 s
