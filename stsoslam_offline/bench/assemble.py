@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-ORDER = ('intel_acceptance', 'intel', 'reading', 'speed', 'filters', 'paper', 'mismatch', 'frontend', 'mapping',
+ORDER = ('intel_acceptance', 'intel', 'reading', 'fuzz', 'speed', 'filters', 'paper', 'mismatch', 'frontend', 'mapping',
          'floorplan', 'floorplan_raw_odometry', 'longlog')
 
 
