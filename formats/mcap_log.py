@@ -16,7 +16,6 @@ writes; the payloads are serialised by rosbags' typestore, shared with the bag w
 """
 from __future__ import annotations
 
-from itertools import islice
 from pathlib import Path
 from typing import Iterator
 
@@ -28,7 +27,7 @@ from .base import LogMetadata, Record
 from .common import DEFAULT_REORDER_WINDOW_S, AtomicTarget
 from . import mcap_chunks
 from .errors import FormatError
-from .ros_batch import BATCH, convert_batch
+from .ros_batch import BATCH, convert_batch, raw_batches
 from .ros_convert import RosConverter, RosReaderBase
 from .ros_messages import make_decoder
 from .rosbag_log import RosMessageFactory, _ns
@@ -168,24 +167,18 @@ class McapReader(RosReaderBase):
             # our chunk walk (formats.mcap_chunks): no per-message objects, same log-time order
             it = mcap_chunks.iter_messages(self._f, path, self.summary, list(decoders),
                                            self._chunk_error if self.lenient else None)
-            last = None
-            while True:
-                try:
-                    buf.extend(islice(it, BATCH))    # a failing chunk keeps what came before it
-                except Exception as err:    # FormatError from the walk; library errors from decompressors
-                    if buf:
-                        last = buf[-1]
-                    where = ('the first message' if last is None else
-                             f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s")
-                    e = _err(self.path, f'data unreadable after {where}', err)
-                    yield convert_batch(conv, buf, decoders, index, self.skips, path)
-                    self.skips.bad(e, f'{self.path}: after {where}')
-                    return
-                if not buf:
-                    return
-                last = buf[-1]
-                yield convert_batch(conv, buf, decoders, index, self.skips, path)
-                buf = []
+
+            def where_of(last):
+                return ('the first message' if last is None else
+                        f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s")
+
+            def on_error(err, where):
+                self.skips.bad(_err(self.path, f'data unreadable after {where}', err),
+                               f'{self.path}: after {where}')
+
+            for batch in raw_batches(it, where_of, on_error):
+                yield convert_batch(conv, batch, decoders, index, self.skips, path)
+            return
         for _schema, chan, m in self._iter(want):
             buf.append((chan.id, m.log_time, m.data))
             if len(buf) >= BATCH:

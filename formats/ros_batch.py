@@ -12,6 +12,9 @@ out in the order the messages arrived, exactly as the per-message path would giv
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
+from itertools import islice
+
 import numpy as np
 
 from .common import make_odometry, make_scan, source_at_message
@@ -19,6 +22,32 @@ from .ros_messages import _ODOM_TAIL, _align
 
 BATCH = 256
 _TWO_PI = 2.0 * math.pi
+
+
+def raw_batches(src: Iterator[tuple], where_of: Callable[[tuple | None], str],
+                on_error: Callable[[Exception, str], None]) -> Iterator[list[tuple]]:
+    """Lists of up to ``BATCH`` raw messages (channel id, log time ns, bytes) from ``src``.
+
+    When reading fails (a truncated chunk, a bad CRC, ...), the messages read before the failure
+    still come out as a last batch; then ``on_error(err, where)`` is called, ``where`` naming the
+    last message read (``where_of(None)`` before the first), and the stream ends.
+    """
+    buf: list[tuple] = []
+    last = None
+    while True:
+        try:
+            buf.extend(islice(src, BATCH))           # items read before a failure stay in buf
+        except Exception as err:                      # library / container boundary
+            if buf:
+                last = buf[-1]
+            yield buf
+            on_error(err, where_of(last))
+            return
+        if not buf:
+            return
+        last = buf[-1]
+        yield buf
+        buf = []
 
 
 def _u32col(arr: np.ndarray, off: int) -> np.ndarray:

@@ -24,7 +24,6 @@ position, plus any the reorder buffer moved).
 """
 from __future__ import annotations
 
-from itertools import islice
 from pathlib import Path
 from typing import Iterator
 
@@ -38,7 +37,7 @@ from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget,
                      path_size)
 from . import mcap_chunks
 from .errors import FormatError
-from .ros_batch import BATCH, convert_batch
+from .ros_batch import convert_batch, raw_batches
 from .ros_convert import RosConverter, RosReaderBase
 from .ros_messages import make_decoder
 from .rosbag1_chunks import Ros1BagFile, is_ros1_bag
@@ -179,26 +178,18 @@ class RosbagReader(RosReaderBase):
         # (lenient) after the batch read so far
         src = self._message_source(conns)
         topic_of = {c.id: c.topic for c in conns}
-        buf: list = []
-        last = None
         path = str(self.path)
-        while True:
-            try:
-                buf.extend(islice(src, BATCH))   # items read before a failure stay in buf
-            except Exception as err:   # library boundary: truncated chunk, bad index, ...
-                if buf:
-                    last = buf[-1]
-                where = ('the first message' if last is None else
-                         f"topic '{topic_of[last[0]]}' message at t={last[1] * 1e-9:.3f} s")
-                e = _err(self.path, f'bag data unreadable after {where}', err)
-                yield convert_batch(conv, buf, decoders, index, self.skips, path)
-                self.skips.bad(e, f'{self.path}: after {where}')
-                return
-            if not buf:
-                return
-            last = buf[-1]
-            yield convert_batch(conv, buf, decoders, index, self.skips, path)
-            buf = []
+
+        def where_of(last):
+            return ('the first message' if last is None else
+                    f"topic '{topic_of[last[0]]}' message at t={last[1] * 1e-9:.3f} s")
+
+        def on_error(err, where):
+            self.skips.bad(_err(self.path, f'bag data unreadable after {where}', err),
+                           f'{self.path}: after {where}')
+
+        for batch in raw_batches(src, where_of, on_error):
+            yield convert_batch(conv, batch, decoders, index, self.skips, path)
 
     def _message_source(self, conns) -> Iterator[tuple]:
         """(connection id, log time ns, raw) of ``conns`` in log-time order: our ROS 1 chunk reader,
