@@ -27,20 +27,13 @@ from .base import LogMetadata, Record
 from .common import DEFAULT_REORDER_WINDOW_S, AtomicTarget
 from . import mcap_chunks
 from .errors import FormatError
-from .ros_batch import BATCH, convert_batch, raw_batches
-from .ros_convert import RosConverter, RosReaderBase
+from .ros_batch import BATCH, convert_batch, items_until_error, raw_batches
+from .ros_convert import RosConverter, RosReaderBase, located_error as _err
 from .ros_messages import make_decoder
 from .rosbag_log import RosMessageFactory, _ns
 from .topics import TopicChoice, choose_topics, normalise_type
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
-
-
-def _err(path, what: str, err: Exception) -> FormatError:
-    if isinstance(err, FormatError):     # ours (formats.mcap_chunks): already located
-        return FormatError(f'{path}: {what}: {str(err).removeprefix(f"{path}: ")}', path=str(path),
-                           offset=err.offset)
-    return FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path))
 
 
 class McapReader(RosReaderBase):
@@ -168,15 +161,7 @@ class McapReader(RosReaderBase):
             it = mcap_chunks.iter_messages(self._f, path, self.summary, list(decoders),
                                            self._chunk_error if self.lenient else None)
 
-            def where_of(last):
-                return ('the first message' if last is None else
-                        f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s")
-
-            def on_error(err, where):
-                self.skips.bad(_err(self.path, f'data unreadable after {where}', err),
-                               f'{self.path}: after {where}')
-
-            for batch in raw_batches(it, where_of, on_error):
+            for batch in raw_batches(it, self._where_raw, self._report_unreadable('data')):
                 yield convert_batch(conv, batch, decoders, index, self.skips, path)
             return
         for _schema, chan, m in self._iter(want):
@@ -190,20 +175,12 @@ class McapReader(RosReaderBase):
         """formats.mcap_chunks.iter_messages with errors wrapped (lenient: the unreadable rest ends the log)."""
         it = mcap_chunks.iter_messages(self._f, str(self.path), self.summary, cids,
                                        self._chunk_error if self.lenient else None)
-        last = None
-        while True:
-            try:
-                item = next(it)
-            except StopIteration:
-                return
-            except Exception as err:    # FormatError from the walk; decompressor errors
-                where = ('the first message' if last is None else
-                         f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s")
-                e = _err(self.path, f'data unreadable after {where}', err)
-                self.skips.bad(e, f'{self.path}: after {where}')
-                return
-            last = item
-            yield item
+        return items_until_error(it, self._where_raw, self._report_unreadable('data'))
+
+    def _where_raw(self, last) -> str:
+        """The last (channel id, log time ns, data) read, for error messages."""
+        return ('the first message' if last is None else
+                f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s")
 
     def _chunk_error(self, err: FormatError) -> None:
         """Lenient reading: an unreadable chunk is skipped, located (the rest of the file is read)."""
@@ -214,20 +191,10 @@ class McapReader(RosReaderBase):
     def _iter(self, topics: list[str]):
         """iter_messages with library errors wrapped (lenient: the unreadable rest ends the log)."""
         it = self._reader.iter_messages(topics=topics, log_time_order=True)
-        last = None
-        while True:
-            try:
-                item = next(it)
-            except StopIteration:
-                return
-            except Exception as err:    # library boundary: truncated chunk, bad CRC, ...
-                where = ('the first message' if last is None else
-                         f"topic '{last[1].topic}' message at t={last[2].log_time * 1e-9:.3f} s")
-                e = _err(self.path, f'data unreadable after {where}', err)
-                self.skips.bad(e, f'{self.path}: after {where}')
-                return
-            last = item
-            yield item
+        return items_until_error(it, lambda last: (
+            'the first message' if last is None else
+            f"topic '{last[1].topic}' message at t={last[2].log_time * 1e-9:.3f} s"),
+            self._report_unreadable('data'))
 
     def metadata(self) -> LogMetadata:
         meta = self._base_metadata()

@@ -50,6 +50,23 @@ def raw_batches(src: Iterator[tuple], where_of: Callable[[tuple | None], str],
         buf = []
 
 
+def items_until_error(src: Iterator[tuple], where_of: Callable[[tuple | None], str],
+                      on_error: Callable[[Exception, str], None]) -> Iterator[tuple]:
+    """The items of ``src`` until reading fails; then ``on_error(err, where_of(last item or
+    None))`` and the stream ends (``raw_batches`` one item at a time)."""
+    last = None
+    while True:
+        try:
+            item = next(src)
+        except StopIteration:
+            return
+        except Exception as err:                      # library / container boundary
+            on_error(err, where_of(last))
+            return
+        last = item
+        yield item
+
+
 def _u32col(arr: np.ndarray, off: int) -> np.ndarray:
     return arr[:, off:off + 4].copy().view('<u4').ravel()
 

@@ -163,9 +163,26 @@ class _Prefixed:
         self.skips.bad(FormatError(msg, path=err.path), where)
 
 
+def located_error(path, what: str, err: Exception) -> FormatError:
+    """``err`` from a container library or our chunk walks as a FormatError naming ``path`` and
+    ``what``; our own errors keep their byte offset."""
+    if isinstance(err, FormatError):     # ours (rosbag1_chunks, mcap_chunks): already located
+        return FormatError(f'{path}: {what}: {str(err).removeprefix(f"{path}: ")}', path=str(path),
+                           offset=err.offset)
+    return FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path))
+
+
 class RosReaderBase(ReaderBase):
     """What the ROS 1/2 bag and MCAP readers share: batches of decoded records from
     ``_raw_records()``, converted once (``RosConverter``) and released in stamp order."""
+
+    def _report_unreadable(self, what: str):
+        """``on_error(err, where)`` for ``ros_batch.raw_batches`` / ``items_until_error``: the
+        unreadable rest of the container is recorded as one skip (lenient) or raised (strict)."""
+        def on_error(err: Exception, where: str) -> None:
+            self.skips.bad(located_error(self.path, f'{what} unreadable after {where}', err),
+                           f'{self.path}: after {where}')
+        return on_error
 
     def records(self) -> Iterator[Record]:
         """Scans and odometry in header-stamp order."""

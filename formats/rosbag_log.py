@@ -37,18 +37,11 @@ from .common import (DEFAULT_REORDER_WINDOW_S, AtomicTarget,
                      path_size)
 from . import mcap_chunks
 from .errors import FormatError
-from .ros_batch import convert_batch, raw_batches
-from .ros_convert import RosConverter, RosReaderBase
+from .ros_batch import convert_batch, items_until_error, raw_batches
+from .ros_convert import RosConverter, RosReaderBase, located_error as _err
 from .ros_messages import make_decoder
 from .rosbag1_chunks import Ros1BagFile, is_ros1_bag
 from .topics import TopicChoice, choose_topics, normalise_type
-
-
-def _err(path, what: str, err: Exception) -> FormatError:
-    if isinstance(err, FormatError):     # ours (formats.rosbag1_chunks): already located
-        return FormatError(f'{path}: {what}: {str(err).removeprefix(f"{path}: ")}', path=str(path),
-                           offset=err.offset)
-    return FormatError(f'{path}: {what}: {type(err).__name__}: {err}', path=str(path))
 
 
 class RosbagReader(RosReaderBase):
@@ -139,21 +132,15 @@ class RosbagReader(RosReaderBase):
 
     def _messages(self, conns, what: str) -> Iterator[tuple]:
         """(connection id, log time ns, raw) with library errors wrapped (lenient: end of log)."""
-        item = None
-        it = self._message_source(conns)
+        return items_until_error(self._message_source(conns), self._where_raw(conns),
+                                 self._report_unreadable('bag data'))
+
+    @staticmethod
+    def _where_raw(conns):
+        """Describes the last (connection id, log time ns, raw) read, for error messages."""
         topic_of = {c.id: c.topic for c in conns}
-        while True:
-            try:
-                item = yield_item = next(it)
-            except StopIteration:
-                return
-            except Exception as err:   # library boundary
-                last = ('the first message' if item is None else
-                        f"topic '{topic_of[item[0]]}' message at t={item[1] * 1e-9:.3f} s")
-                e = _err(self.path, f'bag data unreadable after {last}', err)
-                self.skips.bad(e, f'{self.path}: after {last}')
-                return
-            yield yield_item
+        return lambda last: ('the first message' if last is None else
+                             f"topic '{topic_of[last[0]]}' message at t={last[1] * 1e-9:.3f} s")
 
     def _raw_records(self) -> Iterator[Record]:
         ch = self.choice
@@ -177,18 +164,8 @@ class RosbagReader(RosReaderBase):
         # raw messages are decoded in batches (formats.ros_batch); container errors end the log
         # (lenient) after the batch read so far
         src = self._message_source(conns)
-        topic_of = {c.id: c.topic for c in conns}
         path = str(self.path)
-
-        def where_of(last):
-            return ('the first message' if last is None else
-                    f"topic '{topic_of[last[0]]}' message at t={last[1] * 1e-9:.3f} s")
-
-        def on_error(err, where):
-            self.skips.bad(_err(self.path, f'bag data unreadable after {where}', err),
-                           f'{self.path}: after {where}')
-
-        for batch in raw_batches(src, where_of, on_error):
+        for batch in raw_batches(src, self._where_raw(conns), self._report_unreadable('bag data')):
             yield convert_batch(conv, batch, decoders, index, self.skips, path)
 
     def _message_source(self, conns) -> Iterator[tuple]:

@@ -399,66 +399,15 @@ class ParticleFilter(abc.ABC):
     def _fading(self, xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
                 slot: NDArray[np.intp], confirmed: NDArray[np.bool_], stf_v: F64 | None,
                 groups: list | None = None) -> tuple[F64, F64]:
-        """Per-particle fading factor λ (eqs. 6, 10) from this step's confirmed residuals.
+        """Per-particle fading factor λ (eqs. 6–10) and the updated residual statistic v.
 
-        The residual statistic is one scalar per particle normalised per observation,
-        v_t = (ρ v_{t−1} + (1/m) Σ εᵀε) / (1 + ρ) (``StfStatistic.PER_PARTICLE_SCALAR``);
-        N = v − β·mean tr(R + P_zzᵐ), M = mean tr(P_zzˣ), λ = clip(N / M, 1, λ_max). The
-        predictions use the un-faded (x̄, P_t|t−1). Particles without confirmed observations keep
-        v and get λ = 1.
+        Only filters with ``stf = True`` are asked for it; STSOSLAM implements it
+        (``filters/stsoslam.py``).
 
         Returns:
             λ (P,), updated v (P,).
         """
-        cfg = self.cfg
-        P = xbar.shape[0]
-        ar = np.arange(P)
-        sum_e2 = np.zeros(P)
-        sum_n = np.zeros(P)
-        sum_m = np.zeros(P)
-        if groups is None:
-            groups = [(int(k), np.flatnonzero(obs.kind == k)) for k in np.unique(obs.kind)]
-        for k, J in groups:
-            c = confirmed[:, J]
-            if not c.any():
-                continue
-            model = self.models[LandmarkKind(k)]
-            z = obs.z[J][None]                                              # (1, Mk, 2)
-            R = obs.R[J][None]                                              # (1, Mk, 2, 2)
-            mu = lm.means[ar[:, None], slot[:, J]]
-            Sig = lm.covs[ar[:, None], slot[:, J]]
-            mu = np.where(c[..., None], mu, model.g(xbar[:, None, :], z, normalise=False))
-            Sig = np.where(c[..., None, None], Sig, np.eye(2))
-            zh, Pzx, Pzm = self._innovation(xbar[:, None, :], U[:, None], mu, Sig, model)
-            eps = z - zh
-            eps[..., 1] = _wrap(eps[..., 1])
-            if cfg.stf_whiten:
-                W = _inv_lower2(chol2(np.broadcast_to(R, Pzx.shape)))       # R^(-1/2)
-                eps = np.einsum('...ij,...j->...i', W, eps)
-                Wt = np.swapaxes(W, -1, -2)
-                tr_n = 2.0 + _trace2(W @ Pzm @ Wt)
-                tr_m = _trace2(W @ Pzx @ Wt)
-            else:
-                tr_n = _trace2(R + Pzm)
-                tr_m = _trace2(Pzx)
-            e2 = (eps * eps).sum(axis=-1)
-            sum_e2 += np.where(c, e2, 0.0).sum(axis=1)
-            sum_n += np.where(c, cfg.stf_softening * tr_n, 0.0).sum(axis=1)
-            sum_m += np.where(c, tr_m, 0.0).sum(axis=1)
-        m = confirmed.sum(axis=1)
-        any_obs = m > 0
-        mm = np.maximum(m, 1)
-        e2_bar = sum_e2 / mm
-        v_prev = np.full(P, np.nan) if stf_v is None else stf_v
-        rho = cfg.stf_forgetting
-        v_new = np.where(np.isnan(v_prev), e2_bar, (rho * np.nan_to_num(v_prev) + e2_bar) / (1.0 + rho))
-        v = np.where(any_obs, v_new, v_prev)                                # eq. 10
-        N = v - sum_n / mm
-        Mt = sum_m / mm
-        with np.errstate(divide='ignore', invalid='ignore'):
-            lam0 = np.where(Mt > 0, N / np.where(Mt > 0, Mt, 1.0), 1.0)     # eq. 6
-        lam = np.where(any_obs, np.clip(lam0, 1.0, cfg.stf_lambda_max), 1.0)
-        return lam, v
+        raise NotImplementedError(f'{type(self).__name__} has no strong tracking fading')
 
     def _inflate(self, U: F64, lam: F64) -> F64:
         """Eq. 22: P_t|t−1 ← λ P_t|t−1 (square-root form S ← √λ S)."""
@@ -502,19 +451,6 @@ def gauss_loglik(nu: F64, Sinv: F64, S: F64) -> F64:
     det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
     with np.errstate(invalid='ignore', divide='ignore'):
         return -0.5 * q - _LOG_2PI - 0.5 * np.log(det)
-
-
-def _trace2(C: F64) -> F64:
-    return C[..., 0, 0] + C[..., 1, 1]
-
-
-def _inv_lower2(L: F64) -> F64:
-    """Inverse of lower-triangular (..., 2, 2)."""
-    out = np.zeros_like(L)
-    out[..., 0, 0] = 1.0 / L[..., 0, 0]
-    out[..., 1, 1] = 1.0 / L[..., 1, 1]
-    out[..., 1, 0] = -L[..., 1, 0] / (L[..., 0, 0] * L[..., 1, 1])
-    return out
 
 
 class SigmaPointParticleFilter(ParticleFilter):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stsoslam_offline.filters.association import IGNORE, NEW, line_extent_ok_candidates
+from stsoslam_offline.filters.association import greedy_assign, line_extent_ok_candidates
 from stsoslam_offline.filters.sigma_points import inv2
 from stsoslam_offline.models.observation import LineModel
 from stsoslam_offline.types import LandmarkKind
@@ -12,37 +12,8 @@ from stsoslam_offline.types import LandmarkKind
 _TWO_PI = 2.0 * np.pi
 
 
-def greedy_assign_dense(d2: np.ndarray, gate_reject: float, gate_augment: float) -> np.ndarray:
-    """Gated, mutually exclusive assignment per particle.
-
-    Args:
-        d2: (P, M, L) squared Mahalanobis distances, inf for impossible pairs.
-        gate_reject: associate below this d².
-        gate_augment: a new landmark when every d² of the observation is at or above this.
-    Returns:
-        (P, M) slot, ``NEW`` or ``IGNORE``.
-    """
-    P, M, L = d2.shape
-    assoc = np.full((P, M), IGNORE, np.intp)
-    best = d2.min(axis=-1) if L else np.full((P, M), np.inf)
-    assoc[best >= gate_augment] = NEW
-    if L == 0 or M == 0:
-        return assoc
-    D = np.where(d2 < gate_reject, d2, np.inf)
-    flat = D.reshape(P, M * L)
-    ar = np.arange(P)
-    # Greedy by distance: at most min(M, L) rounds, each assigning one pair in every particle.
-    for _ in range(min(M, L)):
-        k = flat.argmin(axis=1)
-        ok = np.isfinite(flat[ar, k])
-        if not ok.any():
-            break
-        p = ar[ok]
-        j, l = np.divmod(k[ok], L)
-        assoc[p, j] = l
-        D[p, j, :] = np.inf
-        D[p, :, l] = np.inf
-    return assoc
+# the dense greedy assignment is unchanged since 200c00d: the library's is the reference
+greedy_assign_dense = greedy_assign
 
 
 def mahalanobis2(nu: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
