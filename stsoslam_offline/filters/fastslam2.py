@@ -34,11 +34,19 @@ class FastSLAM2(ParticleFilter):
     sqrt_form = False
 
     def _predict(self, poses, P, u: ControlInput, rng):
-        x = self.motion.f(poses, u.u, None, u.dt)
-        Fx = self.motion.jac_state(poses, u.u, u.dt)
-        Fv = self.motion.jac_noise(poses, u.u, u.dt)
-        Q = self.motion.Q(u.u, u.dt)
-        return x, sym(Fx @ P @ _T(Fx, -1, -2) + Fv @ Q @ _T(Fv, -1, -2))
+        fj = getattr(self.motion, 'f_jac', None)
+        if fj is not None:                      # one pass, the same arithmetic
+            x, Fx, Fv = fj(poses, u.u, u.dt)
+        else:
+            x = self.motion.f(poses, u.u, None, u.dt)
+            Fx = self.motion.jac_state(poses, u.u, u.dt)
+            Fv = self.motion.jac_noise(poses, u.u, u.dt)
+        qd = getattr(self.motion, 'Q_diag', None)
+        if qd is not None:                      # Q diagonal: F_v Q elementwise, exactly the product
+            FvQ = Fv * qd(u.u, u.dt)
+        else:
+            FvQ = Fv @ self.motion.Q(u.u, u.dt)
+        return x, sym(Fx @ P @ _T(Fx, -1, -2) + FvQ @ _T(Fv, -1, -2))
 
     def _innovation(self, xbar, P, mu, Sig, model):
         zh = model.h(xbar, mu)

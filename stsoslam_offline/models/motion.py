@@ -13,6 +13,7 @@ call ``f``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +28,11 @@ _TWO_PI = 2.0 * np.pi
 
 def _wrap(a: F64) -> F64:
     return (a + np.pi) % _TWO_PI - np.pi
+
+
+def _readonly(a: F64) -> F64:
+    a.setflags(write=False)
+    return a
 
 
 @dataclass(frozen=True)
@@ -69,12 +75,65 @@ class CarModel:
         return out
 
     def Q(self, u: F64, dt: float) -> F64:
-        """(2, 2) control noise covariance diag(σV², σG²)."""
-        return np.diag([self.sigma_v_mps ** 2, self.sigma_g_rad ** 2])
+        """(2, 2) control noise covariance diag(σV², σG²) (constant: one read-only array per model)."""
+        return self._Q_const
 
     def Q_sqrt(self, u: F64, dt: float) -> F64:
-        """(2, 2) lower-triangular factor of Q."""
-        return np.diag([self.sigma_v_mps, self.sigma_g_rad])
+        """(2, 2) lower-triangular factor of Q (constant, read-only)."""
+        return self._Q_sqrt_const
+
+    def Q_diag(self, u: F64, dt: float) -> F64:
+        """(2,) the diagonal of Q (Q is diagonal), read-only."""
+        return self._Q_diag_const
+
+    @cached_property
+    def _Q_diag_const(self) -> F64:
+        return _readonly(np.array([self.sigma_v_mps ** 2, self.sigma_g_rad ** 2]))
+
+    @cached_property
+    def _Q_const(self) -> F64:
+        return _readonly(np.diag([self.sigma_v_mps ** 2, self.sigma_g_rad ** 2]))
+
+    @cached_property
+    def _Q_sqrt_const(self) -> F64:
+        return _readonly(np.diag([self.sigma_v_mps, self.sigma_g_rad]))
+
+    def f_jac(self, x: F64, u: F64, dt: float) -> tuple[F64, F64, F64]:
+        """``f(x, u, None, dt)``, ``jac_state`` and ``jac_noise`` in one pass (FastSLAM 2.0's prediction).
+
+        The same arithmetic as the three separate calls, element for element (so bitwise the same
+        results), with cos/sin of θ + G evaluated once.
+
+        Args:
+            x: (P, 3) poses.
+            u: (2,) control (V [m/s], G [rad]).
+            dt: time step [s].
+        Returns:
+            (P, 3) new poses, (P, 3, 3) ∂f/∂x, (P, 3, 2) ∂f/∂v.
+        """
+        V, G = float(u[0]), float(u[1])
+        a = x[..., 2] + G
+        ca, sa = np.cos(a), np.sin(a)
+        vdt = V * dt
+        sG = np.sin(G)
+        B = self.wheelbase_m
+        out = np.empty(x.shape)
+        out[..., 0] = x[..., 0] + vdt * ca
+        out[..., 1] = x[..., 1] + vdt * sa
+        out[..., 2] = _wrap(x[..., 2] + vdt * sG / B)
+        Fx = np.zeros(x.shape[:-1] + (3, 3))
+        Fx[..., 0, 0] = Fx[..., 1, 1] = Fx[..., 2, 2] = 1.0
+        mvdt = -V * dt
+        Fx[..., 0, 2] = mvdt * sa
+        Fx[..., 1, 2] = vdt * ca
+        Fv = np.empty(x.shape[:-1] + (3, 2))
+        Fv[..., 0, 0] = dt * ca
+        Fv[..., 0, 1] = mvdt * sa
+        Fv[..., 1, 0] = dt * sa
+        Fv[..., 1, 1] = vdt * ca
+        Fv[..., 2, 0] = dt * sG / B
+        Fv[..., 2, 1] = vdt * np.cos(G) / B
+        return out, Fx, Fv
 
     def jac_state(self, x: F64, u: F64, dt: float) -> F64:
         """(..., 3, 3) ∂f/∂x at zero noise."""
@@ -142,9 +201,36 @@ class OdometryModel:
         st, sr = self.sigmas(u)
         return np.diag([st * st, st * st, sr * sr])
 
+    def Q_diag(self, u: F64, dt: float) -> F64:
+        """(3,) the diagonal of Q (Q is diagonal)."""
+        st, sr = self.sigmas(u)
+        return np.array([st * st, st * st, sr * sr])
+
     def Q_sqrt(self, u: F64, dt: float) -> F64:
         st, sr = self.sigmas(u)
         return np.diag([st, st, sr])
+
+    def f_jac(self, x: F64, u: F64, dt: float) -> tuple[F64, F64, F64]:
+        """``f(x, u, None, dt)``, ``jac_state`` and ``jac_noise`` in one pass (same arithmetic,
+        bitwise the same results; cos/sin of θ once). Shapes (P, 3), (P, 3, 3), (P, 3, 3)."""
+        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
+        dx, dy, dth = u[..., 0], u[..., 1], u[..., 2]
+        ox = x[..., 0] + c * dx - s * dy
+        out = np.empty(ox.shape + (3,))
+        out[..., 0] = ox
+        out[..., 1] = x[..., 1] + s * dx + c * dy
+        out[..., 2] = _wrap(x[..., 2] + dth)
+        Fx = np.zeros(x.shape[:-1] + (3, 3))
+        Fx[..., 0, 0] = Fx[..., 1, 1] = Fx[..., 2, 2] = 1.0
+        Fx[..., 0, 2] = -s * u[0] - c * u[1]
+        Fx[..., 1, 2] = c * u[0] - s * u[1]
+        Fv = np.zeros(x.shape[:-1] + (3, 3))
+        Fv[..., 0, 0] = c
+        Fv[..., 0, 1] = -s
+        Fv[..., 1, 0] = s
+        Fv[..., 1, 1] = c
+        Fv[..., 2, 2] = 1.0
+        return out, Fx, Fv
 
     def jac_state(self, x: F64, u: F64, dt: float) -> F64:
         """(..., 3, 3) ∂f/∂x at zero noise."""

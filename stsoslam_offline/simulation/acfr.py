@@ -415,13 +415,21 @@ class SimRun:
         """(control, observations) for every step, empty observations between sightings."""
         k = 0
         K = self.num_observation_updates
+        obs_steps = self.obs_steps.tolist()
+        stamps = self.stamps.tolist()
+        dt = self.config.dt_s
+        controls = self.controls
+        # the empty observations share one set of (read-only, zero-length) arrays
+        e = LandmarkObservations.empty(0.0)
+        for a in (e.z, e.R, e.kind, e.ids, e.endpoints):
+            a.setflags(write=False)
         for t in range(self.num_steps):
-            if k < K and self.obs_steps[k] == t:
+            if k < K and obs_steps[k] == t:
                 obs = self.observation(k)
                 k += 1
             else:
-                obs = LandmarkObservations.empty(float(self.stamps[t + 1]))
-            yield self.control(t), obs
+                obs = LandmarkObservations(stamps[t + 1], e.z, e.R, e.kind, e.ids, e.endpoints)
+            yield ControlInput(controls[t].copy(), dt), obs
 
     def truth(self) -> Trajectory:
         return Trajectory(self.stamps.copy(), self.true_poses.copy())
