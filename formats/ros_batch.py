@@ -17,10 +17,10 @@ from itertools import islice
 
 import numpy as np
 
-from .common import make_odometry, make_scan, source_at_message
+from .common import make_odometries, make_scans, sources_at_messages
 from .ros_messages import _ODOM_TAIL, _align
 
-BATCH = 256
+BATCH = 1024
 _TWO_PI = 2.0 * math.pi
 
 
@@ -165,25 +165,32 @@ def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, pa
     message index per channel (updated).
     """
     from .errors import FormatError
-    by_cid: dict[int, list[int]] = {}
-    for j, item in enumerate(buf):
-        by_cid.setdefault(item[0], []).append(j)
-    out: list = [None] * len(buf)       # record, or None (skipped), or _SLOW
+    ids = [item[0] for item in buf]
+    raws = [item[2] for item in buf]
+    cids = set(ids)
+    single = len(cids) == 1
+    out: list = [None] * len(buf)       # record, or None (skipped / slow)
     slow = []
-    for cid, js in by_cid.items():
+    for cid in cids:
         kind, _dec, topic, enc = decoders[cid]
+        js = range(len(buf)) if single else [j for j, c in enumerate(ids) if c == cid]
         base = index[cid]
         index[cid] = base + len(js)
-        done = False
+        recs = None
         if kind in ('odom', 'scan') and enc in ('ros1', 'cdr') and len(js) > 1:
-            arr = _stack([bytes(buf[j][2]) if not isinstance(buf[j][2], bytes) else buf[j][2] for j in js])
+            mine = raws if single else [raws[j] for j in js]
+            arr = _stack(mine)
             if arr is not None:
-                done = (_odom_batch if kind == 'odom' else _scan_batch)(conv, arr, enc == 'cdr', js, base,
-                                                                     topic, out, slow)
-        if not done:
+                recs = (_odom_batch if kind == 'odom' else _scan_batch)(conv, arr, enc == 'cdr', base, topic)
+        if recs is None:
             slow.extend((j, base + q) for q, j in enumerate(js))
+        elif single:
+            out = recs
+        else:
+            for j, rec in zip(js, recs):
+                out[j] = rec
     if not slow:
-        return [r for r in out if r is not None]
+        return out
     slow_idx = dict(slow)
     res = []
     for j, item in enumerate(buf):
@@ -212,10 +219,11 @@ def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, pa
     return res
 
 
-def _odom_batch(conv, arr, cdr, js, base, topic, out, slow) -> bool:
+def _odom_batch(conv, arr, cdr, base, topic) -> list | None:
+    """Odometry records of k equal-layout messages, or None (the per-message path decides)."""
     lay = odometry_layout(arr, cdr)
     if lay is None:
-        return False
+        return None
     stamps, v, child = lay
     x, y = v[:, 0], v[:, 1]
     qx, qy, qz, qw = v[:, 3], v[:, 4], v[:, 5], v[:, 6]
@@ -223,22 +231,19 @@ def _odom_batch(conv, arr, cdr, js, base, topic, out, slow) -> bool:
         yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
         yaw = (yaw + math.pi) % _TWO_PI - math.pi
     poses = np.column_stack((x, y, yaw))
-    ok = np.isfinite(poses).all(axis=1) & np.isfinite(stamps)
-    if not ok.all():
-        return False            # the per-message path reports the bad one
+    if not (np.isfinite(poses).all() and np.isfinite(stamps).all()):
+        return None             # the per-message path reports the bad one
     if conv.base_frame is None:
         conv.set_base_from_odometry(child)
-    path = conv.path
-    st = stamps.tolist()
-    for q, j in enumerate(js):
-        out[j] = make_odometry(st[q], poses[q], source_at_message(path, topic, base + q), None)
-    return True
+    k = len(stamps)
+    return make_odometries(stamps.tolist(), list(poses), sources_at_messages(conv.path, topic, base, k))
 
 
-def _scan_batch(conv, arr, cdr, js, base, topic, out, slow) -> bool:
+def _scan_batch(conv, arr, cdr, base, topic) -> list | None:
+    """Scan records of k equal-layout messages, or None (the per-message path decides)."""
     lay = scan_layout(arr, cdr)
     if lay is None:
-        return False
+        return None
     stamps, frame, f7, ranges, intens = lay
     amin, amax, inc, rmin_, rmax_ = f7[:, 0], f7[:, 1], f7[:, 2], f7[:, 5], f7[:, 6]
     n = ranges.shape[1]
@@ -249,20 +254,16 @@ def _scan_batch(conv, arr, cdr, js, base, topic, out, slow) -> bool:
             ok &= np.abs((amax - amin) / inc + 1.0 - n) <= 1.01
         ok &= ranges.min(axis=1) >= 0.0 if n else False      # NaN / negative: per message
     if n == 0 or not ok.all():
-        return False
+        return None
     cached = conv._frame_cache.get(frame)
     if cached is None:
         cached = conv._frame_cache[frame] = (conv.sensor_pose(frame), frame.lstrip('/') or 'laser')
         conv.scan_frames.add(frame)
     sensor, frame_name = cached
-    path = conv.path
-    st = stamps.tolist()
-    a0, dinc, r0, r1 = amin.tolist(), inc.tolist(), rmin_.tolist(), rmax_.tolist()
-    r64 = ranges.astype(np.float64)
-    i64 = intens.astype(np.float64) if intens is not None and intens.shape[1] == n else None
-    for q, j in enumerate(js):
-        # rows are copied so that a kept scan does not pin the whole batch in memory
-        out[j] = make_scan(st[q], r64[q].copy(), a0[q], dinc[q], r0[q], r1[q], sensor,
-                           source_at_message(path, topic, base + q),
-                           None if i64 is None else i64[q].copy(), None, frame_name)
-    return True
+    k = len(stamps)
+    # one float64 array per row, not views of the batch: a kept scan must not pin the whole batch
+    f64 = np.float64
+    rows = [r.astype(f64) for r in ranges]
+    irows = ([r.astype(f64) for r in intens] if intens is not None and intens.shape[1] == n else None)
+    return make_scans(stamps.tolist(), rows, amin.tolist(), inc.tolist(), rmin_.tolist(), rmax_.tolist(),
+                      sensor, sources_at_messages(conv.path, topic, base, k), irows, frame_name)

@@ -41,6 +41,7 @@ from .ros_batch import convert_batch, items_until_error, raw_batches
 from .ros_convert import RosConverter, RosReaderBase, located_error as _err
 from .ros_messages import make_decoder
 from .rosbag1_chunks import Ros1BagFile, is_ros1_bag
+from .rosbag2_storage import NotHandled, Ros2Bag
 from .topics import TopicChoice, choose_topics, normalise_type
 
 
@@ -94,12 +95,26 @@ class RosbagReader(RosReaderBase):
                                   f'{str(err).removeprefix(f"{self.path}: ")}', path=str(self.path),
                                   offset=err.offset) from err
         else:
-            try:
-                reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-                reader.open()
-            except Exception as err:    # library boundary: ReaderError, OSError, struct errors, ...
-                size = path_size(self.path)
-                raise _err(self.path, f'cannot open the bag ({size} bytes; truncated or damaged?)', err) from err
+            reader = None
+            if self.path.is_dir():
+                # ROS 2: our own metadata + storage reading (formats.rosbag2_storage), else rosbags
+                reader = Ros2Bag(self.path)
+                try:
+                    reader.open()
+                except NotHandled:
+                    reader = None
+                except FormatError as err:
+                    size = path_size(self.path)
+                    raise FormatError(f'{self.path}: cannot open the bag ({size} bytes; truncated or damaged?): '
+                                      f'{str(err).removeprefix(f"{self.path}: ")}', path=str(self.path),
+                                      offset=err.offset) from err
+            if reader is None:
+                try:
+                    reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+                    reader.open()
+                except Exception as err:    # library boundary: ReaderError, OSError, struct errors, ...
+                    size = path_size(self.path)
+                    raise _err(self.path, f'cannot open the bag ({size} bytes; truncated or damaged?)', err) from err
         self._reader = reader
         self.topics = {c.topic: normalise_type(c.msgtype) for c in reader.connections}
         try:
@@ -172,7 +187,7 @@ class RosbagReader(RosReaderBase):
         """(connection id, log time ns, raw) of ``conns`` in log-time order: our ROS 1 chunk reader,
         our MCAP chunk walk for ROS 2 bags in (uncompressed-file) mcap storage, else rosbags."""
         r = self._reader
-        if isinstance(r, Ros1BagFile):
+        if isinstance(r, (Ros1BagFile, Ros2Bag)):
             return r.messages_ids(conns, self._chunk_error if self.lenient else None)
         files = self._mcap_storage(conns)
         if files is not None:

@@ -102,19 +102,30 @@ def test_fast_path_equals_mcap_iterator(tmp_path, monkeypatch):
             np.testing.assert_array_equal(a.pose, b.pose)
 
 
-def test_ros2_bag_in_mcap_storage_fast_path_equals_rosbags(tmp_path, monkeypatch):
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_ros2_bag_fast_storage_path_equals_rosbags(tmp_path, monkeypatch, storage):
+    """formats.rosbag2_storage (our metadata + storage reading) gives exactly what rosbags' AnyReader
+    path gives, record for record."""
     import formats.rosbag_log as rl
-    p = tmp_path / 'b2m'
+    from formats.rosbag2_storage import NotHandled, Ros2Bag
+    p = tmp_path / 'b2'
     recs_in = make_records(n_scans=40)
-    with formats.open_writer(p, storage='mcap') as w:
+    with formats.open_writer(p, storage=storage) as w:
         for rec in recs_in:
             w.write(rec)
     with formats.open_log(p) as r:
-        assert r._mcap_storage(r._conns(['/scan', '/odom'])) is not None     # the fast path applies
+        assert isinstance(r._reader, Ros2Bag)       # the fast path applies
         fast = list(r.records())
+        fast_meta = r.metadata()
+
+    def refuse(self):
+        raise NotHandled('test')
+    monkeypatch.setattr(Ros2Bag, 'open', refuse)
     monkeypatch.setattr(rl.RosbagReader, '_mcap_storage', lambda self, conns: None)
     with formats.open_log(p) as r:
+        assert not isinstance(r._reader, Ros2Bag)
         slow = list(r.records())
+        slow_meta = r.metadata()
     assert len(fast) == len(slow) == len(recs_in)
     for a, b in zip(fast, slow):
         assert type(a) is type(b) and a.stamp == b.stamp and a.source == b.source
@@ -123,6 +134,10 @@ def test_ros2_bag_in_mcap_storage_fast_path_equals_rosbags(tmp_path, monkeypatch
             np.testing.assert_array_equal(a.sensor_pose, b.sensor_pose)
         else:
             np.testing.assert_array_equal(a.pose, b.pose)
+    for key in ('format', 'scans', 'odometry', 'start_s', 'end_s', 'duration_s', 'topics', 'scan_topic',
+                'odom_topic'):
+        assert getattr(fast_meta, key) == getattr(slow_meta, key), key
+    assert fast_meta.extra['message_counts'] == slow_meta.extra['message_counts']
 
 
 def test_lenient_skips_a_corrupt_chunk_and_reads_the_rest(tmp_path):
