@@ -64,6 +64,7 @@ _FACING_COS = 0.3
 _KEYFRAME_MAX_RMSE_M = 0.02   # a scan becomes a keyframe only if it matched at least this well
 _STOP_M = 5e-4             # converged when a step moves less than this ...
 _STOP_RAD = np.deg2rad(0.03)   # ... and turns less than this
+_SENTINEL_M = 1e300        # GridMap.table's "no element" row: farther than any gate
 
 
 def _solve_spd3(a11: float, a12: float, a13: float, a22: float, a23: float, a33: float,
@@ -226,6 +227,9 @@ class GridMap:
         self._grid = np.zeros(0, np.int64)
         self._shape = (0, 0)
         self._origin = np.zeros(2)
+        # (E + 1, 4) rows (p_x, p_y, n_x, n_y) of the elements and a last sentinel row (far away,
+        # zero normal) that grid cells without an element (-1) index: one gather per ICP iteration
+        self.table = np.zeros((0, 4))
 
     def add(self, pts_world: F64, normals_world: F64) -> None:
         """Add one keyframe (its usable points and their normals, map frame) and rebuild."""
@@ -233,6 +237,7 @@ class GridMap:
         pts = np.concatenate([f[0] for f in self.frames])
         nrm = np.concatenate([f[1] for f in self.frames])
         self.points = np.zeros((0, 2))
+        self.table = np.zeros((0, 4))
         if pts.shape[0] == 0:
             return
         g = self.cell
@@ -256,8 +261,16 @@ class GridMap:
             side = np.bincount(inv, nrm[:, 0] * np.cos(phi)[inv] + nrm[:, 1] * np.sin(phi)[inv])
             phi = np.where(side < 0, phi + math.pi, phi)
         phi = phi[keep]
-        self.points = np.column_stack((cx[keep], cy[keep]))
-        self.normals = np.column_stack((np.cos(phi), np.sin(phi)))
+        E = int(np.count_nonzero(keep))
+        table = np.empty((E + 1, 4))
+        table[:E, 0] = cx[keep]
+        table[:E, 1] = cy[keep]
+        table[:E, 2] = np.cos(phi)
+        table[:E, 3] = np.sin(phi)
+        table[E] = (_SENTINEL_M, _SENTINEL_M, 0.0, 0.0)
+        self.table = table
+        self.points = table[:E, :2]
+        self.normals = table[:E, 2:]
         ukey = ukey[keep]
         # Dilate: every cell in the 3x3 neighbourhood of an element points to the element whose
         # centroid is nearest to the cell centre, so that a query is one gather.
@@ -361,27 +374,60 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
     # point; the point-to-line residual |r| is what the gate applies to.
     reach = getattr(local_map, 'cell', 0.0) * 1.5
     K = src.shape[0]
-    J = np.empty((K, 4))              # columns: n_x, n_y, n . perp(R s), r
+    J = np.empty((K, 4))              # columns: n_x, n_y, n . perp(R s), r (or -r: see below)
+    grid = isinstance(local_map, GridMap)
+    if grid:
+        # one gather from the (E + 1, 4) element table per iteration; cells without an element
+        # (-1) index its far sentinel row, which the Euclidean gate rejects
+        table, cells, origin, hi = local_map.table, local_map._grid, local_map._origin, local_map._hi
+        inv_cell = 1.0 / local_map.cell
+        flat_w = np.array([local_map._shape[1], 1], np.int64)
+    R = np.empty((2, 2))
+    xy = np.empty(2)
     x, y, t = x0, y0, t0
     converged = False
     it = 0
     inl = 0
-    rmse = float('nan')
+    r = None
     M = np.zeros((3, 4))
     prev1 = prev2 = None
     for it in range(1, max_iterations + 1):
         frac = min((it - 1) / 2.0, 1.0)
         gate = max_correspondence_m + frac * (gate_final - max_correspondence_m)
         c, s = math.cos(t), math.sin(t)
-        rot = src @ np.array([[c, s], [-s, c]])            # (K, 2) R s
-        q = rot + (x, y)
-        d, j = local_map.query(q, gate + reach)
-        n = mn[j]
-        diff = q - mp[j]
-        J[:, 0:2] = n
-        np.subtract(rot[:, 0] * n[:, 1], rot[:, 1] * n[:, 0], out=J[:, 2])
-        np.add(n[:, 0] * diff[:, 0], n[:, 1] * diff[:, 1], out=J[:, 3])
-        use = (d < np.inf) & (np.abs(J[:, 3]) <= gate)
+        R[0, 0] = c
+        R[0, 1] = s
+        R[1, 0] = -s
+        R[1, 1] = c
+        rot = src @ R                                      # (K, 2) R s
+        xy[0] = x
+        xy[1] = y
+        q = rot + xy
+        if grid:
+            # GridMap.query inlined: the same cell, element and distances, fewer numpy calls
+            ij = ((q - origin) * inv_cell).astype(np.int64)
+            np.maximum(ij, 0, out=ij)
+            np.minimum(ij, hi, out=ij)
+            P = table[cells[ij @ flat_w]]                  # (K, 4): p_x, p_y, n_x, n_y
+            n = P[:, 2:]
+            dq = P[:, :2] - q                              # element - point
+            d = np.hypot(dq[:, 0], dq[:, 1])
+            e = n * dq
+            # J[:, 3] = n . (element - point) = -r exactly (IEEE negation commutes with * and +);
+            # |r|, the Huber weights and r . r are unchanged and M[:, 3] is negated back below
+            np.add(e[:, 0], e[:, 1], out=J[:, 3])
+            J[:, 0:2] = n
+            f = rot * P[:, 3:1:-1]                         # (rot_x n_y, rot_y n_x)
+            np.subtract(f[:, 0], f[:, 1], out=J[:, 2])
+            use = (d <= gate + reach) & (np.abs(J[:, 3]) <= gate)
+        else:
+            d, j = local_map.query(q, gate + reach)
+            n = mn[j]
+            diff = q - mp[j]
+            J[:, 0:2] = n
+            np.subtract(rot[:, 0] * n[:, 1], rot[:, 1] * n[:, 0], out=J[:, 2])
+            np.add(n[:, 0] * diff[:, 0], n[:, 1] * diff[:, 1], out=J[:, 3])
+            use = (d < np.inf) & (np.abs(J[:, 3]) <= gate)
         if oriented:
             # the element must not face away from the scanner: a wall's far face is not what
             # the beam hit (grazing elements, whose sign is uncertain, are let through)
@@ -396,17 +442,19 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         r = A[:, 3]
         w = np.minimum(w_res, (w_res * _HUBER_M) / np.maximum(np.abs(r), 1e-12))   # Huber
         M = (A[:, :3] * w[:, None]).T @ A                   # (3, 4): [H | g] of the data
+        # on Python floats from here (numpy scalars cost more than the arithmetic)
+        (h11, h12, h13, g1), (_, h22, h23, g2), (_, _, h33, g3) = M.tolist()
+        if grid:
+            g1, g2, g3 = -g1, -g2, -g3
         dth = (t - tp + math.pi) % (2 * math.pi) - math.pi
-        step = _solve_spd3(M[0, 0] + info_t, M[0, 1], M[0, 2], M[1, 1] + info_t, M[1, 2],
-                           M[2, 2] + info_r, -(M[0, 3] + info_t * (x - xp)),
-                           -(M[1, 3] + info_t * (y - yp)), -(M[2, 3] + info_r * dth))
+        step = _solve_spd3(h11 + info_t, h12, h13, h22 + info_t, h23, h33 + info_r,
+                           -(g1 + info_t * (x - xp)), -(g2 + info_t * (y - yp)), -(g3 + info_r * dth))
         if step is None:
             return IcpResult(np.array([x, y, t]), inl, float('nan'), it, False)
         prev2, prev1 = prev1, (x, y, t)
         x += step[0]
         y += step[1]
         t = (t + step[2] + math.pi) % (2 * math.pi) - math.pi
-        rmse = float(math.sqrt((r @ r) / inl))
         if frac >= 1.0 and abs(step[0]) < _STOP_M and abs(step[1]) < _STOP_M and abs(step[2]) < _STOP_RAD:
             converged = True
             break
@@ -417,6 +465,7 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
             t = prev1[2] + 0.5 * ((t - prev1[2] + math.pi) % (2 * math.pi) - math.pi)
             converged = True
             break
+    rmse = float(math.sqrt((r @ r) / inl))                 # of the last iteration's inliers
     info = M[:, :3].copy()
     pose = np.array([x, y, t])
     weak = 0
@@ -426,8 +475,7 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         # keep the prior (odometry) instead of whatever the correspondences drifted to.
         # eigh only when needed: all eigenvalues exceed the threshold iff info - thr I is SPD
         t_ = min_information
-        if _solve_spd3(info[0, 0] - t_, info[0, 1], info[0, 2], info[1, 1] - t_, info[1, 2],
-                       info[2, 2] - t_, 0.0, 0.0, 0.0) is not None:
+        if _solve_spd3(h11 - t_, h12, h13, h22 - t_, h23, h33 - t_, 0.0, 0.0, 0.0) is not None:
             weakm = None
         else:
             w_eig, V = np.linalg.eigh(info)
