@@ -24,9 +24,6 @@ from stsoslam_offline.filters.framework import ParticleFilter, _wrap, gauss_logl
 from stsoslam_offline.filters.sigma_points import inv2, psd_sqrt3, sym
 from stsoslam_offline.types import ControlInput
 
-_T = np.swapaxes
-
-
 class FastSLAM2(ParticleFilter):
     """FastSLAM 2.0 (EKF proposal, EKF landmarks)."""
 
@@ -46,20 +43,20 @@ class FastSLAM2(ParticleFilter):
             FvQ = Fv * qd(u.u, u.dt)
         else:
             FvQ = Fv @ self.motion.Q(u.u, u.dt)
-        return x, sym(Fx @ P @ _T(Fx, -1, -2) + FvQ @ _T(Fv, -1, -2))
+        return x, sym(Fx @ P @ Fx.mT + FvQ @ Fv.mT)
 
     def _innovation(self, xbar, P, mu, Sig, model):
         zh = model.h(xbar, mu)
         Hx = model.jac_pose(xbar, mu)
         Hm = model.jac_landmark(xbar, mu)
-        return zh, Hx @ P @ _T(Hx, -1, -2), Hm @ Sig @ _T(Hm, -1, -2)
+        return zh, Hx @ P @ Hx.mT, Hm @ Sig @ Hm.mT
 
     def _proposal_update(self, xbar, P, mu, Sig, z, R, R_sqrt, model):
         zh = model.h(xbar, mu)
         Hx = model.jac_pose(xbar, mu)
         Hm = model.jac_landmark(xbar, mu)
-        Rm = Hm @ Sig @ _T(Hm, -1, -2) + R                                 # landmark + sensor part
-        PHt = P @ _T(Hx, -1, -2)
+        Rm = Hm @ Sig @ Hm.mT + R                                 # landmark + sensor part
+        PHt = P @ Hx.mT
         S = Hx @ PHt + Rm
         Sinv, _ = inv2(S)
         K = PHt @ Sinv                                                      # eq. 27
@@ -68,7 +65,7 @@ class FastSLAM2(ParticleFilter):
         x = xbar + np.einsum('...ij,...j->...i', K, nu)                     # eq. 28
         x[..., 2] = _wrap(x[..., 2])
         IKH = np.eye(3) - K @ Hx
-        P_new = IKH @ P @ _T(IKH, -1, -2) + K @ Rm @ _T(K, -1, -2)          # eq. 29 (Joseph form)
+        P_new = IKH @ P @ IKH.mT + K @ Rm @ K.mT          # eq. 29 (Joseph form)
         return x, sym(P_new), gauss_loglik(nu, Sinv, S)
 
     def _sample(self, xbar, P, rng):
@@ -80,7 +77,7 @@ class FastSLAM2(ParticleFilter):
     def _landmark_update(self, pose, mu, Sig, z, R, R_sqrt, model):
         zh = model.h(pose, mu)
         Hm = model.jac_landmark(pose, mu)
-        SHt = Sig @ _T(Hm, -1, -2)
+        SHt = Sig @ Hm.mT
         S = Hm @ SHt + R
         Sinv, _ = inv2(S)
         K = SHt @ Sinv
@@ -88,9 +85,9 @@ class FastSLAM2(ParticleFilter):
         nu[..., 1] = _wrap(nu[..., 1])
         mu_new = model.wrap_landmark(mu + np.einsum('...ij,...j->...i', K, nu))
         IKH = np.eye(2) - K @ Hm
-        Sig_new = IKH @ Sig @ _T(IKH, -1, -2) + K @ R @ _T(K, -1, -2)
+        Sig_new = IKH @ Sig @ IKH.mT + K @ R @ K.mT
         return mu_new, sym(Sig_new), gauss_loglik(nu, Sinv, S)
 
     def _landmark_init(self, pose, z, R, model):
         Gz = model.jac_g_z(pose, z, normalise=False)
-        return model.g(pose, z, normalise=False), sym(Gz @ R @ _T(Gz, -1, -2))
+        return model.g(pose, z, normalise=False), sym(Gz @ R @ Gz.mT)

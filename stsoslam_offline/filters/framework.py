@@ -153,7 +153,7 @@ class ParticleFilter(abc.ABC):
         xbar, U = self._predict(state.poses, U0, u, rng)
         M = obs.count
         if M == 0:
-            covs = U @ np.swapaxes(U, -1, -2) if self.sqrt_form else U
+            covs = U @ U.mT if self.sqrt_form else U
             new = FilterState(xbar, covs, state.log_weights, state.landmarks, state.step + 1,
                               state.stf_v, U if self.sqrt_form else None)
             return new, StepInfo(self._ess(state.log_weights), False, 0, 0, 0, 1.0, None)
@@ -488,7 +488,7 @@ class SigmaPointParticleFilter(ParticleFilter):
             return new, StepInfo(self._ess(state.log_weights), False, 0, 0, 0, 1.0, None)
         xbar, S = self._predict_composed(state, pending)
         if obs.count == 0:
-            new = FilterState(xbar, S @ np.swapaxes(S, -1, -2), state.log_weights, state.landmarks,
+            new = FilterState(xbar, S @ S.mT, state.log_weights, state.landmarks,
                               state.step + 1, state.stf_v, S)
             return new, StepInfo(self._ess(state.log_weights), False, 0, 0, 0, 1.0, None)
         return self._observe(state, xbar, S, obs, rng)
@@ -498,7 +498,7 @@ class SigmaPointParticleFilter(ParticleFilter):
         if not state.pending:
             return state
         xbar, S = self._predict_composed(state, state.pending)
-        return FilterState(xbar, S @ np.swapaxes(S, -1, -2), state.log_weights, state.landmarks,
+        return FilterState(xbar, S @ S.mT, state.log_weights, state.landmarks,
                            state.step, state.stf_v, S)
 
     def _nan_covs(self, P: int) -> F64:
@@ -577,7 +577,7 @@ class SigmaPointParticleFilter(ParticleFilter):
         nu = z - zh
         nu[..., 1] = _wrap(nu[..., 1])
         mu_new = model.wrap_landmark(mu + np.einsum('...ij,...j->...i', K, nu))
-        return mu_new, Sm_new @ np.swapaxes(Sm_new, -1, -2), gauss_loglik(nu, Sinv, Szz)
+        return mu_new, Sm_new @ Sm_new.mT, gauss_loglik(nu, Sinv, Szz)
 
     def _landmark_init(self, pose, z, R, model):
         """μ = g(x, z); Σ = DD covariance of g(x, z + v), v ~ N(0, R) (N = 2, 5 points)."""

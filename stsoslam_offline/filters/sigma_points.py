@@ -18,6 +18,9 @@ is ever summed. All functions are batched over leading axes; 2×2 algebra is clo
 """
 from __future__ import annotations
 
+from functools import lru_cache
+from math import sqrt as _sqrt
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -29,6 +32,12 @@ def _wrap(a: F64) -> F64:
     return (a + np.pi) % _TWO_PI - np.pi
 
 
+@lru_cache(maxsize=256)
+def _angle_idx(mask: tuple[bool, ...]) -> tuple[int, ...]:
+    return tuple(i for i, a in enumerate(mask) if a)
+
+
+@lru_cache(maxsize=1024)
 def dd_weights(N: int, h: float) -> tuple[float, float, float, float]:
     """(w₀ᵐ, wᵢᵐ, wᶜ¹, wᶜ²) of eq. 17 for N perturbed directions and step h."""
     h2 = h * h
@@ -46,7 +55,7 @@ def sigma_points(mean: F64, S: F64, h: float) -> F64:
         (..., 2N+1, n) points [χ₀, χ₁..χ_N, χ_N+1..χ_2N]. Angles are not wrapped here: the
         functions the points are pushed through wrap their outputs.
     """
-    hS = h * np.swapaxes(S, -1, -2)                        # (..., N, n)
+    hS = h * S.mT                        # (..., N, n)
     c = mean[..., None, :]
     return np.concatenate((c, c + hS, c - hS), axis=-2)
 
@@ -74,9 +83,9 @@ def augmented_points(means: list[F64], factors: list[F64], h: float,
     o = 0
     for m, S in zip(means, factors):
         n = m.shape[-1]
-        X = np.empty(np.broadcast(m[..., :1], S[..., :1, 0]).shape[:-1] + (2 * N + 1, n))
+        X = np.empty(np.broadcast_shapes(m.shape[:-1], S.shape[:-2]) + (2 * N + 1, n))
         X[...] = m[..., None, :]
-        hS = h * np.swapaxes(S, -1, -2)
+        hS = h * S.mT
         X[..., 1 + o:1 + o + n, :] += hS
         X[..., 1 + N + o:1 + N + o + n, :] -= hS
         out.append(X)
@@ -121,20 +130,20 @@ def dd_moments(Y: F64, h: float, order: int, angle_mask: tuple[bool, ...] | None
     """
     N = (Y.shape[-2] - 1) // 2
     d = Y[..., 1:, :] - Y[..., :1, :]                       # (..., 2N, m) deviations from 𝒴₀
-    idx = [] if angle_mask is None else [i for i, a in enumerate(angle_mask) if a]
+    idx = () if angle_mask is None else _angle_idx(angle_mask)
     for i in idx:
         d[..., i] = (d[..., i] + np.pi) % _TWO_PI - np.pi
     dp = d[..., :N, :]
     dm = d[..., N:, :]
     _, wim, wc1, wc2 = dd_weights(N, h)
-    Y1 = np.swapaxes(np.sqrt(wc1) * (dp - dm), -1, -2)      # (..., m, N)
+    Y1 = (_sqrt(wc1) * (dp - dm)).mT                        # (..., m, N)
     if order == 1:
         return Y[..., 0, :].copy(), Y1, None
     s = dp + dm
     mean = Y[..., 0, :] + wim * s.sum(axis=-2)              # eq. 15 with w₀ᵐ + 2N wᵢᵐ = 1
     for i in idx:
         mean[..., i] = (mean[..., i] + np.pi) % _TWO_PI - np.pi
-    Y2 = np.swapaxes(np.sqrt(wc2) * s, -1, -2)
+    Y2 = (_sqrt(wc2) * s).mT
     return mean, Y1, Y2
 
 
@@ -144,7 +153,7 @@ def factor_cov(*factors: F64 | None) -> F64:
     for F in factors:
         if F is None:
             continue
-        c = F @ np.swapaxes(F, -1, -2)
+        c = F @ F.mT
         out = c if out is None else out + c
     return out
 
@@ -167,9 +176,9 @@ def triag(A: F64) -> F64:
     """
     n = A.shape[-2]
     if n == 3:
-        return psd_sqrt3(A @ np.swapaxes(A, -1, -2))
+        return psd_sqrt3(A @ A.mT)
     if n == 2:
-        return chol2(A @ np.swapaxes(A, -1, -2))
+        return chol2(A @ A.mT)
     return triag_qr(A)
 
 
@@ -179,7 +188,7 @@ def triag_qr(A: F64) -> F64:
     if k < n:
         pad = np.zeros(A.shape[:-1] + (n - k,))
         A = np.concatenate((A, pad), axis=-1)
-    R = np.linalg.qr(np.swapaxes(A, -1, -2), mode='r')     # (..., n, n) upper
+    R = np.linalg.qr(A.mT, mode='r')     # (..., n, n) upper
     S = np.swapaxes(R[..., :n, :], -1, -2)
     d = np.diagonal(S, axis1=-2, axis2=-1)
     sgn = np.where(d < 0, -1.0, 1.0)
@@ -246,7 +255,7 @@ def psd_sqrt3(C: F64) -> F64:
 
 def sym(C: F64) -> F64:
     """(C + Cᵀ) / 2."""
-    return 0.5 * (C + np.swapaxes(C, -1, -2))
+    return 0.5 * (C + C.mT)
 
 
 # --------------------------------------------------------------------------- square-root updates
@@ -269,8 +278,8 @@ def sr_measurement_update(S: F64, Z1x: F64, Zo: F64) -> tuple[F64, F64, F64, F64
     Returns:
         K (..., n, 2), innovation covariance Szz (..., 2, 2), its inverse (..., 2, 2), S⁺ (..., n, n).
     """
-    Szz = Z1x @ np.swapaxes(Z1x, -1, -2) + Zo @ np.swapaxes(Zo, -1, -2)
-    Pxz = S @ np.swapaxes(Z1x, -1, -2)
+    Szz = Z1x @ Z1x.mT + Zo @ Zo.mT
+    Pxz = S @ Z1x.mT
     Sinv, _ = inv2(Szz)
     K = Pxz @ Sinv
     A = np.concatenate((S - K @ Z1x, K @ Zo), axis=-1)

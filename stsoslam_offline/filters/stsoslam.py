@@ -130,7 +130,7 @@ class STSOSLAM(SigmaPointParticleFilter):
             if cfg.stf_whiten:
                 W = _inv_lower2(chol2(Rb))                                  # R^(-1/2)
                 eps = np.einsum('...ij,...j->...i', W, eps)
-                Wt = np.swapaxes(W, -1, -2)
+                Wt = W.mT
                 Pzm_w = W @ Pzm @ Wt
                 Pzx_w = W @ Pzx @ Wt
                 tr_n = 2.0 + _trace2(Pzm_w)
