@@ -173,6 +173,7 @@ class CarmenReader(ReaderBase):
         line_no = 0
         geo_cache = self._geo_cache
         ignored = self.ignored
+        flaser_fast = 'FLASER' in kinds
         for first, lines, bad in self._blocks():
             for line_no, line in enumerate(lines, start=first + 1):
                 if line.startswith('ODOM '):
@@ -193,6 +194,13 @@ class CarmenReader(ReaderBase):
                             continue
                     try:
                         yield self._odom(tokens, spath, line_no)
+                    except FormatError as err:
+                        skips.bad(err, f'{path}:{line_no}')
+                    continue
+                if flaser_fast and line.startswith('FLASER '):
+                    # the commonest laser line of old-style logs: no head split, no generator
+                    try:
+                        yield from self._laser('FLASER', line.split(), spath, line_no, want_laser_odom)
                     except FormatError as err:
                         skips.bad(err, f'{path}:{line_no}')
                     continue
@@ -316,7 +324,8 @@ class CarmenReader(ReaderBase):
         return OdometryPose(float(v[6]), pose, SourceRef(spath, line=line_no), float(v[7]))
 
     def _laser(self, kw: str, tokens: list[str], spath: str, line_no: int,
-               want_odom: bool) -> Iterator[Record]:
+               want_odom: bool) -> tuple[Record, ...]:
+        """The records of one laser line: (odometry, scan), (scan,), or () when the scan is skipped."""
         rear = kw in _REAR
         if kw in ('FLASER', 'RLASER'):
             if len(tokens) < 2:
@@ -326,17 +335,15 @@ class CarmenReader(ReaderBase):
             if len(tokens) != expected:
                 raise FormatError(f'{spath}:{line_no}: {kw} with {n} readings needs {expected} fields, '
                                   f'got {len(tokens)}', path=spath, line=line_no)
-            tokens[n + 9] = tokens[n + 8]     # drop the host: the numeric fields become contiguous
-            v = self._floats(tokens[2:n + 8] + tokens[n + 9:n + 11], spath, line_no, kw)
+            tokens[n + 9] = tokens[n + 8]     # the host becomes a copy of the IPC stamp: all numeric
+            v = self._floats(tokens[2:], spath, line_no, kw)     # ranges, 6 pose values, ipc, ipc, logger
             ranges = v[:n]
             tail = v[n:]
-            total = v.sum()
-            checked = n > 0 and math.isfinite(total) and ranges.min() >= 0.0   # all finite, none < 0
+            checked = n > 0 and math.isfinite(_sum(v)) and _min(ranges) >= 0.0   # all finite, none < 0
             if not checked and not np.isfinite(tail).all():
                 raise FormatError(f'{spath}:{line_no}: {kw} pose or stamp is not finite', path=spath, line=line_no)
-            odom = tail[3:6].copy()
-            odom[2] = (odom[2] + math.pi) % _TWO_PI - math.pi
-            stamp, logger = float(tail[6]), float(tail[7])
+            ox, oy, oth, stamp, _ipc, logger = tail[3:9].tolist()
+            odom = np.array((ox, oy, (oth + math.pi) % _TWO_PI - math.pi))
             key = (n, rear)
             geo = self._geo_cache.get(key)
             if geo is None:     # cached: PARAM lines clear the cache
@@ -364,7 +371,7 @@ class CarmenReader(ReaderBase):
             tokens[q + 12] = tokens[q + 11]
             tokens[1] = tokens[7] = '0'
             v = self._floats(tokens[1:], spath, line_no, kw)     # v[i - 1] is field i
-            total = v.sum()
+            total = _sum(v)
             finite = math.isfinite(total)
             if not finite:
                 rest = v[9 + n:]
@@ -391,15 +398,15 @@ class CarmenReader(ReaderBase):
             odom = np.array((rx, ry, (rth + math.pi) % _TWO_PI - math.pi))
             if not rmax > 0:
                 rmax = self.range_max
-            checked = finite and n > 0 and ranges.min() >= 0.0
+            checked = finite and n > 0 and _min(ranges) >= 0.0
         src = source_at_line(spath, line_no)
         scan = make_scan(stamp, ranges, amin, inc, self.range_min, rmax, sensor, src, intens, logger,
                          'rear_laser' if rear else 'laser')
         if not checked and not check_scan_values(scan, False, self.skips):
-            return
+            return ()
         if want_odom:
-            yield make_odometry(stamp, odom, src, logger)
-        yield scan
+            return make_odometry(stamp, odom, src, logger), scan
+        return (scan,)
 
     # -- public ------------------------------------------------------------------------------
     def records(self) -> Iterator[Record]:
@@ -412,10 +419,8 @@ class CarmenReader(ReaderBase):
         self.ignored = {}
         self.bytes_read = 0
         orderer = TimeOrderer(self.reorder_window_s, self.skips)
-        n = 0
-        for rec in ordered(self._raw_records(), orderer):
-            n += 1
-            yield rec
+        yield from ordered(self._raw_records(), orderer)
+        n = orderer.counter         # records released (every record pushed is released)
         self.reordered = orderer.reordered
         if n == 0 and not self.params and not self.ignored:
             what = 'the file is empty' if self.bytes_read == 0 else 'no CARMEN record found'
@@ -430,6 +435,10 @@ class CarmenReader(ReaderBase):
         meta.extra['params'] = len(self.params)
         meta.extra['odometry_source'] = self.odometry_mode
         return meta
+
+
+# the ufunc reductions themselves: ndarray.sum() / .min() go through numpy's Python-level wrappers
+_sum, _min = np.add.reduce, np.minimum.reduce
 
 
 def _is_float(tok: str) -> bool:
