@@ -24,8 +24,9 @@ Ray casting is a vectorised DDA (the Bresenham stepping rule): every ray advance
 one cell along its major axis per sample and the minor coordinate follows the ray, so each
 beam updates each cell it crosses once and never its own endpoint cell as a miss. There is
 no Python loop per beam: beams are sorted by length and processed in padded (beams × steps)
-blocks of ~10^5 samples, and the counts are accumulated with ``np.bincount`` over the
-bounding box of a batch of scans.
+blocks of ~10^5 samples; the samples' cells are keyed tile-major and counted with
+``np.bincount`` over the tiles the batch touched only (memory follows the area a batch of
+scans touched, not its bounding box), then added to those tiles whole.
 
 Clamping is applied after every batch of scans (``_FLUSH_BEAMS`` beams, a few hundred
 scans) rather than after every single scan: a deviation from the textbook's per-update
@@ -33,9 +34,11 @@ clamp that only matters for cells hit or missed more than ``clamp/|l|`` times wi
 batch (12+ hits at the defaults, e.g. a person standing still, then walking away), and buys
 an order of magnitude in speed because the grid is touched once per batch.
 
-Memory is bounded by the map's extent, not the log's length: ``OccupancyBuilder`` keeps a
-grid that grows (with a margin, amortised) to the union of the rays seen so far plus a
-buffer of at most one batch of beams.
+Memory is bounded by the observed area, not the log's length nor the bounding box of the
+paths: ``OccupancyBuilder`` keeps ``_TILE`` × ``_TILE`` tiles (float32 log-odds + observed
+flag, 5 bytes a cell) allocated only where beams fell, plus a buffer of at most one batch of
+beams; the dense (H, W) array exists only in ``grid()``'s result, cropped to the observed
+cells.
 """
 from __future__ import annotations
 
@@ -52,7 +55,10 @@ F64 = NDArray[np.float64]
 
 _FLUSH_BEAMS = 50_000          # beams buffered before the grid is updated (~280 Intel scans)
 _BLOCK_SAMPLES = 65_536        # padded samples per vectorised block (keeps arrays in cache)
-_GROW_MARGIN_M = 10.0          # extra room added on each side when the grid must grow
+_COUNT_CHUNK = 1 << 20         # ray samples counted per np.bincount call
+_TILE_SHIFT = 7
+_TILE = 1 << _TILE_SHIFT       # grid tiles of _TILE x _TILE cells (6.4 m at 0.05 m), 80 KiB each
+_TILE_BITS = 2 * _TILE_SHIFT   # cell bits of a tile-major key
 _MAX_CELLS = 300_000_000       # ~1.5 GB of grid: beyond it a pose is surely wild, not a mine
 
 OCCUPIED, FREE, UNKNOWN = 1, 0, -1
@@ -83,11 +89,9 @@ class OccupancyBuilder:
         self.scans_seen = 0         # scans passed to add()
         self.scans_used = 0         # scans actually ray-cast
         self.beams_used = 0
-        # grid state; allocated on the first flush
-        self._lo: NDArray[np.float32] | None = None       # (H, W) log-odds
-        self._obs: NDArray[np.bool_] | None = None         # (H, W) observed
-        self._i0 = 0                                       # world cell index of column 0
-        self._j0 = 0                                       # world cell index of row 0
+        # grid state: _TILE x _TILE tiles of world cells, allocated where beams fall;
+        # (tile row, tile col) -> (flat float32 log-odds, flat bool observed), row-major
+        self._tiles: dict[tuple[int, int], tuple[NDArray[np.float32], NDArray[np.bool_]]] = {}
         self._buf: list[tuple] = []      # per scan: origin x, y, angle_min (world), increment,
         self._buf_beams = 0              #   range_min, range_max, ranges (N,)
 
@@ -125,26 +129,56 @@ class OccupancyBuilder:
 
     # ------------------------------------------------------------------ output
     def grid(self, crop: bool = True) -> OccupancyGrid:
-        """The grid so far (a copy), cropped to the observed cells (+1 cell) when ``crop``.
+        """The grid so far (a dense copy of the tiles), cropped to the observed cells (+1
+        cell) when ``crop``, else spanning the allocated tiles.
 
         Returns:
             ``OccupancyGrid`` with float64 log-odds (H, W), row 0 at the bottom, the
             ``observed`` mask, and ``origin`` the world position of cell (0, 0)'s
             lower-left corner (yaw 0). With no scan rendered: a 1×1 unknown grid at 0.
+
+        Raises:
+            StsoslamError: the grid would exceed ``_MAX_CELLS`` cells (a wild pose).
         """
         self._flush()
-        if self._lo is None or not self._obs.any():
+        t = _TILE
+        keys = [k for k, (_lo, ob) in self._tiles.items() if ob.any()]
+        if not keys:
             return OccupancyGrid(np.zeros((1, 1)), self.res, np.zeros(3), np.zeros((1, 1), bool))
-        lo, obs, i0, j0 = self._lo, self._obs, self._i0, self._j0
         if crop:
-            rows = np.flatnonzero(obs.any(axis=1))
-            cols = np.flatnonzero(obs.any(axis=0))
-            r0, r1 = max(rows[0] - 1, 0), min(rows[-1] + 2, lo.shape[0])
-            c0, c1 = max(cols[0] - 1, 0), min(cols[-1] + 2, lo.shape[1])
-            lo, obs = lo[r0:r1, c0:c1], obs[r0:r1, c0:c1]
-            i0, j0 = i0 + c0, j0 + r0
-        origin = np.array([i0 * self.res, j0 * self.res, 0.0])
-        return OccupancyGrid(lo.astype(np.float64), self.res, origin, obs.copy())
+            r0 = c0 = np.iinfo(np.int64).max
+            r1 = c1 = np.iinfo(np.int64).min
+            for tj, ti in keys:
+                ob = self._tiles[tj, ti][1].reshape(t, t)
+                rows = np.flatnonzero(ob.any(axis=1))
+                cols = np.flatnonzero(ob.any(axis=0))
+                r0, r1 = min(r0, tj * t + rows[0]), max(r1, tj * t + rows[-1])
+                c0, c1 = min(c0, ti * t + cols[0]), max(c1, ti * t + cols[-1])
+            r0, c0, r1, c1 = int(r0) - 1, int(c0) - 1, int(r1) + 2, int(c1) + 2
+        else:
+            tjs, tis = zip(*self._tiles)
+            r0, r1 = min(tjs) * t, (max(tjs) + 1) * t
+            c0, c1 = min(tis) * t, (max(tis) + 1) * t
+        self._check_size(r1 - r0, c1 - c0)
+        lo = np.zeros((r1 - r0, c1 - c0))
+        obs = np.zeros(lo.shape, bool)
+        for (tj, ti), (tlo, tob) in self._tiles.items():
+            # the part of tile (tj, ti) inside rows [r0, r1) x cols [c0, c1), world cells
+            a0, a1 = max(tj * t, r0), min((tj + 1) * t, r1)
+            b0, b1 = max(ti * t, c0), min((ti + 1) * t, c1)
+            if a0 >= a1 or b0 >= b1:
+                continue
+            src = (slice(a0 - tj * t, a1 - tj * t), slice(b0 - ti * t, b1 - ti * t))
+            dst = (slice(a0 - r0, a1 - r0), slice(b0 - c0, b1 - c0))
+            lo[dst] = tlo.reshape(t, t)[src]
+            obs[dst] = tob.reshape(t, t)[src]
+        origin = np.array([c0 * self.res, r0 * self.res, 0.0])
+        return OccupancyGrid(lo, self.res, origin, obs)
+
+    @property
+    def tiles(self) -> int:
+        """Tiles allocated so far (each ``_TILE``² cells, 5 bytes a cell)."""
+        return len(self._tiles)
 
     # ------------------------------------------------------------------ internals
     def _check_size(self, h: int, w: int) -> None:
@@ -153,33 +187,6 @@ class OccupancyBuilder:
                 f'occupancy: the map would span {w * self.res:.0f} m x {h * self.res:.0f} m at '
                 f'{self.res} m per cell (more than {_MAX_CELLS:,} cells); a robot pose is '
                 'probably far off the rest (check the trajectory), or raise map.resolution_m')
-
-    def _ensure(self, i_lo: int, j_lo: int, i_hi: int, j_hi: int) -> None:
-        """Grow the grid so world cells [i_lo, i_hi) × [j_lo, j_hi) are inside it."""
-        if self._lo is None:
-            m = int(np.ceil(_GROW_MARGIN_M / self.res))
-            self._i0, self._j0 = i_lo - m, j_lo - m
-            shape = (j_hi - j_lo + 2 * m, i_hi - i_lo + 2 * m)
-            self._check_size(*shape)
-            self._lo = np.zeros(shape, np.float32)
-            self._obs = np.zeros(shape, bool)
-            return
-        H, W = self._lo.shape
-        if i_lo >= self._i0 and j_lo >= self._j0 and i_hi <= self._i0 + W and j_hi <= self._j0 + H:
-            return
-        m = int(np.ceil(_GROW_MARGIN_M / self.res))
-        # grow by at least a margin and by half the current size on a side that overflows
-        ni0 = min(self._i0, i_lo - m - (W // 2 if i_lo < self._i0 else 0))
-        nj0 = min(self._j0, j_lo - m - (H // 2 if j_lo < self._j0 else 0))
-        ni1 = max(self._i0 + W, i_hi + m + (W // 2 if i_hi > self._i0 + W else 0))
-        nj1 = max(self._j0 + H, j_hi + m + (H // 2 if j_hi > self._j0 + H else 0))
-        self._check_size(nj1 - nj0, ni1 - ni0)
-        lo = np.zeros((nj1 - nj0, ni1 - ni0), np.float32)
-        obs = np.zeros(lo.shape, bool)
-        dr, dc = self._j0 - nj0, self._i0 - ni0
-        lo[dr:dr + H, dc:dc + W] = self._lo
-        obs[dr:dr + H, dc:dc + W] = self._obs
-        self._lo, self._obs, self._i0, self._j0 = lo, obs, ni0, nj0
 
     def _beams(self) -> tuple[F64, F64, F64, F64, F64, NDArray[np.bool_]]:
         """The buffered scans as beams: origin x, y [m], cos, sin, free length [m], hit."""
@@ -208,7 +215,7 @@ class OccupancyBuilder:
         return ox, oy, np.cos(ang), np.sin(ang), free_m, hit
 
     def _flush(self) -> None:
-        """Ray-cast the buffered beams into the grid (vectorised DDA, see the module doc)."""
+        """Ray-cast the buffered beams into the tiles (vectorised DDA, see the module doc)."""
         if not self._buf:
             return
         ox, oy, c, s, free_m, hit = self._beams()
@@ -217,17 +224,19 @@ class OccupancyBuilder:
             return
         res = self.res
         ex, ey = ox + free_m * c, oy + free_m * s                     # far end of every ray
-        # world cell bounds of this batch (+1 cell against rounding at the edges)
+        # world cell bounds of this batch (+1 cell against rounding at the edges), the low
+        # corner aligned to the tiles so that batch tiles are world tiles
+        t = _TILE
         i_lo = int(np.floor(min(ox.min(), ex.min()) / res)) - 1
         j_lo = int(np.floor(min(oy.min(), ey.min()) / res)) - 1
         i_hi = int(np.floor(max(ox.max(), ex.max()) / res)) + 2
         j_hi = int(np.floor(max(oy.max(), ey.max()) / res)) + 2
-        self._ensure(i_lo, j_lo, i_hi, j_hi)
-        bw, bh = i_hi - i_lo, j_hi - j_lo
-        size = bw * bh
-        if size >= 2**31:
-            raise StsoslamError(f'occupancy: one batch of scans spans {bw}x{bh} cells at '
-                                f'{res} m; raise map.resolution_m or lower map.max_range_m')
+        # the DDA runs in batch-local coordinates from (i_lo, j_lo) (float32 samples: the
+        # same frame as ever, so the same cells); keys are taken from the tile corner below
+        ia, ja = (i_lo // t) * t, (j_lo // t) * t
+        di, dj = np.int32(i_lo - ia), np.int32(j_lo - ja)
+        ntx, nty = -(-(i_hi - ia) // t), -(-(j_hi - ja) // t)          # tiles across, up
+        self._check_size(nty * t, ntx * t)  # also keeps the tile-major keys below 2**31
         # batch-local cell coordinates, all >= 0
         gx, gy = ox / res - i_lo, oy / res - j_lo
         hx, hy = np.floor(ex / res) - i_lo, np.floor(ey / res) - j_lo   # far-end cell
@@ -247,10 +256,13 @@ class OccupancyBuilder:
         sx0 = (gx + off * dx).astype(np.float32)
         sy0 = (gy + off * dy).astype(np.float32)
         dx32, dy32 = dx.astype(np.float32), dy.astype(np.float32)
-        hit_lin = (hy * bw + hx).astype(np.int64)[hit]
+        hit_key = _tile_key(hy[hit].astype(np.int32) + dj, hx[hit].astype(np.int32) + di, ntx)
+        del gx, gy, hx, hy, ex, ey, xmajor, cm, dx, dy, g_major, m0, m_end, sgn, off
 
         order = np.argsort(-n_samp, kind='stable')                     # longest rays first
         n_sorted = n_samp[order]
+        n_tiles = ntx * nty
+        touched = np.bincount(hit_key >> _TILE_BITS, minlength=n_tiles) > 0
         miss_parts: list[NDArray[np.int32]] = []
         a, nb = 0, order.shape[0]
         while a < nb and n_sorted[a] > 0:
@@ -262,22 +274,66 @@ class OccupancyBuilder:
             px += sx0[idx, None]                                        # (n, w) cells
             py = dy32[idx, None] * k
             py += sy0[idx, None]
-            lin = py.astype(np.int32)                                   # size < 2**31 checked
-            lin *= np.int32(bw)
-            lin += px.astype(np.int32)
             keep = k < n_sorted[a:b, None]
-            miss_parts.append(lin[keep])
+            row = py[keep].astype(np.int32)
+            row += dj
+            col = px[keep].astype(np.int32)
+            col += di
+            key = _tile_key(row, col, ntx)
+            touched |= np.bincount(key >> _TILE_BITS, minlength=n_tiles) > 0
+            miss_parts.append(key)
             a = b
-        miss = np.bincount(np.concatenate(miss_parts), minlength=size) if miss_parts else \
-            np.zeros(size, np.int64)
-        hits = np.bincount(hit_lin, minlength=size)
-        # a cell both crossed and hit within one batch gets both updates (sum of log-odds)
-        delta = (hits * self.cfg.log_odds_hit + miss * self.cfg.log_odds_miss).astype(np.float32)
-        r0, c0 = j_lo - self._j0, i_lo - self._i0
-        view = self._lo[r0:r0 + bh, c0:c0 + bw]
-        view += delta.reshape(bh, bw)
-        np.clip(view, -self.cfg.log_odds_clamp, self.cfg.log_odds_clamp, out=view)
-        self._obs[r0:r0 + bh, c0:c0 + bw] |= ((hits + miss) > 0).reshape(bh, bw)
+        # Count per cell over the touched tiles only (keys compacted to the touched tiles:
+        # memory follows the area the batch touched, not its bounding box), in chunks of
+        # samples (bincount copies its input to int64), then update those tiles whole.
+        tile_ids = np.flatnonzero(touched)
+        rank = (np.cumsum(touched) - 1).astype(np.int32)               # batch tile -> slot
+        area = t * t
+        length = tile_ids.shape[0] * area
+
+        def compact(key: NDArray[np.int32]) -> NDArray[np.int32]:
+            out = rank[key >> _TILE_BITS]
+            out <<= _TILE_BITS
+            out |= key & np.int32(area - 1)
+            return out
+
+        n_miss = np.zeros(length, np.int64)
+        while miss_parts:
+            chunk, n = [], 0
+            while miss_parts and n < _COUNT_CHUNK:
+                chunk.append(compact(miss_parts.pop()))
+                n += chunk[-1].shape[0]
+            n_miss += np.bincount(np.concatenate(chunk), minlength=length)
+            del chunk
+        n_hit = np.bincount(compact(hit_key), minlength=length)
+        l_hit, l_miss = self.cfg.log_odds_hit, self.cfg.log_odds_miss
+        clamp = self.cfg.log_odds_clamp
+        tj0, ti0 = ja // t, ia // t
+        for slot, tid in enumerate(tile_ids.tolist()):
+            tkey = (tj0 + tid // ntx, ti0 + tid % ntx)
+            tile = self._tiles.get(tkey)
+            if tile is None:
+                tile = (np.zeros(area, np.float32), np.zeros(area, bool))
+                self._tiles[tkey] = tile
+            tlo, tob = tile
+            hm = n_miss[slot * area:(slot + 1) * area]
+            hh = n_hit[slot * area:(slot + 1) * area]
+            # a cell both crossed and hit within one batch gets both updates (sum of log-odds)
+            tlo += (hh * l_hit + hm * l_miss).astype(np.float32)
+            np.clip(tlo, -clamp, clamp, out=tlo)
+            tob |= (hh + hm) > 0
+
+
+def _tile_key(row: NDArray[np.int32], col: NDArray[np.int32], ntx: int) -> NDArray[np.int32]:
+    """Tile-major cell keys: (tile index row-major over ``ntx`` tiles across) × _TILE² +
+    (row, col) inside the tile; ``row``, ``col`` are batch-local (>= 0, tile-aligned)."""
+    key = row >> _TILE_SHIFT
+    key *= np.int32(ntx)
+    key += col >> _TILE_SHIFT
+    key <<= _TILE_BITS
+    key |= (row & (_TILE - 1)) << _TILE_SHIFT
+    key |= col & (_TILE - 1)
+    return key
 
 
 def render_occupancy(scans: Iterable[Scan], robot_poses: ArrayLike, cfg: MapConfig,

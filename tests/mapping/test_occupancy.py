@@ -142,15 +142,21 @@ def test_log_odds_clamped_and_streaming_matches_batches(monkeypatch):
     g = render_occupancy(scans, poses, cfg)
     assert g.log_odds.max() == pytest.approx(3.0)
     assert g.log_odds.min() == pytest.approx(-3.0)
-    # tiny flush batches (grid grows many times) give the same map when nothing saturates
+    # tiny flush batches and tiles (many tiles per batch) give the same map when nothing
+    # saturates
     cfg2 = MapConfig(resolution_m=0.1, log_odds_clamp=100.0)
     poses2 = np.array([[0.0, 0.0, 0.0], [3.0, 3.0, 1.0], [-4.0, 2.0, 2.0], [2.0, -4.0, -1.0]])
     scans2 = [room_scan(p, n=360) for p in poses2]
     ref = render_occupancy(scans2, poses2, cfg2)
     import stsoslam_offline.mapping.occupancy as occ
     monkeypatch.setattr(occ, '_FLUSH_BEAMS', 100)
-    monkeypatch.setattr(occ, '_GROW_MARGIN_M', 0.2)
-    small = render_occupancy(scans2, poses2, cfg2)
+    monkeypatch.setattr(occ, '_TILE_SHIFT', 3)
+    monkeypatch.setattr(occ, '_TILE', 8)
+    monkeypatch.setattr(occ, '_TILE_BITS', 6)
+    b = occ.OccupancyBuilder(cfg2)
+    b.add_many(scans2, poses2)
+    small = b.grid()
+    assert b.tiles > 50
     np.testing.assert_array_equal(small.origin, ref.origin)
     np.testing.assert_allclose(small.log_odds, ref.log_odds, atol=1e-5)
     np.testing.assert_array_equal(small.observed, ref.observed)
