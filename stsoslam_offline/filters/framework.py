@@ -35,6 +35,7 @@ landmark's constant factor is the same in every particle, so it is left out of t
 from __future__ import annotations
 
 import abc
+import functools
 import math
 
 import numpy as np
@@ -71,6 +72,19 @@ def _pose_trig(poses: F64) -> F64:
     out[:, 2] = np.cos(poses[:, 2])
     out[:, 3] = np.sin(poses[:, 2])
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _prefix_order(N: int, r: int) -> NDArray[np.intp]:
+    """Gather index from the prefix order [centre, +pose, −pose, +v₁, −v₁, …] of
+    ``SigmaPointParticleFilter._propagate_prefix`` to the order of ``sigma_points``
+    [centre, +dirs 1…N, −dirs 1…N] (pose directions 0–2, then r per control step)."""
+    k = (N - 3) // r
+    plus = [1, 2, 3] + [7 + 2 * r * i + e for i in range(k) for e in range(r)]
+    minus = [4, 5, 6] + [7 + 2 * r * i + r + e for i in range(k) for e in range(r)]
+    idx = np.array([0] + plus + minus, np.intp)
+    idx.setflags(write=False)
+    return idx
 
 
 class ParticleFilter(abc.ABC):
@@ -529,13 +543,50 @@ class SigmaPointParticleFilter(ParticleFilter):
         h = self.h
         Qs = [self.motion.Q_sqrt(c.u, c.dt) for c in controls]              # (r, r) each
         r = Qs[0].shape[0]
-        N = 3 + r * len(controls)
-        X, = augmented_points([poses], [S], h, total_dims=N)
-        V = noise_points(Qs, h, N, offset=3)                                # (k, 2N+1, r)
-        for Vi, c in zip(V, controls):
-            X = self.motion.f(X, c.u, Vi, c.dt)                             # (P, 2N+1, 3)
+        k = len(controls)
+        N = 3 + r * k
+        if k == 1:
+            X, = augmented_points([poses], [S], h, total_dims=N)
+            V = noise_points(Qs, h, N, offset=3)                            # (1, 2N+1, r)
+            X = self.motion.f(X, controls[0].u, V[0], controls[0].dt)       # (P, 2N+1, 3)
+        else:
+            X = self._propagate_prefix(poses, S, controls, Qs, h, r, N)
         mean, Y1, Y2 = dd_moments(X, h, self.order, self._POSE_ANGLES)
         return mean, triag(Y1 if Y2 is None else np.concatenate((Y1, Y2), axis=-1))
+
+    def _propagate_prefix(self, poses: F64, S: F64, controls: tuple, Qs: list, h: float, r: int,
+                          N: int) -> F64:
+        """The augmented set of ``_predict_many`` pushed through the k motion steps, (P, 2N+1, 3).
+
+        The same values, bit for bit, as pushing all 2N+1 points through every step (that is
+        the definition; tested), with less work: a point whose noise direction belongs to a later
+        step i sits at the centre point until step i (same state, zero noise, so the same f
+        output), so step j evaluates f only on the centre, the 6 pose points and the 2r·(j+1)
+        noise points of steps ≤ j. Internally the points are ordered [centre, ±pose, ±v₁, ±v₂, …]
+        so that the points in play are a prefix; one gather restores the order of
+        ``sigma_points`` at the end.
+        """
+        P = poses.shape[0]
+        k = len(controls)
+        n2 = 2 * N + 1
+        X = np.empty((P, n2, 3))
+        X[...] = poses[:, None, :]
+        hS = h * S.mT
+        X[:, 1:4] += hS
+        X[:, 4:7] -= hS
+        V = np.zeros((k, n2, r))
+        for i, F in enumerate(Qs):
+            a = 7 + 2 * r * i
+            V[i, a:a + r] = h * F.T
+            V[i, a + r:a + 2 * r] = -h * F.T
+        f = self.motion.f
+        for i, c in enumerate(controls):
+            a = 7 + 2 * r * i
+            A = a + 2 * r
+            if i:
+                X[:, a:A] = X[:, :1]                       # these points start from the centre
+            X[:, :A] = f(X[:, :A], c.u, V[i, :A], c.dt)
+        return X[:, _prefix_order(N, r)]
 
     def _joint_moments(self, xbar: F64, S: F64, mu: F64, Sig: F64, model
                        ) -> tuple[F64, F64, F64 | None]:

@@ -247,8 +247,13 @@ def test_fused_composed_prediction_equals_the_plain_augmented_set():
         X, = augmented_points([x], [S], f.h, total_dims=N)
         for Vi, c in zip(noise_points(Qs, f.h, N, offset=3), ctrl):
             X = mm.f(X, c.u, Vi, c.dt)
+        # the prefix propagation (points still at the centre are not pushed) is the plain
+        # augmented set bit for bit
+        X_prefix = f._propagate_prefix(x, S, ctrl, Qs, f.h, Qs[0].shape[0], N)
+        np.testing.assert_array_equal(X_prefix, X)
         m_ref, Y1, Y2 = dd_moments(X, f.h, 2, (False, False, True))
         S_ref = triag(np.concatenate((Y1, Y2), axis=-1))
+        np.testing.assert_array_equal(mean, m_ref)
         np.testing.assert_allclose(mean, m_ref, atol=1e-12)
         np.testing.assert_allclose(Sn @ np.swapaxes(Sn, -1, -2), S_ref @ np.swapaxes(S_ref, -1, -2),
                                    atol=1e-12)
