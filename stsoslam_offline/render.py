@@ -3,11 +3,14 @@
 Reads the run folder (``run.json`` for the input log and its checksum, ``config.yaml``,
 ``trajectory.tum``, ``trajectory_filtered.tum``, ``odometry.tum``, ``landmarks.geojson``,
 ``diagnostics.npz``), streams the log once more for the occupancy grid and point cloud,
-and rewrites the map products and the report in place (each file atomically).
+and rewrites the map products, ``run.json``'s ``map_products`` (plus a ``rendered`` entry:
+resolution, durations, time) and the report in place (each file atomically).
 """
 from __future__ import annotations
 
+import datetime
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -95,10 +98,22 @@ def render_run(out: Path, resolution_m: float | None = None, read_options: dict 
     cfg = load_config(out / 'config.yaml') if (out / 'config.yaml').exists() else load_config()
     if resolution_m is not None:
         cfg = replace(cfg, map={'resolution_m': resolution_m})
-    grid, points = mapjob.render_grid(log, cfg, result.best_trajectory.poses)
-    paths = write_map_products(out, result, grid, cfg.map, scan_points=points)
+    stats: dict = {}
+    t0 = time.perf_counter()
+    grid, points = mapjob.render_grid(log, cfg, result.best_trajectory.poses, stats_out=stats)
+    t1 = time.perf_counter()
+    paths = write_map_products(out, result, grid, cfg.map, scan_points=points, stats_out=stats)
+    del grid, points
+    # run.json and the report describe the products now in the folder, not the first ones
+    summary['map_products'] = stats
+    summary['rendered'] = {'resolution_m': float(cfg.map.resolution_m),
+                           'render_s': t1 - t0, 'export_s': time.perf_counter() - t1,
+                           'at_utc': datetime.datetime.now(datetime.timezone.utc)
+                           .isoformat(timespec='seconds')}
+    mapjob.atomic_write_text(out / 'run.json',
+                             json.dumps(summary, indent=2, default=mapjob._json_default))
     mapjob.write_run_report(out, summary, result)
-    return paths + [out / 'report.html', out / 'report.md']
+    return paths + [out / 'run.json', out / 'report.html', out / 'report.md']
 
 
 __all__ = ['render_run', 'load_run', 'read_landmarks_geojson', 'Trajectory']
