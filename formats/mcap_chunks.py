@@ -109,23 +109,39 @@ def _chunk_messages(f, path: str, ci, want: dict) -> list[tuple]:
     return out
 
 
-def iter_messages(f, path: str, summary, channel_ids, on_error=None) -> Iterator[tuple]:
+def iter_messages(f, path: str, summary, channel_ids, on_error=None, located: bool = False) -> Iterator[tuple]:
     """(key, log time ns, payload) of the given channels in log-time order (module docstring).
 
     ``channel_ids``: a mapping channel id -> the key to yield (e.g. a connection id), or an
     iterable of channel ids (yielded as they are). ``on_error(err)``: called with the FormatError
-    of an unreadable chunk, which is then skipped (lenient reading); without it the error is raised."""
+    of an unreadable chunk, which is then skipped (lenient reading); without it the error is raised.
+    ``located``: yield (key, time, payload, chunk byte offset, record offset in the chunk's
+    records) instead, for per-message error locations (``chunk_location``)."""
     want = dict(channel_ids) if isinstance(channel_ids, dict) else {c: c for c in channel_ids}
     todo = sorted((ci for ci in summary.chunk_indexes
                    if not ci.message_index_offsets or any(c in want for c in ci.message_index_offsets)),
                   key=lambda c: (c.message_start_time, c.chunk_start_offset))
     return merge_chunks(todo, lambda ci: _chunk_messages(f, path, ci, want),
-                        lambda ci: ci.message_start_time, on_error)
+                        lambda ci: ci.message_start_time, on_error, located)
 
 
-def merge_chunks(todo: list, load, start_of, on_error=None) -> Iterator[tuple]:
+def chunk_location(item: tuple) -> str:
+    """Where a located message (``iter_messages(..., located=True)`` item) sits in an MCAP file."""
+    return f'chunk at byte {item[3]}, record at byte {item[4]} of its records'
+
+
+def merge_chunks(todo: list, load, start_of, on_error=None, located: bool = False) -> Iterator[tuple]:
+    """``_merge_chunks`` yielding (key, time, data) or, ``located``, (key, time, data, chunk pos,
+    offset)."""
+    it = _merge_chunks(todo, load, start_of, on_error)
+    if located:
+        return it
+    return ((key, t, data) for key, t, data, _c, _o in it)
+
+
+def _merge_chunks(todo: list, load, start_of, on_error=None) -> Iterator[tuple]:
     """Log-time merge of chunks sorted by start time: ``load(chunk)`` gives its messages sorted as
-    (time, chunk pos, offset, key, data); yields (key, time, data). A message leaves only when no
+    (time, chunk pos, offset, key, data); yields (key, time, data, chunk pos, offset). A message leaves only when no
     unloaded chunk can start before it; a chunk that ends before the next one starts goes
     straight through (no heap), the common case of a file written in time order. A chunk whose
     ``load`` raises FormatError is skipped after ``on_error(err)`` when that is given."""
@@ -146,8 +162,8 @@ def merge_chunks(todo: list, load, start_of, on_error=None) -> Iterator[tuple]:
             msgs = load(todo[i])
             i += 1
             if msgs and (i == n or start_of(todo[i]) > msgs[-1][0]):
-                for t, _c, _o, key, data in msgs:
-                    yield key, t, data
+                for t, c, o, key, data in msgs:
+                    yield key, t, data, c, o
                 continue
             for m in msgs:
                 push(heap, m)
@@ -158,5 +174,5 @@ def merge_chunks(todo: list, load, start_of, on_error=None) -> Iterator[tuple]:
             i += 1
         limit = start_of(todo[i]) if i < n else None
         while heap and (limit is None or heap[0][0] < limit):
-            t, _c, _o, key, data = pop(heap)
-            yield key, t, data
+            t, c, o, key, data = pop(heap)
+            yield key, t, data, c, o

@@ -138,7 +138,7 @@ class McapReader(RosReaderBase):
             for cid, enc, schema in by_topic.get(topic, []):
                 dec = self._decoder('tf', enc, schema)
                 if mcap_chunks.usable(self.summary):
-                    payloads = (d for _c, _t, d in self._iter_chunks([cid]))
+                    payloads = (item[2] for item in self._iter_chunks([cid]))
                 else:
                     payloads = (m.data for _s, c, m in self._iter([topic]) if c.id == cid)
                 for i, data in enumerate(payloads):
@@ -159,10 +159,9 @@ class McapReader(RosReaderBase):
         if mcap_chunks.usable(self.summary):
             # our chunk walk (formats.mcap_chunks): no per-message objects, same log-time order
             it = mcap_chunks.iter_messages(self._f, path, self.summary, list(decoders),
-                                           self._chunk_error if self.lenient else None)
-
+                                           self._chunk_error if self.lenient else None, located=True)
             for batch in raw_batches(it, self._where_raw, self._report_unreadable('data')):
-                yield convert_batch(conv, batch, decoders, index, self.skips, path)
+                yield convert_batch(conv, batch, decoders, index, self.skips, path, mcap_chunks.chunk_location)
             return
         for _schema, chan, m in self._iter(want):
             buf.append((chan.id, m.log_time, m.data))
@@ -178,9 +177,11 @@ class McapReader(RosReaderBase):
         return items_until_error(it, self._where_raw, self._report_unreadable('data'))
 
     def _where_raw(self, last) -> str:
-        """The last (channel id, log time ns, data) read, for error messages."""
-        return ('the first message' if last is None else
-                f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s")
+        """The last (channel id, log time ns, data, ...) read, for error messages."""
+        if last is None:
+            return 'the first message'
+        loc = f' ({mcap_chunks.chunk_location(last)})' if len(last) > 3 else ''
+        return f"topic '{self.channels[last[0]][0]}' message at t={last[1] * 1e-9:.3f} s{loc}"
 
     def _chunk_error(self, err: FormatError) -> None:
         """Lenient reading: an unreadable chunk is skipped, located (the rest of the file is read)."""

@@ -158,11 +158,14 @@ def _stack(raws: list[bytes]) -> np.ndarray | None:
     return np.frombuffer(b''.join(raws), np.uint8).reshape(len(raws), L)
 
 
-def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, path: str) -> list:
-    """Records of the raw messages ``buf`` [(channel id, log time ns, raw)], in order.
+def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, path: str,
+                  locate: Callable[[tuple], str] | None = None) -> list:
+    """Records of the raw messages ``buf`` [(channel id, log time ns, raw, ...)], in order.
 
     ``decoders[cid] = (kind, per-message decoder, topic, encoding)``; ``index[cid]`` is the running
-    message index per channel (updated).
+    message index per channel (updated). ``locate(item)``: where a message sits in the container
+    (e.g. 'chunk at byte N, record at byte M of its data'), added to the error of a bad message --
+    items then carry the fields it reads after the first three.
     """
     from .errors import FormatError
     ids = [item[0] for item in buf]
@@ -193,29 +196,34 @@ def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, pa
         return out
     slow_idx = dict(slow)
     res = []
-    for j, item in enumerate(buf):
-        if j in slow_idx:
-            cid, t, raw = item
-            kind, dec, topic, _enc = decoders[cid]
-            i = slow_idx[j]
-            try:
-                fields = dec(raw)
-            except Exception as err:    # generic deserialiser failed too
-                e = FormatError(f"{path}: topic '{topic}' message #{i} (t={t * 1e-9:.3f} s): "
-                                f'cannot decode {kind}: {type(err).__name__}: {err}', path=path)
-                skips.bad(e, f"{path}: topic '{topic}' message #{i}")
-                continue
-            if kind == 'odom':
-                rec = conv.odometry(fields, topic, i)
-            elif kind == 'scan':
-                rec = conv.scan(fields, topic, i)
+    try:
+        for j, item in enumerate(buf):
+            if j in slow_idx:
+                cid, t, raw = item[:3]
+                kind, dec, topic, _enc = decoders[cid]
+                i = slow_idx[j]
+                conv.where = locate(item) if locate is not None and len(item) > 3 else None
+                try:
+                    fields = dec(raw)
+                except Exception as err:    # generic deserialiser failed too
+                    loc = f'; {conv.where}' if conv.where else ''
+                    e = FormatError(f"{path}: topic '{topic}' message #{i} (t={t * 1e-9:.3f} s{loc}): "
+                                    f'cannot decode {kind}: {type(err).__name__}: {err}', path=path)
+                    skips.bad(e, f"{path}: topic '{topic}' message #{i}")
+                    continue
+                if kind == 'odom':
+                    rec = conv.odometry(fields, topic, i)
+                elif kind == 'scan':
+                    rec = conv.scan(fields, topic, i)
+                else:
+                    res.extend(conv.tf_odometry(fields, topic, i))
+                    continue
             else:
-                res.extend(conv.tf_odometry(fields, topic, i))
-                continue
-        else:
-            rec = out[j]
-        if rec is not None:
-            res.append(rec)
+                rec = out[j]
+            if rec is not None:
+                res.append(rec)
+    finally:
+        conv.where = None
     return res
 
 

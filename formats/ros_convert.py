@@ -48,6 +48,7 @@ class RosConverter:
         self._frame_cache: dict[str, tuple[np.ndarray, str]] = {}
         self.missing_tf: set[str] = set()
         self.scan_frames: set[str] = set()
+        self.where: str | None = None       # container location of the message being converted
 
     # -- TF ---------------------------------------------------------------------------------
     def add_static(self, transforms: list[PoseFields]) -> None:
@@ -124,7 +125,8 @@ class RosConverter:
                          float(f.range_min), float(f.range_max), sensor, src,
                          intens, None, frame_name)
         # ROS allows NaN / inf (REP 117); only negative ranges are corrupt
-        if not ranges.min() >= 0.0 and not check_scan_values(scan, True, _Prefixed(self.skips, f.stamp)):
+        if not ranges.min() >= 0.0 and not check_scan_values(scan, True, _Prefixed(self.skips, f.stamp,
+                                                                                   self.where)):
             return None
         return scan
 
@@ -147,19 +149,21 @@ class RosConverter:
                     yield o
 
     def _bad(self, src: SourceRef, stamp: float, msg: str) -> None:
-        where = f'{src} (t={stamp:.3f} s)'
-        self.skips.bad(FormatError(f'{where}: {msg}', path=self.path, offset=src.offset), where)
+        loc = f'; {self.where}' if self.where else ''
+        self.skips.bad(FormatError(f'{src} (t={stamp:.3f} s{loc}): {msg}', path=self.path, offset=src.offset),
+                       f'{src} (t={stamp:.3f} s)')
 
 
 class _Prefixed:
-    """SkipLog adaptor adding the message time to check_scan_values' messages."""
+    """SkipLog adaptor adding the message time (and container location) to check_scan_values'
+    messages."""
 
-    def __init__(self, skips: SkipLog, stamp: float) -> None:
-        self.skips, self.stamp = skips, stamp
+    def __init__(self, skips: SkipLog, stamp: float, where: str | None = None) -> None:
+        self.skips, self.stamp, self.where = skips, stamp, where
 
     def bad(self, err: FormatError, where: str) -> None:
-        head, _, tail = str(err).partition(': ')
-        msg = f'{where} (t={self.stamp:.3f} s): LaserScan {str(err)[len(where) + 2:]}'
+        loc = f'; {self.where}' if self.where else ''
+        msg = f'{where} (t={self.stamp:.3f} s{loc}): LaserScan {str(err)[len(where) + 2:]}'
         self.skips.bad(FormatError(msg, path=err.path), where)
 
 

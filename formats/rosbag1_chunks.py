@@ -352,15 +352,23 @@ class Ros1BagFile:
         for cid, t, raw in self.messages_ids(conns):
             yield by_id[cid], t, raw
 
-    def messages_ids(self, connections=(), on_error=None):
+    def messages_ids(self, connections=(), on_error=None, located: bool = False):
         """``messages`` with the connection id in place of the connection; ``on_error(err)`` is
-        called with the FormatError of an unreadable chunk, which is then skipped (lenient reading)."""
+        called with the FormatError of an unreadable chunk, which is then skipped (lenient reading).
+        ``located``: items are (id, time, raw, chunk byte offset, record offset in the chunk's
+        data), for per-message error locations (``chunk_location``)."""
         conns = list(connections) or self.connections
         want = {c.id: c.id for c in conns}
         todo = sorted((ci for ci in self.chunks if any(cid in want for cid in ci.counts)),
                       key=lambda c: (c.start_time, c.pos))
         return merge_chunks(todo, lambda ci: self._chunk_messages(ci, want), lambda ci: ci.start_time,
-                            on_error)
+                            on_error, located)
+
+    @staticmethod
+    def chunk_location(item: tuple) -> str:
+        """Where a located message (``messages_ids(..., located=True)`` item) sits in the bag."""
+        return f'chunk at byte {item[3]}, record at byte {item[4]} of its data'
+
 
     # -- deserialisation --------------------------------------------------------------------
     def deserialize(self, raw, msgtype: str):

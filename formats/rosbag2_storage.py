@@ -183,30 +183,42 @@ class Ros2Bag:
             self._any = None
 
     # -- messages ------------------------------------------------------------------------------
-    def messages_ids(self, conns, on_error: Callable[[FormatError], None] | None = None) -> Iterator[tuple]:
+    def messages_ids(self, conns, on_error: Callable[[FormatError], None] | None = None,
+                     located: bool = False) -> Iterator[tuple]:
         """(connection id, log time ns, bytes) of ``conns`` in log-time order over all files.
 
         ``on_error``: lenient reading of mcap storage (an unreadable chunk is skipped, see
-        ``mcap_chunks.iter_messages``); a damaged sqlite3 database raises from the iterator."""
+        ``mcap_chunks.iter_messages``); a damaged sqlite3 database raises from the iterator.
+        ``located``: two more fields per item for ``location(item)`` (sqlite3: the row id and the
+        file's number; mcap: the chunk's byte offset and the record's offset in it)."""
         want = {c.topic: c.id for c in conns}
-        its = [self._file_messages(k, want, on_error) for k in range(len(self.files))]
+        its = [self._file_messages(k, want, on_error, located) for k in range(len(self.files))]
         if len(its) == 1:
             return its[0]
         return heapq.merge(*its, key=itemgetter(1))
 
-    def _file_messages(self, k: int, want: dict[str, int], on_error) -> Iterator[tuple]:
+    def _file_messages(self, k: int, want: dict[str, int], on_error, located: bool) -> Iterator[tuple]:
         ids = {self._topic_ids[k][t]: cid for t, cid in want.items() if t in self._topic_ids[k]}
         if not ids:
             return iter(())
         if self.storage == 'mcap':
             f = open(self.files[k], 'rb')
-            return _closing(f, mcap_chunks.iter_messages(f, str(self.files[k]), self._summaries[k], ids, on_error))
-        return self._sqlite_rows(k, ids)
+            return _closing(f, mcap_chunks.iter_messages(f, str(self.files[k]), self._summaries[k], ids, on_error,
+                                                         located))
+        return self._sqlite_rows(k, ids, located)
 
-    def _sqlite_rows(self, k: int, ids: dict[int, int]) -> Iterator[tuple]:
+    def location(self, item: tuple) -> str:
+        """Where a located message (``messages_ids(..., located=True)`` item) sits in the bag."""
+        if self.storage == 'mcap':
+            return mcap_chunks.chunk_location(item)
+        where = f'row id {item[3]} of the messages table'
+        return where + (f' of {self.files[item[4]].name}' if len(self.files) > 1 else '')
+
+    def _sqlite_rows(self, k: int, ids: dict[int, int], located: bool) -> Iterator[tuple]:
         import apsw
         case = ' '.join(f'WHEN {int(t)} THEN {int(c)}' for t, c in ids.items())
-        q = (f'SELECT CASE topic_id {case} END, timestamp, data FROM messages '
+        extra = f', id, {int(k)}' if located else ''
+        q = (f'SELECT CASE topic_id {case} END, timestamp, data{extra} FROM messages '
              f'WHERE topic_id IN ({",".join(str(int(t)) for t in ids)}) ORDER BY timestamp')
         name = self.files[k]
         try:
@@ -214,25 +226,6 @@ class Ros2Bag:
         except apsw.Error as err:
             raise FormatError(f'{name}: the messages table is unreadable: {type(err).__name__}: {err}',
                               path=str(name)) from err
-
-    def locate_row(self, cid: int, t: int) -> str:
-        """'row N of the messages table of FILE' for a sqlite3 message (connection id, log time),
-        for error messages; '' when unknown."""
-        if self.storage != 'sqlite3':
-            return ''
-        topic = next((c.topic for c in self.connections if c.id == cid), None)
-        for k, ids in enumerate(self._topic_ids):
-            tid = ids.get(topic)
-            if tid is None:
-                continue
-            try:
-                row = self._dbs[k].execute('SELECT id FROM messages WHERE topic_id = ? AND timestamp = ? '
-                                           'ORDER BY id LIMIT 1', (tid, int(t))).fetchall()
-            except Exception:   # noqa: BLE001 - only for an error message
-                return ''
-            if row:
-                return f'row id {row[0][0]} of {self.files[k].name}'
-        return ''
 
     # -- generic decoding (rosbags) --------------------------------------------------------------
     def deserialize(self, raw: bytes, msgtype: str):

@@ -72,6 +72,7 @@ class RosbagReader(RosReaderBase):
         self.scan_topic_opt, self.odom_topic_opt = scan_topic, odom_topic
         self.odom_frame, self.base_frame = odom_frame, base_frame
         self._reader = None
+        self._mcap_files = None
         self.choice: TopicChoice | None = None
         self.topics: dict[str, str] = {}
         self._conv: RosConverter | None = None
@@ -150,12 +151,26 @@ class RosbagReader(RosReaderBase):
         return items_until_error(self._message_source(conns), self._where_raw(conns),
                                  self._report_unreadable('bag data'))
 
-    @staticmethod
-    def _where_raw(conns):
-        """Describes the last (connection id, log time ns, raw) read, for error messages."""
+    def _where_raw(self, conns):
+        """Describes the last (connection id, log time ns, raw, ...) read, for error messages."""
         topic_of = {c.id: c.topic for c in conns}
-        return lambda last: ('the first message' if last is None else
-                             f"topic '{topic_of[last[0]]}' message at t={last[1] * 1e-9:.3f} s")
+        locate = self._locate()
+
+        def where(last) -> str:
+            if last is None:
+                return 'the first message'
+            loc = f' ({locate(last)})' if locate is not None and len(last) > 3 else ''
+            return f"topic '{topic_of[last[0]]}' message at t={last[1] * 1e-9:.3f} s{loc}"
+        return where
+
+    def _locate(self):
+        """``item -> location text`` of the container's located messages, or None."""
+        r = self._reader
+        if isinstance(r, Ros1BagFile):
+            return r.chunk_location
+        if isinstance(r, Ros2Bag):
+            return r.location
+        return mcap_chunks.chunk_location if self._mcap_files is not None else None
 
     def _raw_records(self) -> Iterator[Record]:
         ch = self.choice
@@ -163,7 +178,8 @@ class RosbagReader(RosReaderBase):
         # the static TF tree first (small), so that the first scan already has its sensor pose
         for c in self._conns(ch.tf_static):
             dec = self._decoder('tf', c.msgtype)
-            for i, (_, _, raw) in enumerate(self._messages([c], 'tf_static')):
+            for i, item in enumerate(self._messages([c], 'tf_static')):
+                raw = item[2]
                 try:
                     conv.add_static(dec(raw))
                 except Exception as err:
@@ -180,16 +196,17 @@ class RosbagReader(RosReaderBase):
         # (lenient) after the batch read so far
         src = self._message_source(conns)
         path = str(self.path)
+        locate = self._locate()
         for batch in raw_batches(src, self._where_raw(conns), self._report_unreadable('bag data')):
-            yield convert_batch(conv, batch, decoders, index, self.skips, path)
+            yield convert_batch(conv, batch, decoders, index, self.skips, path, locate)
 
     def _message_source(self, conns) -> Iterator[tuple]:
         """(connection id, log time ns, raw) of ``conns`` in log-time order: our ROS 1 chunk reader,
         our MCAP chunk walk for ROS 2 bags in (uncompressed-file) mcap storage, else rosbags."""
         r = self._reader
         if isinstance(r, (Ros1BagFile, Ros2Bag)):
-            return r.messages_ids(conns, self._chunk_error if self.lenient else None)
-        files = self._mcap_storage(conns)
+            return r.messages_ids(conns, self._chunk_error if self.lenient else None, located=True)
+        files = self._mcap_files = self._mcap_storage(conns)
         if files is not None:
             return self._mcap_messages(files)
         return ((c.id, t, raw) for c, t, raw in r.messages(connections=conns))
@@ -228,7 +245,7 @@ class RosbagReader(RosReaderBase):
         on_error = self._chunk_error if self.lenient else None
         for name, summary, cmap in files:
             with open(name, 'rb') as f:
-                yield from mcap_chunks.iter_messages(f, str(name), summary, cmap, on_error)
+                yield from mcap_chunks.iter_messages(f, str(name), summary, cmap, on_error, located=True)
 
     def _chunk_error(self, err: FormatError) -> None:
         """Lenient reading: an unreadable chunk is skipped, located (the rest of the bag is read)."""

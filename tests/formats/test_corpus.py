@@ -134,7 +134,8 @@ def test_bag_scan_with_negative_range_and_bad_angles(tmp_path):
     r = make_records(n_scans=1)[1].ranges.copy()
     r[7] = -2.0
     p = _bad_scan_bag(tmp_path, 'neg.bag', ranges=r)
-    one_error(p, r"neg\.bag: topic '/scan' message #0 \(t=1000\.050 s\): LaserScan range #7 is negative")
+    one_error(p, r"neg\.bag: topic '/scan' message #0 \(t=1000\.050 s; chunk at byte \d+, record at byte \d+ "
+                 r"of its data\): LaserScan range #7 is negative")
     recs, meta = read_all(p, lenient=True)
     assert meta.skipped_total == 1 and sum(isinstance(x, Scan) for x in recs) == 2
     # scan length that disagrees with its angles: angle_max written as angle_min + inc * (n - 1)
@@ -148,7 +149,85 @@ def test_bag_scan_with_negative_range_and_bad_angles(tmp_path):
     with Writer(q) as w:
         c = w.add_connection('/scan', 'sensor_msgs/msg/LaserScan', typestore=fac.ts)
         w.write(c, 10**9, fac.ts.serialize_ros1(msg, 'sensor_msgs/msg/LaserScan'))
-    one_error(q, r"angles\.bag: topic '/scan' message #0 \(t=1000\.050 s\): LaserScan has 181 ranges but")
+    one_error(q, r"angles\.bag: topic '/scan' message #0 \(t=1000\.050 s; chunk at byte \d+, record at byte \d+ "
+                 r"of its data\): LaserScan has 181 ranges but")
+
+
+def _record_at(path, err):
+    """The raw payload of the message an error locates ('chunk at byte N, record at byte M ...' or
+    'row id R ...'), read back independently of the reader."""
+    import re
+    import struct
+    msg = str(err)
+    m = re.search(r'chunk at byte (\d+), record at byte (\d+) of its (data|records)', msg)
+    if m is None:
+        m = re.search(r'row id (\d+) of the messages table', msg)
+        assert m, msg
+        import sqlite3
+        (db,) = list(Path(path).glob('*.db3'))
+        con = sqlite3.connect(db)
+        try:
+            return con.execute('SELECT data FROM messages WHERE id = ?', (int(m.group(1)),)).fetchone()[0]
+        finally:
+            con.close()
+    cpos, off = int(m.group(1)), int(m.group(2))
+    if m.group(3) == 'data':            # ROS 1 bag chunk
+        from formats.rosbag1_chunks import Ros1BagFile, parse_header
+        f = Ros1BagFile(path)
+        f.open()
+        try:
+            (ci,) = [c for c in f.chunks if c.pos == cpos]
+            data, _, _ = f._chunk_data(ci)
+        finally:
+            f.close()
+        hl = struct.unpack_from('<I', data, off)[0]
+        assert parse_header(data, off + 4, off + 4 + hl, str)['op'] == b'\x02'
+        dl = struct.unpack_from('<I', data, off + 4 + hl)[0]
+        return bytes(data[off + 8 + hl:off + 8 + hl + dl])
+    from mcap.reader import make_reader
+    files = [path] if Path(path).is_file() else list(Path(path).glob('*.mcap'))
+    with open(files[0], 'rb') as fh:
+        summary = make_reader(fh).get_summary()
+        (ci,) = [c for c in summary.chunk_indexes if c.chunk_start_offset == cpos]
+        fh.seek(cpos)
+        raw = fh.read(ci.chunk_length)
+    import zstandard
+    head = struct.Struct('<BQQQQII')         # opcode, length, start, end, size, crc, compression length
+    _op, _ln, _s, _e, size, _crc, clen = head.unpack_from(raw, 0)
+    comp = raw[head.size:head.size + clen].decode()
+    rl = struct.unpack_from('<Q', raw, head.size + clen)[0]
+    body = raw[head.size + clen + 8:head.size + clen + 8 + rl]
+    data = zstandard.decompress(body, size) if comp == 'zstd' else body
+    op, ln = struct.unpack_from('<BQ', data, off)
+    assert op == 0x05
+    return bytes(data[off + 9 + 22:off + 9 + ln])
+
+
+@pytest.mark.parametrize('name,wopts', [('neg.bag', {}), ('neg.mcap', {}), ('neg1.mcap', {'encoding': 'ros1'}),
+                                        ('neg2', {'version': 2}), ('neg2m', {'version': 2, 'storage': 'mcap'})])
+def test_bad_message_error_names_its_exact_record(tmp_path, name, wopts):
+    """The error of a bad message names its per-topic index and where it sits in the container
+    (chunk + record offset, or the sqlite3 row id); the located record really is that message."""
+    recs = make_records(n_scans=30)
+    scans = [k for k, r in enumerate(recs) if isinstance(r, Scan)]
+    k = scans[17]
+    r = recs[k].ranges.copy()
+    r[5] = -3.0
+    s = recs[k]
+    recs[k] = Scan(stamp=s.stamp, ranges=r, angle_min=s.angle_min, angle_increment=s.angle_increment,
+                   range_min=s.range_min, range_max=s.range_max)
+    p = write(tmp_path / name, recs, **wopts)
+    err = one_error(p, rf"{name}: topic '/scan' message #17 \(t=[0-9.]+ s; (chunk at byte \d+, record at byte "
+                       rf"\d+ of its (data|records)|row id \d+ of the messages table)\): LaserScan range #5 is negative")
+    raw = _record_at(p, err)
+    from formats.rosbag_log import typestore
+    ros1 = name.endswith('.bag') or name == 'neg1.mcap'
+    ts = typestore(1 if ros1 else 2)
+    msg = (ts.deserialize_ros1 if ros1 else ts.deserialize_cdr)(raw, 'sensor_msgs/msg/LaserScan')
+    assert msg.ranges[5] == -3.0 and abs(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 - s.stamp) < 1e-6
+    got, meta = read_all(p, lenient=True)
+    assert meta.skipped_total == 1 and sum(isinstance(x, Scan) for x in got) == len(scans) - 1
+    assert 'message #17' in meta.skipped[0].reason
 
 
 def test_bag_stamps_going_backwards(tmp_path):
