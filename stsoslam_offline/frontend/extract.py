@@ -9,9 +9,10 @@ covariances are the fitted ones plus the floors of ``FrontendConfig`` (see confi
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from stsoslam_offline.config import FrontendConfig
 from stsoslam_offline.frontend.corners import Corners, extract_corners
@@ -111,3 +112,104 @@ def extract_observations(scan: Scan, cfg: FrontendConfig) -> LandmarkObservation
 def extract_observations_batch(scans: Sequence[Scan], cfg: FrontendConfig) -> list[LandmarkObservations]:
     """``extract_observations`` for a batch of scans (identical results, much faster per scan)."""
     return [features_to_observations(f, cfg) for f in extract_features_batch(scans, cfg)]
+
+
+@dataclass(frozen=True, slots=True)
+class FrontendItem:
+    """One scan as it leaves ``frontend_stream``.
+
+    Attributes:
+        scan: the scan.
+        raw_pose: (3,) raw odometry pose at the scan's stamp [m, m, rad].
+        pose: (3,) the odometry pose the filter uses: ICP-refined when an ``IcpOdometry`` is
+            given, else ``raw_pose``.
+        update: whether the filter updates at this scan (the first scan, then GMapping-style
+            thresholds ``min_update_distance_m`` / ``min_update_angle_deg`` on ``pose`` since
+            the last update).
+        control: (3,) ``geometry.between(pose at the last update, pose)`` at updates after the
+            first (robot-frame increment), None otherwise.
+        observations: the scan's ``extract_observations`` at updates, None otherwise.
+    """
+    scan: Scan
+    raw_pose: np.ndarray
+    pose: np.ndarray
+    update: bool
+    control: np.ndarray | None
+    observations: LandmarkObservations | None
+
+
+def frontend_stream(pairs: Iterable[tuple[Scan, ArrayLike]], cfg: FrontendConfig, icp=None,
+                    batch: int = 64, max_buffer: int = 512,
+                    timings: dict | None = None) -> Iterator[FrontendItem]:
+    """The front end of a run, scan by scan, with extraction in batches (identical results).
+
+    ``run_slam``'s front end without the filter: ICP refinement of the odometry (when ``icp``,
+    an ``IcpOdometry``, is given), the update decision and, at updates, the observations. None
+    of it depends on the filter, so the stream reads ahead: it refines and decides scan by scan,
+    and extracts the observations of ``batch`` pending updates (or of whatever is pending once
+    ``max_buffer`` scans are buffered, or at the end of the log) in one
+    ``extract_observations_batch`` call, ~8x cheaper per scan than ``extract_observations``
+    (benchmarks/frontend). Items come out in input order; the results are those of
+    ``extract_observations`` scan by scan, bit for bit.
+
+    Args:
+        pairs: (scan, raw odometry pose (3,)) in time order.
+        cfg: the front-end config (``min_update_*``, extraction settings).
+        icp: an ``IcpOdometry`` (``frontend.scanmatch``) or None for raw odometry.
+        batch: pending updates that trigger an extraction batch (>= 1).
+        max_buffer: scans buffered at most before the pending updates are extracted (>= 1).
+        timings: optional dict; ``scan_matching_s`` / ``extraction_s`` (wall) and
+            ``scan_matching_cpu_s`` / ``extraction_cpu_s`` (process CPU) are added to it.
+    Yields:
+        One ``FrontendItem`` per pair.
+    """
+    import math
+    import time
+
+    from stsoslam_offline.geometry import between
+
+    if batch < 1 or max_buffer < 1:
+        raise ValueError(f'batch and max_buffer must be >= 1, got {batch}, {max_buffer}')
+    tm = timings if timings is not None else {}
+    for k in ('scan_matching_s', 'scan_matching_cpu_s', 'extraction_s', 'extraction_cpu_s'):
+        tm.setdefault(k, 0.0)
+    min_d = cfg.min_update_distance_m
+    min_a = math.radians(cfg.min_update_angle_deg)
+    last = None
+    buf: list[list] = []            # [scan, raw, pose, update, control]
+    pending: list[int] = []         # buffer positions of updates
+
+    def flush():
+        obs = [None] * len(buf)
+        if pending:
+            w, c = time.perf_counter(), time.process_time()
+            for k, o in zip(pending, extract_observations_batch([buf[k][0] for k in pending], cfg)):
+                obs[k] = o
+            tm['extraction_s'] += time.perf_counter() - w
+            tm['extraction_cpu_s'] += time.process_time() - c
+        out = [FrontendItem(b[0], b[1], b[2], b[3], b[4], o) for b, o in zip(buf, obs)]
+        buf.clear()
+        pending.clear()
+        return out
+
+    for scan, raw in pairs:
+        raw = np.asarray(raw, float)
+        pose = raw
+        if icp is not None:
+            w, c = time.perf_counter(), time.process_time()
+            pose = np.asarray(icp.update(scan, raw), float)
+            tm['scan_matching_s'] += time.perf_counter() - w
+            tm['scan_matching_cpu_s'] += time.process_time() - c
+        if last is None:
+            update, control = True, None
+        else:
+            d = between(last, pose)
+            update = math.hypot(d[0], d[1]) >= min_d or abs(d[2]) >= min_a
+            control = d if update else None
+        if update:
+            last = pose
+            pending.append(len(buf))
+        buf.append([scan, raw, pose, update, control])
+        if len(pending) >= batch or len(buf) >= max_buffer:
+            yield from flush()
+    yield from flush()

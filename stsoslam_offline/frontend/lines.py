@@ -113,10 +113,12 @@ def breakpoints(ranges: F64, angles: F64, beam_idx: I64, cfg: FrontendConfig) ->
 def _segment_index(starts: I64, ends: I64) -> tuple[I64, I64, I64]:
     """Flattened point indices of segments [starts, ends), their segment id and offsets."""
     lens = ends - starts
-    csum = np.cumsum(lens)
-    offsets = csum - lens
+    offsets = lens.cumsum()
+    total = int(offsets[-1])
+    offsets -= lens
     seg = np.repeat(np.arange(starts.shape[0]), lens)
-    idx = np.arange(int(csum[-1])) + (starts - offsets)[seg]
+    idx = np.repeat(starts - offsets, lens)
+    idx += np.arange(total)
     return idx, seg, offsets
 
 
@@ -136,7 +138,13 @@ def _split(x: F64, y: F64, starts: I64, ends: I64, thr: float, min_pts: int) -> 
     keep_e: list[I64] = []
     s, e = starts, ends
     while s.shape[0]:
-        idx, seg, _ = _segment_index(s, e)
+        lens = e - s
+        offsets = lens.cumsum()
+        total = int(offsets[-1])
+        offsets -= lens
+        seg = np.repeat(np.arange(s.shape[0]), lens)
+        idx = np.repeat(s - offsets, lens)
+        idx += np.arange(total)
         x0, y0 = x[s], y[s]
         cx, cy = x[e - 1] - x0, y[e - 1] - y0
         norm = np.hypot(cx, cy)
@@ -150,8 +158,9 @@ def _split(x: F64, y: F64, starts: I64, ends: I64, thr: float, min_pts: int) -> 
             # a degenerate chord (both ends on one spot): distance to that spot instead
             bad = ~ok[seg]
             dist[bad] = np.hypot(rx[bad], ry[bad])
-        dmax = np.maximum.reduceat(dist, _segment_offsets(s, e))
-        k = idx[_first_per_segment(dist == dmax[seg], seg)]    # (S,) farthest point per segment
+        dmax = np.maximum.reduceat(dist, offsets)
+        # (S,) farthest point per segment (the first one on ties)
+        k = np.minimum.reduceat(np.where(dist == dmax[seg], idx, total + x.shape[0]), offsets)
         cut = dmax > thr
         if not cut.any():
             keep_s.append(s)
@@ -162,8 +171,12 @@ def _split(x: F64, y: F64, starts: I64, ends: I64, thr: float, min_pts: int) -> 
         # Cut at k: the farthest point starts the right piece (disjoint pieces, so that two
         # lines meeting at a corner share no point and their fits stay independent).
         sc, ec, kc = s[cut], e[cut], k[cut]
-        ns = np.stack((sc, kc), 1).ravel()
-        ne = np.stack((kc, ec), 1).ravel()
+        ns = np.empty(2 * sc.shape[0], np.int64)
+        ne = np.empty_like(ns)
+        ns[0::2] = sc
+        ns[1::2] = kc
+        ne[0::2] = kc
+        ne[1::2] = ec
         # Pieces too short to be a line are not split further but kept: the merge step may
         # give their points back to a neighbouring wall (e.g. the last points before a corner).
         big = (ne - ns) >= min_pts
