@@ -75,13 +75,16 @@ def _pose_trig(poses: F64) -> F64:
 
 
 @functools.lru_cache(maxsize=64)
-def _prefix_order(N: int, r: int) -> NDArray[np.intp]:
-    """Gather index from the prefix order [centre, +pose, −pose, +v₁, −v₁, …] of
-    ``SigmaPointParticleFilter._propagate_prefix`` to the order of ``sigma_points``
-    [centre, +dirs 1…N, −dirs 1…N] (pose directions 0–2, then r per control step)."""
+def _prefix_order(N: int, r: int, pose_last: bool = False) -> NDArray[np.intp]:
+    """Gather index from the prefix order [centre, +pose, −pose, +v₁, −v₁, …] (``pose_last``:
+    [centre, +v₁, −v₁, …, +pose, −pose]) of ``SigmaPointParticleFilter._propagate_prefix`` to
+    the order of ``sigma_points`` [centre, +dirs 1…N, −dirs 1…N] (pose directions 0–2, then r
+    per control step)."""
     k = (N - 3) // r
-    plus = [1, 2, 3] + [7 + 2 * r * i + e for i in range(k) for e in range(r)]
-    minus = [4, 5, 6] + [7 + 2 * r * i + r + e for i in range(k) for e in range(r)]
+    n2 = 2 * N + 1
+    p0, base = (n2 - 6, 1) if pose_last else (1, 7)
+    plus = [p0, p0 + 1, p0 + 2] + [base + 2 * r * i + e for i in range(k) for e in range(r)]
+    minus = [p0 + 3, p0 + 4, p0 + 5] + [base + 2 * r * i + r + e for i in range(k) for e in range(r)]
     idx = np.array([0] + plus + minus, np.intp)
     idx.setflags(write=False)
     return idx
@@ -564,29 +567,36 @@ class SigmaPointParticleFilter(ParticleFilter):
         output), so step j evaluates f only on the centre, the 6 pose points and the 2r·(j+1)
         noise points of steps ≤ j. Internally the points are ordered [centre, ±pose, ±v₁, ±v₂, …]
         so that the points in play are a prefix; one gather restores the order of
-        ``sigma_points`` at the end.
+        ``sigma_points`` at the end. When the pose factor S is zero (the usual case: the pose was
+        sampled at the last observation step), the pose points are the centre too; they go last
+        ([centre, ±v₁, …, ±pose]) and are copied from the centre at the end.
         """
         P = poses.shape[0]
         k = len(controls)
         n2 = 2 * N + 1
+        zero_S = not S.any()
         X = np.empty((P, n2, 3))
         X[...] = poses[:, None, :]
-        hS = h * S.mT
-        X[:, 1:4] += hS
-        X[:, 4:7] -= hS
+        base = 1 if zero_S else 7                          # first noise point
+        if not zero_S:
+            hS = h * S.mT
+            X[:, 1:4] += hS
+            X[:, 4:7] -= hS
         V = np.zeros((k, n2, r))
         for i, F in enumerate(Qs):
-            a = 7 + 2 * r * i
+            a = base + 2 * r * i
             V[i, a:a + r] = h * F.T
             V[i, a + r:a + 2 * r] = -h * F.T
         f = self.motion.f
         for i, c in enumerate(controls):
-            a = 7 + 2 * r * i
+            a = base + 2 * r * i
             A = a + 2 * r
             if i:
                 X[:, a:A] = X[:, :1]                       # these points start from the centre
             X[:, :A] = f(X[:, :A], c.u, V[i, :A], c.dt)
-        return X[:, _prefix_order(N, r)]
+        if zero_S:
+            X[:, n2 - 6:] = X[:, :1]                       # the pose points never left the centre
+        return X[:, _prefix_order(N, r, zero_S)]
 
     def _joint_moments(self, xbar: F64, S: F64, mu: F64, Sig: F64, model
                        ) -> tuple[F64, F64, F64 | None]:

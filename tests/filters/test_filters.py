@@ -251,6 +251,12 @@ def test_fused_composed_prediction_equals_the_plain_augmented_set():
         # augmented set bit for bit
         X_prefix = f._propagate_prefix(x, S, ctrl, Qs, f.h, Qs[0].shape[0], N)
         np.testing.assert_array_equal(X_prefix, X)
+        # ... also from a sampled pose (zero factor: the pose points stay at the centre)
+        X0, = augmented_points([x], [np.zeros_like(S)], f.h, total_dims=N)
+        for Vi, c in zip(noise_points(Qs, f.h, N, offset=3), ctrl):
+            X0 = mm.f(X0, c.u, Vi, c.dt)
+        np.testing.assert_array_equal(
+            f._propagate_prefix(x, np.zeros_like(S), ctrl, Qs, f.h, Qs[0].shape[0], N), X0)
         m_ref, Y1, Y2 = dd_moments(X, f.h, 2, (False, False, True))
         S_ref = triag(np.concatenate((Y1, Y2), axis=-1))
         np.testing.assert_array_equal(mean, m_ref)
