@@ -24,6 +24,14 @@ from stsoslam_offline.filters.framework import ParticleFilter, _wrap, gauss_logl
 from stsoslam_offline.filters.sigma_points import inv2, psd_sqrt3, sym
 from stsoslam_offline.types import ControlInput
 
+def _h_jac(model, pose, m):
+    """(ẑ, H_x, H_m): the model's fused ``h_jac`` when it has one (same values), else the three calls."""
+    fused = getattr(model, 'h_jac', None)
+    if fused is not None:
+        return fused(pose, m)
+    return model.h(pose, m), model.jac_pose(pose, m), model.jac_landmark(pose, m)
+
+
 class FastSLAM2(ParticleFilter):
     """FastSLAM 2.0 (EKF proposal, EKF landmarks)."""
 
@@ -46,15 +54,11 @@ class FastSLAM2(ParticleFilter):
         return x, sym(Fx @ P @ Fx.mT + FvQ @ Fv.mT)
 
     def _innovation(self, xbar, P, mu, Sig, model):
-        zh = model.h(xbar, mu)
-        Hx = model.jac_pose(xbar, mu)
-        Hm = model.jac_landmark(xbar, mu)
+        zh, Hx, Hm = _h_jac(model, xbar, mu)
         return zh, Hx @ P @ Hx.mT, Hm @ Sig @ Hm.mT
 
     def _proposal_update(self, xbar, P, mu, Sig, z, R, R_sqrt, model):
-        zh = model.h(xbar, mu)
-        Hx = model.jac_pose(xbar, mu)
-        Hm = model.jac_landmark(xbar, mu)
+        zh, Hx, Hm = _h_jac(model, xbar, mu)
         Rm = Hm @ Sig @ Hm.mT + R                                 # landmark + sensor part
         PHt = P @ Hx.mT
         S = Hx @ PHt + Rm
@@ -75,8 +79,7 @@ class FastSLAM2(ParticleFilter):
         return x
 
     def _landmark_update(self, pose, mu, Sig, z, R, R_sqrt, model):
-        zh = model.h(pose, mu)
-        Hm = model.jac_landmark(pose, mu)
+        zh, _, Hm = _h_jac(model, pose, mu)
         SHt = Sig @ Hm.mT
         S = Hm @ SHt + R
         Sinv, _ = inv2(S)

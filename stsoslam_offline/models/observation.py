@@ -97,6 +97,30 @@ class RangeBearingModel:
         J[..., 1, 1] = dx / q
         return J
 
+    def h_jac(self, pose: F64, m: F64) -> tuple[F64, F64, F64]:
+        """``h``, ``jac_pose`` and ``jac_landmark`` in one pass (FastSLAM 2.0): the same arithmetic,
+        bitwise the same values (∂h/∂(x, y) = −∂h/∂m exactly: negation is exact).
+
+        Returns:
+            (..., 2) ẑ, (..., 2, 3) H_x, (..., 2, 2) H_m.
+        """
+        dx = m[..., 0] - pose[..., 0]
+        dy = m[..., 1] - pose[..., 1]
+        out = np.empty(dx.shape + (2,))
+        out[..., 0] = np.hypot(dx, dy)
+        out[..., 1] = _wrap(np.arctan2(dy, dx) - pose[..., 2])
+        q = dx * dx + dy * dy
+        r = np.sqrt(q)
+        Hm = np.empty(dx.shape + (2, 2))
+        Hm[..., 0, 0] = dx / r
+        Hm[..., 0, 1] = dy / r
+        Hm[..., 1, 0] = -dy / q
+        Hm[..., 1, 1] = dx / q
+        Hx = np.zeros(dx.shape + (2, 3))
+        Hx[..., :2] = -Hm
+        Hx[..., 1, 2] = -1.0
+        return out, Hx, Hm
+
     def jac_g_z(self, pose: F64, z: F64, normalise: bool = True) -> F64:
         """(..., 2, 2) ∂g/∂z."""
         a = pose[..., 2] + z[..., 1]
@@ -199,6 +223,10 @@ class LineModel:
         J[..., 0, 1] = (-pose[..., 0] * np.sin(al) + pose[..., 1] * np.cos(al)) * sgn
         J[..., 1, 1] = 1.0
         return J
+
+    def h_jac(self, pose: F64, m: F64) -> tuple[F64, F64, F64]:
+        """(``h``, ``jac_pose``, ``jac_landmark``) at (pose, m)."""
+        return self.h(pose, m), self.jac_pose(pose, m), self.jac_landmark(pose, m)
 
     def wrap_landmark(self, m: F64) -> F64:
         """Wrap α (ρ may have either sign: the filters keep lines on a smooth branch)."""

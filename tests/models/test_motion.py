@@ -80,3 +80,15 @@ def test_make_motion_model():
         MotionConfig(alpha_rot_per_m=-0.1)
     with pytest.raises(ConfigError, match="motion.wheelbase_m"):
         MotionConfig(wheelbase_m=0.0)
+
+
+@pytest.mark.parametrize('model, u', [(CarModel(), np.array([3.0, 0.3])),
+                                      (OdometryModel(), np.array([0.4, -0.05, 0.1]))])
+def test_fused_prediction_is_bitwise_the_separate_calls(model, u):
+    rng = np.random.default_rng(4)
+    x = np.column_stack((rng.normal(0, 5, 100), rng.normal(0, 5, 100), rng.uniform(-np.pi, np.pi, 100)))
+    xn, Fx, Fv = model.f_jac(x, u, 0.025)
+    np.testing.assert_array_equal(xn, model.f(x, u, None, 0.025))
+    np.testing.assert_array_equal(Fx, model.jac_state(x, u, 0.025))
+    np.testing.assert_array_equal(Fv, model.jac_noise(x, u, 0.025))
+    np.testing.assert_array_equal(np.diag(model.Q_diag(u, 0.025)), model.Q(u, 0.025))

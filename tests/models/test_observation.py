@@ -93,3 +93,14 @@ def test_expected_in_view():
     m = np.array([[5.0, 0.0], [-5.0, 0.0], [50.0, 0.0]])
     ev = rb.expected_in_view(pose, m, np.full((3, 2), np.nan), 30.0, np.pi / 2)
     np.testing.assert_array_equal(ev, [True, False, False])
+
+
+@pytest.mark.parametrize('model', [RangeBearingModel(), LineModel()])
+def test_fused_h_jac_is_bitwise_the_separate_calls(model):
+    rng = np.random.default_rng(5)
+    pose = np.column_stack((rng.normal(0, 5, 200), rng.normal(0, 5, 200), rng.uniform(-np.pi, np.pi, 200)))
+    m = np.column_stack((rng.normal(0, 20, 200), rng.uniform(-np.pi, np.pi, 200)))
+    zh, Hx, Hm = model.h_jac(pose, m)
+    np.testing.assert_array_equal(zh, model.h(pose, m))
+    np.testing.assert_array_equal(Hx, model.jac_pose(pose, m))
+    np.testing.assert_array_equal(Hm, model.jac_landmark(pose, m))
