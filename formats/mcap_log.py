@@ -57,6 +57,7 @@ class McapReader(RosReaderBase):
         self.topics: dict[str, str] = {}
         self.choice: TopicChoice | None = None
         self._conv: RosConverter | None = None
+        self.damaged: str | None = None     # lenient reading of a file whose summary is unreadable
 
     def open(self) -> None:
         from mcap.reader import make_reader
@@ -74,8 +75,14 @@ class McapReader(RosReaderBase):
                 self.summary = self._reader.get_summary()
             except Exception as err:    # library boundary: truncated / corrupt summary
                 size = self.path.stat().st_size
-                raise _err(self.path, f'the summary section is unreadable ({size} bytes; truncated or '
-                           'corrupt file?)', err) from err
+                what = f'the summary section is unreadable ({size} bytes; truncated or corrupt file?)'
+                if not self.lenient:
+                    raise _err(self.path, what + '; the messages before the damage can be read leniently '
+                               "(--lenient, mcap's linear stream reading)", err) from err
+                # salvage: no summary, read the data section linearly up to the damage
+                self.summary = None
+                self.damaged = (f'{str(_err(self.path, what, err)).removeprefix(f"{self.path}: ")}; '
+                                'read linearly (no summary), up to the damage')
             if self.summary is not None:
                 chans = self.summary.channels
                 schemas = self.summary.schemas
@@ -101,7 +108,9 @@ class McapReader(RosReaderBase):
                 if ch.id not in self.channels:
                     self.channels[ch.id] = (ch.topic, ch.message_encoding, schema)
         except Exception as err:    # library boundary
-            raise _err(self.path, 'cannot read the file linearly (no summary section)', err) from err
+            if self.damaged is None or not self.channels:
+                raise _err(self.path, 'cannot read the file linearly (no summary section)', err) from err
+            # salvage: the channels met before the damage (reading stops there again)
         self._f.seek(0)
 
     def close(self) -> None:
@@ -140,7 +149,9 @@ class McapReader(RosReaderBase):
                 if mcap_chunks.usable(self.summary):
                     payloads = (item[2] for item in self._iter_chunks([cid]))
                 else:
-                    payloads = (m.data for _s, c, m in self._iter([topic]) if c.id == cid)
+                    # (salvage: the main pass below reports the damage, this one just stops there)
+                    payloads = (m.data for _s, c, m in self._iter([topic], report=self.damaged is None)
+                                if c.id == cid)
                 for i, data in enumerate(payloads):
                     try:
                         conv.add_static(dec(data))
@@ -189,13 +200,20 @@ class McapReader(RosReaderBase):
         self.skips.bad(FormatError(f'{err} (chunk skipped)', path=str(self.path), offset=err.offset),
                        f'{self.path}: {where}')
 
-    def _iter(self, topics: list[str]):
-        """iter_messages with library errors wrapped (lenient: the unreadable rest ends the log)."""
-        it = self._reader.iter_messages(topics=topics, log_time_order=True)
+    def _iter(self, topics: list[str], report: bool = True):
+        """iter_messages with library errors wrapped (lenient: the unreadable rest ends the log;
+        ``report=False``: silently)."""
+        if self.damaged is not None:        # salvage: the summary is unreadable, stream from the start
+            from mcap.reader import NonSeekingReader
+            self._f.seek(0)
+            it = _with_position(NonSeekingReader(self._f).iter_messages(topics=topics, log_time_order=False),
+                                self._f, self.path)
+        else:
+            it = self._reader.iter_messages(topics=topics, log_time_order=True)
         return items_until_error(it, lambda last: (
             'the first message' if last is None else
             f"topic '{last[1].topic}' message at t={last[2].log_time * 1e-9:.3f} s"),
-            self._report_unreadable('data'))
+            self._report_unreadable('data') if report else (lambda err, where: None))
 
     def metadata(self) -> LogMetadata:
         meta = self._base_metadata()
@@ -225,7 +243,26 @@ class McapReader(RosReaderBase):
         if self._conv is not None and self._conv.missing_tf:
             meta.anomalies.append('missing TF: no base_link -> ' + ', '.join(sorted(self._conv.missing_tf))
                                   + ' transform in /tf_static; sensor pose taken as identity')
+        if self.damaged is not None:
+            meta.anomalies.append(f'damaged MCAP: {self.damaged}')
+            meta.extra['salvaged'] = True
         return meta
+
+
+def _with_position(it, f, path) -> Iterator[tuple]:
+    """``it`` (a stream reader over ``f``) with a failure re-raised as a FormatError naming how far
+    the stream had read (the damage is in the record that ends there)."""
+    try:
+        yield from it
+    except Exception as err:    # library boundary: EndOfFile, CRC, record errors, ...
+        try:
+            pos = f.tell()
+        except (OSError, ValueError):
+            pos = None
+        size = Path(path).stat().st_size
+        at = f'the record read up to byte {pos} of {size}' if pos is not None else 'a record'
+        raise FormatError(f'{path}: {at} is unreadable ({type(err).__name__}: {err})', path=str(path),
+                          offset=pos) from err
 
 
 class McapWriter:

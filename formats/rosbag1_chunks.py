@@ -120,13 +120,16 @@ class Ros1BagFile:
 
     is2 = False
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, salvage: bool = False) -> None:
         self.path = Path(path)
+        self.salvage = salvage
         self.size = 0
         self._f = None
         self.connections: list[BagConnection] = []
         self.chunks: list[ChunkInfo] = []
         self._store = None
+        self.salvaged: str | None = None      # what the salvage scan found (``_salvage``), else None
+        self.salvage_offset: int | None = None
 
     # -- opening ----------------------------------------------------------------------------
     def open(self) -> None:
@@ -181,8 +184,9 @@ class Ros1BagFile:
                 raise self._fail(0, 'the file is empty (not a ROS 1 bag)')
             raise self._fail(0, f'not a ROS 1 bag v2.0 (magic {head[:13]!r})')
         pos = len(MAGIC)
-        fields, _d, _n = self._record(pos, 'bag header')
+        fields, hd, hn = self._record(pos, 'bag header')
         self._op(fields, pos, OP_BAG, 'bag header')
+        first = hd + hn               # the first record after the bag header (a chunk)
         where = f'{self.path}: byte {pos}: bag header'
         index_pos = _u(fields, 'index_pos', _U64, where)
         conn_count = _u(fields, 'conn_count', _U32, where)
@@ -191,18 +195,28 @@ class Ros1BagFile:
             raise self._fail(pos, f"encrypted bag ({fields['encryptor'].decode('ascii', 'replace')}) "
                                   'is not supported')
         if index_pos == 0:
-            raise self._fail(pos, 'the bag is not indexed (index_pos = 0; interrupted recording? '
-                                  'run rosbag reindex)')
-        if chunk_count == 0:
+            problem = self._fail(pos, 'the bag is not indexed (index_pos = 0; an interrupted recording?)')
+        elif chunk_count == 0:
             return
-        if index_pos >= self.size:
-            raise self._fail(index_pos, f'the bag index should start at byte {index_pos} but the file '
-                                        f'has {self.size} bytes (truncated?)')
-        pos = index_pos
-        for _ in range(conn_count):
-            pos = self._read_connection(pos)
-        for _ in range(chunk_count):
-            pos = self._read_chunk_info(pos)
+        elif index_pos >= self.size:
+            problem = self._fail(index_pos, f'the bag index should start at byte {index_pos} but the file '
+                                            f'has {self.size} bytes (truncated?)')
+        else:
+            problem = None
+            pos = index_pos
+            try:
+                for _ in range(conn_count):
+                    pos = self._read_connection(pos)
+                for _ in range(chunk_count):
+                    pos = self._read_chunk_info(pos)
+            except FormatError as err:
+                problem = err
+        if problem is not None:
+            if not self.salvage:
+                raise FormatError(f'{problem}; the chunks before the damage can be recovered: read the bag '
+                                  'leniently (--lenient), as rosbag reindex would', path=str(self.path),
+                                  offset=problem.offset) from None
+            self._salvage(first, problem)
         self.chunks.sort(key=lambda c: c.pos)
         counts: dict[int, int] = {}
         for ci in self.chunks:
@@ -220,21 +234,131 @@ class Ros1BagFile:
     def _read_connection(self, pos: int) -> int:
         fields, dpos, dl = self._record(pos, 'connection')
         self._op(fields, pos, OP_CONN, 'connection')
+        data = self._read_at(dpos, dl, 'connection data')
+        self.connections.append(self._connection(fields, data, pos, dpos))
+        return dpos + dl
+
+    def _connection(self, fields: dict, data, pos: int, dpos: int) -> BagConnection:
+        """A connection record's header ``fields`` and ``data``; ``pos`` / ``dpos`` locate them."""
         where = f'{self.path}: byte {pos}: connection'
         cid = _u(fields, 'conn', _U32, where)
-        data = self._read_at(dpos, dl, 'connection data')
-        d = parse_header(data, 0, dl, lambda q: f'{self.path}: byte {dpos + q}: connection data')
+        d = parse_header(data, 0, len(data), lambda q: f'{self.path}: byte {dpos + q}: connection data')
         topic = fields.get('topic', d.get('topic', b'')).decode('utf-8', 'replace')
         typ = d.get('type', b'').decode('utf-8', 'replace')
         if not topic or '/' not in typ:
             raise self._fail(pos, f'connection {cid} without a topic or message type')
         lat = d.get('latching', b'').decode('ascii', 'replace').strip()
-        self.connections.append(BagConnection(
-            cid, _normalize_topic(topic), normalize_msgtype(typ),
-            d.get('md5sum', b'').decode('ascii', 'replace'),
-            d.get('message_definition', b'').decode('utf-8', 'replace'),
-            latching=int(lat) if lat.isdigit() else None))
-        return dpos + dl
+        return BagConnection(cid, _normalize_topic(topic), normalize_msgtype(typ),
+                             d.get('md5sum', b'').decode('ascii', 'replace'),
+                             d.get('message_definition', b'').decode('utf-8', 'replace'),
+                             latching=int(lat) if lat.isdigit() else None)
+
+    # -- salvage ----------------------------------------------------------------------------
+    def _salvage(self, pos: int, problem: FormatError) -> None:
+        """Rebuild the index by one linear pass over the records from ``pos`` (what ``rosbag
+        reindex`` does): every readable chunk's connection and message records give the
+        connections and a ``ChunkInfo``. The pass stops at the first record that cannot be read
+        (the usual end of a bag cut off mid-recording: a chunk that runs past the end of the file);
+        a chunk whose record is whole but whose data cannot be decompressed is passed over.
+        ``salvaged`` says what was found and where the damage starts (``salvage_offset``)."""
+        self.connections, self.chunks = [], []
+        conns: dict[int, BagConnection] = {}
+        bad_chunks: list[int] = []
+        damage = None
+        while pos < self.size:
+            try:
+                fields, dpos, dl = self._record(pos, 'record')
+            except FormatError as err:
+                damage, damage_at = err, pos
+                break
+            op = fields.get('op')
+            try:
+                if op == bytes([OP_CHUNK]):
+                    ci = ChunkInfo(pos, 0, 0, {})
+                    found: dict[int, BagConnection] = {}
+                    try:
+                        data, _, _ = self._chunk_data(ci)
+                        self._index_chunk(ci, data, found)
+                    except FormatError:
+                        bad_chunks.append(pos)      # whole record, bad contents: passed over
+                    else:
+                        for cid, c in found.items():
+                            conns.setdefault(cid, c)
+                        if ci.counts:
+                            self.chunks.append(ci)
+                elif op == bytes([OP_CONN]):
+                    c = self._connection(fields, self._read_at(dpos, dl, 'connection data'), pos, dpos)
+                    conns.setdefault(c.id, c)
+                elif op not in (bytes([OP_INDEX]), bytes([OP_CHUNK_INFO])):
+                    raise self._fail(pos, f'unexpected record (op {op!r}) between chunks')
+            except FormatError as err:
+                damage, damage_at = err, pos
+                break
+            pos = dpos + dl
+        known = set(conns)
+        self.chunks = [ci for ci in self.chunks if set(ci.counts) <= known]
+        counts: dict[int, int] = {}
+        for ci in self.chunks:
+            for cid, n in ci.counts.items():
+                counts[cid] = counts.get(cid, 0) + n
+        self.connections = sorted(conns.values(), key=lambda c: c.id)
+        for c in self.connections:
+            c.msgcount = counts.get(c.id, 0)
+        n_msgs = sum(counts.values())
+        note = (f'{problem}: the index was rebuilt by a linear scan of the chunks, as rosbag reindex '
+                f'would: {len(self.chunks)} chunks, {n_msgs} messages recovered')
+        if bad_chunks:
+            note += f'; {len(bad_chunks)} chunk(s) that cannot be decompressed passed over (first at byte {bad_chunks[0]})'
+        if damage is not None:
+            self.salvage_offset = damage_at
+            note += (f'; the rest of the file, from the record at byte {damage_at}, is unreadable '
+                     f'({str(damage).removeprefix(f"{self.path}: ")})')
+        else:
+            self.salvage_offset = problem.offset
+        self.salvaged = note
+
+    def _index_chunk(self, ci: ChunkInfo, data, conns: dict[int, BagConnection]) -> None:
+        """Fill ``ci`` (time span, counts) and ``conns`` from a chunk's decompressed records."""
+        n = len(data)
+        pos = 0
+        unpack = _U32.unpack_from
+        t0, t1 = None, None
+        counts = ci.counts
+
+        def where(q: int) -> str:
+            return f'{self.path}: chunk at byte {ci.pos}, byte {q} of its data'
+        while pos < n:
+            if pos + 4 > n:
+                raise FormatError(f'{where(pos)}: record cut off at the end of the chunk', path=str(self.path),
+                                  offset=ci.pos)
+            hl = unpack(data, pos)[0]
+            hend = pos + 4 + hl
+            if hend + 4 > n:
+                raise FormatError(f'{where(pos)}: record header of {hl} bytes runs past the chunk', path=str(self.path),
+                                  offset=ci.pos)
+            fields = parse_header(data, pos + 4, hend, where)
+            dl = unpack(data, hend)[0]
+            dstart = hend + 4
+            if dl > n - dstart:
+                raise FormatError(f'{where(pos)}: record data of {dl} bytes runs past the chunk', path=str(self.path),
+                                  offset=ci.pos)
+            op = fields.get('op')
+            if op == b'\x02':
+                cv, tv = fields.get('conn'), fields.get('time')
+                if cv is None or len(cv) != 4 or tv is None or len(tv) != 8:
+                    raise FormatError(f"{where(pos)}: message record without a valid 'conn' / 'time'",
+                                      path=str(self.path), offset=ci.pos)
+                cid = unpack(cv, 0)[0]
+                sec, ns = _TIME.unpack(tv)
+                t = sec * 1_000_000_000 + ns
+                t0 = t if t0 is None or t < t0 else t0
+                t1 = t if t1 is None or t > t1 else t1
+                counts[cid] = counts.get(cid, 0) + 1
+            elif op == b'\x07':
+                c = self._connection(fields, bytes(data[dstart:dstart + dl]), ci.pos, ci.pos)
+                conns.setdefault(c.id, c)
+            pos = dstart + dl
+        ci.start_time, ci.end_time = (t0 or 0), (t1 or 0)
 
     def _read_chunk_info(self, pos: int) -> int:
         fields, dpos, dl = self._record(pos, 'chunk info')

@@ -87,7 +87,7 @@ class RosbagReader(RosReaderBase):
                               path=str(self.path))
         if self.path.is_file() and is_ros1_bag(self.path):
             # ROS 1: our streaming chunk reader (formats.rosbag1_chunks): flat memory, exact offsets
-            reader = Ros1BagFile(self.path)
+            reader = Ros1BagFile(self.path, salvage=self.lenient)
             try:
                 reader.open()
             except FormatError as err:
@@ -175,6 +175,10 @@ class RosbagReader(RosReaderBase):
     def _raw_records(self) -> Iterator[Record]:
         ch = self.choice
         conv = self._conv
+        salvaged = getattr(self._reader, 'salvaged', None)
+        if salvaged:        # lenient reading of a bag without a usable index: one located skip
+            self.skips.bad(FormatError(salvaged, path=str(self.path), offset=self._reader.salvage_offset),
+                           f'{self.path}: byte {self._reader.salvage_offset} (bag index)')
         # the static TF tree first (small), so that the first scan already has its sensor pose
         for c in self._conns(ch.tf_static):
             dec = self._decoder('tf', c.msgtype)
@@ -319,6 +323,10 @@ class RosbagReader(RosReaderBase):
         if self._conv is not None and self._conv.missing_tf:
             meta.anomalies.append('missing TF: no base_link -> ' + ', '.join(sorted(self._conv.missing_tf))
                                   + ' transform in /tf_static; sensor pose taken as identity')
+        salvaged = getattr(r, 'salvaged', None)
+        if salvaged:
+            meta.anomalies.append(f'damaged bag: {salvaged.removeprefix(f"{self.path}: ")}')
+            meta.extra['salvaged'] = True
         return meta
 
 

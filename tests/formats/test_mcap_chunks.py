@@ -158,3 +158,55 @@ def test_lenient_skips_a_corrupt_chunk_and_reads_the_rest(tmp_path):
         got = list(mc.iter_messages(f, str(bad), summary, list(summary.channels), errs.append))
     assert len(errs) == 1 and f'chunk at byte {ci.chunk_start_offset}' in str(errs[0])
     assert 0 < len(got) < 300
+
+
+# -- salvage: an MCAP without a readable summary / footer (cut off mid-recording) ----------------
+def _chunked_mcap(path, n_scans: int = 60):
+    with formats.open_writer(path) as w:
+        w._w._Writer__chunk_size = 6000          # many small chunks (mcap's default is 1 MiB)
+        for rec in make_records(n_scans=n_scans):
+            w.write(rec)
+    return path
+
+
+@pytest.mark.parametrize('frac', [0.3, 0.6, 0.97, 0.9995])
+def test_mcap_cut_off_reads_up_to_the_damage_leniently(tmp_path, frac):
+    """Cut at several offsets (mid-chunk, in the summary, in the footer): strict is one error that
+    suggests --lenient; lenient streams the data section (mcap's non-seeking reader) and gives the
+    full file's records of every whole chunk, then one located skip for the damage."""
+    from mcap.reader import make_reader
+    full = _chunked_mcap(tmp_path / 'full.mcap')
+    with formats.open_log(full) as r:
+        want = list(r.records())
+    with open(full, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    data = full.read_bytes()
+    cut_at = int(len(data) * frac)
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(data[:cut_at])
+    with pytest.raises(FormatError, match=r'cut\.mcap: the summary section is unreadable .*--lenient'):
+        with formats.open_log(cut) as r:
+            list(r.records())
+    with formats.open_log(cut, lenient=True) as r:
+        got = list(r.records())
+        meta = r.metadata()
+    assert any(a.startswith('damaged MCAP: ') for a in meta.anomalies)
+    scan_odom = {cid for cid, ch in summary.channels.items() if ch.topic in ('/scan', '/odom')}
+    whole = [ci for ci in summary.chunk_indexes if ci.chunk_start_offset + ci.chunk_length <= cut_at]
+    expected = sum(n for ci in whole for cid, n in _chunk_counts(full, ci).items() if cid in scan_odom)
+    assert len(got) == expected
+    assert len(got) == len(want) or meta.skipped_total == 1
+    if len(whole) < len(summary.chunk_indexes):
+        assert meta.skipped_total == 1 and f'up to byte {cut_at} of {cut_at}' in meta.skipped[0].reason
+    for a, b in zip(got, want):
+        assert type(a) is type(b) and a.stamp == b.stamp and a.source.index == b.source.index
+
+
+def _chunk_counts(path, ci) -> dict[int, int]:
+    from formats.mcap_chunks import _chunk_messages
+    with open(path, 'rb') as f:
+        msgs = _chunk_messages(f, str(path), ci, {c: c for c in range(1 << 16)})
+    out: dict[int, int] = {}
+    for m in msgs:
+        out[m[3]] = out.get(m[3], 0) + 1
+    return out

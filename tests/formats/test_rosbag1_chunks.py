@@ -233,3 +233,110 @@ def test_memory_does_not_grow_with_the_bag(tmp_path):
     assert (n1, n10) == (1000, 10000)
     assert o10 < o1 + 100_000      # chunk infos only: 15 vs 59 kB measured (rosbags: 0.17 vs 1.6 MB)
     assert i10 < 1.5 * i1 + 50_000             # one decompressed chunk and its messages at a time
+
+
+# -- salvage: bags without a usable index (cut off mid-recording) --------------------------------
+def _chunked_bag(path: Path, compression: str | None = None, n_scans: int = 60) -> Path:
+    """A bag of our writer's layout in many small chunks (rosbags' 1 MiB threshold lowered)."""
+    with formats.open_writer(path, compression=compression) as w:
+        w._w.chunk_threshold = 6000
+        for rec in make_records(n_scans=n_scans):
+            w.write(rec)
+    return path
+
+
+def _read(path: Path, **kw):
+    with formats.open_log(path, **kw) as r:
+        recs = list(r.records())
+        return recs, r.metadata()
+
+
+def _same_records(a, b) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert type(x) is type(y) and x.stamp == y.stamp
+        assert (x.source.topic, x.source.index) == (y.source.topic, y.source.index)
+        np.testing.assert_array_equal(x.ranges if hasattr(x, 'ranges') else x.pose,
+                                      y.ranges if hasattr(y, 'ranges') else y.pose)
+
+
+def _chunk_ends(path: Path) -> list[tuple[int, int]]:
+    """(chunk record position, end of its data) of every chunk of an intact bag."""
+    f = Ros1BagFile(path)
+    f.open()
+    try:
+        out = []
+        for ci in f.chunks:
+            _fields, dpos, dl = f._record(ci.pos, 'chunk')
+            out.append((ci.pos, dpos + dl))
+        return out
+    finally:
+        f.close()
+
+
+@pytest.mark.parametrize('compression', [None, 'bz2'])
+@pytest.mark.parametrize('frac', [0.2, 0.5, 0.83, 0.999])
+def test_bag_cut_off_reads_up_to_the_damage_leniently(tmp_path, compression, frac):
+    """A bag cut at several offsets (mid-chunk, or inside the index at the end): strict reading is
+    one error naming the offset and suggesting --lenient; lenient reading rebuilds the index from
+    the whole chunks (rosbag reindex) and gives exactly the full bag's records up to the damage."""
+    full = _chunked_bag(tmp_path / 'full.bag', compression)
+    want, _ = _read(full)
+    ends = _chunk_ends(full)
+    assert len(ends) >= 6
+    data = full.read_bytes()
+    cut_at = int(len(data) * frac)
+    cut = tmp_path / 'cut.bag'
+    cut.write_bytes(data[:cut_at])
+    with pytest.raises(FormatError, match=r'cut\.bag: cannot open the bag .*byte \d+: .*--lenient') as ei:
+        _read(cut)
+    assert ei.value.offset is not None
+    got, meta = _read(cut, lenient=True)
+    whole = [pos for pos, end in ends if end <= cut_at]
+    assert meta.skipped_total == 1
+    reason = meta.skipped[0].reason
+    assert f'rebuilt by a linear scan of the chunks, as rosbag reindex would: {len(whole)} chunks' in reason
+    assert any(a.startswith('damaged bag: ') for a in meta.anomalies)
+    if len(whole) < len(ends):      # cut before the last chunk: the damage is located after the whole ones
+        import re
+        at = int(re.search(r'from the record at byte (\d+)', reason).group(1))
+        last_end = ends[len(whole) - 1][1] if whole else 0
+        assert last_end <= at <= ends[len(whole)][0] and at < cut_at
+        assert len(got) < len(want)
+    # exactly the records of the whole chunks: a prefix of the full read, in the same order
+    # (the last records before the cut may still be waiting for the reorder window there)
+    _same_records(got, want[:len(got)])
+    expected = _count_in_chunks(full, whole)
+    assert len(got) == expected
+
+
+def _count_in_chunks(path: Path, chunk_positions: list[int]) -> int:
+    """Scan + odometry records held by the given chunks of an intact bag."""
+    f = Ros1BagFile(path)
+    f.open()
+    try:
+        ids = {c.id for c in f.connections if c.topic in ('/scan', '/odom')}
+        return sum(n for ci in f.chunks if ci.pos in chunk_positions for cid, n in ci.counts.items() if cid in ids)
+    finally:
+        f.close()
+
+
+def test_unindexed_bag_is_read_whole_leniently(tmp_path):
+    """A recording that lost power: the bag header still says index_pos = 0 and there is no index
+    section. Lenient reading gives every record; strict names the problem and suggests --lenient."""
+    full = _chunked_bag(tmp_path / 'full.bag', 'bz2')
+    want, full_meta = _read(full)
+    data = bytearray(full.read_bytes())
+    k = data.index(b'index_pos=') + len(b'index_pos=')
+    index_pos = struct.unpack_from('<Q', data, k)[0]
+    data[k:k + 8] = bytes(8)
+    raw = tmp_path / 'raw.bag'
+    raw.write_bytes(bytes(data[:index_pos]))
+    with pytest.raises(FormatError, match=r'raw\.bag: cannot open the bag .*byte \d+: the bag is not indexed .*--lenient'):
+        _read(raw)
+    got, meta = _read(raw, lenient=True)
+    _same_records(got, want)
+    assert meta.scans == full_meta.scans and meta.odometry == full_meta.odometry
+    assert meta.skipped_total == 1 and 'the rest of the file' not in meta.skipped[0].reason
+    # the recovered sensor pose (from /tf_static inside the chunks) is the same
+    np.testing.assert_array_equal(got[1].sensor_pose, want[1].sensor_pose)
