@@ -111,9 +111,6 @@ class FrontendConfig:
     loop_drift_deg_per_m: float = 0.2
     loop_confirmations: int = 2                # apply a correction once this many registrations agree ...
     loop_confirm_updates: int = 3              # ... within this many updates (1: at once)
-    loop_weak_min_inliers: int = 0             # a registration short of min_inliers / margin but with this many
-    loop_weak_confirmations: int = 3           # ... inliers (0: off) is applied once this many agree (weak or
-    loop_weak_window_updates: int = 6          # ... strong) within this many updates
     loop_smoothing: bool = False               # spread accepted corrections back along the best path (Intel: worse, see benchmarks/intel)
     loop_smooth_angle_weight_m: float = 0.2    # metres of travel one radian of turning counts as there
 
@@ -155,8 +152,7 @@ class FrontendConfig:
                     'loop_min_spread', 'loop_min_correction_m', 'loop_min_correction_deg',
                     'loop_min_inlier_fraction', 'loop_smooth_angle_weight_m', 'loop_drift_per_m',
                     'loop_drift_m', 'loop_drift_deg', 'loop_drift_deg_per_m',
-                    'loop_apply_per_cluster', 'loop_weak_min_inliers', 'loop_weak_confirmations',
-                    'loop_weak_window_updates'):
+                    'loop_apply_per_cluster'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
 
