@@ -246,7 +246,17 @@ class GridMap:
         ij = np.floor((pts - self._origin) / g).astype(np.int64)
         H, W = int(ij[:, 0].max()) + 3, int(ij[:, 1].max()) + 3
         key = ij[:, 0] * W + ij[:, 1]
-        ukey, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        if H * W <= 64 * key.shape[0]:
+            # np.unique(key, return_inverse=True, return_counts=True) without sorting: the
+            # same sorted cells, inverse and counts from a dense count over the grid
+            cnt_all = np.bincount(key, minlength=H * W)
+            ukey = np.flatnonzero(cnt_all)
+            lut = np.empty(H * W, np.int64)
+            lut[ukey] = np.arange(ukey.shape[0])
+            inv = lut[key]
+            cnt = cnt_all[ukey]
+        else:
+            ukey, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
         cx = np.bincount(inv, pts[:, 0]) / cnt
         cy = np.bincount(inv, pts[:, 1]) / cnt
         phi2 = 2.0 * np.arctan2(nrm[:, 1], nrm[:, 0])
@@ -279,11 +289,17 @@ class GridMap:
         tc_i, tc_j = np.divmod(target, W)
         d2 = ((tc_i + 0.5) * g + self._origin[0] - self.points[src, 0]) ** 2 \
             + ((tc_j + 0.5) * g + self._origin[1] - self.points[src, 1]) ** 2
-        o = np.lexsort((d2, target))
-        first = np.ones(o.shape[0], bool)
-        first[1:] = target[o][1:] != target[o][:-1]
+        # per target cell the element of least d2, ties to the first in (element, offset) order
+        # (what np.lexsort((d2, target)) and taking each target's first gives), by ranking d2
+        # once and a scatter-min of the ranks, without the second sort
+        nt = target.shape[0]
+        o = np.argsort(d2, kind='stable')
+        rank = np.empty(nt, np.int64)
+        rank[o] = np.arange(nt)
+        best = np.full(H * W, nt, np.int64)
+        np.minimum.at(best, target, rank)
         grid = np.full(H * W, -1, np.int64)
-        grid[target[o[first]]] = src[o[first]]
+        grid[target] = src[o[best[target]]]        # every write to a cell writes the same value
         self._grid = grid
         self._shape = (H, W)
         self._hi = np.array([H - 1, W - 1], np.int64)

@@ -1,13 +1,15 @@
 """Frozen reference copies of front-end code that was later rewritten for speed.
 
 The test oracles for "same output, bit for bit": ``icp_point_to_line`` as of 5878d36 (through
-``GridMap.query`` / ``.points`` / ``.normals``, which the fast version no longer calls) and the
+``GridMap.query`` / ``.points`` / ``.normals``, which the fast version no longer calls), the
+``GridMap`` build (``GridMapReference``, sorting by ``np.unique`` and ``np.lexsort``) and the
 end-point-fit split of ``lines.py`` with its helpers as of the same commit. Do not edit: a
 change here would no longer test anything.
 """
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -200,3 +202,106 @@ def split_reference(x: F64, y: F64, starts: I64, ends: I64, thr: float, min_pts:
 def _segment_offsets(starts: I64, ends: I64) -> I64:
     lens = ends - starts
     return np.cumsum(lens) - lens
+
+
+class GridMapReference:
+    """Local map as a grid of cells, each a small line element (centroid + normal).
+
+    Point-to-line residuals do not care where along a wall the matched point lies, so one
+    representative per ``cell_m`` cell loses nothing, and a lookup in the 3x3 cells around a
+    query replaces a KD-tree search (which costs ~2 us per point with scipy here). Cells
+    average the normals of their points (estimated once per keyframe in scan order) with the
+    doubled-angle mean, so that opposite signs agree; cells whose normals disagree (corners,
+    clutter) are dropped. With ``oriented=True`` the normals given to ``add`` face the sensor
+    that saw them and cells average them as vectors: the two faces of a thin wall (an office
+    partition, a door jamb) stay apart, a cell holding both is dropped, and ``icp_point_to_line``
+    matches a scan point only to elements facing the scanner.
+    """
+
+    def __init__(self, max_keyframes: int, cell_m: float = 0.2, oriented: bool = False) -> None:
+        self.frames: deque[tuple[F64, F64]] = deque(maxlen=max_keyframes)
+        self.cell = float(cell_m)
+        self.oriented = bool(oriented)
+        self.points = np.zeros((0, 2))
+        self.normals = np.zeros((0, 2))
+        self._grid = np.zeros(0, np.int64)
+        self._shape = (0, 0)
+        self._origin = np.zeros(2)
+
+    def add(self, pts_world: F64, normals_world: F64) -> None:
+        """Add one keyframe (its usable points and their normals, map frame) and rebuild."""
+        self.frames.append((pts_world, normals_world))
+        pts = np.concatenate([f[0] for f in self.frames])
+        nrm = np.concatenate([f[1] for f in self.frames])
+        self.points = np.zeros((0, 2))
+        if pts.shape[0] == 0:
+            return
+        g = self.cell
+        # two empty cells of border: every 3x3 neighbourhood of a clamped query is inside
+        self._origin = pts.min(0) - 2 * g
+        ij = np.floor((pts - self._origin) / g).astype(np.int64)
+        H, W = int(ij[:, 0].max()) + 3, int(ij[:, 1].max()) + 3
+        key = ij[:, 0] * W + ij[:, 1]
+        ukey, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        cx = np.bincount(inv, pts[:, 0]) / cnt
+        cy = np.bincount(inv, pts[:, 1]) / cnt
+        phi2 = 2.0 * np.arctan2(nrm[:, 1], nrm[:, 0])
+        c2 = np.bincount(inv, np.cos(phi2)) / cnt
+        s2 = np.bincount(inv, np.sin(phi2)) / cnt
+        keep = np.hypot(c2, s2) > 0.8
+        if not keep.any():
+            return
+        phi = 0.5 * np.arctan2(s2, c2)
+        if self.oriented:
+            # the axis from the doubled-angle mean, its sign from the points' normals (majority)
+            side = np.bincount(inv, nrm[:, 0] * np.cos(phi)[inv] + nrm[:, 1] * np.sin(phi)[inv])
+            phi = np.where(side < 0, phi + math.pi, phi)
+        phi = phi[keep]
+        self.points = np.column_stack((cx[keep], cy[keep]))
+        self.normals = np.column_stack((np.cos(phi), np.sin(phi)))
+        ukey = ukey[keep]
+        # Dilate: every cell in the 3x3 neighbourhood of an element points to the element whose
+        # centroid is nearest to the cell centre, so that a query is one gather.
+        target = (ukey[:, None] + (_OFF[:, 0] * W + _OFF[:, 1])).ravel()          # (E*9,)
+        src = np.repeat(np.arange(ukey.shape[0]), _OFF.shape[0])
+        tc_i, tc_j = np.divmod(target, W)
+        d2 = ((tc_i + 0.5) * g + self._origin[0] - self.points[src, 0]) ** 2 \
+            + ((tc_j + 0.5) * g + self._origin[1] - self.points[src, 1]) ** 2
+        o = np.lexsort((d2, target))
+        first = np.ones(o.shape[0], bool)
+        first[1:] = target[o][1:] != target[o][:-1]
+        grid = np.full(H * W, -1, np.int64)
+        grid[target[o[first]]] = src[o[first]]
+        self._grid = grid
+        self._shape = (H, W)
+        self._hi = np.array([H - 1, W - 1], np.int64)
+
+    def query(self, q: F64, gate: float) -> tuple[F64, NDArray[np.int64]]:
+        """Map element near each query point (Q, 2): the nearest to its cell's centre.
+
+        Returns:
+            distances (Q,) to the element's centroid [m] (inf where none, or beyond ``gate``)
+            and element indices (Q,) (valid indices even where the distance is inf).
+        """
+        if self.points.shape[0] == 0:
+            return np.full(q.shape[0], np.inf), np.zeros(q.shape[0], np.int64)
+        H, W = self._shape
+        ij = ((q - self._origin) * (1.0 / self.cell)).astype(np.int64)
+        # ufuncs rather than np.clip, whose Python-level checks cost more than the clipping
+        np.maximum(ij, 0, out=ij)
+        np.minimum(ij, self._hi, out=ij)
+        k = self._grid[ij[:, 0] * W + ij[:, 1]]
+        kk = np.maximum(k, 0)
+        diff = self.points[kk] - q
+        d = np.hypot(diff[:, 0], diff[:, 1])
+        d[(k < 0) | (d > gate)] = np.inf
+        return d, kk
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+_OFF = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], np.int64)
+
+
+_OFF = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], np.int64)

@@ -171,3 +171,27 @@ def test_frontend_stream_rejects_bad_sizes():
     with pytest.raises(ValueError):
         list(frontend_stream([], FrontendConfig(), batch=0))
     assert list(frontend_stream([], FrontendConfig())) == []
+
+
+@pytest.mark.parametrize('oriented', [False, True])
+def test_grid_map_build_equals_reference(rng, oriented):
+    fast, slow = GridMap(3, 0.1, oriented), ref.GridMapReference(3, 0.1, oriented)
+    for k in range(6):
+        pose = np.array([rng.uniform(1.5, 8.5), rng.uniform(1.0, 6.0), rng.uniform(-np.pi, np.pi)])
+        pts = scan_points(raycast(WALLS, pose, n_beams=181, sigma_r=0.01, rng=rng), 30.0)
+        nrm, good = scan_normals(pts, viewpoint=(0.0, 0.0))
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        pw, nw = transform_points(pose, pts[good]), nrm[good] @ np.array([[c, s], [-s, c]])
+        if k == 4:
+            # a far-away keyframe: a large, sparse grid (the np.unique branch)
+            pw = np.concatenate((pw, pw[:20] + 60.0))
+            nw = np.concatenate((nw, nw[:20]))
+        fast.add(pw, nw)
+        slow.add(pw, nw)
+        assert fast._shape == slow._shape
+        assert np.array_equal(fast._grid, slow._grid)
+        assert np.array_equal(fast.points, slow.points) and np.array_equal(fast.normals, slow.normals)
+        assert np.array_equal(fast._origin, slow._origin)
+        q = pw[::7] + rng.normal(0, 0.1, pw[::7].shape)
+        for a, b in zip(fast.query(q, 0.3), slow.query(q, 0.3)):
+            assert np.array_equal(a, b)
