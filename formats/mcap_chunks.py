@@ -127,7 +127,7 @@ def iter_messages(f, path: str, summary, channel_ids, on_error=None, located: bo
 
 def chunk_location(item: tuple) -> str:
     """Where a located message (``iter_messages(..., located=True)`` item) sits in an MCAP file."""
-    return f'chunk at byte {item[3]}, record at byte {item[4]} of its records'
+    return f'chunk at byte {item[3]}, record at byte {item[4]} of its records' if len(item) > 4 else ''
 
 
 def merge_chunks(todo: list, load, start_of, on_error=None, located: bool = False) -> Iterator[tuple]:

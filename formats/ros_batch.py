@@ -202,7 +202,7 @@ def convert_batch(conv, buf: list[tuple], decoders: dict, index: dict, skips, pa
                 cid, t, raw = item[:3]
                 kind, dec, topic, _enc = decoders[cid]
                 i = slow_idx[j]
-                conv.where = locate(item) if locate is not None and len(item) > 3 else None
+                conv.where = (locate(item) or None) if locate is not None else None
                 try:
                     fields = dec(raw)
                 except Exception as err:    # generic deserialiser failed too

@@ -491,7 +491,7 @@ class Ros1BagFile:
     @staticmethod
     def chunk_location(item: tuple) -> str:
         """Where a located message (``messages_ids(..., located=True)`` item) sits in the bag."""
-        return f'chunk at byte {item[3]}, record at byte {item[4]} of its data'
+        return f'chunk at byte {item[3]}, record at byte {item[4]} of its data' if len(item) > 4 else ''
 
 
     # -- deserialisation --------------------------------------------------------------------

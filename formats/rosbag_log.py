@@ -159,7 +159,8 @@ class RosbagReader(RosReaderBase):
         def where(last) -> str:
             if last is None:
                 return 'the first message'
-            loc = f' ({locate(last)})' if locate is not None and len(last) > 3 else ''
+            loc = locate(last) if locate is not None else ''
+            loc = f' ({loc})' if loc else ''
             return f"topic '{topic_of[last[0]]}' message at t={last[1] * 1e-9:.3f} s{loc}"
         return where
 
