@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import gzip
 import math
+import warnings
 import zlib
 from pathlib import Path
 from typing import Iterator
@@ -175,6 +176,7 @@ class CarmenReader(ReaderBase):
         ignored = self.ignored
         flaser_fast = 'FLASER' in kinds
         for first, lines, bad in self._blocks():
+            pre = self._flaser_block(lines) if flaser_fast else {}
             for line_no, line in enumerate(lines, start=first + 1):
                 if line.startswith('ODOM '):
                     # fast path for the commonest line (CARMEN text >= 20 MB/s)
@@ -198,9 +200,15 @@ class CarmenReader(ReaderBase):
                         skips.bad(err, f'{path}:{line_no}')
                     continue
                 if flaser_fast and line.startswith('FLASER '):
-                    # the commonest laser line of old-style logs: no head split, no generator
+                    # the commonest laser line of old-style logs: parsed with its block (one
+                    # np.loadtxt, ``_flaser_block``) when it could be, else on its own; no head
+                    # split, no generator
+                    row = pre.get(line_no - first - 1)
                     try:
-                        yield from self._laser('FLASER', line.split(), spath, line_no, want_laser_odom)
+                        if row is not None:
+                            yield from self._flaser_row(row, spath, line_no, want_laser_odom)
+                        else:
+                            yield from self._laser('FLASER', line.split(), spath, line_no, want_laser_odom)
                     except FormatError as err:
                         skips.bad(err, f'{path}:{line_no}')
                     continue
@@ -322,6 +330,63 @@ class CarmenReader(ReaderBase):
             raise FormatError(f'{spath}:{line_no}: ODOM has a non-finite number', path=spath, line=line_no)
         pose = np.array([v[0], v[1], float(wrap_angle(v[2]))])
         return OdometryPose(float(v[6]), pose, SourceRef(spath, line=line_no), float(v[7]))
+
+    @staticmethod
+    def _flaser_block(lines: list[str]) -> dict[int, np.ndarray]:
+        """{index in ``lines``: parsed numbers} of a block's FLASER lines, parsed together.
+
+        Lines with the same number of separators are parsed by one ``np.loadtxt`` (numpy's C text
+        parser: 14 us against 35 us per 181-beam line for split + ``np.array``), the host column
+        left out, so a row is ``[count, ranges..., x, y, theta, odom x, odom y, odom theta, ipc
+        stamp, logger stamp]``. A group with anything unusual -- a non-numeric field, a different
+        field count, a count that disagrees with the fields -- is left out and its lines go through
+        the per-line path (``_laser``), which gives the located errors."""
+        groups: dict[int, list[int]] = {}
+        for i, line in enumerate(lines):
+            # single spaces only (then fields = spaces + 1); anything else: the per-line path
+            if line.startswith('FLASER ') and '\t' not in line and '  ' not in line and line[-1] != ' ':
+                groups.setdefault(line.count(' '), []).append(i)
+        out: dict[int, np.ndarray] = {}
+        for seps, idx in groups.items():
+            nf = seps + 1                       # fields, if single spaces separate them
+            n = nf - 11
+            if len(idx) < 8 or n < 1:
+                continue
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter('ignore')
+                    arr = np.loadtxt([lines[i] for i in idx], dtype=np.float64, comments=None,
+                                     usecols=[c for c in range(1, nf) if c != nf - 2], ndmin=2)
+            except ValueError:
+                continue
+            if arr.shape != (len(idx), nf - 2):
+                continue
+            ok = np.flatnonzero(arr[:, 0] == n)
+            for k in ok.tolist():
+                out[idx[k]] = arr[k]
+        return out
+
+    def _flaser_row(self, row: np.ndarray, spath: str, line_no: int, want_odom: bool) -> tuple[Record, ...]:
+        """The records of a FLASER line parsed by ``_flaser_block`` (same rules as ``_laser``)."""
+        n = int(row[0])
+        ranges = row[1:n + 1].copy()        # a kept scan must not pin its block's array
+        tail = row[n + 1:]
+        checked = math.isfinite(_sum(row)) and _min(ranges) >= 0.0   # all finite, none < 0
+        if not checked and not np.isfinite(tail).all():
+            raise FormatError(f'{spath}:{line_no}: FLASER pose or stamp is not finite', path=spath, line=line_no)
+        ox, oy, oth, stamp, logger = tail[3:8].tolist()
+        key = (n, False)
+        geo = self._geo_cache.get(key)
+        if geo is None:     # cached: PARAM lines clear the cache
+            geo = self._geo_cache[key] = (*beam_geometry(n, self._resolution_deg()), self._sensor_pose(False))
+        amin, inc, sensor = geo
+        src = source_at_line(spath, line_no)
+        scan = make_scan(stamp, ranges, amin, inc, self.range_min, self.range_max, sensor, src, None, logger, 'laser')
+        if not checked and not check_scan_values(scan, False, self.skips):
+            return ()
+        if want_odom:
+            return make_odometry(stamp, np.array((ox, oy, (oth + math.pi) % _TWO_PI - math.pi)), src, logger), scan
+        return (scan,)
 
     def _laser(self, kw: str, tokens: list[str], spath: str, line_no: int,
                want_odom: bool) -> tuple[Record, ...]:

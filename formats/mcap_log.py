@@ -8,7 +8,8 @@ are decoded by the fast layout decoders of ``ros_messages`` / ``ros_batch``, wit
 Records are then ordered by ``header.stamp`` within the bounded reorder window
 (``formats.common``), the same rule as the bag reader. A file without a summary section is read
 linearly (one extra pass to list its channels). With ``lenient=True`` an unreadable chunk is
-skipped and located.
+skipped and located, and a file whose summary / footer is unreadable (cut off mid-recording) is
+streamed linearly up to the damage (``damaged``, an anomaly in ``metadata()``).
 
 Writing: ``mcap.writer.Writer`` with ``ros2msg`` schemas and CDR payloads (the layout mcap-ros2-support
 writes; the payloads are serialised by rosbags' typestore, shared with the bag writer), or with

@@ -16,6 +16,10 @@ one ``IndexData`` tuple per message (the Intel bag repeated 10x: 141 MB just to 
   message definitions, as ``AnyReader`` builds it) where the fast layout decoders do not apply.
 - Every error names the exact byte offset: of the record in the file, or of the chunk in the file
   plus the offset inside its decompressed data (the same as a file offset for uncompressed chunks).
+- Salvage (``salvage=True``, lenient reading): a bag whose index is missing or unreadable --
+  ``index_pos = 0`` after a power loss, or cut off mid-chunk -- is re-indexed by one linear pass
+  over its chunks (``_salvage``, what ``rosbag reindex`` does) and read up to the damage; without
+  it, the error says so.
 - ``file_order_stats`` reads the index records of the scan connection only when asked
   (``metadata()``), into temporary arrays (16 bytes per scan), as the rosbags-based version did
   from rosbags' index.

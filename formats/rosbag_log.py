@@ -6,14 +6,17 @@ Reading, by container:
   index entry per message on open, so its memory grows with the log); messages come in rosbags'
   log-time order, errors name byte offsets, and rosbags' ROS 1 deserialiser (types from the bag's
   own message definitions) is the generic fallback.
-- ROS 2 bag folders: ``rosbags.highlevel.AnyReader`` (metadata, connections, sqlite3 storage); an
-  mcap storage file with a chunk index is walked by ``formats.mcap_chunks`` instead of rosbags'
-  per-message iteration.
+- ROS 2 bag folders: ``formats.rosbag2_storage`` (``metadata.yaml`` read as rosbags reads it; the
+  sqlite3 ``messages`` table through one ``SELECT`` per file, or the mcap storage files through
+  ``formats.mcap_chunks``), rosbags staying the generic deserialiser; bags it does not handle
+  (compressed, other storage plugins, ...) go through ``rosbags.highlevel.AnyReader``.
 
 Payloads go through the fast layout decoders of ``ros_messages`` / ``ros_batch``. Topic choice:
 ``formats.topics``. Frames and TF: ``formats.ros_convert``. Records come out in header-stamp order
 (bounded reordering, ``formats.common``). With ``lenient=True`` an unreadable chunk is skipped and
-located, and the rest of the bag is read.
+located, and the rest of the bag is read; a ROS 1 bag without a usable index (cut off mid-recording)
+is re-indexed by a linear scan of its chunks and read up to the damage. Errors of a bad message
+name its topic index and its place in the container (chunk and record offsets, or sqlite3 row id).
 
 ROS 1 note: messages are delivered in log-time order (the chunk walk merges chunks whose time
 spans overlap, as rosbags merges its index), so records stored out of time order in the file (the

@@ -128,6 +128,17 @@ def _mcap_own_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> i
         return sum(1 for _ in iter_messages(f, str(path), summary, ids))
 
 
+def _ros2_own_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> int:
+    """Our ROS 2 storage reading (formats.rosbag2_storage) merely iterating the raw messages."""
+    from formats.rosbag2_storage import Ros2Bag
+    b = Ros2Bag(path)
+    b.open()
+    try:
+        return sum(1 for _ in b.messages_ids([c for c in b.connections if c.topic in topics]))
+    finally:
+        b.close()
+
+
 def _mcap_generic(path: Path, which: str) -> int:
     """Iterate and decode every message with a generic decoder: 'mcap_ros2' | 'mcap_ros1' | 'rosbags'."""
     from mcap.reader import make_reader
@@ -361,11 +372,10 @@ def run_reading_bench(out_dir: Path, data_dir: Path, repeats: int = 3, flat_memo
             p = copies[key]
             times, res = both(lambda: _bag_raw(p), lambda: _read_all(p))
             size = sum(f.stat().st_size for f in p.iterdir())
-            note = ''
-            if key == 'rosbag2-mcap':
-                (m,) = [f for f in p.iterdir() if f.suffix == '.mcap']
-                own = _best_cpu(lambda: _mcap_own_raw(m), repeats)
-                note = f'CPU: our MCAP chunk walk alone iterating {own:.3f} s (reader / that: {times[3] / own:.2f}x)'
+            own = _best_cpu(lambda: _ros2_own_raw(p), repeats)
+            what = 'sqlite3 SELECT' if key == 'rosbag2-sqlite3' else 'MCAP chunk walk'
+            note = (f'CPU: our storage reading ({what}) alone iterating {own:.3f} s (reader / that: '
+                    f'{times[3] / own:.2f}x)')
             row(f'intel copy ({key})', key, 'rosbags AnyReader.messages', times, res, size, note=note)
         for key in ('mcap-cdr', 'mcap-ros1'):
             p = copies[key]
@@ -444,12 +454,13 @@ def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
              'of the topics used, decompression included -- rosbags `AnyReader.messages` for bags, mcap '
              '`iter_messages(log_time_order=True)` for MCAP, plain line iteration for CARMEN text. That '
              'baseline is the library\'s own floor, as the issue defines it; for ROS 1 bags, MCAP and ROS 2 '
-             'bags in mcap storage our readers no longer go through that iteration (they walk the chunks '
-             'themselves: `formats/rosbag1_chunks.py`, `formats/mcap_chunks.py`), so a ratio below 1 means '
+             'bags our readers no longer go through that iteration (they walk the chunks themselves: '
+             '`formats/rosbag1_chunks.py`, `formats/mcap_chunks.py`; ROS 2 bags, sqlite3 or mcap storage, are '
+             'read by `formats/rosbag2_storage.py`: metadata.yaml, one apsw SELECT per sqlite3 file, the MCAP '
+             'chunk walk for mcap storage, rosbags only as the generic deserialiser), so a ratio below 1 means '
              'our container walk is cheaper than the library\'s; the note gives the ratio to our own walk '
-             'alone too (what decoding, checks and ordering add). ROS 2 sqlite3 bags still go through '
-             'rosbags. The ROS 2 / MCAP / CARMEN copies of the Intel bag were written by our writers into a '
-             'temp dir.', '',
+             'alone too (what decoding, checks, record objects and ordering add). The ROS 2 / MCAP / CARMEN '
+             'copies of the Intel bag were written by our writers into a temp dir.', '',
              '| log | format | records | scans | baseline [s] wall / CPU | reader [s] wall / CPU | ratio wall / CPU '
              '| scans/s | MB/s wall / CPU | peak RSS [MB] | note |',
              '| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |']
@@ -503,7 +514,8 @@ def write_fuzz_section(report_dir: Path, out_dir: Path, commit: str = '', notes:
     os.replace(tmp, out_dir / 'fuzz.csv')
     lines = ['## Fuzzing the readers', '',
              'The marked campaign `FUZZ_REPORT_DIR=... pytest -m fuzz tests/formats/test_corpus.py` '
-             '(hypothesis, `max_examples=10000` per format): each case is either a mutated valid log (up to '
+             f"(hypothesis, `max_examples={recs[0].get('max_examples', 10000) if recs else 10000}` per format, "
+             'env FUZZ_EXAMPLES): each case is either a mutated valid log (up to '
              'four bit flips, cuts, insertions or zeroed runs) or arbitrary bytes (up to 3 kB), read once '
              'strict and once lenient; the test fails if anything but the project\'s FormatError escapes '
              '(a record below is written only when the campaign for that format passed). '

@@ -229,3 +229,44 @@ def test_detect_format_folder(tmp_path):
         formats.detect_format(tmp_path / 'bag2')
     (tmp_path / 'bag2' / 'metadata.yaml').write_text('x')
     assert formats.detect_format(tmp_path / 'bag2') == 'rosbag'
+
+
+def _flaser_log(n_lines: int = 20, beams: int = 5) -> list[str]:
+    out = []
+    for k in range(n_lines):
+        t = 100.0 + 0.1 * k
+        ranges = ' '.join(f'{1.0 + 0.01 * (k + b):.3f}' for b in range(beams))
+        out.append(f'FLASER {beams} {ranges} {0.1 * k} 0 0 {0.1 * k} 0 0.01 {t:.3f} host {t + 0.001:.3f}')
+    return out
+
+
+def test_flaser_block_parse_equals_line_parse_and_keeps_line_errors(tmp_path):
+    """FLASER lines parsed a block at a time (one np.loadtxt) give exactly the records of the
+    per-line parse (a log whose lines are all irregularly spaced takes that path); a bad line in
+    the block is still one error naming its line, and lenient reading skips only that line."""
+    lines = _flaser_log()
+    good = tmp_path / 'good.clf'
+    good.write_text('\n'.join(lines) + '\n')
+    odd = tmp_path / 'odd.clf'          # double spaces and tabs: never block-parsed
+    odd.write_text('\n'.join(l.replace(' ', '  ', 1).replace(' host', '\thost') for l in lines) + '\n')
+    assert len(CarmenReader._flaser_block(lines)) == 20            # the block path applies...
+    assert CarmenReader._flaser_block(odd.read_text().splitlines()) == {}     # ...and not here
+    (a, _), (b, _) = read(good), read(odd)
+    assert len(a) == len(b) == 40
+    for x, y in zip(a, b):
+        assert type(x) is type(y) and x.stamp == y.stamp and x.logger_stamp == y.logger_stamp
+        np.testing.assert_array_equal(x.ranges if isinstance(x, Scan) else x.pose,
+                                      y.ranges if isinstance(y, Scan) else y.pose)
+    for k, bad_line, match in [
+            (11, lines[11].replace('1.120', '1.1x0'), r"bad\.clf:12: FLASER: non-numeric field '1\.1x0'"),
+            (6, lines[6].replace('FLASER 5 1.060', 'FLASER 6 1.060', 1), r'bad\.clf:7: FLASER with 6 readings needs 17'),
+            (3, lines[3].replace('1.040', '-1.040', 1), r'bad\.clf:4: range #1 is negative')]:
+        bad = tmp_path / 'bad.clf'
+        bad.write_text('\n'.join(lines[:k] + [bad_line] + lines[k + 1:]) + '\n')
+        with pytest.raises(FormatError, match=match):
+            read(bad)
+        with formats.open_log(bad, lenient=True) as r:
+            recs = list(r.records())
+            meta = r.metadata()
+        assert meta.skipped_total == 1 and meta.skipped[0].where.endswith(f'bad.clf:{k + 1}')
+        assert sum(isinstance(x, Scan) for x in recs) == 19

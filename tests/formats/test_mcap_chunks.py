@@ -210,3 +210,49 @@ def _chunk_counts(path, ci) -> dict[int, int]:
     for m in msgs:
         out[m[3]] = out.get(m[3], 0) + 1
     return out
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_ros2_split_bag_fast_path_merges_files_like_rosbags(tmp_path, monkeypatch, storage):
+    """A bag split into two storage files (as ros2 bag record --max-bag-size makes): our storage
+    reading merges them by log time exactly as rosbags does; the generic deserialiser works."""
+    import yaml
+    import formats.rosbag_log as rl
+    from formats.rosbag2_storage import NotHandled, Ros2Bag
+    recs = make_records(n_scans=30)
+    half = len(recs) // 2
+    a, b = tmp_path / 'a', tmp_path / 'b'
+    for p, part in ((a, recs[:half]), (b, recs[half:])):
+        with formats.open_writer(p, storage=storage) as w:
+            for rec in part:
+                w.write(rec)
+    ext = '.db3' if storage == 'sqlite3' else '.mcap'
+    (b / f'b{ext}').rename(a / f'a_1{ext}')
+    meta_a = yaml.safe_load((a / 'metadata.yaml').read_text())
+    meta_b = yaml.safe_load((b / 'metadata.yaml').read_text())
+    ia, ib = meta_a['rosbag2_bagfile_information'], meta_b['rosbag2_bagfile_information']
+    ia['relative_file_paths'].append(f'a_1{ext}')
+    ia['message_count'] += ib['message_count']
+    ia['duration']['nanoseconds'] = (ib['starting_time']['nanoseconds_since_epoch'] + ib['duration']['nanoseconds']
+                                     - ia['starting_time']['nanoseconds_since_epoch'])
+    counts = {t['topic_metadata']['name']: t['message_count'] for t in ib['topics_with_message_count']}
+    for t in ia['topics_with_message_count']:
+        t['message_count'] += counts.get(t['topic_metadata']['name'], 0)
+    (a / 'metadata.yaml').write_text(yaml.safe_dump(meta_a))
+    with formats.open_log(a) as r:
+        assert isinstance(r._reader, Ros2Bag) and len(r._reader.files) == 2
+        fast = list(r.records())
+        conn = next(c for c in r._reader.connections if c.topic == '/scan')
+        raw = next(item[2] for item in r._reader.messages_ids([conn]))
+        msg = r._reader.deserialize(raw, conn.msgtype)         # rosbags, opened on first use
+        np.testing.assert_array_equal(msg.ranges, fast[1].ranges.astype(np.float32))
+
+    def refuse(self):
+        raise NotHandled('test')
+    monkeypatch.setattr(Ros2Bag, 'open', refuse)
+    monkeypatch.setattr(rl.RosbagReader, '_mcap_storage', lambda self, conns: None)
+    with formats.open_log(a) as r:
+        slow = list(r.records())
+    assert len(fast) == len(slow) == len(recs)
+    for x, y in zip(fast, slow):
+        assert type(x) is type(y) and x.stamp == y.stamp and x.source == y.source
