@@ -7,6 +7,17 @@ Writes ``extraction.csv``, ``icp.csv``, ``registration.csv`` and ``SECTION.md`` 
 BENCHMARKS.md). Times are measured on the machine that runs it: CPU time of this process
 (``time.process_time``) and wall time; on a shared machine the wall time includes waiting.
 Library code: no prints; the ``main`` entry point reports to stderr only what it wrote.
+
+Speed before/after (``--speed LABEL``): the front-end stages of a default ``map`` run on Intel —
+ICP over every scan, then the observations of the scans where the filter updates, scan by scan
+(``extract_observations``, what ``run_slam`` calls), in batches (``extract_observations_batch``)
+and through ``frontend_stream`` where the code has it — with a SHA-256 of each stage's output,
+appended as rows labelled LABEL to ``speed.csv``; the section is rewritten from all rows. Run it
+once per code version in one snapshot, the bench file from this checkout and the library from
+the version under test::
+
+    PYTHONPATH=/tmp/wt_base python stsoslam_offline/bench/frontend.py --speed before
+    python stsoslam_offline/bench/frontend.py --speed after
 """
 from __future__ import annotations
 
@@ -261,6 +272,129 @@ def _section(ext, icp, regs, n_scans, load_s, ext361=()) -> str:
     return '\n'.join(out) + '\n'
 
 
+def _sha(arrays) -> str:
+    import hashlib
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def _obs_arrays(obs_list):
+    for o in obs_list:
+        yield from (o.z, o.R, o.kind, o.endpoints)
+
+
+def bench_speed(scans, odo, label: str, repeats: int = 1) -> list[dict]:
+    """Front-end stages of a default map run on Intel, timed, with output hashes (see module doc)."""
+    import math
+    import subprocess
+
+    import stsoslam_offline
+    cfg = FrontendConfig()
+    try:
+        rev = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True, text=True,
+                             cwd=Path(stsoslam_offline.__file__).parent, check=False).stdout.strip()
+    except OSError:
+        rev = ''
+    code = str(Path(stsoslam_offline.__file__).parent.parent)
+    rows = []
+
+    def row(stage, n, unit, cpu, wall, sha, **kw):
+        d = {'label': label, 'code': code, 'rev': rev, 'stage': stage, 'n': n, 'unit': unit,
+             'cpu_s': cpu, 'wall_s': wall, 'cpu_us_per_unit': 1e6 * cpu / max(n, 1), 'sha256_16': sha}
+        d.update(kw)
+        rows.append(d)
+
+    best = None
+    for _ in range(repeats):
+        icp = IcpOdometry(cfg)
+        out, cpu, wall = _timed(lambda: np.array([icp.update(s, p) for s, p in zip(scans, odo)]))
+        if best is None or cpu < best[1]:
+            best = (out, cpu, wall, icp.stats.as_dict())
+    poses, cpu, wall, st = best
+    row('ICP odometry, every scan (IcpOdometry.update)', len(scans), 'scan', cpu, wall, _sha([poses]),
+        keyframes=st['keyframes'], matched=st['matched'])
+    # the scans where run_slam updates the filter (GMapping-style thresholds on the refined poses)
+    upd, last = [], None
+    min_a = math.radians(cfg.min_update_angle_deg)
+    for k, p in enumerate(poses):
+        if last is not None:
+            d = between(last, p)
+            if not (math.hypot(d[0], d[1]) >= cfg.min_update_distance_m or abs(d[2]) >= min_a):
+                continue
+        upd.append(k)
+        last = p
+    us = [scans[k] for k in upd]
+    from stsoslam_offline.frontend.extract import extract_observations, extract_observations_batch
+    res = []
+    for _ in range(repeats):
+        o, cpu, wall = _timed(lambda: [extract_observations(s, cfg) for s in us])
+        res.append((cpu, wall))
+    cpu, wall = min(res)
+    row('extraction at updates, scan by scan (extract_observations)', len(us), 'update scan', cpu, wall,
+        _sha(_obs_arrays(o)))
+    o, cpu, wall = _timed(lambda: [x for i in range(0, len(us), 64)
+                                   for x in extract_observations_batch(us[i:i + 64], cfg)])
+    row('extraction at updates, batches of 64 (extract_observations_batch)', len(us), 'update scan',
+        cpu, wall, _sha(_obs_arrays(o)))
+    try:
+        from stsoslam_offline.frontend.extract import frontend_stream
+    except ImportError:
+        frontend_stream = None
+    if frontend_stream is not None:
+        tm: dict = {}
+        items, cpu, wall = _timed(lambda: list(frontend_stream(zip(scans, odo), cfg, IcpOdometry(cfg),
+                                                               timings=tm)))
+        sp = np.array([it.pose for it in items])
+        so = [it.observations for it in items if it.update]
+        row('frontend_stream: ICP + update decision + batched extraction', len(scans), 'scan', cpu, wall,
+            _sha([sp]) + ' / ' + _sha(_obs_arrays(so)),
+            icp_cpu_s=tm['scan_matching_cpu_s'], extraction_cpu_s=tm['extraction_cpu_s'], updates=len(so))
+    return rows
+
+
+def _read_csv(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline='') as fh:
+        return list(csv.DictReader(fh))
+
+
+def _speed_section(rows: list[dict]) -> str:
+    out = ['### Front-end speed before / after (Intel, default FrontendConfig)', '',
+           'Produced by `python stsoslam_offline/bench/frontend.py --speed LABEL` once per code '
+           'version, in one snapshot of the other modules (the library under test on PYTHONPATH; '
+           'CPU time of the process, wall time includes waiting on the shared 2-core machine). '
+           '`sha256` is a hash of the stage\'s output (refined poses; observations z, R, kind, '
+           'endpoints): equal hashes are bitwise-equal outputs.', '',
+           '| code | stage | n | CPU s | wall s | CPU µs per unit | sha256 (16) |',
+           '| --- | --- | ---: | ---: | ---: | ---: | --- |']
+    for r in rows:
+        f = {k: float(r[k]) for k in ('cpu_s', 'wall_s', 'cpu_us_per_unit')}
+        out.append(f"| {r['label']} ({r['rev']}) | {r['stage']} | {r['n']} {r['unit']}s | {f['cpu_s']:.2f} | "
+                   f"{f['wall_s']:.2f} | {f['cpu_us_per_unit']:.0f} | `{r['sha256_16']}` |")
+    return '\n'.join(out) + '\n'
+
+
+def run_speed(data: Path, out_dir: Path, label: str, repeats: int = 1) -> dict[str, Path]:
+    """Append ``bench_speed`` rows for ``label`` to speed.csv (replacing that label's old rows)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scans, stamps, odo = load_intel(data)
+    new = bench_speed(scans, odo, label, repeats)
+    path = out_dir / 'speed.csv'
+    rows = [r for r in _read_csv(path) if r.get('label') != label] + new
+    _write_csv(path, rows)
+    sec = out_dir / 'SPEED.md'
+    fd, tmp = tempfile.mkstemp(prefix='.SPEED', dir=out_dir)
+    with os.fdopen(fd, 'w') as fh:
+        fh.write(_speed_section(_read_csv(path)))
+    os.replace(tmp, sec)
+    return {'speed': path, 'section': sec}
+
+
 def run(data: Path, out_dir: Path, variants: dict[str, dict] | None = None) -> dict[str, Path]:
     """Run all front-end benchmarks and write CSV + SECTION.md into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -292,8 +426,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--data', type=Path, default=Path(__file__).resolve().parents[2].parent / 'shared' / 'data')
     ap.add_argument('-o', '--out', type=Path, default=Path('benchmarks/frontend'))
+    ap.add_argument('--speed', metavar='LABEL', help='only the before/after speed rows, labelled LABEL')
+    ap.add_argument('--repeats', type=int, default=1, help='--speed: best CPU of this many runs')
     a = ap.parse_args(argv)
-    paths = run(a.data, a.out)
+    paths = run_speed(a.data, a.out, a.speed, a.repeats) if a.speed else run(a.data, a.out)
     sys.stderr.write('wrote ' + ', '.join(str(p) for p in paths.values()) + '\n')
     return 0
 

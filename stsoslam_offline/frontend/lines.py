@@ -219,8 +219,21 @@ def _moments(x: F64, y: F64, starts: I64, ends: I64):
 
 
 def _max_residual(x: F64, y: F64, starts: I64, ends: I64) -> F64:
-    """(S,) largest perpendicular residual of each segment's TLS fit [m]."""
-    *_, offsets, _n, _mx, _my, _dx, _dy, _a, _ca, _sa, _rho, e = _moments(x, y, starts, ends)
+    """(S,) largest perpendicular residual of each segment's TLS fit [m].
+
+    ``_moments`` up to the normal direction, without the rho >= 0 flip and the wrap of alpha:
+    flipping the normal negates every residual exactly, so |e| is the same bit for bit.
+    """
+    idx, seg, offsets = _segment_index(starts, ends)
+    n = (ends - starts).astype(float)
+    px, py = x[idx], y[idx]
+    dx = px - (np.add.reduceat(px, offsets) / n)[seg]
+    dy = py - (np.add.reduceat(py, offsets) / n)[seg]
+    sxx = np.add.reduceat(dx * dx, offsets)
+    syy = np.add.reduceat(dy * dy, offsets)
+    sxy = np.add.reduceat(dx * dy, offsets)
+    alpha = 0.5 * np.arctan2(-2.0 * sxy, syy - sxx)
+    e = dx * np.cos(alpha)[seg] + dy * np.sin(alpha)[seg]
     return np.maximum.reduceat(np.abs(e), offsets)
 
 

@@ -546,9 +546,16 @@ class IcpOdometry:
             dirs = np.column_stack((np.cos(a), np.sin(a)))
             self._dirs = {key: dirs}          # one scanner per log; keep the cache at one entry
         r = scan.ranges
+        # range_min <= r < range_max and r <= max_range_m (NaN fails both): the tighter upper
+        # bound alone decides
+        hi = self.cfg.max_range_m
         with np.errstate(invalid='ignore'):
-            ok = (r >= scan.range_min) & (r < scan.range_max) & (r <= self.cfg.max_range_m)
-        pts = r[ok, None] * dirs[ok]
+            if hi < scan.range_max:
+                ok = (r >= scan.range_min) & (r <= hi)
+            else:
+                ok = (r >= scan.range_min) & (r < scan.range_max)
+        pts = dirs[ok]
+        pts *= r[ok][:, None]
         if scan.sensor_pose[0] or scan.sensor_pose[1]:
             pts += scan.sensor_pose[:2]
         return pts
@@ -556,7 +563,7 @@ class IcpOdometry:
     def update(self, scan: Scan, odom_pose: ArrayLike) -> F64:
         """Refined pose of the robot at ``scan`` (3,) given its raw-odometry pose (3,)."""
         cfg = self.cfg
-        odom = tuple(float(v) for v in odom_pose)
+        odom = tuple(np.asarray(odom_pose, float).tolist())
         self._sensor = scan.sensor_pose[:2]
         self.stats.scans += 1
         self.last_result = None

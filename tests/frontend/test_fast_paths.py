@@ -195,3 +195,21 @@ def test_grid_map_build_equals_reference(rng, oriented):
         q = pw[::7] + rng.normal(0, 0.1, pw[::7].shape)
         for a, b in zip(fast.query(q, 0.3), slow.query(q, 0.3)):
             assert np.array_equal(a, b)
+
+
+def test_max_residual_equals_moments_residuals(rng):
+    # the merge test's lean residual against the full fit's (5878d36 computed it from _moments)
+    for trial in range(30):
+        K = int(rng.integers(20, 300))
+        t = np.cumsum(rng.uniform(0.01, 0.05, K))
+        ang = rng.uniform(-np.pi, np.pi)
+        x = 3.0 * np.cos(ang) + t * np.cos(ang + 1.3) + rng.normal(0, 0.02, K) * (trial % 3)
+        y = 3.0 * np.sin(ang) + t * np.sin(ang + 1.3) + rng.normal(0, 0.02, K)
+        cuts = np.unique(rng.integers(2, K - 2, int(rng.integers(1, 8))))
+        starts = np.concatenate(([0], cuts))
+        ends = np.concatenate((cuts, [K]))
+        ok = (ends - starts) >= 2
+        starts, ends = starts[ok], ends[ok]
+        *_, offsets, _n, _mx, _my, _dx, _dy, _a, _ca, _sa, _rho, e = lines._moments(x, y, starts, ends)
+        want = np.maximum.reduceat(np.abs(e), offsets)
+        assert np.array_equal(lines._max_residual(x, y, starts, ends), want)
