@@ -23,6 +23,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import threading
 import time
 import uuid
 from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
@@ -48,12 +49,41 @@ _POLL_S = 0.2             # how often the parent looks at should_stop and finish
 _STOP_EVENT = None        # a multiprocessing Event, set in local workers by _init_local_worker
 
 
+_IN_RUN = False           # a local worker is inside run_map (the stop watcher may interrupt it)
+
+
+class _TaskStopped(KeyboardInterrupt):
+    """Raised in a local worker's main thread when the parent sets the stop event while
+    ``map_task`` runs a log (a BaseException, so no ``except Exception`` on the way —
+    readers wrapping errors — swallows it); ``map_task`` turns it into a failed row."""
+
+
 def _init_local_worker(stop_event) -> None:
     """Pool worker initializer: Ctrl-C reaches the whole process group, but only the
-    parent decides; it tells the workers through ``stop_event``."""
+    parent decides; it tells the workers through ``stop_event``.
+
+    The run polls ``stop_event`` once per scan, which under load can be seconds away
+    (imports, the checksum and opening the log come before the first scan, and a filter
+    step with many particles is long), so a watcher thread also interrupts the main
+    thread (SIGUSR1 to this process → ``_TaskStopped`` at the next bytecode) as soon as
+    the event is set.
+    """
     global _STOP_EVENT
     _STOP_EVENT = stop_event
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGUSR1, _on_stop_signal)
+    threading.Thread(target=_watch_stop, args=(stop_event,), name='stsoslam-stop-watch',
+                     daemon=True).start()
+
+
+def _watch_stop(stop_event) -> None:
+    stop_event.wait()
+    os.kill(os.getpid(), signal.SIGUSR1)      # handled in the main thread
+
+
+def _on_stop_signal(signum, frame) -> None:
+    if _IN_RUN:
+        raise _TaskStopped('interrupted: the batch was stopped')
 
 
 class _DaskStop:
@@ -181,6 +211,7 @@ def map_task(spec: dict) -> dict:
         ``error`` (one line or None), ``duration_s``, counts and metrics (see
         ``row_from_summary``), plus ``wall_s`` (time this task took) and ``pid``.
     """
+    global _IN_RUN
     t0 = time.perf_counter()
     log, out = Path(spec['log']), Path(spec['out'])
     cfg: SlamConfig = spec['cfg']
@@ -194,9 +225,15 @@ def map_task(spec: dict) -> dict:
         else:
             # The folder under ROOT is this batch's own (named from the log's path): a stale
             # or different-config result in it is replaced, hence force=True.
-            summary = mapjob.run_map(log, out, cfg, force=True, progress=None,
-                                     should_stop=_should_stop_for(spec), **opt)
+            _IN_RUN = True
+            try:
+                summary = mapjob.run_map(log, out, cfg, force=True, progress=None,
+                                         should_stop=_should_stop_for(spec), **opt)
+            finally:
+                _IN_RUN = False
             row.update(row_from_summary(summary, out), status='ok')
+    except _TaskStopped as err:
+        row['error'] = _one_line(f'{err} (the run is left PARTIAL)')
     except StsoslamError as err:
         row['error'] = _one_line(str(err))
     except Exception as err:  # noqa: BLE001 - a bug on one log must not cost the campaign

@@ -6,7 +6,9 @@ Exit codes: 0 success; 2 bad input, bad config or usage (one line on stderr);
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
+import os
 import signal
 import sys
 import time
@@ -27,11 +29,27 @@ EPILOG = """examples:
 """
 
 
-class _Stop:
-    """SIGINT/SIGTERM set a flag that the run polls once per scan (stops within a second)."""
+class StopRequested(KeyboardInterrupt):
+    """Raised by the signal handler of a ``_Stop(immediate=True)`` block (SIGINT/SIGTERM)."""
 
-    def __init__(self) -> None:
+
+class _Stop:
+    """SIGINT/SIGTERM set a flag that the run polls once per scan; with ``immediate`` the
+    handler also raises ``StopRequested`` (a KeyboardInterrupt) at the next bytecode.
+
+    Polling alone is not prompt under load: before the first scan the run imports scipy,
+    checksums the log and opens it, and a loaded 2-core machine stretches those seconds
+    (measured: SIGTERM 1 s after ``OUT.partial`` appeared was first polled 2.85 s later).
+    ``immediate`` suits a single in-process run (``map``): ``run_map`` catches any
+    BaseException, marks ``OUT.partial/PARTIAL`` and re-raises; being a KeyboardInterrupt,
+    the exception is not swallowed by ``except Exception`` clauses on the way (readers
+    turning errors into FormatError). ``batch`` keeps the flag, which its scheduler loop
+    polls and forwards to the workers.
+    """
+
+    def __init__(self, immediate: bool = False) -> None:
         self.requested = False
+        self.immediate = immediate
         self._old: dict = {}
 
     def __enter__(self) -> '_Stop':
@@ -46,13 +64,33 @@ class _Stop:
         if self.requested:           # a second Ctrl-C: stop now
             raise KeyboardInterrupt
         self.requested = True
+        if self.immediate:
+            raise StopRequested(f'stopped by {signal.Signals(signum).name}')
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, exc, tb) -> None:
         for sig, old in self._old.items():
             signal.signal(sig, old)
+        if (self.requested and exc_type is not None
+                and issubclass(exc_type, (KeyboardInterrupt, Interrupted))):
+            # main() will print the message and return 130; skip the interpreter's
+            # finalisation after that (unloading numpy/scipy/matplotlib and their thread
+            # pools: 0.2-0.9 s measured at load 11 on 2 cores), nothing is left to clean
+            # up: the run folder is marked PARTIAL already (batch: the index is written
+            # and the worker pool shut down).
+            atexit.register(_exit_now, 130)
 
     def __call__(self) -> bool:
         return self.requested
+
+
+def _exit_now(code: int) -> None:
+    """Flush the standard streams and leave at once (an atexit hook; see ``_Stop``)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 class _Progress:
@@ -295,7 +333,7 @@ def cmd_map(args) -> int:
     from stsoslam_offline.mapjob import run_map
     cfg = _effective_config(args)
     progress = _Progress(_scan_total(args.log, args), args.quiet)
-    with _Stop() as stop:
+    with _Stop(immediate=True) as stop:
         try:
             summary = run_map(args.log, args.out, cfg, force=args.force, progress=progress,
                               should_stop=stop, relations=args.relations,

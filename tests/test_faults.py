@@ -28,8 +28,11 @@ from stsoslam_offline.batch_inputs import run_name_for
 REPO = Path(__file__).resolve().parents[1]
 SAMPLES = REPO / 'sample_logs'
 
-# SIGTERM → exit: the run polls once per scan; the interpreter then unwinds and exits.
-# The issue asks for "within a second"; 1.5 s leaves room for a loaded 2-core CI machine.
+# SIGTERM → exit: ``map`` raises at the next bytecode (cli._Stop(immediate=True)), a batch
+# worker is interrupted by its stop watcher as soon as the parent (polling every 0.2 s)
+# sets the event, and both skip the interpreter's finalisation. Measured beside two busy
+# loops (load 13-17 on 2 cores): map 0.02-0.09 s, batch 0.40-0.53 s (before: 5.2-9.5 s and
+# 5.3-6.1 s). The issue asks for "within a second"; 1.5 s leaves room for a loaded CI.
 STOP_BUDGET_S = 1.5
 
 
@@ -117,9 +120,9 @@ def test_sigterm_during_batch_leaves_partial_and_rerun_completes(tmp_path, log_c
     time.sleep(1.0)
     rc, dt, err = _sigterm_and_time(proc)
     assert rc != 0, err
-    # the batch parent polls every 0.2 s, tells the worker, which stops at its next scan,
-    # then the pool shuts down and the index is written.
-    assert dt < STOP_BUDGET_S + 1.0, f'took {dt:.2f} s to stop'
+    # the batch parent polls every 0.2 s and sets the stop event; the worker's watcher
+    # interrupts the run at once; the pool shuts down and the index is written.
+    assert dt < STOP_BUDGET_S, f'took {dt:.2f} s to stop'
     assert not mapjob.is_complete(run)
     rows = json.loads((root / 'index.json').read_text())['rows']
     assert [r['status'] for r in rows] == ['failed'] and 'interrupted' in rows[0]['error']
