@@ -10,13 +10,18 @@ Trajectories:
   exported map was built along, so it is what ``trajectory.tum`` holds.
 - ``SlamResult.trajectory`` is the filtered estimate (weighted mean pose at each
   update, circular mean for θ — ALGORITHM §4).
-- With loop closure and ``frontend.loop_smoothing`` (default), ``best_trajectory`` is that
+- With loop closure and ``frontend.loop_smoothing`` (off by default: on Intel it made the
+  relations error worse in 2 of 3 runs, benchmarks/intel), ``best_trajectory`` is that
   path *loop-smoothed*: each accepted loop correction of the best particle's line, a jump in the
   filtered path, is spread back over the poses since the matched landmarks were last seen
   (``loop_closure.smooth_path``, proportional to travelled distance). The path as filtered is
   kept in ``SlamResult.best_trajectory_filtered``; the landmark map is not re-smoothed.
 Scans between filter updates get the pose of the last update composed with the
-(raw or ICP-refined) odometry since then, so every scan of the log has a pose.
+(raw or ICP-refined) odometry since then, so every scan of the log has a pose. With
+``frontend.odometry: icp`` (default) every scan is matched (``icp_min_distance_m`` 0; scans of a
+stamp burst always), so a skipped scan's pose comes from its own ICP match against the local
+map, not from raw odometry interpolated at its stamp (which jumps by up to ~20° within bursts on
+Intel: benchmarks/intel/FINDINGS.md).
 """
 from __future__ import annotations
 
