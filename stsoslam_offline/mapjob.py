@@ -100,6 +100,32 @@ def is_complete(out: Path) -> bool:
     return (Path(out) / COMPLETE_MARKER).is_file() and not (Path(out) / PARTIAL_MARKER).exists()
 
 
+def release_free_memory() -> None:
+    """Collect garbage and hand freed heap pages back to the OS (glibc ``malloc_trim``).
+
+    Between the stages of a run: the SLAM stage frees its particle maps and loop-closure
+    data, but glibc keeps the freed heap (fragmented by many mid-sized numpy arrays)
+    mapped, while the render stage's large arrays are fresh ``mmap`` s: without the trim
+    the two would add up in the peak RSS. A no-op where ``malloc_trim`` does not exist.
+    """
+    import ctypes
+    import ctypes.util
+    import gc
+
+    gc.collect()
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            _MALLOC_TRIM = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM = None
+
+
 def paired_scans(log_path: Path, cfg: SlamConfig, meta_out: dict | None = None):
     """Open the log and yield (scan, odometry pose) pairs; fills ``meta_out['metadata']`` at the end."""
     import formats
@@ -200,6 +226,7 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     result = run_slam(paired_scans(log_path, cfg, meta), cfg, progress=progress, should_stop=should_stop)
     timings['slam_s'] = time.perf_counter() - t0
     timings.update({f'slam.{k}': v for k, v in result.timings_s.items()})
+    release_free_memory()     # the filter's working set is garbage now: give it back first
 
     # Second pass over the log for the occupancy grid and the point cloud: streaming keeps
     # memory flat (no scan is kept from the first pass).
