@@ -33,6 +33,7 @@ from stsoslam_offline.types import LandmarkKind, LandmarkObservations
 F64 = NDArray[np.float64]
 
 _PRIOR_SIGMA_M = 10.0    # regulariser of the travel-direction marginal (see below)
+_LINE = int(LandmarkKind.LINE)
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,7 +64,7 @@ def information_matrix(obs: LandmarkObservations) -> F64:
     if M == 0:
         return np.zeros((3, 3))
     H = np.zeros((M, 2, 3))
-    line = obs.kind == LandmarkKind.LINE
+    line = obs.kind == _LINE          # a plain int: comparing with the IntEnum costs ~15 us
     a = obs.z[:, 1]
     ca, sa = np.cos(a), np.sin(a)
     H[:, 0, 0] = -ca
@@ -93,7 +94,7 @@ def degenerate_directions(obs: LandmarkObservations, travel_direction: ArrayLike
     I = information_matrix(obs)
     itt = I[2, 2]
     if itt > 1e-12:
-        Ixy = I[:2, :2] - np.outer(I[:2, 2], I[2, :2]) / itt
+        Ixy = I[:2, :2] - (I[:2, 2, None] * I[2, :2]) / itt      # np.outer's product, without its wrapper
     else:
         Ixy = I[:2, :2]
     Ixy = 0.5 * (Ixy + Ixy.T)

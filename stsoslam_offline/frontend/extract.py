@@ -20,6 +20,9 @@ from stsoslam_offline.frontend.lines import LineSegments, lines_flat, split_by_s
 from stsoslam_offline.types import LandmarkKind, LandmarkObservations, Scan
 
 
+_LINE, _POINT = int(LandmarkKind.LINE), int(LandmarkKind.POINT)   # plain ints assign faster
+
+
 @dataclass(frozen=True, slots=True)
 class Features:
     """Everything extracted from one scan (robot frame)."""
@@ -50,6 +53,10 @@ def extract_features_batch(scans: Sequence[Scan], cfg: FrontendConfig) -> list[F
     if not (cfg.use_lines or cfg.use_corners) or n == 0:
         return [Features(s.stamp, LineSegments.empty(), Corners.empty()) for s in scans]
     lines, sid = lines_flat(scans, cfg)
+    if n == 1:
+        # one scan: no cutting into scans (the same arrays)
+        c = extract_corners(lines, cfg) if cfg.use_corners and len(lines) > 1 else Corners.empty()
+        return [Features(scans[0].stamp, lines, c)]
     per_scan = split_by_scan(lines, sid, n)
     if cfg.use_corners and len(lines) > 1:
         c = extract_corners(lines, cfg, scan_of_line=sid)
@@ -84,14 +91,14 @@ def features_to_observations(feat: Features, cfg: FrontendConfig) -> LandmarkObs
         R[:L] = feat.lines.cov
         R[:L, 0, 0] += cfg.line_rho_floor_m ** 2
         R[:L, 1, 1] += np.deg2rad(cfg.line_alpha_floor_deg) ** 2
-        kind[:L] = LandmarkKind.LINE
+        kind[:L] = _LINE
         ends[:L] = feat.lines.endpoints
     if C:
         z[L:] = feat.corners.z
         R[L:] = feat.corners.R
         R[L:, 0, 0] += cfg.corner_range_floor_m ** 2
         R[L:, 1, 1] += np.deg2rad(cfg.corner_bearing_floor_deg) ** 2
-        kind[L:] = LandmarkKind.POINT
+        kind[L:] = _POINT
     return LandmarkObservations(stamp=feat.stamp, z=z, R=R, kind=kind,
                                 ids=np.full(M, -1, np.int64), endpoints=ends)
 

@@ -381,32 +381,48 @@ def _lines_flat(scans: Sequence[Scan], cfg: FrontendConfig):
     if len(scans) == 0:
         return None
     min_pts = max(int(cfg.min_line_points), 2)
-    rs, angs, beams, sids, sxs, sys_, sths = [], [], [], [], [], [], []
-    gofs = []            # global beam offset of each scan: a jump > 1 marks the boundary
-    g = 0
-    for k, scan in enumerate(scans):
+    if len(scans) == 1:
+        # one scan (run_slam's per-scan call): the same arrays without the batch bookkeeping
+        scan = scans[0]
         r_all = scan.ranges
         with np.errstate(invalid='ignore'):
             use = np.isfinite(r_all) & (r_all >= scan.range_min) & (r_all < scan.range_max) \
                 & (r_all <= cfg.max_range_m)
         beam = np.flatnonzero(use)
-        rs.append(r_all[beam])
-        angs.append(scan.angle_min + scan.angle_increment * beam)
-        beams.append(beam)
-        sids.append(np.full(beam.shape[0], k, np.int64))
-        gofs.append(np.full(beam.shape[0], g, np.int64))
-        g += r_all.shape[0] + 2
-        sxs.append(float(scan.sensor_pose[0]))
-        sys_.append(float(scan.sensor_pose[1]))
-        sths.append(float(scan.sensor_pose[2]))
-    r = np.concatenate(rs)
-    if r.shape[0] < min_pts:
-        return None
-    a = np.concatenate(angs)
-    beam = np.concatenate(beams)
-    sid = np.concatenate(sids)
-    gbeam = beam + np.concatenate(gofs)
-    sx, sy, sth = np.asarray(sxs)[sid], np.asarray(sys_)[sid], np.asarray(sths)[sid]
+        r = r_all[beam]
+        if r.shape[0] < min_pts:
+            return None
+        a = scan.angle_min + scan.angle_increment * beam
+        sid = np.zeros(beam.shape[0], np.int64)
+        gbeam = beam
+        sx, sy, sth = (float(v) for v in scan.sensor_pose[:3])
+    else:
+        rs, angs, beams, sids, sxs, sys_, sths = [], [], [], [], [], [], []
+        gofs = []            # global beam offset of each scan: a jump > 1 marks the boundary
+        g = 0
+        for k, scan in enumerate(scans):
+            r_all = scan.ranges
+            with np.errstate(invalid='ignore'):
+                use = np.isfinite(r_all) & (r_all >= scan.range_min) & (r_all < scan.range_max) \
+                    & (r_all <= cfg.max_range_m)
+            beam = np.flatnonzero(use)
+            rs.append(r_all[beam])
+            angs.append(scan.angle_min + scan.angle_increment * beam)
+            beams.append(beam)
+            sids.append(np.full(beam.shape[0], k, np.int64))
+            gofs.append(np.full(beam.shape[0], g, np.int64))
+            g += r_all.shape[0] + 2
+            sxs.append(float(scan.sensor_pose[0]))
+            sys_.append(float(scan.sensor_pose[1]))
+            sths.append(float(scan.sensor_pose[2]))
+        r = np.concatenate(rs)
+        if r.shape[0] < min_pts:
+            return None
+        a = np.concatenate(angs)
+        beam = np.concatenate(beams)
+        sid = np.concatenate(sids)
+        gbeam = beam + np.concatenate(gofs)
+        sx, sy, sth = np.asarray(sxs)[sid], np.asarray(sys_)[sid], np.asarray(sths)[sid]
     # sensor frame -> robot frame
     ang = a + sth
     x = sx + r * np.cos(ang)
