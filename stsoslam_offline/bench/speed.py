@@ -36,7 +36,8 @@ def default_algorithms() -> list[str]:
 def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
                     particles: Sequence[int] | None = None, data_dir: Path | None = None, *,
                     max_steps: int | None = None, seed: int = 0, factory: FilterFactory | None = None,
-                    progress: Callable[[str], None] | None = None) -> list[dict]:
+                    progress: Callable[[str], None] | None = None,
+                    baseline: tuple[str, Path] | None = None) -> list[dict]:
     """Time each estimator on the paper's full run (two laps of the webmap, σr 0.4 m, σb 5°).
 
     Args:
@@ -48,6 +49,9 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
         max_steps: truncate the run (tests); default the whole route.
         seed: the simulated run's seed (run index).
         factory: filter constructor (tests); default ``filters.make_filter``.
+        baseline: (label, path of an earlier run's ``speed_detail.csv``) for a before/after table
+            in SECTION.md; ``out_dir/pythonrobotics.csv`` (``bench.pythonrobotics``), when present,
+            adds the side-by-side PythonRobotics figures.
     Returns:
         The ``speed_detail.csv`` rows as dicts.
     """
@@ -75,8 +79,79 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
     write_csv(out_dir / 'speed_detail.csv', DETAIL_COLUMNS, rows)
     _speed_plot(out_dir, rows, algs)
     _atomic_write(out_dir / 'SECTION.md', speed_section(rows, sim.counts(), world.source, world.generated,
-                                                         max_steps, code))
+                                                         max_steps, code)
+                  + extra_sections(out_dir, rows, sim.counts(), baseline))
     return rows
+
+
+def read_detail_csv(path: Path) -> list[dict]:
+    """Rows of a ``speed_detail.csv`` (numbers parsed)."""
+    import csv
+    out = []
+    with open(path, newline='') as fh:
+        for r in csv.DictReader(fh):
+            d = dict(r)
+            for k in ('particles', 'steps', 'observation_updates', 'sightings'):
+                d[k] = int(float(d[k]))
+            for k in ('wall_s', 'cpu_s', 'us_per_particle_sighting', 'rmse_m'):
+                d[k] = float(d[k])
+            out.append(d)
+    return out
+
+
+def extra_sections(out_dir: Path, rows: list[dict], counts: dict,
+                   baseline: tuple[str, Path] | None = None) -> str:
+    """The fixed / per-particle split, the before/after table (``baseline`` = (label, a
+    ``speed_detail.csv`` of the earlier code)) and the PythonRobotics side-by-side figures
+    (``out_dir/pythonrobotics.csv`` from ``bench.pythonrobotics``, when present)."""
+    L = LABELS
+    md = ['', '#### Fixed and per-particle cost (linear fit CPU = a + b·P over the particle counts)', '',
+          '| algorithm | a [s] | a per control step [µs] | b per particle [ms] | b per particle per sighting [µs] |',
+          '|---|---:|---:|---:|---:|']
+    steps, sightings = max(counts['steps'], 1), max(counts['observations'], 1)
+    for alg in dict.fromkeys(r['algorithm'] for r in rows):
+        g = growth(rows, alg)
+        if math.isfinite(g['a_s']):
+            md.append(f"| {L.get(alg, alg)} | {g['a_s']:.2f} | {1e6 * g['a_s'] / steps:.0f} | "
+                      f"{1e3 * g['b_s_per_particle']:.1f} | {1e6 * g['b_s_per_particle'] / sightings:.2f} |")
+    if baseline is not None:
+        label, path = baseline
+        old = {(r['algorithm'], r['particles']): r for r in read_detail_csv(Path(path))}
+        md += ['', f'#### Before / after (before: {label}; both runs at the same time on the shared machine)', '',
+               '| algorithm | particles | before CPU [s] | after CPU [s] | speed-up (CPU) | before wall [s] | '
+               'after wall [s] | RMSE before / after [m] |', '|---|---:|---:|---:|---:|---:|---:|---|']
+        for r in rows:
+            o = old.get((r['algorithm'], r['particles']))
+            if o is None:
+                continue
+            same = 'identical' if o['rmse_m'] == r['rmse_m'] else f"{o['rmse_m']:.3f} / {r['rmse_m']:.3f}"
+            md.append(f"| {L.get(r['algorithm'], r['algorithm'])} | {r['particles']} | {o['cpu_s']:.2f} | "
+                      f"{r['cpu_s']:.2f} | {o['cpu_s'] / r['cpu_s']:.2f}× | {o['wall_s']:.2f} | {r['wall_s']:.2f} | "
+                      f"{same} |")
+    pr = Path(out_dir) / 'pythonrobotics.csv'
+    if pr.is_file():
+        import csv
+        with open(pr, newline='') as fh:
+            prs = list(csv.DictReader(fh))
+        md += ['', "#### Side by side with PythonRobotics' FastSLAM 2.0 on its own toy scenario "
+               '(`stsoslam_offline/bench/pythonrobotics.py`, `pythonrobotics.csv`)', '',
+               '| implementation | particles | steps | sightings | CPU [s] | wall [s] | µs / particle / sighting | '
+               'µs / particle / step | position RMSE [m] |', '|---|---:|---:|---:|---:|---:|---:|---:|---:|']
+        for r in prs:
+            md.append(f"| {r['implementation']} | {r['particles']} | {r['steps']} | {r['sightings']} | "
+                      f"{float(r['cpu_s']):.2f} | {float(r['wall_s']):.2f} | "
+                      f"{float(r['us_per_particle_sighting']):.1f} | {float(r['us_per_particle_step']):.1f} | "
+                      f"{float(r['pos_rmse_m']):.3f} |")
+        by = {}
+        for r in prs:
+            by.setdefault(int(r['particles']), {})[r['implementation'].split()[0]] = float(r['cpu_s'])
+        for P, d in sorted(by.items()):
+            if len(d) == 2:
+                a, b = d.get('PythonRobotics'), d.get('stsoslam-offline')
+                if a and b:
+                    md.append(f'- {P} particles: ours {a / b:.1f}× less CPU than PythonRobotics on the same '
+                              'recorded controls and sightings.')
+    return '\n'.join(md) + '\n'
 
 
 def growth(rows: list[dict], alg: str) -> dict:

@@ -1,0 +1,30 @@
+"""bench.speed SECTION extras: fixed / per-particle split, before/after table, PythonRobotics rows."""
+from __future__ import annotations
+
+from stsoslam_offline.bench.speed import DETAIL_COLUMNS, extra_sections, read_detail_csv
+from stsoslam_offline.bench.paper import write_csv
+
+
+def _rows(a, b, rmse=1.0):
+    return [{'algorithm': 'fastslam2', 'particles': P, 'steps': 1000, 'observation_updates': 100,
+             'sightings': 200, 'wall_s': a + b * P, 'cpu_s': a + b * P,
+             'us_per_particle_sighting': 1e6 * (a + b * P) / (P * 200), 'rmse_m': rmse} for P in (10, 20, 40)]
+
+
+def test_split_baseline_and_pythonrobotics(tmp_path):
+    old = _rows(2.0, 0.02)
+    write_csv(tmp_path / 'old.csv', DETAIL_COLUMNS, old)
+    assert read_detail_csv(tmp_path / 'old.csv')[1]['particles'] == 20
+    (tmp_path / 'pythonrobotics.csv').write_text(
+        'implementation,particles,steps,sightings,cpu_s,wall_s,us_per_particle_sighting,us_per_particle_step,'
+        'pos_rmse_m\nPythonRobotics FastSLAM 2.0,10,50,300,3.0,3.0,1000,6000,0.5\n'
+        'stsoslam-offline FastSLAM 2.0,10,50,300,0.3,0.3,100,600,0.4\n')
+    md = extra_sections(tmp_path, _rows(1.0, 0.01), {'steps': 1000, 'observations': 200},
+                        ('old code', tmp_path / 'old.csv'))
+    assert '| FastSLAM 2.0 | 1.00 | 1000 | 10.0 | 50.00 |' in md        # a = 1 s, b = 10 ms
+    assert '| FastSLAM 2.0 | 20 | 2.40 | 1.20 | 2.00× |' in md           # before / after CPU
+    assert 'identical' in md
+    assert 'ours 10.0× less CPU than PythonRobotics' in md
+    md2 = extra_sections(tmp_path / 'nothing', _rows(1.0, 0.01, 2.0), {'steps': 1000, 'observations': 200},
+                         ('old code', tmp_path / 'old.csv'))
+    assert '1.000 / 2.000' in md2 and 'PythonRobotics' not in md2
