@@ -233,14 +233,16 @@ class Ros2Bag:
 
     def _sqlite_rows(self, k: int, ids: dict[int, int], located: bool) -> Iterator[tuple]:
         """(connection id, log time, data) rows of file ``k`` (``located`` changes nothing: see
-        ``location``)."""
+        ``location``); iterating them may raise ``apsw.Error`` (a damaged database)."""
         import apsw
         case = ' '.join(f'WHEN {int(t)} THEN {int(c)}' for t, c in ids.items())
         q = (f'SELECT CASE topic_id {case} END, timestamp, data FROM messages '
              f'WHERE topic_id IN ({",".join(str(int(t)) for t in ids)}) ORDER BY timestamp')
         name = self.files[k]
         try:
-            yield from self._dbs[k].execute(q)
+            # the cursor itself, no generator around it (4 ms of 50 on the Intel copy): an error
+            # while iterating it is wrapped by the reader's batch loop (ros_batch.raw_batches)
+            return self._dbs[k].execute(q)
         except apsw.Error as err:
             raise FormatError(f'{name}: the messages table is unreadable: {type(err).__name__}: {err}',
                               path=str(name)) from err
