@@ -395,9 +395,8 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
     if grid:
         # one gather from the (E + 1, 4) element table per iteration; cells without an element
         # (-1) index its far sentinel row, which the Euclidean gate rejects
-        table, cells, origin, hi = local_map.table, local_map._grid, local_map._origin, local_map._hi
+        table, cells, origin, shape = local_map.table, local_map._grid, local_map._origin, local_map._shape
         inv_cell = 1.0 / local_map.cell
-        flat_w = np.array([local_map._shape[1], 1], np.int64)
     R = np.empty((2, 2))
     xy = np.empty(2)
     x, y, t = x0, y0, t0
@@ -422,9 +421,10 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         if grid:
             # GridMap.query inlined: the same cell, element and distances, fewer numpy calls
             ij = ((q - origin) * inv_cell).astype(np.int64)
-            np.maximum(ij, 0, out=ij)
-            np.minimum(ij, hi, out=ij)
-            P = table[cells[ij @ flat_w]]                  # (K, 4): p_x, p_y, n_x, n_y
+            # the cell, clamped to the grid per axis (GridMap.query's maximum / minimum), flat
+            flat = np.ravel_multi_index((ij[:, 0], ij[:, 1]), shape, mode='clip')
+            # (K, 4): p_x, p_y, n_x, n_y (take: a third of fancy indexing's cost on rows)
+            P = table.take(cells.take(flat), axis=0)
             n = P[:, 2:]
             dq = P[:, :2] - q                              # element - point
             d = np.hypot(dq[:, 0], dq[:, 1])
@@ -454,7 +454,7 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         inl = int(np.count_nonzero(use))
         if inl < 3:
             return IcpResult(np.array([x, y, t]), inl, float('nan'), it, False)
-        A = J[use]
+        A = J.compress(use, axis=0)                        # J[use], faster on rows
         r = A[:, 3]
         w = np.minimum(w_res, (w_res * _HUBER_M) / np.maximum(np.abs(r), 1e-12))   # Huber
         M = (A[:, :3] * w[:, None]).T @ A                   # (3, 4): [H | g] of the data
@@ -554,7 +554,7 @@ class IcpOdometry:
                 ok = (r >= scan.range_min) & (r <= hi)
             else:
                 ok = (r >= scan.range_min) & (r < scan.range_max)
-        pts = dirs[ok]
+        pts = dirs.compress(ok, axis=0)
         pts *= r[ok][:, None]
         if scan.sensor_pose[0] or scan.sensor_pose[1]:
             pts += scan.sensor_pose[:2]
