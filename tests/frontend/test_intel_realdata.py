@@ -1,6 +1,8 @@
 """Front end on the first scans of the real Intel Research Lab log (../shared/data)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -73,3 +75,34 @@ def test_intel_icp_beats_raw_odometry_on_short_relations(intel_head):
     assert rot_icp < 0.4
     assert trans_icp < 0.03
     assert icp.stats.matched > 0.5 * len(scans)
+
+
+@pytest.mark.realdata
+def test_intel_fast_paths_equal_reference(intel_head, monkeypatch):
+    """On real scans: frontend_stream equals the scan-by-scan front end, and the ICP the
+    frozen 5878d36 loop, bit for bit (first 600 scans: ~1 s)."""
+    import frontend_reference as ref
+    import stsoslam_offline.frontend.scanmatch as sm
+    from stsoslam_offline.frontend.extract import frontend_stream
+    from stsoslam_offline.geometry import between
+    scans, stamps, odo, _ = intel_head
+    scans, odo = scans[:600], odo[:600]
+    cfg = FrontendConfig()
+    items = list(frontend_stream(zip(scans, odo), cfg, IcpOdometry(cfg)))
+    monkeypatch.setattr(sm, 'icp_point_to_line', ref.icp_point_to_line)
+    slow = IcpOdometry(cfg)
+    last, n_upd = None, 0
+    for it, s, p in zip(items, scans, odo):
+        pose = slow.update(s, p)
+        assert np.array_equal(it.pose, pose)
+        d = None if last is None else between(last, pose)
+        upd = d is None or math.hypot(d[0], d[1]) >= cfg.min_update_distance_m \
+            or abs(d[2]) >= math.radians(cfg.min_update_angle_deg)
+        assert it.update == upd
+        if upd:
+            last, n_upd = pose, n_upd + 1
+            o = extract_observations(s, cfg)
+            for f in ('z', 'R', 'kind'):
+                assert np.array_equal(getattr(it.observations, f), getattr(o, f))
+            assert np.array_equal(it.observations.endpoints, o.endpoints, equal_nan=True)
+    assert n_upd > 50
