@@ -6,6 +6,7 @@ Every figure is written atomically (temp file + ``os.replace``).
 """
 from __future__ import annotations
 
+import gc
 import math
 from pathlib import Path
 
@@ -31,7 +32,53 @@ def _save(fig, out_png: Path, dpi: int) -> Path:
     out_png = Path(out_png)
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp, dpi=dpi, format='png')
+    # artists hold reference cycles: without this a long run's figures (hundreds of MB at
+    # 136k scans) stay allocated until the next automatic collection
+    fig.clear()
+    gc.collect()
     return out_png
+
+
+def _first_per_bin(bins: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Indices of the first True of ``mask`` in each run of equal ``bins`` (sorted)."""
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return idx
+    _, first = np.unique(bins[idx], return_index=True)
+    return idx[first]
+
+
+def envelope_indices(t: np.ndarray, y: np.ndarray, n_bins: int) -> np.ndarray:
+    """Indices of a time series (``t`` ascending) that draw the same line at ``n_bins``
+    pixel columns: per column its first and last sample, its minimum and maximum (and its
+    first NaN, so gaps stay gaps). All indices when there are few samples anyway."""
+    n = t.shape[0]
+    if n <= 4 * n_bins:
+        return np.arange(n)
+    span = float(t[-1] - t[0]) or 1.0
+    bins = np.minimum(((t - t[0]) / span * n_bins).astype(np.int64), n_bins - 1)
+    starts = np.flatnonzero(np.r_[True, bins[1:] != bins[:-1]])
+    ends = np.r_[starts[1:], n] - 1
+    with np.errstate(invalid='ignore'):
+        lo = np.fmin.reduceat(y, starts)
+        hi = np.fmax.reduceat(y, starts)
+    run = np.repeat(np.arange(starts.shape[0]), np.diff(np.r_[starts, n]))
+    keep = np.concatenate((starts, ends, _first_per_bin(run, y == lo[run]),
+                           _first_per_bin(run, y == hi[run]), _first_per_bin(run, np.isnan(y))))
+    return np.unique(keep)
+
+
+def thin_polyline(xy: np.ndarray, cell: float) -> np.ndarray:
+    """(K, 2) subset of the (N, 2) polyline ``xy`` for drawing: a vertex is dropped when it
+    lies in the same ``cell``-sized square as the vertex before it (``cell`` well below a
+    pixel, so the drawn line does not change visibly); first and last are kept."""
+    n = xy.shape[0]
+    if n <= 2 or not cell > 0:
+        return xy
+    q = np.floor(xy / cell)
+    keep = np.r_[True, np.any(q[1:] != q[:-1], axis=1)]
+    keep[-1] = True
+    return xy[keep]
 
 
 def _nice_length(span_m: float) -> float:
@@ -163,11 +210,16 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
             del img, view
     else:
         ax.set_facecolor((0.8, 0.8, 0.8))
+    # a quarter pixel of the 10 in wide figure: a long log's 10^5 vertices cost matplotlib
+    # memory while drawing, not a visible difference
+    cell = 0.25 * (x1 - x0) / (width * dpi)
     if odom.shape[0] >= 2:
-        ax.plot(odom[:, 0], odom[:, 1], color='tab:orange', lw=0.8, alpha=0.45,
+        o = thin_polyline(odom, cell)
+        ax.plot(o[:, 0], o[:, 1], color='tab:orange', lw=0.8, alpha=0.45,
                 label='raw odometry', zorder=2)
     if traj.shape[0] >= 2:
-        ax.plot(traj[:, 0], traj[:, 1], color='tab:blue', lw=1.2, label='SLAM trajectory',
+        tr = thin_polyline(traj, cell)
+        ax.plot(tr[:, 0], tr[:, 1], color='tab:blue', lw=1.2, label='SLAM trajectory',
                 zorder=3)
         ax.plot(traj[0, 0], traj[0, 1], marker='o', color='tab:green', ms=7, ls='none',
                 label='start', zorder=5)
@@ -237,21 +289,33 @@ def plot_uncertainty(out_png: Path, stamps: ArrayLike, pose_std: ArrayLike,
     axes = [fig.add_subplot(nrows, 1, i + 1) for i in range(nrows)]
     for ax in axes[1:]:
         ax.sharex(axes[0])
-    shaded = False
-    for a, b in degenerate_stretches or []:
-        for ax in axes:
-            ax.axvspan(a - t0, b - t0, color='tab:red', alpha=0.18, lw=0,
-                       label=None if shaded else 'degenerate: map leans on odometry')
-            shaded = True
+    if degenerate_stretches:
+        # one collection per axes (x in data, y spanning the axes), not one patch per stretch
+        from matplotlib.collections import PolyCollection
+        ab = np.asarray(degenerate_stretches, float).reshape(-1, 2) - t0
+        verts = np.stack([np.column_stack((ab[:, 0], np.zeros(len(ab)))),
+                          np.column_stack((ab[:, 1], np.zeros(len(ab)))),
+                          np.column_stack((ab[:, 1], np.ones(len(ab)))),
+                          np.column_stack((ab[:, 0], np.ones(len(ab))))], axis=1)
+        for i, ax in enumerate(axes):
+            ax.add_collection(PolyCollection(
+                verts, transform=ax.get_xaxis_transform(), facecolors='tab:red', alpha=0.18,
+                linewidths=0, label='degenerate: map leans on odometry' if i == 0 else None),
+                autolim=False)
+            ax.update_datalim(np.column_stack((ab.ravel(), np.zeros(ab.size))), updatey=False)
+    # time series reduced to what 10 in at the figure's dpi can show (min/max per column)
+    n_cols = int(10.0 * dpi)
     ax = axes[0]
     if t.size:
-        ax.plot(t - t0, sd, color='tab:blue', lw=1.0, label='pose std (particles)')
+        k = envelope_indices(t, sd, n_cols)
+        ax.plot(t[k] - t0, sd[k], color='tab:blue', lw=1.0, label='pose std (particles)')
     ax.set_ylabel('position std [m]')
     ax.set_title('Pose uncertainty and particle diversity over the run')
     ax.grid(True, alpha=0.3)
     ax = axes[1]
+    ku = envelope_indices(tu, e, n_cols) if tu.size else np.zeros(0, np.int64)
     if tu.size:
-        ax.plot(tu - t0, e, color='tab:green', lw=1.0, label='effective particles (ESS)')
+        ax.plot(tu[ku] - t0, e[ku], color='tab:green', lw=1.0, label='effective particles (ESS)')
     if num_particles:
         ax.axhline(num_particles, color='k', lw=0.8, ls='--', label=f'P = {num_particles}')
     ax.set_ylabel('ESS [particles]')
@@ -259,7 +323,8 @@ def plot_uncertainty(out_png: Path, stamps: ArrayLike, pose_std: ArrayLike,
     ax.grid(True, alpha=0.3)
     if show_fading:
         ax = axes[2]
-        ax.plot(tu - t0, f, color='tab:purple', lw=1.0, label='STF fading factor (mean)')
+        kf = envelope_indices(tu, f, n_cols)
+        ax.plot(tu[kf] - t0, f[kf], color='tab:purple', lw=1.0, label='STF fading factor (mean)')
         ax.set_ylabel('fading λ')
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel('time since first scan [s]')
