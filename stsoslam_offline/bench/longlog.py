@@ -854,3 +854,81 @@ def _write_outputs(out_dir: Path, mem: dict | None, prof: dict | None) -> None:
 
 if __name__ == '__main__':      # the stage subprocess (see measure_stage)
     _stage_child(sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4]), sys.argv[5:])
+
+
+# --------------------------------------------------------------------------- A/B of the map stages
+
+def collect_rerender_runs(out_dir: Path, results: list[tuple[str, int, Path]],
+                          stem: str = 'rerender_ab') -> dict:
+    """Rows of ``<stem>.csv`` / ``<stem>.json`` from result JSONs that
+    ``measure_stage('rerender')`` left (``results``: (code label, copies, JSON path)): peak
+    RSS and CPU per map stage, several code versions on the same run folders; the ratio
+    is against the same code's ×1 row."""
+    from stsoslam_offline.mapjob import atomic_write_text
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for label, n, path in results:
+        info = _with_peak(json.loads(Path(path).read_text()))
+        base = {'code': label, 'copies': n, 'scans': info.get('scans'),
+                'landmarks': info.get('landmarks')}
+        rows.append({**base, 'stage': 'rerender', 'wall_s': round(info['wall_s'], 1),
+                     'cpu_s': round(sum(info['stage_cpu_s'].values()), 2),
+                     'peak_rss_mib': round(info['peak_rss_mib'], 1),
+                     'peak_source': info['peak_source']})
+        for sub, peak in info['stage_peaks_mib'].items():
+            rows.append({**base, 'stage': f'rerender/{sub}',
+                         'wall_s': round(info['stage_wall_s'][sub], 1),
+                         'cpu_s': round(info['stage_cpu_s'][sub], 2),
+                         'peak_rss_mib': None if math.isnan(peak) else round(peak, 1),
+                         'peak_source': 'max VmRSS sample in the stage'})
+        mp = info.get('map_products') or {}
+        rows[-1 - len(info['stage_peaks_mib'])].update(
+            grid_cells=(mp.get('grid') or {}).get('cells'),
+            cloud_points=(mp.get('cloud') or {}).get('points'),
+            cloud_voxel_m=(mp.get('cloud') or {}).get('voxel_m'))
+    for r in rows:
+        one = next((x for x in rows if x['code'] == r['code'] and x['copies'] == 1
+                    and x['stage'] == r['stage']), None)
+        r['rss_ratio_vs_1x'] = (round(r['peak_rss_mib'] / one['peak_rss_mib'], 3)
+                                if one and one['peak_rss_mib'] and r['peak_rss_mib'] else None)
+    fields = ['code', 'copies', 'stage', 'scans', 'landmarks', 'wall_s', 'cpu_s', 'peak_rss_mib',
+              'peak_source', 'rss_ratio_vs_1x', 'grid_cells', 'cloud_points', 'cloud_voxel_m']
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator='\n', extrasaction='ignore')
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(out_dir / f'{stem}.csv', buf.getvalue())
+    res = {'rows': rows}
+    atomic_write_text(out_dir / f'{stem}.json', json.dumps(res, indent=1))
+    return res
+
+
+def rerender_ab_markdown(res: dict) -> list[str]:
+    """The ``collect_rerender_runs`` rows as a Markdown table."""
+    md = ['| code | copies | stage | wall [s] | CPU [s] | peak RSS [MiB] | vs 1× (same code) |',
+          '| --- | ---: | --- | ---: | ---: | ---: | ---: |']
+    for r in res['rows']:
+        md.append(f"| {r['code']} | {r['copies']} | {r['stage']} | {_fmt_cell(r['wall_s'], 1)} | "
+                  f"{_fmt_cell(r['cpu_s'], 1)} | {_fmt_cell(r['peak_rss_mib'])} | "
+                  f"{_fmt_cell(r['rss_ratio_vs_1x'], 2)} |")
+    return md + ['']
+
+
+def write_session_section(out_dir: Path, intro: Path, earlier: Path) -> Path:
+    """``SECTION.md`` = the session's text (``intro``, Markdown with ``{maprun}`` and
+    ``{rerender_ab}`` placeholders filled from ``maprun_s3.json`` / ``rerender_ab.json``)
+    followed by the earlier sessions' section (``earlier``)."""
+    from stsoslam_offline.mapjob import atomic_write_text
+    out_dir = Path(out_dir)
+    parts = {'maprun': '', 'rerender_ab': ''}
+    if (out_dir / 'maprun_s3.json').exists():
+        parts['maprun'] = '\n'.join(_maprun_markdown(
+            json.loads((out_dir / 'maprun_s3.json').read_text()))[2:])
+    if (out_dir / 'rerender_ab.json').exists():
+        parts['rerender_ab'] = '\n'.join(rerender_ab_markdown(
+            json.loads((out_dir / 'rerender_ab.json').read_text())))
+    text = Path(intro).read_text().format(**parts)
+    earlier_text = Path(earlier).read_text() if Path(earlier).exists() else ''
+    atomic_write_text(out_dir / 'SECTION.md', text.rstrip() + '\n\n' + earlier_text)
+    return out_dir / 'SECTION.md'

@@ -171,3 +171,27 @@ def test_collect_map_runs_and_section(tmp_path):
     assert next(r for r in out['rows'] if r['stage'] == 'map/checksum')['peak_rss_mib'] is None
     md = write_section(tmp_path / 'b').read_text()
     assert '| new | 3 | map | 300 | 30 | 330 | 1.10 |' in md
+
+
+def test_collect_rerender_runs_and_session_section(tmp_path):
+    import json as _json
+
+    from stsoslam_offline.bench.longlog import collect_rerender_runs, write_session_section
+    res = []
+    for label, n, peak in (('old', 1, 200.0), ('old', 10, 320.0), ('new', 1, 150.0), ('new', 10, 180.0)):
+        p = tmp_path / f'{label}{n}.json'
+        p.write_text(_json.dumps({'scans': 100 * n, 'landmarks': 7, 'wall_s': 9.0 * n, 'vmhwm_mib': peak,
+                                  'stage_wall_s': {'render': 5.0, 'export+report': 3.0},
+                                  'stage_cpu_s': {'render': 2.0, 'export+report': 1.5},
+                                  'stage_peaks_mib': {'render': peak, 'export+report': peak - 10},
+                                  'map_products': {'grid': {'cells': 1000}, 'cloud': {'points': 5, 'voxel_m': 0.02}}}))
+        res.append((label, n, p))
+    out = collect_rerender_runs(tmp_path / 'b', res)
+    top = [r for r in out['rows'] if r['stage'] == 'rerender']
+    assert [r['rss_ratio_vs_1x'] for r in top] == [1.0, 1.6, 1.0, 1.2]
+    assert top[0]['cpu_s'] == 3.5 and top[0]['grid_cells'] == 1000
+    intro = tmp_path / 'intro.md'
+    intro.write_text('## Long logs\n\n{rerender_ab}\n')
+    (tmp_path / 'old.md').write_text('### Earlier\n')
+    md = write_session_section(tmp_path / 'b', intro, tmp_path / 'old.md').read_text()
+    assert '| new | 10 | rerender | 90.0 | 3.5 | 180 | 1.20 |' in md and md.endswith('### Earlier\n')

@@ -213,3 +213,22 @@ def test_wild_pose_in_first_batch_is_a_clear_error():
     b.add(room_scan((0.0, 0.0, 0.0), n=90), [0.0, -3.0e5, 0.0])
     with pytest.raises(StsoslamError, match=r'map would span'):
         b.grid()
+
+
+def test_tiles_follow_the_observed_area_not_the_paths_box():
+    """Two rooms 400 m apart: only the tiles their rays touch are allocated (a dense grid
+    over both would be 8000 x 200+ cells); each room's cells equal its grid alone."""
+    cfg = MapConfig(resolution_m=0.05)
+    far = np.array([400.0, 0.0, 0.0])
+    b = OccupancyBuilder(cfg)
+    b.add(room_scan((0.0, 0.0, 0.0), n=360), [0.0, 0.0, 0.0])
+    b.add(room_scan((0.0, 0.0, 0.0), n=360), far)
+    room_cells = (2 * HALF / 0.05 + 2) ** 2
+    one_room_tiles = int(np.ceil(room_cells ** 0.5 / 128) + 1) ** 2
+    assert b.tiles <= 2 * one_room_tiles
+    g = b.grid()
+    alone = render_occupancy([room_scan((0.0, 0.0, 0.0), n=360)], np.zeros((1, 3)), cfg)
+    r, c = cell_of(g, alone.origin[0] + 0.025, alone.origin[1] + 0.025)
+    h, w = alone.log_odds.shape
+    np.testing.assert_array_equal(g.log_odds[r:r + h, c:c + w], alone.log_odds)
+    np.testing.assert_array_equal(g.observed[r:r + h, c:c + w], alone.observed)

@@ -54,3 +54,36 @@ def test_small_grid_is_not_reduced(tmp_path):
     stats: dict = {}
     plot_map(tmp_path / 'map.png', grid, make_result(), MapConfig(), stats_out=stats)
     assert stats['png_cells_per_pixel'] == 1.0
+
+
+def test_envelope_indices_keep_each_columns_extremes():
+    from stsoslam_offline.plotting import envelope_indices
+    rng = np.random.default_rng(5)
+    t = np.sort(rng.uniform(0, 100, 20_000))
+    y = rng.normal(size=t.size)
+    y[777] = 50.0                                      # a spike must survive
+    y[5000:5003] = np.nan                              # a gap must stay a gap
+    k = envelope_indices(t, y, 500)
+    assert k.size < 2_600 and np.all(np.diff(k) > 0)
+    assert {0, t.size - 1, 777, 5000} <= set(k.tolist())
+    bins = np.minimum(((t - t[0]) / (t[-1] - t[0]) * 500).astype(int), 499)
+    for b in (0, 123, 499):
+        sel = np.flatnonzero(bins == b)
+        kk = np.intersect1d(k, sel)
+        assert np.nanmax(y[kk]) == np.nanmax(y[sel]) and np.nanmin(y[kk]) == np.nanmin(y[sel])
+    short = envelope_indices(t[:100], y[:100], 500)
+    np.testing.assert_array_equal(short, np.arange(100))
+
+
+def test_thin_polyline_keeps_ends_and_stays_within_a_cell():
+    from stsoslam_offline.plotting import thin_polyline
+    s = np.linspace(0, 20, 50_001)
+    xy = np.column_stack((s, np.sin(s)))
+    th = thin_polyline(xy, 0.01)
+    assert th.shape[0] < xy.shape[0] // 5
+    np.testing.assert_array_equal(th[0], xy[0])
+    np.testing.assert_array_equal(th[-1], xy[-1])
+    # every dropped vertex shares a 0.01 m cell with a kept one before it
+    q = np.floor(xy / 0.01)
+    kept = {tuple(v) for v in np.floor(th / 0.01)}
+    assert all(tuple(v) in kept for v in q[::997])
