@@ -209,6 +209,9 @@ class FilterConfig:
     association_candidates: int = 3    # nearest landmarks per observation given the full Mahalanobis test
     line_extent_gap_m: float = 1.0     # a line observation must overlap the landmark's extent within this
     line_min_rho_sigmas: float = 3.0   # lines passing within this many std of the robot are not associated
+    # ambiguity rejection (issue 5): an observation whose best and runner-up landmarks are both
+    # inside gate_reject and less than this apart in d^2 is ignored; 0: off
+    association_ambiguity_d2: float = 0.0
     sensor_max_range_m: float | None = None  # for the landmark life cycle (None: never prune)
     sensor_fov_deg: float = 360.0      # field of view for 'expected in view' (pruning)
     compose_max_steps: int = 16        # sigma-point filters: predict-only steps composed into one DD step
@@ -232,6 +235,9 @@ class FilterConfig:
             raise ConfigError(f'filter.stf_alpha must be in (0, 1) or null, got {self.stf_alpha}')
         if self.landmark_capacity < 1:
             raise ConfigError(f'filter.landmark_capacity must be >= 1, got {self.landmark_capacity}')
+        if not self.association_ambiguity_d2 >= 0.0:
+            raise ConfigError('filter.association_ambiguity_d2 must be >= 0, got '
+                              f'{self.association_ambiguity_d2}')
         if self.association_candidates < 1:
             raise ConfigError(f'filter.association_candidates must be >= 1, got {self.association_candidates}')
         if self.sigma_h <= 0:

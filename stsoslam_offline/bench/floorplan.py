@@ -49,8 +49,11 @@ def _ate(est_xy: np.ndarray, true_poses: np.ndarray) -> float:
 
 
 def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: int,
-            duration_s: float | None = None) -> list[dict]:
+            duration_s: float | None = None, base: SlamConfig | None = None) -> list[dict]:
     """Simulate one log and map/check it with every algorithm and both references.
+
+    ``base`` is the configuration the filters run with (default: the defaults); the references
+    use its front end (ICP) and map sections.
 
     Returns:
         one dict per (algorithm, span) with the run's summary fields repeated.
@@ -67,7 +70,7 @@ def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: in
     odo_at = {o.stamp: o.pose for o in log.odometry}
     pairs = [(s, odo_at[s.stamp]) for s in log.scans]        # simulated scans share odometry stamps
     odo_poses = np.array([p for _, p in pairs])
-    base = SlamConfig()
+    base = base or SlamConfig()
     rows: list[dict] = []
     for name in (*algorithms, *REFERENCES):
         t0 = time.perf_counter()
@@ -235,8 +238,8 @@ def section_markdown(rows: list[dict], summary: list[dict], command: str, partic
 def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('office', 'mine'),
                         seeds: Sequence[int] = (1, 2, 3), algorithms: Sequence[str] = ALGORITHMS,
                         particles: int = 30, duration_s: float | None = None,
-                        command: str = 'python -m stsoslam_offline.bench.floorplan benchmarks/floorplan'
-                        ) -> dict:
+                        command: str = 'python -m stsoslam_offline.bench.floorplan benchmarks/floorplan',
+                        base: SlamConfig | None = None) -> dict:
     """Run the study and write ``spans.csv``, ``summary.csv`` and ``SECTION.md`` into ``out_dir``.
 
     Returns:
@@ -247,7 +250,7 @@ def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('of
     rows: list[dict] = []
     for w in worlds:
         for s in seeds:
-            rows += run_one(w, s, algorithms, particles, duration_s)
+            rows += run_one(w, s, algorithms, particles, duration_s, base)
     summary = summarise_rows(rows)
     files = [out / 'spans.csv', out / 'summary.csv', out / 'SECTION.md']
     _atomic(files[0], _csv(rows))
@@ -264,7 +267,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--particles', type=int, default=30)
     ap.add_argument('--algorithms', default=','.join(ALGORITHMS),
                     help='comma-separated filters to run (default: all four)')
+    ap.add_argument('--worlds', default='office,mine')
+    ap.add_argument('--set', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                    help='config override for every filter run (repeatable; default: the defaults)')
     args = ap.parse_args(argv)
+    from stsoslam_offline.config import load_config
+    base = load_config(None, args.set)
+    worlds = tuple(w for w in args.worlds.split(',') if w)
+    extra = ('' if worlds == ('office', 'mine') else f' --worlds {args.worlds}') \
+        + ''.join(f' --set {x}' for x in args.set)
     algs = tuple(a for a in args.algorithms.split(',') if a)
     bad = [a for a in algs if a not in ALGORITHMS]
     if bad:
@@ -272,13 +283,13 @@ def main(argv: list[str] | None = None) -> int:
     alg_opt = '' if algs == ALGORITHMS else f' --algorithms {args.algorithms}'
     if args.quick:
         run_floorplan_bench(args.out, worlds=('office',), seeds=(1,), particles=args.particles,
-                            algorithms=algs,
-                            command=f'python -m stsoslam_offline.bench.floorplan {args.out} --quick{alg_opt}')
+                            algorithms=algs, base=base,
+                            command=f'python -m stsoslam_offline.bench.floorplan {args.out} --quick{alg_opt}{extra}')
     else:
-        run_floorplan_bench(args.out, seeds=tuple(range(1, args.seeds + 1)), particles=args.particles,
-                            algorithms=algs,
+        run_floorplan_bench(args.out, worlds=worlds, seeds=tuple(range(1, args.seeds + 1)),
+                            particles=args.particles, algorithms=algs, base=base,
                             command=f'python -m stsoslam_offline.bench.floorplan {args.out} '
-                                    f'--seeds {args.seeds}{alg_opt}')
+                                    f'--seeds {args.seeds}{alg_opt}{extra}')
     return 0
 
 

@@ -21,6 +21,8 @@ import argparse
 import dataclasses
 import io
 import csv
+import json
+import math
 import os
 import time
 from pathlib import Path
@@ -89,6 +91,243 @@ def diagnose_one(world_name: str, seed: int, filters: Sequence[str] = (), partic
     return rows
 
 
+# --------------------------------------------------------------------------- association trace
+
+def _wall_rects(world) -> list[tuple[int, float, float, float, float]]:
+    """(polyline index, x0, y0, x1, y1) of the rectangular wall polylines (boundary, pillars):
+    their unjagged first vertex and the vertex farthest from it are opposite corners."""
+    out = []
+    for k, pl in enumerate(world.wall_polylines):
+        if len(pl) <= 8:
+            continue                                    # rubble heaps (pentagons), not sides
+        x0, y0 = pl[0]
+        far = pl[int(np.argmax(np.hypot(pl[:, 0] - x0, pl[:, 1] - y0)))]
+        out.append((k, min(x0, far[0]), min(y0, far[1]), max(x0, far[0]), max(y0, far[1])))
+    return out
+
+
+def wall_label(rects, seg: np.ndarray, max_dist_m: float = 0.6) -> int:
+    """Which rectangle side (4·polyline + side: 0 south, 1 east, 2 north, 3 west) a world-frame
+    segment (2, 2) lies on: direction within 20° of the side, midpoint within ``max_dist_m`` of
+    it and within its extent ±1 m; −1 when none (rubble, dust, a mixed fit)."""
+    m = seg.mean(axis=0)
+    dv = seg[1] - seg[0]
+    ang = math.atan2(dv[1], dv[0]) % math.pi
+    horiz = min(ang, math.pi - ang) < math.radians(20)
+    vert = abs(ang - math.pi / 2) < math.radians(20)
+    best, lab = max_dist_m, -1
+    for k, x0, y0, x1, y1 in rects:
+        cand = []
+        if horiz and x0 - 1 <= m[0] <= x1 + 1:
+            cand += [(abs(m[1] - y0), 0), (abs(m[1] - y1), 2)]
+        if vert and y0 - 1 <= m[1] <= y1 + 1:
+            cand += [(abs(m[0] - x1), 1), (abs(m[0] - x0), 3)]
+        for dist, s in cand:
+            if dist < best:
+                best, lab = dist, 4 * k + s
+    return lab
+
+
+def corner_label(rects, p: np.ndarray, max_dist_m: float = 0.8) -> int:
+    """10000 + 4·polyline + corner index of the rectangle corner nearest world point ``p``; −1."""
+    best, lab = max_dist_m, -1
+    for k, x0, y0, x1, y1 in rects:
+        for c, (cx, cy) in enumerate(((x0, y0), (x1, y0), (x1, y1), (x0, y1))):
+            d = math.hypot(p[0] - cx, p[1] - cy)
+            if d < best:
+                best, lab = d, 10000 + 4 * k + c
+    return lab
+
+
+UNLABELLED = 99999
+
+
+def trace_association(world_name: str, seed: int, cfg: SlamConfig | None = None,
+                      particles: int = 30) -> dict:
+    """Association along the final best particle's lineage, judged by the simulator's walls.
+
+    The filter runs with the *true* increments as control (as ``<alg>_truth_control``, loop
+    closure as configured). Every observation is labelled, from the true pose, with the wall it
+    lies on (a side of the boundary or of a pillar, ``wall_label``; corners by the nearest
+    rectangle corner) and the label travels into the landmark it creates through the
+    observation ``ids`` — under unknown association the filter only stores ids, it never reads
+    them. Along the lineage of the final best particle it then counts: associations to a
+    landmark created from another wall (mis-association), associations whose runner-up landmark
+    was inside ``gate_reject`` too (ambiguous; by the d² difference), and observations of a wall
+    the particle already has a confirmed landmark for that were *not* associated to it (missed
+    re-association: why — outside the gate, or inside it but excluded by mutual exclusion /
+    the candidate list / the extent check), with the pose error at that moment.
+
+    Returns:
+        dict of counts, the pose-error timeline (s, m, deg) and the ATE (m).
+    """
+    import stsoslam_offline.filters.framework as framework
+    from stsoslam_offline.filters import make_filter
+    from stsoslam_offline.frontend.extract import extract_observations
+    from stsoslam_offline.models.motion import make_motion_model
+    from stsoslam_offline.pipeline import _filter_config_for
+    from stsoslam_offline.simulation.floorplan_world import simulate
+    from stsoslam_offline.simulation.worlds import make_world
+    from stsoslam_offline.types import ControlInput
+
+    w = make_world(world_name)
+    log = simulate(w, seed)
+    scans, tr = log.scans, log.truth.poses
+    rects = _wall_rects(w)
+    base = cfg or SlamConfig()
+    cfg = dataclasses.replace(
+        base, filter=dataclasses.replace(base.filter, num_particles=particles, seed=seed),
+        frontend=dataclasses.replace(base.frontend, odometry='raw'))
+    fc = cfg.filter
+    slam = make_filter(_filter_config_for(cfg, scans[0]), make_motion_model(cfg.motion))
+    closer = None
+    if cfg.frontend.loop_closure:
+        from stsoslam_offline.frontend.loop_closure import LoopCloser
+        closer = LoopCloser(cfg.frontend)
+    rng = np.random.default_rng(seed)
+    loop_rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
+    records: list[dict | None] = []
+    original = framework.associate_unknown
+
+    def recording(xbar, U, lm, obs, models, innov, gate_reject, gate_augment, K, gap, *a, **kw):
+        kw['return_d2'] = True
+        assoc, d2 = original(xbar, U, lm, obs, models, innov, gate_reject, gate_augment, K, gap, *a, **kw)
+        _, d2_all = original(xbar, U, lm, obs, models, innov, gate_reject, gate_augment, 10 ** 6,
+                             1e9, *a, **kw)                     # every landmark, no extent check
+        _, d2_ext = original(xbar, U, lm, obs, models, innov, gate_reject, gate_augment, 10 ** 6,
+                             gap, *a, **kw)                     # every landmark, extent check
+        P, M, L = d2.shape
+        d2_taken = np.full((P, M), np.inf)
+        d2_rest = d2.copy()
+        pp, jj = np.nonzero(assoc >= 0)
+        d2_taken[pp, jj] = d2[pp, jj, assoc[pp, jj]]
+        d2_rest[pp, jj, assoc[pp, jj]] = np.inf
+        records.append(dict(assoc=assoc, d2_taken=d2_taken, runner=d2_rest.argmin(axis=-1) if L else None,
+                            d2_runner=d2_rest.min(axis=-1) if L else np.full((P, M), np.inf),
+                            d2_all=d2_all, d2_ext=d2_ext, lm_ids=lm.ids.copy(),
+                            seen=lm.seen.copy(), obs_ids=obs.ids.copy(), kind=obs.kind.copy()))
+        return assoc, None
+
+    poses, parents, stamps, at = [], [], [], []
+    min_d, min_a = cfg.frontend.min_update_distance_m, math.radians(cfg.frontend.min_update_angle_deg)
+    state, last = None, None
+    framework.associate_unknown = recording
+    try:
+        for i, scan in enumerate(scans):
+            if state is None:
+                state, u = slam.initial_state(particles, np.zeros(3)), np.zeros(3)
+            else:
+                u = between(last, tr[i])
+                if math.hypot(u[0], u[1]) < min_d and abs(u[2]) < min_a:
+                    continue
+            obs = extract_observations(scan, cfg.frontend)
+            ids = np.full(obs.count, UNLABELLED, np.int64)
+            for j in range(obs.count):
+                if obs.kind[j] == LandmarkKind.LINE:
+                    lab = wall_label(rects, transform_points(tr[i], obs.endpoints[j]))
+                else:
+                    r, b = obs.z[j]
+                    lab = corner_label(rects, transform_points(tr[i], np.array([r * math.cos(b), r * math.sin(b)])))
+                ids[j] = lab if lab >= 0 else UNLABELLED
+            obs = dataclasses.replace(obs, ids=ids)
+            n_rec = len(records)
+            if closer is not None:
+                state = closer.correct(slam, state, u, obs, loop_rng)
+            state, info = slam.step(state, ControlInput(u, 0.0), obs, rng)
+            if closer is not None:
+                closer.after_step(info.parents)
+            if len(records) == n_rec:
+                records.append(None)
+            poses.append(state.poses.copy())
+            parents.append(info.parents)
+            stamps.append(scan.stamp - scans[0].stamp)
+            at.append(i)
+            last = tr[i]
+    finally:
+        framework.associate_unknown = original
+    n = len(poses)
+    idx = np.empty(n, int)
+    idx[-1] = int(np.argmax(state.log_weights))
+    for t in range(n - 1, 0, -1):
+        idx[t - 1] = parents[t][idx[t]] if parents[t] is not None else idx[t]
+    est = compose(tr[0], np.array([poses[t][idx[t]] for t in range(n)]))
+    tw = tr[at]
+    err = np.hypot(*(est[:, :2] - tw[:, :2]).T)
+    herr = np.degrees(wrap_angle(est[:, 2] - tw[:, 2]))
+    counts: dict[str, int] = {k: 0 for k in (
+        'associations', 'wrong_wall', 'unlabelled', 'runner_up_in_gate', 'runner_up_in_gate_same_wall',
+        'runner_up_in_gate_diff_lt_2', 'missed', 'missed_outside_gate', 'missed_outside_gate_new',
+        'missed_inside_gate_excluded', 'missed_extent')}
+    first_missed_new = None
+    for t in range(n):
+        r = records[t]
+        if r is None:
+            continue
+        p = parents[t][idx[t]] if parents[t] is not None else idx[t]
+        for j in range(r['obs_ids'].size):
+            a, oid = int(r['assoc'][p, j]), int(r['obs_ids'][j])
+            if a >= 0:
+                lid = int(r['lm_ids'][p, a])
+                counts['associations'] += 1
+                if UNLABELLED in (lid, oid):
+                    counts['unlabelled'] += 1
+                elif lid != oid:
+                    counts['wrong_wall'] += 1
+                if r['d2_runner'][p, j] < fc.gate_reject:
+                    counts['runner_up_in_gate'] += 1
+                    counts['runner_up_in_gate_same_wall'] += int(r['lm_ids'][p, r['runner'][p, j]] == lid)
+                    counts['runner_up_in_gate_diff_lt_2'] += int(r['d2_runner'][p, j] - r['d2_taken'][p, j] < 2.0)
+                continue
+            if oid == UNLABELLED:
+                continue
+            same = np.flatnonzero((r['lm_ids'][p] == oid) & (r['seen'][p] >= fc.landmark_min_seen)
+                                  & np.isfinite(r['d2_all'][p, j]))
+            if same.size == 0:
+                continue
+            s = same[np.argmin(r['d2_all'][p, j, same])]
+            counts['missed'] += 1
+            if r['d2_all'][p, j, s] >= fc.gate_reject:
+                counts['missed_outside_gate'] += 1
+                if a == NEW_CODE:
+                    counts['missed_outside_gate_new'] += 1
+                    if first_missed_new is None:
+                        first_missed_new = (stamps[t], float(err[t]), float(herr[t]))
+            elif not np.isfinite(r['d2_ext'][p, j, s]):
+                counts['missed_extent'] += 1
+            else:
+                counts['missed_inside_gate_excluded'] += 1
+    return {'world': world_name, 'seed': seed, 'counts': counts, 'ate_m': float(np.sqrt(np.mean(err ** 2))),
+            'final_error_m': float(err[-1]), 'max_error_m': float(err.max()),
+            'timeline': [(stamps[t], float(err[t]), float(herr[t])) for t in range(n)],
+            'first_duplicate': first_missed_new}
+
+
+NEW_CODE = -1
+
+
+def trace_markdown(traces: list[dict], command: str) -> str:
+    """A Markdown table of ``trace_association`` results."""
+    lines = ['## Association along the best particle (true increments as control)', '',
+             f'Produced by `{command}` (stsoslam_offline/bench/floorplan_diagnose.py, '
+             '`trace_association`). Walls = sides of the boundary / pillar rectangles, from the '
+             'simulator; "missed" = an observation of a wall the particle already holds a confirmed '
+             'landmark for, not associated to it; "dup" = of those, a new (duplicate) landmark.', '',
+             '| world | seed | ATE (m) | final err (m) | assoc. | wrong wall | runner-up in gate (same wall; Δd² < 2) '
+             '| missed | outside gate (dup) | in gate, excluded | extent | first dup at (s, err m, heading deg) |',
+             '|---|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---|']
+    for tr in traces:
+        c = tr['counts']
+        fd = tr['first_duplicate']
+        fds = '' if fd is None else f'{fd[0]:.0f} s, {fd[1]:.2f} m, {fd[2]:+.1f}°'
+        lines.append(f"| {tr['world']} | {tr['seed']} | {tr['ate_m']:.3f} | {tr['final_error_m']:.3f} | "
+                     f"{c['associations']} | {c['wrong_wall']} | {c['runner_up_in_gate']} "
+                     f"({c['runner_up_in_gate_same_wall']}; {c['runner_up_in_gate_diff_lt_2']}) | "
+                     f"{c['missed']} | {c['missed_outside_gate']} ({c['missed_outside_gate_new']}) | "
+                     f"{c['missed_inside_gate_excluded']} | {c['missed_extent']} | {fds} |")
+    lines.append('')
+    return '\n'.join(lines)
+
+
 def _f(v, nd=1) -> str:
     return '' if v is None or (isinstance(v, float) and not np.isfinite(v)) else f'{v:.{nd}f}'
 
@@ -123,7 +362,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--worlds', default='office,mine')
     ap.add_argument('--filter-truth-control', default='',
                     help='comma-separated filters to run with the true increments as control')
+    ap.add_argument('--trace-association', action='store_true',
+                    help='only trace the association along the best particle (truth control, '
+                         'default filter) against the simulator\'s walls: ASSOCIATION.md / .json')
+    ap.add_argument('--set', action='append', default=[], metavar='filter.KEY=VALUE',
+                    help='filter config override for --trace-association (repeatable)')
     args = ap.parse_args(argv)
+    if args.trace_association:
+        from stsoslam_offline.config import load_config
+        cfg = load_config(None, args.set) if args.set else SlamConfig()
+        traces = [trace_association(w, s, cfg) for w in args.worlds.split(',')
+                  for s in range(1, args.seeds + 1)]
+        args.out.mkdir(parents=True, exist_ok=True)
+        cmd = (f'python -m stsoslam_offline.bench.floorplan_diagnose {args.out} --trace-association '
+               f'--seeds {args.seeds} --worlds {args.worlds}' + ''.join(f' --set {x}' for x in args.set))
+        _atomic(args.out / 'ASSOCIATION.md', trace_markdown(traces, cmd))
+        _atomic(args.out / 'association.json', json.dumps(traces, indent=1))
+        return 0
     filters = tuple(a for a in args.filter_truth_control.split(',') if a)
     rows: list[dict] = []
     for w in args.worlds.split(','):

@@ -50,13 +50,27 @@ def known_slots(lm: LandmarkSet, obs: LandmarkObservations) -> NDArray[np.intp]:
     return out.astype(np.intp)
 
 
-def greedy_assign(d2: F64, gate_reject: float, gate_augment: float) -> NDArray[np.intp]:
+def _ambiguous(d2: F64, gate_reject: float, margin: float) -> NDArray[np.bool_]:
+    """(P, M) observations whose best and runner-up candidates are both inside ``gate_reject``
+    and less than ``margin`` apart in d² (``d2`` (P, M, K); ``margin`` ≤ 0: never)."""
+    if margin <= 0 or d2.shape[-1] < 2:
+        return np.zeros(d2.shape[:2], bool)
+    two = np.partition(d2, 1, axis=-1)[..., :2]
+    # both inside the gate (so both finite): the difference is defined
+    return (two[..., 1] < gate_reject) & (two[..., 1] < two[..., 0] + margin)
+
+
+def greedy_assign(d2: F64, gate_reject: float, gate_augment: float,
+                  ambiguity_margin: float = 0.0) -> NDArray[np.intp]:
     """Gated, mutually exclusive assignment per particle.
 
     Args:
         d2: (P, M, L) squared Mahalanobis distances, inf for impossible pairs.
         gate_reject: associate below this d².
         gate_augment: a new landmark when every d² of the observation is at or above this.
+        ambiguity_margin: an observation whose two nearest landmarks are both below
+            ``gate_reject`` and closer than this in d² is ignored (issue 5: look-alike ribs and
+            pieces of one jagged rib; 0: off).
     Returns:
         (P, M) slot, ``NEW`` or ``IGNORE``.
     """
@@ -67,6 +81,9 @@ def greedy_assign(d2: F64, gate_reject: float, gate_augment: float) -> NDArray[n
     if L == 0 or M == 0:
         return assoc
     D = np.where(d2 < gate_reject, d2, np.inf)
+    amb = _ambiguous(d2, gate_reject, ambiguity_margin)
+    if amb.any():
+        D[amb] = np.inf
     flat = D.reshape(P, M * L)
     ar = np.arange(P)
     # Greedy by distance: at most min(M, L) rounds, each assigning one pair in every particle.
@@ -117,7 +134,8 @@ def mahalanobis2(nu: F64, S: F64) -> tuple[F64, F64]:
 
 
 def greedy_assign_candidates(slots: NDArray[np.intp], d2: F64, gate_reject: float,
-                             gate_augment: float, rounds: int | None = None) -> NDArray[np.intp]:
+                             gate_augment: float, rounds: int | None = None,
+                             ambiguity_margin: float = 0.0) -> NDArray[np.intp]:
     """``greedy_assign`` on per-observation candidate lists instead of the dense (P, M, L) table.
 
     Identical result to ``greedy_assign`` on the dense table holding ``d2`` at ``slots`` and inf
@@ -130,6 +148,7 @@ def greedy_assign_candidates(slots: NDArray[np.intp], d2: F64, gate_reject: floa
         gate_reject, gate_augment: as ``greedy_assign``.
         rounds: at most this many greedy rounds (default min(M, K·M), the dense loop's bound
             min(M, L) is never smaller than the number of assignable pairs).
+        ambiguity_margin: as ``greedy_assign`` (over the candidates).
     Returns:
         (P, M) slot, ``NEW`` or ``IGNORE``.
     """
@@ -140,6 +159,9 @@ def greedy_assign_candidates(slots: NDArray[np.intp], d2: F64, gate_reject: floa
     if K == 0 or M == 0:
         return assoc
     ok_pair = d2 < gate_reject
+    amb = _ambiguous(d2, gate_reject, ambiguity_margin)
+    if amb.any():
+        ok_pair &= ~amb[..., None]
     if not ok_pair.any():
         return assoc
     D = np.where(ok_pair, d2, np.inf)
@@ -203,7 +225,8 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
                       models: dict, innovation: InnovationFn, gate_reject: float,
                       gate_augment: float, num_candidates: int = 3, extent_gap: float = 1.0,
                       min_rho_sigmas: float = 3.0, return_d2: bool = True,
-                      line_trig: Callable[[], tuple[F64, F64]] | None = None
+                      line_trig: Callable[[], tuple[F64, F64]] | None = None,
+                      ambiguity_margin: float = 0.0
                       ) -> tuple[NDArray[np.intp], F64 | None]:
     """Maximum-likelihood association for all particles.
 
@@ -229,6 +252,8 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
             passes False.
         line_trig: returns (cos α, sin α) (P, L) of ``lm.means[..., 1]`` (the filter's
             ``TrigCache``), so line predictions need no trigonometry of unchanged landmarks.
+        ambiguity_margin: ignore an observation whose best and runner-up candidates are both
+            inside ``gate_reject`` and less than this apart in d² (``greedy_assign``; 0: off).
     Returns:
         assoc (P, M) and d2 (P, M, L) (inf where not a candidate or failing a check), or None
         for d2 when ``return_d2`` is False.
@@ -310,7 +335,8 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         if isinstance(model, LineModel):
             dd = np.where(model.too_close(xbar[pp], mu, S00, min_rho_sigmas), np.inf, dd)
         d2c[pp, J[jj], kk] = dd
-    assoc = greedy_assign_candidates(slots, d2c, gate_reject, gate_augment, rounds=min(M, L))
+    assoc = greedy_assign_candidates(slots, d2c, gate_reject, gate_augment, rounds=min(M, L),
+                                     ambiguity_margin=ambiguity_margin)
     if not return_d2:
         return assoc, None
     d2 = np.full((P, M, L), np.inf)

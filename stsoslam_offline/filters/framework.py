@@ -201,7 +201,8 @@ class ParticleFilter(abc.ABC):
                                          cfg.gate_reject, cfg.gate_augment,
                                          cfg.association_candidates, cfg.line_extent_gap_m,
                                          cfg.line_min_rho_sigmas, return_d2=False,
-                                         line_trig=lambda: self._line_trig.get(lm.means[..., 1]))
+                                         line_trig=lambda: self._line_trig.get(lm.means[..., 1]),
+                                         ambiguity_margin=cfg.association_ambiguity_d2)
         has = assoc >= 0
         slot = np.where(has, assoc, 0)                                      # (P, M)
         if self.known:

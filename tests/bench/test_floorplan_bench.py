@@ -51,3 +51,20 @@ def test_targets_statement_says_met_or_not():
     assert 'mean 0.50 % (**met** as a mean), max 0.80 % (**not met** for every span); 50 %' in md
     rows[0]['rmse_mm'] = rows[1]['rmse_mm'] = 41.0
     assert '**not met** — 41.0 mm' in '\n'.join(targets_markdown(summarise_rows(rows)))
+
+
+def test_wall_labels_name_the_rectangle_side_a_segment_lies_on():
+    import numpy as np
+    from stsoslam_offline.bench.floorplan_diagnose import _wall_rects, corner_label, wall_label
+    from stsoslam_offline.simulation.worlds import make_world
+    rects = _wall_rects(make_world('mine'))
+    assert len(rects) == 7                                   # the boundary and six pillars
+    k, x0, y0, x1, y1 = rects[1]                             # the first pillar, 20 m x 30 m
+    assert (x1 - x0, y1 - y0) == pytest.approx((20.0, 30.0))
+    west = np.array([[x0 - 0.05, y0 + 5.0], [x0 + 0.05, y0 + 9.0]])
+    south = np.array([[x0 + 3.0, y0], [x0 + 8.0, y0 + 0.1]])
+    assert wall_label(rects, west) == 4 * k + 3
+    assert wall_label(rects, south) == 4 * k + 0
+    assert wall_label(rects, west + [2.0, 0.0]) == -1        # 2 m off any wall
+    assert wall_label(rects, np.array([[x0, y0], [x0 + 3.0, y0 + 3.0]])) == -1   # diagonal
+    assert corner_label(rects, np.array([x1 + 0.1, y1 - 0.1])) == 10000 + 4 * k + 2
