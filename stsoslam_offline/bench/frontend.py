@@ -300,10 +300,18 @@ def bench_speed(scans, odo, label: str, repeats: int = 1) -> list[dict]:
     except OSError:
         rev = ''
     code = str(Path(stsoslam_offline.__file__).parent.parent)
+    # which front-end code ran: a hash of its modules' sources (the git revision is the
+    # checkout's, which a worktree with older front-end files does not change)
+    import hashlib
+    src = hashlib.sha256()
+    for m in ('extract', 'lines', 'corners', 'scanmatch', 'degeneracy'):
+        src.update((Path(stsoslam_offline.__file__).parent / 'frontend' / f'{m}.py').read_bytes())
+    src_sha = src.hexdigest()[:12]
     rows = []
 
     def row(stage, n, unit, cpu, wall, sha, **kw):
-        d = {'label': label, 'code': code, 'rev': rev, 'stage': stage, 'n': n, 'unit': unit,
+        d = {'label': label, 'code': code, 'rev': rev, 'frontend_src_sha': src_sha, 'stage': stage,
+             'n': n, 'unit': unit,
              'cpu_s': cpu, 'wall_s': wall, 'cpu_us_per_unit': 1e6 * cpu / max(n, 1), 'sha256_16': sha}
         d.update(kw)
         rows.append(d)
@@ -369,12 +377,13 @@ def _speed_section(rows: list[dict]) -> str:
            'version, in one snapshot of the other modules (the library under test on PYTHONPATH; '
            'CPU time of the process, wall time includes waiting on the shared 2-core machine). '
            '`sha256` is a hash of the stage\'s output (refined poses; observations z, R, kind, '
-           'endpoints): equal hashes are bitwise-equal outputs.', '',
+           'endpoints): equal hashes are bitwise-equal outputs. The front end is named by a hash '
+           'of its five modules\' sources.', '',
            '| code | stage | n | CPU s | wall s | CPU µs per unit | sha256 (16) |',
            '| --- | --- | ---: | ---: | ---: | ---: | --- |']
     for r in rows:
         f = {k: float(r[k]) for k in ('cpu_s', 'wall_s', 'cpu_us_per_unit')}
-        out.append(f"| {r['label']} ({r['rev']}) | {r['stage']} | {r['n']} {r['unit']}s | {f['cpu_s']:.2f} | "
+        out.append(f"| {r['label']} (front end `{r.get('frontend_src_sha', '')}`) | {r['stage']} | {r['n']} {r['unit']}s | {f['cpu_s']:.2f} | "
                    f"{f['wall_s']:.2f} | {f['cpu_us_per_unit']:.0f} | `{r['sha256_16']}` |")
     return '\n'.join(out) + '\n'
 
@@ -387,10 +396,14 @@ def run_speed(data: Path, out_dir: Path, label: str, repeats: int = 1) -> dict[s
     path = out_dir / 'speed.csv'
     rows = [r for r in _read_csv(path) if r.get('label') != label] + new
     _write_csv(path, rows)
-    sec = out_dir / 'SPEED.md'
-    fd, tmp = tempfile.mkstemp(prefix='.SPEED', dir=out_dir)
+    # SECTION.md: the main section as last written by ``run`` (up to the speed part), then the
+    # speed section from all rows of speed.csv
+    sec = out_dir / 'SECTION.md'
+    head = sec.read_text().split('### Front-end speed before / after')[0].rstrip() + '\n\n' \
+        if sec.is_file() else ''
+    fd, tmp = tempfile.mkstemp(prefix='.SECTION', dir=out_dir)
     with os.fdopen(fd, 'w') as fh:
-        fh.write(_speed_section(_read_csv(path)))
+        fh.write(head + _speed_section(_read_csv(path)))
     os.replace(tmp, sec)
     return {'speed': path, 'section': sec}
 
@@ -415,6 +428,9 @@ def run(data: Path, out_dir: Path, variants: dict[str, dict] | None = None) -> d
     _write_csv(paths['icp'], icp)
     _write_csv(paths['registration'], regs)
     text = _section(ext, icp, regs, len(scans), load_s, ext361)
+    speed = _read_csv(out_dir / 'speed.csv')
+    if speed:
+        text += '\n' + _speed_section(speed)
     fd, tmp = tempfile.mkstemp(prefix='.SECTION', dir=out_dir)
     with os.fdopen(fd, 'w') as fh:
         fh.write(text)
