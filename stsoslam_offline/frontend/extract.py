@@ -5,6 +5,12 @@ plots; ``extract_observations`` packs it into the ``LandmarkObservations`` the f
 LINE rows first (z = (rho, alpha), rho >= 0, Hessian normal form relative to the robot
 origin; ALGORITHM §5), then POINT rows (corners, z = (range, bearing)). Observation
 covariances are the fitted ones plus the floors of ``FrontendConfig`` (see config.py).
+
+Cost: one scan at a time is dominated by numpy's per-call overhead (~1.4 ms CPU for a 180-beam
+Intel scan); ``extract_observations_batch`` shares it over many scans (~0.19 ms a scan in batches
+of 64) with bitwise-identical results. ``frontend_stream`` gives a run the batch cost: it reads
+ahead, refines the odometry by ICP and decides the filter updates scan by scan, and extracts the
+pending updates' observations in batches (benchmarks/frontend).
 """
 from __future__ import annotations
 

@@ -16,7 +16,10 @@ matched with an RMS residual under 2 cm (unless the map would fall out of sight)
 bad match does not corrupt the map for the following scans.
 
 Budget (measured on Intel, ``stsoslam_offline.bench.frontend``, on a 2-core machine shared with
-other jobs): ~0.55 ms CPU per registration, ~11 s CPU to match all 13,631 scans. Matching every scan is
+other jobs): ~0.6 ms CPU per scan, ~8.5 s CPU to match all 13,631 scans (11.3 s before the
+iteration was cut to one table gather and ~30 numpy calls, with bitwise-identical poses;
+benchmarks/frontend speed.csv). Per iteration, numpy's per-call overhead on ~180-point arrays,
+not arithmetic, is the cost; mean 3.9 iterations (the gate schedule needs 3). Matching every scan is
 the default because Intel's scan stamps come in bursts (34 % of consecutive gaps < 20 ms): the
 odometry at a late stamp is wrong while turning, and only a match recovers the scan's pose.
 ``icp_min_distance_m`` / ``icp_min_angle_deg`` > 0 skip scans after little odometry motion (their
