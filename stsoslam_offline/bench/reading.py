@@ -514,8 +514,8 @@ def write_fuzz_section(report_dir: Path, out_dir: Path, commit: str = '', notes:
     os.replace(tmp, out_dir / 'fuzz.csv')
     lines = ['## Fuzzing the readers', '',
              'The marked campaign `FUZZ_REPORT_DIR=... pytest -m fuzz tests/formats/test_corpus.py` '
-             f"(hypothesis, `max_examples={recs[0].get('max_examples', 10000) if recs else 10000}` per format, "
-             'env FUZZ_EXAMPLES): each case is either a mutated valid log (up to '
+             f"(hypothesis, `max_examples` = {' / '.join(str(m) for m in sorted({r.get('max_examples', 10000) for r in recs}, reverse=True))} "
+             'per format as the cases column says, env FUZZ_EXAMPLES): each case is either a mutated valid log (up to '
              'four bit flips, cuts, insertions or zeroed runs) or arbitrary bytes (up to 3 kB), read once '
              'strict and once lenient; the test fails if anything but the project\'s FormatError escapes '
              '(a record below is written only when the campaign for that format passed). '
