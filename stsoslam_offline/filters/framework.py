@@ -69,9 +69,17 @@ def _pose_trig(poses: F64) -> F64:
     """(P, 4) x, y, cos θ, sin θ (for the weighted circular mean)."""
     out = np.empty((poses.shape[0], 4))
     out[:, :2] = poses[:, :2]
-    out[:, 2] = np.cos(poses[:, 2])
-    out[:, 3] = np.sin(poses[:, 2])
+    np.cos(poses[:, 2], out=out[:, 2])
+    np.sin(poses[:, 2], out=out[:, 3])
     return out
+
+
+def _kind_groups(kind: NDArray[np.int8]) -> list[tuple[int, NDArray[np.intp]]]:
+    """[(kind, indices of the observations of that kind)] in increasing kind (as ``np.unique``)."""
+    k0 = int(kind[0])
+    if not (kind != k0).any():                  # one kind (the usual case): no sort
+        return [(k0, np.arange(kind.shape[0], dtype=np.intp))]
+    return [(int(k), np.flatnonzero(kind == k)) for k in np.unique(kind)]
 
 
 @functools.lru_cache(maxsize=64)
@@ -140,7 +148,7 @@ class ParticleFilter(abc.ABC):
 
     def estimate(self, state: FilterState) -> F64:
         """(3,) weighted mean pose; circular mean for θ."""
-        x, y, c, s = self._weights(state.log_weights) @ _pose_trig(state.poses)
+        x, y, c, s = (self._weights(state.log_weights) @ _pose_trig(state.poses)).tolist()
         return np.array([x, y, math.atan2(s, c)])
 
     def _weights(self, log_w: F64) -> F64:
@@ -183,7 +191,7 @@ class ParticleFilter(abc.ABC):
         cfg = self.cfg
         P = state.num_particles
         M = obs.count
-        groups = [(int(k), np.flatnonzero(obs.kind == k)) for k in np.unique(obs.kind)]
+        groups = _kind_groups(obs.kind)
         for k, _ in groups:
             if LandmarkKind(k) not in self.models:
                 raise FilterError(f'observations of kind {LandmarkKind(int(k)).name} at t={obs.stamp:.3f} s '
