@@ -101,29 +101,10 @@ def is_complete(out: Path) -> bool:
 
 
 def release_free_memory() -> None:
-    """Collect garbage and hand freed heap pages back to the OS (glibc ``malloc_trim``).
-
-    Between the stages of a run: the SLAM stage frees its particle maps and loop-closure
-    data, but glibc keeps the freed heap (fragmented by many mid-sized numpy arrays)
-    mapped, while the render stage's large arrays are fresh ``mmap`` s: without the trim
-    the two would add up in the peak RSS. A no-op where ``malloc_trim`` does not exist.
-    """
-    import ctypes
-    import ctypes.util
-    import gc
-
-    gc.collect()
-    global _MALLOC_TRIM
-    if _MALLOC_TRIM is None:
-        try:
-            _MALLOC_TRIM = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim
-        except (OSError, AttributeError):
-            _MALLOC_TRIM = False
-    if _MALLOC_TRIM:
-        _MALLOC_TRIM(0)
-
-
-_MALLOC_TRIM = None
+    """gc + glibc ``malloc_trim`` (``mapping.exports.release_free_memory``): between the
+    stages, the SLAM stage's freed particle maps and loop-closure data go back first."""
+    from stsoslam_offline.mapping.exports import release_free_memory as release
+    release()
 
 
 def paired_scans(log_path: Path, cfg: SlamConfig, meta_out: dict | None = None):
@@ -317,6 +298,10 @@ def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
                              'every_k': builder.every_k, 'cells': int(grid.log_odds.size),
                              'shape': list(grid.log_odds.shape)}
         stats_out['cloud'] = cloud.summary()
+    # the grid's tiles (80 KiB each) live on the heap, not in mmaps: hand them back before
+    # the exports allocate (measured x10: export+report peak 253 MiB without, see below)
+    del builder, cloud
+    release_free_memory()
     return grid, points
 
 

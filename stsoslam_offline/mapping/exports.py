@@ -260,7 +260,7 @@ def write_dxf(path: Path, lms: MapLandmarks, trajectory: Trajectory | None,
 # --------------------------------------------------------------------------- PLY
 
 def _write_ply(path: Path, vertices: np.ndarray, faces: NDArray[np.uint32] | None = None,
-               block_rows: int = 1 << 20) -> Path:
+               block_rows: int = 1 << 20, count: int | None = None, blocks=None) -> Path:
     """Write a binary little-endian PLY (the layout open3d writes) with numpy, no open3d.
 
     Args:
@@ -269,16 +269,25 @@ def _write_ply(path: Path, vertices: np.ndarray, faces: NDArray[np.uint32] | Non
             e.g. x, y, z or x, y, z, nx, ny, nz).
         faces: (F, 3) triangle vertex indices, or None for a point cloud.
         block_rows: rows written per ``tofile`` call (bounded temporary memory).
+        count, blocks: instead of ``vertices`` (then only its dtype is used), ``count`` rows
+            arriving as structured arrays from the iterable ``blocks``.
     """
     names = {'<f8': 'double', '<f4': 'float'}
     props = ''.join(f'property {names[vertices.dtype[n].str]} {n}\n' for n in vertices.dtype.names)
     header = ('ply\nformat binary_little_endian 1.0\ncomment Created by stsoslam-offline\n'
-              f'element vertex {vertices.shape[0]}\n{props}')
+              f'element vertex {vertices.shape[0] if count is None else count}\n{props}')
     if faces is not None:
         header += f'element face {faces.shape[0]}\nproperty list uchar uint vertex_indices\n'
     header += 'end_header\n'
     with atomic_open(path, 'wb') as fh:
         fh.write(header.encode('ascii'))
+        if blocks is not None:
+            written = 0
+            for b in blocks:
+                fh.write(b.astype(vertices.dtype, copy=False).tobytes())
+                written += b.shape[0]
+            if written != count:
+                raise ValueError(f'{path}: {written} vertex rows for a header of {count}')
         for a in range(0, vertices.shape[0], block_rows):
             fh.write(vertices[a:a + block_rows].tobytes())
         if faces is not None and faces.shape[0]:
@@ -297,17 +306,28 @@ def decimate_points(points: F64, max_points: int) -> F64:
     return points[np.linspace(0, n - 1, max_points).round().astype(np.int64)]
 
 
+_CLOUD_BLOCK = 1 << 16          # cloud.ply rows built and written at a time
+
+
 def write_cloud_ply(path: Path, points_xy: F64, cfg: MapConfig) -> Path:
     """Write scan points (K, 2) in the map frame as a PLY point cloud at z = 0 [m]
     (binary, x/y/z as float64; opens in open3d, CloudCompare, MeshLab).
 
     The points normally come voxel-filtered from ``mapping.cloud.PointCloudAccumulator``;
-    more than ``cfg.cloud_max_points`` are thinned here (evenly strided).
+    more than ``cfg.cloud_max_points`` are thinned here (evenly strided). The vertex rows
+    are built block by block (``_CLOUD_BLOCK`` rows), never as one K-row array.
     """
     pts = decimate_points(np.asarray(points_xy, float).reshape(-1, 2), cfg.cloud_max_points)
-    v = np.zeros(pts.shape[0], dtype=[('x', '<f8'), ('y', '<f8'), ('z', '<f8')])  # sensor height 0
-    v['x'], v['y'] = pts[:, 0], pts[:, 1]
-    return _write_ply(path, v)
+    dtype = np.dtype([('x', '<f8'), ('y', '<f8'), ('z', '<f8')])      # sensor height 0
+
+    def blocks():
+        for a in range(0, pts.shape[0], _CLOUD_BLOCK):
+            part = pts[a:a + _CLOUD_BLOCK]
+            v = np.zeros(part.shape[0], dtype=dtype)
+            v['x'], v['y'] = part[:, 0], part[:, 1]
+            yield v
+
+    return _write_ply(path, np.zeros(0, dtype), count=pts.shape[0], blocks=blocks())
 
 
 def walls_mesh_arrays(lms: MapLandmarks, height_m: float) -> tuple[F64, NDArray[np.int32]]:
@@ -346,6 +366,33 @@ def write_walls_ply(path: Path, lms: MapLandmarks, cfg: MapConfig) -> Path:
 
 # --------------------------------------------------------------------------- all products
 
+def release_free_memory() -> None:
+    """Collect garbage and hand freed heap pages back to the OS (glibc ``malloc_trim``).
+
+    Between the stages of a run and between big products: numpy arrays below glibc's
+    (adaptive) mmap threshold, the grid's tiles, matplotlib's and ezdxf's many objects are
+    freed into the heap, which glibc keeps mapped; later large arrays are fresh mmaps, so
+    without the trim the two add up in the peak RSS. A no-op where ``malloc_trim`` does
+    not exist (not glibc).
+    """
+    import ctypes
+    import ctypes.util
+    import gc
+
+    gc.collect()
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            _MALLOC_TRIM = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM = None
+
+
 def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, cfg: MapConfig,
                        scan_points: np.ndarray | None = None, title: str | None = None,
                        stats_out: dict | None = None) -> list[Path]:
@@ -378,6 +425,7 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
         from stsoslam_offline.plotting import plot_map
         written.append(plot_map(out_dir / 'map.png', grid, result, cfg, title=title,
                                 stats_out=stats_out))
+        release_free_memory()    # matplotlib's drawing temporaries: fragmented heap
     if 'geojson' in ex:
         written.append(write_landmarks_geojson(out_dir / 'landmarks.geojson', result.landmarks))
     if 'csv' in ex:
@@ -387,6 +435,7 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
                                  grid, cfg))
         if stats_out is not None and cfg.dxf_occupied:
             stats_out['dxf_occupied_points'] = int(occupied_mask(grid, cfg.occupied_thresh).sum())
+        release_free_memory()    # ezdxf's entity objects
     if 'ply' in ex:
         if scan_points is not None:
             written.append(write_cloud_ply(out_dir / 'cloud.ply', scan_points, cfg))
