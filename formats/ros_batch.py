@@ -144,8 +144,8 @@ def scan_layout(arr: np.ndarray, cdr: bool):
     sec = t[:, :4].copy().view('<i4' if cdr else '<u4').ravel().astype(np.float64)
     nsec = t[:, 4:].copy().view('<u4').ravel().astype(np.float64)
     f7 = arr[:, pos:pos + 28].copy().view('<f4').reshape(k, 7).astype(np.float64)
-    ranges = arr[:, rpos:mpos].copy().view('<f4').reshape(k, n)
-    intens = arr[:, mpos + 4:end].copy().view('<f4').reshape(k, m) if m else None
+    ranges = arr[:, rpos:mpos].view('<f4')     # (k, n) strided, maybe unaligned: no copy (rows are
+    intens = arr[:, mpos + 4:end].view('<f4') if m else None     # converted one by one by the caller)
     frame_s = bytes(frame[:-1] if cdr and n1 else frame).decode('utf-8', 'replace')
     return sec + nsec * 1e-9, frame_s, f7, ranges, intens
 
