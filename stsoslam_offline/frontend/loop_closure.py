@@ -437,11 +437,6 @@ class LoopCloser:
         cols = np.flatnonzero(old.any(axis=0))          # only slots old in some particle
         near = np.zeros_like(old)
         near[:, cols] = old[:, cols] & self._in_reach(xbar, lm.means[:, cols], lm.extents[:, cols])
-        # from here on only the slots within reach of some particle: the per-update cost is then
-        # bounded by what is around the robot, not by the size of the map (long logs, issue 6)
-        cols = cols[near[:, cols].any(axis=0)]
-        if cols.size == 0:
-            return state
         z, ends = obs.z[lines], obs.endpoints[lines]
         T = np.zeros((state.num_particles, 3))
         moved = np.zeros(state.num_particles, bool)

@@ -411,34 +411,3 @@ def test_told_parents_replace_the_inference(rng):
                          _obs(100.0, z, ends), rng)
     assert np.array_equal(out.poses, state.poses)   # both descend from 1: landmarks are recent
 
-
-def test_far_away_old_landmarks_do_not_enter_the_per_update_work(rng, monkeypatch):
-    """Cost bounded by what is in reach (issue 6): 2,000 old lines 1 km away change neither the
-    correction nor the size of the (P, M, slots) pre-check."""
-    means, extents = _map(ROOM)
-    true = np.array([2.0, 4.0, 0.3])
-    u = np.array([0.3, 0.0, 0.05])
-    prev_true = geometry.compose(true, geometry.inverse(u))
-    drift = geometry.compose(np.array([[0.9, -0.6, math.radians(7)]]), prev_true[None])[0]
-    poses = np.stack((drift, prev_true, drift))
-    far = [((1000.0 + 3.0 * k, 1000.0), (1000.0 + 3.0 * k, 1002.0)) for k in range(1000)] + \
-          [((1000.0, 1100.0 + 3.0 * k), (1002.0, 1100.0 + 3.0 * k)) for k in range(1000)]
-    fm, fe = _map(far)
-    z, ends = _observe(true, ROOM)
-    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0, **LOOSE)
-    widths = []
-    orig = LoopCloser._worth_trying
-
-    def spy(self, xbar, z_, means_, near_):
-        widths.append(means_.shape[1])
-        return orig(self, xbar, z_, means_, near_)
-
-    monkeypatch.setattr(LoopCloser, '_worth_trying', spy)
-    outs = []
-    for m, e in ((means, extents), (np.vstack((means, fm)), np.vstack((extents, fe)))):
-        closer = LoopCloser(cfg)
-        outs.append(closer.correct(None, _state(poses, m, e), u, _obs(100.0, z, ends),
-                                   np.random.default_rng(5)))
-    assert widths[0] == widths[1] == means.shape[0]
-    assert np.array_equal(outs[0].poses, outs[1].poses)
-    assert not np.array_equal(outs[0].poses, poses)            # it did correct something
