@@ -227,7 +227,7 @@ def trace_association(world_name: str, seed: int, cfg: SlamConfig | None = None,
                     lab = wall_label(rects, transform_points(tr[i], obs.endpoints[j]))
                 else:
                     r, b = obs.z[j]
-                    lab = corner_label(rects, transform_points(tr[i], np.array([r * math.cos(b), r * math.sin(b)])))
+                    lab = corner_label(rects, transform_points(tr[i], np.array([[r * math.cos(b), r * math.sin(b)]]))[0])
                 ids[j] = lab if lab >= 0 else UNLABELLED
             obs = dataclasses.replace(obs, ids=ids)
             n_rec = len(records)
