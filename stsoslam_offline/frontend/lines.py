@@ -99,15 +99,15 @@ def breakpoints(ranges: F64, angles: F64, beam_idx: I64, cfg: FrontendConfig) ->
     """
     if ranges.shape[0] < 2:
         return np.zeros(0, bool)
-    dphi = np.abs(np.diff(angles))
+    dphi = np.abs(angles[1:] - angles[:-1])        # np.diff, without its wrapper's cost
     lam = np.deg2rad(cfg.breakpoint_lambda_deg)
     # sin(lambda - dphi) <= 0 would mean any gap is acceptable: clip so that the test stays finite.
     denom = np.maximum(np.sin(lam - dphi), 1e-6)
     d_max = ranges[:-1] * np.sin(dphi) / denom + 3.0 * cfg.breakpoint_sigma_m
     x = ranges * np.cos(angles)
     y = ranges * np.sin(angles)
-    gap = np.hypot(np.diff(x), np.diff(y))
-    return (gap > d_max) | (np.diff(beam_idx) > 1)
+    gap = np.hypot(x[1:] - x[:-1], y[1:] - y[:-1])
+    return (gap > d_max) | ((beam_idx[1:] - beam_idx[:-1]) > 1)
 
 
 def _segment_index(starts: I64, ends: I64) -> tuple[I64, I64, I64]:
