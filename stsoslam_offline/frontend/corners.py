@@ -72,7 +72,10 @@ def intersect_lines(rho1: F64, a1: F64, c1: F64, rho2: F64, a2: F64, c2: F64) ->
     inv[:, 0, 1] = -sa1 / det
     inv[:, 1, 0] = -ca2 / det
     inv[:, 1, 1] = ca1 / det
-    p = np.einsum('cij,cj->ci', inv, np.column_stack((rho1, rho2)))
+    rr = np.empty((rho1.shape[0], 2))
+    rr[:, 0] = rho1
+    rr[:, 1] = rho2
+    p = np.einsum('cij,cj->ci', inv, rr)
     g1 = -(-sa1 * p[:, 0] + ca1 * p[:, 1])
     g2 = -(-sa2 * p[:, 0] + ca2 * p[:, 1])
     B = np.zeros((rho1.shape[0], 2, 4))
@@ -98,7 +101,10 @@ def to_range_bearing(p: F64, cov: F64) -> tuple[F64, F64]:
     J[:, 1, 0] = -p[:, 1] / r ** 2
     J[:, 1, 1] = p[:, 0] / r ** 2
     R = J @ cov @ J.swapaxes(-1, -2)
-    return np.column_stack((r, wrap_angle(b))), 0.5 * (R + R.swapaxes(-1, -2))
+    z = np.empty((p.shape[0], 2))
+    z[:, 0] = r
+    z[:, 1] = (b + np.pi) % (2.0 * np.pi) - np.pi     # geometry.wrap_angle
+    return z, 0.5 * (R + R.swapaxes(-1, -2))
 
 
 def extract_corners(lines: LineSegments, cfg: FrontendConfig,
@@ -135,5 +141,5 @@ def extract_corners(lines: LineSegments, cfg: FrontendConfig,
     if i.size == 0:
         return Corners.empty()
     z, R = to_range_bearing(p, cov)
-    return Corners(xy=p, cov_xy=cov, z=z, R=R, lines=np.column_stack((i, j)).astype(np.int64),
+    return Corners(xy=p, cov_xy=cov, z=z, R=R, lines=np.stack((i, j), 1).astype(np.int64),
                    angle=angle)

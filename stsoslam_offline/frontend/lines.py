@@ -124,7 +124,7 @@ def _segment_index(starts: I64, ends: I64) -> tuple[I64, I64, I64]:
 
 def _first_per_segment(mask: NDArray[np.bool_], seg: I64) -> I64:
     """Flat position of the first True of ``mask`` in each segment (every segment has one)."""
-    hit = np.flatnonzero(mask)
+    hit = mask.nonzero()[0]
     hs = seg[hit]
     first = np.empty(hit.shape[0], bool)
     first[0] = True
@@ -272,8 +272,8 @@ def _refine_boundaries(x: F64, y: F64, run_id: I64, s: I64, e: I64, fit: dict, h
     whose fitted line it is closer to. Returns whether any cut moved.
     """
     lens = e - s
-    adj = np.flatnonzero((e[:-1] == s[1:]) & (run_id[s[:-1]] == run_id[s[1:]])
-                         & (lens[:-1] >= 2 * half) & (lens[1:] >= 2 * half))
+    adj = ((e[:-1] == s[1:]) & (run_id[s[:-1]] == run_id[s[1:]])
+           & (lens[:-1] >= 2 * half) & (lens[1:] >= 2 * half)).nonzero()[0]
     if adj.size == 0:
         return False
     ra, aa = fit['rho'][adj], fit['alpha'][adj]
@@ -300,7 +300,7 @@ def _refine_boundaries(x: F64, y: F64, run_id: I64, s: I64, e: I64, fit: dict, h
 def _merge(x: F64, y: F64, run_id: I64, starts: I64, ends: I64, thr: float) -> tuple[I64, I64]:
     """Join adjacent pieces of the same breakpoint run while their joint fit stays within ``thr``."""
     while starts.shape[0] > 1:
-        cand = np.flatnonzero((ends[:-1] == starts[1:]) & (run_id[starts[:-1]] == run_id[starts[1:]]))
+        cand = ((ends[:-1] == starts[1:]) & (run_id[starts[:-1]] == run_id[starts[1:]])).nonzero()[0]
         if cand.size == 0:
             break
         ok = cand[_max_residual(x, y, starts[cand], ends[cand + 1]) <= thr]
@@ -388,7 +388,7 @@ def _lines_flat(scans: Sequence[Scan], cfg: FrontendConfig):
         with np.errstate(invalid='ignore'):
             use = np.isfinite(r_all) & (r_all >= scan.range_min) & (r_all < scan.range_max) \
                 & (r_all <= cfg.max_range_m)
-        beam = np.flatnonzero(use)
+        beam = use.nonzero()[0]
         r = r_all[beam]
         if r.shape[0] < min_pts:
             return None
@@ -405,7 +405,7 @@ def _lines_flat(scans: Sequence[Scan], cfg: FrontendConfig):
             with np.errstate(invalid='ignore'):
                 use = np.isfinite(r_all) & (r_all >= scan.range_min) & (r_all < scan.range_max) \
                     & (r_all <= cfg.max_range_m)
-            beam = np.flatnonzero(use)
+            beam = use.nonzero()[0]
             rs.append(r_all[beam])
             angs.append(scan.angle_min + scan.angle_increment * beam)
             beams.append(beam)
@@ -428,7 +428,7 @@ def _lines_flat(scans: Sequence[Scan], cfg: FrontendConfig):
     x = sx + r * np.cos(ang)
     y = sy + r * np.sin(ang)
     bp = breakpoints(r, a, gbeam, cfg)
-    brk = np.flatnonzero(bp) + 1
+    brk = bp.nonzero()[0] + 1
     run_s = np.concatenate(([0], brk))
     run_e = np.concatenate((brk, [r.shape[0]]))
     big = (run_e - run_s) >= min_pts
