@@ -256,14 +256,39 @@ class OccupancyBuilder:
         sx0 = (gx + off * dx).astype(np.float32)
         sy0 = (gy + off * dy).astype(np.float32)
         dx32, dy32 = dx.astype(np.float32), dy.astype(np.float32)
-        hit_key = _tile_key(hy[hit].astype(np.int32) + dj, hx[hit].astype(np.int32) + di, ntx)
+        # The tiles the batch may touch: the union of every ray's bounding box in tiles (a
+        # superset of the tiles its cells fall in), marked with a 2-D difference array;
+        # samples are keyed by their slot among those tiles (compact: memory follows the
+        # area the batch's rays cover, not the batch's bounding box).
+        n_tiles = ntx * nty
+        # (one cell of margin each way against the float32 sample positions)
+        lim_r, lim_c = nty * t - 1, ntx * t - 1
+        r0 = np.clip(np.floor(np.minimum(gy, hy)).astype(np.int64) + (dj - 1), 0, lim_r) >> _TILE_SHIFT
+        r1 = np.clip(np.floor(np.maximum(gy, hy)).astype(np.int64) + (dj + 1), 0, lim_r) >> _TILE_SHIFT
+        c0 = np.clip(np.floor(np.minimum(gx, hx)).astype(np.int64) + (di - 1), 0, lim_c) >> _TILE_SHIFT
+        c1 = np.clip(np.floor(np.maximum(gx, hx)).astype(np.int64) + (di + 1), 0, lim_c) >> _TILE_SHIFT
+        w1 = ntx + 1
+        diff = np.bincount(r0 * w1 + c0, minlength=(nty + 1) * w1)
+        diff -= np.bincount(r0 * w1 + c1 + 1, minlength=(nty + 1) * w1)
+        diff -= np.bincount((r1 + 1) * w1 + c0, minlength=(nty + 1) * w1)
+        diff += np.bincount((r1 + 1) * w1 + c1 + 1, minlength=(nty + 1) * w1)
+        cover = diff.reshape(nty + 1, w1).cumsum(axis=0).cumsum(axis=1)[:nty, :ntx] > 0
+        touched = cover.ravel()
+        tile_ids = np.flatnonzero(touched)
+        rank = np.full(n_tiles, -1, np.int32)
+        rank[tile_ids] = np.arange(tile_ids.shape[0], dtype=np.int32)   # batch tile -> slot
+        area = t * t
+        length = tile_ids.shape[0] * area
+        hit_key = _slot_key(hy[hit].astype(np.int32) + dj, hx[hit].astype(np.int32) + di,
+                            ntx, rank)
         del gx, gy, hx, hy, ex, ey, xmajor, cm, dx, dy, g_major, m0, m_end, sgn, off
+        del r0, r1, c0, c1, diff, cover
 
         order = np.argsort(-n_samp, kind='stable')                     # longest rays first
         n_sorted = n_samp[order]
-        n_tiles = ntx * nty
-        touched = np.bincount(hit_key >> _TILE_BITS, minlength=n_tiles) > 0
-        miss_parts: list[NDArray[np.int32]] = []
+        n_miss = np.zeros(length, np.int64)
+        chunk: list[NDArray[np.int32]] = []
+        n_chunk = 0
         a, nb = 0, order.shape[0]
         while a < nb and n_sorted[a] > 0:
             w = int(n_sorted[a])
@@ -274,65 +299,58 @@ class OccupancyBuilder:
             px += sx0[idx, None]                                        # (n, w) cells
             py = dy32[idx, None] * k
             py += sy0[idx, None]
-            keep = k < n_sorted[a:b, None]
-            row = py[keep].astype(np.int32)
+            row = py.astype(np.int32)
             row += dj
-            col = px[keep].astype(np.int32)
+            col = px.astype(np.int32)
             col += di
-            key = _tile_key(row, col, ntx)
-            touched |= np.bincount(key >> _TILE_BITS, minlength=n_tiles) > 0
-            miss_parts.append(key)
+            key = _slot_key(row, col, ntx, rank)
+            chunk.append(key[k < n_sorted[a:b, None]])
+            n_chunk += chunk[-1].shape[0]
+            if n_chunk >= _COUNT_CHUNK:             # bincount copies its input to int64
+                n_miss += np.bincount(np.concatenate(chunk), minlength=length)
+                chunk, n_chunk = [], 0
             a = b
-        # Count per cell over the touched tiles only (keys compacted to the touched tiles:
-        # memory follows the area the batch touched, not its bounding box), in chunks of
-        # samples (bincount copies its input to int64), then update those tiles whole.
-        tile_ids = np.flatnonzero(touched)
-        rank = (np.cumsum(touched) - 1).astype(np.int32)               # batch tile -> slot
-        area = t * t
-        length = tile_ids.shape[0] * area
-
-        def compact(key: NDArray[np.int32]) -> NDArray[np.int32]:
-            out = rank[key >> _TILE_BITS]
-            out <<= _TILE_BITS
-            out |= key & np.int32(area - 1)
-            return out
-
-        n_miss = np.zeros(length, np.int64)
-        while miss_parts:
-            chunk, n = [], 0
-            while miss_parts and n < _COUNT_CHUNK:
-                chunk.append(compact(miss_parts.pop()))
-                n += chunk[-1].shape[0]
+        if chunk:
             n_miss += np.bincount(np.concatenate(chunk), minlength=length)
-            del chunk
-        n_hit = np.bincount(compact(hit_key), minlength=length)
+        del chunk
+        n_hit = np.bincount(hit_key, minlength=length)
         l_hit, l_miss = self.cfg.log_odds_hit, self.cfg.log_odds_miss
         clamp = self.cfg.log_odds_clamp
         tj0, ti0 = ja // t, ia // t
         for slot, tid in enumerate(tile_ids.tolist()):
+            hm = n_miss[slot * area:(slot + 1) * area]
+            hh = n_hit[slot * area:(slot + 1) * area]
+            seen = (hh + hm) > 0
+            if not seen.any():                       # inside a ray's box, crossed by none
+                continue
             tkey = (tj0 + tid // ntx, ti0 + tid % ntx)
             tile = self._tiles.get(tkey)
             if tile is None:
                 tile = (np.zeros(area, np.float32), np.zeros(area, bool))
                 self._tiles[tkey] = tile
             tlo, tob = tile
-            hm = n_miss[slot * area:(slot + 1) * area]
-            hh = n_hit[slot * area:(slot + 1) * area]
             # a cell both crossed and hit within one batch gets both updates (sum of log-odds)
             tlo += (hh * l_hit + hm * l_miss).astype(np.float32)
             np.clip(tlo, -clamp, clamp, out=tlo)
-            tob |= (hh + hm) > 0
+            tob |= seen
 
 
-def _tile_key(row: NDArray[np.int32], col: NDArray[np.int32], ntx: int) -> NDArray[np.int32]:
-    """Tile-major cell keys: (tile index row-major over ``ntx`` tiles across) × _TILE² +
-    (row, col) inside the tile; ``row``, ``col`` are batch-local (>= 0, tile-aligned)."""
-    key = row >> _TILE_SHIFT
-    key *= np.int32(ntx)
-    key += col >> _TILE_SHIFT
+def _slot_key(row: NDArray[np.int32], col: NDArray[np.int32], ntx: int,
+              rank: NDArray[np.int32]) -> NDArray[np.int32]:
+    """Compact cell keys: slot of the cell's tile (``rank`` of its row-major index over
+    ``ntx`` tiles across) × _TILE² + (row, col) inside the tile; ``row``, ``col`` are
+    batch-local (>= 0, tile-aligned); a cell outside the ray boxes gets a garbage key (only
+    the padding past a ray's end does, which the caller drops)."""
+    tile = row >> _TILE_SHIFT
+    tile *= np.int32(ntx)
+    tile += col >> _TILE_SHIFT
+    key = rank.take(tile, mode='clip')   # padding samples past a ray's end: discarded later
     key <<= _TILE_BITS
-    key |= (row & (_TILE - 1)) << _TILE_SHIFT
-    key |= col & (_TILE - 1)
+    row &= _TILE - 1
+    row <<= _TILE_SHIFT
+    key |= row
+    col &= _TILE - 1
+    key |= col
     return key
 
 
