@@ -438,6 +438,7 @@ def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None
         raise RuntimeError(f'stage {stage} on {log} failed (exit {proc.returncode}): {tail}')
     info = json.loads(result.read_text())
     info['ru_maxrss_mib'] = usage.ru_maxrss / 1024.0      # Linux: KiB; includes the parent's peak
+    info['cpu_s'] = usage.ru_utime + usage.ru_stime        # the child's own CPU time
     return _with_peak(info)
 
 
@@ -720,7 +721,8 @@ def write_section(out_dir: Path) -> Path:
     return out_dir / 'SECTION.md'
 
 
-def collect_map_runs(out_dir: Path, results: list[tuple[str, int, Path]]) -> dict:
+def collect_map_runs(out_dir: Path, results: list[tuple[str, int, Path]],
+                     stem: str = 'maprun') -> dict:
     """Rows of ``maprun.csv`` / ``maprun.json`` from result JSONs that ``measure_stage('map')``
     left (``results``: (code label, copies, JSON path)) — whole-run and per-stage peaks."""
     from stsoslam_offline.mapjob import atomic_write_text
@@ -747,9 +749,9 @@ def collect_map_runs(out_dir: Path, results: list[tuple[str, int, Path]]) -> dic
     w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator='\n')
     w.writeheader()
     w.writerows(rows)
-    atomic_write_text(Path(out_dir) / 'maprun.csv', buf.getvalue())
+    atomic_write_text(Path(out_dir) / f'{stem}.csv', buf.getvalue())
     res = {'rows': rows}
-    atomic_write_text(Path(out_dir) / 'maprun.json', json.dumps(res, indent=1))
+    atomic_write_text(Path(out_dir) / f'{stem}.json', json.dumps(res, indent=1))
     return res
 
 
@@ -932,3 +934,24 @@ def write_session_section(out_dir: Path, intro: Path, earlier: Path) -> Path:
     earlier_text = Path(earlier).read_text() if Path(earlier).exists() else ''
     atomic_write_text(out_dir / 'SECTION.md', text.rstrip() + '\n\n' + earlier_text)
     return out_dir / 'SECTION.md'
+
+
+def session3_section(bench_dir: Path = Path('benchmarks/longlog')) -> Path:
+    """Rebuild this session's tables and ``SECTION.md`` from the JSONs in ``raw_s3/``
+    (``rerender_<commit>_x<N>.json``, ``map_<commit>_x<N>.json``, as ``measure_stage`` left them)."""
+    import re
+    raw = Path(bench_dir) / 'raw_s3'
+    found = []
+    for p in sorted(raw.glob('*.json')):
+        m = re.fullmatch(r'(rerender|map)_([0-9a-f]+)_x(\d+)\.json', p.name)
+        if m:
+            found.append((m.group(1), m.group(2), int(m.group(3)), p))
+    order = lambda t: (t[1] != '5878d36', t[1], t[2])            # noqa: E731 - before first
+    rer = sorted((t for t in found if t[0] == 'rerender'), key=order)
+    runs = sorted((t for t in found if t[0] == 'map'), key=order)
+    if rer:
+        collect_rerender_runs(bench_dir, [(c, n, p) for _, c, n, p in rer])
+    if runs:
+        collect_map_runs(bench_dir, [(c, n, p) for _, c, n, p in runs], stem='maprun_s3')
+    return write_session_section(bench_dir, Path(bench_dir) / 'session3_intro.md',
+                                 Path(bench_dir) / 'SECTION_session2.md')
