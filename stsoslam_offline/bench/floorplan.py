@@ -187,13 +187,18 @@ def _csv(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-def section_markdown(rows: list[dict], summary: list[dict], command: str, particles: int) -> str:
+def section_markdown(rows: list[dict], summary: list[dict], command: str, particles: int,
+                     overrides: Sequence[str] = ()) -> str:
+    """The Markdown section; ``overrides`` (``--set`` items) are named in the title and text."""
     fe = SlamConfig().frontend
-    lines = ['## Surveyed distances in simulated floor-plan worlds (Table 1, simulated) — defaults: '
-             f"{'ICP' if fe.odometry == 'icp' else 'raw wheel'} odometry, loop closure "
+    title = ('defaults: ' if not overrides else f"overrides {', '.join(overrides)}, otherwise defaults: ")
+    lines = ['## Surveyed distances in simulated floor-plan worlds (Table 1, simulated) — ' + title
+             + f"{'ICP' if fe.odometry == 'icp' else 'raw wheel'} odometry, loop closure "
              f"{'on' if fe.loop_closure else 'off'}", '',
              f'Produced by `{command}` (stsoslam_offline/bench/floorplan.py). Every algorithm maps the '
-             f'same simulated log per seed ({particles} particles, default config); the map (occupancy grid '
+             f"same simulated log per seed ({particles} particles, "
+             f"{'default config' if not overrides else 'default config but ' + ', '.join(overrides)}); "
+             'the map (occupancy grid '
              'rendered along the best particle\'s path, 5 cm cells, plus line landmarks) is checked against '
              'the world\'s floor plan: each span is measured in the map between the wall surfaces found '
              'near its ends (evaluation/floorplan.py). `odometry` is the map rendered along raw odometry, '
@@ -239,7 +244,7 @@ def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('of
                         seeds: Sequence[int] = (1, 2, 3), algorithms: Sequence[str] = ALGORITHMS,
                         particles: int = 30, duration_s: float | None = None,
                         command: str = 'python -m stsoslam_offline.bench.floorplan benchmarks/floorplan',
-                        base: SlamConfig | None = None) -> dict:
+                        base: SlamConfig | None = None, overrides: Sequence[str] = ()) -> dict:
     """Run the study and write ``spans.csv``, ``summary.csv`` and ``SECTION.md`` into ``out_dir``.
 
     Returns:
@@ -255,7 +260,7 @@ def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('of
     files = [out / 'spans.csv', out / 'summary.csv', out / 'SECTION.md']
     _atomic(files[0], _csv(rows))
     _atomic(files[1], _csv(summary))
-    _atomic(files[2], section_markdown(rows, summary, command, particles))
+    _atomic(files[2], section_markdown(rows, summary, command, particles, overrides))
     return {'rows': rows, 'summary': summary, 'files': files}
 
 
@@ -283,11 +288,12 @@ def main(argv: list[str] | None = None) -> int:
     alg_opt = '' if algs == ALGORITHMS else f' --algorithms {args.algorithms}'
     if args.quick:
         run_floorplan_bench(args.out, worlds=('office',), seeds=(1,), particles=args.particles,
-                            algorithms=algs, base=base,
+                            algorithms=algs, base=base, overrides=tuple(args.set),
                             command=f'python -m stsoslam_offline.bench.floorplan {args.out} --quick{alg_opt}{extra}')
     else:
         run_floorplan_bench(args.out, worlds=worlds, seeds=tuple(range(1, args.seeds + 1)),
                             particles=args.particles, algorithms=algs, base=base,
+                            overrides=tuple(args.set),
                             command=f'python -m stsoslam_offline.bench.floorplan {args.out} '
                                     f'--seeds {args.seeds}{alg_opt}{extra}')
     return 0
