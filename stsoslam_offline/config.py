@@ -85,6 +85,13 @@ class FrontendConfig:
     # took the relations error 0.164 -> 2.583 m (seed 0); it helps the thin-walled simulated office
     # (benchmarks/floorplan) but the office meets its target without it
     icp_oriented_normals: bool = False
+    # local-map quality gate (frontend.icp_gate): while the median RMS residual of the last
+    # icp_gate_window matches is above icp_gate_rmse_m, a match turning the odometry guess by
+    # more than icp_gate_max_turn_deg is refused (the scan keeps the odometry increment)
+    icp_gate: bool = False
+    icp_gate_window: int = 10
+    icp_gate_rmse_m: float = 0.04
+    icp_gate_max_turn_deg: float = 5.0
     # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
     # on: Intel 0.786 -> 0.164 m (seed 0), 0.206 m seed 1; simulated office unchanged (no
     # correction passes the drift bound and confirmation), mine 382 -> 303 mm span RMSE (3 seeds)
@@ -124,7 +131,7 @@ class FrontendConfig:
         for key in ('min_line_length_m', 'split_threshold_m', 'breakpoint_sigma_m', 'range_sigma_m',
                     'max_range_m', 'corner_max_gap_m', 'degeneracy_max_sigma_m',
                     'icp_max_correspondence_m', 'icp_max_correction_m', 'icp_max_correction_deg',
-                    'icp_cell_m', 'icp_degenerate_sigma_m'):
+                    'icp_cell_m', 'icp_degenerate_sigma_m', 'icp_gate_rmse_m', 'icp_gate_max_turn_deg'):
             if getattr(self, key) <= 0:
                 raise ConfigError(f'frontend.{key} must be > 0, got {getattr(self, key)}')
         if not 0.0 < self.breakpoint_lambda_deg < 90.0:
@@ -138,7 +145,8 @@ class FrontendConfig:
                     'icp_keyframe_distance_m', 'icp_keyframe_angle_deg', 'icp_burst_gap_s'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
-        for key in ('icp_local_map_keyframes', 'icp_max_iterations', 'icp_min_inliers'):
+        for key in ('icp_local_map_keyframes', 'icp_max_iterations', 'icp_min_inliers',
+                    'icp_gate_window'):
             if getattr(self, key) < 1:
                 raise ConfigError(f'frontend.{key} must be >= 1, got {getattr(self, key)}')
         for key in ('loop_check_every', 'loop_min_inliers', 'loop_max_hypotheses',

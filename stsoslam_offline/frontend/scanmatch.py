@@ -47,6 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from stsoslam_offline.config import FrontendConfig
+from stsoslam_offline.frontend.icp_gate import IcpGate
 from stsoslam_offline.geometry import transform_points
 from stsoslam_offline.types import Scan
 
@@ -532,6 +533,9 @@ class IcpOdometry:
         self._dirs: dict = {}
         self._sensor = np.zeros(2)           # scanner position in the robot frame (from the scans)
         self.last_result: IcpResult | None = None
+        # local-map quality gate (frontend.icp_gate; off by default)
+        self.gate = (IcpGate(cfg.icp_gate_window, cfg.icp_gate_rmse_m, cfg.icp_gate_max_turn_deg)
+                     if cfg.icp_gate else None)
 
     def _add_keyframe(self, pose: F64, pts: F64) -> None:
         nrm, good = scan_normals(pts, viewpoint=self._sensor)
@@ -615,6 +619,8 @@ class IcpOdometry:
               or abs(corr[2]) > math.radians(cfg.icp_max_correction_deg)):
             self.stats.rejected_correction += 1
             refined = guess
+        elif self.gate is not None and not self.gate.admit(res.rmse_m, corr[2], scan.stamp):
+            refined = guess                     # refused by the local-map quality gate
         else:
             self.stats.matched += 1
             self.stats.rmse_m.append(res.rmse_m)
