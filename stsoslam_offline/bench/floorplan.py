@@ -188,10 +188,11 @@ def _csv(rows: list[dict]) -> str:
 
 
 def section_markdown(rows: list[dict], summary: list[dict], command: str, particles: int,
-                     overrides: Sequence[str] = ()) -> str:
-    """The Markdown section; ``overrides`` (``--set`` items) are named in the title and text."""
-    fe = SlamConfig().frontend
-    title = ('defaults: ' if not overrides else f"overrides {', '.join(overrides)}, otherwise defaults: ")
+                     overrides: Sequence[str] = (), base: SlamConfig | None = None) -> str:
+    """The Markdown section; ``overrides`` (``--set`` items) are named in the title and text,
+    ``base`` (the configuration run; default: the defaults) gives the odometry / loop closure named."""
+    fe = (base or SlamConfig()).frontend
+    title = ('defaults: ' if not overrides else f"overrides {', '.join(overrides)}: ")
     lines = ['## Surveyed distances in simulated floor-plan worlds (Table 1, simulated) — ' + title
              + f"{'ICP' if fe.odometry == 'icp' else 'raw wheel'} odometry, loop closure "
              f"{'on' if fe.loop_closure else 'off'}", '',
@@ -260,7 +261,7 @@ def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('of
     files = [out / 'spans.csv', out / 'summary.csv', out / 'SECTION.md']
     _atomic(files[0], _csv(rows))
     _atomic(files[1], _csv(summary))
-    _atomic(files[2], section_markdown(rows, summary, command, particles, overrides))
+    _atomic(files[2], section_markdown(rows, summary, command, particles, overrides, base))
     return {'rows': rows, 'summary': summary, 'files': files}
 
 
