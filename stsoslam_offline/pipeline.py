@@ -92,7 +92,7 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
     """
     from stsoslam_offline.filters import FILTERS, best_particle_landmarks, make_filter
     from stsoslam_offline.frontend.degeneracy import degenerate_directions
-    from stsoslam_offline.frontend.extract import extract_observations
+    from stsoslam_offline.frontend.extract import frontend_stream
     from stsoslam_offline.models.motion import make_motion_model
 
     fcfg = cfg.frontend
@@ -121,40 +121,28 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
     # the run without it, draw for draw
     loop_rng = np.random.default_rng(np.random.SeedSequence([int(cfg.filter.seed), 1]))
     timer = _Timer()
-    min_d = fcfg.min_update_distance_m
-    min_a = math.radians(fcfg.min_update_angle_deg)
 
     # per-scan and per-update records in flat growing arrays (memory grows ~100 B per scan)
     trace = SlamTrace(cfg.filter.num_particles)
     n_obs = n_lines = n_corners = 0
     state = None
-    last_odom = None
     last_stamp = None
     t_iter = time.perf_counter()
 
-    for i, (scan, odom_pose) in enumerate(pairs):
+    # ICP, the update decision and (batched) extraction: the front end reads ahead of the filter
+    fe_times: dict = {}
+    for i, item in enumerate(frontend_stream(pairs, fcfg, icp, timings=fe_times)):
         timer.add('read_sync_s', time.perf_counter() - t_iter)
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted: the run was stopped before the end of the log')
-        odom_pose = np.asarray(odom_pose, float)
-        raw_pose = odom_pose
-        if icp is not None:
-            t0 = time.perf_counter()
-            odom_pose = np.asarray(icp.update(scan, odom_pose), float)
-            timer.add('scan_matching_s', time.perf_counter() - t0)
+        scan, odom_pose, raw_pose = item.scan, item.pose, item.raw_pose
         trace.add_scan(scan.stamp, odom_pose, raw_pose)
 
         if state is None:
             state = slam.initial_state(cfg.filter.num_particles, np.zeros(3))
-            do_update, u = True, None
-        else:
-            d = geometry.between(last_odom, odom_pose)
-            do_update = math.hypot(d[0], d[1]) >= min_d or abs(d[2]) >= min_a
-            u = d
+        do_update, u = item.update, item.control
         if do_update:
-            t0 = time.perf_counter()
-            obs = extract_observations(scan, fcfg)
-            timer.add('extraction_s', time.perf_counter() - t0)
+            obs = item.observations
             n_obs += obs.count
             n_lines += int((obs.kind == 1).sum())
             n_corners += int((obs.kind == 0).sum())
@@ -181,7 +169,6 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
                              info.fading_mean,
                              float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))),
                              bool(degenerate_directions(obs).degenerate))
-            last_odom = odom_pose
             last_stamp = scan.stamp
         trace.close_scan()
         if progress is not None and (i % 50 == 0):
@@ -190,6 +177,11 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
 
     if state is None:
         raise ConfigError('the log has no scans paired with odometry: nothing to map')
+    for key in ('scan_matching_s', 'extraction_s'):      # spent inside the stream, not reading
+        timer.add(key, fe_times.get(key, 0.0))
+        timer.add('read_sync_s', -fe_times.get(key, 0.0))
+    timer.add('scan_matching_cpu_s', fe_times.get('scan_matching_cpu_s', 0.0))
+    timer.add('extraction_cpu_s', fe_times.get('extraction_cpu_s', 0.0))
 
     t0 = time.perf_counter()
     best = int(np.argmax(state.log_weights))
