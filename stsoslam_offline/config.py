@@ -87,8 +87,10 @@ class FrontendConfig:
     icp_oriented_normals: bool = False
     # local-map quality gate (frontend.icp_gate): while the median RMS residual of the last
     # icp_gate_window matches is above icp_gate_rmse_m, a match turning the odometry guess by
-    # more than icp_gate_max_turn_deg is refused (the scan keeps the odometry increment)
-    icp_gate: bool = False
+    # more than icp_gate_max_turn_deg is refused (the scan keeps the odometry increment).
+    # On: Intel 0.1643 -> 0.1526 m (seed 0), 0.2064 -> 0.1942 m (seed 1), refusing 2 of 13,631
+    # matches (t = 2,646 s); simulated office and mine: refuses none (benchmarks/intel_acceptance)
+    icp_gate: bool = True
     icp_gate_window: int = 10
     icp_gate_rmse_m: float = 0.04
     icp_gate_max_turn_deg: float = 5.0

@@ -1,4 +1,4 @@
-"""A local-map quality gate for ICP odometry (``frontend.icp_gate``).
+"""A local-map quality gate for ICP odometry (``frontend.icp_gate``, on by default).
 
 Scan-to-local-map ICP (``frontend.scanmatch.IcpOdometry``) corrects the odometry guess of each
 scan. On Intel most large rotation corrections are right: the raw odometry interpolated at a burst
@@ -11,6 +11,14 @@ is above ``icp_gate_rmse_m``, the map is "unhealthy" and a match that turns the 
 more than ``icp_gate_max_turn_deg`` is refused; the scan keeps the odometry increment.
 
 The decision is a pure function (``gate_refuses``); ``IcpGate`` only keeps the recent residuals.
+
+Measured (benchmarks/intel_acceptance, one code snapshot, defaults otherwise): ICP odometry alone
+over Intel refuses 2 of 13,631 matches, both at t = 2,646.1 s (the +10.2 deg turn and the next
+scan's), and the ICP-minus-odometry turn over 2,643-2,652 s goes from +30.8 to +1.3 deg. The full
+default run: relations error 0.1643 -> 0.1526 m (seed 0) and 0.2064 -> 0.1942 m (seed 1), all
+of it on the 49 relations ending after t = 2,645 s (mean 2.38 -> 1.67 m, 15.8 -> 2.6 deg on seed
+0); the simulated office and mine refuse nothing (identical ICP poses). Cost: a median of 10
+floats per match (ICP over Intel 8.0 vs 8.1 s CPU).
 """
 from __future__ import annotations
 

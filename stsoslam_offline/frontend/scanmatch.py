@@ -533,7 +533,7 @@ class IcpOdometry:
         self._dirs: dict = {}
         self._sensor = np.zeros(2)           # scanner position in the robot frame (from the scans)
         self.last_result: IcpResult | None = None
-        # local-map quality gate (frontend.icp_gate; off by default)
+        # local-map quality gate (frontend.icp_gate; on by default)
         self.gate = (IcpGate(cfg.icp_gate_window, cfg.icp_gate_rmse_m, cfg.icp_gate_max_turn_deg)
                      if cfg.icp_gate else None)
 

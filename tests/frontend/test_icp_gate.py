@@ -81,6 +81,11 @@ def test_hook_keeps_the_turn_on_a_good_fit(rng):
     assert abs(math.degrees(wrap_angle(out[-1, 2] - truth[-1, 2]))) < 0.5
 
 
+def test_gate_is_on_by_default():
+    assert FrontendConfig().icp_gate
+    assert isinstance(IcpOdometry(FrontendConfig()).gate, IcpGate)
+
+
 @pytest.mark.parametrize('key,value', [('icp_gate_window', 0), ('icp_gate_rmse_m', 0.0),
                                        ('icp_gate_max_turn_deg', -1.0)])
 def test_config_rejects_bad_gate_settings(key, value):
