@@ -222,6 +222,8 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
             sum(1 for e in getattr(closer, 'events', ()) if 0 < e.update < len(lineage)
                 and lineage[e.update] == e.particle))
         counts['loop_smoothed'] = filtered_path is not None
+    if icp is not None and getattr(icp, 'gate', None) is not None:
+        counts['icp_gate_refused'] = int(icp.gate.refused)     # ICP matches kept out (frontend.icp_gate)
     return SlamResult(
         trajectory=Trajectory(stamps, mean_traj),
         best_trajectory=Trajectory(stamps, best_traj),

@@ -1,9 +1,10 @@
 """The Intel Research Lab log end to end, scored by the SLAM benchmark's relations (issue 4).
 
-Runs the default pipeline (STSOSLAM, ICP odometry, loop closure) on the whole ROS 1 bag and
-checks the relations error of the best particle's path against bounds a little looser than the
-benchmarked figures (benchmarks/intel_acceptance, seed 0: 0.164 m all, 0.033 m short, 0.356 m
-long; seed 1: 0.206 m; the same in sessions 2 and 3, 60.6 s CPU per run), with every one of the 2,984 relations matched to a scan stamp. Also
+Runs the default pipeline (STSOSLAM, ICP odometry with its local-map quality gate, loop closure)
+on the whole ROS 1 bag and checks the relations error of the best particle's path against bounds
+a little looser than the benchmarked figures (benchmarks/intel_acceptance, seed 0: 0.153 m all,
+0.033 m short, 0.328 m long; seed 1: 0.194 m; ~60 s CPU per run), with every one of the 2,984
+relations matched to a scan stamp. Also
 checks that loop closure corrected something and stayed cheap (10 s CPU measured). Single
 Intel runs move with small code changes (0.16-2.58 m for the same loop-closure code with
 another ICP setting), so a breach of these bounds means: measure before changing them.
