@@ -46,7 +46,20 @@ def _in_view(dx: F64, dy: F64, theta: F64, max_range: float, half_fov: float) ->
     return out
 
 
+def _range_bearing_jac_landmark(dx: F64, dy: F64) -> F64:
+    """(..., 2, 2) ∂(range, bearing)/∂m for the landmark offset (dx, dy) from the sensor."""
+    q = dx * dx + dy * dy
+    r = np.sqrt(q)
+    J = np.empty(dx.shape + (2, 2))
+    J[..., 0, 0] = dx / r
+    J[..., 0, 1] = dy / r
+    J[..., 1, 0] = -dy / q
+    J[..., 1, 1] = dx / q
+    return J
+
+
 @dataclass(frozen=True)
+
 class RangeBearingModel:
     """Range-bearing to a point landmark."""
     kind: LandmarkKind = LandmarkKind.POINT
@@ -86,16 +99,7 @@ class RangeBearingModel:
 
     def jac_landmark(self, pose: F64, m: F64) -> F64:
         """(..., 2, 2) ∂h/∂m."""
-        dx = m[..., 0] - pose[..., 0]
-        dy = m[..., 1] - pose[..., 1]
-        q = dx * dx + dy * dy
-        r = np.sqrt(q)
-        J = np.empty(dx.shape + (2, 2))
-        J[..., 0, 0] = dx / r
-        J[..., 0, 1] = dy / r
-        J[..., 1, 0] = -dy / q
-        J[..., 1, 1] = dx / q
-        return J
+        return _range_bearing_jac_landmark(m[..., 0] - pose[..., 0], m[..., 1] - pose[..., 1])
 
     def h_jac(self, pose: F64, m: F64) -> tuple[F64, F64, F64]:
         """``h``, ``jac_pose`` and ``jac_landmark`` in one pass (FastSLAM 2.0): the same arithmetic,
@@ -109,13 +113,7 @@ class RangeBearingModel:
         out = np.empty(dx.shape + (2,))
         out[..., 0] = np.hypot(dx, dy)
         out[..., 1] = _wrap(np.arctan2(dy, dx) - pose[..., 2])
-        q = dx * dx + dy * dy
-        r = np.sqrt(q)
-        Hm = np.empty(dx.shape + (2, 2))
-        Hm[..., 0, 0] = dx / r
-        Hm[..., 0, 1] = dy / r
-        Hm[..., 1, 0] = -dy / q
-        Hm[..., 1, 1] = dx / q
+        Hm = _range_bearing_jac_landmark(dx, dy)
         Hx = np.zeros(dx.shape + (2, 3))
         Hx[..., :2] = -Hm
         Hx[..., 1, 2] = -1.0
