@@ -138,13 +138,8 @@ def _split(x: F64, y: F64, starts: I64, ends: I64, thr: float, min_pts: int) -> 
     keep_e: list[I64] = []
     s, e = starts, ends
     while s.shape[0]:
-        lens = e - s
-        offsets = lens.cumsum()
-        total = int(offsets[-1])
-        offsets -= lens
-        seg = np.repeat(np.arange(s.shape[0]), lens)
-        idx = np.repeat(s - offsets, lens)
-        idx += np.arange(total)
+        idx, seg, offsets = _segment_index(s, e)
+        total = idx.shape[0]
         x0, y0 = x[s], y[s]
         cx, cy = x[e - 1] - x0, y[e - 1] - y0
         norm = np.hypot(cx, cy)
