@@ -146,7 +146,9 @@ class Ros2Bag:
                                      flags=apsw.SQLITE_OPEN_READONLY | apsw.SQLITE_OPEN_URI)
                 self._dbs.append(db)
                 ids = {str(n): int(i) for i, n in db.execute('SELECT id, name FROM topics')}
-            except apsw.Error as err:
+            except (apsw.Error, UnicodeDecodeError, ValueError, TypeError) as err:
+                # a damaged database: sqlite errors, or a topics row whose text is not UTF-8 /
+                # whose id is not an integer
                 raise FormatError(f'{name}: not a readable sqlite3 bag database: {type(err).__name__}: {err}',
                                   path=str(name)) from err
             self._topic_ids.append(ids)

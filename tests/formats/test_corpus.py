@@ -356,6 +356,16 @@ def _fuzz_base(tmp_path, kind):
     return f.read_bytes(), f, bag
 
 
+def test_sqlite3_bag_with_a_non_utf8_topic_name_is_a_format_error(tmp_path):
+    """Found by the full campaign (session 3): one flipped byte in the topics table made apsw raise
+    UnicodeDecodeError from ``SELECT name FROM topics``; it must be the project's error."""
+    base, target, read_path = _fuzz_base(tmp_path, 'ros2-sqlite3')
+    target.write_bytes(_mutate(base, [('flip', 0.39470272040906307, 128)]))
+    for lenient in (False, True):
+        with pytest.raises(FormatError, match=r'not a readable sqlite3 bag database'):
+            read_all(read_path, lenient=lenient)
+
+
 @pytest.mark.parametrize('kind', ['.clf.gz', 'ros2-sqlite3', 'ros2-mcap'])
 def test_mutated_gzip_and_ros2_only_format_error(tmp_path_factory, kind):
     """The quick subset for the kinds the two tests above do not cover."""
