@@ -107,15 +107,19 @@ def _mcap_raw(path: Path) -> int:
     return n
 
 
+def _count_own_raw(container, topics: tuple[str, ...]) -> int:
+    """Open one of our containers, count the raw messages of ``topics``, close it."""
+    container.open()
+    try:
+        return sum(1 for _ in container.messages_ids([c for c in container.connections if c.topic in topics]))
+    finally:
+        container.close()
+
+
 def _bag1_own_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> int:
     """Our ROS 1 container (formats.rosbag1_chunks) merely iterating the raw messages."""
     from formats.rosbag1_chunks import Ros1BagFile
-    f = Ros1BagFile(path)
-    f.open()
-    try:
-        return sum(1 for _ in f.messages_ids([c for c in f.connections if c.topic in topics]))
-    finally:
-        f.close()
+    return _count_own_raw(Ros1BagFile(path), topics)
 
 
 def _mcap_own_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> int:
@@ -131,12 +135,7 @@ def _mcap_own_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> i
 def _ros2_own_raw(path: Path, topics: tuple[str, ...] = ('/scan', '/odom')) -> int:
     """Our ROS 2 storage reading (formats.rosbag2_storage) merely iterating the raw messages."""
     from formats.rosbag2_storage import Ros2Bag
-    b = Ros2Bag(path)
-    b.open()
-    try:
-        return sum(1 for _ in b.messages_ids([c for c in b.connections if c.topic in topics]))
-    finally:
-        b.close()
+    return _count_own_raw(Ros2Bag(path), topics)
 
 
 def _mcap_generic(path: Path, which: str) -> int:
