@@ -579,6 +579,21 @@ def run_memory_part(out_dir: Path, data_dir: Path, *, copies: int = 10,
     return res
 
 
+def _rerender_rows(base: dict, info: dict, wall_digits: int) -> list[dict]:
+    """The rows of one ``measure_stage('rerender')`` result: the whole re-render, then each of
+    its stages (``base``: the columns shared by the rows)."""
+    rows = [{**base, 'stage': 'rerender', 'wall_s': round(info['wall_s'], wall_digits),
+             'cpu_s': round(sum(info['stage_cpu_s'].values()), 2),
+             'peak_rss_mib': round(info['peak_rss_mib'], 1), 'peak_source': info['peak_source']}]
+    for sub, peak in info['stage_peaks_mib'].items():
+        rows.append({**base, 'stage': f'rerender/{sub}',
+                     'wall_s': round(info['stage_wall_s'][sub], wall_digits),
+                     'cpu_s': round(info['stage_cpu_s'][sub], 2),
+                     'peak_rss_mib': None if math.isnan(peak) else round(peak, 1),
+                     'peak_source': 'max VmRSS sample in the stage'})
+    return rows
+
+
 def run_rerender_part(out_dir: Path, runs: dict[int, Path], *, work_dir: Path | None = None,
                       overrides: list[str] | None = None) -> dict:
     """Peak RSS and CPU time of the map stages (render pass, products, report) re-run on
@@ -599,17 +614,9 @@ def run_rerender_part(out_dir: Path, runs: dict[int, Path], *, work_dir: Path | 
             info = measure_stage('rerender', Path(runs[n]), work / f'rerender-x{n}', overrides)
             base = {'copies': n, 'scans': info['scans'], 'updates': info.get('updates'),
                     'landmarks': info.get('landmarks')}
-            rows.append({**base, 'stage': 'rerender', 'wall_s': round(info['wall_s'], 2),
-                         'cpu_s': round(sum(info['stage_cpu_s'].values()), 2),
-                         'peak_rss_mib': round(info['peak_rss_mib'], 1),
-                         'peak_source': info['peak_source']})
-            for sub, peak in info['stage_peaks_mib'].items():
-                rows.append({**base, 'stage': f'rerender/{sub}',
-                             'wall_s': round(info['stage_wall_s'][sub], 2),
-                             'cpu_s': round(info['stage_cpu_s'][sub], 2),
-                             'peak_rss_mib': None if math.isnan(peak) else round(peak, 1),
-                             'peak_source': 'max VmRSS sample in the stage'})
-            rows[-1 - len(info['stage_peaks_mib'])]['map_products'] = info.get('map_products')
+            stage_rows = _rerender_rows(base, info, wall_digits=2)
+            stage_rows[0]['map_products'] = info.get('map_products')
+            rows += stage_rows
             shutil.rmtree(work / f'rerender-x{n}' / 'run-rerender', ignore_errors=True)
     one = min(runs)
     ratios = {}
@@ -874,18 +881,10 @@ def collect_rerender_runs(out_dir: Path, results: list[tuple[str, int, Path]],
         info = _with_peak(json.loads(Path(path).read_text()))
         base = {'code': label, 'copies': n, 'scans': info.get('scans'),
                 'landmarks': info.get('landmarks')}
-        rows.append({**base, 'stage': 'rerender', 'wall_s': round(info['wall_s'], 1),
-                     'cpu_s': round(sum(info['stage_cpu_s'].values()), 2),
-                     'peak_rss_mib': round(info['peak_rss_mib'], 1),
-                     'peak_source': info['peak_source']})
-        for sub, peak in info['stage_peaks_mib'].items():
-            rows.append({**base, 'stage': f'rerender/{sub}',
-                         'wall_s': round(info['stage_wall_s'][sub], 1),
-                         'cpu_s': round(info['stage_cpu_s'][sub], 2),
-                         'peak_rss_mib': None if math.isnan(peak) else round(peak, 1),
-                         'peak_source': 'max VmRSS sample in the stage'})
+        stage_rows = _rerender_rows(base, info, wall_digits=1)
+        rows += stage_rows
         mp = info.get('map_products') or {}
-        rows[-1 - len(info['stage_peaks_mib'])].update(
+        stage_rows[0].update(
             grid_cells=(mp.get('grid') or {}).get('cells'),
             cloud_points=(mp.get('cloud') or {}).get('points'),
             cloud_voxel_m=(mp.get('cloud') or {}).get('voxel_m'))
