@@ -7,6 +7,8 @@ import numpy as np
 from stsoslam_offline.config import FilterConfig
 from stsoslam_offline.filters.association import IGNORE, NEW, greedy_assign, greedy_assign_candidates
 
+from .assoc_cases import random_candidate_tables
+
 INF = np.inf
 
 
@@ -33,21 +35,7 @@ def test_candidate_lists_agree_with_the_dense_table_under_a_margin():
     rng = np.random.default_rng(5)
     for _ in range(150):
         P, M, L = 3, int(rng.integers(1, 6)), int(rng.integers(2, 8))
-        K = L
-        slots = np.full((P, M, K), -1, np.intp)
-        d2c = np.full((P, M, K), INF)
-        dense = np.full((P, M, L), INF)
-        for p in range(P):
-            for j in range(M):
-                k = int(rng.integers(0, K + 1))
-                s = np.sort(rng.choice(L, k, replace=False))
-                v = rng.choice([0.5, 1.0, 1.4, 2.0, 3.9, 10.0, 30.0], k)
-                slots[p, j, :k] = s
-                d2c[p, j, :k] = v
-                dense[p, j, s] = v
-        order = np.argsort(slots, axis=-1, kind='stable')
-        slots = np.take_along_axis(slots, order, -1)
-        d2c = np.take_along_axis(d2c, order, -1)
+        slots, d2c, dense = random_candidate_tables(rng, P, M, L, L, [0.5, 1.0, 1.4, 2.0, 3.9, 10.0, 30.0])
         for margin in (0.0, 1.0, 2.5):
             ref = greedy_assign(dense, 4.0, 25.0, ambiguity_margin=margin)
             got = greedy_assign_candidates(slots, d2c, 4.0, 25.0, min(M, L), ambiguity_margin=margin)

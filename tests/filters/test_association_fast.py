@@ -12,6 +12,7 @@ from stsoslam_offline.models.motion import OdometryModel
 from stsoslam_offline.models.observation import LineModel, RangeBearingModel
 from stsoslam_offline.types import LandmarkKind, LandmarkObservations, LandmarkSet
 
+from .assoc_cases import random_candidate_tables
 from .assoc_reference import associate_unknown_reference, greedy_assign_dense
 
 
@@ -100,21 +101,7 @@ def test_greedy_candidates_equals_dense_with_ties():
     for _ in range(150):
         P, M, L = 4, int(rng.integers(1, 7)), int(rng.integers(1, 9))
         K = int(rng.integers(1, L + 1))
-        slots = np.full((P, M, K), -1, np.intp)
-        d2c = np.full((P, M, K), np.inf)
-        dense = np.full((P, M, L), np.inf)
-        for p in range(P):
-            for j in range(M):
-                k = int(rng.integers(0, K + 1))
-                s = np.sort(rng.choice(L, k, replace=False))
-                v = rng.choice([0.5, 1.0, 2.0, 3.9, 10.0, 30.0], k)    # many exact ties
-                slots[p, j, :k] = s
-                d2c[p, j, :k] = v
-                dense[p, j, s] = v
-        # pads (-1) sort first in a real candidate row: keep that layout
-        order = np.argsort(slots, axis=-1, kind='stable')
-        slots = np.take_along_axis(slots, order, -1)
-        d2c = np.take_along_axis(d2c, order, -1)
+        slots, d2c, dense = random_candidate_tables(rng, P, M, L, K, [0.5, 1.0, 2.0, 3.9, 10.0, 30.0])
         ref = greedy_assign_dense(dense, 4.0, 25.0)
         np.testing.assert_array_equal(greedy_assign_candidates(slots, d2c, 4.0, 25.0, min(M, L)), ref)
         np.testing.assert_array_equal(greedy_assign(dense, 4.0, 25.0), ref)
