@@ -221,17 +221,27 @@ def test_loop_config_validation():
         load_config(overrides=['frontend.loop_window_m=0'])
 
 
-def test_bookkeeping_follows_particles_through_resampling(rng):
-    """Last-associated stamps travel with a particle when resampling reorders particles."""
+def _two_drifted_particles_seen_at_90s(rng, distinct_seen: bool = False):
+    """Two particles at the same drifted pose over the ROOM map, and a loop closer that saw
+    them at t = 90 s (an empty update); ``distinct_seen`` gives particle 0 other seen counts.
+
+    Returns (true pose, drifted pose, state, closer, observed lines z, their ends)."""
     means, extents = _map(ROOM)
     true = np.array([2.0, 4.0, 0.3])
     drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
     state = _state(np.stack((drift, drift)), means, extents)
-    state.landmarks.seen[0] = np.arange(10, 10 + means.shape[0])    # particles tell apart
+    if distinct_seen:
+        state.landmarks.seen[0] = np.arange(10, 10 + means.shape[0])    # particles tell apart
     z, ends = _observe(true, ROOM)
     cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0, **LOOSE)
     closer = LoopCloser(cfg)
     closer.correct(None, state, np.zeros(3), LandmarkObservations.empty(90.0), rng)
+    return true, drift, state, closer, z, ends
+
+
+def test_bookkeeping_follows_particles_through_resampling(rng):
+    """Last-associated stamps travel with a particle when resampling reorders particles."""
+    true, drift, state, closer, z, ends = _two_drifted_particles_seen_at_90s(rng, distinct_seen=True)
     lm = state.landmarks
     seen = lm.seen.copy()
     seen[1] += 1                                   # the filter associated particle 1's landmarks
@@ -394,14 +404,7 @@ def test_confirmation_waits_for_a_repeated_registration(rng):
 
 def test_told_parents_replace_the_inference(rng):
     """after_step(parents) gives the exact ancestry: a swap is followed without guessing."""
-    means, extents = _map(ROOM)
-    true = np.array([2.0, 4.0, 0.3])
-    drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
-    state = _state(np.stack((drift, drift)), means, extents)
-    z, ends = _observe(true, ROOM)
-    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0, **LOOSE)
-    closer = LoopCloser(cfg)
-    closer.correct(None, state, np.zeros(3), LandmarkObservations.empty(90.0), rng)
+    true, drift, state, closer, z, ends = _two_drifted_particles_seen_at_90s(rng)
     lm = state.landmarks
     seen = lm.seen.copy()
     seen[1] += 1                                   # particle 1 associated all its landmarks ...
