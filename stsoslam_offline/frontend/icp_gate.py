@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+from stsoslam_offline.geometry import wrap_angle
+
 
 def map_unhealthy(recent_rmse_m: ArrayLike, window: int, rmse_threshold_m: float) -> bool:
     """Whether the local map fits poorly: median of the last ``window`` residuals above threshold.
@@ -62,7 +64,7 @@ def gate_refuses(recent_rmse_m: ArrayLike, correction_rad: float, window: int,
     Returns:
         True when the map is unhealthy and |wrap(correction)| exceeds ``max_turn_deg``.
     """
-    c = abs((correction_rad + math.pi) % (2.0 * math.pi) - math.pi)
+    c = abs(float(wrap_angle(correction_rad)))
     if c <= math.radians(max_turn_deg):
         return False
     return map_unhealthy(recent_rmse_m, window, rmse_threshold_m)
@@ -80,15 +82,16 @@ class IcpGate:
     max_turn_deg: float = 5.0
     refused: int = 0
     refused_stamps: list = field(default_factory=list)
-    _recent: deque = field(default_factory=deque, repr=False)
+    _recent: deque = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._recent = deque(maxlen=self.window)     # the residuals the next decision sees
 
     def admit(self, rmse_m: float, correction_rad: float, stamp: float = math.nan) -> bool:
         """Keep (True) or refuse (False) a match; ``stamp`` [s] is recorded for refused ones."""
         refuse = gate_refuses(self._recent, correction_rad, self.window, self.rmse_threshold_m,
                               self.max_turn_deg)
         self._recent.append(float(rmse_m))
-        while len(self._recent) > self.window:
-            self._recent.popleft()
         if refuse:
             self.refused += 1
             self.refused_stamps.append(float(stamp))
