@@ -35,6 +35,17 @@ def _readonly(a: F64) -> F64:
     return a
 
 
+def _compose_cs(x: F64, d: F64, c: F64, s: F64) -> F64:
+    """(..., 3) x ⊕ d given c, s = cos, sin of x's heading (the odometry model's f)."""
+    dx, dy, dth = d[..., 0], d[..., 1], d[..., 2]
+    ox = x[..., 0] + c * dx - s * dy
+    out = np.empty(ox.shape + (3,))
+    out[..., 0] = ox
+    out[..., 1] = x[..., 1] + s * dx + c * dy
+    out[..., 2] = _wrap(x[..., 2] + dth)
+    return out
+
+
 @dataclass(frozen=True)
 class CarModel:
     """ACFR car-like vehicle (front-wheel steered bicycle), control u = (V, G).
@@ -179,14 +190,7 @@ class OdometryModel:
     def f(self, x: F64, u: F64, v: F64 | None, dt: float) -> F64:
         """(..., 3) x ⊕ (u + v); ``v`` (..., 3) or None. ``dt`` is unused (kept for the interface)."""
         d = u if v is None else u + v
-        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
-        dx, dy, dth = d[..., 0], d[..., 1], d[..., 2]
-        ox = x[..., 0] + c * dx - s * dy
-        out = np.empty(ox.shape + (3,))
-        out[..., 0] = ox
-        out[..., 1] = x[..., 1] + s * dx + c * dy
-        out[..., 2] = _wrap(x[..., 2] + dth)
-        return out
+        return _compose_cs(x, d, np.cos(x[..., 2]), np.sin(x[..., 2]))
 
     def sigmas(self, u: F64) -> tuple[float, float]:
         """(σ_trans [m], σ_rot [rad]) for the increment ``u``."""
@@ -214,12 +218,7 @@ class OdometryModel:
         """``f(x, u, None, dt)``, ``jac_state`` and ``jac_noise`` in one pass (same arithmetic,
         bitwise the same results; cos/sin of θ once). Shapes (P, 3), (P, 3, 3), (P, 3, 3)."""
         c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
-        dx, dy, dth = u[..., 0], u[..., 1], u[..., 2]
-        ox = x[..., 0] + c * dx - s * dy
-        out = np.empty(ox.shape + (3,))
-        out[..., 0] = ox
-        out[..., 1] = x[..., 1] + s * dx + c * dy
-        out[..., 2] = _wrap(x[..., 2] + dth)
+        out = _compose_cs(x, u, c, s)
         Fx = np.zeros(x.shape[:-1] + (3, 3))
         Fx[..., 0, 0] = Fx[..., 1, 1] = Fx[..., 2, 2] = 1.0
         Fx[..., 0, 2] = -s * u[0] - c * u[1]
