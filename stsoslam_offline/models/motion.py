@@ -46,6 +46,26 @@ def _compose_cs(x: F64, d: F64, c: F64, s: F64) -> F64:
     return out
 
 
+
+def _jac_state_cs(x: F64, u: F64, c: F64, s: F64) -> F64:
+    """(..., 3, 3) ∂(x ⊕ u)/∂x given c, s = cos, sin of x's heading."""
+    J = np.zeros(x.shape[:-1] + (3, 3))
+    J[..., 0, 0] = J[..., 1, 1] = J[..., 2, 2] = 1.0
+    J[..., 0, 2] = -s * u[0] - c * u[1]
+    J[..., 1, 2] = c * u[0] - s * u[1]
+    return J
+
+
+def _jac_noise_cs(x: F64, c: F64, s: F64) -> F64:
+    """(..., 3, 3) ∂(x ⊕ (u + v))/∂v: the rotation of the increment into the world."""
+    J = np.zeros(x.shape[:-1] + (3, 3))
+    J[..., 0, 0] = c
+    J[..., 0, 1] = -s
+    J[..., 1, 0] = s
+    J[..., 1, 1] = c
+    J[..., 2, 2] = 1.0
+    return J
+
 @dataclass(frozen=True)
 class CarModel:
     """ACFR car-like vehicle (front-wheel steered bicycle), control u = (V, G).
@@ -219,37 +239,15 @@ class OdometryModel:
         bitwise the same results; cos/sin of θ once). Shapes (P, 3), (P, 3, 3), (P, 3, 3)."""
         c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
         out = _compose_cs(x, u, c, s)
-        Fx = np.zeros(x.shape[:-1] + (3, 3))
-        Fx[..., 0, 0] = Fx[..., 1, 1] = Fx[..., 2, 2] = 1.0
-        Fx[..., 0, 2] = -s * u[0] - c * u[1]
-        Fx[..., 1, 2] = c * u[0] - s * u[1]
-        Fv = np.zeros(x.shape[:-1] + (3, 3))
-        Fv[..., 0, 0] = c
-        Fv[..., 0, 1] = -s
-        Fv[..., 1, 0] = s
-        Fv[..., 1, 1] = c
-        Fv[..., 2, 2] = 1.0
-        return out, Fx, Fv
+        return out, _jac_state_cs(x, u, c, s), _jac_noise_cs(x, c, s)
 
     def jac_state(self, x: F64, u: F64, dt: float) -> F64:
         """(..., 3, 3) ∂f/∂x at zero noise."""
-        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
-        J = np.zeros(x.shape[:-1] + (3, 3))
-        J[..., 0, 0] = J[..., 1, 1] = J[..., 2, 2] = 1.0
-        J[..., 0, 2] = -s * u[0] - c * u[1]
-        J[..., 1, 2] = c * u[0] - s * u[1]
-        return J
+        return _jac_state_cs(x, u, np.cos(x[..., 2]), np.sin(x[..., 2]))
 
     def jac_noise(self, x: F64, u: F64, dt: float) -> F64:
         """(..., 3, 3) ∂f/∂v: the rotation of the increment into the world."""
-        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
-        J = np.zeros(x.shape[:-1] + (3, 3))
-        J[..., 0, 0] = c
-        J[..., 0, 1] = -s
-        J[..., 1, 0] = s
-        J[..., 1, 1] = c
-        J[..., 2, 2] = 1.0
-        return J
+        return _jac_noise_cs(x, np.cos(x[..., 2]), np.sin(x[..., 2]))
 
 
 MotionModel = CarModel | OdometryModel
