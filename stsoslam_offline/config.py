@@ -321,12 +321,73 @@ EXPORTS = ('pgm', 'png', 'geojson', 'csv', 'dxf', 'ply', 'report')
 
 
 @dataclass(frozen=True)
+class RefineConfig:
+    """Pose-graph refinement after the filter (``stsoslam_offline.posegraph``, issue 4).
+
+    Keyframes every ``keyframe_distance_m`` / ``keyframe_angle_deg`` of the best path; their
+    scans decimated to ``max_points``; odometry and loop edges by point-to-line ICP against
+    submaps of ``submap_keyframes`` neighbours; sparse LM with a Cauchy kernel (``cauchy_c``,
+    Mahalanobis units) on loop edges and pruning of loops with χ² above ``prune_chi2``.
+    """
+    posegraph: bool = False               # run the refinement (``--set refine.posegraph=true``)
+    keyframe_distance_m: float = 0.4
+    keyframe_angle_deg: float = 15.0
+    max_points: int = 150                 # per keyframe scan (decimated in scan order)
+    cell_m: float = 0.2                   # submap GridMap cell
+    max_correspondence_m: float = 0.5     # ICP's first gate (shrinks to a third)
+    max_iterations: int = 20              # ICP iterations per registration
+    submap_keyframes: int = 3             # neighbours drawn into a submap (each side for loops)
+    information_points: float = 10.0      # a registration counts as this many independent points
+    floor_sigma_m: float = 0.5            # isotropic information floor of an ICP edge
+    floor_sigma_deg: float = 10.0
+    odom_min_inlier_fraction: float = 0.5
+    odom_max_rmse_m: float = 0.05
+    fallback_sigma_m: float = 0.1         # odometry edge from the filter path where ICP fails
+    fallback_sigma_deg: float = 2.0
+    loop_search_radius_m: float = 2.0     # candidates within this of the query (current estimate)
+    loop_min_travel_m: float = 10.0       # ... and at least this much travel earlier
+    loop_max_candidates: int = 2          # earlier visits tried per query keyframe
+    loop_min_inlier_fraction: float = 0.6
+    loop_max_rmse_m: float = 0.04
+    loop_degenerate_sigma_m: float = 0.05  # reject loops the scan cannot pin down this well
+    loop_stride: int = 1                  # every n-th keyframe is a loop query
+    loop_rounds: int = 3                  # search → optimise rounds
+    retry_shift_m: float = 0.2            # a rejected pair is retried when its guess moved this
+    retry_shift_deg: float = 3.0
+    cauchy_c: float = 2.0
+    prune_chi2: float | None = 16.0       # loops with χ² above this are switched off (None: never)
+    max_iterations_lm: int = 50           # Levenberg-Marquardt iterations per optimisation
+    landmark_radius_m: float = 8.0        # a landmark follows the latest keyframe this near
+
+    def __post_init__(self) -> None:
+        positive = ('keyframe_distance_m', 'keyframe_angle_deg', 'cell_m', 'max_correspondence_m',
+                    'information_points', 'floor_sigma_m', 'floor_sigma_deg', 'odom_max_rmse_m',
+                    'fallback_sigma_m', 'fallback_sigma_deg', 'loop_search_radius_m',
+                    'loop_max_rmse_m', 'loop_degenerate_sigma_m', 'cauchy_c', 'landmark_radius_m')
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f'refine.{name} must be > 0, got {getattr(self, name)}')
+        for name in ('max_points', 'max_iterations', 'submap_keyframes', 'loop_max_candidates',
+                     'loop_stride', 'loop_rounds', 'max_iterations_lm'):
+            if getattr(self, name) < 1:
+                raise ConfigError(f'refine.{name} must be >= 1, got {getattr(self, name)}')
+        for name in ('odom_min_inlier_fraction', 'loop_min_inlier_fraction'):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f'refine.{name} must be in [0, 1], got {getattr(self, name)}')
+        if self.loop_min_travel_m < 0 or self.retry_shift_m < 0 or self.retry_shift_deg < 0:
+            raise ConfigError('refine.loop_min_travel_m, retry_shift_m and retry_shift_deg must be >= 0')
+        if self.prune_chi2 is not None and not self.prune_chi2 > 0:
+            raise ConfigError(f'refine.prune_chi2 must be > 0 or null, got {self.prune_chi2}')
+
+
+@dataclass(frozen=True)
 class SlamConfig:
     input: InputConfig = field(default_factory=InputConfig)
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     map: MapConfig = field(default_factory=MapConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
 
 # --------------------------------------------------------------------------- loading

@@ -1,0 +1,211 @@
+"""Edges of the pose graph: odometry between consecutive keyframes, loops at revisits.
+
+Both kinds are scan-to-submap registrations with the project's point-to-line ICP
+(``frontend.scanmatch.icp_point_to_line``): a keyframe's decimated scan is matched against a
+``GridMap`` built from a few keyframes drawn in an anchor keyframe's frame at their current
+estimates, starting from the current estimate of the relative pose.
+
+- Odometry edge k-1 → k: the submap is keyframes k-``submap_keyframes`` .. k-1 in the frame of
+  k-1; guess the filter path's relative pose. Where that registration fails (the filter path
+  jumps at an accepted loop correction: the guess is then off by the correction), the raw
+  odometry's relative pose is tried as a second guess; if both fail the edge is the filter
+  path's relative pose with the fallback (weak) information.
+- Loop edge j → k: for a query keyframe k, earlier keyframes j that lie within
+  ``loop_search_radius_m`` of it (current estimates) but at least ``loop_min_travel_m`` of
+  travel before it; per earlier visit (a run of such j) the nearest one, at most
+  ``loop_max_candidates`` per query. The submap is the keyframes of that visit within
+  ±``submap_keyframes`` of j, in j's frame. Accepted when the match converged with at least
+  ``loop_min_inlier_fraction`` of the scan's points within the final gate, an RMS residual
+  under ``loop_max_rmse_m``, no degenerate direction (a corridor matched along its axis says
+  nothing there, and aliasing ribs in a mine tunnel would make it lie), and a correction from
+  the guess within the search radius.
+
+Information: the registration's data information (``IcpResult.information``, residual σ 3 cm)
+scaled by ``information_points / inliers`` — the points of a scan are not independent, so a
+180-point match is worth about as much as ``information_points`` independent ones — plus a
+small isotropic floor that keeps it SPD.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stsoslam_offline.frontend.scanmatch import GridMap, IcpResult, icp_point_to_line
+from stsoslam_offline.geometry import between, compose, transform_points, wrap_angle
+from stsoslam_offline.posegraph.keyframes import KeyframeScans
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MatchSettings:
+    """The registration settings (from ``RefineConfig``)."""
+    cell_m: float = 0.2
+    max_correspondence_m: float = 0.5
+    max_iterations: int = 20
+    submap_keyframes: int = 3
+    information_points: float = 10.0
+    floor_sigma_m: float = 0.5
+    floor_sigma_deg: float = 10.0
+    odom_min_inlier_fraction: float = 0.5
+    odom_max_rmse_m: float = 0.05
+    fallback_sigma_m: float = 0.1
+    fallback_sigma_deg: float = 2.0
+    loop_search_radius_m: float = 2.0
+    loop_min_travel_m: float = 10.0
+    loop_max_candidates: int = 2
+    loop_min_inlier_fraction: float = 0.6
+    loop_max_rmse_m: float = 0.04
+    loop_degenerate_sigma_m: float = 0.05
+
+
+@dataclass
+class EdgeStats:
+    odometry_icp: int = 0
+    odometry_icp_second_guess: int = 0
+    odometry_fallback: int = 0
+    loop_candidates: int = 0
+    loop_accepted: int = 0
+    loop_rejected: dict = field(default_factory=dict)
+
+    def reject(self, why: str) -> None:
+        self.loop_rejected[why] = self.loop_rejected.get(why, 0) + 1
+
+
+def build_submap(kfs: KeyframeScans, members: NDArray[np.int64], anchor: int, nodes: F64,
+                 cell_m: float) -> GridMap:
+    """GridMap of the usable points of keyframes ``members`` drawn in keyframe ``anchor``'s frame."""
+    rel = between(nodes[anchor], nodes[members])                 # (S, 3)
+    pts, nrm = [], []
+    for r, m in zip(rel, members):
+        g = kfs.good[m]
+        p = kfs.points[m][g].astype(float)
+        n = kfs.normals[m][g].astype(float)
+        c, s = np.cos(r[2]), np.sin(r[2])
+        pts.append(transform_points(r, p))
+        nrm.append(n @ np.array([[c, s], [-s, c]]))
+    gm = GridMap(1, cell_m, oriented=False)
+    gm.add(np.concatenate(pts) if pts else np.zeros((0, 2)),
+           np.concatenate(nrm) if nrm else np.zeros((0, 2)))
+    return gm
+
+
+def edge_information(res: IcpResult, st: MatchSettings) -> F64:
+    """(3, 3) SPD information of a registration (see the module docstring)."""
+    floor = np.diag([1.0 / st.floor_sigma_m ** 2, 1.0 / st.floor_sigma_m ** 2,
+                     1.0 / np.deg2rad(st.floor_sigma_deg) ** 2])
+    if res.information is None or res.inliers <= 0:
+        return floor
+    info = 0.5 * (res.information + res.information.T) * (st.information_points / res.inliers)
+    # clip tiny negative eigenvalues (round-off) before adding the floor
+    w, V = np.linalg.eigh(info)
+    info = (V * np.maximum(w, 0.0)) @ V.T
+    return info + floor
+
+
+def fallback_information(st: MatchSettings) -> F64:
+    return np.diag([1.0 / st.fallback_sigma_m ** 2, 1.0 / st.fallback_sigma_m ** 2,
+                    1.0 / np.deg2rad(st.fallback_sigma_deg) ** 2])
+
+
+def _register(kfs: KeyframeScans, k: int, gm: GridMap, guess: F64, st: MatchSettings,
+              min_information: float | None) -> IcpResult:
+    src = kfs.points[k].astype(float)
+    return icp_point_to_line(src, gm, guess, st.max_iterations, st.max_correspondence_m,
+                             min_information=min_information)
+
+
+def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: MatchSettings,
+                   stats: EdgeStats) -> list[tuple[int, int, F64, F64]]:
+    """Edges (k-1, k, z, Ω) between consecutive keyframes (see the module docstring).
+
+    Args:
+        path_nodes: (K, 3) the keyframes' poses on the filter's best path.
+        raw_nodes: (K, 3) the keyframes' raw odometry poses (second guess).
+    """
+    out = []
+    K = len(kfs.index)
+    for k in range(1, K):
+        lo = max(0, k - st.submap_keyframes)
+        members = np.arange(lo, k)
+        gm = build_submap(kfs, members, k - 1, path_nodes, st.cell_m)
+        guesses = [between(path_nodes[k - 1], path_nodes[k]), between(raw_nodes[k - 1], raw_nodes[k])]
+        n_src = kfs.points[k].shape[0]
+        done = False
+        for gi, guess in enumerate(guesses):
+            if gi == 1 and np.allclose(guess, guesses[0], atol=1e-3):
+                break
+            res = _register(kfs, k, gm, guess, st, None)
+            if (res.converged and n_src > 0 and res.inliers >= st.odom_min_inlier_fraction * n_src
+                    and res.rmse_m <= st.odom_max_rmse_m):
+                out.append((k - 1, k, res.pose.copy(), edge_information(res, st)))
+                if gi == 0:
+                    stats.odometry_icp += 1
+                else:
+                    stats.odometry_icp_second_guess += 1
+                done = True
+                break
+        if not done:
+            out.append((k - 1, k, guesses[0], fallback_information(st)))
+            stats.odometry_fallback += 1
+    return out
+
+
+def loop_candidates(nodes: F64, travel: F64, k: int, st: MatchSettings) -> list[int]:
+    """Earlier keyframes worth registering keyframe ``k`` against (nearest per earlier visit)."""
+    far = np.flatnonzero(travel[:k + 1] <= travel[k] - st.loop_min_travel_m)
+    if far.size == 0:
+        return []
+    d = np.hypot(nodes[far, 0] - nodes[k, 0], nodes[far, 1] - nodes[k, 1])
+    near = d <= st.loop_search_radius_m
+    if not near.any():
+        return []
+    cand, dc = far[near], d[near]
+    # visits: runs of candidates whose travel is contiguous (gaps > 2 search radii split them)
+    split = np.flatnonzero(np.diff(travel[cand]) > 2 * st.loop_search_radius_m) + 1
+    best = [int(c[np.argmin(dd)]) for c, dd in zip(np.split(cand, split), np.split(dc, split))]
+    best.sort(key=lambda j: float(np.hypot(*(nodes[j, :2] - nodes[k, :2]))))
+    return best[:st.loop_max_candidates]
+
+
+def loop_edge(kfs: KeyframeScans, nodes: F64, travel: F64, j: int, k: int, st: MatchSettings,
+              stats: EdgeStats) -> tuple[int, int, F64, F64] | None:
+    """Register keyframe k against the submap around j; the edge (j, k, z, Ω) or None."""
+    stats.loop_candidates += 1
+    K = len(kfs.index)
+    lo, hi = max(0, j - st.submap_keyframes), min(K, j + st.submap_keyframes + 1)
+    members = np.arange(lo, hi)
+    # only keyframes of the same visit (well before k in travel)
+    members = members[travel[members] <= travel[k] - 0.5 * st.loop_min_travel_m]
+    gm = build_submap(kfs, members, j, nodes, st.cell_m)
+    if len(gm) == 0:
+        stats.reject('empty submap')
+        return None
+    guess = between(nodes[j], nodes[k])
+    min_info = 1.0 / st.loop_degenerate_sigma_m ** 2
+    res = _register(kfs, k, gm, guess, st, min_info)
+    n_src = kfs.points[k].shape[0]
+    if not res.converged:
+        stats.reject('not converged')
+        return None
+    if res.inliers < st.loop_min_inlier_fraction * n_src:
+        stats.reject('too few inliers')
+        return None
+    if not res.rmse_m <= st.loop_max_rmse_m:
+        stats.reject('residual')
+        return None
+    if res.weak_directions:
+        stats.reject('degenerate')
+        return None
+    corr = between(guess, res.pose)
+    if np.hypot(corr[0], corr[1]) > st.loop_search_radius_m:
+        stats.reject('correction too large')
+        return None
+    stats.loop_accepted += 1
+    return j, k, res.pose.copy(), edge_information(res, st)
+
+
+__all__ = ['MatchSettings', 'EdgeStats', 'build_submap', 'odometry_edges', 'loop_candidates',
+           'loop_edge', 'edge_information', 'fallback_information', 'compose', 'wrap_angle']

@@ -1,0 +1,91 @@
+"""Pose-graph nodes and edges (SE(2)), as flat arrays.
+
+A node is a pose x_i = (x, y, θ) in the world. An edge (i, j, z, Ω) says "pose j seen from
+pose i is z" with information Ω (3×3, SPD): its residual is e = z⁻¹ ⊕ (x_i⁻¹ ⊕ x_j)
+(g2o's EdgeSE2; Grisetti et al., "A tutorial on graph-based SLAM", 2010, eq. 30), angle
+wrapped, and the cost ½ eᵀ Ω e.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+F64 = NDArray[np.float64]
+
+ODOMETRY = 0     # consecutive keyframes
+LOOP = 1         # a revisit (scan-to-submap registration)
+
+
+@dataclass
+class PoseGraph:
+    """Nodes (N, 3) and a growing list of edges.
+
+    Attributes:
+        nodes: (N, 3) current pose estimates [m, m, rad].
+    """
+    nodes: F64
+    _i: list = field(default_factory=list)
+    _j: list = field(default_factory=list)
+    _z: list = field(default_factory=list)
+    _info: list = field(default_factory=list)
+    _kind: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.nodes = np.array(self.nodes, float).reshape(-1, 3)
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def num_edges(self) -> int:
+        return len(self._i)
+
+    def add_edge(self, i: int, j: int, z: ArrayLike, info: ArrayLike, kind: int = ODOMETRY) -> int:
+        """Add edge i → j with measurement z (3,) and information (3, 3); returns its index.
+
+        Raises:
+            ValueError: node index out of range, i == j, or information not SPD.
+        """
+        n = self.num_nodes
+        if not (0 <= i < n and 0 <= j < n) or i == j:
+            raise ValueError(f'edge {i} -> {j}: nodes must be distinct and in [0, {n})')
+        om = np.asarray(info, float).reshape(3, 3)
+        om = 0.5 * (om + om.T)
+        if np.linalg.eigvalsh(om)[0] <= 0:
+            raise ValueError(f'edge {i} -> {j}: information matrix is not positive definite')
+        self._i.append(int(i))
+        self._j.append(int(j))
+        z = np.asarray(z, float).reshape(3).copy()
+        z[2] = (z[2] + np.pi) % (2 * np.pi) - np.pi
+        self._z.append(z)
+        self._info.append(om)
+        self._kind.append(int(kind))
+        return len(self._i) - 1
+
+    def arrays(self) -> tuple[NDArray[np.int64], NDArray[np.int64], F64, F64, NDArray[np.int8]]:
+        """(i (E,), j (E,), z (E, 3), info (E, 3, 3), kind (E,)) of all edges."""
+        E = self.num_edges
+        if E == 0:
+            return (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),
+                    np.zeros((0, 3, 3)), np.zeros(0, np.int8))
+        return (np.asarray(self._i, np.int64), np.asarray(self._j, np.int64), np.stack(self._z),
+                np.stack(self._info), np.asarray(self._kind, np.int8))
+
+
+def edge_residuals(nodes: F64, ei: NDArray[np.int64], ej: NDArray[np.int64], z: F64) -> F64:
+    """(E, 3) residuals e = z⁻¹ ⊕ (x_i⁻¹ ⊕ x_j), angle wrapped to [-π, π)."""
+    xi, xj = nodes[ei], nodes[ej]
+    ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
+    dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
+    # x_i⁻¹ ⊕ x_j in i's frame, then minus z in z's frame
+    lx = ci * dx + si * dy - z[:, 0]
+    ly = -si * dx + ci * dy - z[:, 1]
+    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
+    e = np.empty((ei.shape[0], 3))
+    e[:, 0] = cz * lx + sz * ly
+    e[:, 1] = -sz * lx + cz * ly
+    e[:, 2] = (xj[:, 2] - xi[:, 2] - z[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    return e

@@ -1,0 +1,176 @@
+"""Sparse Levenberg-Marquardt on an SE(2) pose graph with a robust kernel on loop edges.
+
+Minimises Σ_k w_k ½ e_kᵀ Ω_k e_k over the node poses (node 0 held fixed: the gauge), e_k the
+edge residual of ``graph.edge_residuals``. Each iteration assembles the sparse normal
+equations H Δ = -g from the analytic Jacobians of all edges at once (numpy, no per-edge
+Python loop) and solves them with SuperLU (``scipy.sparse.linalg.spsolve``, COLAMD ordering);
+the Marquardt damping scales diag(H). Loop edges carry a Cauchy kernel, ρ(s) = c²/2 ln(1 + s/c²)
+of the squared Mahalanobis residual s, applied by iteratively re-weighting (w = 1 / (1 + s/c²)):
+a false loop edge far from the consensus loses its pull instead of bending the map
+(Agarwal et al., "Robust map optimization using dynamic covariance scaling", ICRA 2013, compare
+the same family of kernels). After convergence, loop edges whose s exceeds ``prune_chi2`` are
+switched off and the graph is re-optimised (a consistency check in the spirit of switchable
+constraints, Sünderhauf & Protzel, IROS 2012, with the switch decided by the residual).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.sparse.linalg import spsolve
+
+from stsoslam_offline.posegraph.graph import LOOP, PoseGraph, edge_residuals
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class OptimizeReport:
+    """What one ``optimize`` call did."""
+    iterations: int               # LM iterations over all pruning rounds
+    initial_cost: float           # robust cost at the start [-]
+    final_cost: float
+    loop_edges: int               # loop edges given
+    loop_edges_pruned: int        # switched off by the residual check
+    active: NDArray[np.bool_]     # (E,) edges left on
+
+
+def _jacobians(nodes: F64, ei, ej, z) -> tuple[F64, F64, F64]:
+    """Residuals (E, 3) and their Jacobians w.r.t. x_i and x_j, (E, 3, 3) each."""
+    xi, xj = nodes[ei], nodes[ej]
+    ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
+    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
+    dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
+    lx0 = ci * dx + si * dy
+    ly0 = -si * dx + ci * dy
+    e = edge_residuals(nodes, ei, ej, z)
+    E = ei.shape[0]
+    # A = Rzᵀ Riᵀ (2x2): rotation by -(θi + θz)
+    ca, sa = cz * ci - sz * si, cz * si + sz * ci            # cos, sin of θi + θz
+    Ji = np.zeros((E, 3, 3))
+    Jj = np.zeros((E, 3, 3))
+    Jj[:, 0, 0] = ca
+    Jj[:, 0, 1] = sa
+    Jj[:, 1, 0] = -sa
+    Jj[:, 1, 1] = ca
+    Ji[:, :2, :2] = -Jj[:, :2, :2]
+    # d/dθi of Rzᵀ Riᵀ d = Rzᵀ (ly0, -lx0)
+    Ji[:, 0, 2] = cz * ly0 - sz * lx0
+    Ji[:, 1, 2] = -sz * ly0 - cz * lx0
+    Ji[:, 2, 2] = -1.0
+    Jj[:, 2, 2] = 1.0
+    return e, Ji, Jj
+
+
+def _chi2(e: F64, info: F64) -> F64:
+    return np.einsum('ei,eij,ej->e', e, info, e)
+
+
+def _cost(chi2: F64, loop: NDArray[np.bool_], c2: float) -> float:
+    robust = np.where(loop, c2 * np.log1p(chi2 / c2), chi2)
+    return 0.5 * float(robust.sum())
+
+
+def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol):
+    N = nodes.shape[0]
+    x = nodes.copy()
+    e = edge_residuals(x, ei, ej, z)
+    cost = _cost(_chi2(e, info), loop, c2)
+    cost0 = cost
+    lam = lam0
+    # block index pattern of the four 3x3 blocks of every edge (rows, cols), fixed per graph
+    bi = 3 * ei[:, None] + np.arange(3)          # (E, 3)
+    bj = 3 * ej[:, None] + np.arange(3)
+    rows = np.concatenate([np.repeat(a, 3, axis=1) for a in (bi, bi, bj, bj)], axis=1)
+    cols = np.concatenate([np.tile(b, (1, 3)) for b in (bi, bj, bi, bj)], axis=1)
+    rows, cols = rows.ravel(), cols.ravel()
+    it = 0
+    for it in range(1, max_iterations + 1):
+        e, Ji, Jj = _jacobians(x, ei, ej, z)
+        chi2 = _chi2(e, info)
+        w = np.where(loop, 1.0 / (1.0 + chi2 / c2), 1.0)
+        Wo = info * w[:, None, None]                  # (E, 3, 3) weighted information
+        WJi = Wo @ Ji
+        WJj = Wo @ Jj
+        Jit = Ji.transpose(0, 2, 1)
+        Jjt = Jj.transpose(0, 2, 1)
+        blocks = np.concatenate([(Jit @ WJi).reshape(-1, 9), (Jit @ WJj).reshape(-1, 9),
+                                 (Jjt @ WJi).reshape(-1, 9), (Jjt @ WJj).reshape(-1, 9)], axis=1)
+        H = sp.coo_matrix((blocks.ravel(), (rows, cols)), shape=(3 * N, 3 * N)).tocsc()
+        We = np.einsum('eij,ej->ei', Wo, e)
+        g = np.zeros(3 * N)
+        np.add.at(g, bi.ravel(), np.einsum('eji,ej->ei', Ji, We).ravel())
+        np.add.at(g, bj.ravel(), np.einsum('eji,ej->ei', Jj, We).ravel())
+        H = H[3:, 3:]                                 # node 0 fixed
+        g = g[3:]
+        d = H.diagonal()
+        improved = False
+        for _ in range(10):
+            A = H + sp.diags(lam * np.maximum(d, 1e-9), format='csc')
+            step = spsolve(A, -g)
+            if not np.all(np.isfinite(step)):
+                lam *= 10.0
+                continue
+            xn = x.copy()
+            xn[1:] += step.reshape(-1, 3)
+            xn[:, 2] = (xn[:, 2] + np.pi) % (2 * np.pi) - np.pi
+            en = edge_residuals(xn, ei, ej, z)
+            cn = _cost(_chi2(en, info), loop, c2)
+            if cn <= cost:
+                improved = True
+                rel = (cost - cn) / max(cost, 1e-12)
+                x, cost = xn, cn
+                lam = max(lam / 3.0, 1e-9)
+                break
+            lam *= 5.0
+        if not improved:
+            break
+        if np.max(np.abs(step)) < tol or rel < 1e-10:
+            break
+    return x, it, cost0, cost
+
+
+def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | None = 16.0,
+             max_iterations: int = 50, max_rounds: int = 4, tol: float = 1e-7,
+             lambda0: float = 1e-4) -> OptimizeReport:
+    """Optimise ``graph.nodes`` in place.
+
+    Args:
+        graph: the graph; its nodes are the initial guess and receive the solution.
+        cauchy_c: Cauchy kernel scale on loop edges, in Mahalanobis units (c² compares to s).
+        prune_chi2: after convergence, loop edges with s = eᵀΩe above this are switched off and
+            the graph re-optimised (None: never). 16.3 is χ²(3) at 99.9 %.
+        max_iterations: LM iterations per round.
+        max_rounds: optimisation rounds (each after a pruning).
+        tol: stop when no state component moves more than this [m or rad].
+        lambda0: initial Marquardt damping.
+    Returns:
+        OptimizeReport (iterations, costs, edges left on).
+    """
+    ei, ej, z, info, kind = graph.arrays()
+    E = ei.shape[0]
+    active = np.ones(E, bool)
+    loop = kind == LOOP
+    c2 = float(cauchy_c) ** 2
+    total_it = 0
+    cost0 = cost = 0.0
+    if E == 0 or graph.num_nodes < 2:
+        return OptimizeReport(0, 0.0, 0.0, int(loop.sum()), 0, active)
+    for rnd in range(max_rounds):
+        a = active
+        x, it, c0, cost = _solve_lm(graph.nodes, ei[a], ej[a], z[a], info[a], loop[a], c2,
+                                    lambda0, max_iterations, tol)
+        if rnd == 0:
+            cost0 = c0
+        total_it += it
+        graph.nodes = x
+        if prune_chi2 is None:
+            break
+        chi2 = _chi2(edge_residuals(x, ei, ej, z), info)
+        bad = active & loop & (chi2 > prune_chi2)
+        if not bad.any():
+            break
+        active = active & ~bad
+    return OptimizeReport(total_it, cost0, cost, int(loop.sum()), int((loop & ~active).sum()), active)

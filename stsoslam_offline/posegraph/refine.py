@@ -1,0 +1,285 @@
+"""Entry point: refine a finished run's best path with a pose graph (``refine.posegraph``).
+
+``refine_result(result, pairs, cfg, max_range_m)``:
+
+1. keyframes along ``result.best_trajectory`` every ``keyframe_distance_m`` /
+   ``keyframe_angle_deg`` (``keyframes.select_keyframes``);
+2. their scans, decimated, from a second pass over the log (``pairs``: the same stream the run
+   read). Why a second pass rather than keeping points during the run: the run keeps no scans
+   (its memory is flat on long logs) and the pass is cheap next to the SLAM pass (reading and
+   pairing Intel's 13,631 scans: a few seconds); the kept keyframe points are bounded by
+   ``max_points`` each (float32);
+3. odometry edges between consecutive keyframes and loop edges at revisits
+   (``constraints``), in ``loop_rounds`` rounds: each round searches loops around the current
+   estimate (so a revisit the filter left too far away for the first round can come within
+   reach of the next), then optimises (``optimize``: sparse LM, Cauchy kernel on loops, pruning
+   of inconsistent loops — pruned loops are not proposed again);
+4. every scan's pose from its keyframe: scan i after keyframe k (and before k+1) gets
+   x'_k ⊕ (x_k⁻¹ ⊕ x_i), the filter's relative pose to its keyframe carried over;
+5. the landmark map moved with the path: each landmark by the correction x'_k ⊕ x_k⁻¹ of the
+   last keyframe that saw it — "saw" approximated as the latest keyframe within
+   ``landmark_radius_m`` of the landmark (its point, or the midpoint of its segment), since the
+   run does not record which update last observed which landmark. Lines' (ρ, α), segments and
+   covariances are transformed exactly.
+
+Deterministic: no random draws (ICP and the solver are deterministic).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stsoslam_offline.geometry import between, compose, inverse, wrap_angle
+from stsoslam_offline.posegraph.constraints import (
+    EdgeStats, MatchSettings, loop_candidates, loop_edge, odometry_edges,
+)
+from stsoslam_offline.posegraph.graph import LOOP, ODOMETRY, PoseGraph
+from stsoslam_offline.posegraph.keyframes import (
+    KeyframeScans, collect_keyframe_scans, path_travel, select_keyframes,
+)
+from stsoslam_offline.posegraph.optimize import optimize
+from stsoslam_offline.types import LandmarkKind, MapLandmarks, SlamResult, Trajectory
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class RefineOutput:
+    """What ``refine_result`` returns.
+
+    Attributes:
+        trajectory: the refined best path, one pose per scan (same stamps as the input).
+        landmarks: the landmark map moved with the path.
+        keyframe_index: (K,) scan indices of the graph's nodes.
+        keyframe_poses: (K, 3) their optimised poses; ``keyframe_poses_before`` on the filter path.
+        stats: run.json material (nodes, edges, loops proposed / accepted / rejected by reason /
+            pruned, optimiser iterations, CPU and wall seconds per stage).
+    """
+    trajectory: Trajectory
+    landmarks: MapLandmarks
+    keyframe_index: NDArray[np.int64]
+    keyframe_poses: F64
+    keyframe_poses_before: F64
+    stats: dict = field(default_factory=dict)
+
+
+def settings_from_config(cfg) -> MatchSettings:
+    """``MatchSettings`` from a ``RefineConfig`` (same field names)."""
+    import dataclasses
+    names = {f.name for f in dataclasses.fields(MatchSettings)}
+    return MatchSettings(**{n: getattr(cfg, n) for n in names if hasattr(cfg, n)})
+
+
+def propagate_to_scans(path: F64, kf_index: NDArray[np.int64], kf_before: F64, kf_after: F64) -> F64:
+    """(T, 3): each scan follows the last keyframe at or before it by its path-relative pose.
+
+    Scans before the first keyframe follow the first keyframe.
+    """
+    T = path.shape[0]
+    owner = np.searchsorted(kf_index, np.arange(T), side='right') - 1
+    owner = np.maximum(owner, 0)
+    rel = between(kf_before[owner], path)
+    return compose(kf_after[owner], rel)
+
+
+def move_landmarks(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: float) -> tuple[MapLandmarks, int]:
+    """The landmarks moved by the correction of the latest keyframe within ``radius_m``
+    (see the module docstring); landmarks with no keyframe in reach keep their place.
+
+    Returns:
+        (moved landmarks, how many were moved).
+    """
+    L = len(lm)
+    if L == 0 or kf_before.shape[0] == 0:
+        return lm, 0
+    is_line = lm.kind == LandmarkKind.LINE
+    where = lm.means.copy()
+    if is_line.any():
+        seg = lm.segments[is_line]
+        mid = seg.mean(axis=1)
+        # a line without a finite segment: the foot of the normal from the origin
+        rho, al = lm.means[is_line, 0], lm.means[is_line, 1]
+        foot = np.column_stack((rho * np.cos(al), rho * np.sin(al)))
+        where[is_line] = np.where(np.isfinite(mid), mid, foot)
+    from scipy.spatial import cKDTree
+    tree = cKDTree(kf_before[:, :2])
+    hits = tree.query_ball_point(where, r=radius_m)
+    owner = np.array([max(h) if h else -1 for h in hits], np.int64)
+    sel = owner >= 0
+    if not sel.any():
+        return lm, 0
+    # correction C = x' ⊕ x⁻¹ (world frame): p ↦ R_C p + t_C
+    C = compose(kf_after[owner[sel]], inverse(kf_before[owner[sel]]))
+    c, s = np.cos(C[:, 2]), np.sin(C[:, 2])
+    Rm = np.stack((np.stack((c, -s), -1), np.stack((s, c), -1)), -2)    # (S, 2, 2)
+    means, covs, segs = lm.means.copy(), lm.covs.copy(), lm.segments.copy()
+    idx = np.flatnonzero(sel)
+    pt = ~is_line[idx]
+    ip, il = idx[pt], idx[~pt]
+    if ip.size:
+        Rp, tp = Rm[pt], C[pt, :2]
+        means[ip] = np.einsum('kij,kj->ki', Rp, lm.means[ip]) + tp
+        covs[ip] = Rp @ lm.covs[ip] @ Rp.transpose(0, 2, 1)
+    if il.size:
+        Cl, Rl = C[~pt], Rm[~pt]
+        rho, al = lm.means[il, 0], lm.means[il, 1]
+        al2 = al + Cl[:, 2]
+        n2 = np.column_stack((np.cos(al2), np.sin(al2)))
+        rho2 = rho + (n2 * Cl[:, :2]).sum(1)
+        # d(rho2)/d(alpha) through the rotated normal: t . (-sin, cos)
+        J = np.zeros((il.size, 2, 2))
+        J[:, 0, 0] = 1.0
+        J[:, 0, 1] = -np.sin(al2) * Cl[:, 0] + np.cos(al2) * Cl[:, 1]
+        J[:, 1, 1] = 1.0
+        cv = J @ lm.covs[il] @ J.transpose(0, 2, 1)
+        neg = rho2 < 0                       # keep rho >= 0 (best_particle_landmarks' form)
+        rho2 = np.where(neg, -rho2, rho2)
+        al2 = np.where(neg, al2 + np.pi, al2)
+        cv[neg, 0, 1] *= -1.0
+        cv[neg, 1, 0] *= -1.0
+        means[il, 0] = rho2
+        means[il, 1] = wrap_angle(al2)
+        covs[il] = cv
+        segs[il] = np.einsum('kij,kpj->kpi', Rl, lm.segments[il]) + Cl[:, None, :2]
+    covs = 0.5 * (covs + covs.transpose(0, 2, 1))
+    return MapLandmarks(kind=lm.kind, means=means, covs=covs, seen=lm.seen, segments=segs,
+                        ids=lm.ids), int(sel.sum())
+
+
+def _graph(nodes: F64, odo: list, loops: list, active: list) -> PoseGraph:
+    g = PoseGraph(nodes)
+    for i, j, z, om in odo:
+        g.add_edge(i, j, z, om, ODOMETRY)
+    for (i, j, z, om), a in zip(loops, active):
+        if a:
+            g.add_edge(i, j, z, om, LOOP)
+    return g
+
+
+def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel: F64, cfg,
+                     should_stop: Callable[[], bool] | None = None) -> tuple[F64, dict]:
+    """Build and optimise the graph over the keyframes; (K, 3) optimised poses and stats."""
+    from stsoslam_offline.errors import Interrupted
+    st = settings_from_config(cfg)
+    stats = EdgeStats()
+    timings: dict = {}
+    K = len(kfs.index)
+    w0, c0 = time.perf_counter(), time.process_time()
+    odo = odometry_edges(kfs, path_nodes, raw_nodes, st, stats)
+    timings['odometry_edges_s'] = time.perf_counter() - w0
+    timings['odometry_edges_cpu_s'] = time.process_time() - c0
+    nodes = path_nodes.copy()
+    loops: list = []
+    active: list = []
+    tried: dict = {}
+    pruned = 0
+    iterations = 0
+    t_match = c_match = t_opt = c_opt = 0.0
+    per_round = []
+    for rnd in range(max(cfg.loop_rounds, 1)):
+        if should_stop is not None and should_stop():
+            raise Interrupted('interrupted while refining the pose graph')
+        w1, c1 = time.perf_counter(), time.process_time()
+        new = 0
+        for k in range(0, K, max(cfg.loop_stride, 1)):
+            for j in loop_candidates(nodes, travel, k, st):
+                guess = between(nodes[j], nodes[k])
+                prev = tried.get((j, k))
+                if prev is not None and (prev is True or (
+                        np.hypot(*(prev[:2] - guess[:2])) < cfg.retry_shift_m
+                        and abs(wrap_angle(prev[2] - guess[2])) < np.deg2rad(cfg.retry_shift_deg))):
+                    continue
+                e = loop_edge(kfs, nodes, travel, j, k, st, stats)
+                if e is None:
+                    tried[(j, k)] = guess
+                else:
+                    tried[(j, k)] = True
+                    loops.append(e)
+                    active.append(True)
+                    new += 1
+        t_match += time.perf_counter() - w1
+        c_match += time.process_time() - c1
+        w2, c2 = time.perf_counter(), time.process_time()
+        g = _graph(nodes, odo, loops, active)
+        rep = optimize(g, cauchy_c=cfg.cauchy_c, prune_chi2=cfg.prune_chi2,
+                       max_iterations=cfg.max_iterations_lm)
+        iterations += rep.iterations
+        # edges of this graph: odometry first, then the active loops in order
+        act_idx = [n for n, a in enumerate(active) if a]
+        for n, on in zip(act_idx, rep.active[len(odo):]):
+            if not on:
+                active[n] = False
+                pruned += 1
+        nodes = g.nodes
+        t_opt += time.perf_counter() - w2
+        c_opt += time.process_time() - c2
+        per_round.append({'new_loops': new, 'active_loops': int(sum(active)),
+                          'iterations': rep.iterations, 'pruned': rep.loop_edges_pruned})
+        if new == 0 and rnd > 0:
+            break
+    timings.update({'loop_search_s': t_match, 'loop_search_cpu_s': c_match,
+                    'optimize_s': t_opt, 'optimize_cpu_s': c_opt})
+    out = {
+        'nodes': K, 'odometry_edges': len(odo),
+        'odometry_edges_icp': stats.odometry_icp,
+        'odometry_edges_second_guess': stats.odometry_icp_second_guess,
+        'odometry_edges_fallback': stats.odometry_fallback,
+        'loop_edges_proposed': stats.loop_candidates,
+        'loop_edges_accepted': stats.loop_accepted,
+        'loop_edges_rejected': dict(sorted(stats.loop_rejected.items())),
+        'loop_edges_pruned': pruned, 'loop_edges_kept': int(sum(active)),
+        'optimizer_iterations': iterations, 'rounds': per_round, 'timings_s': timings,
+    }
+    return nodes, out
+
+
+def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
+                  should_stop: Callable[[], bool] | None = None) -> RefineOutput:
+    """Refine ``result.best_trajectory`` with a pose graph (module docstring).
+
+    Args:
+        result: the filter's run.
+        pairs: the log's (scan, odometry pose) stream again, in the run's order (index i is
+            trajectory pose i), e.g. ``mapjob.paired_scans(log, cfg)``.
+        cfg: the ``RefineConfig`` section.
+        max_range_m: beams beyond this are not used (``frontend.max_range_m``).
+        should_stop: polled while streaming and between rounds.
+    Returns:
+        RefineOutput; ``stats['timings_s']`` has wall and CPU seconds per stage.
+    Raises:
+        Interrupted: ``should_stop`` returned True.
+    """
+    w0, c0 = time.perf_counter(), time.process_time()
+    path = result.best_trajectory.poses
+    raw = result.odometry.poses
+    kf_index = select_keyframes(path, cfg.keyframe_distance_m, cfg.keyframe_angle_deg)
+    kfs = collect_keyframe_scans(pairs, kf_index, max_range_m, cfg.max_points, should_stop)
+    t_collect, c_collect = time.perf_counter() - w0, time.process_time() - c0
+    kf_index = kfs.index
+    before = path[kf_index]
+    # travel by the raw odometry (a filter path jumps at loop corrections; wheels do not)
+    travel = path_travel(raw)[kf_index]
+    if len(kf_index) >= 2:
+        after, stats = refine_keyframes(kfs, before, raw[kf_index], travel, cfg, should_stop)
+    else:
+        after, stats = before.copy(), {'nodes': len(kf_index), 'timings_s': {}}
+    w1, c1 = time.perf_counter(), time.process_time()
+    poses = propagate_to_scans(path, kf_index, before, after)
+    landmarks, moved = move_landmarks(result.landmarks, before, after, cfg.landmark_radius_m)
+    stats['landmarks_moved'] = moved
+    stats['keyframe_points_bytes'] = kfs.nbytes
+    corr = between(before, after)
+    stats['keyframe_correction_m'] = {'mean': float(np.hypot(corr[:, 0], corr[:, 1]).mean()),
+                                      'max': float(np.hypot(corr[:, 0], corr[:, 1]).max())}
+    tm = stats.setdefault('timings_s', {})
+    tm['collect_s'] = t_collect
+    tm['collect_cpu_s'] = c_collect
+    tm['propagate_s'] = time.perf_counter() - w1
+    tm['total_s'] = time.perf_counter() - w0
+    tm['total_cpu_s'] = time.process_time() - c0
+    return RefineOutput(Trajectory(result.best_trajectory.stamps.copy(), poses), landmarks,
+                        kf_index, after, before, stats)
