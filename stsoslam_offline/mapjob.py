@@ -134,8 +134,13 @@ def run_map(log_path: Path, out: Path, cfg: SlamConfig, *, force: bool = False,
             progress: Callable[[int, float], None] | None = None,
             should_stop: Callable[[], bool] | None = None,
             relations: Path | None = None, groundtruth: Path | None = None,
-            floorplan: Path | None = None) -> dict:
+            floorplan: Path | None = None, parallel: bool | None = None) -> dict:
     """Map one log into ``out``; returns the run summary (what ``run.json`` holds).
+
+    Args:
+        parallel: run the front end in a second process beside the filter
+            (``pipeline.ProcessFrontend``; identical results). None: ``pipeline.parallel_default``
+            decides (env ``STSOSLAM_PARALLEL=0|1``; off inside a batch task; on with >= 2 CPUs).
 
     Raises:
         StsoslamError: bad input, bad config, unwritable output, or interruption
@@ -151,7 +156,7 @@ def run_map(log_path: Path, out: Path, cfg: SlamConfig, *, force: bool = False,
     t_start = time.perf_counter()
     try:
         summary = _run_into(work, log_path, cfg, run_slam, progress, should_stop,
-                            relations, groundtruth, floorplan)
+                            relations, groundtruth, floorplan, parallel=parallel)
         summary['timings_s']['total_s'] = time.perf_counter() - t_start
         atomic_write_text(work / 'run.json', json.dumps(summary, indent=2, default=_json_default))
         finish_output(work, out)
@@ -193,7 +198,7 @@ def _metadata_dict(meta) -> dict:
 
 
 def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, should_stop,
-              relations, groundtruth, floorplan) -> dict:
+              relations, groundtruth, floorplan, parallel: bool | None = None) -> dict:
     from stsoslam_offline.evaluation.trajectory import write_tum
     from stsoslam_offline.mapping.exports import write_map_products
 
@@ -204,10 +209,24 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
 
     meta: dict = {}
     t0 = time.perf_counter()
-    result = run_slam(paired_scans(log_path, cfg, meta), cfg, progress=progress, should_stop=should_stop)
+    from stsoslam_offline.pipeline import PairSource, parallel_default
+    execution = {'frontend_process': parallel_default(parallel)}
+    result = run_slam(PairSource(paired_scans, (log_path, cfg), meta), cfg, progress=progress,
+                      should_stop=should_stop, frontend_process=execution['frontend_process'])
     timings['slam_s'] = time.perf_counter() - t0
     timings.update({f'slam.{k}': v for k, v in result.timings_s.items()})
     release_free_memory()     # the filter's working set is garbage now: give it back first
+
+    # Pose-graph refinement (refine.posegraph; stsoslam_offline.posegraph): the best path and
+    # the landmark map are replaced by the refined ones before anything is drawn from them;
+    # the filter's own path is kept as trajectory_unrefined.tum.
+    unrefined = None
+    refine_stats = None
+    if cfg.refine.posegraph:
+        result, unrefined, refine_stats = refine_run(log_path, cfg, result, should_stop)
+        timings['refine_s'] = refine_stats['timings_s']['total_s']
+        timings['refine_cpu_s'] = refine_stats['timings_s']['total_cpu_s']
+        release_free_memory()
 
     # Second pass over the log for the occupancy grid and the point cloud: streaming keeps
     # memory flat (no scan is kept from the first pass).
@@ -221,6 +240,8 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     write_tum(result.best_trajectory, work / 'trajectory.tum')
     write_tum(result.trajectory, work / 'trajectory_filtered.tum')
     write_tum(result.odometry, work / 'odometry.tum')
+    if unrefined is not None:
+        write_tum(unrefined, work / 'trajectory_unrefined.tum')
     (work / 'config.yaml').write_text(dump_yaml(cfg))
     np.savez_compressed(work / 'diagnostics.npz', update_stamps=result.update_stamps,
                         ess=result.ess, fading=result.fading, pose_std=result.pose_std,
@@ -240,14 +261,25 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         'degenerate_stretches': [list(s) for s in result.degenerate],
         'timings_s': timings,
         'map_products': render_stats,
+        'execution': execution,
         'trajectory': 'best particle path (trajectory.tum); weighted mean in trajectory_filtered.tum',
     }
+    if refine_stats is not None:
+        summary['trajectory'] = ('best particle path refined by the pose graph (trajectory.tum; '
+                                 'as filtered: trajectory_unrefined.tum); weighted mean in '
+                                 'trajectory_filtered.tum; landmarks moved with the refined path')
+        summary['refine'] = refine_stats
     if relations is not None:
         from stsoslam_offline.evaluation.relations import evaluate_relations
         summary['relations'] = evaluate_relations(result.best_trajectory, Path(relations))
+        if unrefined is not None:
+            summary['relations_unrefined'] = evaluate_relations(unrefined, Path(relations))
     if groundtruth is not None:
         from stsoslam_offline.evaluation.trajectory import evaluate_groundtruth, read_tum
-        summary['groundtruth'] = evaluate_groundtruth(result.best_trajectory, read_tum(Path(groundtruth)))
+        gt = read_tum(Path(groundtruth))
+        summary['groundtruth'] = evaluate_groundtruth(result.best_trajectory, gt)
+        if unrefined is not None:
+            summary['groundtruth_unrefined'] = evaluate_groundtruth(unrefined, gt)
     write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
                        stats_out=render_stats)
     del scan_points, grid          # the report needs neither: free them before it is drawn
@@ -259,6 +291,23 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     timings['export_s'] = time.perf_counter() - t0
     write_run_report(work, summary, result)
     return summary
+
+
+def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None) -> tuple:
+    """Pose-graph refinement of a finished run (``posegraph.refine_result``), streaming the log
+    a second time for the keyframe scans.
+
+    Returns:
+        (result with the refined best trajectory and moved landmarks, the filter's best
+        trajectory, the refinement's stats for run.json).
+    """
+    import dataclasses
+    from stsoslam_offline.posegraph import refine_result
+
+    out = refine_result(result, paired_scans(log_path, cfg), cfg.refine,
+                        cfg.frontend.max_range_m, should_stop)
+    refined = dataclasses.replace(result, best_trajectory=out.trajectory, landmarks=out.landmarks)
+    return refined, result.best_trajectory, out.stats
 
 
 def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,

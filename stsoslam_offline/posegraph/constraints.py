@@ -92,10 +92,12 @@ def build_submap(kfs: KeyframeScans, members: NDArray[np.int64], anchor: int, no
     return gm
 
 
-def edge_information(res: IcpResult, st: MatchSettings) -> F64:
-    """(3, 3) SPD information of a registration (see the module docstring)."""
-    floor = np.diag([1.0 / st.floor_sigma_m ** 2, 1.0 / st.floor_sigma_m ** 2,
-                     1.0 / np.deg2rad(st.floor_sigma_deg) ** 2])
+def edge_information(res: IcpResult, st: MatchSettings, floor: F64 | None = None) -> F64:
+    """(3, 3) SPD information of a registration (see the module docstring); ``floor``
+    (3, 3) SPD is added (default: the isotropic ``floor_sigma_m`` / ``floor_sigma_deg``)."""
+    if floor is None:
+        floor = np.diag([1.0 / st.floor_sigma_m ** 2, 1.0 / st.floor_sigma_m ** 2,
+                         1.0 / np.deg2rad(st.floor_sigma_deg) ** 2])
     if res.information is None or res.inliers <= 0:
         return floor
     info = 0.5 * (res.information + res.information.T) * (st.information_points / res.inliers)
@@ -111,10 +113,10 @@ def fallback_information(st: MatchSettings) -> F64:
 
 
 def _register(kfs: KeyframeScans, k: int, gm: GridMap, guess: F64, st: MatchSettings,
-              min_information: float | None) -> IcpResult:
+              min_information: float | None, prior: F64 | None = None) -> IcpResult:
     src = kfs.points[k].astype(float)
     return icp_point_to_line(src, gm, guess, st.max_iterations, st.max_correspondence_m,
-                             min_information=min_information)
+                             prior=prior, min_information=min_information)
 
 
 def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: MatchSettings,
@@ -127,6 +129,8 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
     """
     out = []
     K = len(kfs.index)
+    fallback = fallback_information(st)
+    min_info = 1.0 / st.loop_degenerate_sigma_m ** 2
     for k in range(1, K):
         lo = max(0, k - st.submap_keyframes)
         members = np.arange(lo, k)
@@ -137,10 +141,11 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
         for gi, guess in enumerate(guesses):
             if gi == 1 and np.allclose(guess, guesses[0], atol=1e-3):
                 break
-            res = _register(kfs, k, gm, guess, st, None)
+            # directions the scans cannot fix (a corridor's axis) keep the wheel odometry
+            res = _register(kfs, k, gm, guess, st, min_info, prior=guesses[1])
             if (res.converged and n_src > 0 and res.inliers >= st.odom_min_inlier_fraction * n_src
                     and res.rmse_m <= st.odom_max_rmse_m):
-                out.append((k - 1, k, res.pose.copy(), edge_information(res, st)))
+                out.append((k - 1, k, res.pose.copy(), edge_information(res, st, fallback)))
                 if gi == 0:
                     stats.odometry_icp += 1
                 else:
@@ -148,7 +153,7 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
                 done = True
                 break
         if not done:
-            out.append((k - 1, k, guesses[0], fallback_information(st)))
+            out.append((k - 1, k, guesses[0], fallback))
             stats.odometry_fallback += 1
     return out
 

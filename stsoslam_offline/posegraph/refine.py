@@ -161,8 +161,13 @@ def _graph(nodes: F64, odo: list, loops: list, active: list) -> PoseGraph:
 
 
 def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel: F64, cfg,
-                     should_stop: Callable[[], bool] | None = None) -> tuple[F64, dict]:
-    """Build and optimise the graph over the keyframes; (K, 3) optimised poses and stats."""
+                     should_stop: Callable[[], bool] | None = None,
+                     edges_out: dict | None = None) -> tuple[F64, dict]:
+    """Build and optimise the graph over the keyframes; (K, 3) optimised poses and stats.
+
+    ``edges_out``, if given, receives ``odometry`` and ``loops`` (lists of (i, j, z, Ω)) and
+    ``loops_active`` (list of bool) for diagnostics and tests.
+    """
     from stsoslam_offline.errors import Interrupted
     st = settings_from_config(cfg)
     stats = EdgeStats()
@@ -221,6 +226,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
                           'iterations': rep.iterations, 'pruned': rep.loop_edges_pruned})
         if new == 0 and rnd > 0:
             break
+    if edges_out is not None:
+        edges_out.update(odometry=odo, loops=loops, loops_active=active)
     timings.update({'loop_search_s': t_match, 'loop_search_cpu_s': c_match,
                     'optimize_s': t_opt, 'optimize_cpu_s': c_opt})
     out = {
