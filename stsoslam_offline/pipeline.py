@@ -75,25 +75,31 @@ def _merge_stretches(stamps: list[float], flags: list[bool], min_duration_s: flo
 
 def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig, *,
              progress: ProgressFn | None = None,
-             should_stop: Callable[[], bool] | None = None) -> SlamResult:
+             should_stop: Callable[[], bool] | None = None,
+             frontend_process: bool = False) -> SlamResult:
     """Run the configured filter over (scan, odometry pose) pairs in time order.
 
     Args:
         pairs: each scan with the raw odometry pose interpolated at its stamp
-            (``sync.pair_scans_with_odometry``).
+            (``sync.pair_scans_with_odometry``); a ``PairSource`` for ``frontend_process``.
         cfg: the effective configuration.
         progress: called now and then with (scans processed, current stamp).
-        should_stop: polled once per scan; True raises ``Interrupted``.
+        should_stop: polled once per scan (and every 0.1 s while waiting for the front-end
+            process); True raises ``Interrupted``.
+        frontend_process: run the front end (reading, pairing, ICP, update decision,
+            extraction: ``frontend_stream``) in a child process that feeds the filter through
+            a bounded queue (``ProcessFrontend``), so both overlap on two cores. Needs
+            ``pairs`` to be a ``PairSource`` (else ignored). The results are those of the
+            serial path bit for bit: the child runs the same code on the same input.
     Returns:
         The SlamResult: one pose per scan, the best particle's map, diagnostics.
     Raises:
         ConfigError: unknown algorithm or odometry mode.
         Interrupted: ``should_stop`` returned True.
+        StsoslamError: whatever the front end raised (re-raised from the child).
     """
-    from stsoslam_offline.filters import FILTERS, best_particle_landmarks, make_filter
-    from stsoslam_offline.frontend.degeneracy import degenerate_directions
+    from stsoslam_offline.filters import FILTERS
     from stsoslam_offline.frontend.extract import frontend_stream
-    from stsoslam_offline.models.motion import make_motion_model
 
     fcfg = cfg.frontend
     if cfg.filter.algorithm not in FILTERS:
@@ -101,21 +107,54 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
                           + ', '.join(sorted(FILTERS)))
     if fcfg.odometry not in ('raw', 'icp'):
         raise ConfigError(f"frontend.odometry must be 'raw' or 'icp', got '{fcfg.odometry}'")
-    icp = None
-    if fcfg.odometry == 'icp':
-        from stsoslam_offline.frontend.scanmatch import IcpOdometry
-        icp = IcpOdometry(fcfg)
+    fe_times: dict = {}
+    remote = None
+    if frontend_process and isinstance(pairs, PairSource):
+        remote = ProcessFrontend(pairs, fcfg, should_stop=should_stop)
+        items = remote.items()
+        first_scan = remote.first_scan()
+        icp = None
+    else:
+        icp = None
+        if fcfg.odometry == 'icp':
+            from stsoslam_offline.frontend.scanmatch import IcpOdometry
+            icp = IcpOdometry(fcfg)
+        pairs = iter(pairs)
+        first = next(pairs, None)
+        first_scan = None if first is None else first[0]
+        if first is not None:
+            # ICP, the update decision and (batched) extraction: the front end reads ahead
+            items = _local_items(frontend_stream(itertools.chain([first], pairs), fcfg, icp,
+                                                 timings=fe_times))
+    try:
+        return _run_filter(cfg, first_scan, items if first_scan is not None else iter(()),
+                           icp, remote, fe_times, progress, should_stop)
+    finally:
+        if remote is not None:
+            remote.close()
 
-    pairs = iter(pairs)
-    first = next(pairs, None)
-    if first is None:
+
+def _local_items(stream: Iterable) -> Iterator[tuple]:
+    """``FrontendItem`` -> (stamp, raw pose, pose, update, control, observations)."""
+    for it in stream:
+        yield it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, it.observations
+
+
+def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple], icp, remote,
+                fe_times: dict, progress, should_stop) -> SlamResult:
+    """The filter loop of ``run_slam`` over front-end items (local or from the child)."""
+    from stsoslam_offline.filters import best_particle_landmarks, make_filter
+    from stsoslam_offline.frontend.degeneracy import degenerate_directions
+    from stsoslam_offline.models.motion import make_motion_model
+
+    fcfg = cfg.frontend
+    if first_scan is None:
         raise ConfigError('the log has no scans paired with odometry: nothing to map')
-    slam = make_filter(_filter_config_for(cfg, first[0]), make_motion_model(cfg.motion))
+    slam = make_filter(_filter_config_for(cfg, first_scan), make_motion_model(cfg.motion))
     closer = None
     if getattr(fcfg, 'loop_closure', False):
         from stsoslam_offline.frontend.loop_closure import LoopCloser
         closer = LoopCloser(fcfg)
-    pairs = itertools.chain([first], pairs)
     rng = np.random.default_rng(cfg.filter.seed)
     # the loop closer draws from its own stream, so a run whose loop closure corrects nothing is
     # the run without it, draw for draw
@@ -129,20 +168,15 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
     last_stamp = None
     t_iter = time.perf_counter()
 
-    # ICP, the update decision and (batched) extraction: the front end reads ahead of the filter
-    fe_times: dict = {}
-    for i, item in enumerate(frontend_stream(pairs, fcfg, icp, timings=fe_times)):
+    for i, (stamp, raw_pose, odom_pose, do_update, u, obs) in enumerate(items):
         timer.add('read_sync_s', time.perf_counter() - t_iter)
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted: the run was stopped before the end of the log')
-        scan, odom_pose, raw_pose = item.scan, item.pose, item.raw_pose
-        trace.add_scan(scan.stamp, odom_pose, raw_pose)
+        trace.add_scan(stamp, odom_pose, raw_pose)
 
         if state is None:
             state = slam.initial_state(cfg.filter.num_particles, np.zeros(3))
-        do_update, u = item.update, item.control
         if do_update:
-            obs = item.observations
             n_obs += obs.count
             n_lines += int((obs.kind == 1).sum())
             n_corners += int((obs.kind == 0).sum())
@@ -151,7 +185,7 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
                 # First scan: the map starts at the robot's first pose; fold in the first
                 # observations with zero motion so the first landmarks exist.
                 u = np.zeros(3)
-            dt = 0.0 if last_stamp is None else max(scan.stamp - last_stamp, 0.0)
+            dt = 0.0 if last_stamp is None else max(stamp - last_stamp, 0.0)
             if closer is not None:
                 t1, c1 = time.perf_counter(), time.process_time()
                 state = closer.correct(slam, state, u, obs, loop_rng)
@@ -165,21 +199,30 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
             w = np.exp(state.log_weights)
             pos = state.poses[:, :2]
             mu = w @ pos
-            trace.add_update(scan.stamp, odom_pose, mean, state.poses, info.parents, info.ess,
+            trace.add_update(stamp, odom_pose, mean, state.poses, info.parents, info.ess,
                              info.fading_mean,
                              float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))),
                              bool(degenerate_directions(obs).degenerate))
-            last_stamp = scan.stamp
+            last_stamp = stamp
         trace.close_scan()
         if progress is not None and (i % 50 == 0):
-            progress(i + 1, scan.stamp)
+            progress(i + 1, stamp)
         t_iter = time.perf_counter()
 
     if state is None:
         raise ConfigError('the log has no scans paired with odometry: nothing to map')
+    if remote is not None:
+        # the front end ran in the child: its own costs (overlapped with the filter), and the
+        # time the filter waited for it
+        fe_times = remote.timings
+        timer.add('frontend_wait_s', timer.totals.pop('read_sync_s', 0.0))
+        timer.add('read_sync_s', fe_times.get('read_sync_s', 0.0))
+        timer.add('frontend_process_s', fe_times.get('process_s', 0.0))
+        timer.add('frontend_process_cpu_s', fe_times.get('process_cpu_s', 0.0))
     for key in ('scan_matching_s', 'extraction_s'):      # spent inside the stream, not reading
         timer.add(key, fe_times.get(key, 0.0))
-        timer.add('read_sync_s', -fe_times.get(key, 0.0))
+        if remote is None:
+            timer.add('read_sync_s', -fe_times.get(key, 0.0))
     timer.add('scan_matching_cpu_s', fe_times.get('scan_matching_cpu_s', 0.0))
     timer.add('extraction_cpu_s', fe_times.get('extraction_cpu_s', 0.0))
 
@@ -224,6 +267,8 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         counts['loop_smoothed'] = filtered_path is not None
     if icp is not None and getattr(icp, 'gate', None) is not None:
         counts['icp_gate_refused'] = int(icp.gate.refused)     # ICP matches kept out (frontend.icp_gate)
+    if remote is not None and remote.icp_gate_refused is not None:
+        counts['icp_gate_refused'] = int(remote.icp_gate_refused)
     return SlamResult(
         trajectory=Trajectory(stamps, mean_traj),
         best_trajectory=Trajectory(stamps, best_traj),
@@ -233,6 +278,236 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         pose_std=trace.pose_std.view()[su],
         degenerate=degenerate, counts=counts, timings_s=dict(timer.totals),
         best_trajectory_filtered=filtered_traj)
+
+
+class PairSource:
+    """A picklable recipe for a run's (scan, odometry pose) pairs: iterating it calls
+    ``fn(*args, meta_out)``, a generator that yields the pairs and fills ``meta_out`` (a dict)
+    at its end (``mapjob.paired_scans``). ``run_slam(..., frontend_process=True)`` sends the
+    recipe to the front-end process, which opens the log itself; ``meta_out`` is then filled
+    from the child's copy when the stream ends."""
+
+    def __init__(self, fn: Callable, args: tuple = (), meta_out: dict | None = None) -> None:
+        self.fn = fn
+        self.args = tuple(args)
+        self.meta_out = meta_out if meta_out is not None else {}
+
+    def __iter__(self) -> Iterator:
+        return iter(self.fn(*self.args, self.meta_out))
+
+
+_BATCH = 64          # front-end items per message
+_QUEUE_BATCHES = 4   # messages in flight at most (bounded memory: <= 256 items + one batch)
+_POLL_S = 0.1        # the parent's stop-poll period while it waits for the child
+
+
+def parallel_default(requested: bool | None = None) -> bool:
+    """Whether a run should use a second process (front end beside the filter).
+
+    ``requested`` (True / False) wins; else the environment variable ``STSOSLAM_PARALLEL``
+    (``0`` / ``1``); else True when this process may use at least two CPUs and is not a
+    batch task (``stsoslam_offline.batch`` marks its local and Dask workers ``_IN_RUN``: a
+    batch already runs one log per core) nor a daemonic multiprocessing child.
+    """
+    import multiprocessing as mp
+    import os
+    import sys
+
+    if requested is not None:
+        return bool(requested)
+    env = os.environ.get('STSOSLAM_PARALLEL', '').strip().lower()
+    if env in ('0', 'false', 'no', 'off'):
+        return False
+    if env in ('1', 'true', 'yes', 'on'):
+        return True
+    batch = sys.modules.get('stsoslam_offline.batch')
+    if batch is not None and getattr(batch, '_IN_RUN', False):
+        return False
+    if mp.current_process().daemon:
+        return False
+    try:
+        ncpu = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        ncpu = os.cpu_count() or 1
+    return ncpu >= 2
+
+
+def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int) -> None:
+    """Child process: run ``frontend_stream`` and put its items on ``q`` in batches.
+
+    Messages: ('first', Scan | None), then ('batch', stamps (n,), raw (n, 3), pose (n, 3),
+    update (n,) bool, controls [n], observations [n]) ..., then ('end', timings, meta_out,
+    icp_gate_refused) or ('error', exception).
+    """
+    import os
+    import signal
+    import time as _time
+
+    # Ctrl-C reaches the whole process group: the parent decides, and terminates us.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    def put(msg) -> None:
+        while True:
+            try:
+                q.put(msg, timeout=0.5)
+                return
+            except Exception:        # queue.Full: is the parent still there?
+                if os.getppid() != parent_pid:
+                    os._exit(1)
+
+    try:
+        from stsoslam_offline.frontend.extract import frontend_stream
+        w0, c0 = _time.perf_counter(), _time.process_time()
+        icp = None
+        if fcfg.odometry == 'icp':
+            from stsoslam_offline.frontend.scanmatch import IcpOdometry
+            icp = IcpOdometry(fcfg)
+        tm: dict = {}
+        buf: list = []
+
+        def send() -> None:
+            n = len(buf)
+            stamps = np.fromiter((b.scan.stamp for b in buf), float, n)
+            raw = np.array([b.raw_pose for b in buf], float).reshape(n, 3)
+            pose = np.array([b.pose for b in buf], float).reshape(n, 3)
+            upd = np.fromiter((b.update for b in buf), bool, n)
+            put(('batch', stamps, raw, pose, upd, [b.control for b in buf],
+                 [b.observations for b in buf]))
+            buf.clear()
+
+        pairs = iter(source)
+        head = next(pairs, None)
+        # the first scan goes out at once (the filter is built from it), before the stream's
+        # read-ahead buffers a batch of updates
+        put(('first', None if head is None else head[0]))
+        if head is not None:
+            for item in frontend_stream(itertools.chain([head], pairs), fcfg, icp, timings=tm):
+                buf.append(item)
+                if len(buf) >= _BATCH:
+                    send()
+        if buf:
+            send()
+        total_w, total_c = _time.perf_counter() - w0, _time.process_time() - c0
+        tm['process_s'], tm['process_cpu_s'] = total_w, total_c
+        tm['read_sync_s'] = total_w - tm.get('scan_matching_s', 0.0) - tm.get('extraction_s', 0.0)
+        gate = getattr(icp, 'gate', None) if icp is not None else None
+        put(('end', tm, source.meta_out, None if gate is None else int(gate.refused)))
+    except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
+        put(('error', _picklable(err)))
+    finally:
+        q.close()
+        q.join_thread()
+
+
+def _picklable(err: BaseException) -> BaseException:
+    """``err`` if it survives pickling, else a StsoslamError / RuntimeError with its text."""
+    import pickle
+    import traceback
+
+    from stsoslam_offline.errors import StsoslamError
+    try:
+        pickle.loads(pickle.dumps(err))
+        return err
+    except Exception:  # noqa: BLE001
+        text = f'{type(err).__name__}: {err}'
+        if isinstance(err, StsoslamError):
+            return StsoslamError(str(err))
+        return RuntimeError('front-end process: ' + text + '\n' + ''.join(traceback.format_exception(err)))
+
+
+class ProcessFrontend:
+    """The front end (``frontend_stream``) in a child process, feeding the filter.
+
+    The child opens the log itself (``source`` is pickled to it, or inherited by fork), runs
+    reading, pairing, ICP, the update decision and batched extraction, and sends its items in
+    batches of 64 through a ``multiprocessing.Queue`` of at most 4 batches, so the front end
+    runs at most ~256 scans ahead and memory stays flat. Errors raised in the child are
+    re-raised in the parent; ``close()`` (always called by ``run_slam``) terminates the child,
+    so an interrupted run stops within the stop-poll period (0.1 s) plus the child's exit.
+
+    Start method: ``fork`` when this process has a single thread (no module re-import: the
+    child starts in milliseconds), else ``forkserver`` / ``spawn``.
+    """
+
+    def __init__(self, source: PairSource, fcfg, should_stop: Callable[[], bool] | None = None) -> None:
+        import multiprocessing as mp
+        import os
+        import threading
+
+        methods = mp.get_all_start_methods()
+        if 'fork' in methods and threading.active_count() == 1:
+            ctx = mp.get_context('fork')
+        else:
+            ctx = mp.get_context('forkserver' if 'forkserver' in methods else 'spawn')
+        self._source = source
+        self._should_stop = should_stop
+        self._q = ctx.Queue(maxsize=_QUEUE_BATCHES)
+        self._proc = ctx.Process(target=_frontend_worker, args=(source, fcfg, self._q, os.getpid()),
+                                 name='stsoslam-frontend', daemon=True)
+        self._proc.start()
+        try:
+            self._first = self._get()
+        except BaseException:
+            self.close()
+            raise
+        self.timings: dict = {}
+        self.icp_gate_refused: int | None = None
+
+    def _get(self):
+        import queue
+
+        from stsoslam_offline.errors import StsoslamError
+        while True:
+            if self._should_stop is not None and self._should_stop():
+                raise Interrupted('interrupted: the run was stopped before the end of the log')
+            try:
+                msg = self._q.get(timeout=_POLL_S)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    try:          # a last message may have arrived just before it exited
+                        msg = self._q.get(timeout=_POLL_S)
+                    except queue.Empty:
+                        raise StsoslamError('the front-end process ended unexpectedly (exit code '
+                                            f'{self._proc.exitcode})') from None
+                else:
+                    continue
+            if msg[0] == 'error':
+                raise msg[1]
+            return msg
+
+    def first_scan(self) -> Scan | None:
+        """The log's first scan (None: the log has no paired scans)."""
+        return self._first[1]
+
+    def items(self) -> Iterator[tuple]:
+        """(stamp, raw pose (3,), pose (3,), update, control (3,) | None, observations | None)
+        per scan, in log order; at the end ``timings`` / ``icp_gate_refused`` and the
+        source's ``meta_out`` are filled from the child."""
+        while True:
+            msg = self._get()
+            if msg[0] == 'end':
+                _, self.timings, meta, self.icp_gate_refused = msg
+                self._source.meta_out.update(meta)
+                self._proc.join(5.0)      # it exits once the queue is flushed
+                return
+            _, stamps, raw, pose, upd, ctrl, obs = msg
+            for k in range(stamps.shape[0]):
+                yield float(stamps[k]), raw[k], pose[k], bool(upd[k]), ctrl[k], obs[k]
+
+    def close(self) -> None:
+        """Stop the child (if still running) and release the queue; idempotent."""
+        p = self._proc
+        if p.is_alive():
+            p.terminate()
+            p.join(1.0)
+            if p.is_alive():
+                p.kill()
+                p.join(1.0)
+        else:
+            p.join(0)
+        self._q.close()
+        self._q.cancel_join_thread()
 
 
 def _filter_config_for(cfg: SlamConfig, scan: Scan):
@@ -280,4 +555,4 @@ def iter_with_stop(it: Iterable, should_stop: Callable[[], bool]) -> Iterator:
         yield item
 
 
-__all__ = ['run_slam', 'LandmarkObservations']
+__all__ = ['run_slam', 'PairSource', 'ProcessFrontend', 'parallel_default', 'LandmarkObservations']

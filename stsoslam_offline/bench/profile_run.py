@@ -1,0 +1,241 @@
+"""Where the time of one whole ``map`` run goes (issue 6): per-stage CPU from a sampling
+profiler, beside the run's own ``run.json`` timings and the whole command's wall / CPU time.
+
+``python -m stsoslam_offline.bench.profile_run --data ../shared/data --out benchmarks/profile
+[--variant NAME=ENV ...] [--pyspy] [--set KEY=VALUE ...]`` runs ``stsoslam-offline map`` on
+``intel-lab/intel.orig.bag`` (with ``--relations``) once per variant, each in a fresh process,
+one after the other (never two heavy jobs at once), and writes into ``--out``:
+
+- ``runs.csv``: one row per variant: wall [s], user + sys CPU of the command and all its
+  children [s], peak RSS of the largest process [MiB], load average before / after, relations
+  error, sha256 of ``trajectory.tum`` and ``landmarks.geojson`` (equal rows = identical results);
+- ``timings.csv``: the ``run.json`` ``timings_s`` of each variant (wall seconds per stage);
+- ``stages.csv`` (``--pyspy``): per-stage CPU seconds from py-spy's samples (100 Hz, idle
+  excluded, child processes included), each sample given to the *innermost* stage on its stack,
+  so the rows of one variant add up to the whole (association is not counted inside the filter
+  step, reading not inside ICP).
+
+A variant is ``NAME=ENVVAR=VALUE[,ENVVAR=VALUE]`` (e.g. ``serial=STSOSLAM_PARALLEL=0``): the
+environment the command runs with. py-spy is optional (``pip install py-spy``); without it
+``stages.csv`` is not written. Figures are measured, never estimated; on a shared machine read
+wall time beside CPU time and the load average.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+INTEL_BAG = Path('intel-lab') / 'intel.orig.bag'
+INTEL_REL = Path('intel-lab') / 'intel.relations'
+RATE_HZ = 100
+
+# (stage, file-path fragment, function name or None for any function of that file); a sample
+# goes to the first rule matched by the innermost frame that matches any rule.
+RULES: list[tuple[str, str, str | None]] = [
+    ('imports', '<frozen importlib', None),
+    ('checksum', 'mapjob.py', 'input_checksum'),
+    ('reading', 'mapjob.py', 'paired_scans'),
+    ('reading', 'formats/', None),
+    ('reading', 'sync.py', None),
+    ('reading', 'rosbags/', None),
+    ('ICP', 'frontend/scanmatch.py', None),
+    ('ICP', 'frontend/icp_gate.py', None),
+    ('extraction', 'frontend/extract.py', 'extract_observations_batch'),
+    ('extraction', 'frontend/lines.py', None),
+    ('extraction', 'frontend/corners.py', None),
+    ('loop closure', 'frontend/loop_closure.py', None),
+    ('association', 'filters/association.py', None),
+    ('filter step', 'filters/', None),
+    ('filter step', 'models/', None),
+    ('filter step', 'frontend/degeneracy.py', None),
+    ('front-end process transport', 'pipeline.py', '_frontend_worker'),
+    ('front-end process transport', 'pipeline.py', '_ProcessFrontend'),
+    ('render: occupancy grid', 'mapping/occupancy.py', None),
+    ('render: point cloud', 'mapping/cloud.py', None),
+    ('export: map.pgm/yaml', 'mapping/exports.py', 'write_pgm_yaml'),
+    ('export: map.png', 'plotting.py', 'plot_map'),
+    ('export: landmarks', 'mapping/exports.py', 'write_landmarks_geojson'),
+    ('export: landmarks', 'mapping/exports.py', 'write_landmarks_csv'),
+    ('export: map.dxf', 'mapping/exports.py', 'write_dxf'),
+    ('export: cloud.ply', 'mapping/exports.py', 'write_cloud_ply'),
+    ('export: walls.ply', 'mapping/exports.py', 'write_walls_ply'),
+    ('export: memory release', 'mapping/exports.py', 'release_free_memory'),
+    ('export: trajectory files', 'evaluation/trajectory.py', 'write_tum'),
+    ('evaluation (relations)', 'evaluation/relations.py', None),
+    ('report: uncertainty.png', 'plotting.py', 'plot_uncertainty'),
+    ('report: html/md', 'report.py', None),
+    ('export: diagnostics.npz, run.json', 'mapjob.py', '_run_into'),
+    ('export: diagnostics.npz, run.json', 'mapjob.py', 'run_map'),
+    ('SLAM loop bookkeeping', 'pipeline.py', None),
+    ('SLAM loop bookkeeping', 'trajectory_store.py', None),
+    ('render: loop', 'mapjob.py', 'render_grid'),
+]
+
+
+def _frame_parts(frame: str) -> tuple[str, str]:
+    """``'func (path/file.py:12)'`` -> (func, path)."""
+    func, _, rest = frame.partition(' (')
+    return func.strip(), rest.rsplit(':', 1)[0]
+
+
+def stage_of(stack: list[str]) -> str:
+    """The stage of one sampled stack (outermost frame first): innermost matching rule wins;
+    reading under ``render_grid`` is the render pass's second read of the log."""
+    for frame in reversed(stack):
+        func, path = _frame_parts(frame)
+        for stage, frag, name in RULES:
+            if frag in path and (name is None or name == func or func.startswith(name + '.')):
+                if stage == 'reading' and any('render_grid' in f for f in stack):
+                    return 'render: reading the log again'
+                return stage
+    return 'other'
+
+
+def parse_raw(path: Path) -> dict[str, int]:
+    """py-spy ``--format raw`` (collapsed stacks, ``a;b;c N`` per line) -> samples per stage."""
+    out: dict[str, int] = defaultdict(int)
+    for line in path.read_text(errors='replace').splitlines():
+        stack, _, n = line.rpartition(' ')
+        if not stack or not n.isdigit():
+            continue
+        frames = [f for f in stack.split(';') if not f.startswith('process ')]
+        out[stage_of(frames)] += int(n)
+    return dict(out)
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.exists() else ''
+
+
+def _peak_rss_mib(run_json: dict) -> float | None:
+    v = (run_json.get('execution') or {}).get('peak_rss_mib')
+    return float(v) if v is not None else None
+
+
+def run_variant(name: str, env_over: dict[str, str], data: Path, work: Path, overrides: list[str],
+                pyspy: bool) -> dict:
+    """One ``map`` run in a fresh process; returns its row (and stage samples with ``pyspy``)."""
+    out = work / f'out_{name}'
+    cmd = [sys.executable, '-m', 'stsoslam_offline.cli', '-q', 'map', str(data / INTEL_BAG),
+           '-o', str(out), '--relations', str(data / INTEL_REL), '--force']
+    for o in overrides:
+        cmd += ['--set', o]
+    raw = work / f'pyspy_{name}.txt'
+    if pyspy:
+        cmd = ['py-spy', 'record', '--format', 'raw', '--rate', str(RATE_HZ), '--subprocesses',
+               '--nonblocking', '-o', str(raw), '--', *cmd]
+    env = dict(os.environ, **env_over)
+    load0 = os.getloadavg()
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    load1 = os.getloadavg()
+    if proc.returncode != 0:
+        raise RuntimeError(f'variant {name} failed (exit {proc.returncode}): {proc.stderr[-1500:]}')
+    info = json.loads((out / 'run.json').read_text())
+    rel = info.get('relations') or {}
+    row = {
+        'variant': name, 'env': ','.join(f'{k}={v}' for k, v in env_over.items()),
+        'profiler': 'py-spy' if pyspy else 'none',
+        'wall_s': round(wall, 2),
+        'cpu_s': round((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), 2),
+        'user_s': round(r1.ru_utime - r0.ru_utime, 2),
+        # RUSAGE_CHILDREN's maxrss: the largest single descendant (not a sum)
+        'max_child_rss_mib': round(r1.ru_maxrss / 1024.0, 1),
+        'load_before': round(load0[0], 2), 'load_after': round(load1[0], 2),
+        'relations_m': round(float((rel.get('translational_m') or {}).get('mean', float('nan'))), 6),
+        'relations_n': (rel.get('translational_m') or {}).get('n'),
+        'trajectory_sha': _sha(out / 'trajectory.tum'),
+        'landmarks_sha': _sha(out / 'landmarks.geojson'),
+        'map_pgm_sha': _sha(out / 'map.pgm'),
+        'cloud_sha': _sha(out / 'cloud.ply'),
+        'execution': json.dumps(info.get('execution') or {}, sort_keys=True),
+    }
+    return {'row': row, 'timings': info.get('timings_s') or {},
+            'stages': parse_raw(raw) if pyspy and raw.exists() else None}
+
+
+def _parse_variant(spec: str) -> tuple[str, dict[str, str]]:
+    name, _, rest = spec.partition('=')
+    env = {}
+    for kv in filter(None, rest.split(',')):
+        k, _, v = kv.partition('=')
+        env[k] = v
+    return name, env
+
+
+def write_csvs(out: Path, results: list[dict]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [r['row'] for r in results]
+    _write_csv(out / 'runs.csv', rows)
+    trows = [{'variant': r['row']['variant'], 'key': k, 'seconds': round(float(v), 4)}
+             for r in results for k, v in r['timings'].items() if isinstance(v, (int, float))]
+    _write_csv(out / 'timings.csv', trows)
+    srows = []
+    for r in results:
+        st = r['stages']
+        if not st:
+            continue
+        total = sum(st.values())
+        for stage, n in sorted(st.items(), key=lambda kv: -kv[1]):
+            srows.append({'variant': r['row']['variant'], 'stage': stage, 'samples': n,
+                          'cpu_s': round(n / RATE_HZ, 2), 'share': round(n / total, 4)})
+    if srows:
+        _write_csv(out / 'stages.csv', srows)
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        return
+    tmp = path.with_name(path.name + '.tmp')
+    keys = list(rows[0])
+    for r in rows[1:]:
+        keys += [k for k in r if k not in keys]
+    with open(tmp, 'w', newline='') as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--data', type=Path, required=True)
+    ap.add_argument('--out', type=Path, required=True)
+    ap.add_argument('--work', type=Path, default=None, help='run folders (default: OUT/work, removed)')
+    ap.add_argument('--variant', action='append', default=None,
+                    help='NAME=ENV=VALUE[,ENV=VALUE] (repeatable); default: serial and parallel')
+    ap.add_argument('--pyspy', action='store_true', help='sample each run with py-spy')
+    ap.add_argument('--set', action='append', default=[], dest='overrides')
+    ap.add_argument('--keep', action='store_true', help='keep the run folders')
+    args = ap.parse_args(argv)
+    if args.pyspy and shutil.which('py-spy') is None:
+        raise SystemExit('py-spy not found (pip install py-spy)')
+    variants = [_parse_variant(v) for v in (args.variant or
+                                            ['serial=STSOSLAM_PARALLEL=0', 'parallel=STSOSLAM_PARALLEL=1'])]
+    work = args.work or (args.out / 'work')
+    work.mkdir(parents=True, exist_ok=True)
+    results = []
+    for name, env in variants:
+        results.append(run_variant(name, env, args.data, work, args.overrides, args.pyspy))
+        write_csvs(args.out, results)          # after each run: a crash keeps what was measured
+        print(json.dumps(results[-1]['row']), flush=True)
+    if not args.keep and args.work is None:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

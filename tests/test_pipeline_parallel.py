@@ -1,0 +1,155 @@
+"""pipeline.run_slam with the front end in a child process (ProcessFrontend): the same
+results bit for bit as the serial path, errors and stops come back to the parent, the child
+never outlives the run, and batch tasks stay serial."""
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formats.errors import FormatError
+from stsoslam_offline import pipeline
+from stsoslam_offline.config import load_config
+from stsoslam_offline.errors import ConfigError, Interrupted, StsoslamError
+from stsoslam_offline.mapjob import paired_scans
+from stsoslam_offline.pipeline import PairSource, parallel_default, run_slam
+
+SAMPLE = Path(__file__).resolve().parents[1] / 'sample_logs' / 'corridor.clf'
+
+
+def _first_pairs(path: Path, cfg, n: int, meta_out: dict):
+    yield from itertools.islice(paired_scans(path, cfg, meta_out), n)
+    meta_out.setdefault('first_n', n)
+
+
+def _failing_pairs(path: Path, cfg, n: int, meta_out: dict):
+    yield from itertools.islice(paired_scans(path, cfg), n)
+    raise FormatError(f'{path}:{n + 1}: broken record', path=path, line=n + 1)
+
+
+def _dying_pairs(path: Path, cfg, n: int, meta_out: dict):
+    yield from itertools.islice(paired_scans(path, cfg), n)
+    os._exit(3)          # the child vanishes without a word
+
+
+def _no_pairs(meta_out: dict):
+    return iter(())
+
+
+def _slow_pairs(path: Path, cfg, meta_out: dict):
+    for pair in paired_scans(path, cfg):
+        time.sleep(0.05)
+        yield pair
+
+
+def _cfg(**kv):
+    base = {'filter.num_particles': 5}
+    base.update(kv)
+    return load_config(overrides=[f'{k}={v}' for k, v in base.items()])
+
+
+@pytest.mark.parametrize('odometry', ['icp', 'raw'])
+def test_front_end_process_gives_the_serial_result_bit_for_bit(odometry):
+    cfg = _cfg(**{'frontend.odometry': odometry})
+    meta_s: dict = {}
+    meta_p: dict = {}
+    ser = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 150), meta_s), cfg)
+    par = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 150), meta_p), cfg, frontend_process=True)
+    assert ser.counts == par.counts and ser.counts['scans'] == 150
+    for a, b in [(ser.best_trajectory, par.best_trajectory), (ser.trajectory, par.trajectory),
+                 (ser.odometry, par.odometry)]:
+        assert a.stamps.tobytes() == b.stamps.tobytes()
+        assert a.poses.tobytes() == b.poses.tobytes()
+    assert ser.landmarks.means.tobytes() == par.landmarks.means.tobytes()
+    assert ser.landmarks.covs.tobytes() == par.landmarks.covs.tobytes()
+    assert ser.ess.tobytes() == par.ess.tobytes()
+    # the child's metadata comes back into the caller's dict
+    assert meta_p['first_n'] == 150 and meta_p.keys() == meta_s.keys()
+    assert par.timings_s['frontend_process_s'] > 0 and 'frontend_wait_s' in par.timings_s
+    assert 'frontend_process_s' not in ser.timings_s
+
+
+def test_a_front_end_error_is_raised_in_the_parent_with_its_message():
+    cfg = _cfg()
+    with pytest.raises(FormatError, match=r'corridor\.clf:31: broken record') as exc:
+        run_slam(PairSource(_failing_pairs, (SAMPLE, cfg, 30)), cfg, frontend_process=True)
+    assert exc.value.line == 31
+
+
+def test_a_vanished_front_end_process_is_an_error_not_a_hang():
+    cfg = _cfg()
+    t0 = time.monotonic()
+    with pytest.raises(StsoslamError, match='front-end process ended unexpectedly'):
+        run_slam(PairSource(_dying_pairs, (SAMPLE, cfg, 20)), cfg, frontend_process=True)
+    assert time.monotonic() - t0 < 30
+
+
+def test_an_empty_log_is_the_serial_error():
+    cfg = _cfg()
+    with pytest.raises(ConfigError, match='no scans paired'):
+        run_slam(PairSource(_no_pairs), cfg, frontend_process=True)
+    with pytest.raises(ConfigError, match='no scans paired'):
+        run_slam(PairSource(_no_pairs), cfg)
+
+
+def test_a_stop_ends_the_run_and_the_child_promptly(monkeypatch):
+    cfg = _cfg(**{'frontend.odometry': 'raw'})
+    started = []
+    real_close = pipeline.ProcessFrontend.close
+
+    def spy_close(self):
+        real_close(self)
+        started.append(self)
+
+    monkeypatch.setattr(pipeline.ProcessFrontend, 'close', spy_close)
+    t_stop = time.monotonic() + 1.0
+    t0 = time.monotonic()
+    with pytest.raises(Interrupted):
+        run_slam(PairSource(_slow_pairs, (SAMPLE, cfg)), cfg, frontend_process=True,
+                 should_stop=lambda: time.monotonic() > t_stop)
+    assert time.monotonic() - t_stop < 1.0          # polled while waiting for the slow child
+    assert started and not started[0]._proc.is_alive()
+    assert time.monotonic() - t0 < 10
+
+
+def test_parallel_default_switches(monkeypatch):
+    monkeypatch.delenv('STSOSLAM_PARALLEL', raising=False)
+    assert parallel_default(False) is False and parallel_default(True) is True
+    monkeypatch.setenv('STSOSLAM_PARALLEL', '0')
+    assert parallel_default() is False
+    monkeypatch.setenv('STSOSLAM_PARALLEL', '1')
+    assert parallel_default() is True
+    monkeypatch.delenv('STSOSLAM_PARALLEL')
+    monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0, 1})
+    assert parallel_default() is True
+    monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0})
+    assert parallel_default() is False
+    monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0, 1})
+    from stsoslam_offline import batch
+    monkeypatch.setattr(batch, '_IN_RUN', True)      # inside a batch task (local or Dask)
+    assert parallel_default() is False
+    assert sys.modules['stsoslam_offline.batch'] is batch
+
+
+def _stuck_pairs(meta_out: dict):
+    time.sleep(60)
+    yield from ()
+
+
+def test_a_stop_before_the_first_scan_also_ends_the_child(monkeypatch):
+    cfg = _cfg()
+    closed = []
+    real_close = pipeline.ProcessFrontend.close
+    monkeypatch.setattr(pipeline.ProcessFrontend, 'close',
+                        lambda self: (real_close(self), closed.append(self)))
+    t_stop = time.monotonic() + 0.5
+    with pytest.raises(Interrupted):
+        run_slam(PairSource(_stuck_pairs), cfg, frontend_process=True,
+                 should_stop=lambda: time.monotonic() > t_stop)
+    assert time.monotonic() - t_stop < 1.5
+    assert closed and not closed[0]._proc.is_alive()
