@@ -211,8 +211,13 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     t0 = time.perf_counter()
     from stsoslam_offline.pipeline import PairSource, parallel_default
     execution = {'frontend_process': parallel_default(parallel)}
+    # with the front end in a second process, that process also renders the grid and cloud
+    # along the best path while the filter runs (not when the refinement will move the path)
+    streamed: dict | None = {} if execution['frontend_process'] and not cfg.refine.posegraph else None
     result = run_slam(PairSource(paired_scans, (log_path, cfg), meta), cfg, progress=progress,
-                      should_stop=should_stop, frontend_process=execution['frontend_process'])
+                      should_stop=should_stop, frontend_process=execution['frontend_process'],
+                      render_out=streamed)
+    execution['render_in_frontend_process'] = bool(streamed)
     timings['slam_s'] = time.perf_counter() - t0
     timings.update({f'slam.{k}': v for k, v in result.timings_s.items()})
     release_free_memory()     # the filter's working set is garbage now: give it back first
@@ -232,8 +237,13 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     # memory flat (no scan is kept from the first pass).
     t0 = time.perf_counter()
     render_stats: dict = {}
-    grid, scan_points = render_grid(log_path, cfg, result.best_trajectory.poses, should_stop,
-                                    stats_out=render_stats)
+    if streamed:
+        grid, scan_points = streamed.pop('grid'), streamed.pop('points')
+        render_stats.update(streamed.pop('stats'))
+        timings.update({f'render.{k}': v for k, v in streamed.pop('timings').items()})
+    else:
+        grid, scan_points = render_grid(log_path, cfg, result.best_trajectory.poses, should_stop,
+                                        stats_out=render_stats)
     timings['render_s'] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -325,31 +335,20 @@ def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
         (OccupancyGrid, (K, 2) cloud points [m]).
     """
     from stsoslam_offline.errors import Interrupted
-    from stsoslam_offline.mapping.cloud import PointCloudAccumulator
-    from stsoslam_offline.mapping.occupancy import OccupancyBuilder
+    from stsoslam_offline.mapping.render_pass import RenderPass
 
-    builder = OccupancyBuilder(cfg.map)
-    cloud = PointCloudAccumulator(cfg.map.cloud_max_points, cfg.map.cloud_voxel_m)
+    rp = RenderPass(cfg.map)
     n_poses = len(poses)
     for i, (scan, _pose) in enumerate(paired_scans(log_path, cfg)):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while rendering the map')
         if i >= n_poses:
             break
-        pose = poses[i]
-        builder.add(scan, pose)
-        cloud.add(scan, pose)
-    grid = builder.grid()
-    points = cloud.points()
-    if stats_out is not None:
-        stats_out['grid'] = {'scans_seen': builder.scans_seen, 'scans_rendered': builder.scans_used,
-                             'beams_rendered': builder.beams_used,
-                             'every_k': builder.every_k, 'cells': int(grid.log_odds.size),
-                             'shape': list(grid.log_odds.shape)}
-        stats_out['cloud'] = cloud.summary()
+        rp.add(scan, poses[i])
+    grid, points = rp.finish(stats_out)
     # the grid's tiles (80 KiB each) live on the heap, not in mmaps: hand them back before
     # the exports allocate (measured x10: export+report peak 253 MiB without, see below)
-    del builder, cloud
+    del rp
     release_free_memory()
     return grid, points
 

@@ -76,7 +76,7 @@ def _merge_stretches(stamps: list[float], flags: list[bool], min_duration_s: flo
 def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig, *,
              progress: ProgressFn | None = None,
              should_stop: Callable[[], bool] | None = None,
-             frontend_process: bool = False) -> SlamResult:
+             frontend_process: bool = False, render_out: dict | None = None) -> SlamResult:
     """Run the configured filter over (scan, odometry pose) pairs in time order.
 
     Args:
@@ -91,6 +91,14 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
             a bounded queue (``ProcessFrontend``), so both overlap on two cores. Needs
             ``pairs`` to be a ``PairSource`` (else ignored). The results are those of the
             serial path bit for bit: the child runs the same code on the same input.
+        render_out: with ``frontend_process``, ask the child to render the occupancy grid and
+            the point cloud along the best path too (``mapping.render_pass.RenderPass`` over a
+            second read of the log), while the filter runs: the best path's poses are final
+            once all particles descend from one ancestor (on Intel within <= 54 updates), and
+            are sent as they become final. Filled with ``grid``, ``points``, ``stats`` (for
+            run.json ``map_products``) and ``timings`` when the child's render is used; left
+            empty (render yourself) when not (loop smoothing on, no child, or the final path
+            differs from the poses sent early in any bit).
     Returns:
         The SlamResult: one pose per scan, the best particle's map, diagnostics.
     Raises:
@@ -110,7 +118,10 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
     fe_times: dict = {}
     remote = None
     if frontend_process and isinstance(pairs, PairSource):
-        remote = ProcessFrontend(pairs, fcfg, should_stop=should_stop)
+        stream_render = (render_out is not None
+                         and not (fcfg.loop_closure and getattr(fcfg, 'loop_smoothing', False)))
+        remote = ProcessFrontend(pairs, fcfg, should_stop=should_stop,
+                                 map_cfg=cfg.map if stream_render else None)
         items = remote.items()
         first_scan = remote.first_scan()
         icp = None
@@ -127,8 +138,15 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
             items = _local_items(frontend_stream(itertools.chain([first], pairs), fcfg, icp,
                                                  timings=fe_times))
     try:
-        return _run_filter(cfg, first_scan, items if first_scan is not None else iter(()),
-                           icp, remote, fe_times, progress, should_stop)
+        result = _run_filter(cfg, first_scan, items if first_scan is not None else iter(()),
+                             icp, remote, fe_times, progress, should_stop)
+        if remote is not None and remote.renders:
+            t0 = time.perf_counter()
+            got = remote.render_result(result.best_trajectory.poses)
+            if got is not None:
+                render_out.update(grid=got[0], points=got[1], stats=got[2],
+                                  timings={**got[3], 'render_wait_s': time.perf_counter() - t0})
+        return result
     finally:
         if remote is not None:
             remote.close()
@@ -167,6 +185,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
     state = None
     last_stamp = None
     t_iter = time.perf_counter()
+    streamer = _PoseStreamer(trace, remote) if remote is not None and remote.renders else None
 
     for i, (stamp, raw_pose, odom_pose, do_update, u, obs) in enumerate(items):
         timer.add('read_sync_s', time.perf_counter() - t_iter)
@@ -204,6 +223,8 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
                              float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))),
                              bool(degenerate_directions(obs).degenerate))
             last_stamp = stamp
+            if streamer is not None and (trace.num_updates & 15) == 0:
+                streamer.send_final()
         trace.close_scan()
         if progress is not None and (i % 50 == 0):
             progress(i + 1, stamp)
@@ -280,6 +301,60 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
         best_trajectory_filtered=filtered_traj)
 
 
+class _PoseStreamer:
+    """Sends the best path's final scan poses to the front-end process as they become final.
+
+    After update U the best particle at the end of the log descends from one of the current
+    particles; once all current particles descend from one particle j at update k (their
+    lineages, followed back through the resampling parents, have merged), the best path up to
+    update k is that of j, whatever happens later. The scans of those updates get exactly the
+    expression ``run_slam`` uses for ``best_trajectory`` at the end (compose of the update's
+    pose with the odometry since the update), row for row; ``ProcessFrontend.render_result``
+    checks the rows sent against the final path bit for bit.
+    """
+
+    def __init__(self, trace: SlamTrace, remote: 'ProcessFrontend') -> None:
+        self.trace = trace
+        self.remote = remote
+        self.decided = -1          # updates <= decided are sent
+        self.sent_scans = 0
+
+    def send_final(self) -> None:
+        tr = self.trace
+        U = tr.num_updates
+        if U < 2:
+            return
+        par = tr.upd_parents.view()
+        S = np.arange(tr.num_particles)
+        k = U - 1
+        while len(S) > 1 and k > self.decided:
+            S = np.unique(par[k, S])
+            k -= 1
+        if len(S) > 1:
+            return
+        j = int(S[0])                 # the ancestor (index after update k)
+        kk = min(k, U - 2)            # the last update whose scans are all recorded
+        while k > kk:
+            j = int(par[k, j])
+            k -= 1
+        if kk <= self.decided:
+            return
+        n_upd = kk - self.decided
+        seg = np.empty((n_upd, 3))
+        poses = tr.upd_poses.view()
+        for m in range(kk, self.decided, -1):
+            seg[m - self.decided - 1] = poses[m, j]
+            j = int(par[m, j])
+        su_all = tr.scan_update.view()
+        n_dec = int(np.searchsorted(su_all, kk, side='right'))
+        a = self.sent_scans
+        su = su_all[a:n_dec]
+        rel = geometry.between(tr.upd_odom.view()[su], tr.scan_odom.view()[a:n_dec])
+        self.remote.send_poses(geometry.compose(seg[su - (self.decided + 1)], rel))
+        self.decided = kk
+        self.sent_scans = n_dec
+
+
 class PairSource:
     """A picklable recipe for a run's (scan, odometry pose) pairs: iterating it calls
     ``fn(*args, meta_out)``, a generator that yields the pairs and fills ``meta_out`` (a dict)
@@ -332,31 +407,116 @@ def parallel_default(requested: bool | None = None) -> bool:
     return ncpu >= 2
 
 
-def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int) -> None:
-    """Child process: run ``frontend_stream`` and put its items on ``q`` in batches.
+class _ChildRender:
+    """The render pass inside the front-end process: a second read of the log (``source``
+    iterated again) fed with the best path's final poses as the parent sends them
+    (``pose_q``: ('poses', (n, 3)) chunks in scan order, then ('done', total scans))."""
+
+    def __init__(self, source: PairSource, map_cfg, pose_q) -> None:
+        from collections import deque
+
+        from stsoslam_offline.mapping.render_pass import RenderPass
+        self.pass_ = RenderPass(map_cfg)
+        self.pairs = iter(PairSource(source.fn, source.args, {}))
+        self.pose_q = pose_q
+        self.poses: deque = deque()        # (n, 3) chunks not yet used
+        self.offset = 0                    # rows of poses[0] already used
+        self.total: int | None = None      # scans in the run (known at 'done')
+        self.done_scans = 0
+        self.busy_s = 0.0
+        self.busy_cpu_s = 0.0
+
+    def _take(self, block: bool, timeout: float = 0.5) -> bool:
+        """Move what the parent sent into ``poses``; True if anything came."""
+        import queue
+        got = False
+        while True:
+            try:
+                msg = self.pose_q.get(block=block and not got, timeout=timeout)
+            except queue.Empty:
+                return got
+            got = True
+            if msg[0] == 'poses':
+                self.poses.append(msg[1])
+            else:
+                self.total = int(msg[1])
+
+    def finished(self) -> bool:
+        return self.total is not None and self.done_scans >= self.total
+
+    def work(self, budget_s: float, block: bool = False) -> None:
+        """Render the scans whose poses have arrived, for at most ``budget_s`` seconds."""
+        import time as _time
+        self._take(block)
+        w0, c0 = _time.perf_counter(), _time.process_time()
+        t_end = w0 + budget_s
+        while self.poses and not self.finished():
+            chunk = self.poses[0]
+            scan, _ = next(self.pairs)
+            self.pass_.add(scan, chunk[self.offset])
+            self.done_scans += 1
+            self.offset += 1
+            if self.offset >= chunk.shape[0]:
+                self.poses.popleft()
+                self.offset = 0
+            if (self.done_scans & 15) == 0 and _time.perf_counter() > t_end:
+                break
+        self.busy_s += _time.perf_counter() - w0
+        self.busy_cpu_s += _time.process_time() - c0
+
+    def result(self) -> tuple:
+        import time as _time
+        w0, c0 = _time.perf_counter(), _time.process_time()
+        stats: dict = {}
+        grid, points = self.pass_.finish(stats)
+        self.pairs = None           # closes the second reader
+        self.busy_s += _time.perf_counter() - w0
+        self.busy_cpu_s += _time.process_time() - c0
+        return grid, points, stats
+
+
+def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
+                     pose_q=None) -> None:
+    """Child process: run ``frontend_stream`` and put its items on ``q`` in batches; with
+    ``map_cfg`` also the render pass along the poses the parent sends on ``pose_q``, in the
+    time the front end would otherwise wait for the filter (the queue is full).
 
     Messages: ('first', Scan | None), then ('batch', stamps (n,), raw (n, 3), pose (n, 3),
     update (n,) bool, controls [n], observations [n]) ..., then ('end', timings, meta_out,
-    icp_gate_refused) or ('error', exception).
+    icp_gate_refused), then with a render ('render', grid, points, stats, timings); or
+    ('error', exception) at any point.
     """
     import os
+    import queue
     import signal
     import time as _time
 
     # Ctrl-C reaches the whole process group: the parent decides, and terminates us.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    render = None
 
     def put(msg) -> None:
         while True:
+            if render is not None and render.poses:
+                try:
+                    q.put(msg, block=False)
+                    return
+                except queue.Full:    # the filter is behind: render meanwhile
+                    render.work(0.02)
+                    continue
             try:
-                q.put(msg, timeout=0.5)
+                q.put(msg, timeout=0.05 if render is not None else 0.5)
                 return
-            except Exception:        # queue.Full: is the parent still there?
+            except queue.Full:
                 if os.getppid() != parent_pid:
                     os._exit(1)
+                if render is not None:
+                    render.work(0.0)     # takes what the parent sent (renders a little)
 
     try:
+        if map_cfg is not None:
+            render = _ChildRender(source, map_cfg, pose_q)
         from stsoslam_offline.frontend.extract import frontend_stream
         w0, c0 = _time.perf_counter(), _time.process_time()
         icp = None
@@ -393,6 +553,14 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int) -> None:
         tm['read_sync_s'] = total_w - tm.get('scan_matching_s', 0.0) - tm.get('extraction_s', 0.0)
         gate = getattr(icp, 'gate', None) if icp is not None else None
         put(('end', tm, source.meta_out, None if gate is None else int(gate.refused)))
+        if render is not None:
+            while not render.finished():
+                if os.getppid() != parent_pid:
+                    os._exit(1)
+                render.work(0.5, block=True)
+            grid, points, stats = render.result()
+            put(('render', grid, points, stats,
+                 {'render_process_s': render.busy_s, 'render_process_cpu_s': render.busy_cpu_s}))
     except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
         put(('error', _picklable(err)))
     finally:
@@ -430,7 +598,8 @@ class ProcessFrontend:
     child starts in milliseconds), else ``forkserver`` / ``spawn``.
     """
 
-    def __init__(self, source: PairSource, fcfg, should_stop: Callable[[], bool] | None = None) -> None:
+    def __init__(self, source: PairSource, fcfg, should_stop: Callable[[], bool] | None = None,
+                 map_cfg=None) -> None:
         import multiprocessing as mp
         import os
         import threading
@@ -443,7 +612,11 @@ class ProcessFrontend:
         self._source = source
         self._should_stop = should_stop
         self._q = ctx.Queue(maxsize=_QUEUE_BATCHES)
-        self._proc = ctx.Process(target=_frontend_worker, args=(source, fcfg, self._q, os.getpid()),
+        self._pose_q = ctx.Queue() if map_cfg is not None else None
+        self.renders = map_cfg is not None
+        self._sent: list[np.ndarray] = []
+        self._proc = ctx.Process(target=_frontend_worker,
+                                 args=(source, fcfg, self._q, os.getpid(), map_cfg, self._pose_q),
                                  name='stsoslam-frontend', daemon=True)
         self._proc.start()
         try:
@@ -489,11 +662,42 @@ class ProcessFrontend:
             if msg[0] == 'end':
                 _, self.timings, meta, self.icp_gate_refused = msg
                 self._source.meta_out.update(meta)
-                self._proc.join(5.0)      # it exits once the queue is flushed
+                if not self.renders:
+                    self._proc.join(5.0)      # it exits once the queue is flushed
                 return
             _, stamps, raw, pose, upd, ctrl, obs = msg
             for k in range(stamps.shape[0]):
                 yield float(stamps[k]), raw[k], pose[k], bool(upd[k]), ctrl[k], obs[k]
+
+    def send_poses(self, poses: np.ndarray) -> None:
+        """Final robot poses (n, 3) of the next scans, in scan order, for the child's render."""
+        if self.renders and poses.shape[0]:
+            poses = np.ascontiguousarray(poses, float)
+            self._sent.append(poses)
+            self._pose_q.put(('poses', poses))
+
+    def render_result(self, final_poses: np.ndarray) -> tuple | None:
+        """Send the rest of ``final_poses`` (one per scan) and wait for the child's render.
+
+        Returns:
+            (OccupancyGrid, (K, 2) cloud points, stats for run.json, timings) — or None when
+            the poses sent early differ from ``final_poses`` in any bit (then the caller renders
+            itself; the child's pass is abandoned).
+        """
+        if not self.renders:
+            return None
+        n_sent = sum(c.shape[0] for c in self._sent)
+        sent = np.concatenate(self._sent) if self._sent else np.zeros((0, 3))
+        if n_sent > final_poses.shape[0] or sent.tobytes() != np.ascontiguousarray(
+                final_poses[:n_sent], float).tobytes():
+            return None
+        self.send_poses(final_poses[n_sent:])
+        self._pose_q.put(('done', final_poses.shape[0]))
+        msg = self._get()
+        if msg[0] != 'render':
+            return None
+        self._proc.join(5.0)
+        return msg[1], msg[2], msg[3], msg[4]
 
     def close(self) -> None:
         """Stop the child (if still running) and release the queue; idempotent."""
@@ -508,6 +712,9 @@ class ProcessFrontend:
             p.join(0)
         self._q.close()
         self._q.cancel_join_thread()
+        if self._pose_q is not None:
+            self._pose_q.close()
+            self._pose_q.cancel_join_thread()
 
 
 def _filter_config_for(cfg: SlamConfig, scan: Scan):

@@ -153,3 +153,52 @@ def test_a_stop_before_the_first_scan_also_ends_the_child(monkeypatch):
                  should_stop=lambda: time.monotonic() > t_stop)
     assert time.monotonic() - t_stop < 1.5
     assert closed and not closed[0]._proc.is_alive()
+
+
+def _render_here(cfg, poses, n):
+    from stsoslam_offline.mapping.render_pass import RenderPass
+    rp = RenderPass(cfg.map)
+    for i, (scan, _p) in enumerate(itertools.islice(paired_scans(SAMPLE, cfg), n)):
+        rp.add(scan, poses[i])
+    stats: dict = {}
+    grid, pts = rp.finish(stats)
+    return grid, pts, stats
+
+
+@pytest.mark.parametrize('particles', [5, 1])
+def test_the_front_end_process_renders_the_serial_grid_and_cloud_while_the_filter_runs(particles):
+    cfg = _cfg(**{'filter.num_particles': particles})
+    out: dict = {}
+    res = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 200)), cfg, frontend_process=True,
+                   render_out=out)
+    assert out, 'the child did not render'
+    grid, pts, stats = _render_here(cfg, res.best_trajectory.poses, 200)
+    assert out['grid'].log_odds.tobytes() == grid.log_odds.tobytes()
+    assert np.array_equal(out['grid'].origin, grid.origin)
+    assert out['points'].tobytes() == pts.tobytes()
+    assert out['stats'] == stats and stats['grid']['scans_rendered'] == 200
+    assert out['timings']['render_process_s'] > 0
+
+
+def test_best_path_poses_are_sent_only_once_final(monkeypatch):
+    """Every row the streamer sends early equals the final best path's row, bit for bit."""
+    cfg = _cfg(**{'filter.num_particles': 8})
+    sent = []
+    real = pipeline.ProcessFrontend.send_poses
+    monkeypatch.setattr(pipeline.ProcessFrontend, 'send_poses',
+                        lambda self, p: (sent.append(np.array(p)), real(self, p)))
+    out: dict = {}
+    res = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 300)), cfg, frontend_process=True,
+                   render_out=out)
+    early = np.concatenate(sent[:-1]) if len(sent) > 1 else np.zeros((0, 3))
+    assert len(early) > 30           # part of the path was final before the end
+    assert early.tobytes() == res.best_trajectory.poses[:len(early)].tobytes()
+    assert out
+
+
+def test_loop_smoothing_renders_in_the_caller():
+    cfg = _cfg(**{'frontend.loop_smoothing': 'true'})
+    out: dict = {}
+    run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 60)), cfg, frontend_process=True,
+             render_out=out)
+    assert out == {}

@@ -1,0 +1,53 @@
+"""The render pass: occupancy grid and voxel-filtered point cloud along a finished path.
+
+One ``RenderPass`` takes the scans of the log in order with their final robot poses
+(``add``) and gives the grid, the cloud points and the stats run.json records (``finish``).
+``mapjob.render_grid`` drives it over a second read of the log; ``pipeline.ProcessFrontend``
+drives it in the front-end process while the filter still runs, scan by scan as the best
+path's poses become final (the same calls in the same order, so the same bits).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from stsoslam_offline.config import MapConfig
+from stsoslam_offline.types import OccupancyGrid, Scan
+
+
+class RenderPass:
+    """Grid (``mapping.occupancy.OccupancyBuilder``) and cloud
+    (``mapping.cloud.PointCloudAccumulator``) fed together, scan by scan.
+
+    Args:
+        cfg: the map section (resolution, every_k, cloud voxel / cap, ...).
+    """
+
+    def __init__(self, cfg: MapConfig) -> None:
+        from stsoslam_offline.mapping.cloud import PointCloudAccumulator
+        from stsoslam_offline.mapping.occupancy import OccupancyBuilder
+
+        self.builder = OccupancyBuilder(cfg)
+        self.cloud = PointCloudAccumulator(cfg.cloud_max_points, cfg.cloud_voxel_m)
+        self.scans = 0
+
+    def add(self, scan: Scan, pose: np.ndarray) -> None:
+        """One scan at its robot pose (3,) [m, m, rad] in the map frame."""
+        self.builder.add(scan, pose)
+        self.cloud.add(scan, pose)
+        self.scans += 1
+
+    def finish(self, stats_out: dict | None = None) -> tuple[OccupancyGrid, np.ndarray]:
+        """(OccupancyGrid, (K, 2) cloud points [m]); ``stats_out`` receives
+        ``{'grid': {...}, 'cloud': {...}}`` for run.json's ``map_products``."""
+        builder, cloud = self.builder, self.cloud
+        grid = builder.grid()
+        points = cloud.points()
+        if stats_out is not None:
+            stats_out['grid'] = {'scans_seen': builder.scans_seen,
+                                 'scans_rendered': builder.scans_used,
+                                 'beams_rendered': builder.beams_used,
+                                 'every_k': builder.every_k, 'cells': int(grid.log_odds.size),
+                                 'shape': list(grid.log_odds.shape)}
+            stats_out['cloud'] = cloud.summary()
+        self.builder = self.cloud = None
+        return grid, points
