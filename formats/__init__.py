@@ -34,11 +34,15 @@ _CARMEN_SUFFIXES = ('.clf', '.log', '.gz', '.txt')
 
 def detect_format(path: str | os.PathLike) -> str:
     """Reader key for ``path``: .clf/.log/.gz/.txt -> carmen; .bag, .db3 or a folder with
-    metadata.yaml -> rosbag; .mcap -> mcap. Anything else is a FormatError listing these."""
+    metadata.yaml (or with .db3 / .mcap storage files but no metadata.yaml: a cut-off ROS 2 bag)
+    -> rosbag; .mcap -> mcap. Anything else is a FormatError listing these."""
     p = Path(path)
     suffix = p.suffix.lower()
     if p.is_dir():
         if (p / 'metadata.yaml').is_file():
+            return 'rosbag'
+        from .rosbag_log import _has_storage
+        if _has_storage(p):         # a ROS 2 bag cut off before metadata.yaml was written
             return 'rosbag'
         raise FormatError(f'{p}: a folder without metadata.yaml is not a ROS 2 bag; known formats: '
                           + _known(), path=str(p))

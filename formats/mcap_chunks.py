@@ -176,3 +176,120 @@ def _merge_chunks(todo: list, load, start_of, on_error=None) -> Iterator[tuple]:
         while heap and (limit is None or heap[0][0] < limit):
             t, c, o, key, data = pop(heap)
             yield key, t, data, c, o
+
+
+# -- salvage: a file without a usable summary, walked linearly ------------------------------------
+OP_SCHEMA = 0x03
+OP_CHANNEL = 0x04
+_U16, _U32, _U64 = struct.Struct('<H'), struct.Struct('<I'), struct.Struct('<Q')
+SALVAGE_READ = 1 << 20
+
+
+def _str_at(b: bytes, p: int) -> tuple[str, int]:
+    n = _U32.unpack_from(b, p)[0]
+    if p + 4 + n > len(b):
+        raise struct.error('string runs past its record')
+    return b[p + 4:p + 4 + n].decode('utf-8'), p + 4 + n
+
+
+def _inner_records(b: bytes, p: int, end: int, base: int) -> Iterator[tuple]:
+    """Schema / Channel / Message items of the records in ``b[p:end]`` (see ``salvage_records``);
+    a record cut off at ``end`` ends the walk (the caller reports it)."""
+    while p + 9 <= end:
+        op, ln = _REC.unpack_from(b, p)
+        q, stop = p + 9, p + 9 + ln
+        if stop > end:
+            return
+        if op == OP_MESSAGE and ln >= _MSG.size:
+            cid, _seq, t, _pt = _MSG.unpack_from(b, q)
+            yield ('message', cid, t, b[q + _MSG.size:stop], base + p)
+        elif op == OP_SCHEMA:
+            sid = _U16.unpack_from(b, q)[0]
+            name, _q = _str_at(b, q + 2)
+            yield ('schema', sid, name)
+        elif op == OP_CHANNEL:
+            cid, sid = struct.unpack_from('<HH', b, q)
+            topic, q2 = _str_at(b, q + 4)
+            enc, _q = _str_at(b, q2)
+            yield ('channel', cid, sid, topic, enc)
+        p = stop
+
+
+def salvage_records(f, path: str) -> Iterator[tuple]:
+    """Walk an MCAP file record by record from the start, without its summary (salvage of a file
+    cut off mid-recording). Yields ('schema', id, name), ('channel', id, schema id, topic,
+    message encoding) and ('message', channel id, log time ns, payload, byte offset) in file order,
+    chunks opened on the way (uncompressed, zstd or lz4; an uncompressed chunk cut off by the end
+    of the file still gives its complete records). Ends at the footer / data end, or raises a
+    FormatError naming the byte offset where the file stops making sense (the damage)."""
+    f.seek(0)
+    head = f.read(8)
+    if head != b'\x89MCAP0\r\n':
+        raise FormatError(f'{path}: offset 0: not an MCAP file (bad magic {head!r})', path=path, offset=0)
+    pos = 8
+    while True:
+        f.seek(pos)
+        h = f.read(9)
+        if len(h) < 9:
+            raise FormatError(f'{path}: byte {pos}: the file ends inside a record header (truncated)',
+                              path=path, offset=pos)
+        op, ln = _REC.unpack_from(h, 0)
+        if op in (0x02, 0x0F):          # footer / data end: the data section is complete
+            return
+        if op == OP_CHUNK:
+            body = f.read(min(ln, SALVAGE_READ * 256))
+            try:
+                yield from _salvage_chunk(body, ln, pos, path)
+            except (struct.error, UnicodeDecodeError) as err:
+                raise FormatError(f'{path}: chunk at byte {pos}: malformed ({err})', path=path, offset=pos) from err
+        elif op in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
+            body = f.read(ln) if ln <= SALVAGE_READ * 256 else b''
+            if len(body) < ln:
+                raise FormatError(f'{path}: byte {pos}: a record of {ln} bytes is cut off by the end of the file '
+                                  '(truncated)', path=path, offset=pos)
+            try:
+                yield from _inner_records(h + body, 0, 9 + ln, pos)
+            except (struct.error, UnicodeDecodeError) as err:
+                raise FormatError(f'{path}: byte {pos}: malformed record ({err})', path=path, offset=pos) from err
+        elif op == 0 or op > 0x0F:
+            raise FormatError(f'{path}: byte {pos}: not an MCAP record (op {op:#04x}): damaged data',
+                              path=path, offset=pos)
+        pos += 9 + ln
+
+
+def _salvage_chunk(body: bytes, ln: int, pos: int, path: str) -> Iterator[tuple]:
+    """The records of one chunk (``salvage_records``); ``body`` may be cut off (``len < ln``)."""
+    n = _CHUNK_HEAD.size
+    if len(body) < n:
+        raise FormatError(f'{path}: chunk at byte {pos}: cut off in its header (truncated)', path=path, offset=pos)
+    _s, _e, usize, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
+    q = n + clen
+    if q + 8 > len(body):
+        raise FormatError(f'{path}: chunk at byte {pos}: cut off in its header (truncated)', path=path, offset=pos)
+    comp = body[n:q].decode('utf-8', 'replace')
+    dlen = _U64.unpack_from(body, q)[0]
+    q += 8
+    cut = len(body) < ln or q + dlen > len(body)
+    if comp == '':
+        # uncompressed: the complete records before the cut are still good
+        yield from _inner_records(body, q, min(q + dlen, len(body)), pos + 9)
+        if cut:
+            raise FormatError(f'{path}: chunk at byte {pos}: cut off by the end of the file after byte '
+                              f'{pos + 9 + len(body)} (truncated; its complete records were read)', path=path,
+                              offset=pos + 9 + len(body))
+        return
+    if cut:
+        raise FormatError(f'{path}: chunk at byte {pos}: its {comp} data is cut off by the end of the file '
+                          '(truncated)', path=path, offset=pos)
+    try:
+        data = _decompress(comp, body[q:q + dlen], usize)
+    except Exception as err:    # library boundary: zstandard / lz4 errors
+        raise FormatError(f'{path}: chunk at byte {pos}: {comp} data cannot be decompressed ({type(err).__name__}: '
+                          f'{err})', path=path, offset=pos) from err
+    if data is None:
+        raise FormatError(f"{path}: chunk at byte {pos}: compression '{comp}' is not supported", path=path,
+                          offset=pos)
+    if crc and zlib.crc32(data) != crc:
+        raise FormatError(f'{path}: chunk at byte {pos}: decompressed data fails its CRC (corrupt chunk)', path=path,
+                          offset=pos)
+    yield from _inner_records(data, 0, len(data), pos)

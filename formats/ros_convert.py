@@ -184,8 +184,11 @@ class RosReaderBase(ReaderBase):
         """``on_error(err, where)`` for ``ros_batch.raw_batches`` / ``items_until_error``: the
         unreadable rest of the container is recorded as one skip (lenient) or raised (strict)."""
         def on_error(err: Exception, where: str) -> None:
-            self.skips.bad(located_error(self.path, f'{what} unreadable after {where}', err),
-                           f'{self.path}: after {where}')
+            e = located_error(self.path, f'{what} unreadable after {where}', err)
+            if not self.lenient:
+                e = FormatError(f'{e}; --lenient keeps the messages read before the damage', path=e.path,
+                                line=e.line, offset=e.offset)
+            self.skips.bad(e, f'{self.path}: after {where}')
         return on_error
 
     def records(self) -> Iterator[Record]:

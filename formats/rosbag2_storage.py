@@ -23,6 +23,22 @@ message definitions) for messages the layout decoders in ``ros_messages`` do not
 
 Errors of the storage (a damaged database, a bad chunk) are FormatErrors naming the file; for
 sqlite3 the message's row id in the ``messages`` table is the per-message location.
+
+Salvage (``salvage=True``, the readers' lenient mode) of a bag cut off mid-recording:
+
+- no ``metadata.yaml`` (rosbag2 writes it only when the recording ends), or one that is unreadable
+  or incomplete: the topics, types and serialisation formats are reconstructed from the storage
+  files in the folder (``*.db3``: the ``topics`` table; ``*.mcap``: the channels and schemas of
+  its summary, else of a linear pass), message counts and time span from the storage;
+- a ``.db3`` whose pages end early (truncated) or are damaged: opened through a read-only VFS shim
+  that makes SQLite take the page count from the file size instead of the header (``_SalvageVFS``),
+  so that the rows whose pages are present are read, up to the first damaged page;
+- an mcap-storage file without a readable summary / footer: streamed linearly from the start, up
+  to the damage (as ``McapReader`` does with a damaged MCAP).
+
+``salvage_notes`` says what was salvaged (``RosbagReader.metadata()`` reports it as anomalies);
+the damage itself ends the message stream and is recorded as one located skip by the reader. In
+strict mode the same bags give a FormatError naming the file that suggests ``--lenient``.
 """
 from __future__ import annotations
 
@@ -59,8 +75,11 @@ class Ros2Bag:
 
     is2 = True
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, salvage: bool = False) -> None:
         self.path = Path(path)
+        self.salvage = bool(salvage)
+        self.salvage_notes: list[str] = []      # what salvage reconstructed or worked around
+        self._streamed: list[bool] = []          # per mcap file: no usable summary, read linearly
         self.connections: list[Ros2Connection] = []
         self.storage = ''
         self.files: list[Path] = []
@@ -79,7 +98,13 @@ class Ros2Bag:
             NotHandled: the bag needs rosbags (module docstring).
             FormatError: the metadata or a storage file is unreadable.
         """
-        info = self._metadata()
+        try:
+            info = self._metadata()
+        except FormatError as err:
+            if not self.salvage:
+                raise
+            self._reconstruct(str(err).removeprefix(f'{self.path / "metadata.yaml"}: ').removesuffix(_LENIENT_META))
+            return
         self.storage = info.get('storage_identifier')
         if self.storage not in ('sqlite3', 'mcap'):
             raise NotHandled(f'storage {self.storage!r}')
@@ -97,8 +122,11 @@ class Ros2Bag:
             start = int(info['starting_time']['nanoseconds_since_epoch'])
             duration = int(info['duration']['nanoseconds'])
         except (KeyError, TypeError, ValueError, AttributeError) as err:
-            raise FormatError(f'{self.path / "metadata.yaml"}: invalid bag metadata: {type(err).__name__}: {err}',
-                              path=str(self.path)) from err
+            if self.salvage:
+                self._reconstruct(f'incomplete ({type(err).__name__}: {err})')
+                return
+            raise FormatError(f'{self.path / "metadata.yaml"}: invalid bag metadata: {type(err).__name__}: {err}'
+                              f'{_LENIENT_META}', path=str(self.path)) from err
         if any(c.serialization_format != 'cdr' for c in conns):
             raise NotHandled('serialization other than CDR')
         by_topic: dict[str, str] = {}
@@ -112,6 +140,9 @@ class Ros2Bag:
         self.connections, self.files = conns, names
         if count:
             self.start_time, self.end_time = start, start + duration + 1
+        self._open_storage()
+
+    def _open_storage(self) -> None:
         try:
             if self.storage == 'sqlite3':
                 self._open_sqlite()
@@ -121,10 +152,58 @@ class Ros2Bag:
             self.close()
             raise
 
+    # -- salvage: no (usable) metadata.yaml -------------------------------------------------------
+    def _reconstruct(self, why: str) -> None:
+        """Salvage: topics, types, counts and time span from the storage files (module docstring)."""
+        files = sorted(q for q in self.path.iterdir() if q.is_file() and q.suffix in ('.db3', '.mcap'))
+        kinds = {q.suffix for q in files}
+        if not files:
+            raise FormatError(f'{self.path}: metadata.yaml {why}, and there is no .db3 / .mcap storage file '
+                              'to reconstruct the bag from', path=str(self.path))
+        if len(kinds) > 1:
+            raise FormatError(f'{self.path}: metadata.yaml {why}, and the folder holds both .db3 and .mcap '
+                              'files: cannot tell which are the bag', path=str(self.path))
+        self.storage = 'sqlite3' if kinds == {'.db3'} else 'mcap'
+        self.files = files
+        self._open_storage()
+        order: dict[str, tuple[str, str]] = {}        # topic -> (type, serialization) in first-seen order
+        counts: dict[str, int] = {}
+        if self.storage == 'sqlite3':
+            for k, db in enumerate(self._dbs):
+                for tid, name, msgtype, fmt in self._topic_rows[k]:
+                    order.setdefault(name, (msgtype, fmt))
+                n_by_id, span = _sqlite_counts(db)
+                for tid, name, _m, _f in self._topic_rows[k]:
+                    counts[name] = counts.get(name, 0) + n_by_id.get(tid, 0)
+                if span is not None:
+                    self.start_time = min(self.start_time, span[0])
+                    self.end_time = max(self.end_time, span[1] + 1)
+        else:
+            for k, chans in enumerate(self._channels):
+                for cid, (topic, msgtype, enc) in chans.items():
+                    order.setdefault(topic, (msgtype, enc))
+                for topic, n in self._mcap_counts[k].items():
+                    counts[topic] = counts.get(topic, 0) + n
+                span = self._mcap_spans[k]
+                if span is not None:
+                    self.start_time = min(self.start_time, span[0])
+                    self.end_time = max(self.end_time, span[1] + 1)
+        conns = [Ros2Connection(i + 1, t, m, counts.get(t, 0), f) for i, (t, (m, f)) in enumerate(order.items())]
+        if any(c.serialization_format != 'cdr' for c in conns):
+            self.close()
+            raise FormatError(f'{self.path}: metadata.yaml {why}; the storage holds messages serialised other '
+                              f'than as CDR, which salvage does not read', path=str(self.path))
+        self.connections = conns
+        self.salvage_notes.insert(0, f'metadata.yaml {why}: topics and types reconstructed from '
+                                     f'{", ".join(q.name for q in files)} (a recording cut off before its end?)')
+
     def _metadata(self) -> dict:
         import yaml
         loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
         p = self.path / 'metadata.yaml'
+        if not p.is_file():
+            raise FormatError(f'{p}: missing (rosbag2 writes it when the recording ends; a recording cut '
+                              f'off, e.g. by a power loss, has none){_LENIENT_META}', path=str(p))
         try:
             doc = yaml.load(p.read_bytes(), Loader=loader)
             info = doc['rosbag2_bagfile_information']
@@ -132,7 +211,7 @@ class Ros2Bag:
                 raise TypeError('rosbag2_bagfile_information is not a mapping')
             version = int(info.get('version', 0))
         except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError) as err:
-            raise FormatError(f'{p}: cannot read the bag metadata: {type(err).__name__}: {err}',
+            raise FormatError(f'{p}: cannot read the bag metadata: {type(err).__name__}: {err}{_LENIENT_META}',
                               path=str(p)) from err
         if version > 9:
             raise NotHandled(f'rosbag2 version {version}')
@@ -140,35 +219,113 @@ class Ros2Bag:
 
     def _open_sqlite(self) -> None:
         import apsw
+        self._topic_rows = []
         for name in self.files:
             try:
-                db = apsw.Connection(f'file:{name}?immutable=1',
-                                     flags=apsw.SQLITE_OPEN_READONLY | apsw.SQLITE_OPEN_URI)
-                self._dbs.append(db)
-                ids = {str(n): int(i) for i, n in db.execute('SELECT id, name FROM topics')}
+                db, rows = _sqlite_open(name, None)
             except (apsw.Error, UnicodeDecodeError, ValueError, TypeError) as err:
                 # a damaged database: sqlite errors, or a topics row whose text is not UTF-8 /
                 # whose id is not an integer
-                raise FormatError(f'{name}: not a readable sqlite3 bag database: {type(err).__name__}: {err}',
-                                  path=str(name)) from err
-            self._topic_ids.append(ids)
+                size = _size(name)
+                cut = _sqlite_cut(name)
+                if self.salvage:
+                    try:        # the pages the file still has (header page count ignored)
+                        db, rows = _sqlite_open(name, _SalvageVFS.name())
+                    except (apsw.Error, UnicodeDecodeError, ValueError, TypeError) as err2:
+                        raise FormatError(f'{name}: not a readable sqlite3 bag database ({size} bytes{cut}), '
+                                          f'not even leniently: {type(err2).__name__}: {err2}',
+                                          path=str(name), offset=size) from err2
+                    self.salvage_notes.append(f'{name.name}: damaged sqlite3 database ({size} bytes{cut}; '
+                                              f'{type(err).__name__}: {err}): read through the pages present, '
+                                              'up to the damage')
+                else:
+                    raise FormatError(f'{name}: not a readable sqlite3 bag database ({size} bytes{cut}): '
+                                      f'{type(err).__name__}: {err}; --lenient reads the rows SQLite can still '
+                                      'reach (a bag cut off mid-recording)', path=str(name)) from err
+            self._dbs.append(db)
+            self._topic_rows.append(rows)
+            self._topic_ids.append({n: i for i, n, _t, _f in rows})
 
     def _open_mcap(self) -> None:
         from mcap.reader import make_reader
+        self._channels, self._mcap_counts, self._mcap_spans = [], [], []
         for name in self.files:
+            summary = None
             try:
                 with open(name, 'rb') as f:
                     summary = make_reader(f).get_summary()
+                if summary is None:
+                    raise ValueError('the file has no summary section')
             except Exception as err:    # library boundary: truncated / corrupt summary
-                raise NotHandled(f'{name}: summary unreadable ({err})') from err
+                if not self.salvage:
+                    raise FormatError(f'{name}: the MCAP summary / footer is unreadable ({_size(name)} bytes; '
+                                      f'truncated?): {type(err).__name__}: {err}; --lenient streams the '
+                                      'messages up to the damage', path=str(name)) from err
+                self._open_mcap_streamed(name, err)
+                continue
             if not mcap_chunks.usable(summary):
                 raise NotHandled(f'{name}: no chunk index')
             ids: dict[str, int] = {}
+            chans = {}
             for cid, ch in summary.channels.items():
                 if ch.message_encoding != 'cdr' or ids.setdefault(ch.topic, cid) != cid:
                     raise NotHandled(f'{name}: channel {cid}')
+                sch = summary.schemas.get(ch.schema_id)
+                chans[cid] = (ch.topic, sch.name if sch is not None else '?', ch.message_encoding)
+            st = summary.statistics
+            counts: dict[str, int] = {}
+            span = None
+            if st is not None:
+                for cid, n in st.channel_message_counts.items():
+                    if cid in chans:
+                        counts[chans[cid][0]] = counts.get(chans[cid][0], 0) + n
+                if st.message_count:
+                    span = (st.message_start_time, st.message_end_time)
             self._summaries.append(summary)
+            self._streamed.append(False)
             self._topic_ids.append(ids)
+            self._channels.append(chans)
+            self._mcap_counts.append(counts)
+            self._mcap_spans.append(span)
+
+    def _open_mcap_streamed(self, name: Path, err: Exception) -> None:
+        """Salvage: an mcap storage file without a readable summary, listed by one linear pass
+        (``mcap_chunks.salvage_records``: channels, message counts, time span) up to the damage."""
+        schemas: dict[int, str] = {}
+        ids: dict[str, int] = {}
+        chans = {}
+        counts: dict[str, int] = {}
+        lo, hi = 2**63 - 1, -1
+        damage = None
+        with open(name, 'rb') as f:
+            try:
+                for item in mcap_chunks.salvage_records(f, str(name)):
+                    if item[0] == 'message':
+                        ch = chans.get(item[1])
+                        if ch is not None:
+                            counts[ch[0]] = counts.get(ch[0], 0) + 1
+                            lo, hi = min(lo, item[2]), max(hi, item[2])
+                    elif item[0] == 'schema':
+                        schemas[item[1]] = item[2]
+                    elif item[1] not in chans:
+                        _k, cid, sid, topic, enc = item
+                        if enc != 'cdr' or ids.setdefault(topic, cid) != cid:
+                            raise NotHandled(f'{name}: channel {cid}')
+                        chans[cid] = (topic, schemas.get(sid, '?'), enc)
+            except FormatError as e:
+                damage = str(e).removeprefix(f'{name}: ')
+        if not chans:
+            raise FormatError(f'{name}: the MCAP summary is unreadable ({type(err).__name__}: {err}) and no '
+                              f'channel could be read linearly either ({damage})', path=str(name)) from err
+        self._summaries.append(None)
+        self._streamed.append(True)
+        self._topic_ids.append(ids)
+        self._channels.append(chans)
+        self._mcap_counts.append(counts)
+        self._mcap_spans.append((lo, hi) if hi >= 0 else None)
+        self.salvage_notes.append(f'{name.name}: no readable MCAP summary / footer ({_size(name)} bytes; '
+                                  f'{type(err).__name__}: {err}): read linearly up to the damage'
+                                  + (f' ({damage})' if damage else ''))
 
     def close(self) -> None:
         for db in self._dbs:
@@ -205,6 +362,8 @@ class Ros2Bag:
             return iter(())
         if self.storage == 'mcap':
             f = open(self.files[k], 'rb')
+            if self._streamed[k]:
+                return _closing(f, _streamed_messages(f, self.files[k], ids))
             return _closing(f, mcap_chunks.iter_messages(f, str(self.files[k]), self._summaries[k], ids, on_error,
                                                          located))
         return self._sqlite_rows(k, ids, located)
@@ -266,3 +425,111 @@ def _closing(f, it: Iterator[tuple]) -> Iterator[tuple]:
         yield from it
     finally:
         f.close()
+
+
+_LENIENT_META = ('; --lenient reconstructs the topics and types from the storage files (.db3 / .mcap) '
+                 'in the folder')
+
+
+def _size(path: Path) -> int:
+    try:
+        return Path(path).stat().st_size
+    except OSError:
+        return 0
+
+
+def _sqlite_open(name: Path, vfs: str | None):
+    """(apsw connection, [(topic id, name, type, serialization format)]) of one ``.db3``."""
+    import apsw
+    kw = {} if vfs is None else {'vfs': vfs}
+    db = apsw.Connection(f'file:{name}?immutable=1', flags=apsw.SQLITE_OPEN_READONLY | apsw.SQLITE_OPEN_URI, **kw)
+    try:
+        rows = [(int(i), str(n), str(t), str(f)) for i, n, t, f in
+                db.execute('SELECT id, name, type, serialization_format FROM topics')]
+    except BaseException:
+        db.close()
+        raise
+    return db, rows
+
+
+def _sqlite_cut(name: Path) -> str:
+    """'; the header declares N pages of P bytes = B bytes' when the file is shorter than that."""
+    try:
+        with open(name, 'rb') as f:
+            head = f.read(100)
+    except OSError:
+        return ''
+    if len(head) < 100 or not head.startswith(b'SQLite format 3\x00'):
+        return '; not an SQLite database header' if head else '; the file is empty'
+    page = int.from_bytes(head[16:18], 'big')
+    page = 65536 if page == 1 else page
+    pages = int.from_bytes(head[28:32], 'big')
+    want = page * pages
+    size = _size(name)
+    if head[24:28] == head[92:96] and size < want:
+        return f'; the header declares {pages} pages of {page} bytes = {want} bytes: truncated at byte {size}'
+    return ''
+
+
+def _sqlite_counts(db) -> tuple[dict[int, int], tuple[int, int] | None]:
+    """Salvage: ({topic id: message count}, (first, last log time) or None) of a database, as far
+    as it can be read (a damaged table gives what was counted before the damage)."""
+    counts: dict[int, int] = {}
+    span = None
+    try:
+        row = db.execute('SELECT min(timestamp), max(timestamp) FROM messages').fetchall()
+        if row and row[0][0] is not None:
+            span = (int(row[0][0]), int(row[0][1]))
+    except Exception:   # noqa: BLE001 - a damaged index: the span stays unknown
+        pass
+    try:
+        for tid in db.execute('SELECT topic_id FROM messages'):
+            counts[tid[0]] = counts.get(tid[0], 0) + 1
+    except Exception:   # noqa: BLE001 - counted up to the damage
+        pass
+    return counts, span
+
+
+class _SalvageVFS:
+    """A read-only SQLite VFS over the default one that hides the header's page count: byte 92
+    (version-valid-for) is changed on read so that it no longer matches the change counter at byte
+    24, and SQLite then takes the database size from the file size (sqlite.org/fileformat2.html,
+    "in-header database size"). A truncated file then opens and its remaining pages are read;
+    touching a missing or damaged page is an error, which ends the salvaged stream there."""
+
+    _vfs = None
+    NAME = 'stsoslam-salvage'
+
+    @classmethod
+    def name(cls) -> str:
+        if cls._vfs is None:
+            import apsw
+
+            class File(apsw.VFSFile):
+                def xRead(self, amount, offset):       # noqa: N802 - apsw's method name
+                    data = super().xRead(amount, offset)
+                    if offset <= 92 < offset + len(data):
+                        b = bytearray(data)
+                        b[92 - offset] ^= 0xFF
+                        data = bytes(b)
+                    return data
+
+            class VFS(apsw.VFS):
+                def __init__(self, name):
+                    super().__init__(name, '')
+
+                def xOpen(self, name, flags):           # noqa: N802
+                    return File('', name, flags)
+
+            cls._vfs = VFS(cls.NAME)
+        return cls.NAME
+
+
+def _streamed_messages(f, name: Path, ids: dict[int, int]) -> Iterator[tuple]:
+    """Salvage: (connection id, log time, data) of the wanted channels of an MCAP file without a
+    summary, in file order (``mcap_chunks.salvage_records``); the damage raises its FormatError."""
+    for item in mcap_chunks.salvage_records(f, str(name)):
+        if item[0] == 'message':
+            cid = ids.get(item[1])
+            if cid is not None:
+                yield cid, item[2], item[3]

@@ -69,8 +69,8 @@ class RosbagReader(RosReaderBase):
             raise FormatError(f'{path}: unknown rosbag reader option(s): {", ".join(sorted(unknown))}',
                               path=str(path))
         p = Path(path)
-        if p.is_file() and p.suffix in ('.db3', '.mcap') and (p.parent / 'metadata.yaml').is_file():
-            p = p.parent
+        if p.is_file() and (p.suffix == '.db3' or (p.suffix == '.mcap' and (p.parent / 'metadata.yaml').is_file())):
+            p = p.parent        # a storage file names its bag folder (with or without metadata.yaml)
         super().__init__(p, lenient=lenient, reorder_window_s=reorder_window_s)
         self.scan_topic_opt, self.odom_topic_opt = scan_topic, odom_topic
         self.odom_frame, self.base_frame = odom_frame, base_frame
@@ -85,8 +85,8 @@ class RosbagReader(RosReaderBase):
         from rosbags.typesys import Stores, get_typestore
         if not self.path.exists():
             raise FormatError(f'{self.path}: no such file or folder', path=str(self.path))
-        if self.path.is_dir() and not (self.path / 'metadata.yaml').is_file():
-            raise FormatError(f'{self.path}: a folder but not a ROS 2 bag (no metadata.yaml)',
+        if self.path.is_dir() and not (self.path / 'metadata.yaml').is_file() and not _has_storage(self.path):
+            raise FormatError(f'{self.path}: a folder but not a ROS 2 bag (no metadata.yaml, no .db3 / .mcap file)',
                               path=str(self.path))
         if self.path.is_file() and is_ros1_bag(self.path):
             # ROS 1: our streaming chunk reader (formats.rosbag1_chunks): flat memory, exact offsets
@@ -102,10 +102,13 @@ class RosbagReader(RosReaderBase):
             reader = None
             if self.path.is_dir():
                 # ROS 2: our own metadata + storage reading (formats.rosbag2_storage), else rosbags
-                reader = Ros2Bag(self.path)
+                reader = Ros2Bag(self.path, salvage=self.lenient)
                 try:
                     reader.open()
-                except NotHandled:
+                except NotHandled as err:
+                    if not (self.path / 'metadata.yaml').is_file():     # rosbags needs it: nothing else can read it
+                        raise FormatError(f'{self.path}: no metadata.yaml, and the storage cannot be read without it: '
+                                          f'{err}', path=str(self.path)) from err
                     reader = None
                 except FormatError as err:
                     size = path_size(self.path)
@@ -331,7 +334,20 @@ class RosbagReader(RosReaderBase):
         if salvaged:
             meta.anomalies.append(f'damaged bag: {salvaged.removeprefix(f"{self.path}: ")}')
             meta.extra['salvaged'] = True
+        notes = getattr(r, 'salvage_notes', None)      # ROS 2 bag salvage (formats.rosbag2_storage)
+        if notes:
+            meta.anomalies.extend(f'salvaged bag: {n}' for n in notes)
+            meta.extra['salvaged'] = True
+            meta.extra['salvage_notes'] = list(notes)
         return meta
+
+
+def _has_storage(folder: Path) -> bool:
+    """A folder holding ROS 2 storage files (a bag whose metadata.yaml was never written?)."""
+    try:
+        return any(q.suffix in ('.db3', '.mcap') and q.is_file() for q in folder.iterdir())
+    except OSError:
+        return False
 
 
 # ---------------------------------------------------------------------------------------------
