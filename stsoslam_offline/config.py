@@ -222,6 +222,10 @@ class FilterConfig:
     # ambiguity rejection (issue 5): an observation whose best and runner-up landmarks are both
     # inside gate_reject and less than this apart in d^2 is ignored; 0: off
     association_ambiguity_d2: float = 0.0
+    # drift-tolerant gate (issue 5, filters/association.py): the gate allows the pose to have
+    # drifted by this much per second since the landmark was last associated; 0: off
+    association_drift_m_per_s: float = 0.0
+    association_drift_deg_per_s: float = 0.0
     sensor_max_range_m: float | None = None  # for the landmark life cycle (None: never prune)
     sensor_fov_deg: float = 360.0      # field of view for 'expected in view' (pruning)
     compose_max_steps: int = 16        # sigma-point filters: predict-only steps composed into one DD step
@@ -245,6 +249,9 @@ class FilterConfig:
             raise ConfigError(f'filter.stf_alpha must be in (0, 1) or null, got {self.stf_alpha}')
         if self.landmark_capacity < 1:
             raise ConfigError(f'filter.landmark_capacity must be >= 1, got {self.landmark_capacity}')
+        for key in ('association_drift_m_per_s', 'association_drift_deg_per_s'):
+            if not getattr(self, key) >= 0.0:
+                raise ConfigError(f'filter.{key} must be >= 0, got {getattr(self, key)}')
         if not self.association_ambiguity_d2 >= 0.0:
             raise ConfigError('filter.association_ambiguity_d2 must be >= 0, got '
                               f'{self.association_ambiguity_d2}')
@@ -342,8 +349,12 @@ class RefineConfig:
     floor_sigma_deg: float = 10.0
     odom_min_inlier_fraction: float = 0.5
     odom_max_rmse_m: float = 0.05
+    odom_prior: str = 'raw'               # directions a scan cannot fix keep 'raw' odometry | the filter 'path'
     fallback_sigma_m: float = 0.1         # odometry edge from the filter path where ICP fails
     fallback_sigma_deg: float = 2.0
+    path_edge_span: int = 5               # filter-path shape edges k -> k+span (0: none)
+    path_sigma_m: float = 0.05
+    path_sigma_deg: float = 1.0
     loop_search_radius_m: float = 2.0     # candidates within this of the query (current estimate)
     loop_min_travel_m: float = 10.0       # ... and at least this much travel earlier
     loop_max_candidates: int = 2          # earlier visits tried per query keyframe
@@ -363,7 +374,8 @@ class RefineConfig:
         positive = ('keyframe_distance_m', 'keyframe_angle_deg', 'cell_m', 'max_correspondence_m',
                     'information_points', 'floor_sigma_m', 'floor_sigma_deg', 'odom_max_rmse_m',
                     'fallback_sigma_m', 'fallback_sigma_deg', 'loop_search_radius_m',
-                    'loop_max_rmse_m', 'loop_degenerate_sigma_m', 'cauchy_c', 'landmark_radius_m')
+                    'loop_max_rmse_m', 'loop_degenerate_sigma_m', 'cauchy_c', 'landmark_radius_m',
+                    'path_sigma_m', 'path_sigma_deg')
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f'refine.{name} must be > 0, got {getattr(self, name)}')
@@ -374,8 +386,12 @@ class RefineConfig:
         for name in ('odom_min_inlier_fraction', 'loop_min_inlier_fraction'):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f'refine.{name} must be in [0, 1], got {getattr(self, name)}')
+        if self.path_edge_span < 0:
+            raise ConfigError(f'refine.path_edge_span must be >= 0, got {self.path_edge_span}')
         if self.loop_min_travel_m < 0 or self.retry_shift_m < 0 or self.retry_shift_deg < 0:
             raise ConfigError('refine.loop_min_travel_m, retry_shift_m and retry_shift_deg must be >= 0')
+        if self.odom_prior not in ('raw', 'path'):
+            raise ConfigError(f"refine.odom_prior must be 'raw' or 'path', got {self.odom_prior!r}")
         if self.prune_chi2 is not None and not self.prune_chi2 > 0:
             raise ConfigError(f'refine.prune_chi2 must be > 0 or null, got {self.prune_chi2}')
 

@@ -38,6 +38,8 @@ from stsoslam_offline.posegraph.keyframes import KeyframeScans
 
 F64 = NDArray[np.float64]
 
+_SUBMAP_CACHE = 32      # loop submaps kept per search round (oldest dropped first)
+
 
 @dataclass(frozen=True)
 class MatchSettings:
@@ -59,6 +61,7 @@ class MatchSettings:
     loop_min_inlier_fraction: float = 0.6
     loop_max_rmse_m: float = 0.04
     loop_degenerate_sigma_m: float = 0.05
+    odom_prior: str = 'raw'
 
 
 @dataclass
@@ -131,6 +134,7 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
     K = len(kfs.index)
     fallback = fallback_information(st)
     min_info = 1.0 / st.loop_degenerate_sigma_m ** 2
+    prior_i = 1 if st.odom_prior == 'raw' else 0
     for k in range(1, K):
         lo = max(0, k - st.submap_keyframes)
         members = np.arange(lo, k)
@@ -142,7 +146,7 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
             if gi == 1 and np.allclose(guess, guesses[0], atol=1e-3):
                 break
             # directions the scans cannot fix (a corridor's axis) keep the wheel odometry
-            res = _register(kfs, k, gm, guess, st, min_info, prior=guesses[1])
+            res = _register(kfs, k, gm, guess, st, min_info, prior=guesses[prior_i])
             if (res.converged and n_src > 0 and res.inliers >= st.odom_min_inlier_fraction * n_src
                     and res.rmse_m <= st.odom_max_rmse_m):
                 out.append((k - 1, k, res.pose.copy(), edge_information(res, st, fallback)))
@@ -176,15 +180,26 @@ def loop_candidates(nodes: F64, travel: F64, k: int, st: MatchSettings) -> list[
 
 
 def loop_edge(kfs: KeyframeScans, nodes: F64, travel: F64, j: int, k: int, st: MatchSettings,
-              stats: EdgeStats) -> tuple[int, int, F64, F64] | None:
-    """Register keyframe k against the submap around j; the edge (j, k, z, Ω) or None."""
+              stats: EdgeStats, cache: dict | None = None) -> tuple[int, int, F64, F64] | None:
+    """Register keyframe k against the submap around j; the edge (j, k, z, Ω) or None.
+
+    ``cache`` (a dict kept while ``nodes`` do not change) reuses the submaps already built.
+    """
     stats.loop_candidates += 1
     K = len(kfs.index)
     lo, hi = max(0, j - st.submap_keyframes), min(K, j + st.submap_keyframes + 1)
     members = np.arange(lo, hi)
     # only keyframes of the same visit (well before k in travel)
     members = members[travel[members] <= travel[k] - 0.5 * st.loop_min_travel_m]
-    gm = build_submap(kfs, members, j, nodes, st.cell_m)
+    key = (j, int(members[0]) if members.size else -1, int(members.size))
+    gm = None if cache is None else cache.get(key)
+    if gm is None:
+        gm = build_submap(kfs, members, j, nodes, st.cell_m)
+        if cache is not None:
+            # bounded (a submap's grid is ~100 kB): consecutive queries revisit the same few
+            if len(cache) >= _SUBMAP_CACHE:
+                cache.pop(next(iter(cache)))
+            cache[key] = gm
     if len(gm) == 0:
         stats.reject('empty submap')
         return None

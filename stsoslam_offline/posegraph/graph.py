@@ -16,6 +16,7 @@ F64 = NDArray[np.float64]
 
 ODOMETRY = 0     # consecutive keyframes
 LOOP = 1         # a revisit (scan-to-submap registration)
+PATH = 2         # the filter path's relative pose over a few keyframes (robust, never pruned)
 
 
 @dataclass

@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.sparse.linalg import spsolve
 
-from stsoslam_offline.posegraph.graph import LOOP, PoseGraph, edge_residuals
+from stsoslam_offline.posegraph.graph import LOOP, ODOMETRY, PoseGraph, edge_residuals
 
 F64 = NDArray[np.float64]
 
@@ -153,6 +153,7 @@ def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | Non
     E = ei.shape[0]
     active = np.ones(E, bool)
     loop = kind == LOOP
+    robust = kind != ODOMETRY          # loop and path edges carry the kernel; loops may be pruned
     c2 = float(cauchy_c) ** 2
     total_it = 0
     cost0 = cost = 0.0
@@ -160,7 +161,7 @@ def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | Non
         return OptimizeReport(0, 0.0, 0.0, int(loop.sum()), 0, active)
     for rnd in range(max_rounds):
         a = active
-        x, it, c0, cost = _solve_lm(graph.nodes, ei[a], ej[a], z[a], info[a], loop[a], c2,
+        x, it, c0, cost = _solve_lm(graph.nodes, ei[a], ej[a], z[a], info[a], robust[a], c2,
                                     lambda0, max_iterations, tol)
         if rnd == 0:
             cost0 = c0

@@ -37,7 +37,7 @@ from stsoslam_offline.geometry import between, compose, inverse, wrap_angle
 from stsoslam_offline.posegraph.constraints import (
     EdgeStats, MatchSettings, loop_candidates, loop_edge, odometry_edges,
 )
-from stsoslam_offline.posegraph.graph import LOOP, ODOMETRY, PoseGraph
+from stsoslam_offline.posegraph.graph import LOOP, ODOMETRY, PATH, PoseGraph
 from stsoslam_offline.posegraph.keyframes import (
     KeyframeScans, collect_keyframe_scans, path_travel, select_keyframes,
 )
@@ -150,10 +150,26 @@ def move_landmarks(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: fl
                         ids=lm.ids), int(sel.sum())
 
 
-def _graph(nodes: F64, odo: list, loops: list, active: list) -> PoseGraph:
+def path_edges(path_nodes: F64, cfg) -> list:
+    """Edges (k, k + s, z, Ω) holding the filter path's shape over ``path_edge_span`` keyframes
+    (σ ``path_sigma_m`` / ``path_sigma_deg``); robust, so a loop-correction jump inside the
+    span does not pull."""
+    s = int(cfg.path_edge_span)
+    K = path_nodes.shape[0]
+    if s <= 0 or K <= s:
+        return []
+    om = np.diag([1.0 / cfg.path_sigma_m ** 2, 1.0 / cfg.path_sigma_m ** 2,
+                  1.0 / np.deg2rad(cfg.path_sigma_deg) ** 2])
+    z = between(path_nodes[:-s], path_nodes[s:])
+    return [(k, k + s, z[k], om) for k in range(K - s)]
+
+
+def _graph(nodes: F64, odo: list, loops: list, active: list, extra: list = ()) -> PoseGraph:
     g = PoseGraph(nodes)
     for i, j, z, om in odo:
         g.add_edge(i, j, z, om, ODOMETRY)
+    for i, j, z, om in extra:
+        g.add_edge(i, j, z, om, PATH)
     for (i, j, z, om), a in zip(loops, active):
         if a:
             g.add_edge(i, j, z, om, LOOP)
@@ -178,6 +194,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     timings['odometry_edges_s'] = time.perf_counter() - w0
     timings['odometry_edges_cpu_s'] = time.process_time() - c0
     nodes = path_nodes.copy()
+    shape = path_edges(path_nodes, cfg)
     loops: list = []
     active: list = []
     tried: dict = {}
@@ -190,6 +207,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
             raise Interrupted('interrupted while refining the pose graph')
         w1, c1 = time.perf_counter(), time.process_time()
         new = 0
+        submaps: dict = {}            # the nodes are fixed during a round's search
         for k in range(0, K, max(cfg.loop_stride, 1)):
             for j in loop_candidates(nodes, travel, k, st):
                 guess = between(nodes[j], nodes[k])
@@ -198,7 +216,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
                         np.hypot(*(prev[:2] - guess[:2])) < cfg.retry_shift_m
                         and abs(wrap_angle(prev[2] - guess[2])) < np.deg2rad(cfg.retry_shift_deg))):
                     continue
-                e = loop_edge(kfs, nodes, travel, j, k, st, stats)
+                e = loop_edge(kfs, nodes, travel, j, k, st, stats, submaps)
                 if e is None:
                     tried[(j, k)] = guess
                 else:
@@ -209,13 +227,13 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         t_match += time.perf_counter() - w1
         c_match += time.process_time() - c1
         w2, c2 = time.perf_counter(), time.process_time()
-        g = _graph(nodes, odo, loops, active)
+        g = _graph(nodes, odo, loops, active, shape)
         rep = optimize(g, cauchy_c=cfg.cauchy_c, prune_chi2=cfg.prune_chi2,
                        max_iterations=cfg.max_iterations_lm)
         iterations += rep.iterations
         # edges of this graph: odometry first, then the active loops in order
         act_idx = [n for n, a in enumerate(active) if a]
-        for n, on in zip(act_idx, rep.active[len(odo):]):
+        for n, on in zip(act_idx, rep.active[len(odo) + len(shape):]):
             if not on:
                 active[n] = False
                 pruned += 1

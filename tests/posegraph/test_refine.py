@@ -109,7 +109,7 @@ def test_corridor_refinement_does_not_worsen_the_trajectory(corridor_run):
     assert st['loop_edges_kept'] >= 3                    # the corridor's loop was closed
     before = evaluate_groundtruth(result.best_trajectory, gt)['ate']['translation_m']['rmse']
     after = evaluate_groundtruth(out.trajectory, gt)['ate']['translation_m']['rmse']
-    # measured: 0.214 m -> 0.146 m (filter path -> refined); it must not get worse
+    # measured: 0.214 m -> 0.201 m (filter path -> refined, defaults); it must not get worse
     assert after <= before
     # deterministic: the same input gives the same output, bit for bit
     again = refine_result(result, paired_scans(log, cfg), cfg.refine, cfg.frontend.max_range_m)
