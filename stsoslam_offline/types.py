@@ -212,6 +212,8 @@ class LandmarkSet:
     seen: NDArray[np.int32]         # (P, L) times associated
     missed: NDArray[np.int32]       # (P, L) times expected in view but not associated
     extents: F64                    # (P, L, 2) line extent along the line direction [m]; NaN for points
+    last_seen: F64 | None = None    # (P, L) stamp of the last association [s]; NaN: not yet
+                                    # stamped (kept by filters/association.py; None: not kept)
 
     @property
     def capacity(self) -> int:
@@ -223,12 +225,13 @@ class LandmarkSet:
         return LandmarkSet(np.zeros((P, L, 2)), np.zeros((P, L, 2, 2)), np.zeros((P, L), bool),
                            np.zeros((P, L), np.int8), np.full((P, L), -1, np.int64),
                            np.zeros((P, L), np.int32), np.zeros((P, L), np.int32),
-                           np.full((P, L, 2), np.nan))
+                           np.full((P, L, 2), np.nan), np.full((P, L), np.nan))
 
     def take(self, idx: NDArray[np.intp]) -> 'LandmarkSet':
         """Particles ``idx`` (resampling). Fancy indexing copies: clones never share arrays."""
         return LandmarkSet(self.means[idx], self.covs[idx], self.active[idx], self.kind[idx],
-                           self.ids[idx], self.seen[idx], self.missed[idx], self.extents[idx])
+                           self.ids[idx], self.seen[idx], self.missed[idx], self.extents[idx],
+                           None if self.last_seen is None else self.last_seen[idx])
 
 
 @dataclass(frozen=True, slots=True)
@@ -247,6 +250,9 @@ class FilterState:
     # ``filter.materialise(state)`` gives the exact predicted poses and covariances.
     pending: tuple = ()
     base_poses: F64 | None = None
+    # FastSLAM 2.0 defers its EKF prediction the same way; ``pending_lin`` holds its private
+    # linearisation terms of the pending steps (filters/fastslam2.py), () otherwise.
+    pending_lin: tuple = ()
 
     @property
     def num_particles(self) -> int:

@@ -156,7 +156,8 @@ def run_estimator(sim: SimRun, algorithm: str, particles: int, run: int, *,
                 fading.append(info.fading_mean)
                 resamples += int(info.resampled)
             if nees_every and (t + 1) % nees_every == 0:
-                mean, cov = cloud_moments(state.poses, state.log_weights, _own_covs(state))
+                mean, cov = cloud_moments(state.poses, state.log_weights,
+                                          _own_covs(getattr(f, 'materialise', lambda s: s)(state)))
                 e = sim.true_poses[t + 1] - mean
                 e[2] = wrap_angle(e[2])
                 nees_vals.append(float(nees(e[None], cov[None])[0]))

@@ -65,6 +65,27 @@ class UnicycleModel:
     def Q_sqrt(self, u: F64, dt: float) -> F64:
         return np.diag([self.sigma_v, self.sigma_w])
 
+    def Q_diag(self, u: F64, dt: float) -> F64:
+        return np.array([self.sigma_v ** 2, self.sigma_w ** 2])
+
+    def f_shear(self, x: F64, u: F64, dt: float) -> tuple[F64, F64, F64]:
+        """``f`` at zero noise, the heading column w of ∂f/∂x (∂f/∂x = I + w e₂ᵀ) and ∂f/∂v, in one
+        pass (the values of ``f``, ``jac_state`` and ``jac_noise``)."""
+        c, s = np.cos(x[:, 2]), np.sin(x[:, 2])
+        P = x.shape[0]
+        out = np.empty((P, 3))
+        out[:, 0] = x[:, 0] + dt * c * u[0]
+        out[:, 1] = x[:, 1] + dt * s * u[0]
+        out[:, 2] = _wrap(x[:, 2] + dt * u[1])
+        w = np.zeros((P, 3))
+        w[:, 0] = -dt * s * u[0]
+        w[:, 1] = dt * c * u[0]
+        Fv = np.zeros((P, 3, 2))
+        Fv[:, 0, 0] = dt * c
+        Fv[:, 1, 0] = dt * s
+        Fv[:, 2, 1] = dt
+        return out, w, Fv
+
     def jac_state(self, x: F64, u: F64, dt: float) -> F64:
         J = np.zeros(x.shape[:-1] + (3, 3))
         J[..., 0, 0] = J[..., 1, 1] = J[..., 2, 2] = 1.0

@@ -19,10 +19,14 @@ proposal is sampled with a semi-definite closed-form Cholesky (P may be rank 2 w
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
-from stsoslam_offline.filters.framework import ParticleFilter, _wrap, gauss_loglik
+from stsoslam_offline.filters.framework import _LOG_2PI, ParticleFilter, _wrap, gauss_loglik
 from stsoslam_offline.filters.sigma_points import inv2, psd_sqrt3, sym
-from stsoslam_offline.types import ControlInput
+from stsoslam_offline.models.observation import RangeBearingModel
+from stsoslam_offline.types import ControlInput, FilterState, StepInfo
+
+F64 = NDArray[np.float64]
 
 def _h_jac(model, pose, m):
     """(ẑ, H_x, H_m): the model's fused ``h_jac`` when it has one (same values), else the three calls."""
@@ -32,13 +36,119 @@ def _h_jac(model, pose, m):
     return model.h(pose, m), model.jac_pose(pose, m), model.jac_landmark(pose, m)
 
 
+def shear_predict(P: F64, w: F64, Fq: F64) -> F64:
+    """Eq. 16 for F_x = I + w e₂ᵀ: F_x P F_xᵀ + F_v Q F_vᵀ in closed form, exactly symmetric.
+
+    Every motion model here (car, odometry, unicycle) has a state Jacobian that differs from the
+    identity only in the heading column (the position moves with the heading, the heading does
+    not depend on the position), so F_x P F_xᵀ = P + (w p₂ᵀ + p₂ wᵀ) + p₂₂ w wᵀ with p₂ = P e₂;
+    with Q = diag(q) and Fq = F_v diag(√q), F_v Q F_vᵀ = Fq Fqᵀ. Elementwise over the particle
+    axis (no matrix products on stacks of 3×3 matrices), each term symmetric by construction.
+
+    Args:
+        P: (M, 3, 3) symmetric pose covariances (all zero is allowed and short-cut).
+        w: (M, 3) the heading column of F_x minus e₂ (w₂ = 0).
+        Fq: (M, 3, r) F_v diag(√q).
+    Returns:
+        (M, 3, 3) predicted covariances.
+    """
+    G = (Fq[:, :, None, :] * Fq[:, None, :, :]).sum(axis=-1)
+    if not P.any():                         # sampled at the last observation step: P = 0
+        return G
+    X = w[:, :, None] * P[:, None, :, 2]
+    return P + ((X + X.mT) + P[:, 2, 2, None, None] * (w[:, :, None] * w[:, None, :])) + G
+
+
+def composed_shear_cov(W: F64, Fq: F64) -> F64:
+    """Eq. 16 applied over k steps from a zero covariance, all steps at once.
+
+    With P₀ = 0 and P_j = F_j P_{j−1} F_jᵀ + G_j (F_j = I + w_j e₂ᵀ, G_j = Fq_j Fq_jᵀ), the
+    product F_k ⋯ F_{j+1} = I + (Σ_{i>j} w_i) e₂ᵀ (e₂ᵀ w_i = 0), so
+    P_k = Σ_j A_j G_j A_jᵀ with A_j = I + W_j e₂ᵀ, W_j = Σ_{i>j} w_i — the per-step recursion
+    exactly (up to round-off), evaluated as one batch over the steps.
+
+    Args:
+        W: (k, M, 3) heading columns w_j of the state Jacobians (w₂ = 0).
+        Fq: (k, M, 3, r) F_v diag(√q) of each step.
+    Returns:
+        (M, 3, 3) P_k (exactly symmetric).
+    """
+    suffix = np.zeros_like(W)
+    if W.shape[0] > 1:
+        suffix[:-1] = np.cumsum(W[:0:-1], axis=0)[::-1]                  # Σ_{i>j} w_i
+    G = (Fq[..., :, None, :] * Fq[..., None, :, :]).sum(axis=-1)         # (k, M, 3, 3)
+    X = suffix[..., :, None] * G[..., None, :, 2]
+    T = G + ((X + X.mT) + G[..., 2, 2, None, None] * (suffix[..., :, None] * suffix[..., None, :]))
+    return T.sum(axis=0)
+
+
 class FastSLAM2(ParticleFilter):
-    """FastSLAM 2.0 (EKF proposal, EKF landmarks)."""
+    """FastSLAM 2.0 (EKF proposal, EKF landmarks).
+
+    Deferred prediction (as the sigma-point filters, ``framework.SigmaPointParticleFilter``):
+    after sampling the pose covariance is zero, so on the following steps without observations
+    only the mean is propagated (x = f(x, u), eq. 14, ``motion.f_lin``) and what the step's
+    Jacobians need is queued in ``state.pending_lin``; the covariance of eq. 16 over those steps is
+    formed at the next observation step (``composed_shear_cov``), after ``compose_max_steps``
+    steps, or on ``materialise`` — the same value as predicting every step, up to round-off.
+    Needs a motion model with ``f_lin`` and ``shear_batch`` (car, odometry); otherwise, and with
+    ``compose_max_steps = 1``, it predicts every step. ``pending_lin[0]`` is the base headings:
+    a rigid world correction of the queued state (``loop_closure.apply_world_correction`` moves
+    ``poses`` and ``base_poses``) rotates the composed covariance by the heading change.
+    """
 
     name = 'fastslam2'
     sqrt_form = False
 
+    def _deferrable(self) -> bool:
+        return (self.uses_proposal and self.cfg.compose_max_steps > 1
+                and getattr(self.motion, 'f_lin', None) is not None
+                and getattr(self.motion, 'shear_batch', None) is not None)
+
+    def step(self, state, u: ControlInput, obs, rng):
+        """Move by ``u``, fold in ``obs`` (may be empty), resample if needed (framework docstring)."""
+        if obs.count == 0 and self._deferrable() and len(state.pending) + 1 < self.cfg.compose_max_steps \
+                and (state.pending or not state.pose_covs.any()):
+            x, term = self.motion.f_lin(state.poses, u.u, u.dt)
+            if state.pending:
+                base, lin = state.base_poses, state.pending_lin + (term,)
+            else:
+                base, lin = state.poses, (state.poses[:, 2].copy(), term)
+            new = FilterState(x, self._nan_covs(state.num_particles), state.log_weights,
+                              state.landmarks, state.step + 1, state.stf_v, None,
+                              state.pending + (u,), base, lin)
+            return new, StepInfo(self._ess(state.log_weights), False, 0, 0, 0, 1.0, None)
+        return super().step(self.materialise(state), u, obs, rng)
+
+    def materialise(self, state):
+        """The state with its deferred prediction formed (exact poses and covariances)."""
+        if not state.pending:
+            return state
+        head0, *terms = state.pending_lin
+        P = composed_shear_cov(*self.motion.shear_batch(terms, state.pending))
+        phi = _wrap(state.base_poses[:, 2] - head0)
+        if phi.any():                            # a rigid world correction since the base
+            c, s = np.cos(phi), np.sin(phi)
+            J = np.zeros(P.shape)
+            J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1], J[:, 2, 2] = c, -s, s, c, 1.0
+            P = sym(J @ P @ J.mT)
+        return FilterState(state.poses, P, state.log_weights, state.landmarks, state.step,
+                           state.stf_v, None)
+
+    def _nan_covs(self, P: int) -> F64:
+        cache = getattr(self, '_nan_cache', None)
+        if cache is None or cache.shape[0] != P:
+            cache = np.full((P, 3, 3), np.nan)
+            cache.setflags(write=False)
+            self._nan_cache = cache
+        return cache
+
     def _predict(self, poses, P, u: ControlInput, rng):
+        fs = getattr(self.motion, 'f_shear', None)
+        qd = getattr(self.motion, 'Q_diag', None)
+        if fs is not None and qd is not None:   # closed form (eq. 16, shear_predict)
+            x, w, Fv = fs(poses, u.u, u.dt)
+            return x, shear_predict(P, w, Fv * np.sqrt(qd(u.u, u.dt)))
         fj = getattr(self.motion, 'f_jac', None)
         if fj is not None:                      # one pass, the same arithmetic
             x, Fx, Fv = fj(poses, u.u, u.dt)
@@ -46,7 +156,6 @@ class FastSLAM2(ParticleFilter):
             x = self.motion.f(poses, u.u, None, u.dt)
             Fx = self.motion.jac_state(poses, u.u, u.dt)
             Fv = self.motion.jac_noise(poses, u.u, u.dt)
-        qd = getattr(self.motion, 'Q_diag', None)
         if qd is not None:                      # Q diagonal: F_v Q elementwise, exactly the product
             FvQ = Fv * qd(u.u, u.dt)
         else:
@@ -58,6 +167,9 @@ class FastSLAM2(ParticleFilter):
         return zh, Hx @ P @ Hx.mT, Hm @ Sig @ Hm.mT
 
     def _proposal_update(self, xbar, P, mu, Sig, z, R, R_sqrt, model):
+        """Eqs. 27–29 and the weight of eq. 36 for one observation of every particle."""
+        if isinstance(model, RangeBearingModel):
+            return _rb_proposal(xbar, P, mu, Sig, z, R)
         zh, Hx, Hm = _h_jac(model, xbar, mu)
         Rm = Hm @ Sig @ Hm.mT + R                                 # landmark + sensor part
         PHt = P @ Hx.mT
@@ -74,11 +186,13 @@ class FastSLAM2(ParticleFilter):
 
     def _sample(self, xbar, P, rng):
         xi = rng.standard_normal(xbar.shape)
-        x = xbar + np.einsum('...ij,...j->...i', psd_sqrt3(sym(P)), xi)
+        x = xbar + (psd_sqrt3(P) * xi[:, None, :]).sum(axis=-1)
         x[..., 2] = _wrap(x[..., 2])
         return x
 
     def _landmark_update(self, pose, mu, Sig, z, R, R_sqrt, model):
+        if isinstance(model, RangeBearingModel):
+            return _rb_landmark_update(pose, mu, Sig, z, R)
         zh, _, Hm = _h_jac(model, pose, mu)
         SHt = Sig @ Hm.mT
         S = Hm @ SHt + R
@@ -94,3 +208,127 @@ class FastSLAM2(ParticleFilter):
     def _landmark_init(self, pose, z, R, model):
         Gz = model.jac_g_z(pose, z, normalise=False)
         return model.g(pose, z, normalise=False), sym(Gz @ R @ Gz.mT)
+
+
+# --------------------------------------------------------------------------- closed-form range-bearing EKF
+
+def _rb_proposal(xbar: F64, P: F64, mu: F64, Sig: F64, z: F64, R: F64) -> tuple[F64, F64, F64]:
+    """Eqs. 27–29 and 36 for a range-bearing observation, elementwise over the particles.
+
+    With (dx, dy) = m − p, r = ‖(dx, dy)‖, c = dx/r, s = dy/r: H_m = [[c, s], [−s/r, c/r]],
+    H_x = [−H_m | (0, −1)ᵀ]. The 3×2 product P H_xᵀ = [g, k] (columns), S = H_x P H_xᵀ + H_m Σ H_mᵀ
+    + R, and with the closed-form Cholesky S⁻¹ = L Lᵀ (L lower) and [a, b] = [g, k] L:
+    K = [a, b] Lᵀ (eq. 27), x⁺ = x̄ + a η₀ + b η₁ with η = Lᵀ ν (eq. 28), P⁺ = P − K S Kᵀ
+    = P − (a aᵀ + b bᵀ) (eq. 29 — the Joseph update's value, algebraically; exactly symmetric by
+    construction), and νᵀS⁻¹ν = ‖η‖², log|S| = −2 log(l₀₀ l₁₁) (eq. 36). P⁺ only feeds the next
+    observation of this step (whose S ⪰ R ≻ 0 whatever round-off does to P⁺) and the sampler
+    (a clamped semi-definite Cholesky); it is set to zero after sampling.
+
+    Args:
+        xbar: (M, 3) proposal means; P: (M, 3, 3) covariances; mu: (M, 2) landmark means;
+        Sig: (M, 2, 2) landmark covariances; z: (2,) observation (range [m], bearing [rad]);
+        R: (2, 2) observation noise.
+    Returns:
+        x⁺ (M, 3), P⁺ (M, 3, 3), log N(ν; 0, S) (M,) (eq. 36, before the update).
+    """
+    dx = mu[:, 0] - xbar[:, 0]
+    dy = mu[:, 1] - xbar[:, 1]
+    r = np.hypot(dx, dy)
+    c = dx / r
+    s = dy / r
+    sr = s / r
+    cr = c / r
+    s00, s01, s11 = Sig[:, 0, 0], Sig[:, 0, 1], Sig[:, 1, 1]
+    # H_m Σ H_mᵀ + R (symmetric, 3 elements)
+    t0 = c * s00 + s * s01
+    t1 = c * s01 + s * s11
+    u0 = cr * s01 - sr * s00
+    u1 = cr * s11 - sr * s01
+    # [g, k] = P H_xᵀ (P symmetric: its rows are its columns)
+    P0, P1 = P[:, 0], P[:, 1]
+    g = -(c[:, None] * P0 + s[:, None] * P1)                               # (M, 3)
+    k = sr[:, None] * P0 - cr[:, None] * P1 - P[:, 2]
+    S00 = (t0 * c + t1 * s + R[0, 0]) - (c * g[:, 0] + s * g[:, 1])
+    S01 = (cr * t1 - sr * t0 + R[0, 1]) - (c * k[:, 0] + s * k[:, 1])
+    S11 = (cr * u1 - sr * u0 + R[1, 1]) + (sr * k[:, 0] - cr * k[:, 1] - k[:, 2])
+    det = S00 * S11 - S01 * S01
+    # S⁻¹ = L Lᵀ: l00 = √i00, l10 = i01 / l00, l11 = √(i11 − l10²) = 1 / √S11
+    l00 = np.sqrt(S11 / det)
+    l11 = 1.0 / np.sqrt(S11)
+    l10 = -S01 * l11 / np.sqrt(det)
+    nu0 = z[0] - r
+    nu1 = _wrap(z[1] - np.arctan2(dy, dx) + xbar[:, 2])                   # wrap(z_b − ẑ_b)
+    e0 = l00 * nu0 + l10 * nu1
+    e1 = l11 * nu1
+    a = g * l00[:, None] + k * l10[:, None]
+    b = k * l11[:, None]
+    x = xbar + a * e0[:, None] + b * e1[:, None]                            # eq. 28
+    x[:, 2] = _wrap(x[:, 2])
+    P_new = P - (a[:, :, None] * a[:, None, :] + b[:, :, None] * b[:, None, :])   # eq. 29
+    ll = -0.5 * (e0 * e0 + e1 * e1) - _LOG_2PI - 0.5 * np.log(det)         # eq. 36
+    return x, P_new, ll
+
+
+def _rb_landmark_update(pose: F64, mu: F64, Sig: F64, z: F64, R: F64) -> tuple[F64, F64, F64]:
+    """Eqs. 30–35 (EKF, Joseph form) for range-bearing pairs, elementwise over the pairs.
+
+    Args:
+        pose: (K, 3) sampled poses; mu: (K, 2) landmark means; Sig: (K, 2, 2) covariances;
+        z: (K, 2) observations; R: (K, 2, 2) observation noise.
+    Returns:
+        μ⁺ (K, 2), Σ⁺ (K, 2, 2) (exactly symmetric), log N(ν; 0, S) (K,) before the update.
+    """
+    dx = mu[..., 0] - pose[..., 0]
+    dy = mu[..., 1] - pose[..., 1]
+    r = np.hypot(dx, dy)
+    c = dx / r
+    s = dy / r
+    sr = s / r
+    cr = c / r
+    s00, s01, s11 = Sig[..., 0, 0], Sig[..., 0, 1], Sig[..., 1, 1]
+    R00, R01, R11 = R[..., 0, 0], R[..., 0, 1], R[..., 1, 1]
+    # Σ H_mᵀ = [a, b] (columns), H_m = [[c, s], [−s/r, c/r]]
+    a0 = s00 * c + s01 * s
+    a1 = s01 * c + s11 * s
+    b0 = s01 * cr - s00 * sr
+    b1 = s11 * cr - s01 * sr
+    S00 = c * a0 + s * a1 + R00
+    S01 = c * b0 + s * b1 + R01
+    S11 = cr * b1 - sr * b0 + R11
+    det = S00 * S11 - S01 * S01
+    i00 = S11 / det
+    i01 = -S01 / det
+    i11 = S00 / det
+    K00 = a0 * i00 + b0 * i01
+    K01 = a0 * i01 + b0 * i11
+    K10 = a1 * i00 + b1 * i01
+    K11 = a1 * i01 + b1 * i11
+    nu0 = z[..., 0] - r
+    nu1 = _wrap(z[..., 1] - np.arctan2(dy, dx) + pose[..., 2])           # wrap(z_b − ẑ_b)
+    mu_new = np.empty(mu.shape)
+    mu_new[..., 0] = mu[..., 0] + (K00 * nu0 + K01 * nu1)
+    mu_new[..., 1] = mu[..., 1] + (K10 * nu0 + K11 * nu1)
+    # Joseph form: L Σ Lᵀ + K R Kᵀ with L = I − K H_m
+    L00 = 1.0 - (K00 * c - K01 * sr)
+    L01 = -(K00 * s + K01 * cr)
+    L10 = -(K10 * c - K11 * sr)
+    L11 = 1.0 - (K10 * s + K11 * cr)
+    m00 = L00 * s00 + L01 * s01
+    m01 = L00 * s01 + L01 * s11
+    m10 = L10 * s00 + L11 * s01
+    m11 = L10 * s01 + L11 * s11
+    e0 = K00 * R00 + K01 * R01
+    e1 = K00 * R01 + K01 * R11
+    f0 = K10 * R00 + K11 * R01
+    f1 = K10 * R01 + K11 * R11
+    Sig_new = np.empty(Sig.shape)
+    Sig_new[..., 0, 0] = (m00 * L00 + m01 * L01) + (e0 * K00 + e1 * K01)
+    Sig_new[..., 1, 1] = (m10 * L10 + m11 * L11) + (f0 * K10 + f1 * K11)
+    o = 0.5 * ((m00 * L10 + m01 * L11) + (m10 * L00 + m11 * L01)
+               + (e0 * K10 + e1 * K11) + (f0 * K00 + f1 * K01))
+    Sig_new[..., 0, 1] = o
+    Sig_new[..., 1, 0] = o
+    q = i00 * nu0 * nu0 + 2.0 * i01 * nu0 * nu1 + i11 * nu1 * nu1
+    with np.errstate(invalid='ignore', divide='ignore'):
+        ll = -0.5 * q - _LOG_2PI - 0.5 * np.log(det)
+    return mu_new, Sig_new, ll

@@ -197,7 +197,7 @@ class ParticleFilter(abc.ABC):
                 raise FilterError(f'observations of kind {LandmarkKind(int(k)).name} at t={obs.stamp:.3f} s '
                                   f'but the filter has no observation model for them')
         lm = mutable_copy(ensure_free(state.landmarks, M))
-        R_sqrt = chol2(obs.R)                                               # (M, 2, 2), once per step
+        R_sqrt = chol2(obs.R) if self.sqrt_form else None                  # (M, 2, 2), once per step
         ar = np.arange(P)
         log_w = state.log_weights.copy()
 
@@ -210,7 +210,9 @@ class ParticleFilter(abc.ABC):
                                          cfg.association_candidates, cfg.line_extent_gap_m,
                                          cfg.line_min_rho_sigmas, return_d2=False,
                                          line_trig=lambda: self._line_trig.get(lm.means[..., 1]),
-                                         ambiguity_margin=cfg.association_ambiguity_d2)
+                                         ambiguity_margin=cfg.association_ambiguity_d2,
+                                         drift_m_per_s=cfg.association_drift_m_per_s,
+                                         drift_rad_per_s=math.radians(cfg.association_drift_deg_per_s))
         has = assoc >= 0
         slot = np.where(has, assoc, 0)                                      # (P, M)
         if self.known:
@@ -227,15 +229,26 @@ class ParticleFilter(abc.ABC):
 
         # ---- proposal: fold the confirmed observations in one after another (eqs. 18–29)
         if self.uses_proposal:
+            # the landmarks do not change during the proposal: gather them for all j at once
+            mu_all = lm.means[ar[:, None], slot]                            # (P, M, 2)
+            Sig_all = lm.covs[ar[:, None], slot]                            # (P, M, 2, 2)
+            col_any = confirmed.any(axis=0).tolist()
+            col_all = confirmed.all(axis=0).tolist()
+            kinds = obs.kind.tolist()
             for j in range(M):
-                mask = confirmed[:, j]
-                if not mask.any():
+                if not col_any[j]:
                     continue
-                model = self.models[LandmarkKind(int(obs.kind[j]))]
-                mu, Sig = self._gather(lm, slot[:, j], mask, xbar, obs.z[j], model)
-                xn, Un, ll = self._proposal_update(xbar, U, mu, Sig, obs.z[j], obs.R[j], R_sqrt[j],
+                mask = confirmed[:, j]
+                model = self.models[LandmarkKind(kinds[j])]
+                z_j = obs.z[j]
+                mu, Sig = mu_all[:, j], Sig_all[:, j]
+                if not col_all[j]:
+                    mu = np.where(mask[:, None], mu, model.g(xbar, z_j[None], normalise=False))
+                    Sig = np.where(mask[:, None, None], Sig, np.eye(2))
+                xn, Un, ll = self._proposal_update(xbar, U, mu, Sig, z_j, obs.R[j],
+                                                   None if R_sqrt is None else R_sqrt[j],
                                                    model)                   # ll: eq. 36, before the update
-                if mask.all():
+                if col_all[j]:
                     xbar, U = xn, Un
                     log_w += ll
                 else:
@@ -255,15 +268,17 @@ class ParticleFilter(abc.ABC):
                 # only the associated (particle, observation) pairs; each pair's update is
                 # computed alone (its log-likelihood is not used by the proposal filters)
                 pp, jj = np.nonzero(m_has)
-                s_pj = slot[:, J][pp, jj]
+                Jj = J[jj] if len(groups) > 1 else jj
+                s_pj = slot[pp, Jj]
                 mu_n, Sig_n, _ = self._landmark_update(poses[pp], lm.means[pp, s_pj],
-                                                       lm.covs[pp, s_pj], obs.z[J][jj],
-                                                       obs.R[J][jj], R_sqrt[J][jj], model)
+                                                       lm.covs[pp, s_pj], obs.z[Jj],
+                                                       obs.R[Jj], None if R_sqrt is None else R_sqrt[Jj],
+                                                       model)
                 lm.means[pp, s_pj] = mu_n
                 lm.covs[pp, s_pj] = Sig_n
                 lm.seen[pp, s_pj] += 1
                 if model.kind == LandmarkKind.LINE:
-                    t = self._segment_coords(poses[pp], obs.endpoints[J][jj], mu_n)
+                    t = self._segment_coords(poses[pp], obs.endpoints[Jj], mu_n)
                     ext = lm.extents[pp, s_pj]
                     lm.extents[pp, s_pj, 0] = np.fmin(ext[:, 0], t.min(axis=-1))
                     lm.extents[pp, s_pj, 1] = np.fmax(ext[:, 1], t.max(axis=-1))
@@ -275,7 +290,8 @@ class ParticleFilter(abc.ABC):
                 mu = np.where(m_has[..., None], mu, stand_in)
                 Sig = np.where(m_has[..., None, None], Sig, np.eye(2))
                 mu_n, Sig_n, ll = self._landmark_update(poses[:, None, :], mu, Sig, obs.z[J][None],
-                                                        obs.R[J][None], R_sqrt[J][None], model)
+                                                        obs.R[J][None],
+                                                        None if R_sqrt is None else R_sqrt[J][None], model)
                 if not self.uses_proposal:
                     log_w += np.where(confirmed[:, J], ll, 0.0).sum(axis=1)
                 pp, jj = np.nonzero(m_has)
@@ -349,18 +365,6 @@ class ParticleFilter(abc.ABC):
         return new, info
 
     # ------------------------------------------------------------------ helpers
-
-    @staticmethod
-    def _gather(lm: LandmarkSet, slot: NDArray[np.intp], mask: NDArray[np.bool_], xbar: F64,
-                z: F64, model) -> tuple[F64, F64]:
-        """(P, 2), (P, 2, 2) landmark of each particle's slot; stand-ins where ``mask`` is False."""
-        ar = np.arange(slot.shape[0])
-        mu = lm.means[ar, slot]
-        Sig = lm.covs[ar, slot]
-        if not mask.all():
-            mu = np.where(mask[:, None], mu, model.g(xbar, z[None], normalise=False))
-            Sig = np.where(mask[:, None, None], Sig, np.eye(2))
-        return mu, Sig
 
     @staticmethod
     def _segment_coords(poses: F64, endpoints: F64, lines: F64) -> F64:
@@ -473,7 +477,9 @@ class ParticleFilter(abc.ABC):
 
 def gauss_loglik(nu: F64, Sinv: F64, S: F64) -> F64:
     """log N(ν; 0, S) for (..., 2) innovations, given S⁻¹ (closed form) and S (eq. 36)."""
-    q = np.einsum('...i,...ij,...j->...', nu, Sinv, nu)
+    n0, n1 = nu[..., 0], nu[..., 1]
+    q = Sinv[..., 0, 0] * n0 * n0 + (Sinv[..., 0, 1] + Sinv[..., 1, 0]) * n0 * n1 \
+        + Sinv[..., 1, 1] * n1 * n1
     det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
     with np.errstate(invalid='ignore', divide='ignore'):
         return -0.5 * q - _LOG_2PI - 0.5 * np.log(det)

@@ -166,6 +166,91 @@ class CarModel:
         Fv[..., 2, 1] = vdt * np.cos(G) / B
         return out, Fx, Fv
 
+    def f_lin(self, x: F64, u: F64, dt: float) -> tuple[F64, tuple]:
+        """``f(x, u, None, dt)`` (the same values) and the per-particle terms ``shear_batch`` needs
+        to form this step's Jacobians later (FastSLAM 2.0's deferred prediction): (cos, sin) of θ + G.
+
+        Args:
+            x: (P, 3) poses; u: (2,) control (V [m/s], G [rad]); dt: time step [s].
+        Returns:
+            (P, 3) new poses, (cos(θ+G), sin(θ+G)) each (P,).
+        """
+        V, G = float(u[0]), float(u[1])
+        a = x[:, 2] + G
+        ca, sa = np.cos(a), np.sin(a)
+        vdt = V * dt
+        out = np.empty(x.shape)
+        out[:, 0] = x[:, 0] + vdt * ca
+        out[:, 1] = x[:, 1] + vdt * sa
+        out[:, 2] = _wrap(x[:, 2] + vdt * np.sin(G) / self.wheelbase_m)
+        return out, (ca, sa)
+
+    def shear_batch(self, lins: list[tuple], controls: list) -> tuple[F64, F64]:
+        """The Jacobian terms of k steps at once from their ``f_lin`` terms.
+
+        Args:
+            lins: k ``f_lin`` terms ((P,) cos, (P,) sin of θ + G).
+            controls: the k ``ControlInput`` (u = (V, G), dt).
+        Returns:
+            (k, P, 3) w_j (∂f/∂x = I + w_j e₂ᵀ, as ``f_shear``), (k, P, 3, 2) ∂f/∂v diag(√q).
+        """
+        CA = np.stack([l[0] for l in lins])                              # (k, P)
+        SA = np.stack([l[1] for l in lins])
+        u = np.array([c.u for c in controls], float)                     # (k, 2)
+        dt = np.array([c.dt for c in controls], float)[:, None]
+        V, G = u[:, 0, None], u[:, 1, None]
+        vdt = V * dt
+        B = self.wheelbase_m
+        k, P = CA.shape
+        W = np.zeros((k, P, 3))
+        W[..., 0] = -vdt * SA
+        W[..., 1] = vdt * CA
+        sv, sg = self.sigma_v_mps, self.sigma_g_rad
+        Fq = np.empty((k, P, 3, 2))
+        Fq[..., 0, 0] = (dt * sv) * CA
+        Fq[..., 0, 1] = W[..., 0] * sg
+        Fq[..., 1, 0] = (dt * sv) * SA
+        Fq[..., 1, 1] = W[..., 1] * sg
+        Fq[..., 2, 0] = dt * np.sin(G) / B * sv
+        Fq[..., 2, 1] = vdt * np.cos(G) / B * sg
+        return W, Fq
+
+    def f_shear(self, x: F64, u: F64, dt: float) -> tuple[F64, F64, F64]:
+        """``f(x, u, None, dt)``, the heading column of ∂f/∂x and ∂f/∂v (FastSLAM 2.0's closed-form
+        prediction, ``filters.fastslam2.shear_predict``): ∂f/∂x = I + w e₂ᵀ.
+
+        Args:
+            x: (P, 3) poses.
+            u: (2,) control (V [m/s], G [rad]).
+            dt: time step [s].
+        Returns:
+            (P, 3) new poses, (P, 3) w = (−V dt sin(θ+G), V dt cos(θ+G), 0), (P, 3, 2) ∂f/∂v —
+            the same values as ``f_jac`` (same arithmetic).
+        """
+        V, G = float(u[0]), float(u[1])
+        a = x[:, 2] + G
+        ca, sa = np.cos(a), np.sin(a)
+        vdt = V * dt
+        sG = np.sin(G)
+        B = self.wheelbase_m
+        P = x.shape[0]
+        out = np.empty((P, 3))
+        out[:, 0] = x[:, 0] + vdt * ca
+        out[:, 1] = x[:, 1] + vdt * sa
+        out[:, 2] = _wrap(x[:, 2] + vdt * sG / B)
+        w = np.zeros((P, 3))
+        mvdt = -V * dt
+        w[:, 0] = mvdt * sa
+        w[:, 1] = vdt * ca
+        Fv = np.empty((P, 3, 2))
+        Fv[:, 0, 0] = dt * ca
+        Fv[:, 0, 1] = w[:, 0]
+        Fv[:, 1, 0] = dt * sa
+        Fv[:, 1, 1] = w[:, 1]
+        Fv[:, 2, 0] = dt * sG / B
+        Fv[:, 2, 1] = vdt * np.cos(G) / B
+        return out, w, Fv
+
     def jac_state(self, x: F64, u: F64, dt: float) -> F64:
         """(..., 3, 3) ∂f/∂x at zero noise."""
         V, G = float(u[0]), float(u[1])
@@ -240,6 +325,47 @@ class OdometryModel:
         c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
         out = _compose_cs(x, u, c, s)
         return out, _jac_state_cs(x, u, c, s), _jac_noise_cs(x, c, s)
+
+    def f_lin(self, x: F64, u: F64, dt: float) -> tuple[F64, tuple]:
+        """``f(x, u, None, dt)`` (the same values) and (cos θ, sin θ) of the poses, the terms
+        ``shear_batch`` needs (FastSLAM 2.0's deferred prediction)."""
+        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
+        return _compose_cs(x, u, c, s), (c, s)
+
+    def shear_batch(self, lins: list[tuple], controls: list) -> tuple[F64, F64]:
+        """(k, P, 3) w_j and (k, P, 3, 3) ∂f/∂v diag(√q) of k steps from their ``f_lin`` terms
+        (as ``CarModel.shear_batch``)."""
+        C = np.stack([l[0] for l in lins])                               # (k, P)
+        S = np.stack([l[1] for l in lins])
+        u = np.array([c.u for c in controls], float)                     # (k, 3)
+        sq = np.array([[st, st, sr] for st, sr in (self.sigmas(c.u) for c in controls)])   # √q (k, 3)
+        u0, u1 = u[:, 0, None], u[:, 1, None]
+        k, P = C.shape
+        W = np.zeros((k, P, 3))
+        W[..., 0] = -S * u0 - C * u1
+        W[..., 1] = C * u0 - S * u1
+        Fq = np.zeros((k, P, 3, 3))
+        Fq[..., 0, 0] = C * sq[:, 0, None]
+        Fq[..., 0, 1] = -S * sq[:, 1, None]
+        Fq[..., 1, 0] = S * sq[:, 0, None]
+        Fq[..., 1, 1] = C * sq[:, 1, None]
+        Fq[..., 2, 2] = sq[:, 2, None]
+        return W, Fq
+
+    def f_shear(self, x: F64, u: F64, dt: float) -> tuple[F64, F64, F64]:
+        """``f(x, u, None, dt)``, the heading column of ∂f/∂x and ∂f/∂v (FastSLAM 2.0's closed-form
+        prediction, ``filters.fastslam2.shear_predict``): ∂f/∂x = I + w e₂ᵀ.
+
+        Returns:
+            (P, 3) new poses, (P, 3) w = (−s dx − c dy, c dx − s dy, 0), (P, 3, 3) ∂f/∂v — the
+            same values as ``f_jac``.
+        """
+        c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
+        out = _compose_cs(x, u, c, s)
+        w = np.zeros(x.shape)
+        w[..., 0] = -s * u[0] - c * u[1]
+        w[..., 1] = c * u[0] - s * u[1]
+        return out, w, _jac_noise_cs(x, c, s)
 
     def jac_state(self, x: F64, u: F64, dt: float) -> F64:
         """(..., 3, 3) ∂f/∂x at zero noise."""
