@@ -240,6 +240,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
         timer.add('read_sync_s', fe_times.get('read_sync_s', 0.0))
         timer.add('frontend_process_s', fe_times.get('process_s', 0.0))
         timer.add('frontend_process_cpu_s', fe_times.get('process_cpu_s', 0.0))
+        timer.add('frontend_child_total_cpu_s', fe_times.get('child_total_cpu_s', 0.0))
     for key in ('scan_matching_s', 'extraction_s'):      # spent inside the stream, not reading
         timer.add(key, fe_times.get(key, 0.0))
         if remote is None:
@@ -550,6 +551,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
             send()
         total_w, total_c = _time.perf_counter() - w0, _time.process_time() - c0
         tm['process_s'], tm['process_cpu_s'] = total_w, total_c
+        tm['child_total_cpu_s'] = _time.process_time()     # incl. start-up (imports)
         tm['read_sync_s'] = total_w - tm.get('scan_matching_s', 0.0) - tm.get('extraction_s', 0.0)
         gate = getattr(icp, 'gate', None) if icp is not None else None
         put(('end', tm, source.meta_out, None if gate is None else int(gate.refused)))
@@ -560,7 +562,8 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
                 render.work(0.5, block=True)
             grid, points, stats = render.result()
             put(('render', grid, points, stats,
-                 {'render_process_s': render.busy_s, 'render_process_cpu_s': render.busy_cpu_s}))
+                 {'render_process_s': render.busy_s, 'render_process_cpu_s': render.busy_cpu_s,
+                  'child_total_cpu_s': _time.process_time()}))
     except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
         put(('error', _picklable(err)))
     finally:

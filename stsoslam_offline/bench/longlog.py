@@ -220,7 +220,11 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
             sampler.stop()
         info.update(scans=summary['counts']['scans'], updates=summary['counts'].get('updates'),
                     timings_s=summary['timings_s'],
-                    stage_peaks_mib=_stage_peaks(sampler.samples, t_run, summary['timings_s']))
+                    stage_peaks_mib=_stage_peaks(sampler.samples, t_run, summary['timings_s']),
+                    # with the front end in a child process (pipeline.parallel_default) its
+                    # memory counts too: peak of the sampled sum over both processes
+                    peak_total_rss_mib=max((v for _, v in sampler.total_samples), default=float('nan')),
+                    execution=summary.get('execution'))
     elif stage == 'rerender':
         info.update(_rerender_child(log, out, overrides))
     elif stage == 'profile':
@@ -312,6 +316,7 @@ class _RssSampler:
         import threading
         self.period_s = period_s
         self.samples: list[tuple[float, float]] = []     # (monotonic s, MiB)
+        self.total_samples: list[tuple[float, float]] = []   # the same plus child processes
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -319,9 +324,37 @@ class _RssSampler:
     def rss_mib() -> float:
         return _proc_status_mib('VmRSS')
 
+    @staticmethod
+    def children_rss_mib() -> float:
+        """VmRSS summed over this process's child processes (the front-end process of a
+        parallel run, ``pipeline.ProcessFrontend``), from ``/proc/PID/task/*/children``."""
+        total = 0.0
+        try:
+            tasks = os.listdir('/proc/self/task')
+        except OSError:
+            return 0.0
+        for tid in tasks:
+            try:
+                with open(f'/proc/self/task/{tid}/children', encoding='ascii') as fh:
+                    kids = fh.read().split()
+            except OSError:
+                continue
+            for kid in kids:
+                try:
+                    with open(f'/proc/{kid}/status', encoding='ascii') as fh:
+                        for line in fh:
+                            if line.startswith('VmRSS:'):
+                                total += int(line.split()[1]) / 1024.0
+                                break
+                except OSError:
+                    pass
+        return total
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.samples.append((time.monotonic(), self.rss_mib()))
+            own = self.rss_mib()
+            self.samples.append((time.monotonic(), own))
+            self.total_samples.append((time.monotonic(), own + self.children_rss_mib()))
             self._stop.wait(self.period_s)
 
     def start(self) -> None:

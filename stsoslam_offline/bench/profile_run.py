@@ -123,8 +123,14 @@ def _peak_rss_mib(run_json: dict) -> float | None:
 
 
 def run_variant(name: str, env_over: dict[str, str], data: Path, work: Path, overrides: list[str],
-                pyspy: bool) -> dict:
-    """One ``map`` run in a fresh process; returns its row (and stage samples with ``pyspy``)."""
+                pyspy: bool, code: Path | None = None) -> dict:
+    """One ``map`` run in a fresh process; returns its row (and stage samples with ``pyspy``).
+
+    ``code``: a checkout (e.g. a ``git worktree`` of one commit) whose package is run: the
+    command runs in that folder with it first on PYTHONPATH (``python -m`` puts the working
+    folder first on ``sys.path``, so PYTHONPATH alone would not pick it).
+    """
+    data, work = data.resolve(), work.resolve()
     out = work / f'out_{name}'
     cmd = [sys.executable, '-m', 'stsoslam_offline.cli', '-q', 'map', str(data / INTEL_BAG),
            '-o', str(out), '--relations', str(data / INTEL_REL), '--force']
@@ -135,10 +141,13 @@ def run_variant(name: str, env_over: dict[str, str], data: Path, work: Path, ove
         cmd = ['py-spy', 'record', '--format', 'raw', '--rate', str(RATE_HZ), '--subprocesses',
                '--nonblocking', '-o', str(raw), '--', *cmd]
     env = dict(os.environ, **env_over)
+    if code is not None:
+        env['PYTHONPATH'] = str(Path(code).resolve()) + os.pathsep + env.get('PYTHONPATH', '')
     load0 = os.getloadavg()
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                          cwd=None if code is None else str(code))
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     load1 = os.getloadavg()
@@ -148,6 +157,7 @@ def run_variant(name: str, env_over: dict[str, str], data: Path, work: Path, ove
     rel = info.get('relations') or {}
     row = {
         'variant': name, 'env': ','.join(f'{k}={v}' for k, v in env_over.items()),
+        'code': '' if code is None else _commit_of(Path(code)),
         'profiler': 'py-spy' if pyspy else 'none',
         'wall_s': round(wall, 2),
         'cpu_s': round((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), 2),
@@ -155,6 +165,10 @@ def run_variant(name: str, env_over: dict[str, str], data: Path, work: Path, ove
         # RUSAGE_CHILDREN's maxrss: the largest single descendant (not a sum)
         'max_child_rss_mib': round(r1.ru_maxrss / 1024.0, 1),
         'load_before': round(load0[0], 2), 'load_after': round(load1[0], 2),
+        # the main process's CPU (the filter's critical path) = all minus the front-end child's
+        'child_cpu_s': round(_child_cpu(info), 2),
+        'parent_cpu_s': round((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+                              - _child_cpu(info), 2),
         'relations_m': round(float((rel.get('translational_m') or {}).get('mean', float('nan'))), 6),
         'relations_n': (rel.get('translational_m') or {}).get('n'),
         'trajectory_sha': _sha(out / 'trajectory.tum'),
@@ -165,6 +179,20 @@ def run_variant(name: str, env_over: dict[str, str], data: Path, work: Path, ove
     }
     return {'row': row, 'timings': info.get('timings_s') or {},
             'stages': parse_raw(raw) if pyspy and raw.exists() else None}
+
+
+def _child_cpu(run_json: dict) -> float:
+    """CPU seconds of the front-end child (its total at its last message; 0 when serial)."""
+    t = run_json.get('timings_s') or {}
+    return float(max(t.get('render.child_total_cpu_s', 0.0), t.get('slam.frontend_child_total_cpu_s', 0.0)))
+
+
+def _commit_of(code: Path) -> str:
+    try:
+        return subprocess.run(['git', '-C', str(code), 'rev-parse', '--short', 'HEAD'],
+                              capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return str(code)
 
 
 def _parse_variant(spec: str) -> tuple[str, dict[str, str]]:
@@ -218,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--variant', action='append', default=None,
                     help='NAME=ENV=VALUE[,ENV=VALUE] (repeatable); default: serial and parallel')
     ap.add_argument('--pyspy', action='store_true', help='sample each run with py-spy')
+    ap.add_argument('--code', type=Path, default=None,
+                    help='run the package of this checkout (a git worktree of one commit)')
     ap.add_argument('--set', action='append', default=[], dest='overrides')
     ap.add_argument('--keep', action='store_true', help='keep the run folders')
     args = ap.parse_args(argv)
@@ -229,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     results = []
     for name, env in variants:
-        results.append(run_variant(name, env, args.data, work, args.overrides, args.pyspy))
+        results.append(run_variant(name, env, args.data, work, args.overrides, args.pyspy, args.code))
         write_csvs(args.out, results)          # after each run: a crash keeps what was measured
         print(json.dumps(results[-1]['row']), flush=True)
     if not args.keep and args.work is None:
