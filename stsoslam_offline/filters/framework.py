@@ -46,7 +46,7 @@ from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
 from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments,
-                                                   factor_cov, noise_points, other_columns,
+                                                   factor_cov, joint_points, noise_points, other_columns,
                                                    sigma_points, sr_measurement_update, sym, triag)
 from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
                                                  systematic_resample)
@@ -563,10 +563,15 @@ class SigmaPointParticleFilter(ParticleFilter):
         r = Qs[0].shape[0]
         k = len(controls)
         N = 3 + r * k
-        if k == 1:
+        cs = getattr(self.motion, 'compose_steps', None)
+        if k == 1 or cs is not None:
             X, = augmented_points([poses], [S], h, total_dims=N)
-            V = noise_points(Qs, h, N, offset=3)                            # (1, 2N+1, r)
-            X = self.motion.f(X, controls[0].u, V[0], controls[0].dt)       # (P, 2N+1, 3)
+            V = noise_points(Qs, h, N, offset=3)                            # (k, 2N+1, r)
+            if k == 1:
+                X = self.motion.f(X, controls[0].u, V[0], controls[0].dt)   # (P, 2N+1, 3)
+            else:                                                           # all k steps at once
+                X = cs(X, np.array([c.u for c in controls], float), V,
+                       np.array([c.dt for c in controls], float))
         else:
             X = self._propagate_prefix(poses, S, controls, Qs, h, r, N)
         mean, Y1, Y2 = dd_moments(X, h, self.order, self._POSE_ANGLES)
@@ -616,7 +621,10 @@ class SigmaPointParticleFilter(ParticleFilter):
     def _joint_moments(self, xbar: F64, S: F64, mu: F64, Sig: F64, model
                        ) -> tuple[F64, F64, F64 | None]:
         """DD moments of h over the pose ⊕ landmark set (N = 5, 11 points, eqs. 18–21)."""
-        Xp, Xm = augmented_points([xbar, mu], [S, chol2(Sig)], self.h)
+        if xbar.shape[:-1] == mu.shape[:-1] == S.shape[:-2] == Sig.shape[:-2]:
+            Xp, Xm = joint_points(xbar, S, mu, chol2(Sig), self.h)
+        else:                                   # leading shapes that broadcast (STF, association)
+            Xp, Xm = augmented_points([xbar, mu], [S, chol2(Sig)], self.h)
         Z = model.h(Xp, Xm)
         return dd_moments(Z, self.h, self.order, model.z_angle)
 

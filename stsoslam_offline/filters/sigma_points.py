@@ -83,7 +83,9 @@ def augmented_points(means: list[F64], factors: list[F64], h: float,
     o = 0
     for m, S in zip(means, factors):
         n = m.shape[-1]
-        X = np.empty(np.broadcast_shapes(m.shape[:-1], S.shape[:-2]) + (2 * N + 1, n))
+        lead = m.shape[:-1] if m.shape[:-1] == S.shape[:-2] else np.broadcast_shapes(m.shape[:-1],
+                                                                                     S.shape[:-2])
+        X = np.empty(lead + (2 * N + 1, n))
         X[...] = m[..., None, :]
         hS = h * S.mT
         X[..., 1 + o:1 + o + n, :] += hS
@@ -91,6 +93,29 @@ def augmented_points(means: list[F64], factors: list[F64], h: float,
         out.append(X)
         o += n
     return out
+
+
+def joint_points(x: F64, S: F64, m: F64, Sm: F64, h: float) -> tuple[F64, F64]:
+    """``augmented_points([x, m], [S, Sm], h)`` for two blocks of the same leading shape — the
+    pose ⊕ landmark set of the proposal (N = n_x + n_m) — by one concatenation per block; the
+    same values bit for bit (tested).
+
+    Args:
+        x: (..., n_x) first block's mean; S: (..., n_x, n_x) its factor.
+        m: (..., n_m) second block's mean; Sm: (..., n_m, n_m) its factor.
+        h: Stirling step.
+    Returns:
+        (..., 2N+1, n_x), (..., 2N+1, n_m) points, ordered as ``sigma_points``.
+    """
+    c = x[..., None, :]
+    hS = h * S.mT
+    cm = m[..., None, :]
+    hSm = h * Sm.mT
+    nm = m.shape[-1]
+    nx = x.shape[-1]
+    Xp = np.concatenate((c, c + hS) + (c,) * nm + (c - hS,) + (c,) * nm, axis=-2)
+    Xm = np.concatenate((cm,) * (nx + 1) + (cm + hSm,) + (cm,) * nx + (cm - hSm,), axis=-2)
+    return Xp, Xm
 
 
 def noise_points(factors: list[F64], h: float, total_dims: int, offset: int) -> F64:
@@ -214,10 +239,22 @@ def inv2(C: F64) -> tuple[F64, F64]:
 
 
 _TINY = 1e-300   # added under square roots of pivots so a zero pivot with a zero column gives 0, not NaN
+_FAST_PIVOT = 1e-250   # pivots above this: x + _TINY == x exactly and √x > 1e-140 (the fast branches)
 
 
 def chol2(C: F64) -> F64:
     """Closed-form lower Cholesky factor of symmetric PSD (..., 2, 2) (semi-definite allowed)."""
+    c00 = C[..., 0, 0]
+    if (c00 > _FAST_PIVOT).all():
+        # every first pivot well above the guards: the values of the general branch, fewer steps
+        # (c00 + _TINY == c00 and the zero-pivot test passes everywhere)
+        a = np.sqrt(c00)
+        b = C[..., 1, 0] / a
+        L = np.zeros(C.shape)
+        L[..., 0, 0] = a
+        L[..., 1, 0] = b
+        L[..., 1, 1] = np.sqrt(np.maximum(C[..., 1, 1] - b * b, 0.0))
+        return L
     a = np.sqrt(np.maximum(C[..., 0, 0], 0.0) + _TINY)
     b = C[..., 1, 0] / a
     L = np.zeros(C.shape)
@@ -233,6 +270,26 @@ def psd_sqrt3(C: F64) -> F64:
     Negative pivots from round-off are clamped to zero (a rank-deficient P gives a zero column),
     so L Lᵀ = C up to round-off and never NaN.
     """
+    c00 = C[..., 0, 0]
+    if (c00 > _FAST_PIVOT).all():
+        # the first pivot well above the guards everywhere: the general branch's values with
+        # fewer steps; its second-pivot test decides whether this branch may finish
+        l00 = np.sqrt(c00)
+        l10 = C[..., 1, 0] / l00
+        l20 = C[..., 2, 0] / l00
+        c11 = C[..., 1, 1]
+        l11 = np.sqrt(np.maximum(c11 - l10 * l10, 0.0))
+        if (l11 > 1e-12 * np.sqrt(np.abs(c11) + _TINY)).all():
+            l21 = (C[..., 2, 1] - l20 * l10) / l11
+            l22 = np.sqrt(np.maximum(C[..., 2, 2] - l20 * l20 - l21 * l21, 0.0))
+            L = np.zeros(C.shape)
+            L[..., 0, 0] = l00
+            L[..., 1, 0] = l10
+            L[..., 2, 0] = l20
+            L[..., 1, 1] = l11
+            L[..., 2, 1] = l21
+            L[..., 2, 2] = l22
+            return L
     l00 = np.sqrt(np.maximum(C[..., 0, 0], 0.0) + _TINY)
     ok0 = l00 > 1e-140                  # a zero first pivot: its column must be zero too
     l10 = np.where(ok0, C[..., 1, 0] / l00, 0.0)
@@ -289,9 +346,12 @@ def sr_measurement_update(S: F64, Z1x: F64, Zo: F64) -> tuple[F64, F64, F64, F64
 def other_columns(Z1: F64, Z2: F64 | None, n: int, R_sqrt: F64) -> F64:
     """``Zo`` of ``sr_measurement_update``: [Z₁ᵐ, Z₂ (all), chol R] for a set whose first n
     directions are the state's (R_sqrt broadcast to the batch)."""
-    R_sqrt = np.broadcast_to(R_sqrt, Z1.shape[:-1] + (2,))
-    parts = [Z1[..., n:]] if Z1.shape[-1] > n else []
+    a = Z1.shape[-1] - n                                 # landmark columns of Z₁
+    b = a + (0 if Z2 is None else Z2.shape[-1])
+    out = np.empty(Z1.shape[:-1] + (b + 2,))
+    if a:
+        out[..., :a] = Z1[..., n:]
     if Z2 is not None:
-        parts.append(Z2)
-    parts.append(R_sqrt)
-    return np.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
+        out[..., a:b] = Z2
+    out[..., b:] = R_sqrt                                # broadcast over the batch
+    return out

@@ -121,14 +121,14 @@ class STSOSLAM(SigmaPointParticleFilter):
             R = obs.R[J][None]                                              # (1, Mk, 2, 2)
             mu = lm.means[ar[:, None], slot[:, J]]
             Sig = lm.covs[ar[:, None], slot[:, J]]
-            mu = np.where(c[..., None], mu, model.g(xbar[:, None, :], z, normalise=False))
-            Sig = np.where(c[..., None, None], Sig, np.eye(2))
+            if not c.all():                          # stand-ins where nothing is confirmed
+                mu = np.where(c[..., None], mu, model.g(xbar[:, None, :], z, normalise=False))
+                Sig = np.where(c[..., None, None], Sig, np.eye(2))
             zh, Pzx, Pzm = self._innovation(xbar[:, None, :], U[:, None], mu, Sig, model)
             eps = z - zh
             eps[..., 1] = (eps[..., 1] + np.pi) % _TWO_PI - np.pi
-            Rb = np.broadcast_to(R, Pzx.shape)
             if cfg.stf_whiten:
-                W = _inv_lower2(chol2(Rb))                                  # R^(-1/2)
+                W = _inv_lower2(chol2(np.broadcast_to(R, Pzx.shape)))      # R^(-1/2)
                 eps = np.einsum('...ij,...j->...i', W, eps)
                 Wt = W.mT
                 Pzm_w = W @ Pzm @ Wt
@@ -137,9 +137,10 @@ class STSOSLAM(SigmaPointParticleFilter):
                 tr_m = _trace2(Pzx_w)
                 S_tot = np.eye(2) + Pzm_w + Pzx_w
             else:
-                tr_n = _trace2(Rb + Pzm)
+                RPm = R + Pzm                                               # (P, Mk, 2, 2)
+                tr_n = _trace2(RPm)
                 tr_m = _trace2(Pzx)
-                S_tot = Rb + Pzm + Pzx
+                S_tot = RPm + Pzx
             e2 = (eps * eps).sum(axis=-1)
             sum_e2 += np.where(c, e2, 0.0).sum(axis=1)
             sum_n += np.where(c, cfg.stf_softening * tr_n, 0.0).sum(axis=1)
@@ -154,7 +155,7 @@ class STSOSLAM(SigmaPointParticleFilter):
         v_prev = np.full(P, np.nan) if stf_v is None else stf_v
         first = np.isnan(v_prev)
         rho = cfg.stf_forgetting
-        v_new = np.where(first, x_t, (rho * np.nan_to_num(v_prev) + x_t) / (1.0 + rho))
+        v_new = np.where(first, x_t, (rho * np.where(first, 0.0, v_prev) + x_t) / (1.0 + rho))
         v = np.where(any_obs, v_new, v_prev)                                # eq. 10
         N = v - sum_n / mm                                                  # eq. 7
         if cfg.stf_alpha is not None:
@@ -163,5 +164,5 @@ class STSOSLAM(SigmaPointParticleFilter):
         Mt = sum_m / mm                                                     # eq. 8
         with np.errstate(divide='ignore', invalid='ignore'):
             lam0 = np.where(Mt > 0, N / np.where(Mt > 0, Mt, 1.0), 1.0)     # eq. 6
-        lam = np.where(any_obs, np.clip(lam0, 1.0, cfg.stf_lambda_max), 1.0)
+        lam = np.where(any_obs, np.minimum(np.maximum(lam0, 1.0), cfg.stf_lambda_max), 1.0)   # clip
         return lam, v

@@ -166,6 +166,35 @@ class CarModel:
         Fv[..., 2, 1] = vdt * np.cos(G) / B
         return out, Fx, Fv
 
+    def compose_steps(self, x: F64, us: F64, V: F64, dts: F64) -> F64:
+        """k steps x_k = f(… f(x, u₁ + v₁) …, u_k + v_k) in closed form (the sigma-point filters'
+        composed prediction): the heading increments V dt sin(G)/B do not depend on the state,
+        so the headings are a cumulative sum and the position a sum of V dt (cos, sin)(θ_{j−1} + G).
+        The same values as k calls of ``f`` up to round-off (the sums are ordered differently;
+        the heading is wrapped once at the end instead of every step).
+
+        Args:
+            x: (..., n, 3) start poses (e.g. particles × sigma points).
+            us: (k, 2) controls (V, G).
+            V: (k, n, 2) control noise of each step and point.
+            dts: (k,) time steps [s].
+        Returns:
+            (..., n, 3) poses after the k steps.
+        """
+        Vel = us[:, 0, None] + V[..., 0]                                   # (k, n)
+        G = us[:, 1, None] + V[..., 1]
+        vdt = Vel * dts[:, None]
+        dth = vdt * np.sin(G) / self.wheelbase_m
+        before = np.cumsum(dth, axis=0)
+        before[1:] = before[:-1].copy()
+        before[0] = 0.0                                                    # Σ_{i<j} Δθ_i
+        a = x[..., None, :, 2] + (before + G)                              # (..., k, n)
+        out = np.empty(x.shape)
+        out[..., 0] = x[..., 0] + (vdt * np.cos(a)).sum(axis=-2)
+        out[..., 1] = x[..., 1] + (vdt * np.sin(a)).sum(axis=-2)
+        out[..., 2] = _wrap(x[..., 2] + dth.sum(axis=0))
+        return out
+
     def f_lin(self, x: F64, u: F64, dt: float) -> tuple[F64, tuple]:
         """``f(x, u, None, dt)`` (the same values) and the per-particle terms ``shear_batch`` needs
         to form this step's Jacobians later (FastSLAM 2.0's deferred prediction): (cos, sin) of θ + G.
@@ -325,6 +354,27 @@ class OdometryModel:
         c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
         out = _compose_cs(x, u, c, s)
         return out, _jac_state_cs(x, u, c, s), _jac_noise_cs(x, c, s)
+
+    def compose_steps(self, x: F64, us: F64, V: F64, dts: F64) -> F64:
+        """k steps x_k = x ⊕ (u₁ + v₁) ⊕ … ⊕ (u_k + v_k) in closed form (as ``CarModel.compose_steps``):
+        headings by a cumulative sum, positions by the sum of the rotated increments.
+
+        Args:
+            x: (..., n, 3) start poses; us: (k, 3) increments; V: (k, n, 3) noise; dts: unused.
+        Returns:
+            (..., n, 3) poses after the k steps (round-off apart, k calls of ``f``).
+        """
+        d = us[:, None, :] + V                                             # (k, n, 3)
+        before = np.cumsum(d[..., 2], axis=0)
+        before[1:] = before[:-1].copy()
+        before[0] = 0.0
+        th = x[..., None, :, 2] + before                                   # (..., k, n) heading before step j
+        c, s = np.cos(th), np.sin(th)
+        out = np.empty(x.shape)
+        out[..., 0] = x[..., 0] + (c * d[..., 0] - s * d[..., 1]).sum(axis=-2)
+        out[..., 1] = x[..., 1] + (s * d[..., 0] + c * d[..., 1]).sum(axis=-2)
+        out[..., 2] = _wrap(x[..., 2] + d[..., 2].sum(axis=0))
+        return out
 
     def f_lin(self, x: F64, u: F64, dt: float) -> tuple[F64, tuple]:
         """``f(x, u, None, dt)`` (the same values) and (cos θ, sin θ) of the poses, the terms

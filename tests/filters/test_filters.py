@@ -257,9 +257,16 @@ def test_fused_composed_prediction_equals_the_plain_augmented_set():
             X0 = mm.f(X0, c.u, Vi, c.dt)
         np.testing.assert_array_equal(
             f._propagate_prefix(x, np.zeros_like(S), ctrl, Qs, f.h, Qs[0].shape[0], N), X0)
+        # the models' closed-form k-step composition (what _predict_many uses): the same points
+        # up to round-off (sums in another order, the heading wrapped once)
+        X_cs = mm.compose_steps(augmented_points([x], [S], f.h, total_dims=N)[0],
+                                np.array([c.u for c in ctrl]), noise_points(Qs, f.h, N, offset=3),
+                                np.array([c.dt for c in ctrl]))
+        dX = X_cs - X
+        dX[..., 2] = wrap_angle(dX[..., 2])
+        np.testing.assert_allclose(dX, 0.0, atol=1e-12)
         m_ref, Y1, Y2 = dd_moments(X, f.h, 2, (False, False, True))
         S_ref = triag(np.concatenate((Y1, Y2), axis=-1))
-        np.testing.assert_array_equal(mean, m_ref)
         np.testing.assert_allclose(mean, m_ref, atol=1e-12)
         np.testing.assert_allclose(Sn @ np.swapaxes(Sn, -1, -2), S_ref @ np.swapaxes(S_ref, -1, -2),
                                    atol=1e-12)

@@ -196,3 +196,28 @@ def test_noise_points_complete_the_augmented_set():
     np.testing.assert_allclose(X, X_ref)
     np.testing.assert_allclose(V[0], V1)
     np.testing.assert_allclose(V[1], V2)
+
+
+def test_joint_points_is_augmented_points_bit_for_bit():
+    from stsoslam_offline.filters.sigma_points import augmented_points, joint_points
+    rng = np.random.default_rng(5)
+    x, m = rng.normal(size=(7, 3)), rng.normal(size=(7, 2))
+    S, Sm = np.tril(rng.normal(size=(7, 3, 3))), np.tril(rng.normal(size=(7, 2, 2)))
+    for a, b in zip(joint_points(x, S, m, Sm, np.sqrt(3.0)), augmented_points([x, m], [S, Sm], np.sqrt(3.0))):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_fast_cholesky_branches_equal_the_guarded_ones():
+    """chol2 / psd_sqrt3 take a shorter branch when every pivot is well above the guards; the
+    guarded branch (forced by one semi-definite matrix in the batch) gives the same bits."""
+    from stsoslam_offline.filters.sigma_points import chol2, psd_sqrt3
+    rng = np.random.default_rng(6)
+    for n, fn in ((2, chol2), (3, psd_sqrt3)):
+        A = rng.normal(size=(30, n, n))
+        C = A @ A.mT + 1e-3 * np.eye(n)
+        fast = fn(C)
+        Cs = np.concatenate((C, np.zeros((1, n, n))))              # a zero matrix: guarded branch
+        guarded = fn(Cs)
+        np.testing.assert_array_equal(fast, guarded[:30])
+        np.testing.assert_array_equal(guarded[30], 0.0)
+        np.testing.assert_allclose(fast @ fast.mT, C, atol=1e-12)
