@@ -226,6 +226,8 @@ class FilterConfig:
     # drifted by this much per second since the landmark was last associated; 0: off
     association_drift_m_per_s: float = 0.0
     association_drift_deg_per_s: float = 0.0
+    association_drift_max_m: float = 1.0       # ... capped at this std [m] ...
+    association_drift_max_deg: float = 5.0     # ... and this [deg]
     sensor_max_range_m: float | None = None  # for the landmark life cycle (None: never prune)
     sensor_fov_deg: float = 360.0      # field of view for 'expected in view' (pruning)
     compose_max_steps: int = 16        # sigma-point filters: predict-only steps composed into one DD step
@@ -249,7 +251,8 @@ class FilterConfig:
             raise ConfigError(f'filter.stf_alpha must be in (0, 1) or null, got {self.stf_alpha}')
         if self.landmark_capacity < 1:
             raise ConfigError(f'filter.landmark_capacity must be >= 1, got {self.landmark_capacity}')
-        for key in ('association_drift_m_per_s', 'association_drift_deg_per_s'):
+        for key in ('association_drift_m_per_s', 'association_drift_deg_per_s',
+                    'association_drift_max_m', 'association_drift_max_deg'):
             if not getattr(self, key) >= 0.0:
                 raise ConfigError(f'filter.{key} must be >= 0, got {getattr(self, key)}')
         if not self.association_ambiguity_d2 >= 0.0:

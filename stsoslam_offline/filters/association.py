@@ -12,6 +12,24 @@
   tunnel rib seen 40 m further on. Lines passing within ``line_min_rho_sigmas`` std of the robot
   are not associated (h is discontinuous at ρ' = 0).
 
+Drift-tolerant gate (issue 5, optional: ``drift_m_per_s`` / ``drift_rad_per_s``, default 0 = off).
+A particle's pose is sampled at every update, so the S above holds only the pose uncertainty
+since the last update. Relative to a landmark last associated Δt ago the particle's pose has
+drifted by an amount FastSLAM does not represent per particle; on a revisit the old landmark then
+falls outside the gate and the particle maps the wall a second time, beside the first (the
+doubled walls of the mine, ``benchmarks/floorplan/FINDINGS.md``). The gate (not the update) adds
+an isotropic position drift σ_p = min(``drift_m_per_s``·Δt, ``drift_max_m``) and a heading
+drift σ_θ = min(``drift_rad_per_s``·Δt, ``drift_max_rad``) to S (a drift beyond the caps is
+the loop closer's to find): lines var ρ' += σ_p², var α' += σ_θ² (ρ' is the distance along the
+line's unit normal, α' = α − θ); points var r += σ_p², var b += σ_θ² + σ_p²/r²; the line
+extent check allows 2σ_p more gap; and a line is only matched from the side it was first seen
+from (a line landmark stays on the branch of its first sighting, where ρ' > 0: seen from the other
+side it is the far face of a thin wall, 15 cm off in the office, which the wider gate would
+otherwise take for the near one). Δt comes from ``LandmarkSet.last_seen``, which this module
+keeps: a slot is stamped with the observation time when it is associated or first met as an
+active landmark (new landmarks, created after the association, are stamped at the next
+association), and cleared when it is inactive.
+
 Codes in the (P, M) result: slot index ≥ 0, ``NEW`` (−1) or ``IGNORE`` (−2).
 """
 from __future__ import annotations
@@ -226,7 +244,9 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
                       gate_augment: float, num_candidates: int = 3, extent_gap: float = 1.0,
                       min_rho_sigmas: float = 3.0, return_d2: bool = True,
                       line_trig: Callable[[], tuple[F64, F64]] | None = None,
-                      ambiguity_margin: float = 0.0
+                      ambiguity_margin: float = 0.0, drift_m_per_s: float = 0.0,
+                      drift_rad_per_s: float = 0.0, drift_max_m: float = np.inf,
+                      drift_max_rad: float = np.inf
                       ) -> tuple[NDArray[np.intp], F64 | None]:
     """Maximum-likelihood association for all particles.
 
@@ -254,6 +274,10 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
             ``TrigCache``), so line predictions need no trigonometry of unchanged landmarks.
         ambiguity_margin: ignore an observation whose best and runner-up candidates are both
             inside ``gate_reject`` and less than this apart in d² (``greedy_assign``; 0: off).
+        drift_max_m, drift_max_rad: caps on the drift std σ_p, σ_θ of the gate.
+        drift_m_per_s, drift_rad_per_s: drift-tolerant gate (module docstring; 0: off). When
+            either is > 0 and ``lm.last_seen`` is kept, ``lm.last_seen`` is updated in place
+            (``obs.stamp`` for the associated slots; the filter passes its private copy).
     Returns:
         assoc (P, M) and d2 (P, M, L) (inf where not a candidate or failing a check), or None
         for d2 when ``return_d2`` is False.
@@ -261,6 +285,13 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
     P, L = lm.active.shape
     M = obs.count
     Kmax = min(int(num_candidates), L)
+    drift = (drift_m_per_s > 0 or drift_rad_per_s > 0) and lm.last_seen is not None
+    if drift:
+        last = lm.last_seen
+        last[~lm.active] = np.nan
+        last[lm.active & np.isnan(last)] = obs.stamp      # created since the last association
+        drift_p = drift_m_per_s
+        drift_t = drift_rad_per_s
     slots = np.full((P, M, Kmax), -1, np.intp)
     d2c = np.full((P, M, Kmax), np.inf)
     kinds = obs.kind
@@ -310,11 +341,19 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         top.sort(axis=-1)
         finite = top >= 0
         pp, jj, kk = np.nonzero(finite)
+        sig_p2 = sig_t2 = None
+        if drift and pp.size:
+            age = np.maximum(obs.stamp - last[pp, top[pp, jj, kk]], 0.0)          # (n,) [s]
+            sig_p2 = np.minimum(drift_p * age, drift_max_m) ** 2
+            sig_t2 = np.minimum(drift_t * age, drift_max_rad) ** 2
         if pp.size and model.kind == LandmarkKind.LINE:
             sl = top[pp, jj, kk]
+            gap = extent_gap if sig_p2 is None else extent_gap + 2.0 * np.sqrt(sig_p2)
             ok = _extent_ok_pairs(xbar[pp], obs.endpoints[J][jj], lm.means[pp, sl],
-                                  lm.extents[pp, sl], extent_gap)
+                                  lm.extents[pp, sl], gap)
             pp, jj, kk = pp[ok], jj[ok], kk[ok]
+            if sig_p2 is not None:
+                sig_p2, sig_t2 = sig_p2[ok], sig_t2[ok]
         ks = np.arange(K)
         slots[:, J[:, None], ks[None, :]] = top
         if pp.size == 0:
@@ -328,15 +367,32 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         S01 = Pzx[:, 0, 1] + Pzm[:, 0, 1] + Rn[:, 0, 1]
         S10 = Pzx[:, 1, 0] + Pzm[:, 1, 0] + Rn[:, 1, 0]
         S11 = Pzx[:, 1, 1] + Pzm[:, 1, 1] + Rn[:, 1, 1]
+        if sig_p2 is not None:
+            # the gate only: S of the update itself is unchanged
+            too_close_S00 = S00
+            S00 = S00 + sig_p2
+            if isinstance(model, LineModel):
+                S11 = S11 + sig_t2
+            else:
+                S11 = S11 + sig_t2 + sig_p2 / np.maximum(zh[:, 0], 0.5) ** 2
+        else:
+            too_close_S00 = S00
         n0 = zn[:, 0] - zh[:, 0]
         n1 = (zn[:, 1] - zh[:, 1] + np.pi) % _TWO_PI - np.pi
         det = S00 * S11 - S01 * S10
         dd = (S11 * n0 * n0 - (S01 + S10) * n0 * n1 + S00 * n1 * n1) / det
         if isinstance(model, LineModel):
-            dd = np.where(model.too_close(xbar[pp], mu, S00, min_rho_sigmas), np.inf, dd)
+            dd = np.where(model.too_close(xbar[pp], mu, too_close_S00, min_rho_sigmas), np.inf, dd)
+            if sig_p2 is not None:
+                # the face seen from the other side is another face (a thin wall's far side):
+                # lines are kept on the branch they were first seen from (ρ' > 0 there)
+                dd = np.where(model.signed_rho(xbar[pp], mu) > 0, dd, np.inf)
         d2c[pp, J[jj], kk] = dd
     assoc = greedy_assign_candidates(slots, d2c, gate_reject, gate_augment, rounds=min(M, L),
                                      ambiguity_margin=ambiguity_margin)
+    if drift:
+        pa, ja = np.nonzero(assoc >= 0)
+        last[pa, assoc[pa, ja]] = obs.stamp
     if not return_d2:
         return assoc, None
     d2 = np.full((P, M, L), np.inf)

@@ -212,7 +212,9 @@ class ParticleFilter(abc.ABC):
                                          line_trig=lambda: self._line_trig.get(lm.means[..., 1]),
                                          ambiguity_margin=cfg.association_ambiguity_d2,
                                          drift_m_per_s=cfg.association_drift_m_per_s,
-                                         drift_rad_per_s=math.radians(cfg.association_drift_deg_per_s))
+                                         drift_rad_per_s=math.radians(cfg.association_drift_deg_per_s),
+                                         drift_max_m=cfg.association_drift_max_m,
+                                         drift_max_rad=math.radians(cfg.association_drift_max_deg))
         has = assoc >= 0
         slot = np.where(has, assoc, 0)                                      # (P, M)
         if self.known:

@@ -6,6 +6,8 @@ never change; predict-only steps share the set untouched.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -18,7 +20,8 @@ F64 = NDArray[np.float64]
 def mutable_copy(lm: LandmarkSet) -> LandmarkSet:
     """A deep copy whose arrays the caller may modify in place."""
     return LandmarkSet(lm.means.copy(), lm.covs.copy(), lm.active.copy(), lm.kind.copy(),
-                       lm.ids.copy(), lm.seen.copy(), lm.missed.copy(), lm.extents.copy())
+                       lm.ids.copy(), lm.seen.copy(), lm.missed.copy(), lm.extents.copy(),
+                       None if lm.last_seen is None else lm.last_seen.copy())
 
 
 def grow(lm: LandmarkSet, capacity: int) -> LandmarkSet:
@@ -33,6 +36,9 @@ def grow(lm: LandmarkSet, capacity: int) -> LandmarkSet:
     out = LandmarkSet.empty(P, new_L)
     for name in ('means', 'covs', 'active', 'kind', 'ids', 'seen', 'missed', 'extents'):
         getattr(out, name)[:, :L] = getattr(lm, name)
+    if lm.last_seen is None:
+        return dataclasses.replace(out, last_seen=None)
+    out.last_seen[:, :L] = lm.last_seen
     return out
 
 
