@@ -76,7 +76,8 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
                 progress(f'{alg} P={P}: {r.wall_s:.2f} s wall, {r.cpu_s:.2f} s CPU, RMSE {r.rmse_m:.3f} m'
                          + (f' FAILED {r.failed}' if r.failed else ''))
     write_csv(out_dir / 'speed.csv', SPEED_COLUMNS, rows)
-    write_csv(out_dir / 'speed_detail.csv', DETAIL_COLUMNS, rows)
+    # the RMSE at full precision, so that a later before/after table can tell last-bit changes apart
+    write_csv(out_dir / 'speed_detail.csv', DETAIL_COLUMNS, [{**r, 'rmse_m': repr(float(r['rmse_m']))} for r in rows])
     _speed_plot(out_dir, rows, algs)
     _atomic_write(out_dir / 'SECTION.md', speed_section(rows, sim.counts(), world.source, world.generated,
                                                          max_steps, code)
@@ -117,14 +118,17 @@ def extra_sections(out_dir: Path, rows: list[dict], counts: dict,
     if baseline is not None:
         label, path = baseline
         old = {(r['algorithm'], r['particles']): r for r in read_detail_csv(Path(path))}
-        md += ['', f'#### Before / after (before: {label}; both runs at the same time on the shared machine)', '',
+        md += ['', f'#### Before / after (before: {label})', '',
                '| algorithm | particles | before CPU [s] | after CPU [s] | speed-up (CPU) | before wall [s] | '
                'after wall [s] | RMSE before / after [m] |', '|---|---:|---:|---:|---:|---:|---:|---|']
         for r in rows:
             o = old.get((r['algorithm'], r['particles']))
             if o is None:
                 continue
-            same = 'identical' if o['rmse_m'] == r['rmse_m'] else f"{o['rmse_m']:.3f} / {r['rmse_m']:.3f}"
+            rel = abs(o['rmse_m'] - r['rmse_m']) / max(abs(o['rmse_m']), 1e-300)
+            same = ('identical' if o['rmse_m'] == r['rmse_m'] else
+                    f"{r['rmse_m']:.6f} (rel. Δ {rel:.0e})" if rel <= 1e-9 else
+                    f"{o['rmse_m']:.3f} / {r['rmse_m']:.3f}")
             md.append(f"| {L.get(r['algorithm'], r['algorithm'])} | {r['particles']} | {o['cpu_s']:.2f} | "
                       f"{r['cpu_s']:.2f} | {o['cpu_s'] / r['cpu_s']:.2f}× | {o['wall_s']:.2f} | {r['wall_s']:.2f} | "
                       f"{same} |")
@@ -145,12 +149,20 @@ def extra_sections(out_dir: Path, rows: list[dict], counts: dict,
         by = {}
         for r in prs:
             by.setdefault(int(r['particles']), {})[r['implementation'].split()[0]] = float(r['cpu_s'])
+        lo, hi = PYTHONROBOTICS_US_PER_PARTICLE_SIGHTING
         for P, d in sorted(by.items()):
             if len(d) == 2:
                 a, b = d.get('PythonRobotics'), d.get('stsoslam-offline')
                 if a and b:
                     md.append(f'- {P} particles: ours {a / b:.1f}× less CPU than PythonRobotics on the same '
                               'recorded controls and sightings.')
+        for r in prs:
+            if r['implementation'].startswith('stsoslam-offline'):
+                us = float(r['us_per_particle_sighting'])
+                md.append(f"- {r['particles']} particles: ours {us:.1f} µs per particle per sighting (all step "
+                          f"costs included) against the {lo:.0f}–{hi:.0f} µs the issue quotes for PythonRobotics "
+                          f"on this scenario → {lo / us:.1f}–{hi / us:.1f}× "
+                          f"({'meets' if lo / us >= 10 else 'does not meet'} the > 10× target).")
     return '\n'.join(md) + '\n'
 
 
