@@ -366,6 +366,8 @@ class Ros2Bag:
                 return _closing(f, _streamed_messages(f, self.files[k], ids))
             return _closing(f, mcap_chunks.iter_messages(f, str(self.files[k]), self._summaries[k], ids, on_error,
                                                          located))
+        if on_error is not None:
+            return self._sqlite_rows_salvaging(k, ids, on_error)
         return self._sqlite_rows(k, ids, located)
 
     def location(self, item: tuple) -> str:
@@ -407,6 +409,105 @@ class Ros2Bag:
         except apsw.Error as err:
             raise FormatError(f'{name}: the messages table is unreadable: {type(err).__name__}: {err}',
                               path=str(name)) from err
+
+    def _sqlite_rows_salvaging(self, k: int, ids: dict[int, int], on_error) -> Iterator[tuple]:
+        """Lenient reading of file ``k``: ``_sqlite_rows``, and when a row cannot be read (a damaged
+        page) the reading goes on after the damage: the rows after the last one read are listed
+        from the timestamp index alone and probed one by one (``SELECT ... WHERE id = ?``) until one
+        reads, and the ordered reading resumes there. What was lost is reported once, when the
+        file's stream ends, through ``on_error`` (one located skip: the first damaged place, the
+        number of unreadable rows). When the index itself is unreadable the stream ends there."""
+        import apsw
+        db, name = self._dbs[k], self.files[k]
+        topics = ",".join(str(int(t)) for t in ids)
+        case = ' '.join(f'WHEN {int(t)} THEN {int(c)}' for t, c in ids.items())
+        resume_q = (f'SELECT CASE topic_id {case} END, timestamp, data, id FROM messages '
+                    f'WHERE topic_id IN ({topics}) AND timestamp >= ? ORDER BY timestamp, id')
+        it = self._sqlite_rows(k, ids, False)
+        after: tuple[int, int] | None = None      # (timestamp, row id) to resume after
+        last = None
+        first = None                              # (row id, t, error) of the first damage
+        lost = resumed = 0
+        end = ''
+        try:
+            while True:
+                try:
+                    for row in it:
+                        if after is not None and row[1] == after[0] and row[3] <= after[1]:
+                            continue
+                        last = row
+                        yield row
+                    return
+                except apsw.Error as err:
+                    t0, id0 = self._row_key(db, last)
+                    if after is not None and (t0, id0) < (after[0], after[1] + 1):
+                        # no row read since resuming: the resume row itself fails in the ordered
+                        # read (reachable by id, not through the ordered scan): probe after it
+                        t0, id0 = after[0], after[1] + 1
+                    dmg, n, nxt, probe_err = self._probe_after(db, t0, id0)
+                    if first is None:
+                        first = (dmg, f'{type(err).__name__}: {err}')
+                    lost += n
+                    if nxt is None or resumed >= 10_000:
+                        end = '; nothing after it could be read' + (f' ({probe_err})' if probe_err else '')
+                        return
+                    resumed += 1
+                    after = (nxt[0], nxt[1] - 1)
+                    try:
+                        it = db.execute(resume_q, (nxt[0],))
+                    except apsw.Error as err2:
+                        end = f'; reading could not resume ({type(err2).__name__}: {err2})'
+                        return
+        finally:
+            if first is not None:
+                dmg, what = first
+                where = (f'row id {dmg[1]} (t={dmg[0] * 1e-9:.3f} s)' if dmg is not None else
+                         'a row after the last one read')
+                on_error(FormatError(
+                    f'{name}: {where}: messages table damaged ({what}): {lost} unreadable row(s) skipped, '
+                    f'read around the damage {resumed} time(s){end}', path=str(name)))
+
+    def _row_key(self, db, last) -> tuple[int, int]:
+        """(timestamp, row id) of the last row read, or (-1, -1) before the first."""
+        if last is None:
+            return -1, -1
+        if len(last) > 3:
+            return int(last[1]), int(last[3])
+        try:
+            rows = db.execute('SELECT id FROM messages WHERE timestamp = ? AND data = ? ORDER BY id LIMIT 1',
+                              (int(last[1]), bytes(last[2]))).fetchall()
+        except Exception:   # noqa: BLE001 - then resume after every row of that timestamp
+            rows = []
+        return int(last[1]), (int(rows[0][0]) if rows else 2**62)
+
+    @staticmethod
+    def _probe_after(db, t0: int, id0: int, limit: int = 1_000_000):
+        """Where the damage after row (t0, id0) is, from the timestamp index alone: (first row that
+        cannot be read or None, number of unreadable rows, (timestamp, id) of the first row after
+        them that can be read or None, the index error if listing failed). Rows before the damage
+        (of other topics than the query's) read fine and are passed over."""
+        start = None
+        lost = 0
+        try:
+            for t, i in db.execute('SELECT timestamp, id FROM messages WHERE timestamp >= ? '
+                                   'ORDER BY timestamp, id', (max(t0, -2**63),)):
+                if (t, i) <= (t0, id0):
+                    continue
+                try:
+                    db.execute('SELECT topic_id, data FROM messages WHERE id = ?', (i,)).fetchall()
+                    ok = True
+                except Exception:   # noqa: BLE001 - a damaged page: this row is lost
+                    ok = False
+                if ok and start is not None:
+                    return start, lost, (int(t), int(i)), None
+                if not ok:
+                    start = start or (int(t), int(i))
+                    lost += 1
+                    if lost >= limit:
+                        break
+        except Exception as err:    # noqa: BLE001 - the index is damaged too
+            return start, lost, None, f'{type(err).__name__}: {err}'
+        return start, lost, None, None
 
     # -- generic decoding (rosbags) --------------------------------------------------------------
     def deserialize(self, raw: bytes, msgtype: str):

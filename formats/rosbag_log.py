@@ -261,7 +261,8 @@ class RosbagReader(RosReaderBase):
     def _chunk_error(self, err: FormatError) -> None:
         """Lenient reading: an unreadable chunk is skipped, located (the rest of the bag is read)."""
         where = str(err).partition(': ')[2].partition(': ')[0]
-        self.skips.bad(FormatError(f'{err} (chunk skipped)', path=str(self.path), offset=err.offset),
+        what = '' if 'skipped' in str(err) else ' (chunk skipped)'     # sqlite3 rows say what they skip
+        self.skips.bad(FormatError(f'{err}{what}', path=str(self.path), offset=err.offset),
                        f'{self.path}: {where}')
 
     # -- metadata ---------------------------------------------------------------------------

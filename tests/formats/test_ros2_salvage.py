@@ -5,6 +5,7 @@ gives one FormatError naming the file and suggesting --lenient; lenient reading 
 before the damage -- exactly the leading records of the intact bag -- and says what was salvaged."""
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -88,7 +89,8 @@ def test_storage_cut_off_strict_names_file_lenient_reads_up_to_the_damage(bags, 
     assert meta.extra.get('salvaged') is True
     assert any(a.startswith('salvaged bag: ') and _storage_file(cut).name in a for a in meta.anomalies)
     assert meta.skipped_total >= 1
-    assert any('unreadable after' in s.reason for s in meta.skipped)
+    assert any(re.search(r'unreadable after|messages table damaged .* unreadable row\(s\) skipped', s.reason)
+               for s in meta.skipped)
     stamps = [r.stamp for r in recs]
     assert stamps == sorted(stamps)
 
@@ -119,9 +121,19 @@ def test_sqlite3_damaged_page_strict_names_row_lenient_keeps_the_rows_before(bag
     with pytest.raises(FormatError, match=r'unreadable after .*row id \d+ of the messages table.*--lenient'):
         _read(d)
     recs, meta = _read(d, lenient=True)
-    n = _is_prefix(recs, full)
-    assert 0 < n < len(full)
-    assert any('row id' in s.reason for s in meta.skipped)
+    # reading goes on after the damaged page: only that page's rows are lost (message indices
+    # count the messages read, so records are matched by topic and stamp)
+    by_stamp = {(r.source.topic, r.stamp): r for r in full}
+    for r in recs:
+        b = by_stamp[(r.source.topic, r.stamp)]
+        assert np.array_equal(r.ranges, b.ranges) if isinstance(r, Scan) else np.array_equal(r.pose, b.pose)
+    assert len(full) - 8 <= len(recs) < len(full)
+    assert recs[-1].stamp == full[-1].stamp
+    # the /tf_static pass and the scan/odometry pass each meet the damage once (as for ROS 1)
+    assert meta.skipped_total == 2 and meta.skipped[0].reason == meta.skipped[1].reason
+    sk = meta.skipped[0]
+    assert re.search(r'row id \d+ \(t=[\d.]+ s\): messages table damaged .*: [1-8] unreadable row\(s\) skipped, '
+                     r'read around the damage 1 time', sk.reason)
 
 
 @pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
