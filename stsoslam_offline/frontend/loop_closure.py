@@ -77,9 +77,31 @@ F64 = NDArray[np.float64]
 _HALF_PI = 0.5 * np.pi
 
 
+_TWO_PI = 2.0 * np.pi
+
+
 def _wrap_half(a: F64) -> F64:
-    """Wrap line-direction differences to [-pi/2, pi/2) (lines are undirected)."""
-    return (a + _HALF_PI) % np.pi - _HALF_PI
+    """Wrap line-direction differences to [-pi/2, pi/2) (lines are undirected).
+
+    Bit for bit ``(a + pi/2) % pi - pi/2`` (numpy's floored float modulo, which costs ~30-150 ns
+    an element: the loop closer's hottest line on Intel), computed without the modulo where
+    ``x = a + pi/2`` allows: in [0, pi) ``x % pi`` is x; in [pi, 2 pi) it is ``x - pi`` (exact,
+    Sterbenz); in [-pi, 0) ``x + pi`` (numpy's fmod then one rounded add); in [-2 pi, -pi)
+    ``(x + pi) + pi`` (exact fmod, then the rounded add). Elsewhere (or NaN), and for arrays of
+    fewer than 512 elements, the modulo itself.
+    """
+    x = np.asarray(a, dtype=float) + _HALF_PI
+    if x.size < 512:                          # small: the two reductions cost more than they save
+        return x % np.pi - _HALF_PI
+    lo, hi = x.min(), x.max()
+    if lo >= 0.0 and hi < np.pi:              # the usual case: small differences
+        return x - _HALF_PI
+    if not (lo >= -_TWO_PI and hi < _TWO_PI):  # large, infinite or NaN values
+        return x % np.pi - _HALF_PI
+    r = np.where(x < 0.0, x + np.pi, x)
+    r = np.where(x < -np.pi, r + np.pi, r)
+    r = np.where(x >= np.pi, x - np.pi, r)
+    return r - _HALF_PI
 
 
 @dataclasses.dataclass(frozen=True)
@@ -449,7 +471,11 @@ class LoopCloser:
         # the direction mean fix it absolutely), so this is the per-particle result up to
         # members whose window holds different candidate pairs.
         clusters: dict[bytes, list[int]] = {}
-        for p in np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, cols], near[:, cols])):
+        # only the slots in reach of some particle can count (the test masks the rest with
+        # ``near``): the (P, M, slots) work follows what is in reach, not the whole map
+        reach_cols = cols[near[:, cols].any(axis=0)]
+        for p in np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, reach_cols],
+                                                   near[:, reach_cols])):
             sl = np.flatnonzero(near[p])
             key = sl.tobytes() + lm.means[p, sl].tobytes() + lm.extents[p, sl].tobytes()
             clusters.setdefault(key, []).append(int(p))

@@ -414,3 +414,22 @@ def test_told_parents_replace_the_inference(rng):
                          _obs(100.0, z, ends), rng)
     assert np.array_equal(out.poses, state.poses)   # both descend from 1: landmarks are recent
 
+
+
+def test_wrap_half_is_the_floored_modulo_bit_for_bit():
+    """``_wrap_half``'s modulo-free paths give ``(a + pi/2) % pi - pi/2`` exactly, incl. the
+    branch edges, signed zeros, non-finite values and large angles."""
+    from stsoslam_offline.frontend.loop_closure import _wrap_half
+    h = 0.5 * np.pi
+    rng = np.random.default_rng(7)
+    edges = np.array([0.0, -0.0, h, -h, np.pi, -np.pi, 2 * np.pi, -2 * np.pi, 1.5 * np.pi,
+                      -1.5 * np.pi, np.nextafter(h, 0), np.nextafter(-h, 0),
+                      np.nextafter(1.5 * np.pi, 0), np.nextafter(-2.5 * np.pi, 0), -2.5 * np.pi])
+    cases = [rng.normal(0, s, 2000) for s in (0.2, 1.0, 3.0, 20.0)]
+    cases += [np.concatenate([rng.normal(0, 0.2, 1000), edges]),
+              np.concatenate([rng.uniform(-2.5 * np.pi, 1.5 * np.pi, 1000), edges]),
+              np.concatenate([rng.normal(0, 0.2, 1000), [np.nan, np.inf]]),
+              rng.normal(0, 0.2, (30, 5, 40)), edges]
+    with np.errstate(invalid='ignore'):
+        for a in cases:
+            assert _wrap_half(a).tobytes() == ((a + h) % np.pi - h).tobytes()
