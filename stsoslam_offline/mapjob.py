@@ -290,17 +290,103 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         summary['groundtruth'] = evaluate_groundtruth(result.best_trajectory, gt)
         if unrefined is not None:
             summary['groundtruth_unrefined'] = evaluate_groundtruth(unrefined, gt)
-    write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
-                       stats_out=render_stats)
-    del scan_points, grid          # the report needs neither: free them before it is drawn
+    # map.png and uncertainty.png (matplotlib: ~2 s CPU with its import) in a forked helper
+    # while this process writes the other products (parallel runs only)
+    plots = _PlotHelper.start(work, grid, result, cfg, summary.get('particles')) \
+        if execution['frontend_process'] else None
+    try:
+        write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
+                           stats_out=render_stats,
+                           png_elsewhere=plots is not None and plots.draws_map)
+        del scan_points, grid      # the report needs neither: free them before it is drawn
+        if plots is not None:
+            render_stats.update(plots.join(should_stop))
+            execution['plots_in_helper_process'] = True
+    finally:
+        if plots is not None:
+            plots.close()
     if floorplan is not None:
         from stsoslam_offline.evaluation.floorplan import check_run_folder, write_check_outputs
         report = check_run_folder(work, Path(floorplan))
         write_check_outputs(work, report)
         summary['distance_checks'] = report.to_dict() if hasattr(report, 'to_dict') else report
     timings['export_s'] = time.perf_counter() - t0
-    write_run_report(work, summary, result)
+    write_run_report(work, summary, result, uncertainty_drawn=plots is not None)
     return summary
+
+
+def _plot_worker(work: Path, grid, result, cfg: SlamConfig, num_particles, draw_map: bool,
+                 conn) -> None:
+    """Forked helper: map.png (if ``draw_map``) and uncertainty.png; sends ('ok', stats) or
+    ('error', exception) on ``conn``."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the parent decides (it terminates us)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        from stsoslam_offline.plotting import plot_map, plot_uncertainty
+        stats: dict = {}
+        if draw_map:
+            plot_map(work / 'map.png', grid, result, cfg.map, title=None, stats_out=stats)
+        plot_uncertainty(work / 'uncertainty.png', result.trajectory.stamps, result.pose_std,
+                         result.update_stamps, result.ess, result.fading, result.degenerate,
+                         num_particles=num_particles)
+        conn.send(('ok', stats))
+    except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
+        from stsoslam_offline.pipeline import _picklable
+        conn.send(('error', _picklable(err)))
+    finally:
+        conn.close()
+
+
+class _PlotHelper:
+    """``map.png`` and ``uncertainty.png`` drawn in a forked process (``_plot_worker``) while
+    the caller writes the other products; the same functions and inputs as the serial path,
+    so the same files. Only started from a single-threaded process (fork start method)."""
+
+    def __init__(self, proc, conn, draws_map: bool) -> None:
+        self._proc, self._conn, self.draws_map = proc, conn, draws_map
+
+    @classmethod
+    def start(cls, work: Path, grid, result, cfg: SlamConfig, num_particles) -> '_PlotHelper | None':
+        import multiprocessing as mp
+        import threading
+        if 'fork' not in mp.get_all_start_methods() or threading.active_count() != 1:
+            return None
+        ctx = mp.get_context('fork')
+        recv, send = ctx.Pipe(duplex=False)
+        draw_map = 'png' in set(cfg.map.exports) and cfg.map.render_png
+        proc = ctx.Process(target=_plot_worker, name='stsoslam-plots', daemon=True,
+                           args=(work, grid, result, cfg, num_particles, draw_map, send))
+        proc.start()
+        send.close()
+        return cls(proc, recv, draw_map)
+
+    def join(self, should_stop: Callable[[], bool] | None = None) -> dict:
+        """Wait for the helper; returns what plot_map put into its stats (run.json)."""
+        from stsoslam_offline.errors import Interrupted
+        while not self._conn.poll(0.1):
+            if should_stop is not None and should_stop():
+                raise Interrupted('interrupted while drawing the map')
+            if not self._proc.is_alive() and not self._conn.poll(0):
+                raise StsoslamError('the plot process ended unexpectedly (exit code '
+                                    f'{self._proc.exitcode})')
+        try:
+            msg = self._conn.recv()
+        except EOFError:
+            raise StsoslamError('the plot process ended without a result') from None
+        self._proc.join(5.0)
+        if msg[0] == 'error':
+            raise msg[1]
+        return msg[1]
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(1.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(1.0)
+        self._conn.close()
 
 
 def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None) -> tuple:
@@ -353,8 +439,9 @@ def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
     return grid, points
 
 
-def write_run_report(work: Path, summary: dict, result) -> None:
-    """``uncertainty.png`` and ``report.html`` / ``report.md`` for a run folder."""
+def write_run_report(work: Path, summary: dict, result, uncertainty_drawn: bool = False) -> None:
+    """``uncertainty.png`` (unless ``uncertainty_drawn``: already there) and ``report.html`` /
+    ``report.md`` for a run folder."""
     from stsoslam_offline.plotting import plot_uncertainty
     from stsoslam_offline.report import write_report
 
@@ -362,9 +449,10 @@ def write_run_report(work: Path, summary: dict, result) -> None:
     if (work / 'map.png').exists():
         images['map'] = work / 'map.png'
     unc = work / 'uncertainty.png'
-    plot_uncertainty(unc, result.trajectory.stamps, result.pose_std, result.update_stamps,
-                     result.ess, result.fading, result.degenerate,
-                     num_particles=summary.get('particles'))
+    if not uncertainty_drawn:
+        plot_uncertainty(unc, result.trajectory.stamps, result.pose_std, result.update_stamps,
+                         result.ess, result.fading, result.degenerate,
+                         num_particles=summary.get('particles'))
     images['uncertainty'] = unc
     if (work / 'floorplan_overlay.png').exists():
         images['floorplan'] = work / 'floorplan_overlay.png'

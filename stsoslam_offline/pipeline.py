@@ -153,9 +153,10 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
 
 
 def _local_items(stream: Iterable) -> Iterator[tuple]:
-    """``FrontendItem`` -> (stamp, raw pose, pose, update, control, observations)."""
+    """``FrontendItem`` -> (stamp, raw pose, pose, update, control, observations, degenerate);
+    degenerate None: the filter loop works it out (``degeneracy.degenerate_directions``)."""
     for it in stream:
-        yield it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, it.observations
+        yield it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, it.observations, None
 
 
 def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple], icp, remote,
@@ -187,7 +188,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
     t_iter = time.perf_counter()
     streamer = _PoseStreamer(trace, remote) if remote is not None and remote.renders else None
 
-    for i, (stamp, raw_pose, odom_pose, do_update, u, obs) in enumerate(items):
+    for i, (stamp, raw_pose, odom_pose, do_update, u, obs, degen) in enumerate(items):
         timer.add('read_sync_s', time.perf_counter() - t_iter)
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted: the run was stopped before the end of the log')
@@ -221,7 +222,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
             trace.add_update(stamp, odom_pose, mean, state.poses, info.parents, info.ess,
                              info.fading_mean,
                              float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))),
-                             bool(degenerate_directions(obs).degenerate))
+                             bool(degenerate_directions(obs).degenerate) if degen is None else degen)
             last_stamp = stamp
             if streamer is not None and (trace.num_updates & 15) == 0:
                 streamer.send_final()
@@ -483,7 +484,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
     time the front end would otherwise wait for the filter (the queue is full).
 
     Messages: ('first', Scan | None), then ('batch', stamps (n,), raw (n, 3), pose (n, 3),
-    update (n,) bool, controls [n], observations [n]) ..., then ('end', timings, meta_out,
+    update (n,) bool, controls [n], observations [n], degenerate flags [n]) ..., then ('end', timings, meta_out,
     icp_gate_refused), then with a render ('render', grid, points, stats, timings); or
     ('error', exception) at any point.
     """
@@ -518,6 +519,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
     try:
         if map_cfg is not None:
             render = _ChildRender(source, map_cfg, pose_q)
+        from stsoslam_offline.frontend.degeneracy import degenerate_directions
         from stsoslam_offline.frontend.extract import frontend_stream
         w0, c0 = _time.perf_counter(), _time.process_time()
         icp = None
@@ -533,11 +535,27 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
             raw = np.array([b.raw_pose for b in buf], float).reshape(n, 3)
             pose = np.array([b.pose for b in buf], float).reshape(n, 3)
             upd = np.fromiter((b.update for b in buf), bool, n)
+            # the degeneracy flag depends on the observations only: worked out here, off the
+            # filter's critical path
+            degen = [bool(degenerate_directions(b.observations).degenerate) if b.update else None
+                     for b in buf]
             put(('batch', stamps, raw, pose, upd, [b.control for b in buf],
-                 [b.observations for b in buf]))
+                 [b.observations for b in buf], degen))
             buf.clear()
 
-        pairs = iter(source)
+        def timed(it):
+            """The pairs, with the time spent producing them (reading + pairing) counted."""
+            while True:
+                w = _time.perf_counter()
+                try:
+                    pair = next(it)
+                except StopIteration:
+                    tm['read_sync_s'] = tm.get('read_sync_s', 0.0) + _time.perf_counter() - w
+                    return
+                tm['read_sync_s'] = tm.get('read_sync_s', 0.0) + _time.perf_counter() - w
+                yield pair
+
+        pairs = timed(iter(source))
         head = next(pairs, None)
         # the first scan goes out at once (the filter is built from it), before the stream's
         # read-ahead buffers a batch of updates
@@ -552,7 +570,6 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
         total_w, total_c = _time.perf_counter() - w0, _time.process_time() - c0
         tm['process_s'], tm['process_cpu_s'] = total_w, total_c
         tm['child_total_cpu_s'] = _time.process_time()     # incl. start-up (imports)
-        tm['read_sync_s'] = total_w - tm.get('scan_matching_s', 0.0) - tm.get('extraction_s', 0.0)
         gate = getattr(icp, 'gate', None) if icp is not None else None
         put(('end', tm, source.meta_out, None if gate is None else int(gate.refused)))
         if render is not None:
@@ -657,8 +674,8 @@ class ProcessFrontend:
         return self._first[1]
 
     def items(self) -> Iterator[tuple]:
-        """(stamp, raw pose (3,), pose (3,), update, control (3,) | None, observations | None)
-        per scan, in log order; at the end ``timings`` / ``icp_gate_refused`` and the
+        """(stamp, raw pose (3,), pose (3,), update, control (3,) | None, observations | None,
+        degenerate flag | None) per scan, in log order; at the end ``timings`` / ``icp_gate_refused`` and the
         source's ``meta_out`` are filled from the child."""
         while True:
             msg = self._get()
@@ -668,9 +685,9 @@ class ProcessFrontend:
                 if not self.renders:
                     self._proc.join(5.0)      # it exits once the queue is flushed
                 return
-            _, stamps, raw, pose, upd, ctrl, obs = msg
+            _, stamps, raw, pose, upd, ctrl, obs, degen = msg
             for k in range(stamps.shape[0]):
-                yield float(stamps[k]), raw[k], pose[k], bool(upd[k]), ctrl[k], obs[k]
+                yield float(stamps[k]), raw[k], pose[k], bool(upd[k]), ctrl[k], obs[k], degen[k]
 
     def send_poses(self, poses: np.ndarray) -> None:
         """Final robot poses (n, 3) of the next scans, in scan order, for the child's render."""
@@ -700,6 +717,11 @@ class ProcessFrontend:
         if msg[0] != 'render':
             return None
         self._proc.join(5.0)
+        # the child took every pose: let this side's feeder thread end now (a later fork, e.g.
+        # mapjob's plot helper, then starts from a single-threaded process)
+        self._pose_q.close()
+        self._pose_q.join_thread()
+        self._pose_q = None
         return msg[1], msg[2], msg[3], msg[4]
 
     def close(self) -> None:

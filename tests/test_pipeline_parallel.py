@@ -68,6 +68,7 @@ def test_front_end_process_gives_the_serial_result_bit_for_bit(odometry):
     assert ser.landmarks.means.tobytes() == par.landmarks.means.tobytes()
     assert ser.landmarks.covs.tobytes() == par.landmarks.covs.tobytes()
     assert ser.ess.tobytes() == par.ess.tobytes()
+    assert ser.degenerate == par.degenerate and ser.pose_std.tobytes() == par.pose_std.tobytes()
     # the child's metadata comes back into the caller's dict
     assert meta_p['first_n'] == 150 and meta_p.keys() == meta_s.keys()
     assert par.timings_s['frontend_process_s'] > 0 and 'frontend_wait_s' in par.timings_s
@@ -202,3 +203,26 @@ def test_loop_smoothing_renders_in_the_caller():
     run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 60)), cfg, frontend_process=True,
              render_out=out)
     assert out == {}
+
+
+def test_map_run_parallel_writes_the_serial_products(tmp_path):
+    """mapjob.run_map with the front-end process (render inside it, plots in a forked helper)
+    against the serial run: every product byte-identical but the time-stamped DXF and the
+    files that quote timings."""
+    from conftest import short_sample_copy
+
+    from stsoslam_offline.mapjob import run_map
+    log = short_sample_copy(tmp_path / "in", scans=60)
+    cfg = _cfg()
+    s = run_map(log, tmp_path / 'serial', cfg, parallel=False)
+    p = run_map(log, tmp_path / 'parallel', cfg, parallel=True)
+    assert s['execution'] == {'frontend_process': False, 'render_in_frontend_process': False}
+    assert p['execution']['frontend_process'] and p['execution']['render_in_frontend_process']
+    names = sorted(f.name for f in (tmp_path / 'serial').iterdir())
+    assert names == sorted(f.name for f in (tmp_path / 'parallel').iterdir())
+    for name in names:
+        if name in ('run.json', 'report.html', 'report.md', 'map.dxf'):
+            continue
+        assert (tmp_path / 'serial' / name).read_bytes() == (tmp_path / 'parallel' / name).read_bytes(), name
+    assert s['map_products'] == p['map_products']
+    assert s['counts'] == p['counts']

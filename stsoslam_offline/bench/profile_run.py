@@ -123,7 +123,7 @@ def _peak_rss_mib(run_json: dict) -> float | None:
 
 
 def run_variant(name: str, env_over: dict[str, str], data: Path, work: Path, overrides: list[str],
-                pyspy: bool, code: Path | None = None) -> dict:
+                pyspy: bool, code: Path | None = None, run_id: str | None = None) -> dict:
     """One ``map`` run in a fresh process; returns its row (and stage samples with ``pyspy``).
 
     ``code``: a checkout (e.g. a ``git worktree`` of one commit) whose package is run: the
@@ -131,12 +131,12 @@ def run_variant(name: str, env_over: dict[str, str], data: Path, work: Path, ove
     folder first on ``sys.path``, so PYTHONPATH alone would not pick it).
     """
     data, work = data.resolve(), work.resolve()
-    out = work / f'out_{name}'
+    out = work / f'out_{run_id or name}'
     cmd = [sys.executable, '-m', 'stsoslam_offline.cli', '-q', 'map', str(data / INTEL_BAG),
            '-o', str(out), '--relations', str(data / INTEL_REL), '--force']
     for o in overrides:
         cmd += ['--set', o]
-    raw = work / f'pyspy_{name}.txt'
+    raw = work / f'pyspy_{run_id or name}.txt'
     if pyspy:
         cmd = ['py-spy', 'record', '--format', 'raw', '--rate', str(RATE_HZ), '--subprocesses',
                '--nonblocking', '-o', str(raw), '--', *cmd]
@@ -195,13 +195,66 @@ def _commit_of(code: Path) -> str:
         return str(code)
 
 
-def _parse_variant(spec: str) -> tuple[str, dict[str, str]]:
+def _parse_variant(spec: str) -> tuple[str, dict[str, str], bool]:
+    """``NAME[+pyspy]=ENV=VALUE[,ENV=VALUE]`` -> (name, environment, sample with py-spy)."""
     name, _, rest = spec.partition('=')
+    pyspy = name.endswith('+pyspy')
+    name = name.removesuffix('+pyspy')
     env = {}
     for kv in filter(None, rest.split(',')):
         k, _, v = kv.partition('=')
         env[k] = v
-    return name, env
+    return name, env, pyspy
+
+
+def tables_markdown(out: Path) -> str:
+    """Markdown tables of ``runs.csv``, ``timings.csv`` and ``stages.csv`` in ``out``."""
+    def read(name):
+        f = out / name
+        return list(csv.DictReader(open(f, newline=''))) if f.exists() else []
+
+    runs, timings, stages = read('runs.csv'), read('timings.csv'), read('stages.csv')
+    lines: list[str] = []
+    if runs:
+        lines += ['| # | variant | profiler | wall [s] | CPU [s] | main process CPU [s] | front-end process CPU [s] '
+                  '| load before / after | max process RSS [MiB] | relations [m] | trajectory / landmarks / map.pgm / cloud.ply sha256 |',
+                  '|---:|---|---|---:|---:|---:|---:|---|---:|---:|---|']
+        for i, r in enumerate(runs, 1):
+            lines.append(f"| {i} | {r['variant']} | {r['profiler']} | {r['wall_s']} | {r['cpu_s']} | "
+                         f"{r.get('parent_cpu_s', '')} | {r.get('child_cpu_s', '')} | "
+                         f"{r['load_before']} / {r['load_after']} | {r['max_child_rss_mib']} | "
+                         f"{float(r['relations_m']):.6f} | {r['trajectory_sha'][:8]} / {r['landmarks_sha'][:8]} / "
+                         f"{r['map_pgm_sha'][:8]} / {r['cloud_sha'][:8]} |")
+        lines.append('')
+    if timings:
+        names = list(dict.fromkeys(t['variant'] for t in timings))
+        by: dict = defaultdict(dict)
+        keys: list[str] = []
+        for t in timings:
+            by[t['variant']][t['key']] = float(t['seconds'])
+            if t['key'] not in keys:
+                keys.append(t['key'])
+        lines += ['| run.json `timings_s` [s] | ' + ' | '.join(names) + ' |',
+                  '|---|' + '---:|' * len(names)]
+        for k in keys:
+            lines.append(f'| {k} | ' + ' | '.join(
+                f'{by[n][k]:.2f}' if k in by[n] else '' for n in names) + ' |')
+        lines.append('')
+    if stages:
+        names = list(dict.fromkeys(t['variant'] for t in stages))
+        by = defaultdict(dict)
+        order: dict[str, float] = defaultdict(float)
+        for t in stages:
+            by[t['variant']][t['stage']] = (float(t['share']), float(t['sampled_s']))
+            order[t['stage']] += float(t['share'])
+        lines += ['| stage (py-spy, innermost) | ' + ' | '.join(f'{n}: share / sampled s' for n in names) + ' |',
+                  '|---|' + '---:|' * len(names)]
+        for st in sorted(order, key=lambda k: -order[k]):
+            lines.append(f'| {st} | ' + ' | '.join(
+                f'{100 * by[n][st][0]:.1f} % / {by[n][st][1]:.1f}' if st in by[n] else ''
+                for n in names) + ' |')
+        lines.append('')
+    return '\n'.join(lines)
 
 
 def write_csvs(out: Path, results: list[dict]) -> None:
@@ -218,8 +271,10 @@ def write_csvs(out: Path, results: list[dict]) -> None:
             continue
         total = sum(st.values())
         for stage, n in sorted(st.items(), key=lambda kv: -kv[1]):
+            # samples are taken while a thread is on CPU or waiting for one (py-spy's idle
+            # test), so on a loaded machine sampled seconds exceed CPU seconds: read the share
             srows.append({'variant': r['row']['variant'], 'stage': stage, 'samples': n,
-                          'cpu_s': round(n / RATE_HZ, 2), 'share': round(n / total, 4)})
+                          'sampled_s': round(n / RATE_HZ, 2), 'share': round(n / total, 4)})
     if srows:
         _write_csv(out / 'stages.csv', srows)
 
@@ -251,16 +306,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--set', action='append', default=[], dest='overrides')
     ap.add_argument('--keep', action='store_true', help='keep the run folders')
     args = ap.parse_args(argv)
-    if args.pyspy and shutil.which('py-spy') is None:
-        raise SystemExit('py-spy not found (pip install py-spy)')
     variants = [_parse_variant(v) for v in (args.variant or
                                             ['serial=STSOSLAM_PARALLEL=0', 'parallel=STSOSLAM_PARALLEL=1'])]
+    if (args.pyspy or any(v[2] for v in variants)) and shutil.which('py-spy') is None:
+        raise SystemExit('py-spy not found (pip install py-spy)')
     work = args.work or (args.out / 'work')
     work.mkdir(parents=True, exist_ok=True)
     results = []
-    for name, env in variants:
-        results.append(run_variant(name, env, args.data, work, args.overrides, args.pyspy, args.code))
+    for i, (name, env, spy) in enumerate(variants):
+        results.append(run_variant(name, env, args.data, work, args.overrides, args.pyspy or spy,
+                                   args.code, run_id=f'{i + 1}_{name}'))
         write_csvs(args.out, results)          # after each run: a crash keeps what was measured
+        (args.out / 'tables.md').write_text(tables_markdown(args.out) + '\n')
         print(json.dumps(results[-1]['row']), flush=True)
     if not args.keep and args.work is None:
         shutil.rmtree(work, ignore_errors=True)

@@ -395,7 +395,7 @@ _MALLOC_TRIM = None
 
 def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, cfg: MapConfig,
                        scan_points: np.ndarray | None = None, title: str | None = None,
-                       stats_out: dict | None = None) -> list[Path]:
+                       stats_out: dict | None = None, png_elsewhere: bool = False) -> list[Path]:
     """Write every product named in ``cfg.exports`` (except 'report') into ``out_dir``.
 
     Args:
@@ -408,6 +408,8 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
         title: headline of ``map.png`` (default: 'stsoslam-offline map').
         stats_out: if given, receives what run.json records about the products
             (``png_cells_per_pixel``, ``dxf_occupied_points``, ``cloud_points_written``).
+        png_elsewhere: ``map.png`` is drawn by someone else (``mapjob``'s plot helper
+            process): skip it here.
     Returns:
         The paths written, in this order: map.pgm, map.yaml, map.png, landmarks.geojson,
         landmarks.csv, map.dxf, cloud.ply, walls.ply (those enabled).
@@ -421,7 +423,7 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
     written: list[Path] = []
     if 'pgm' in ex:
         written += list(write_pgm_yaml(out_dir, grid, cfg))
-    if 'png' in ex and cfg.render_png:
+    if 'png' in ex and cfg.render_png and not png_elsewhere:
         from stsoslam_offline.plotting import plot_map
         written.append(plot_map(out_dir / 'map.png', grid, result, cfg, title=title,
                                 stats_out=stats_out))
