@@ -54,11 +54,15 @@ def _cfg_json(section) -> str:
 
 
 def _cfg_from_json(cls, text: str):
+    """The config section recorded as JSON; fields this code's ``cls`` does not have (a recording
+    made with a newer config) are left out, so older code can replay the same inputs."""
     d = json.loads(text)
     types = {f.name: f.type for f in dataclasses.fields(cls)}
     out = {}
     defaults = cls()
     for k, v in d.items():
+        if k not in types:
+            continue
         cur = getattr(defaults, k)
         if isinstance(cur, enum.Enum):
             v = type(cur)(v)
