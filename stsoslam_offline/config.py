@@ -365,12 +365,14 @@ class RefineConfig:
     loop_max_rmse_m: float = 0.04
     loop_degenerate_sigma_m: float = 0.05  # reject loops the scan cannot pin down this well
     loop_stride: int = 1                  # every n-th keyframe is a loop query
-    loop_rounds: int = 3                  # search → optimise rounds
+    loop_rounds: int = 2                  # search → optimise rounds
     retry_shift_m: float = 0.2            # a rejected pair is retried when its guess moved this
     retry_shift_deg: float = 3.0
     cauchy_c: float = 2.0
     prune_chi2: float | None = 16.0       # loops with χ² above this are switched off (None: never)
     max_iterations_lm: int = 50           # Levenberg-Marquardt iterations per optimisation
+    lm_step_tol: float = 1e-7             # LM stops when no pose moves more than this [m, rad] ...
+    lm_cost_tol: float = 1e-6             # ... or the cost falls by less than this fraction
     landmark_radius_m: float = 8.0        # a landmark follows the latest keyframe this near
 
     def __post_init__(self) -> None:
@@ -378,7 +380,7 @@ class RefineConfig:
                     'information_points', 'floor_sigma_m', 'floor_sigma_deg', 'odom_max_rmse_m',
                     'fallback_sigma_m', 'fallback_sigma_deg', 'loop_search_radius_m',
                     'loop_max_rmse_m', 'loop_degenerate_sigma_m', 'cauchy_c', 'landmark_radius_m',
-                    'path_sigma_m', 'path_sigma_deg')
+                    'path_sigma_m', 'path_sigma_deg', 'lm_step_tol', 'lm_cost_tol')
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f'refine.{name} must be > 0, got {getattr(self, name)}')

@@ -125,6 +125,45 @@ def _run_world(world: str, seed: int, work: Path) -> tuple[Path, Path]:
     return outs[0], outs[1]
 
 
+def _f(v, fmt: str) -> str:
+    try:
+        return format(float(v), fmt)
+    except (TypeError, ValueError):
+        return '–'
+
+
+def markdown_tables(rows: list[dict]) -> str:
+    """Markdown tables of the rows: one for runs scored by relations, one for ground truth."""
+    rel = [r for r in rows if r.get('all_trans_m') not in (None, '')]
+    gt = [r for r in rows if r.get('ate_rmse_m') not in (None, '') and r.get('all_trans_m') in (None, '')]
+    out = []
+    if rel:
+        out += ['| run | seed | refine | all relations | short / long | rot. | loops kept / proposed '
+                '(pruned) | LM it. | refine CPU / wall s |', '|---|---|---|---|---|---|---|---|---|']
+        for r in rel:
+            on = r.get('refine') == 'on'
+            out.append(f"| {r['run']} | {r['seed']} | {r['refine']} | {_f(r['all_trans_m'], '.4f')} m | "
+                       f"{_f(r['short_trans_m'], '.4f')} / {_f(r['long_trans_m'], '.4f')} m | "
+                       f"{_f(r['all_rot_deg'], '.3f')}° | "
+                       + (f"{r.get('loop_kept')} / {r.get('loop_proposed')} ({r.get('loop_pruned')}) | "
+                          f"{r.get('lm_iterations')} | {_f(r.get('refine_cpu_s'), '.1f')} / "
+                          f"{_f(r.get('refine_wall_s'), '.1f')} |" if on else '| | |'))
+        out.append('')
+    if gt:
+        out += ['| world | sim seed | refine | ATE RMSE | spans: mean / max rel. error | within 0.5 % | '
+                'span RMSE | loops kept / proposed | refine CPU s |', '|---|---|---|---|---|---|---|---|---|']
+        for r in gt:
+            on = r.get('refine') == 'on'
+            out.append(f"| {r['run']} | {r['seed']} | {r['refine']} | {_f(r['ate_rmse_m'], '.4f')} m | "
+                       f"{_f(r.get('span_mean_rel_pct'), '.2f')} / {_f(r.get('span_max_rel_pct'), '.2f')} % | "
+                       f"{r.get('spans_within_0_5pct', '–')} of {r.get('spans_found', '–')} | "
+                       f"{_f(r.get('span_rmse_mm'), '.1f')} mm | "
+                       + (f"{r.get('loop_kept')} / {r.get('loop_proposed')} | {_f(r.get('refine_cpu_s'), '.2f')} |"
+                          if on else '| |'))
+        out.append('')
+    return '\n'.join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--rows', nargs='+', type=Path, help='refined run folders to score')
@@ -135,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--work', type=Path, default=Path('/tmp/bench_refine'))
     ap.add_argument('--csv', type=Path, required=True)
     ap.add_argument('--append', action='store_true', help='add to the CSV instead of replacing it')
+    ap.add_argument('--md', type=Path, help='also write the rows as Markdown tables here')
     a = ap.parse_args(argv)
     rows: list[dict] = []
     if a.append and a.csv.is_file():
@@ -154,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
                 rows += folder_rows(on, what, s, off)
             print(f'{what} seed {s}: {time.perf_counter() - t0:.1f} s', file=sys.stderr)
     _write_csv(a.csv, rows)
+    if a.md is not None:
+        from stsoslam_offline.mapjob import atomic_write_text
+        atomic_write_text(a.md, markdown_tables(rows))
     for r in rows:
         print(', '.join(f'{k}={r.get(k)}' for k in FIELDS if r.get(k) not in (None, '')))
     return 0

@@ -7,8 +7,9 @@ decimated points), ``constraints`` (odometry and loop edges), ``optimize`` (Gaus
 Levenberg-Marquardt with a robust kernel and residual pruning), ``refine`` (the entry point
 ``refine_result``).
 """
+# (``optimize`` the function is not re-exported here: it would shadow the submodule of the
+# same name for ``import stsoslam_offline.posegraph.optimize``)
 from stsoslam_offline.posegraph.graph import PoseGraph
-from stsoslam_offline.posegraph.optimize import OptimizeReport, optimize
 from stsoslam_offline.posegraph.refine import RefineOutput, refine_result
 
-__all__ = ['PoseGraph', 'optimize', 'OptimizeReport', 'refine_result', 'RefineOutput']
+__all__ = ['PoseGraph', 'refine_result', 'RefineOutput']

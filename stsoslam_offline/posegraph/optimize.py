@@ -73,7 +73,7 @@ def _cost(chi2: F64, loop: NDArray[np.bool_], c2: float) -> float:
     return 0.5 * float(robust.sum())
 
 
-def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol):
+def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol, rel_tol):
     N = nodes.shape[0]
     x = nodes.copy()
     e = edge_residuals(x, ei, ej, z)
@@ -127,13 +127,14 @@ def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol):
             lam *= 5.0
         if not improved:
             break
-        if np.max(np.abs(step)) < tol or rel < 1e-10:
+        if np.max(np.abs(step)) < tol or rel < rel_tol:
             break
     return x, it, cost0, cost
 
 
 def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | None = 16.0,
              max_iterations: int = 50, max_rounds: int = 4, tol: float = 1e-7,
+             rel_tol: float = 1e-10,
              lambda0: float = 1e-4) -> OptimizeReport:
     """Optimise ``graph.nodes`` in place.
 
@@ -144,7 +145,8 @@ def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | Non
             the graph re-optimised (None: never). 16.3 is χ²(3) at 99.9 %.
         max_iterations: LM iterations per round.
         max_rounds: optimisation rounds (each after a pruning).
-        tol: stop when no state component moves more than this [m or rad].
+        tol: stop when no state component moves more than this [m or rad] ...
+        rel_tol: ... or the cost falls by less than this fraction in an iteration.
         lambda0: initial Marquardt damping.
     Returns:
         OptimizeReport (iterations, costs, edges left on).
@@ -162,7 +164,7 @@ def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | Non
     for rnd in range(max_rounds):
         a = active
         x, it, c0, cost = _solve_lm(graph.nodes, ei[a], ej[a], z[a], info[a], robust[a], c2,
-                                    lambda0, max_iterations, tol)
+                                    lambda0, max_iterations, tol, rel_tol)
         if rnd == 0:
             cost0 = c0
         total_it += it

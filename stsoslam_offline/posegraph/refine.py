@@ -229,7 +229,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         w2, c2 = time.perf_counter(), time.process_time()
         g = _graph(nodes, odo, loops, active, shape)
         rep = optimize(g, cauchy_c=cfg.cauchy_c, prune_chi2=cfg.prune_chi2,
-                       max_iterations=cfg.max_iterations_lm)
+                       max_iterations=cfg.max_iterations_lm, tol=cfg.lm_step_tol,
+                       rel_tol=cfg.lm_cost_tol)
         iterations += rep.iterations
         # edges of this graph: odometry first, then the active loops in order
         act_idx = [n for n, a in enumerate(active) if a]
