@@ -223,9 +223,9 @@ class FilterConfig:
     # inside gate_reject and less than this apart in d^2 is ignored; 0: off
     association_ambiguity_d2: float = 0.0
     # drift-tolerant gate (issue 5, filters/association.py): the gate allows the pose to have
-    # drifted by this much per second since the landmark was last associated; 0: off
-    association_drift_m_per_s: float = 0.0
-    association_drift_deg_per_s: float = 0.0
+    # drifted by this much (std) per metre travelled since the landmark was last associated; 0: off
+    association_drift_m_per_m: float = 0.0
+    association_drift_deg_per_m: float = 0.0
     association_drift_max_m: float = 1.0       # ... capped at this std [m] ...
     association_drift_max_deg: float = 5.0     # ... and this [deg]
     sensor_max_range_m: float | None = None  # for the landmark life cycle (None: never prune)
@@ -251,7 +251,7 @@ class FilterConfig:
             raise ConfigError(f'filter.stf_alpha must be in (0, 1) or null, got {self.stf_alpha}')
         if self.landmark_capacity < 1:
             raise ConfigError(f'filter.landmark_capacity must be >= 1, got {self.landmark_capacity}')
-        for key in ('association_drift_m_per_s', 'association_drift_deg_per_s',
+        for key in ('association_drift_m_per_m', 'association_drift_deg_per_m',
                     'association_drift_max_m', 'association_drift_max_deg'):
             if not getattr(self, key) >= 0.0:
                 raise ConfigError(f'filter.{key} must be >= 0, got {getattr(self, key)}')

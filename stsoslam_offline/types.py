@@ -212,8 +212,10 @@ class LandmarkSet:
     seen: NDArray[np.int32]         # (P, L) times associated
     missed: NDArray[np.int32]       # (P, L) times expected in view but not associated
     extents: F64                    # (P, L, 2) line extent along the line direction [m]; NaN for points
-    last_seen: F64 | None = None    # (P, L) stamp of the last association [s]; NaN: not yet
-                                    # stamped (kept by filters/association.py; None: not kept)
+    last_seen: F64 | None = None    # (P, L) the particle's odometer at the last association [m];
+                                    # NaN: not yet (kept by filters/association.py; None: not kept)
+    odometer: F64 | None = None     # (P, 3) travelled distance [m] and the x, y it was last
+                                    # advanced from [m] (NaN: not started; filters/association.py)
 
     @property
     def capacity(self) -> int:
@@ -225,13 +227,15 @@ class LandmarkSet:
         return LandmarkSet(np.zeros((P, L, 2)), np.zeros((P, L, 2, 2)), np.zeros((P, L), bool),
                            np.zeros((P, L), np.int8), np.full((P, L), -1, np.int64),
                            np.zeros((P, L), np.int32), np.zeros((P, L), np.int32),
-                           np.full((P, L, 2), np.nan), np.full((P, L), np.nan))
+                           np.full((P, L, 2), np.nan), np.full((P, L), np.nan),
+                           np.full((P, 3), np.nan))
 
     def take(self, idx: NDArray[np.intp]) -> 'LandmarkSet':
         """Particles ``idx`` (resampling). Fancy indexing copies: clones never share arrays."""
         return LandmarkSet(self.means[idx], self.covs[idx], self.active[idx], self.kind[idx],
                            self.ids[idx], self.seen[idx], self.missed[idx], self.extents[idx],
-                           None if self.last_seen is None else self.last_seen[idx])
+                           None if self.last_seen is None else self.last_seen[idx],
+                           None if self.odometer is None else self.odometer[idx])
 
 
 @dataclass(frozen=True, slots=True)

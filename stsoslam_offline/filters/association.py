@@ -12,23 +12,25 @@
   tunnel rib seen 40 m further on. Lines passing within ``line_min_rho_sigmas`` std of the robot
   are not associated (h is discontinuous at ρ' = 0).
 
-Drift-tolerant gate (issue 5, optional: ``drift_m_per_s`` / ``drift_rad_per_s``, default 0 = off).
+Drift-tolerant gate (issue 5, optional: ``drift_m_per_m`` / ``drift_rad_per_m``, default 0 = off).
 A particle's pose is sampled at every update, so the S above holds only the pose uncertainty
-since the last update. Relative to a landmark last associated Δt ago the particle's pose has
-drifted by an amount FastSLAM does not represent per particle; on a revisit the old landmark then
-falls outside the gate and the particle maps the wall a second time, beside the first (the
-doubled walls of the mine, ``benchmarks/floorplan/FINDINGS.md``). The gate (not the update) adds
-an isotropic position drift σ_p = min(``drift_m_per_s``·Δt, ``drift_max_m``) and a heading
-drift σ_θ = min(``drift_rad_per_s``·Δt, ``drift_max_rad``) to S (a drift beyond the caps is
-the loop closer's to find): lines var ρ' += σ_p², var α' += σ_θ² (ρ' is the distance along the
-line's unit normal, α' = α − θ); points var r += σ_p², var b += σ_θ² + σ_p²/r²; the line
-extent check allows 2σ_p more gap; and a line is only matched from the side it was first seen
-from (a line landmark stays on the branch of its first sighting, where ρ' > 0: seen from the other
-side it is the far face of a thin wall, 15 cm off in the office, which the wider gate would
-otherwise take for the near one). Δt comes from ``LandmarkSet.last_seen``, which this module
-keeps: a slot is stamped with the observation time when it is associated or first met as an
-active landmark (new landmarks, created after the association, are stamped at the next
-association), and cleared when it is inactive.
+since the last update. Relative to a landmark last associated d metres of travel ago the
+particle's pose has drifted by an amount FastSLAM does not represent per particle; on a revisit
+the old landmark then falls outside the gate and the particle maps the wall a second time, beside
+the first (the doubled walls of the mine, ``benchmarks/floorplan/FINDINGS.md``). The gate (not
+the update) adds an isotropic position drift σ_p = min(``drift_m_per_m``·d, ``drift_max_m``)
+and a heading drift σ_θ = min(``drift_rad_per_m``·d, ``drift_max_rad``) to S (a drift beyond
+the caps is the loop closer's to find): lines var ρ' += σ_p², var α' += σ_θ² (ρ' is the distance
+along the line's unit normal, α' = α − θ); points var r += σ_p², var b += σ_θ² + σ_p²/r²; the
+line extent check allows 2σ_p more gap; and a line is only matched from the side it was first
+seen from (a line landmark stays on the branch of its first sighting, where ρ' > 0: seen from the
+other side it is the far face of a thin wall, 15 cm off in the office, which the wider gate would
+otherwise take for the near one). Travel, not time: a parked robot does not drift, and the
+robots differ in speed (Intel ≈ 0.2 m/s, the simulated mine 1 m/s). This module keeps the
+particle's odometer (``LandmarkSet.odometer``: the distance between the predicted positions of
+successive association calls, summed) and ``LandmarkSet.last_seen`` (the odometer at each
+slot's last association; a slot first met active — created by the previous step — is stamped
+then; an inactive slot is cleared).
 
 Codes in the (P, M) result: slot index ≥ 0, ``NEW`` (−1) or ``IGNORE`` (−2).
 """
@@ -244,8 +246,8 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
                       gate_augment: float, num_candidates: int = 3, extent_gap: float = 1.0,
                       min_rho_sigmas: float = 3.0, return_d2: bool = True,
                       line_trig: Callable[[], tuple[F64, F64]] | None = None,
-                      ambiguity_margin: float = 0.0, drift_m_per_s: float = 0.0,
-                      drift_rad_per_s: float = 0.0, drift_max_m: float = np.inf,
+                      ambiguity_margin: float = 0.0, drift_m_per_m: float = 0.0,
+                      drift_rad_per_m: float = 0.0, drift_max_m: float = np.inf,
                       drift_max_rad: float = np.inf
                       ) -> tuple[NDArray[np.intp], F64 | None]:
     """Maximum-likelihood association for all particles.
@@ -274,10 +276,11 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
             ``TrigCache``), so line predictions need no trigonometry of unchanged landmarks.
         ambiguity_margin: ignore an observation whose best and runner-up candidates are both
             inside ``gate_reject`` and less than this apart in d² (``greedy_assign``; 0: off).
+        drift_m_per_m, drift_rad_per_m: drift-tolerant gate: position [m] and heading [rad]
+            drift std per metre travelled since the landmark's last association (module
+            docstring; 0: off). When either is > 0 and ``lm`` keeps ``last_seen`` and
+            ``odometer``, both are updated in place (the filter passes its private copy).
         drift_max_m, drift_max_rad: caps on the drift std σ_p, σ_θ of the gate.
-        drift_m_per_s, drift_rad_per_s: drift-tolerant gate (module docstring; 0: off). When
-            either is > 0 and ``lm.last_seen`` is kept, ``lm.last_seen`` is updated in place
-            (``obs.stamp`` for the associated slots; the filter passes its private copy).
     Returns:
         assoc (P, M) and d2 (P, M, L) (inf where not a candidate or failing a check), or None
         for d2 when ``return_d2`` is False.
@@ -285,13 +288,18 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
     P, L = lm.active.shape
     M = obs.count
     Kmax = min(int(num_candidates), L)
-    drift = (drift_m_per_s > 0 or drift_rad_per_s > 0) and lm.last_seen is not None
+    drift = ((drift_m_per_m > 0 or drift_rad_per_m > 0) and lm.last_seen is not None
+             and lm.odometer is not None)
     if drift:
+        odo = lm.odometer
+        step = np.hypot(xbar[:, 0] - odo[:, 1], xbar[:, 1] - odo[:, 2])
+        odo[:, 0] = np.where(np.isnan(odo[:, 0]), 0.0, odo[:, 0] + np.nan_to_num(step))
+        odo[:, 1:] = xbar[:, :2]
+        now = odo[:, 0]                                    # (P,) [m]
         last = lm.last_seen
         last[~lm.active] = np.nan
-        last[lm.active & np.isnan(last)] = obs.stamp      # created since the last association
-        drift_p = drift_m_per_s
-        drift_t = drift_rad_per_s
+        fresh = lm.active & np.isnan(last)                 # created since the last association
+        last[fresh] = np.broadcast_to(now[:, None], last.shape)[fresh]
     slots = np.full((P, M, Kmax), -1, np.intp)
     d2c = np.full((P, M, Kmax), np.inf)
     kinds = obs.kind
@@ -343,9 +351,9 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         pp, jj, kk = np.nonzero(finite)
         sig_p2 = sig_t2 = None
         if drift and pp.size:
-            age = np.maximum(obs.stamp - last[pp, top[pp, jj, kk]], 0.0)          # (n,) [s]
-            sig_p2 = np.minimum(drift_p * age, drift_max_m) ** 2
-            sig_t2 = np.minimum(drift_t * age, drift_max_rad) ** 2
+            travel = np.maximum(now[pp] - last[pp, top[pp, jj, kk]], 0.0)        # (n,) [m]
+            sig_p2 = np.minimum(drift_m_per_m * travel, drift_max_m) ** 2
+            sig_t2 = np.minimum(drift_rad_per_m * travel, drift_max_rad) ** 2
         if pp.size and model.kind == LandmarkKind.LINE:
             sl = top[pp, jj, kk]
             gap = extent_gap if sig_p2 is None else extent_gap + 2.0 * np.sqrt(sig_p2)
@@ -392,7 +400,7 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
                                      ambiguity_margin=ambiguity_margin)
     if drift:
         pa, ja = np.nonzero(assoc >= 0)
-        last[pa, assoc[pa, ja]] = obs.stamp
+        last[pa, assoc[pa, ja]] = now[pa]
     if not return_d2:
         return assoc, None
     d2 = np.full((P, M, L), np.inf)

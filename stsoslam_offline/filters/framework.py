@@ -211,8 +211,8 @@ class ParticleFilter(abc.ABC):
                                          cfg.line_min_rho_sigmas, return_d2=False,
                                          line_trig=lambda: self._line_trig.get(lm.means[..., 1]),
                                          ambiguity_margin=cfg.association_ambiguity_d2,
-                                         drift_m_per_s=cfg.association_drift_m_per_s,
-                                         drift_rad_per_s=math.radians(cfg.association_drift_deg_per_s),
+                                         drift_m_per_m=cfg.association_drift_m_per_m,
+                                         drift_rad_per_m=math.radians(cfg.association_drift_deg_per_m),
                                          drift_max_m=cfg.association_drift_max_m,
                                          drift_max_rad=math.radians(cfg.association_drift_max_deg))
         has = assoc >= 0

@@ -21,7 +21,8 @@ def mutable_copy(lm: LandmarkSet) -> LandmarkSet:
     """A deep copy whose arrays the caller may modify in place."""
     return LandmarkSet(lm.means.copy(), lm.covs.copy(), lm.active.copy(), lm.kind.copy(),
                        lm.ids.copy(), lm.seen.copy(), lm.missed.copy(), lm.extents.copy(),
-                       None if lm.last_seen is None else lm.last_seen.copy())
+                       None if lm.last_seen is None else lm.last_seen.copy(),
+                       None if lm.odometer is None else lm.odometer.copy())
 
 
 def grow(lm: LandmarkSet, capacity: int) -> LandmarkSet:
@@ -36,9 +37,10 @@ def grow(lm: LandmarkSet, capacity: int) -> LandmarkSet:
     out = LandmarkSet.empty(P, new_L)
     for name in ('means', 'covs', 'active', 'kind', 'ids', 'seen', 'missed', 'extents'):
         getattr(out, name)[:, :L] = getattr(lm, name)
-    if lm.last_seen is None:
-        return dataclasses.replace(out, last_seen=None)
+    if lm.last_seen is None or lm.odometer is None:
+        return dataclasses.replace(out, last_seen=None, odometer=None)
     out.last_seen[:, :L] = lm.last_seen
+    out.odometer[:] = lm.odometer
     return out
 
 
