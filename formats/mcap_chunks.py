@@ -226,8 +226,13 @@ def salvage_records(f, path: str) -> Iterator[tuple]:
     head = f.read(8)
     if head != b'\x89MCAP0\r\n':
         raise FormatError(f'{path}: offset 0: not an MCAP file (bad magic {head!r})', path=path, offset=0)
+    import os
+    size = os.fstat(f.fileno()).st_size
     pos = 8
     while True:
+        if pos + 9 > size:
+            raise FormatError(f'{path}: byte {pos}: the file ends inside a record header (truncated)',
+                              path=path, offset=min(pos, size))
         f.seek(pos)
         h = f.read(9)
         if len(h) < 9:
@@ -254,6 +259,9 @@ def salvage_records(f, path: str) -> Iterator[tuple]:
         elif op == 0 or op > 0x0F:
             raise FormatError(f'{path}: byte {pos}: not an MCAP record (op {op:#04x}): damaged data',
                               path=path, offset=pos)
+        elif pos + 9 + ln > size:
+            raise FormatError(f'{path}: byte {pos}: a record of {ln} bytes runs past the end of the file '
+                              '(truncated or damaged)', path=path, offset=pos)
         pos += 9 + ln
 
 

@@ -326,6 +326,59 @@ def _repeat_carmen(src: Path, dst: Path, times: int, span_s: float) -> None:
                         out.write(line)
 
 
+def salvage_rows(copies: dict[str, Path], tmp: Path, fracs: tuple[float, ...] = (0.25, 0.5, 0.75)) -> list[dict]:
+    """Salvage of the ROS 2 copies of the Intel bag cut off mid-recording: for each storage, the
+    storage file cut at ``fracs`` of its size (and the bag without metadata.yaml, and both), read
+    strict (the error's first words) and lenient (records recovered against the intact bag, CPU
+    time, what ``metadata()`` says was salvaged and skipped)."""
+    import shutil
+    import formats
+    out = []
+    for key in ('rosbag2-sqlite3', 'rosbag2-mcap'):
+        bag = copies[key]
+        full = _read_all(bag)['records']
+        (store,) = [q for q in bag.iterdir() if q.suffix in ('.db3', '.mcap')]
+        cases = [(f'cut at {int(f * 100)} %', f, True) for f in fracs] + [('no metadata.yaml', 1.0, False),
+                                                                          ('cut at 50 %, no metadata.yaml', 0.5, False)]
+        for name, frac, meta_kept in cases:
+            d = tmp / f'salv_{key}_{len(out)}'
+            shutil.copytree(bag, d)
+            f = d / store.name
+            if frac < 1.0:
+                with open(f, 'r+b') as fh:
+                    fh.truncate(int(store.stat().st_size * frac))
+            if not meta_kept:
+                (d / 'metadata.yaml').unlink()
+            try:
+                with formats.open_log(d) as r:
+                    sum(1 for _ in r.records())
+                strict = 'read'
+            except formats.FormatError as err:
+                msg = str(err)
+                what = ('metadata.yaml missing' if 'metadata.yaml: missing' in msg else
+                        'truncated database' if 'truncated at byte' in msg else
+                        'summary / footer unreadable' if 'summary / footer is unreadable' in msg else msg[-80:])
+                strict = f"FormatError ({what}{'; suggests --lenient' if '--lenient' in msg else ''})"
+            c = time.process_time()
+            try:
+                with formats.open_log(d, lenient=True) as r:
+                    n = sum(1 for _ in r.records())
+                    m = r.metadata()
+                lenient = {'records': n, 'skipped': m.skipped_total,
+                           'salvaged': '; '.join(a.removeprefix('salvaged bag: ') for a in m.anomalies
+                                                 if a.startswith('salvaged bag: '))}
+            except formats.FormatError as err:
+                lenient = {'records': 0, 'skipped': '', 'salvaged': f'FormatError: {err}'}
+            cpu = time.process_time() - c
+            out.append({'storage': key, 'case': name, 'size_mb': round(f.stat().st_size / 1e6, 2),
+                        'intact_records': full, 'strict': strict, 'lenient_records': lenient['records'],
+                        'recovered_pct': round(100.0 * lenient['records'] / full, 1),
+                        'lenient_skips': lenient['skipped'], 'lenient_cpu_s': round(cpu, 3),
+                        'salvaged': lenient['salvaged']})
+            shutil.rmtree(d, ignore_errors=True)
+    return out
+
+
 def run_reading_bench(out_dir: Path, data_dir: Path, repeats: int = 3, flat_memory: bool = True) -> dict:
     """Run the reading benchmark (module docstring); returns {'rows': [...], 'memory': {...}}.
 
@@ -367,6 +420,7 @@ def run_reading_bench(out_dir: Path, data_dir: Path, repeats: int = 3, flat_memo
             note=f'CPU: our chunk reader alone iterating {own:.3f} s (reader / that: {times[3] / own:.2f}x); '
                  f'rosbags iterate+deserialise {d:.3f} s')
         copies = _write_copies(bag, tmp)
+        salvage = salvage_rows(copies, tmp)
         for key in ('rosbag2-sqlite3', 'rosbag2-mcap'):
             p = copies[key]
             times, res = both(lambda: _bag_raw(p), lambda: _read_all(p))
@@ -432,11 +486,18 @@ def run_reading_bench(out_dir: Path, data_dir: Path, repeats: int = 3, flat_memo
             memory['carmen_10x'] = ten_t
             memory['bag_10x_size_mb'] = round(big_bag.stat().st_size / 1e6, 1)
             memory['carmen_10x_size_mb'] = round(big_txt.stat().st_size / 1e6, 1)
-    _write_outputs(out_dir, rows, memory)
-    return {'rows': rows, 'memory': memory}
+    _write_outputs(out_dir, rows, memory, salvage)
+    return {'rows': rows, 'memory': memory, 'salvage': salvage}
 
 
-def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
+def _write_outputs(out_dir: Path, rows: list[dict], memory: dict, salvage: list[dict] | None = None) -> None:
+    if salvage:
+        tmp = out_dir / '.salvage.csv.tmp'
+        with open(tmp, 'w', newline='') as f:
+            w = csv.DictWriter(f, fieldnames=list(salvage[0].keys()))
+            w.writeheader()
+            w.writerows(salvage)
+        os.replace(tmp, out_dir / 'salvage.csv')
     fields = list(rows[0].keys())
     tmp = out_dir / '.reading.csv.tmp'
     with open(tmp, 'w', newline='') as f:
@@ -484,6 +545,18 @@ def _write_outputs(out_dir: Path, rows: list[dict], memory: dict) -> None:
                   f"Its CARMEN copy repeated 10x ({memory['carmen_10x_size_mb']} MB): "
                   f"{c10['peak_rss_mb']:.1f} MB vs {c1['peak_rss_mb']:.1f} MB "
                   f"({c10['records']} vs {c1['records']} records)."]
+    if salvage:
+        lines += ['', '**Salvage of ROS 2 bags cut off mid-recording** (`salvage_rows`; `salvage.csv`). The storage '
+                  'file of each ROS 2 copy of the Intel bag cut to a fraction of its size (what a power loss during '
+                  'recording leaves), or the bag folder without its metadata.yaml (rosbag2 writes it only when the '
+                  'recording ends), read strict and with `lenient=True` (`--lenient`): records recovered of the '
+                  'intact bag\'s, the located skips, what `metadata()` says was salvaged.', '',
+                  '| storage | case | storage file [MB] | strict | lenient: records (of intact) | recovered | skips '
+                  '| CPU [s] |', '| --- | --- | ---: | --- | ---: | ---: | ---: | ---: |']
+        for r in salvage:
+            lines.append(f"| {r['storage']} | {r['case']} | {r['size_mb']} | {r['strict']} | "
+                         f"{r['lenient_records']} ({r['intact_records']}) | {r['recovered_pct']} % | "
+                         f"{r['lenient_skips']} | {r['lenient_cpu_s']} |")
     tmp = out_dir / '.SECTION.md.tmp'
     tmp.write_text('\n'.join(lines) + '\n')
     os.replace(tmp, out_dir / 'SECTION.md')

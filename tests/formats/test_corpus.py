@@ -366,6 +366,19 @@ def test_sqlite3_bag_with_a_non_utf8_topic_name_is_a_format_error(tmp_path):
             read_all(read_path, lenient=lenient)
 
 
+def test_mcap_storage_salvage_of_a_record_length_past_the_file_is_a_format_error(tmp_path):
+    """Found by the full campaign (session 4): four bytes inserted made a record length of ~2e12 in a
+    file whose summary was then unreadable; the lenient linear walk (mcap_chunks.salvage_records)
+    seeked past 2**63 and an OSError escaped. It must be the project's error (strict: the summary)."""
+    base, target, read_path = _fuzz_base(tmp_path, 'ros2-mcap')
+    target.write_bytes(_mutate(base, [('insert', 0.7069231825495551, 1)]))
+    for lenient in (False, True):
+        try:
+            read_all(read_path, lenient=lenient)
+        except FormatError:
+            pass
+
+
 @pytest.mark.parametrize('kind', ['.clf.gz', 'ros2-sqlite3', 'ros2-mcap'])
 def test_mutated_gzip_and_ros2_only_format_error(tmp_path_factory, kind):
     """The quick subset for the kinds the two tests above do not cover."""

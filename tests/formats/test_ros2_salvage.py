@@ -191,3 +191,21 @@ def test_a_folder_without_bag_files_is_still_not_a_bag(tmp_path):
     (tmp_path / 'x.txt').write_text('hello')
     with pytest.raises(FormatError, match=r'without metadata\.yaml is not a ROS 2 bag'):
         formats.open_log(tmp_path)
+
+
+def test_reading_bench_salvage_rows_measure_the_recovery(bags, tmp_path):
+    """bench.reading.salvage_rows (the benchmark's salvage table) on the small bags: cuts recover
+    about their fraction, a missing metadata.yaml loses nothing, strict reading fails each time."""
+    from stsoslam_offline.bench.reading import salvage_rows
+    rows = salvage_rows({'rosbag2-sqlite3': bags['sqlite3'], 'rosbag2-mcap': bags['mcap']}, tmp_path,
+                        fracs=(0.5,))
+    assert [(r['storage'], r['case']) for r in rows] == [
+        (s, c) for s in ('rosbag2-sqlite3', 'rosbag2-mcap')
+        for c in ('cut at 50 %', 'no metadata.yaml', 'cut at 50 %, no metadata.yaml')]
+    for r in rows:
+        assert r['strict'].startswith('FormatError') and 'suggests --lenient' in r['strict']
+        if r['case'] == 'no metadata.yaml':
+            assert r['lenient_records'] == r['intact_records'] and r['lenient_skips'] == 0
+        else:
+            assert 20 < r['recovered_pct'] < 60 and r['lenient_skips'] >= 1
+        assert r['salvaged']
