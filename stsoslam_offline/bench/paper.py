@@ -803,3 +803,45 @@ def _paper_summary(world: World, counts: dict, noise_ids: Sequence[int], sweep_i
            'Files: rmse_by_noise.csv, rmse_by_particles.csv, runtime.csv, error_over_time.csv, comparisons.csv, '
            'runs.csv, fig8–fig12 PNGs.']
     return claims, '\n'.join(md) + '\n'
+
+
+def recheck_runs(runs_csv: Path, runs: Sequence[int] = (0,), jobs: int = 2, data_dir: Path | None = None,
+                 progress: Callable[[str], None] | None = None) -> list[dict]:
+    """Recompute a subset of a committed study's runs with the current code and compare.
+
+    For every (algorithm, σr, σb, particles) setting of ``runs.csv`` (as written by
+    :func:`run_paper_bench`), the runs ``runs`` are simulated and filtered again; each row gives the
+    committed and recomputed RMSE, their relative difference and whether the resampling count is
+    the same. A change that only moves the last bits of the arithmetic keeps every RMSE to the
+    CSV's 6 significant digits unless it flips a resampling decision somewhere in the run.
+
+    Args:
+        runs_csv: a study's ``runs.csv``.
+        runs: run indices to recompute.
+        jobs: worker processes.
+        data_dir: ``shared/data`` (the webmap).
+    Returns:
+        One dict per recomputed run: algorithm, sigma_r_m, sigma_b_deg, particles, run,
+        rmse_committed_m, rmse_now_m, rel_diff, resamples_committed, resamples_now.
+    """
+    load_estimators(None)
+    with open(runs_csv, newline='') as fh:
+        committed = [r for r in csv.DictReader(fh) if int(r['run']) in set(runs)]
+    world = default_world(data_dir)
+    tasks = []
+    for r in committed:
+        sr, sb, P, i = float(r['sigma_r_m']), float(r['sigma_b_deg']), int(r['particles']), int(r['run'])
+        steps = int(r['steps'])
+        sim = paper_config(sr, sb, max_steps=None if steps >= 17_000 else steps)
+        tasks.append(Task(world, sim, i, r['algorithm'], P, key=(r['algorithm'], sr, sb, P, i)))
+    results, _ = run_tasks(tasks, jobs=jobs, progress=progress)
+    out = []
+    for r in committed:
+        key = (r['algorithm'], float(r['sigma_r_m']), float(r['sigma_b_deg']), int(r['particles']), int(r['run']))
+        now = results[key]
+        old = float(r['rmse_m'])
+        out.append({'algorithm': key[0], 'sigma_r_m': key[1], 'sigma_b_deg': key[2], 'particles': key[3],
+                    'run': key[4], 'rmse_committed_m': old, 'rmse_now_m': now.rmse_m,
+                    'rel_diff': abs(now.rmse_m - old) / old, 'resamples_committed': int(r['resamples']),
+                    'resamples_now': now.resamples})
+    return out

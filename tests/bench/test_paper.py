@@ -193,3 +193,24 @@ def test_deadline_already_past_without_results_is_an_error(tmp_path):
     from stsoslam_offline.errors import StsoslamError
     with pytest.raises(StsoslamError, match='no run finished'):
         run_paper_bench(tmp_path, runs=2, quick=True, jobs=1, factory=standin_factory, deadline=0.0)
+
+
+@needs_filters
+def test_recheck_runs_recomputes_committed_runs(tmp_path):
+    """recheck_runs reproduces a study's own runs.csv (same code: identical RMSE and resampling
+    counts) and reports a changed committed value as a relative difference."""
+    import csv
+    from stsoslam_offline.bench.paper import recheck_runs
+    run_paper_bench(tmp_path, runs=1, quick=True, jobs=1, algorithms=('fastslam2',),
+                    noise_levels=[(0.4, 5.0)], particle_counts=[10])
+    rows = recheck_runs(tmp_path / 'runs.csv', runs=(0,), jobs=1)
+    assert rows and all(r['rel_diff'] < 5e-6 and r['resamples_now'] == r['resamples_committed'] for r in rows)
+    with open(tmp_path / 'runs.csv', newline='') as fh:
+        data = list(csv.DictReader(fh))
+    data[0]['rmse_m'] = str(2.0 * float(data[0]['rmse_m']))
+    with open(tmp_path / 'runs.csv', 'w', newline='') as fh:
+        w = csv.DictWriter(fh, list(data[0]))
+        w.writeheader()
+        w.writerows(data)
+    changed = recheck_runs(tmp_path / 'runs.csv', runs=(0,), jobs=1)
+    assert max(r['rel_diff'] for r in changed) == pytest.approx(0.5, rel=1e-4)
