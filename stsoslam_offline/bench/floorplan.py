@@ -89,6 +89,12 @@ def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: in
             res = run_slam(iter(pairs), cfg)
             poses = res.best_trajectory.poses
             lm = res.landmarks
+            if base.refine.posegraph:
+                # the map job's pose-graph pass (mapjob.refine_run) on the same log
+                from stsoslam_offline.posegraph.refine import refine_result
+                ref = refine_result(res, iter(pairs), base.refine, base.frontend.max_range_m)
+                poses = ref.trajectory.poses
+                lm = ref.landmarks
             segs = lm.segments[lm.kind == LandmarkKind.LINE]
         grid = render_occupancy(log.scans, poses, base.map)
         rep = check_floorplan(segs, occupied_cell_centres(grid), poses[0], plan,
@@ -192,15 +198,20 @@ def section_markdown(rows: list[dict], summary: list[dict], command: str, partic
     """The Markdown section; ``overrides`` (``--set`` items) are named in the title and text,
     ``base`` (the configuration run; default: the defaults) gives the odometry / loop closure named."""
     fe = (base or SlamConfig()).frontend
+    refined = (base or SlamConfig()).refine.posegraph
     title = ('defaults: ' if not overrides else f"overrides {', '.join(overrides)}: ")
     lines = ['## Surveyed distances in simulated floor-plan worlds (Table 1, simulated) — ' + title
              + f"{'ICP' if fe.odometry == 'icp' else 'raw wheel'} odometry, loop closure "
-             f"{'on' if fe.loop_closure else 'off'}", '',
+             f"{'on' if fe.loop_closure else 'off'}"
+             + (', pose-graph refinement on' if refined else ''), '',
              f'Produced by `{command}` (stsoslam_offline/bench/floorplan.py). Every algorithm maps the '
              f"same simulated log per seed ({particles} particles, "
              f"{'default config' if not overrides else 'default config but ' + ', '.join(overrides)}); "
              'the map (occupancy grid '
-             'rendered along the best particle\'s path, 5 cm cells, plus line landmarks) is checked against '
+             'rendered along the best particle\'s path'
+             + (' as refined by the pose graph (refine.posegraph, posegraph.refine_result, as the '
+                'map job does)' if refined else '')
+             + ', 5 cm cells, plus line landmarks) is checked against '
              'the world\'s floor plan: each span is measured in the map between the wall surfaces found '
              'near its ends (evaluation/floorplan.py). `odometry` is the map rendered along raw odometry, '
              '`truth` along the true poses (the grid\'s own measurement error). Errors are signed '

@@ -68,3 +68,30 @@ def test_wall_labels_name_the_rectangle_side_a_segment_lies_on():
     assert wall_label(rects, west + [2.0, 0.0]) == -1        # 2 m off any wall
     assert wall_label(rects, np.array([[x0, y0], [x0 + 3.0, y0 + 3.0]])) == -1   # diagonal
     assert corner_label(rects, np.array([x1 + 0.1, y1 - 0.1])) == 10000 + 4 * k + 2
+
+
+def test_floorplan_bench_with_posegraph_refinement(tmp_path, monkeypatch):
+    """With refine.posegraph on, the filters' maps are drawn along the refined path (as the map
+    job draws them) and the section says so; the references are untouched."""
+    import dataclasses
+    import stsoslam_offline.bench.floorplan as fb
+    import stsoslam_offline.posegraph.refine as pr
+    from stsoslam_offline.config import SlamConfig
+    calls = []
+    real = pr.refine_result
+
+    def counting(result, pairs, cfg, max_range_m, should_stop=None):
+        out = real(result, pairs, cfg, max_range_m, should_stop)
+        calls.append((result.best_trajectory.poses.copy(), out.trajectory.poses.copy()))
+        return out
+    monkeypatch.setattr(pr, 'refine_result', counting)
+    base = SlamConfig()
+    base = dataclasses.replace(base, refine=dataclasses.replace(base.refine, posegraph=True))
+    res = fb.run_floorplan_bench(tmp_path, worlds=('office',), seeds=(2,), algorithms=('fastslam2',),
+                                 particles=5, duration_s=15.0, base=base,
+                                 overrides=('refine.posegraph=true',))
+    assert len(calls) == 1                                  # the filter run only
+    before, after = calls[0]
+    assert before.shape == after.shape
+    assert len(res['rows']) == 4 * 8
+    assert 'pose-graph refinement on' in (tmp_path / 'SECTION.md').read_text()
