@@ -22,6 +22,15 @@ Scans between filter updates get the pose of the last update composed with the
 stamp burst always), so a skipped scan's pose comes from its own ICP match against the local
 map, not from raw odometry interpolated at its stamp (which jumps by up to ~20° within bursts on
 Intel: benchmarks/intel/FINDINGS.md).
+
+Two processes (``run_slam(..., frontend_process=True)`` with a ``PairSource``; ``mapjob`` asks for
+it when ``parallel_default()`` says so: env ``STSOSLAM_PARALLEL=0|1``, never inside a batch task):
+the front end (reading, pairing, ICP, update decision, batched extraction, the degeneracy flag)
+runs in a child process (``ProcessFrontend``) that feeds the filter through a bounded queue
+(batches of 64 scans, at most 4 in flight); with ``render_out`` the child also renders the
+occupancy grid and point cloud along the best path while the filter runs (``_PoseStreamer``
+sends each scan's final pose once all particles descend from one ancestor). Results are those of
+the serial path bit for bit (tests/test_pipeline_parallel.py; Intel: benchmarks/profile).
 """
 from __future__ import annotations
 
@@ -497,6 +506,11 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     render = None
+    import multiprocessing as mp
+    parent = mp.parent_process()      # works for fork and forkserver / spawn alike
+
+    def parent_alive() -> bool:
+        return parent.is_alive() if parent is not None else os.getppid() == parent_pid
 
     def put(msg) -> None:
         while True:
@@ -511,7 +525,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
                 q.put(msg, timeout=0.05 if render is not None else 0.5)
                 return
             except queue.Full:
-                if os.getppid() != parent_pid:
+                if not parent_alive():
                     os._exit(1)
                 if render is not None:
                     render.work(0.0)     # takes what the parent sent (renders a little)
@@ -574,7 +588,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
         put(('end', tm, source.meta_out, None if gate is None else int(gate.refused)))
         if render is not None:
             while not render.finished():
-                if os.getppid() != parent_pid:
+                if not parent_alive():
                     os._exit(1)
                 render.work(0.5, block=True)
             grid, points, stats = render.result()

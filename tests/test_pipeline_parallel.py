@@ -226,3 +226,18 @@ def test_map_run_parallel_writes_the_serial_products(tmp_path):
         assert (tmp_path / 'serial' / name).read_bytes() == (tmp_path / 'parallel' / name).read_bytes(), name
     assert s['map_products'] == p['map_products']
     assert s['counts'] == p['counts']
+
+
+def test_a_multithreaded_caller_gets_a_forkserver_child_with_the_same_result(monkeypatch):
+    """With other threads alive (e.g. a memory sampler) the child is not forked from this
+    process but started by the forkserver: the recipe is pickled, the result the same."""
+    import threading
+    cfg = _cfg(**{'frontend.odometry': 'raw'})
+    ser = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 80)), cfg)
+    monkeypatch.setattr(threading, 'active_count', lambda: 2)
+    out: dict = {}
+    par = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 80)), cfg, frontend_process=True,
+                   render_out=out)
+    assert ser.best_trajectory.poses.tobytes() == par.best_trajectory.poses.tobytes()
+    assert ser.landmarks.means.tobytes() == par.landmarks.means.tobytes()
+    assert out and out['stats']['grid']['scans_rendered'] == 80
