@@ -58,8 +58,10 @@ RULES: list[tuple[str, str, str | None]] = [
     ('filter step', 'filters/', None),
     ('filter step', 'models/', None),
     ('filter step', 'frontend/degeneracy.py', None),
-    ('front-end process transport', 'pipeline.py', '_frontend_worker'),
-    ('front-end process transport', 'pipeline.py', '_ProcessFrontend'),
+    # the front-end child blocked on a full queue (py-spy does not see a semaphore wait as idle)
+    ('queue: waiting for the filter / transport', 'pipeline.py', '_frontend_worker'),
+    ('queue: waiting for the filter / transport', 'multiprocessing/queues.py', None),
+    ('render: occupancy grid', 'mapping/render_pass.py', None),
     ('render: occupancy grid', 'mapping/occupancy.py', None),
     ('render: point cloud', 'mapping/cloud.py', None),
     ('export: map.pgm/yaml', 'mapping/exports.py', 'write_pgm_yaml'),
@@ -102,14 +104,22 @@ def stage_of(stack: list[str]) -> str:
 
 
 def parse_raw(path: Path) -> dict[str, int]:
-    """py-spy ``--format raw`` (collapsed stacks, ``a;b;c N`` per line) -> samples per stage."""
+    """py-spy ``--format raw`` (collapsed stacks, ``a;b;c N`` per line) -> samples per stage.
+
+    With ``--subprocesses`` each stack starts with one ``process PID:"cmd"`` frame per level of
+    the process tree: stages of a child process (the front-end process, the plot helper) are
+    named ``[child] stage``.
+    """
     out: dict[str, int] = defaultdict(int)
     for line in path.read_text(errors='replace').splitlines():
         stack, _, n = line.rpartition(' ')
         if not stack or not n.isdigit():
             continue
-        frames = [f for f in stack.split(';') if not f.startswith('process ')]
-        out[stage_of(frames)] += int(n)
+        parts = stack.split(';')
+        depth = sum(1 for f in parts if f.startswith('process '))
+        frames = [f for f in parts if not f.startswith('process ')]
+        stage = stage_of(frames)
+        out[('[child] ' + stage) if depth >= 2 else stage] += int(n)
     return dict(out)
 
 
