@@ -2,7 +2,7 @@
 
     python -m stsoslam_offline.bench.refine --rows OUT_DIR [OUT_DIR ...] --csv FILE [--relations R]
     python -m stsoslam_offline.bench.refine --run intel --data ../shared/data --seeds 0 1 --work DIR --csv FILE
-    python -m stsoslam_offline.bench.refine --run office mine --sim-seeds 1 2 --work DIR --csv FILE
+    python -m stsoslam_offline.bench.refine --run office mine corridor --sim-seeds 1 2 --work DIR --csv FILE
 
 ``--rows`` scores finished ``stsoslam-offline map … --set refine.posegraph=true`` folders: one
 run gives both rows, ``refine=off`` from ``trajectory_unrefined.tum`` (the filter's best path)
@@ -167,7 +167,7 @@ def markdown_tables(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--rows', nargs='+', type=Path, help='refined run folders to score')
-    ap.add_argument('--run', nargs='+', choices=('intel', 'office', 'mine'))
+    ap.add_argument('--run', nargs='+', choices=('intel', 'office', 'mine', 'corridor'))
     ap.add_argument('--data', type=Path, default=Path('../shared/data'))
     ap.add_argument('--seeds', nargs='+', type=int, default=[0, 1])
     ap.add_argument('--sim-seeds', nargs='+', type=int, default=[1])
