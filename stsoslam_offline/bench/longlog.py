@@ -326,28 +326,39 @@ class _RssSampler:
 
     @staticmethod
     def children_rss_mib() -> float:
-        """VmRSS summed over this process's child processes (the front-end process of a
-        parallel run, ``pipeline.ProcessFrontend``), from ``/proc/PID/task/*/children``."""
-        total = 0.0
-        try:
-            tasks = os.listdir('/proc/self/task')
-        except OSError:
-            return 0.0
-        for tid in tasks:
+        """VmRSS summed over all descendant processes (the front-end process of a parallel
+        run, ``pipeline.ProcessFrontend`` — a grandchild when the forkserver started it — and
+        the fork server itself), from ``/proc/PID/task/*/children``."""
+        def kids_of(pid: str) -> list[str]:
+            out: list[str] = []
             try:
-                with open(f'/proc/self/task/{tid}/children', encoding='ascii') as fh:
-                    kids = fh.read().split()
+                tasks = os.listdir(f'/proc/{pid}/task')
             except OSError:
-                continue
-            for kid in kids:
+                return out
+            for tid in tasks:
                 try:
-                    with open(f'/proc/{kid}/status', encoding='ascii') as fh:
-                        for line in fh:
-                            if line.startswith('VmRSS:'):
-                                total += int(line.split()[1]) / 1024.0
-                                break
+                    with open(f'/proc/{pid}/task/{tid}/children', encoding='ascii') as fh:
+                        out += fh.read().split()
                 except OSError:
                     pass
+            return out
+
+        total = 0.0
+        todo, seen = kids_of(str(os.getpid())), set()
+        while todo:
+            kid = todo.pop()
+            if kid in seen:
+                continue
+            seen.add(kid)
+            try:
+                with open(f'/proc/{kid}/status', encoding='ascii') as fh:
+                    for line in fh:
+                        if line.startswith('VmRSS:'):
+                            total += int(line.split()[1]) / 1024.0
+                            break
+            except OSError:
+                continue
+            todo += kids_of(kid)
         return total
 
     def _run(self) -> None:
