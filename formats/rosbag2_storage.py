@@ -75,8 +75,9 @@ class Ros2Bag:
 
     is2 = True
 
-    def __init__(self, path: Path, salvage: bool = False) -> None:
+    def __init__(self, path: Path, salvage: bool = False, only: Path | None = None) -> None:
         self.path = Path(path)
+        self.only = None if only is None else Path(only)   # salvage from this storage file alone
         self.salvage = bool(salvage)
         self.salvage_notes: list[str] = []      # what salvage reconstructed or worked around
         self._streamed: list[bool] = []          # per mcap file: no usable summary, read linearly
@@ -155,7 +156,8 @@ class Ros2Bag:
     # -- salvage: no (usable) metadata.yaml -------------------------------------------------------
     def _reconstruct(self, why: str) -> None:
         """Salvage: topics, types, counts and time span from the storage files (module docstring)."""
-        files = sorted(q for q in self.path.iterdir() if q.is_file() and q.suffix in ('.db3', '.mcap'))
+        files = ([self.only] if self.only is not None else
+                 sorted(q for q in self.path.iterdir() if q.is_file() and q.suffix in ('.db3', '.mcap')))
         kinds = {q.suffix for q in files}
         if not files:
             raise FormatError(f'{self.path}: metadata.yaml {why}, and there is no .db3 / .mcap storage file '

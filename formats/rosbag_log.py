@@ -69,8 +69,11 @@ class RosbagReader(RosReaderBase):
             raise FormatError(f'{path}: unknown rosbag reader option(s): {", ".join(sorted(unknown))}',
                               path=str(path))
         p = Path(path)
-        if p.is_file() and (p.suffix == '.db3' or (p.suffix == '.mcap' and (p.parent / 'metadata.yaml').is_file())):
-            p = p.parent        # a storage file names its bag folder (with or without metadata.yaml)
+        self._only = None       # a .db3 given without a metadata.yaml beside it: salvage reads it alone
+        if p.is_file() and p.suffix == '.db3' and not (p.parent / 'metadata.yaml').is_file():
+            self._only, p = p, p.parent
+        elif p.is_file() and p.suffix in ('.db3', '.mcap') and (p.parent / 'metadata.yaml').is_file():
+            p = p.parent        # a storage file names its bag folder
         super().__init__(p, lenient=lenient, reorder_window_s=reorder_window_s)
         self.scan_topic_opt, self.odom_topic_opt = scan_topic, odom_topic
         self.odom_frame, self.base_frame = odom_frame, base_frame
@@ -102,7 +105,7 @@ class RosbagReader(RosReaderBase):
             reader = None
             if self.path.is_dir():
                 # ROS 2: our own metadata + storage reading (formats.rosbag2_storage), else rosbags
-                reader = Ros2Bag(self.path, salvage=self.lenient)
+                reader = Ros2Bag(self.path, salvage=self.lenient, only=self._only)
                 try:
                     reader.open()
                 except NotHandled as err:

@@ -152,9 +152,13 @@ def test_bag_without_metadata_yaml(bags, tmp_path, storage):
     assert meta.start_s == pytest.approx(meta_full.start_s) and meta.end_s == pytest.approx(meta_full.end_s)
     assert any('metadata.yaml missing' in a for a in meta.anomalies)
     assert meta.skipped_total == 0
-    # the storage file itself names its folder too
-    recs2, _m = _read(_storage_file(d), lenient=True) if storage == 'sqlite3' else (recs, None)
-    assert len(recs2) == len(full)
+    if storage == 'sqlite3':
+        # the .db3 itself, given alone: reconstructed from that file only (not every .db3 beside it)
+        db3 = _storage_file(d)
+        shutil.copy(db3, d / 'other.db3')
+        recs2, meta2 = _read(db3, lenient=True)
+        assert len(recs2) == len(full)
+        assert any(f'reconstructed from {db3.name} ' in a for a in meta2.anomalies)
 
 
 def test_incomplete_metadata_yaml_is_reconstructed_leniently(bags, tmp_path):
