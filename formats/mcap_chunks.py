@@ -287,8 +287,15 @@ def _salvage_chunk(body: bytes, ln: int, pos: int, path: str) -> Iterator[tuple]
                               offset=pos + 9 + len(body))
         return
     if cut:
-        raise FormatError(f'{path}: chunk at byte {pos}: its {comp} data is cut off by the end of the file '
-                          '(truncated)', path=path, offset=pos)
+        # compressed: what a streaming decompressor gives for the data present (zstd, lz4 frames
+        # decompress incrementally), parsed up to its last complete record
+        data = _decompress_prefix(comp, body[q:q + dlen])
+        if data:
+            yield from _inner_records(data, 0, len(data), pos)
+        raise FormatError(f'{path}: chunk at byte {pos}: its {comp} data is cut off by the end of the file after '
+                          f'byte {pos + 9 + len(body)} (truncated; ' + (f'the complete records of its first {len(data)} '
+                          'decompressed bytes were read)' if data else 'nothing of it could be decompressed)'),
+                          path=path, offset=pos + 9 + len(body))
     try:
         data = _decompress(comp, body[q:q + dlen], usize)
     except Exception as err:    # library boundary: zstandard / lz4 errors
@@ -301,3 +308,17 @@ def _salvage_chunk(body: bytes, ln: int, pos: int, path: str) -> Iterator[tuple]
         raise FormatError(f'{path}: chunk at byte {pos}: decompressed data fails its CRC (corrupt chunk)', path=path,
                           offset=pos)
     yield from _inner_records(data, 0, len(data), pos)
+
+
+def _decompress_prefix(comp: str, data: bytes) -> bytes:
+    """Salvage: as much of a cut-off compressed chunk as decompresses (b'' when nothing does)."""
+    try:
+        if comp == 'zstd':
+            import zstandard
+            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        if comp == 'lz4':
+            import lz4.frame
+            return lz4.frame.LZ4FrameDecompressor().decompress(data)
+    except Exception:   # noqa: BLE001 - library boundary: damaged compressed data
+        return b''
+    return b''

@@ -213,3 +213,31 @@ def test_reading_bench_salvage_rows_measure_the_recovery(bags, tmp_path):
         else:
             assert 20 < r['recovered_pct'] < 60 and r['lenient_skips'] >= 1
         assert r['salvaged']
+
+
+def test_salvage_records_keeps_the_decompressible_part_of_a_cut_zstd_chunk(tmp_path):
+    """mcap_chunks.salvage_records on an MCAP whose one large zstd chunk (several zstd blocks) is
+    cut in the middle: the messages of the blocks that decompress come out -- the chunk's leading
+    messages, payloads intact -- then one FormatError naming the chunk and the cut."""
+    from mcap.reader import make_reader
+    from formats import mcap_chunks
+    p = tmp_path / 'big.mcap'
+    with formats.open_writer(p) as w:
+        for r in make_records(n_scans=400):
+            w.write(r)
+    with open(p, 'rb') as f:
+        summary = make_reader(f).get_summary()
+        ci = summary.chunk_indexes[0]
+        assert ci.compression == 'zstd' and ci.uncompressed_size > 3 * 131072
+        full = [m for _s, _c, m in make_reader(f).iter_messages(log_time_order=False)]
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(p.read_bytes()[:ci.chunk_start_offset + ci.chunk_length // 2])
+    got = []
+    with open(cut, 'rb') as f:
+        with pytest.raises(FormatError, match=rf'chunk at byte {ci.chunk_start_offset}: its zstd data is cut off .*'
+                                              r'the complete records of its first \d+ decompressed bytes were read'):
+            for item in mcap_chunks.salvage_records(f, str(cut)):
+                if item[0] == 'message':
+                    got.append(item)
+    assert 0 < len(got) < len(full)
+    assert [(g[1], g[2], g[3]) for g in got] == [(m.channel_id, m.log_time, m.data) for m in full[:len(got)]]
