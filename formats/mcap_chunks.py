@@ -12,7 +12,10 @@ position, then offset in the chunk, i.e. file order). Memory is bounded by the c
 spans overlap.
 
 Files without a summary or without chunk indexes (e.g. written unchunked) are left to ``mcap``'s
-iterator.
+iterator. ``salvage_records`` walks a file without a usable summary record by record from the
+start (the ROS 2 bag salvage of mcap storage files cut off mid-recording): the complete records
+of a chunk cut off by the end of the file are kept (uncompressed, or what a zstd / lz4 stream
+decompresses), then the damage is one located FormatError.
 Errors name the chunk's byte offset in the file and the offset inside its decompressed records.
 """
 from __future__ import annotations

@@ -15,7 +15,10 @@ Payloads go through the fast layout decoders of ``ros_messages`` / ``ros_batch``
 ``formats.topics``. Frames and TF: ``formats.ros_convert``. Records come out in header-stamp order
 (bounded reordering, ``formats.common``). With ``lenient=True`` an unreadable chunk is skipped and
 located, and the rest of the bag is read; a ROS 1 bag without a usable index (cut off mid-recording)
-is re-indexed by a linear scan of its chunks and read up to the damage. Errors of a bad message
+is re-indexed by a linear scan of its chunks and read up to the damage; a ROS 2 bag cut off
+mid-recording (truncated or damaged ``.db3``, no or an incomplete ``metadata.yaml``, an mcap storage
+file without summary) is salvaged by ``formats.rosbag2_storage`` (``metadata()`` anomalies say what
+was salvaged; a ``.db3`` given alone without ``metadata.yaml`` is read from that file only). Errors of a bad message
 name its topic index and its place in the container (chunk and record offsets, or sqlite3 row id).
 
 ROS 1 note: messages are delivered in log-time order (the chunk walk merges chunks whose time
