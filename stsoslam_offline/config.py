@@ -373,7 +373,9 @@ class RefineConfig:
     max_iterations_lm: int = 50           # Levenberg-Marquardt iterations per optimisation
     lm_step_tol: float = 1e-7             # LM stops when no pose moves more than this [m, rad] ...
     lm_cost_tol: float = 1e-6             # ... or the cost falls by less than this fraction
-    landmark_radius_m: float = 8.0        # a landmark follows the latest keyframe this near
+    landmark_radius_m: float = 8.0        # a landmark follows a keyframe this near ...
+    landmark_refit: bool = True           # ... the one whose correction fits the refined scans best
+                                          # (false: the latest one)
 
     def __post_init__(self) -> None:
         positive = ('keyframe_distance_m', 'keyframe_angle_deg', 'cell_m', 'max_correspondence_m',

@@ -115,3 +115,25 @@ def test_corridor_refinement_does_not_worsen_the_trajectory(corridor_run):
     again = refine_result(result, paired_scans(log, cfg), cfg.refine, cfg.frontend.max_range_m)
     assert np.array_equal(again.trajectory.poses, out.trajectory.poses)
     assert np.array_equal(again.landmarks.means, out.landmarks.means)
+
+
+def test_landmark_refit_picks_the_keyframe_whose_scans_it_matches():
+    from stsoslam_offline.posegraph.keyframes import KeyframeScans
+    from stsoslam_offline.posegraph.refine import landmark_owners
+    kf_before = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    c0 = np.array([0.0, 0.4, 0.0])                      # keyframe 0 moved 0.4 m sideways ...
+    kf_after = np.array([compose(c0, kf_before[0]), kf_before[1]])   # ... keyframe 1 not at all
+    seg = np.array([[2.0, -1.0], [2.0, 1.0]])           # a wall at x = 2 m
+    # keyframe 0's scan sees the wall where its correction puts it (shifted by +0.4 m in y:
+    # the same wall, so its points lie on x = 2); keyframe 1 sees a different wall at x = 3
+    wall0 = np.column_stack((np.full(30, 2.0), np.linspace(-0.6, 1.4, 30)))
+    wall1 = np.column_stack((np.full(30, 3.0), np.linspace(-1.0, 1.0, 30)))
+    lm = MapLandmarks(kind=np.array([LandmarkKind.LINE], np.int8), means=np.array([[2.0, 0.0]]),
+                      covs=np.array([np.eye(2) * 1e-3]), seen=np.ones(1, np.int32),
+                      segments=seg[None], ids=np.zeros(1, np.int64))
+    kfs = KeyframeScans(np.array([0, 5]),
+                        [(wall0 - kf_after[0, :2]).astype(np.float32),       # zero headings
+                         (wall1 - kf_after[1, :2]).astype(np.float32)],
+                        [np.zeros((30, 2), np.float32)] * 2, [np.ones(30, bool)] * 2)
+    assert landmark_owners(lm, kf_before, kf_after, 5.0).tolist() == [1]        # latest
+    assert landmark_owners(lm, kf_before, kf_after, 5.0, kfs).tolist() == [0]   # re-fit
