@@ -49,7 +49,8 @@ def _ate(est_xy: np.ndarray, true_poses: np.ndarray) -> float:
 
 
 def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: int,
-            duration_s: float | None = None, base: SlamConfig | None = None) -> list[dict]:
+            duration_s: float | None = None, base: SlamConfig | None = None,
+            references: Sequence[str] = REFERENCES) -> list[dict]:
     """Simulate one log and map/check it with every algorithm and both references.
 
     ``base`` is the configuration the filters run with (default: the defaults); the references
@@ -72,7 +73,7 @@ def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: in
     odo_poses = np.array([p for _, p in pairs])
     base = base or SlamConfig()
     rows: list[dict] = []
-    for name in (*algorithms, *REFERENCES):
+    for name in (*algorithms, *references):
         t0 = time.perf_counter()
         c0 = time.process_time()
         segs = np.zeros((0, 2, 2))
@@ -256,7 +257,8 @@ def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('of
                         seeds: Sequence[int] = (1, 2, 3), algorithms: Sequence[str] = ALGORITHMS,
                         particles: int = 30, duration_s: float | None = None,
                         command: str = 'python -m stsoslam_offline.bench.floorplan benchmarks/floorplan',
-                        base: SlamConfig | None = None, overrides: Sequence[str] = ()) -> dict:
+                        base: SlamConfig | None = None, overrides: Sequence[str] = (),
+                        references: Sequence[str] = REFERENCES) -> dict:
     """Run the study and write ``spans.csv``, ``summary.csv`` and ``SECTION.md`` into ``out_dir``.
 
     Returns:
@@ -267,7 +269,7 @@ def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('of
     rows: list[dict] = []
     for w in worlds:
         for s in seeds:
-            rows += run_one(w, s, algorithms, particles, duration_s, base)
+            rows += run_one(w, s, algorithms, particles, duration_s, base, references)
     summary = summarise_rows(rows)
     files = [out / 'spans.csv', out / 'summary.csv', out / 'SECTION.md']
     _atomic(files[0], _csv(rows))
@@ -285,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--algorithms', default=','.join(ALGORITHMS),
                     help='comma-separated filters to run (default: all four)')
     ap.add_argument('--worlds', default='office,mine')
+    ap.add_argument('--no-references', action='store_true',
+                    help='skip the odometry / icp_odometry / truth maps (option studies)')
     ap.add_argument('--set', action='append', default=[], metavar='SECTION.KEY=VALUE',
                     help='config override for every filter run (repeatable; default: the defaults)')
     args = ap.parse_args(argv)
@@ -298,14 +302,17 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         ap.error(f"unknown algorithm(s) {', '.join(bad)}; expected some of {', '.join(ALGORITHMS)}")
     alg_opt = '' if algs == ALGORITHMS else f' --algorithms {args.algorithms}'
+    refs = () if args.no_references else REFERENCES
+    if args.no_references:
+        alg_opt += ' --no-references'
     if args.quick:
         run_floorplan_bench(args.out, worlds=('office',), seeds=(1,), particles=args.particles,
-                            algorithms=algs, base=base, overrides=tuple(args.set),
+                            algorithms=algs, base=base, overrides=tuple(args.set), references=refs,
                             command=f'python -m stsoslam_offline.bench.floorplan {args.out} --quick{alg_opt}{extra}')
     else:
         run_floorplan_bench(args.out, worlds=worlds, seeds=tuple(range(1, args.seeds + 1)),
                             particles=args.particles, algorithms=algs, base=base,
-                            overrides=tuple(args.set),
+                            overrides=tuple(args.set), references=refs,
                             command=f'python -m stsoslam_offline.bench.floorplan {args.out} '
                                     f'--seeds {args.seeds}{alg_opt}{extra}')
     return 0

@@ -95,3 +95,11 @@ def test_floorplan_bench_with_posegraph_refinement(tmp_path, monkeypatch):
     assert before.shape == after.shape
     assert len(res['rows']) == 4 * 8
     assert 'pose-graph refinement on' in (tmp_path / 'SECTION.md').read_text()
+
+
+def test_floorplan_bench_without_references(tmp_path):
+    res = run_floorplan_bench(tmp_path, worlds=('office',), seeds=(2,), algorithms=('fastslam2',),
+                              particles=5, duration_s=15.0, references=())
+    assert {r['algorithm'] for r in res['rows']} == {'fastslam2'} and len(res['rows']) == 8
+    assert [s['algorithm'] for s in res['summary']] == ['fastslam2']
+    assert '| truth |' not in (tmp_path / 'SECTION.md').read_text()
