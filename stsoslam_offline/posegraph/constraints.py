@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stsoslam_offline.frontend.scanmatch import GridMap, IcpResult, icp_point_to_line
-from stsoslam_offline.geometry import between, compose, transform_points, wrap_angle
+from stsoslam_offline.geometry import between, transform_points
 from stsoslam_offline.posegraph.keyframes import KeyframeScans
 
 F64 = NDArray[np.float64]
@@ -228,4 +228,4 @@ def loop_edge(kfs: KeyframeScans, nodes: F64, travel: F64, j: int, k: int, st: M
 
 
 __all__ = ['MatchSettings', 'EdgeStats', 'build_submap', 'odometry_edges', 'loop_candidates',
-           'loop_edge', 'edge_information', 'fallback_information', 'compose', 'wrap_angle']
+           'loop_edge', 'edge_information', 'fallback_information']

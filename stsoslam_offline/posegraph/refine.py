@@ -363,7 +363,8 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
     tm = stats.setdefault('timings_s', {})
     tm['collect_s'] = t_collect
     tm['collect_cpu_s'] = c_collect
-    tm['propagate_s'] = time.perf_counter() - w1
+    tm['propagate_s'] = time.perf_counter() - w1          # scan poses and the landmark re-fit
+    tm['propagate_cpu_s'] = time.process_time() - c1
     tm['total_s'] = time.perf_counter() - w0
     tm['total_cpu_s'] = time.process_time() - c0
     return RefineOutput(Trajectory(result.best_trajectory.stamps.copy(), poses), landmarks,
