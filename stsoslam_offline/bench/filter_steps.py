@@ -105,7 +105,8 @@ def run_filter_steps_bench(out_dir: Path, algorithms: Sequence[str] | None = Non
                   f'{r["observe_ms_wall"]:.2f} ({r["observe_ms_cpu"]:.2f}) | {r["rmse_m"]:.2f} |')
     md += ['', 'CDFastSLAM and STSOSLAM defer the prediction between observation steps (one DD step '
            'over the composed motion at the next observation step, `filter.compose_max_steps`); '
-           'FastSLAM 2.0 propagates its EKF covariance every step; FastSLAM 1.0 samples every step. '
+           'FastSLAM 2.0 likewise propagates only the mean and forms its EKF covariance over the deferred '
+           'steps at the next observation step; FastSLAM 1.0 samples every step. '
            'RMSE here is one run with one seed: not an accuracy comparison.', '']
     _atomic_write(out_dir / 'SECTION.md', '\n'.join(md))
     return rows

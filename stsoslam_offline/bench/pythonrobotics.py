@@ -21,6 +21,7 @@ compare the work each implementation does per particle per sighting, all step co
 Command line (prints, being a bench script)::
 
     python -m stsoslam_offline.bench.pythonrobotics PATH/fast_slam2.py [-o DIR] [--particles 100 20]
+        [--algorithms fastslam2 stsoslam]
 """
 from __future__ import annotations
 
@@ -188,11 +189,16 @@ def _pos_rmse(truth: F64, est: F64) -> float:
     return float(np.sqrt(np.mean(np.sum((truth[:, :2] - est[:, :2]) ** 2, axis=1))))
 
 
+_OURS = {'fastslam1': 'FastSLAM 1.0', 'fastslam2': 'FastSLAM 2.0', 'cdfastslam': 'CDFastSLAM',
+         'stsoslam': 'STSOSLAM'}
+
+
 def side_by_side(source: str | Path, particles: Sequence[int] = (100, 20), seed: int = 0,
-                 sim_time: float | None = None) -> list[dict]:
+                 sim_time: float | None = None, algorithms: Sequence[str] = ('fastslam2',)) -> list[dict]:
     """Both implementations on PythonRobotics' scenario, per particle count.
 
-    ``sim_time`` shortens the script's 50 s scenario (tests).
+    ``sim_time`` shortens the script's 50 s scenario (tests). ``algorithms``: which of our
+    estimators run on the recorded stream (each its own row, ``stsoslam-offline <name>``).
 
     Returns:
         one row per (implementation, particle count): implementation, particles, steps, sightings,
@@ -204,8 +210,9 @@ def side_by_side(source: str | Path, particles: Sequence[int] = (100, 20), seed:
     rows = []
     for P in particles:
         pr = run_pythonrobotics(mod, P, seed, sim_time)
-        ours = run_ours(pr, P, seed)
-        for name, r in (('PythonRobotics FastSLAM 2.0', pr), ('stsoslam-offline FastSLAM 2.0', ours)):
+        runs = [('PythonRobotics FastSLAM 2.0', pr)]
+        runs += [(f'stsoslam-offline {_OURS.get(a, a)}', run_ours(pr, P, seed, a)) for a in algorithms]
+        for name, r in runs:
             rows.append({'implementation': name, 'particles': P, 'steps': pr['steps'],
                          'sightings': pr['sightings'], 'cpu_s': r['cpu_s'], 'wall_s': r['wall_s'],
                          'us_per_particle_sighting': 1e6 * r['cpu_s'] / (P * pr['sightings']),
@@ -228,8 +235,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('-o', '--out-dir')
     ap.add_argument('--particles', type=int, nargs='+', default=[100, 20])
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--algorithms', nargs='+', default=['fastslam2'], help='our estimators to run')
     a = ap.parse_args(argv)
-    rows = side_by_side(a.source, a.particles, a.seed)
+    rows = side_by_side(a.source, a.particles, a.seed, algorithms=a.algorithms)
     for r in rows:
         print(r)
     if a.out_dir:

@@ -146,20 +146,21 @@ def extra_sections(out_dir: Path, rows: list[dict], counts: dict,
                       f"{float(r['cpu_s']):.2f} | {float(r['wall_s']):.2f} | "
                       f"{float(r['us_per_particle_sighting']):.1f} | {float(r['us_per_particle_step']):.1f} | "
                       f"{float(r['pos_rmse_m']):.3f} |")
-        by = {}
-        for r in prs:
-            by.setdefault(int(r['particles']), {})[r['implementation'].split()[0]] = float(r['cpu_s'])
+        md.append('')
+        pr_cpu = {int(r['particles']): float(r['cpu_s']) for r in prs
+                  if r['implementation'].startswith('PythonRobotics')}
         lo, hi = PYTHONROBOTICS_US_PER_PARTICLE_SIGHTING
-        for P, d in sorted(by.items()):
-            if len(d) == 2:
-                a, b = d.get('PythonRobotics'), d.get('stsoslam-offline')
-                if a and b:
-                    md.append(f'- {P} particles: ours {a / b:.1f}× less CPU than PythonRobotics on the same '
-                              'recorded controls and sightings.')
+        for r in prs:
+            P = int(r['particles'])
+            if r['implementation'].startswith('stsoslam-offline') and pr_cpu.get(P):
+                name = r['implementation'].split(' ', 1)[1]
+                md.append(f"- {P} particles: ours ({name}) {pr_cpu[P] / float(r['cpu_s']):.1f}× less CPU than "
+                          "PythonRobotics on the same recorded controls and sightings.")
         for r in prs:
             if r['implementation'].startswith('stsoslam-offline'):
                 us = float(r['us_per_particle_sighting'])
-                md.append(f"- {r['particles']} particles: ours {us:.1f} µs per particle per sighting (all step "
+                name = r['implementation'].split(' ', 1)[1]
+                md.append(f"- {r['particles']} particles, {name}: ours {us:.1f} µs per particle per sighting (all step "
                           f"costs included) against the {lo:.0f}–{hi:.0f} µs the issue quotes for PythonRobotics "
                           f"on this scenario → {lo / us:.1f}–{hi / us:.1f}× "
                           f"({'meets' if lo / us >= 10 else 'does not meet'} the > 10× target).")
@@ -239,4 +240,99 @@ def speed_section(rows: list[dict], counts: dict, world: str, generated: bool, m
     md += ['', f'Code: {code} (estimators loaded at the start of the bench).']
     md += ['', 'Timings on a 2-core machine shared with other jobs (CPU time is the steadier figure). '
            'Produced by `stsoslam_offline.bench.speed.run_speed_bench`.']
+    return '\n'.join(md) + '\n'
+
+
+AB_COLUMNS = ['algorithm', 'particles', 'rep', 'code', 'cpu_s', 'wall_s', 'rmse_m']
+
+
+def _one_run_json(algorithm: str, particles: int, data_dir: str | None, max_steps: int = 0) -> str:
+    """One full webmap run in this process (the child of :func:`interleaved_ab`): JSON timings."""
+    import json
+    from stsoslam_offline.bench.paper import run_estimator
+    sim = simulate(default_world(Path(data_dir) if data_dir else None),
+                   paper_config(max_steps=max_steps or None), 0)
+    r = run_estimator(sim, algorithm, particles, 0)
+    return json.dumps({'cpu_s': r.cpu_s, 'wall_s': r.wall_s, 'rmse_m': r.rmse_m})
+
+
+def interleaved_ab(before_root: Path, after_root: Path, out_csv: Path, algorithms: Sequence[str],
+                   particles: Sequence[int], reps: int = 1, data_dir: Path | None = None,
+                   progress: Callable[[str], None] | None = None, max_steps: int = 0) -> list[dict]:
+    """Before/after CPU of full webmap runs with the two code trees run alternately.
+
+    On a shared machine the load drifts between two whole benchmark sweeps; running the same
+    setting with the old and the new code back to back (each in a fresh process with its tree
+    first on ``PYTHONPATH``), before first in odd repetitions and after first in even ones, makes
+    the pair see the same load. Writes ``out_csv`` (``AB_COLUMNS``) atomically.
+
+    Args:
+        before_root / after_root: package roots (a git worktree or snapshot each).
+        out_csv: the CSV written.
+        algorithms, particles: the settings; reps: repetitions per setting and code.
+        data_dir: ``shared/data``.
+        max_steps: truncate the runs (tests); 0 = the whole route.
+    Returns:
+        The CSV rows.
+    """
+    import json
+    import os
+    import subprocess
+    import sys
+    rows = []
+    for alg in algorithms:
+        for P in particles:
+            for rep in range(reps):
+                order = (('before', before_root), ('after', after_root))
+                for code, root in (order if rep % 2 == 0 else order[::-1]):
+                    env = dict(os.environ)
+                    env['PYTHONPATH'] = str(root)
+                    cmd = [sys.executable, '-c',
+                           'import sys; from stsoslam_offline.bench.speed import _one_run_json; '
+                           'print(_one_run_json(sys.argv[1], int(sys.argv[2]), sys.argv[3] or None, '
+                           'int(sys.argv[4])))', alg, str(P), str(data_dir or ''), str(max_steps)]
+                    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True,
+                                         cwd=str(root))
+                    d = json.loads(res.stdout.strip().splitlines()[-1])
+                    rows.append({'algorithm': alg, 'particles': P, 'rep': rep, 'code': code, **d})
+                    if progress is not None:
+                        progress(f"{alg} P={P} {code}: {d['cpu_s']:.2f} s CPU, {d['wall_s']:.2f} s wall")
+    write_csv(Path(out_csv), AB_COLUMNS, [{**r, 'rmse_m': repr(float(r['rmse_m']))} for r in rows])
+    return rows
+
+
+def ab_section(ab_csv: Path, steps: int, sightings: int) -> str:
+    """Markdown of an :func:`interleaved_ab` CSV: before/after CPU per setting (mean over repetitions)
+    and, where two particle counts were run, the two-point split CPU = a + b·P for each code."""
+    import csv
+    with open(ab_csv, newline='') as fh:
+        rows = list(csv.DictReader(fh))
+    cell: dict = {}
+    for r in rows:
+        cell.setdefault((r['algorithm'], int(r['particles'])), {}).setdefault(r['code'], []).append(r)
+    L = LABELS
+    md = ['| algorithm | particles | before CPU [s] | after CPU [s] | speed-up (CPU) | before wall [s] | '
+          'after wall [s] | after µs / particle / sighting | RMSE rel. Δ |', '|---|---:|---:|---:|---:|---:|---:|---:|---:|']
+    mean = {}
+    for (alg, P), d in cell.items():
+        if 'before' not in d or 'after' not in d:
+            continue
+        b = {k: float(np.mean([float(x[k]) for x in d['before']])) for k in ('cpu_s', 'wall_s', 'rmse_m')}
+        a = {k: float(np.mean([float(x[k]) for x in d['after']])) for k in ('cpu_s', 'wall_s', 'rmse_m')}
+        mean[(alg, P)] = (b['cpu_s'], a['cpu_s'])
+        md.append(f"| {L.get(alg, alg)} | {P} | {b['cpu_s']:.2f} | {a['cpu_s']:.2f} | {b['cpu_s'] / a['cpu_s']:.2f}× | "
+                  f"{b['wall_s']:.2f} | {a['wall_s']:.2f} | {1e6 * a['cpu_s'] / (P * sightings):.1f} | "
+                  f"{abs(a['rmse_m'] - b['rmse_m']) / b['rmse_m']:.0e} |")
+    md += ['', '| algorithm | code | a [s] | a per control step [µs] | b per particle per sighting [µs] |',
+           '|---|---|---:|---:|---:|']
+    for alg in dict.fromkeys(k[0] for k in mean):
+        Ps = sorted(P for (a_, P) in mean if a_ == alg)
+        if len(Ps) < 2:
+            continue
+        p0, p1 = Ps[0], Ps[-1]
+        for i, code in enumerate(('before', 'after')):
+            c0, c1 = mean[(alg, p0)][i], mean[(alg, p1)][i]
+            b = (c1 - c0) / (p1 - p0)
+            a = c0 - b * p0
+            md.append(f"| {L.get(alg, alg)} | {code} | {a:.2f} | {1e6 * a / steps:.0f} | {1e6 * b / sightings:.2f} |")
     return '\n'.join(md) + '\n'

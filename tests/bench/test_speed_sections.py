@@ -24,7 +24,20 @@ def test_split_baseline_and_pythonrobotics(tmp_path):
     assert '| FastSLAM 2.0 | 1.00 | 1000 | 10.0 | 50.00 |' in md        # a = 1 s, b = 10 ms
     assert '| FastSLAM 2.0 | 20 | 2.40 | 1.20 | 2.00× |' in md           # before / after CPU
     assert 'identical' in md
-    assert 'ours 10.0× less CPU than PythonRobotics' in md
+    assert 'ours (FastSLAM 2.0) 10.0× less CPU than PythonRobotics' in md
+    assert '10 particles, FastSLAM 2.0: ours 100.0 µs per particle per sighting' in md
     md2 = extra_sections(tmp_path / 'nothing', _rows(1.0, 0.01, 2.0), {'steps': 1000, 'observations': 200},
                          ('old code', tmp_path / 'old.csv'))
     assert '1.000 / 2.000' in md2 and 'PythonRobotics' not in md2
+
+
+def test_interleaved_ab_runs_both_trees_alternately(tmp_path):
+    from pathlib import Path
+
+    from stsoslam_offline.bench.speed import interleaved_ab
+    root = Path(__file__).resolve().parents[2]
+    rows = interleaved_ab(root, root, tmp_path / 'ab.csv', ['fastslam1'], [3], reps=1,
+                          data_dir=tmp_path / 'nowhere', max_steps=150)
+    assert [r['code'] for r in rows] == ['before', 'after']
+    assert len({r['rmse_m'] for r in rows}) == 1                     # same code, same seed: same run
+    assert (tmp_path / 'ab.csv').read_text().startswith('algorithm,particles,rep,code,cpu_s')
