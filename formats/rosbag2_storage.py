@@ -370,7 +370,17 @@ class Ros2Bag:
                                                          located))
         if on_error is not None:
             return self._sqlite_rows_salvaging(k, ids, on_error)
-        return self._sqlite_rows(k, ids, located)
+        return self._sqlite_rows(k, ids, located, self._sparse_limit(ids))
+
+    def _sparse_limit(self, ids: dict[int, int]) -> int | None:
+        """The message count metadata.yaml declares for the connections ``ids`` (storage topic id
+        -> connection id) when they are sparse (at most 1 % of the bag's messages, e.g. /tf_static),
+        else None. The messages table has no index on ``topic_id``: finding a sparse topic's rows
+        walks the whole table (12 ms of the Intel copy's 34 MB for its one /tf_static message),
+        unless the walk along the timestamp index stops once the declared count is found."""
+        declared = sum(c.msgcount for c in self.connections if c.id in ids.values())
+        total = sum(c.msgcount for c in self.connections)
+        return declared if 0 < declared and declared * 100 <= total else None
 
     def location(self, item: tuple) -> str:
         """Where a message (a ``messages_ids`` item) sits in the bag; '' when unknown.
@@ -396,14 +406,25 @@ class Ros2Bag:
                 return where + (f' of {self.files[k].name}' if len(self.files) > 1 else '')
         return ''
 
-    def _sqlite_rows(self, k: int, ids: dict[int, int], located: bool) -> Iterator[tuple]:
+    def _sqlite_rows(self, k: int, ids: dict[int, int], located: bool,
+                     limit: int | None = None) -> Iterator[tuple]:
         """(connection id, log time, data) rows of file ``k`` (``located`` changes nothing: see
-        ``location``); iterating them may raise ``apsw.Error`` (a damaged database)."""
+        ``location``); iterating them may raise ``apsw.Error`` (a damaged database).
+
+        ``limit``: at most that many rows, found along the timestamp index (``_sparse_limit``; with
+        a LIMIT SQLite would otherwise scan the table and sort). Without that index (not a rosbag2
+        layout), the plain query."""
         import apsw
         case = ' '.join(f'WHEN {int(t)} THEN {int(c)}' for t, c in ids.items())
-        q = (f'SELECT CASE topic_id {case} END, timestamp, data FROM messages '
-             f'WHERE topic_id IN ({",".join(str(int(t)) for t in ids)}) ORDER BY timestamp')
+        where = f'WHERE topic_id IN ({",".join(str(int(t)) for t in ids)}) ORDER BY timestamp'
+        q = f'SELECT CASE topic_id {case} END, timestamp, data FROM messages {where}'
         name = self.files[k]
+        if limit is not None:
+            try:
+                return self._dbs[k].execute(f'SELECT CASE topic_id {case} END, timestamp, data FROM messages '
+                                            f'INDEXED BY timestamp_idx {where} LIMIT {int(limit)}')
+            except apsw.Error:      # no timestamp_idx (prepare fails): the plain query below
+                pass
         try:
             # the cursor itself, no generator around it (4 ms of 50 on the Intel copy): an error
             # while iterating it is wrapped by the reader's batch loop (ros_batch.raw_batches)
