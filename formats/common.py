@@ -20,7 +20,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from stsoslam_offline.types import OdometryPose, Scan
+from stsoslam_offline.types import OdometryPose, Scan, source_token_base
 
 from .base import LogMetadata, Record, SkippedRecord
 from .errors import FormatError
@@ -364,9 +364,8 @@ def _source_line_factory():
 
 
 def _odom_factory():
-    from stsoslam_offline.types import OdometryPose
-    d = OdometryPose.__dict__
-    s0, s1, s2, s3 = (d[n].__set__ for n in ('stamp', 'pose', 'source', 'logger_stamp'))
+    from stsoslam_offline.types import OdometryPose, slot_setter
+    s0, s1, s2, s3 = (slot_setter(OdometryPose, n) for n in ('stamp', 'pose', 'source', 'logger_stamp'))
     new = object.__new__
     if _field_names(OdometryPose) != ('stamp', 'pose', 'source', 'logger_stamp'):
         return OdometryPose
@@ -382,13 +381,12 @@ def _odom_factory():
 
 
 def _scan_factory():
-    from stsoslam_offline.types import Scan
+    from stsoslam_offline.types import Scan, slot_setter
     names = ('stamp', 'ranges', 'angle_min', 'angle_increment', 'range_min', 'range_max',
              'sensor_pose', 'source', 'intensities', 'logger_stamp', 'frame_id')
     if _field_names(Scan) != names:
         return lambda *a: Scan(*a)
-    d = Scan.__dict__
-    setters = tuple(d[n].__set__ for n in names)
+    setters = tuple(slot_setter(Scan, n) for n in names)
     s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10 = setters
     new = object.__new__
 
@@ -442,9 +440,10 @@ def _batch_factory(cls, names: tuple[str, ...]):
     (callers then use the per-record constructors)."""
     from collections import deque
     from itertools import repeat
+    from stsoslam_offline.types import slot_setter
     if _field_names(cls) != names:
         return None
-    setters = tuple(cls.__dict__[n].__set__ for n in names)
+    setters = tuple(slot_setter(cls, n) for n in names)
     new = object.__new__
 
     def build(k: int, columns) -> list:
@@ -455,18 +454,17 @@ def _batch_factory(cls, names: tuple[str, ...]):
     return build
 
 
-def _sources_factory():
-    from itertools import repeat
-    from stsoslam_offline.types import SourceRef
-    build = _batch_factory(SourceRef, ('path', 'line', 'topic', 'index', 'offset'))
-    if build is None:
-        return lambda path, topic, start, k: [source_at_message(path, topic, start + q) for q in range(k)]
+def sources_at_messages(path: str, topic: str, start: int, k: int) -> range:
+    """The ``source`` column of k records, messages ``start .. start + k - 1`` of ``topic``: source
+    tokens (``types.source_token_base``), which ``record.source`` reads as ``source_at_message(path,
+    topic, start + q)``. Only for the record constructors here (the slot takes the token)."""
+    b = source_token_base(path, topic) + start
+    return range(b, b + k)
 
-    def sources_at_messages(path: str, topic: str, start: int, k: int) -> list:
-        """``source_at_message(path, topic, start + q)`` for q in 0..k-1."""
-        return build(k, (repeat(path, k), repeat(None, k), repeat(topic, k), range(start, start + k),
-                         repeat(None, k)))
-    return sources_at_messages
+
+def source_token_at_line(path: str, line: int) -> int:
+    """``source_at_line(path, line)`` as a source token, for the record constructors here."""
+    return source_token_base(path, None) + line
 
 
 def _odometries_factory():
@@ -511,6 +509,5 @@ def _scans_factory():
     return make_scans
 
 
-sources_at_messages = _sources_factory()
 make_odometries = _odometries_factory()
 make_scans = _scans_factory()

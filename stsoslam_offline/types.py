@@ -119,6 +119,77 @@ class OdometryPose:
         return float(self.pose[2])
 
 
+# -- cheap record construction (the log readers) -----------------------------------------------
+# A reader hands out one Scan / OdometryPose per message; building a SourceRef for each as well
+# doubled the objects (and the cyclic GC's work) of reading a ROS 2 sqlite3 bag. The readers'
+# fast constructors (formats/common.py) may therefore store a *source token* in the ``source``
+# slot: an int ``source_token_base(path, topic) + n`` naming message #n of ``topic`` in ``path``
+# (topic None: line n of the text log ``path``). Reading ``record.source`` turns the token into
+# the SourceRef it stands for (and keeps that in the slot), so the field's value, equality,
+# ``str()``, ``repr``, pickling and ``dataclasses.replace`` / ``asdict`` are what they were.
+_TOKEN_BITS = 40                       # message index / line number < 2**40
+_TOKEN_MASK = (1 << _TOKEN_BITS) - 1
+_TOKEN_PREFIXES: list[tuple[str, str | None]] = []       # token >> _TOKEN_BITS -> (path, topic)
+_TOKEN_IDS: dict[tuple[str, str | None], int] = {}
+
+
+def source_token_base(path: str, topic: str | None) -> int:
+    """Base of the source tokens of ``path`` / ``topic`` (see above): ``base + n`` stands for
+    ``SourceRef(path, topic=topic, index=n)``, or for ``SourceRef(path, line=n)`` when ``topic`` is
+    None. One registry entry per distinct (path, topic), kept for the process's life."""
+    key = (path, topic)
+    k = _TOKEN_IDS.get(key)
+    if k is None:
+        _TOKEN_PREFIXES.append(key)
+        k = _TOKEN_IDS.setdefault(key, len(_TOKEN_PREFIXES) - 1)
+    return k << _TOKEN_BITS
+
+
+def source_from_token(token: int) -> SourceRef:
+    """The SourceRef a source token (``source_token_base(...) + n``) stands for."""
+    path, topic = _TOKEN_PREFIXES[token >> _TOKEN_BITS]
+    n = token & _TOKEN_MASK
+    if topic is None:
+        return SourceRef(path, line=n)
+    return SourceRef(path, topic=topic, index=n)
+
+
+class _SourceSlot:
+    """The ``source`` attribute of Scan / OdometryPose: the slot, with a token (an int) resolved
+    to its SourceRef on first read. ``slot`` is the slot's own descriptor (readers set it)."""
+    __slots__ = ('slot',)
+
+    def __init__(self, slot) -> None:
+        self.slot = slot
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        v = self.slot.__get__(obj, cls)
+        if type(v) is int:
+            v = source_from_token(v)
+            self.slot.__set__(obj, v)
+        return v
+
+    def __set__(self, obj, value) -> None:
+        self.slot.__set__(obj, value)
+
+    def __delete__(self, obj) -> None:
+        self.slot.__delete__(obj)
+
+
+def slot_setter(cls, name: str):
+    """``setter(obj, value)`` writing field ``name`` of the slotted record class ``cls`` directly
+    (its slot descriptor's ``__set__``; for ``source`` the raw slot, which accepts a token)."""
+    d = cls.__dict__[name]
+    return (d.slot if isinstance(d, _SourceSlot) else d).__set__
+
+
+for _cls in (Scan, OdometryPose):
+    setattr(_cls, 'source', _SourceSlot(_cls.__dict__['source']))
+del _cls
+
+
 @dataclass(frozen=True, slots=True)
 class ControlInput:
     """The control that moves every particle from t-1 to t.
