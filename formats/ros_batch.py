@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator
-from itertools import islice
+from itertools import islice, repeat
 
 import numpy as np
 
@@ -269,9 +269,35 @@ def _scan_batch(conv, arr, cdr, base, topic) -> list | None:
         conv.scan_frames.add(frame)
     sensor, frame_name = cached
     k = len(stamps)
-    # one float64 array per row, not views of the batch: a kept scan must not pin the whole batch
+    rows = _rows64(ranges)
+    irows = _rows64(intens) if intens is not None and intens.shape[1] == n else None
+    return make_scans(stamps.tolist(), rows, _column(amin, k), _column(inc, k), _column(rmin_, k),
+                      _column(rmax_, k), sensor, sources_at_messages(conv.path, topic, base, k), irows, frame_name)
+
+
+ROW_BLOCK = 16
+
+
+def _rows64(a: np.ndarray) -> list:
+    """The rows of the (k, n) float32 view ``a`` as float64 arrays: views of float64 copies of
+    ``ROW_BLOCK`` rows at a time. A kept scan pins its block (16 scans' ranges, 23 kB for 180
+    beams), not the whole batch; one cast per block instead of one per row (a numpy array created
+    per row costs ~2 us; on the Intel ROS 2 copy 194 -> 177 ms per read)."""
     f64 = np.float64
-    rows = [r.astype(f64) for r in ranges]
-    irows = ([r.astype(f64) for r in intens] if intens is not None and intens.shape[1] == n else None)
-    return make_scans(stamps.tolist(), rows, amin.tolist(), inc.tolist(), rmin_.tolist(), rmax_.tolist(),
-                      sensor, sources_at_messages(conv.path, topic, base, k), irows, frame_name)
+    k = a.shape[0]
+    if k <= ROW_BLOCK:
+        return list(a.astype(f64))
+    rows: list = []
+    ext = rows.extend
+    for i in range(0, k, ROW_BLOCK):
+        ext(a[i:i + ROW_BLOCK].astype(f64))
+    return rows
+
+
+def _column(v: np.ndarray, k: int):
+    """A (k,) float column as Python floats: one shared float when every value is the same (the
+    usual case: fixed angles and limits), else the list."""
+    first = v[0]
+    if (v == first).all():
+        return repeat(float(first), k)
+    return v.tolist()
