@@ -17,7 +17,7 @@ API (what the simulator, the benchmarks and the pipeline call)::
         pose = f.estimate(state)                # (3,) weighted mean, circular mean for theta
     lm = best_particle_landmarks(state)         # types.MapLandmarks of the highest-weight particle
 
-Deferred prediction (CDFastSLAM, STSOSLAM): on steps without observations only the noise-free
+Deferred prediction (FastSLAM 2.0, CDFastSLAM, STSOSLAM): on steps without observations only the noise-free
 mean is propagated and the control is queued in ``state.pending``; ``state.poses`` and
 ``f.estimate`` are valid at every step, but ``state.pose_covs`` is NaN while controls are pending.
 ``f.materialise(state)`` returns the state with the exact predicted poses and covariances (use it
