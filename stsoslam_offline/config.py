@@ -355,9 +355,14 @@ class RefineConfig:
     odom_prior: str = 'raw'               # directions a scan cannot fix keep 'raw' odometry | the filter 'path'
     fallback_sigma_m: float = 0.1         # odometry edge from the filter path where ICP fails
     fallback_sigma_deg: float = 2.0
+    fallback_guess: str = 'raw'           # ... with the relative pose of the 'raw' odometry | the filter 'path'
+    raw_first_m: float | None = 0.1       # odometry ICP starts from the wheels where the path differs this much
+    raw_first_deg: float = 5.0            # ... or this many degrees (None: from the path first)
     path_edge_span: int = 5               # filter-path shape edges k -> k+span (0: none)
     path_sigma_m: float = 0.05
     path_sigma_deg: float = 1.0
+    path_jump_m: float | None = 0.1       # no path edge across an odometry edge this far from the path
+    path_jump_deg: float = 5.0            # ... or this many degrees (None: path edges everywhere)
     loop_search_radius_m: float = 2.0     # candidates within this of the query (current estimate)
     loop_min_travel_m: float = 10.0       # ... and at least this much travel earlier
     loop_max_candidates: int = 2          # earlier visits tried per query keyframe
@@ -397,6 +402,12 @@ class RefineConfig:
             raise ConfigError(f'refine.path_edge_span must be >= 0, got {self.path_edge_span}')
         if self.loop_min_travel_m < 0 or self.retry_shift_m < 0 or self.retry_shift_deg < 0:
             raise ConfigError('refine.loop_min_travel_m, retry_shift_m and retry_shift_deg must be >= 0')
+        if self.raw_first_m is not None and not (self.raw_first_m > 0 and self.raw_first_deg > 0):
+            raise ConfigError('refine.raw_first_m and refine.raw_first_deg must be > 0 (raw_first_m may be null)')
+        if self.fallback_guess not in ('raw', 'path'):
+            raise ConfigError(f"refine.fallback_guess must be 'raw' or 'path', got {self.fallback_guess!r}")
+        if self.path_jump_m is not None and not (self.path_jump_m > 0 and self.path_jump_deg > 0):
+            raise ConfigError('refine.path_jump_m and refine.path_jump_deg must be > 0 (path_jump_m may be null)')
         if self.odom_prior not in ('raw', 'path'):
             raise ConfigError(f"refine.odom_prior must be 'raw' or 'path', got {self.odom_prior!r}")
         if self.prune_chi2 is not None and not self.prune_chi2 > 0:

@@ -103,9 +103,11 @@ def _run_intel(data: Path, seed: int, work: Path) -> Path:
     return out
 
 
-def _run_world(world: str, seed: int, work: Path) -> tuple[Path, Path]:
+def _run_world(world: str, seed: int, work: Path, reuse_off: bool = False) -> tuple[Path, Path]:
     """Simulate ``world`` with ``seed`` (as ``stsoslam-offline simulate``) and map it (filter
-    seed 0) with refinement on and off; returns both folders."""
+    seed 0) with refinement on and off; returns both folders. ``reuse_off``: a finished
+    refine-off folder already in ``work`` is kept (it does not depend on the refinement's
+    code; only valid at the same code snapshot otherwise)."""
     from stsoslam_offline import cli
     from stsoslam_offline.config import load_config
     from stsoslam_offline.mapjob import run_map
@@ -118,6 +120,9 @@ def _run_world(world: str, seed: int, work: Path) -> tuple[Path, Path]:
     outs = []
     for on in ('true', 'false'):
         out = work / f'{world}_s{seed}_refine_{"on" if on == "true" else "off"}'
+        if on == 'false' and reuse_off and (out / 'run.json').is_file():
+            outs.append(out)
+            continue
         cfg = load_config(overrides=[f'refine.posegraph={on}'])
         run_map(log, out, cfg, force=True, groundtruth=sim / 'groundtruth.tum',
                 floorplan=sim / 'floorplan.geojson')
@@ -175,6 +180,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--csv', type=Path, required=True)
     ap.add_argument('--append', action='store_true', help='add to the CSV instead of replacing it')
     ap.add_argument('--md', type=Path, help='also write the rows as Markdown tables here')
+    ap.add_argument('--reuse-off', action='store_true',
+                    help='keep finished refine-off folders of the simulated worlds in --work '
+                         '(same code snapshot only)')
     a = ap.parse_args(argv)
     rows: list[dict] = []
     if a.append and a.csv.is_file():
@@ -190,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             if what == 'intel':
                 rows += folder_rows(_run_intel(a.data, s, a.work), what, s)
             else:
-                on, off = _run_world(what, s, a.work)
+                on, off = _run_world(what, s, a.work, a.reuse_off)
                 rows += folder_rows(on, what, s, off)
             print(f'{what} seed {s}: {time.perf_counter() - t0:.1f} s', file=sys.stderr)
     _write_csv(a.csv, rows)

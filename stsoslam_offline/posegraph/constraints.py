@@ -8,8 +8,14 @@ estimates, starting from the current estimate of the relative pose.
 - Odometry edge k-1 → k: the submap is keyframes k-``submap_keyframes`` .. k-1 in the frame of
   k-1; guess the filter path's relative pose. Where that registration fails (the filter path
   jumps at an accepted loop correction: the guess is then off by the correction), the raw
-  odometry's relative pose is tried as a second guess; if both fail the edge is the filter
-  path's relative pose with the fallback (weak) information.
+  odometry's relative pose is tried as a second guess. Where the two guesses differ by more
+  than ``raw_first_m`` / ``raw_first_deg`` the raw one is tried first: along a corridor's axis
+  the ICP stays in the minimum it starts in, so a path jump there became the edge (simulated
+  corridor seed 3: a 0.26 m error along the axis, the wheels right to 7 mm). If both fail the
+  edge is the raw odometry's relative pose (``fallback_guess``; 'path': the filter's) with the
+  fallback (weak) information: the path's relative pose across a jump carries the filter's
+  error into the graph (corridor seed 1: the path stuck for 0.9 m at the start, the fallback
+  edges 0.89 m wrong, the wheels 4 mm).
 - Loop edge j → k: for a query keyframe k, earlier keyframes j that lie within
   ``loop_search_radius_m`` of it (current estimates) but at least ``loop_min_travel_m`` of
   travel before it; per earlier visit (a run of such j) the nearest one, at most
@@ -62,6 +68,9 @@ class MatchSettings:
     loop_max_rmse_m: float = 0.04
     loop_degenerate_sigma_m: float = 0.05
     odom_prior: str = 'raw'
+    fallback_guess: str = 'raw'
+    raw_first_m: float | None = None
+    raw_first_deg: float = 5.0
 
 
 @dataclass
@@ -140,10 +149,16 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
         members = np.arange(lo, k)
         gm = build_submap(kfs, members, k - 1, path_nodes, st.cell_m)
         guesses = [between(path_nodes[k - 1], path_nodes[k]), between(raw_nodes[k - 1], raw_nodes[k])]
+        order = (0, 1)
+        if st.raw_first_m is not None:
+            d = between(guesses[0], guesses[1])
+            if np.hypot(d[0], d[1]) > st.raw_first_m or abs(d[2]) > np.deg2rad(st.raw_first_deg):
+                order = (1, 0)          # the path jumps here: the wheels are the better start
         n_src = kfs.points[k].shape[0]
         done = False
-        for gi, guess in enumerate(guesses):
-            if gi == 1 and np.allclose(guess, guesses[0], atol=1e-3):
+        for n_try, gi in enumerate(order):
+            guess = guesses[gi]
+            if n_try == 1 and np.allclose(guess, guesses[order[0]], atol=1e-3):
                 break
             # directions the scans cannot fix (a corridor's axis) keep the wheel odometry
             res = _register(kfs, k, gm, guess, st, min_info, prior=guesses[prior_i])
@@ -157,7 +172,8 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
                 done = True
                 break
         if not done:
-            out.append((k - 1, k, guesses[0], fallback))
+            fb = guesses[1] if st.fallback_guess == 'raw' else guesses[0]
+            out.append((k - 1, k, fb, fallback))
             stats.odometry_fallback += 1
     return out
 

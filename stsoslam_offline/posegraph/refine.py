@@ -208,10 +208,29 @@ def move_landmarks(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: fl
                         ids=lm.ids), int(sel.sum())
 
 
-def path_edges(path_nodes: F64, cfg) -> list:
+def path_jumps(path_nodes: F64, odo: list, jump_m: float, jump_deg: float) -> NDArray[np.bool_]:
+    """(K - 1,) True where the odometry edge k → k+1 disagrees with the filter path's relative
+    pose by more than ``jump_m`` or ``jump_deg``: the filter path jumps there (its own loop
+    correction, or a stretch where it stuck while the wheels and scans moved on)."""
+    K = path_nodes.shape[0]
+    out = np.zeros(max(K - 1, 0), bool)
+    if K < 2:
+        return out
+    rel = between(path_nodes[:-1], path_nodes[1:])
+    for i, j, z, _om in odo:
+        if j != i + 1:
+            continue
+        d = between(rel[i], z)
+        out[i] = np.hypot(d[0], d[1]) > jump_m or abs(wrap_angle(d[2])) > np.deg2rad(jump_deg)
+    return out
+
+
+def path_edges(path_nodes: F64, cfg, jumps: NDArray[np.bool_] | None = None) -> list:
     """Edges (k, k + s, z, Ω) holding the filter path's shape over ``path_edge_span`` keyframes
-    (σ ``path_sigma_m`` / ``path_sigma_deg``); robust, so a loop-correction jump inside the
-    span does not pull."""
+    (σ ``path_sigma_m`` / ``path_sigma_deg``); robust. Spans holding a jump of the path
+    (``jumps``, from ``path_jumps``) get no edge: the jump is the filter's error (measured on
+    the simulated corridor seed 1: five path edges across the filter's 0.66 m loop-correction
+    jump bent the ring, the odometry edges being weak along the corridor axis)."""
     s = int(cfg.path_edge_span)
     K = path_nodes.shape[0]
     if s <= 0 or K <= s:
@@ -219,7 +238,10 @@ def path_edges(path_nodes: F64, cfg) -> list:
     om = np.diag([1.0 / cfg.path_sigma_m ** 2, 1.0 / cfg.path_sigma_m ** 2,
                   1.0 / np.deg2rad(cfg.path_sigma_deg) ** 2])
     z = between(path_nodes[:-s], path_nodes[s:])
-    return [(k, k + s, z[k], om) for k in range(K - s)]
+    if jumps is None or not jumps.any():
+        return [(k, k + s, z[k], om) for k in range(K - s)]
+    c = np.concatenate(([0], np.cumsum(jumps)))          # jumps in [k, k + s): c[k+s] - c[k]
+    return [(k, k + s, z[k], om) for k in range(K - s) if c[k + s] == c[k]]
 
 
 def _graph(nodes: F64, odo: list, loops: list, active: list, extra: list = ()) -> PoseGraph:
@@ -252,7 +274,9 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     timings['odometry_edges_s'] = time.perf_counter() - w0
     timings['odometry_edges_cpu_s'] = time.process_time() - c0
     nodes = path_nodes.copy()
-    shape = path_edges(path_nodes, cfg)
+    jumps = (path_jumps(path_nodes, odo, cfg.path_jump_m, cfg.path_jump_deg)
+             if cfg.path_jump_m is not None else None)
+    shape = path_edges(path_nodes, cfg, jumps)
     loops: list = []
     active: list = []
     tried: dict = {}

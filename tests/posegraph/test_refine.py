@@ -137,3 +137,50 @@ def test_landmark_refit_picks_the_keyframe_whose_scans_it_matches():
                         [np.zeros((30, 2), np.float32)] * 2, [np.ones(30, bool)] * 2)
     assert landmark_owners(lm, kf_before, kf_after, 5.0).tolist() == [1]        # latest
     assert landmark_owners(lm, kf_before, kf_after, 5.0, kfs).tolist() == [0]   # re-fit
+
+
+def test_fallback_odometry_edge_takes_the_wheels_not_the_filter_path():
+    """Where no registration succeeds (here: keyframes without points) the edge carries the
+    raw odometry's relative pose by default: on the corridor sample the filter path stuck for
+    0.9 m at the start while the wheels were right, and the path's fallback edges bent the ring."""
+    from dataclasses import replace
+    from stsoslam_offline.posegraph.constraints import EdgeStats, MatchSettings, odometry_edges
+    from stsoslam_offline.posegraph.keyframes import KeyframeScans
+    K = 4
+    raw = np.column_stack((np.arange(K) * 0.5, np.zeros(K), np.zeros(K)))
+    path = raw.copy()
+    path[2:, 0] -= 0.9                                   # the filter path stuck between 1 and 2
+    empty = [np.zeros((0, 2), np.float32)] * K
+    kfs = KeyframeScans(np.arange(K), empty, empty, [np.zeros(0, bool)] * K)
+    st = MatchSettings()
+    stats = EdgeStats()
+    edges = odometry_edges(kfs, path, raw, st, stats)
+    assert stats.odometry_fallback == K - 1
+    for i, j, z, om in edges:
+        np.testing.assert_allclose(z, between(raw[i], raw[j]))
+        assert np.all(np.linalg.eigvalsh(om) > 0)
+    old = odometry_edges(kfs, path, raw, replace(st, fallback_guess='path'), EdgeStats())
+    np.testing.assert_allclose(old[1][2], between(path[1], path[2]))
+    with pytest.raises(ConfigError, match='refine.fallback_guess'):
+        load_config(overrides=['refine.fallback_guess=wheels'])
+
+
+def test_no_path_edge_spans_a_jump_of_the_filter_path():
+    """Path edges hold the filter path's shape, but not across a place where the path jumps
+    against the registered odometry edge (the filter's own loop correction)."""
+    from stsoslam_offline.posegraph.refine import path_edges, path_jumps
+    cfg = load_config().refine                           # span 5
+    K = 12
+    truth = np.column_stack((np.arange(K) * 0.4, np.zeros(K), np.zeros(K)))
+    path = truth.copy()
+    path[7:, 0] -= 0.66                                  # jump between keyframes 6 and 7
+    path[4, 2] += np.deg2rad(1.0)                        # a small wobble is no jump
+    odo = [(k, k + 1, between(truth[k], truth[k + 1]), np.eye(3)) for k in range(K - 1)]
+    jumps = path_jumps(path, odo, cfg.path_jump_m, cfg.path_jump_deg)
+    assert np.flatnonzero(jumps).tolist() == [6]
+    kept = [(i, j) for i, j, _z, _om in path_edges(path, cfg, jumps)]
+    # spans k .. k+5 that contain the edge 6 -> 7 are k = 2 .. 6
+    assert kept == [(0, 5), (1, 6)]
+    assert len(path_edges(path, cfg)) == K - 5           # without jumps: every span
+    for i, j, z, _om in path_edges(path, cfg, jumps):
+        np.testing.assert_allclose(z, between(path[i], path[j]))
