@@ -447,11 +447,24 @@ def _batch_factory(cls, names: tuple[str, ...]):
     new = object.__new__
 
     def build(k: int, columns) -> list:
+        """``columns``: one iterable per field; ``SKIP`` for a field left unset (``_DefaultSlot``:
+        the field's default, which the caller checked with ``types.slot_default``)."""
         objs = list(map(new, repeat(cls, k)))
         for setter, col in zip(setters, columns):
-            deque(map(setter, objs, col), 0)
+            if col is not SKIP:
+                deque(map(setter, objs, col), 0)
         return objs
     return build
+
+
+SKIP = object()     # a column _batch_factory's build leaves unset
+
+
+def _skippable(cls, name: str, value) -> bool:
+    """Whether build may leave field ``name`` unset for ``value`` (its default, kept lazily)."""
+    from stsoslam_offline.types import slot_default
+    ok, default = slot_default(cls, name)
+    return ok and type(value) is type(default) and value == default
 
 
 def sources_at_messages(path: str, topic: str, start: int, k: int) -> range:
@@ -475,10 +488,12 @@ def _odometries_factory():
         return lambda stamps, poses, sources: [make_odometry(s, p, src, None)
                                                for s, p, src in zip(stamps, poses, sources)]
 
+    no_logger = _skippable(OdometryPose, 'logger_stamp', None)
+
     def make_odometries(stamps: list, poses, sources: list) -> list:
         """OdometryPose records (no logger stamp) from equal-length columns; ``poses`` yields (3,) rows."""
         k = len(stamps)
-        return build(k, (stamps, poses, sources, repeat(None, k)))
+        return build(k, (stamps, poses, sources, SKIP if no_logger else repeat(None, k)))
     return make_odometries
 
 
@@ -497,15 +512,23 @@ def _scans_factory():
                                                           range_min, range_max, sources, inten)]
         return slow
 
+    no_inten = _skippable(Scan, 'intensities', None)
+    no_logger = _skippable(Scan, 'logger_stamp', None)
+    frames: dict = {}       # frame_id -> whether it is the default (left unset)
+
     def make_scans(stamps, ranges, angle_min, angle_increment, range_min, range_max, sensor_pose,
                    sources, intensities, frame_id) -> list:
         """Scan records (no logger stamp) from columns: lists of length k, except ``sensor_pose``,
         ``frame_id`` (one value for all) and ``intensities`` (a column, or None for all)."""
         k = len(stamps)
+        dflt = frames.get(frame_id)
+        if dflt is None:
+            dflt = frames[frame_id] = _skippable(Scan, 'frame_id', frame_id)
         return build(k, (stamps, ranges, angle_min, angle_increment, range_min, range_max,
                          repeat(sensor_pose, k), sources,
-                         repeat(None, k) if intensities is None else intensities, repeat(None, k),
-                         repeat(frame_id, k)))
+                         (SKIP if no_inten else repeat(None, k)) if intensities is None else intensities,
+                         SKIP if no_logger else repeat(None, k),
+                         SKIP if dflt else repeat(frame_id, k)))
     return make_scans
 
 

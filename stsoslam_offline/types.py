@@ -178,16 +178,53 @@ class _SourceSlot:
         self.slot.__delete__(obj)
 
 
+class _DefaultSlot:
+    """A record field the pipeline never reads (``intensities``, ``logger_stamp``, ``frame_id``:
+    only the writers do): the readers' batch constructors may leave its slot unset when the value
+    is the field's default, which reading the field then gives (and keeps in the slot) -- one slot
+    write fewer per record for the readers; ``__init__`` sets it as before."""
+    __slots__ = ('slot', 'default')
+
+    def __init__(self, slot, default) -> None:
+        self.slot = slot
+        self.default = default
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        try:
+            return self.slot.__get__(obj, cls)
+        except AttributeError:
+            self.slot.__set__(obj, self.default)
+            return self.default
+
+    def __set__(self, obj, value) -> None:
+        self.slot.__set__(obj, value)
+
+    def __delete__(self, obj) -> None:
+        self.slot.__delete__(obj)
+
+
 def slot_setter(cls, name: str):
     """``setter(obj, value)`` writing field ``name`` of the slotted record class ``cls`` directly
     (its slot descriptor's ``__set__``; for ``source`` the raw slot, which accepts a token)."""
     d = cls.__dict__[name]
-    return (d.slot if isinstance(d, _SourceSlot) else d).__set__
+    return (d.slot if isinstance(d, (_SourceSlot, _DefaultSlot)) else d).__set__
+
+
+def slot_default(cls, name: str):
+    """(True, default) when the readers may leave field ``name`` of ``cls`` unset for its default
+    value (``_DefaultSlot``), else (False, None)."""
+    d = cls.__dict__[name]
+    return (True, d.default) if isinstance(d, _DefaultSlot) else (False, None)
 
 
 for _cls in (Scan, OdometryPose):
     setattr(_cls, 'source', _SourceSlot(_cls.__dict__['source']))
-del _cls
+for _cls, _name, _default in ((Scan, 'intensities', None), (Scan, 'logger_stamp', None),
+                              (Scan, 'frame_id', 'laser'), (OdometryPose, 'logger_stamp', None)):
+    setattr(_cls, _name, _DefaultSlot(_cls.__dict__[_name], _default))
+del _cls, _name, _default
 
 
 @dataclass(frozen=True, slots=True)

@@ -89,3 +89,26 @@ def test_init_still_takes_and_returns_sourcerefs():
     assert _scan(NO_SOURCE).source is NO_SOURCE
     assert OdometryPose(0.0, np.zeros(3)).source is NO_SOURCE
     assert [f.name for f in dataclasses.fields(Scan)][7] == 'source'
+
+
+def test_fields_left_at_their_default_read_as_the_default():
+    from stsoslam_offline.types import slot_default
+    assert slot_default(Scan, 'frame_id') == (True, 'laser')
+    assert slot_default(Scan, 'ranges') == (False, None)
+    r = [np.arange(2.0)]
+    sensor = np.zeros(3)
+    for frame, inten in (('laser', None), ('base_laser_link', [np.ones(2)])):
+        s = make_scans([1.0], r, [0.0], [0.5], [0.0], [4.0], sensor, sources_at_messages('/d', '/scan', 0, 1),
+                       inten, frame)[0]
+        ref = Scan(1.0, r[0], 0.0, 0.5, 0.0, 4.0, sensor, SourceRef('/d', topic='/scan', index=0),
+                   None if inten is None else inten[0], None, frame)
+        assert s.frame_id == frame and s.logger_stamp is None
+        assert (s.intensities is None) == (inten is None)
+        assert s == ref and repr(s) == repr(ref)
+        back = pickle.loads(pickle.dumps(s))
+        assert back.frame_id == frame and back.logger_stamp is None and back.source == ref.source
+        assert dataclasses.replace(s, stamp=2.0).frame_id == frame
+    o = make_odometries([1.0], [np.zeros(3)], sources_at_messages('/d', '/odom', 0, 1))[0]
+    assert o.logger_stamp is None and o == OdometryPose(1.0, o.pose, SourceRef('/d', topic='/odom', index=0))
+    fresh = make_odometries([2.0], [np.zeros(3)], sources_at_messages('/d', '/odom', 1, 1))[0]
+    assert pickle.loads(pickle.dumps(fresh)).logger_stamp is None      # unread before pickling
