@@ -358,6 +358,8 @@ class RefineConfig:
     fallback_guess: str = 'raw'           # ... with the relative pose of the 'raw' odometry | the filter 'path'
     raw_first_m: float | None = 0.1       # odometry ICP starts from the wheels where the path differs this much
     raw_first_deg: float = 5.0            # ... or this many degrees (None: from the path first)
+    odom_max_correction_m: float | None = 0.25  # odometry ICP may end at most this far from the nearer guess
+    loop_defer_near_jumps: bool = True    # no round-1 loop search at keyframes next to a path jump
     path_edge_span: int = 5               # filter-path shape edges k -> k+span (0: none)
     path_sigma_m: float = 0.05
     path_sigma_deg: float = 1.0
@@ -402,6 +404,8 @@ class RefineConfig:
             raise ConfigError(f'refine.path_edge_span must be >= 0, got {self.path_edge_span}')
         if self.loop_min_travel_m < 0 or self.retry_shift_m < 0 or self.retry_shift_deg < 0:
             raise ConfigError('refine.loop_min_travel_m, retry_shift_m and retry_shift_deg must be >= 0')
+        if self.odom_max_correction_m is not None and not self.odom_max_correction_m > 0:
+            raise ConfigError(f'refine.odom_max_correction_m must be > 0 or null, got {self.odom_max_correction_m}')
         if self.raw_first_m is not None and not (self.raw_first_m > 0 and self.raw_first_deg > 0):
             raise ConfigError('refine.raw_first_m and refine.raw_first_deg must be > 0 (raw_first_m may be null)')
         if self.fallback_guess not in ('raw', 'path'):

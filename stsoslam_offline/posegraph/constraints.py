@@ -70,6 +70,7 @@ class MatchSettings:
     odom_prior: str = 'raw'
     fallback_guess: str = 'raw'
     raw_first_m: float | None = None
+    odom_max_correction_m: float | None = None
     raw_first_deg: float = 5.0
 
 
@@ -163,7 +164,10 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
             # directions the scans cannot fix (a corridor's axis) keep the wheel odometry
             res = _register(kfs, k, gm, guess, st, min_info, prior=guesses[prior_i])
             if (res.converged and n_src > 0 and res.inliers >= st.odom_min_inlier_fraction * n_src
-                    and res.rmse_m <= st.odom_max_rmse_m):
+                    and res.rmse_m <= st.odom_max_rmse_m
+                    and (st.odom_max_correction_m is None or min(
+                        float(np.hypot(*(res.pose[:2] - g[:2]))) for g in guesses)
+                        <= st.odom_max_correction_m)):
                 out.append((k - 1, k, res.pose.copy(), edge_information(res, st, fallback)))
                 if gi == 0:
                     stats.odometry_icp += 1

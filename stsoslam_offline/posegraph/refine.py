@@ -78,15 +78,23 @@ def settings_from_config(cfg) -> MatchSettings:
     return MatchSettings(**{n: getattr(cfg, n) for n in names if hasattr(cfg, n)})
 
 
-def propagate_to_scans(path: F64, kf_index: NDArray[np.int64], kf_before: F64, kf_after: F64) -> F64:
+def propagate_to_scans(path: F64, kf_index: NDArray[np.int64], kf_before: F64, kf_after: F64,
+                       raw: F64 | None = None, jumps: NDArray[np.bool_] | None = None) -> F64:
     """(T, 3): each scan follows the last keyframe at or before it by its path-relative pose.
 
-    Scans before the first keyframe follow the first keyframe.
+    Scans before the first keyframe follow the first keyframe. With ``raw`` (T, 3) and
+    ``jumps`` (K - 1,) (``path_jumps``), the scans between keyframes k and k + 1 where the
+    filter path jumps follow keyframe k by the raw odometry's relative pose instead (the
+    path's is the jump; corridor seed 1: the 8 scans where the path stuck were up to 0.9 m off).
     """
     T = path.shape[0]
     owner = np.searchsorted(kf_index, np.arange(T), side='right') - 1
     owner = np.maximum(owner, 0)
     rel = between(kf_before[owner], path)
+    if raw is not None and jumps is not None and jumps.any():
+        sel = (np.arange(T) >= kf_index[0]) & (owner < jumps.size)
+        sel[sel] = jumps[owner[sel]]
+        rel[sel] = between(raw[kf_index[owner[sel]]], raw[sel])
     return compose(kf_after[owner], rel)
 
 
@@ -277,6 +285,13 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     jumps = (path_jumps(path_nodes, odo, cfg.path_jump_m, cfg.path_jump_deg)
              if cfg.path_jump_m is not None else None)
     shape = path_edges(path_nodes, cfg, jumps)
+    near_jump = None
+    if jumps is not None and jumps.any() and cfg.loop_defer_near_jumps:
+        # the filter path is inconsistent around its jumps: a submap or guess drawn there
+        # is wrong by the jump, so those keyframes wait for the first optimisation
+        near_jump = np.zeros(K, bool)
+        for i in np.flatnonzero(jumps):
+            near_jump[max(0, i - st.submap_keyframes):i + 2 + st.submap_keyframes] = True
     loops: list = []
     active: list = []
     tried: dict = {}
@@ -291,7 +306,11 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         new = 0
         submaps: dict = {}            # the nodes are fixed during a round's search
         for k in range(0, K, max(cfg.loop_stride, 1)):
+            if rnd == 0 and near_jump is not None and near_jump[k]:
+                continue
             for j in loop_candidates(nodes, travel, k, st):
+                if rnd == 0 and near_jump is not None and near_jump[j]:
+                    continue
                 guess = between(nodes[j], nodes[k])
                 prev = tried.get((j, k))
                 if prev is not None and (prev is True or (
@@ -371,12 +390,17 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
     before = path[kf_index]
     # travel by the raw odometry (a filter path jumps at loop corrections; wheels do not)
     travel = path_travel(raw)[kf_index]
+    edges: dict = {}
     if len(kf_index) >= 2:
-        after, stats = refine_keyframes(kfs, before, raw[kf_index], travel, cfg, should_stop)
+        after, stats = refine_keyframes(kfs, before, raw[kf_index], travel, cfg, should_stop, edges)
     else:
         after, stats = before.copy(), {'nodes': len(kf_index), 'timings_s': {}}
     w1, c1 = time.perf_counter(), time.process_time()
-    poses = propagate_to_scans(path, kf_index, before, after)
+    jumps = None
+    if cfg.path_jump_m is not None and edges.get('odometry'):
+        jumps = path_jumps(before, edges['odometry'], cfg.path_jump_m, cfg.path_jump_deg)
+        stats['path_jumps'] = int(jumps.sum())
+    poses = propagate_to_scans(path, kf_index, before, after, raw, jumps)
     landmarks, moved = move_landmarks(result.landmarks, before, after, cfg.landmark_radius_m,
                                       kfs if cfg.landmark_refit else None)
     stats['landmarks_moved'] = moved

@@ -184,3 +184,22 @@ def test_no_path_edge_spans_a_jump_of_the_filter_path():
     assert len(path_edges(path, cfg)) == K - 5           # without jumps: every span
     for i, j, z, _om in path_edges(path, cfg, jumps):
         np.testing.assert_allclose(z, between(path[i], path[j]))
+
+
+def test_scans_inside_a_path_jump_follow_the_wheels():
+    """Between two keyframes where the filter path jumps, the scans follow the earlier
+    keyframe by the raw odometry (the path's relative pose there is the jump itself)."""
+    T = 10
+    raw = np.column_stack((np.arange(T) * 0.2, np.zeros(T), np.zeros(T)))
+    path = raw.copy()
+    path[3:7, 0] = path[3, 0]                            # stuck for scans 3..6 ...
+    path[7:, 0] -= 0.6                                   # ... and 0.6 m short from then on
+    kf = np.array([0, 3, 7, 9])
+    before = path[kf]
+    after = raw[kf]                                      # the graph put the keyframes right
+    jumps = np.array([False, True, False])
+    got = propagate_to_scans(path, kf, before, after, raw, jumps)
+    np.testing.assert_allclose(got, raw, atol=1e-12)
+    plain = propagate_to_scans(path, kf, before, after)  # without: the stuck scans stay stuck
+    assert np.abs(plain[4:7, 0] - raw[4:7, 0]).max() > 0.3
+    np.testing.assert_allclose(plain[kf], after, atol=1e-12)
