@@ -173,6 +173,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument('--particles', type=int)
     f.add_argument('--seed', type=int)
     f.add_argument('--odometry', choices=['raw', 'icp'])
+    f.add_argument('--refine', choices=['posegraph', 'none'], default=None,
+                   help='pose-graph refinement after the filter (same as --set refine.posegraph=true|false)')
+    x = p.add_argument_group('execution').add_mutually_exclusive_group()
+    x.add_argument('--parallel', dest='parallel', action='store_const', const=True, default=None,
+                   help='front end (reading, ICP, extraction) in a second process beside the filter')
+    x.add_argument('--serial', dest='parallel', action='store_const', const=False,
+                   help='one process (default; or set STSOSLAM_PARALLEL=0|1)')
     e = p.add_argument_group('evaluation (optional)')
     e.add_argument('--relations', type=Path, help='score against a SLAM-benchmark relations file')
     e.add_argument('--groundtruth', type=Path, help='score against a TUM ground-truth trajectory')
@@ -278,6 +285,8 @@ def _effective_config(args):
         extra.setdefault('filter', {})['seed'] = args.seed
     if getattr(args, 'odometry', None):
         extra.setdefault('frontend', {})['odometry'] = args.odometry
+    if getattr(args, 'refine', None):
+        extra.setdefault('refine', {})['posegraph'] = args.refine == 'posegraph'
     return load_config(getattr(args, 'config', None), getattr(args, 'overrides', []), extra)
 
 
@@ -337,7 +346,8 @@ def cmd_map(args) -> int:
         try:
             summary = run_map(args.log, args.out, cfg, force=args.force, progress=progress,
                               should_stop=stop, relations=args.relations,
-                              groundtruth=args.groundtruth, floorplan=args.floorplan)
+                              groundtruth=args.groundtruth, floorplan=args.floorplan,
+                              parallel=args.parallel)
         finally:
             progress.close()
     c = summary['counts']
