@@ -140,7 +140,7 @@ def run_map(log_path: Path, out: Path, cfg: SlamConfig, *, force: bool = False,
     Args:
         parallel: run the front end in a second process beside the filter
             (``pipeline.ProcessFrontend``; identical results). None: ``pipeline.parallel_default``
-            decides (env ``STSOSLAM_PARALLEL=0|1``; off inside a batch task; on with >= 2 CPUs).
+            decides (`map --parallel` / `--serial`, env ``STSOSLAM_PARALLEL=0|1``; serial by default).
 
     Raises:
         StsoslamError: bad input, bad config, unwritable output, or interruption

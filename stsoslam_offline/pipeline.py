@@ -24,7 +24,7 @@ map, not from raw odometry interpolated at its stamp (which jumps by up to ~20°
 Intel: benchmarks/intel/FINDINGS.md).
 
 Two processes (``run_slam(..., frontend_process=True)`` with a ``PairSource``; ``mapjob`` asks for
-it when ``parallel_default()`` says so: env ``STSOSLAM_PARALLEL=0|1``, never inside a batch task):
+it when ``parallel_default()`` says so: `map --parallel` or env ``STSOSLAM_PARALLEL=1``; serial by default, never inside a batch task):
 the front end (reading, pairing, ICP, update decision, batched extraction, the degeneracy flag)
 runs in a child process (``ProcessFrontend``) that feeds the filter through a bounded queue
 (batches of 64 scans, at most 4 in flight); with ``render_out`` the child also renders the
@@ -390,10 +390,14 @@ _POLL_S = 0.1        # the parent's stop-poll period while it waits for the chil
 def parallel_default(requested: bool | None = None) -> bool:
     """Whether a run should use a second process (front end beside the filter).
 
-    ``requested`` (True / False) wins; else the environment variable ``STSOSLAM_PARALLEL``
-    (``0`` / ``1``); else True when this process may use at least two CPUs and is not a
-    batch task (``stsoslam_offline.batch`` marks its local and Dask workers ``_IN_RUN``: a
-    batch already runs one log per core) nor a daemonic multiprocessing child.
+    ``requested`` (True / False: ``map --parallel`` / ``--serial``) wins; else the environment
+    variable ``STSOSLAM_PARALLEL`` (``0`` / ``1``); else False. Serial is the default because
+    the two processes together hold more memory and it grows faster with the log (Intel ×10
+    vs ×1: 1.58× summed over both processes, against issue 6's < 1.5×; benchmarks/longlog),
+    while one process stays flat. Even when asked for, a run stays serial when this process
+    may use only one CPU, inside a batch task (``stsoslam_offline.batch`` marks its local and
+    Dask workers ``_IN_RUN``: a batch already runs one log per core) and in a daemonic
+    multiprocessing child — except when ``requested`` is True explicitly.
     """
     import multiprocessing as mp
     import os
@@ -402,10 +406,8 @@ def parallel_default(requested: bool | None = None) -> bool:
     if requested is not None:
         return bool(requested)
     env = os.environ.get('STSOSLAM_PARALLEL', '').strip().lower()
-    if env in ('0', 'false', 'no', 'off'):
+    if env not in ('1', 'true', 'yes', 'on'):
         return False
-    if env in ('1', 'true', 'yes', 'on'):
-        return True
     batch = sys.modules.get('stsoslam_offline.batch')
     if batch is not None and getattr(batch, '_IN_RUN', False):
         return False

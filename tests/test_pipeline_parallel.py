@@ -121,19 +121,19 @@ def test_a_stop_ends_the_run_and_the_child_promptly(monkeypatch):
 def test_parallel_default_switches(monkeypatch):
     monkeypatch.delenv('STSOSLAM_PARALLEL', raising=False)
     assert parallel_default(False) is False and parallel_default(True) is True
+    monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0, 1})
+    assert parallel_default() is False                # serial unless asked for
     monkeypatch.setenv('STSOSLAM_PARALLEL', '0')
     assert parallel_default() is False
     monkeypatch.setenv('STSOSLAM_PARALLEL', '1')
     assert parallel_default() is True
-    monkeypatch.delenv('STSOSLAM_PARALLEL')
-    monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0, 1})
-    assert parallel_default() is True
     monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0})
-    assert parallel_default() is False
+    assert parallel_default() is False                # one CPU: a second process only competes
     monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0, 1})
     from stsoslam_offline import batch
     monkeypatch.setattr(batch, '_IN_RUN', True)      # inside a batch task (local or Dask)
     assert parallel_default() is False
+    assert parallel_default(True) is True            # an explicit request still wins
     assert sys.modules['stsoslam_offline.batch'] is batch
 
 
