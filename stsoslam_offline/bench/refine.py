@@ -3,6 +3,7 @@
     python -m stsoslam_offline.bench.refine --rows OUT_DIR [OUT_DIR ...] --csv FILE [--relations R]
     python -m stsoslam_offline.bench.refine --run intel --data ../shared/data --seeds 0 1 --work DIR --csv FILE
     python -m stsoslam_offline.bench.refine --run office mine corridor --sim-seeds 1 2 --work DIR --csv FILE
+    python -m stsoslam_offline.bench.refine --rerefine INTEL_RUN_DIR [...] --data ../shared/data --csv FILE
 
 ``--rows`` scores finished ``stsoslam-offline map … --set refine.posegraph=true`` folders: one
 run gives both rows, ``refine=off`` from ``trajectory_unrefined.tum`` (the filter's best path)
@@ -23,6 +24,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 FIELDS = ['run', 'seed', 'refine', 'all_trans_m', 'all_rot_deg', 'short_trans_m', 'long_trans_m',
           'relations_used', 'ate_rmse_m', 'span_rmse_mm', 'span_max_abs_mm', 'span_mean_rel_pct',
@@ -130,6 +132,42 @@ def _run_world(world: str, seed: int, work: Path, reuse_off: bool = False) -> tu
     return outs[0], outs[1]
 
 
+def rerefine_rows(run_dir: Path, log: Path, relations: Path, name: str = 'intel',
+                  overrides: list[str] | tuple[str, ...] = ()) -> list[dict]:
+    """Refine a finished refined run's filter path (``trajectory_unrefined.tum``, raw
+    ``odometry.tum``, its ``config.yaml``; landmarks not moved) again with the refinement code
+    and ``RefineConfig`` defaults of this checkout (+ ``overrides``), scored by relations: an
+    A/B of refinement code on one fixed filter path, without re-running the filter.
+    Two rows: ``refine`` 'off' (the filter path) and 'on'."""
+    import numpy as np
+    from stsoslam_offline.config import load_config
+    from stsoslam_offline.evaluation.relations import evaluate_relations
+    from stsoslam_offline.evaluation.trajectory import read_tum
+    from stsoslam_offline.mapjob import paired_scans
+    from stsoslam_offline.posegraph import refine_result
+    from stsoslam_offline.types import MapLandmarks
+    run_dir = Path(run_dir)
+    j = json.loads((run_dir / 'run.json').read_text())
+    cfg = load_config(run_dir / 'config.yaml', overrides=list(overrides))
+    path, raw = read_tum(run_dir / 'trajectory_unrefined.tum'), read_tum(run_dir / 'odometry.tum')
+    empty = MapLandmarks(kind=np.zeros(0, np.int8), means=np.zeros((0, 2)), covs=np.zeros((0, 2, 2)),
+                         seen=np.zeros(0, np.int32), segments=np.zeros((0, 2, 2)),
+                         ids=np.zeros(0, np.int64))
+    # refine_result reads only these three fields of a SlamResult
+    result = SimpleNamespace(best_trajectory=path, odometry=raw, landmarks=empty)
+    out = refine_result(result, paired_scans(log, cfg), cfg.refine, cfg.frontend.max_range_m)
+    ref, t = out.stats, out.stats.get('timings_s', {})
+    common = {'run': name, 'seed': j.get('seed'), 'run_wall_s': None}
+    off = {**common, 'refine': 'off', **_rel(evaluate_relations(path, relations))}
+    on = {**common, 'refine': 'on', **_rel(evaluate_relations(out.trajectory, relations)),
+          'nodes': ref.get('nodes'), 'loop_proposed': ref.get('loop_edges_proposed'),
+          'loop_accepted': ref.get('loop_edges_accepted'), 'loop_pruned': ref.get('loop_edges_pruned'),
+          'loop_kept': ref.get('loop_edges_kept'), 'odometry_fallback': ref.get('odometry_edges_fallback'),
+          'lm_iterations': ref.get('optimizer_iterations'), 'refine_wall_s': t.get('total_s'),
+          'refine_cpu_s': t.get('total_cpu_s'), 'keyframe_bytes': ref.get('keyframe_points_bytes')}
+    return [off, on]
+
+
 def _f(v, fmt: str) -> str:
     try:
         return format(float(v), fmt)
@@ -180,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--csv', type=Path, required=True)
     ap.add_argument('--append', action='store_true', help='add to the CSV instead of replacing it')
     ap.add_argument('--md', type=Path, help='also write the rows as Markdown tables here')
+    ap.add_argument('--rerefine', nargs='+', type=Path,
+                    help='finished refined Intel run folders: refine their filter path again with '
+                         "this checkout's refinement (rerefine_rows); needs --data")
     ap.add_argument('--reuse-off', action='store_true',
                     help='keep finished refine-off folders of the simulated worlds in --work '
                          '(same code snapshot only)')
@@ -191,6 +232,9 @@ def main(argv: list[str] | None = None) -> int:
     for d in a.rows or []:
         j = json.loads((d / 'run.json').read_text())
         rows += folder_rows(d, d.name, j.get('seed'))
+    for d in a.rerefine or []:
+        rows += rerefine_rows(d, a.data / 'intel-lab' / 'intel.orig.bag',
+                              a.data / 'intel-lab' / 'intel.relations')
     for what in a.run or []:
         seeds = a.seeds if what == 'intel' else a.sim_seeds
         for s in seeds:

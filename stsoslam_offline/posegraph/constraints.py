@@ -8,10 +8,12 @@ estimates, starting from the current estimate of the relative pose.
 - Odometry edge k-1 → k: the submap is keyframes k-``submap_keyframes`` .. k-1 in the frame of
   k-1; guess the filter path's relative pose. Where that registration fails (the filter path
   jumps at an accepted loop correction: the guess is then off by the correction), the raw
-  odometry's relative pose is tried as a second guess. Where the two guesses differ by more
-  than ``raw_first_m`` / ``raw_first_deg`` the raw one is tried first: along a corridor's axis
-  the ICP stays in the minimum it starts in, so a path jump there became the edge (simulated
-  corridor seed 3: a 0.26 m error along the axis, the wheels right to 7 mm). If both fail the
+  odometry's relative pose is tried as a second guess (with ``raw_first_m`` set, first where
+  the two differ by more than that: along a corridor's axis the ICP stays in the minimum it
+  starts in — simulated corridor seed 3: an edge 0.26 m wrong, 8 mm from the wheels — but it
+  made the simulated mine, where wheels slip, worse: off by default). A registration that ends
+  more than ``odom_max_correction_m`` from both guesses slid along a corridor (seed 4: 0.61 m)
+  and is not used. If both fail the
   edge is the raw odometry's relative pose (``fallback_guess``; 'path': the filter's) with the
   fallback (weak) information: the path's relative pose across a jump carries the filter's
   error into the graph (corridor seed 1: the path stuck for 0.9 m at the start, the fallback

@@ -216,20 +216,29 @@ def move_landmarks(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: fl
                         ids=lm.ids), int(sel.sum())
 
 
-def path_jumps(path_nodes: F64, odo: list, jump_m: float, jump_deg: float) -> NDArray[np.bool_]:
+def path_jumps(path_nodes: F64, odo: list, jump_m: float, jump_deg: float,
+               raw_nodes: F64 | None = None) -> NDArray[np.bool_]:
     """(K - 1,) True where the odometry edge k → k+1 disagrees with the filter path's relative
     pose by more than ``jump_m`` or ``jump_deg``: the filter path jumps there (its own loop
-    correction, or a stretch where it stuck while the wheels and scans moved on)."""
+    correction, or a stretch where it stuck while the wheels and scans moved on). With
+    ``raw_nodes`` (K, 3) only where the edge also agrees with the raw odometry to half those
+    bounds: when scans and wheels disagree (wheel slip, a bad registration) nobody can say the
+    path is the one that is wrong."""
     K = path_nodes.shape[0]
     out = np.zeros(max(K - 1, 0), bool)
     if K < 2:
         return out
     rel = between(path_nodes[:-1], path_nodes[1:])
+    wheels = None if raw_nodes is None else between(raw_nodes[:-1], raw_nodes[1:])
     for i, j, z, _om in odo:
         if j != i + 1:
             continue
         d = between(rel[i], z)
         out[i] = np.hypot(d[0], d[1]) > jump_m or abs(wrap_angle(d[2])) > np.deg2rad(jump_deg)
+        if out[i] and wheels is not None:
+            w = between(wheels[i], z)
+            out[i] = (np.hypot(w[0], w[1]) <= 0.5 * jump_m
+                      and abs(wrap_angle(w[2])) <= np.deg2rad(0.5 * jump_deg))
     return out
 
 
@@ -282,7 +291,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     timings['odometry_edges_s'] = time.perf_counter() - w0
     timings['odometry_edges_cpu_s'] = time.process_time() - c0
     nodes = path_nodes.copy()
-    jumps = (path_jumps(path_nodes, odo, cfg.path_jump_m, cfg.path_jump_deg)
+    jumps = (path_jumps(path_nodes, odo, cfg.path_jump_m, cfg.path_jump_deg,
+                        raw_nodes if cfg.path_jump_wheels else None)
              if cfg.path_jump_m is not None else None)
     shape = path_edges(path_nodes, cfg, jumps)
     near_jump = None
@@ -398,7 +408,8 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
     w1, c1 = time.perf_counter(), time.process_time()
     jumps = None
     if cfg.path_jump_m is not None and edges.get('odometry'):
-        jumps = path_jumps(before, edges['odometry'], cfg.path_jump_m, cfg.path_jump_deg)
+        jumps = path_jumps(before, edges['odometry'], cfg.path_jump_m, cfg.path_jump_deg,
+                           raw[kf_index] if cfg.path_jump_wheels else None)
         stats['path_jumps'] = int(jumps.sum())
     poses = propagate_to_scans(path, kf_index, before, after, raw, jumps)
     landmarks, moved = move_landmarks(result.landmarks, before, after, cfg.landmark_radius_m,

@@ -109,8 +109,10 @@ def test_corridor_refinement_does_not_worsen_the_trajectory(corridor_run):
     assert st['loop_edges_kept'] >= 3                    # the corridor's loop was closed
     before = evaluate_groundtruth(result.best_trajectory, gt)['ate']['translation_m']['rmse']
     after = evaluate_groundtruth(out.trajectory, gt)['ate']['translation_m']['rmse']
-    # measured: 0.214 m -> 0.201 m (filter path -> refined, defaults); it must not get worse
-    assert after <= before
+    # measured: 0.214 m -> 0.020 m (filter path -> refined, defaults; 0.201 m before the
+    # path-jump handling of session 4: the filter path stuck 0.9 m at the start, see
+    # benchmarks/intel/REFINE.md); it must at least halve
+    assert after <= 0.5 * before, (before, after)
     # deterministic: the same input gives the same output, bit for bit
     again = refine_result(result, paired_scans(log, cfg), cfg.refine, cfg.frontend.max_range_m)
     assert np.array_equal(again.trajectory.poses, out.trajectory.poses)
@@ -178,6 +180,11 @@ def test_no_path_edge_spans_a_jump_of_the_filter_path():
     odo = [(k, k + 1, between(truth[k], truth[k + 1]), np.eye(3)) for k in range(K - 1)]
     jumps = path_jumps(path, odo, cfg.path_jump_m, cfg.path_jump_deg)
     assert np.flatnonzero(jumps).tolist() == [6]
+    # refine.path_jump_wheels: only where the wheels agree with the edge (here: they slipped)
+    slip = truth.copy()
+    slip[7:, 0] += 0.5
+    assert not path_jumps(path, odo, cfg.path_jump_m, cfg.path_jump_deg, slip).any()
+    assert path_jumps(path, odo, cfg.path_jump_m, cfg.path_jump_deg, truth).tolist() == jumps.tolist()
     kept = [(i, j) for i, j, _z, _om in path_edges(path, cfg, jumps)]
     # spans k .. k+5 that contain the edge 6 -> 7 are k = 2 .. 6
     assert kept == [(0, 5), (1, 6)]
