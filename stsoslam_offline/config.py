@@ -339,7 +339,7 @@ class RefineConfig:
     submaps of ``submap_keyframes`` neighbours; sparse LM with a Cauchy kernel (``cauchy_c``,
     Mahalanobis units) on loop edges and pruning of loops with χ² above ``prune_chi2``.
     """
-    posegraph: bool = False               # run the refinement (``--set refine.posegraph=true``)
+    posegraph: bool = True                # run the refinement (``map --refine none`` or ``--set refine.posegraph=false``: off)
     keyframe_distance_m: float = 0.4
     keyframe_angle_deg: float = 15.0
     max_points: int = 150                 # per keyframe scan (decimated in scan order)

@@ -5,7 +5,9 @@ on the whole ROS 1 bag and checks the relations error of the best particle's pat
 a little looser than the benchmarked figures (benchmarks/intel_acceptance, seed 0: 0.153 m all,
 0.033 m short, 0.328 m long; seed 1: 0.194 m; ~60 s CPU per run), with every one of the 2,984
 relations matched to a scan stamp. Also
-checks that loop closure corrected something and stayed cheap (10 s CPU measured). Single
+checks that loop closure corrected something and stayed cheap (10 s CPU measured), and that the
+pose-graph refinement (``refine.posegraph``, benchmarks/intel/REFINE.md) of the same run meets
+issue 4's 0.070 m (0.036 m measured; bound 0.05 m). Single
 Intel runs move with small code changes (0.16-2.58 m for the same loop-closure code with
 another ICP setting), so a breach of these bounds means: measure before changing them.
 """
@@ -15,10 +17,13 @@ import pytest
 
 from stsoslam_offline.config import load_config
 from stsoslam_offline.evaluation.relations import evaluate_relations
-from stsoslam_offline.mapjob import paired_scans
+from stsoslam_offline.mapjob import paired_scans, refine_run
 from stsoslam_offline.pipeline import run_slam
 
 ALL_M, SHORT_M, LONG_M = 0.25, 0.05, 0.6
+# with the pose-graph refinement (benchmarks/intel/REFINE.md: 0.0364 m seed 0, 0.0390 m seed 1;
+# issue 4's target is 0.070 m)
+REFINED_ALL_M = 0.05
 
 
 @pytest.mark.realdata
@@ -38,3 +43,13 @@ def test_intel_relations_within_bound(shared_data):
     assert score['long']['translational_m']['mean'] < LONG_M, score['long']['translational_m']
     assert res.counts['loop_corrections'] > 0
     assert res.timings_s['loop_closure_cpu_s'] < 40.0     # measured 10 s
+
+    # the same filter run, refined by the pose graph (about 14 s CPU more)
+    cfg_refine = load_config(overrides=['refine.posegraph=true'])
+    refined, unrefined, stats = refine_run(log, cfg_refine, res)
+    assert unrefined is res.best_trajectory and len(refined.best_trajectory) == 13631
+    assert stats['loop_edges_kept'] > 0, stats
+    score = evaluate_relations(refined.best_trajectory, rel)
+    assert score['relations_used'] == score['relations_total'] == 2984
+    assert score['translational_m']['mean'] < REFINED_ALL_M, score['translational_m']
+    assert score['short']['translational_m']['mean'] < SHORT_M, score['short']['translational_m']

@@ -213,7 +213,7 @@ def test_map_run_parallel_writes_the_serial_products(tmp_path):
 
     from stsoslam_offline.mapjob import run_map
     log = short_sample_copy(tmp_path / "in", scans=60)
-    cfg = _cfg()
+    cfg = _cfg(**{'refine.posegraph': 'false'})     # the render moves into the child only unrefined
     s = run_map(log, tmp_path / 'serial', cfg, parallel=False)
     p = run_map(log, tmp_path / 'parallel', cfg, parallel=True)
     assert s['execution'] == {'frontend_process': False, 'render_in_frontend_process': False}

@@ -77,7 +77,8 @@ def test_landmarks_move_with_their_keyframe_rigidly():
 def test_refine_config_is_reachable_and_validated():
     cfg = load_config(overrides=['refine.posegraph=true', 'refine.keyframe_distance_m=0.5'])
     assert cfg.refine.posegraph and cfg.refine.keyframe_distance_m == 0.5
-    assert load_config().refine.posegraph is False
+    assert load_config().refine.posegraph is True          # on by default since session 4
+    assert load_config(overrides=['refine.posegraph=false']).refine.posegraph is False
     with pytest.raises(ConfigError, match='refine.loop_rounds'):
         load_config(overrides=['refine.loop_rounds=0'])
     with pytest.raises(ConfigError, match='refine.keyframe_distanc'):
