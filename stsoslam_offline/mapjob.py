@@ -6,7 +6,9 @@ unfinished), which is renamed to ``OUT`` at the end. An interrupted or failed ru
 therefore never looks complete, and a rerun redoes it.
 
 Output folder (CONVENTIONS §10, issue 4/5): ``trajectory.tum`` (best particle's path,
-one pose per scan), ``trajectory_filtered.tum`` (weighted-mean estimate),
+one pose per scan, refined by the pose graph unless ``refine.posegraph`` is off),
+``trajectory_unrefined.tum`` (that path as filtered, when refined),
+``trajectory_filtered.tum`` (weighted-mean estimate),
 ``odometry.tum`` (raw odometry at the scan stamps), ``landmarks.geojson`` /
 ``landmarks.csv``, ``map.pgm`` + ``map.yaml``, ``map.png``, ``map.dxf``,
 ``cloud.ply``, ``walls.ply``, ``uncertainty.png``, ``report.html`` / ``report.md``,
