@@ -188,6 +188,25 @@ def _bag_info(path: Path, copies: int) -> dict:
                 'bytes': Path(path).stat().st_size, 'write_s': None}
 
 
+def odometry_max_step_m(run_dir: Path) -> float | None:
+    """The largest planar step [m] between consecutive poses of a run folder's raw odometry
+    (``odometry.tum``, at the scan stamps), or None when the file is absent or has < 2 rows.
+
+    A long log made by ``write_repeated_bag`` carries the odometry on across copies (steps
+    <= ~1 m on Intel); a log only time-shifted (e.g. ``bench.reading``'s ``_repeat_bag``)
+    jumps back to the first pose at every copy (62 m on Intel), the filter follows the jump,
+    each copy is mapped somewhere else and the grid and cloud grow with the log. Recorded in
+    every ``map`` / ``rerender`` result so such an input shows in the figures.
+    """
+    path = Path(run_dir) / 'odometry.tum'
+    if not path.exists():
+        return None
+    xy = np.loadtxt(path, usecols=(1, 2), ndmin=2)
+    if xy.shape[0] < 2:
+        return None
+    return float(np.hypot(*np.diff(xy, axis=0).T).max())
+
+
 def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list[str]) -> None:
     """Run one stage in this (child) process and write its result JSON to ``result``."""
     from stsoslam_offline.config import load_config
@@ -225,6 +244,7 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
                     # memory counts too: peak of the sampled sum over both processes
                     peak_total_rss_mib=max((v for _, v in sampler.total_samples), default=float('nan')),
                     execution=summary.get('execution'))
+        info['odometry_max_step_m'] = odometry_max_step_m(out)
     elif stage == 'rerender':
         info.update(_rerender_child(log, out, overrides))
     elif stage == 'profile':
@@ -297,7 +317,8 @@ def _rerender_child(run: Path, out: Path, overrides: list[str]) -> dict:
     return {'scans': len(result.best_trajectory), 'updates': summary.get('counts', {}).get('updates'),
             'landmarks': summary.get('counts', {}).get('landmarks'),
             'stage_wall_s': wall, 'stage_cpu_s': cpu, 'stage_peaks_mib': peaks,
-            'map_products': stats, 'source_run': str(run)}
+            'map_products': stats, 'source_run': str(run),
+            'odometry_max_step_m': odometry_max_step_m(out)}
 
 
 def _proc_status_mib(field: str) -> float:

@@ -195,3 +195,16 @@ def test_collect_rerender_runs_and_session_section(tmp_path):
     (tmp_path / 'old.md').write_text('### Earlier\n')
     md = write_session_section(tmp_path / 'b', intro, tmp_path / 'old.md').read_text()
     assert '| new | 10 | rerender | 90.0 | 3.5 | 180 | 1.20 |' in md and md.endswith('### Earlier\n')
+
+
+def test_odometry_max_step_flags_a_log_whose_odometry_jumps_back(tmp_path):
+    from stsoslam_offline.bench.longlog import odometry_max_step_m
+    assert odometry_max_step_m(tmp_path) is None                  # no odometry.tum
+    rows = [(0.0, 0.0, 0.0), (1.0, 0.3, 0.4), (2.0, 0.6, 0.8),    # steps 0.5 m
+            (3.0, 0.0, 0.0), (4.0, 0.3, 0.4)]                     # back to the start: 1.0 m
+    (tmp_path / 'odometry.tum').write_text(
+        ''.join(f'{t} {x} {y} 0 0 0 0 1\n' for t, x, y in rows))
+    assert odometry_max_step_m(tmp_path) == pytest.approx(1.0)
+    (tmp_path / 'odometry.tum').write_text(
+        ''.join(f'{t} {x} {y} 0 0 0 0 1\n' for t, x, y in rows[:3]))
+    assert odometry_max_step_m(tmp_path) == pytest.approx(0.5)
