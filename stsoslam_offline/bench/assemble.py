@@ -12,7 +12,9 @@ import sys
 from pathlib import Path
 
 ORDER = ('intel_acceptance', 'intel', 'reading', 'fuzz', 'speed', 'filters', 'paper', 'mismatch', 'frontend', 'mapping',
-         'floorplan', 'floorplan_raw_odometry', 'longlog')
+         'floorplan', 'floorplan_raw_odometry', 'longlog', 'profile')
+# further pages of an area, joined after its SECTION.md
+EXTRA = {'intel': ('REFINE.md',)}
 
 
 def assemble(root: Path) -> str:
@@ -21,10 +23,11 @@ def assemble(root: Path) -> str:
     names = list(ORDER) + sorted(p.name for p in bench.iterdir()
                                  if p.is_dir() and p.name not in ORDER)
     for name in names:
-        section = bench / name / 'SECTION.md'
-        if section.is_file():
-            parts.append(f'\n<!-- from benchmarks/{name}/SECTION.md -->\n'
-                         + section.read_text(encoding='utf-8').rstrip() + '\n')
+        for page in ('SECTION.md', *EXTRA.get(name, ())):
+            section = bench / name / page
+            if section.is_file():
+                parts.append(f'\n<!-- from benchmarks/{name}/{page} -->\n'
+                             + section.read_text(encoding='utf-8').rstrip() + '\n')
     return '\n'.join(parts)
 
 
