@@ -135,14 +135,6 @@ class FastSLAM2(ParticleFilter):
         return FilterState(state.poses, P, state.log_weights, state.landmarks, state.step,
                            state.stf_v, None)
 
-    def _nan_covs(self, P: int) -> F64:
-        cache = getattr(self, '_nan_cache', None)
-        if cache is None or cache.shape[0] != P:
-            cache = np.full((P, 3, 3), np.nan)
-            cache.setflags(write=False)
-            self._nan_cache = cache
-        return cache
-
     def _predict(self, poses, P, u: ControlInput, rng):
         fs = getattr(self.motion, 'f_shear', None)
         qd = getattr(self.motion, 'Q_diag', None)

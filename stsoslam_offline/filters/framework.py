@@ -476,6 +476,16 @@ class ParticleFilter(abc.ABC):
     def _landmark_init(self, pose: F64, z: F64, R: F64, model) -> tuple[F64, F64]:
         """A new landmark's mean and covariance from the inverse model."""
 
+    def _nan_covs(self, P: int) -> F64:
+        """(P, 3, 3) read-only NaN pose covariances (cached): what ``state.pose_covs`` holds
+        while a deferred prediction is pending (``materialise`` gives the real ones)."""
+        cache = getattr(self, '_nan_cache', None)
+        if cache is None or cache.shape[0] != P:
+            cache = np.full((P, 3, 3), np.nan)
+            cache.setflags(write=False)
+            self._nan_cache = cache
+        return cache
+
 
 def gauss_loglik(nu: F64, Sinv: F64, S: F64) -> F64:
     """log N(ν; 0, S) for (..., 2) innovations, given S⁻¹ (closed form) and S (eq. 36)."""
@@ -534,14 +544,6 @@ class SigmaPointParticleFilter(ParticleFilter):
         xbar, S = self._predict_composed(state, state.pending)
         return FilterState(xbar, S @ S.mT, state.log_weights, state.landmarks,
                            state.step, state.stf_v, S)
-
-    def _nan_covs(self, P: int) -> F64:
-        cache = getattr(self, '_nan_cache', None)
-        if cache is None or cache.shape[0] != P:
-            cache = np.full((P, 3, 3), np.nan)
-            cache.setflags(write=False)
-            self._nan_cache = cache
-        return cache
 
     def _predict_composed(self, state: FilterState, controls: tuple) -> tuple[F64, F64]:
         """Prediction from the state's base pose and factor over ``controls`` (all since the base)."""
