@@ -264,6 +264,18 @@ def chol2(C: F64) -> F64:
     return L
 
 
+def _lower3(shape: tuple, l00, l10, l20, l11, l21, l22) -> F64:
+    """(..., 3, 3) lower-triangular matrix from its six entries (each (...,))."""
+    L = np.zeros(shape)
+    L[..., 0, 0] = l00
+    L[..., 1, 0] = l10
+    L[..., 2, 0] = l20
+    L[..., 1, 1] = l11
+    L[..., 2, 1] = l21
+    L[..., 2, 2] = l22
+    return L
+
+
 def psd_sqrt3(C: F64) -> F64:
     """Closed-form lower semi-definite Cholesky of symmetric PSD (..., 3, 3).
 
@@ -282,14 +294,7 @@ def psd_sqrt3(C: F64) -> F64:
         if (l11 > 1e-12 * np.sqrt(np.abs(c11) + _TINY)).all():
             l21 = (C[..., 2, 1] - l20 * l10) / l11
             l22 = np.sqrt(np.maximum(C[..., 2, 2] - l20 * l20 - l21 * l21, 0.0))
-            L = np.zeros(C.shape)
-            L[..., 0, 0] = l00
-            L[..., 1, 0] = l10
-            L[..., 2, 0] = l20
-            L[..., 1, 1] = l11
-            L[..., 2, 1] = l21
-            L[..., 2, 2] = l22
-            return L
+            return _lower3(C.shape, l00, l10, l20, l11, l21, l22)
     l00 = np.sqrt(np.maximum(C[..., 0, 0], 0.0) + _TINY)
     ok0 = l00 > 1e-140                  # a zero first pivot: its column must be zero too
     l10 = np.where(ok0, C[..., 1, 0] / l00, 0.0)
@@ -300,14 +305,7 @@ def psd_sqrt3(C: F64) -> F64:
     ok = l11 > 1e-12 * np.sqrt(np.abs(C[..., 1, 1]) + _TINY)
     l21 = np.where(ok, (C[..., 2, 1] - l20 * l10) / np.where(ok, l11, 1.0), 0.0)
     l22 = np.sqrt(np.maximum(C[..., 2, 2] - l20 * l20 - l21 * l21, 0.0))
-    L = np.zeros(C.shape)
-    L[..., 0, 0] = np.where(ok0, l00, 0.0)
-    L[..., 1, 0] = l10
-    L[..., 2, 0] = l20
-    L[..., 1, 1] = l11
-    L[..., 2, 1] = l21
-    L[..., 2, 2] = l22
-    return L
+    return _lower3(C.shape, np.where(ok0, l00, 0.0), l10, l20, l11, l21, l22)
 
 
 def sym(C: F64) -> F64:
