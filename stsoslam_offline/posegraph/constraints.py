@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from stsoslam_offline.config import RefineConfig
 from stsoslam_offline.frontend.scanmatch import GridMap, IcpResult, icp_point_to_line
 from stsoslam_offline.geometry import between, transform_points
 from stsoslam_offline.posegraph.keyframes import KeyframeScans
@@ -49,31 +50,9 @@ F64 = NDArray[np.float64]
 _SUBMAP_CACHE = 32      # loop submaps kept per search round (oldest dropped first)
 
 
-@dataclass(frozen=True)
-class MatchSettings:
-    """The registration settings (from ``RefineConfig``)."""
-    cell_m: float = 0.2
-    max_correspondence_m: float = 0.5
-    max_iterations: int = 20
-    submap_keyframes: int = 3
-    information_points: float = 10.0
-    floor_sigma_m: float = 0.5
-    floor_sigma_deg: float = 10.0
-    odom_min_inlier_fraction: float = 0.5
-    odom_max_rmse_m: float = 0.05
-    fallback_sigma_m: float = 0.1
-    fallback_sigma_deg: float = 2.0
-    loop_search_radius_m: float = 2.0
-    loop_min_travel_m: float = 10.0
-    loop_max_candidates: int = 2
-    loop_min_inlier_fraction: float = 0.6
-    loop_max_rmse_m: float = 0.04
-    loop_degenerate_sigma_m: float = 0.05
-    odom_prior: str = 'raw'
-    fallback_guess: str = 'raw'
-    raw_first_m: float | None = None
-    odom_max_correction_m: float | None = None
-    raw_first_deg: float = 5.0
+# The registrations read their settings straight from ``RefineConfig`` (same field names); the
+# alias keeps the functions' signatures readable.
+MatchSettings = RefineConfig
 
 
 @dataclass

@@ -72,10 +72,8 @@ class RefineOutput:
 
 
 def settings_from_config(cfg) -> MatchSettings:
-    """``MatchSettings`` from a ``RefineConfig`` (same field names)."""
-    import dataclasses
-    names = {f.name for f in dataclasses.fields(MatchSettings)}
-    return MatchSettings(**{n: getattr(cfg, n) for n in names if hasattr(cfg, n)})
+    """The registration settings of a ``RefineConfig`` (``MatchSettings`` is that class)."""
+    return cfg
 
 
 def propagate_to_scans(path: F64, kf_index: NDArray[np.int64], kf_before: F64, kf_after: F64,
