@@ -247,6 +247,8 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
         info['odometry_max_step_m'] = odometry_max_step_m(out)
     elif stage == 'rerender':
         info.update(_rerender_child(log, out, overrides))
+    elif stage in ('refine', 'refine-trace'):
+        info.update(_refine_child(log, overrides, trace=stage == 'refine-trace'))
     elif stage == 'profile':
         import cProfile
         import pstats
@@ -319,6 +321,67 @@ def _rerender_child(run: Path, out: Path, overrides: list[str]) -> dict:
             'stage_wall_s': wall, 'stage_cpu_s': cpu, 'stage_peaks_mib': peaks,
             'map_products': stats, 'source_run': str(run),
             'odometry_max_step_m': odometry_max_step_m(out)}
+
+
+def _refine_child(run: Path, overrides: list[str], trace: bool = False) -> dict:
+    """The pose-graph refinement alone (``posegraph.refine_result``, as ``mapjob.refine_run``
+    calls it) on a finished run folder ``run`` (best path, raw odometry and landmarks from its
+    files: a run made with ``--refine none`` gives the filter's own path), streaming the run's
+    input log again. Per phase (``refine_result``'s ``on_phase`` marks): wall and CPU seconds,
+    the peak of the 50 ms VmRSS samples and the VmHWM at the phase's end (exact: the
+    high-water mark only rises); with ``trace`` also tracemalloc's peak of traced (Python +
+    numpy) allocations inside the phase (slower: timings not comparable)."""
+    import tracemalloc
+
+    from stsoslam_offline.config import load_config
+    from stsoslam_offline.mapjob import paired_scans, release_free_memory
+    from stsoslam_offline.posegraph import refine_result
+    from stsoslam_offline.render import load_run
+
+    summary, result = load_run(run)
+    cfg = load_config(Path(run) / 'config.yaml', overrides)
+    log = Path(summary['input']['path'])
+    release_free_memory()
+    marks: list[tuple] = []
+
+    def on_phase(name: str) -> None:
+        tm = tracemalloc.get_traced_memory() if trace else (0, 0)
+        marks.append((name, time.monotonic(), time.perf_counter(), time.process_time(),
+                      _proc_status_mib('VmHWM'), _proc_status_mib('VmRSS'), tm[0], tm[1]))
+        if trace:
+            tracemalloc.reset_peak()
+
+    rss0, hwm0 = _proc_status_mib('VmRSS'), _proc_status_mib('VmHWM')
+    if trace:
+        tracemalloc.start()
+    sampler = _RssSampler()
+    sampler.start()
+    try:
+        out = refine_result(result, paired_scans(log, cfg), cfg.refine, cfg.frontend.max_range_m,
+                            on_phase=on_phase)
+    finally:
+        sampler.stop()
+        if trace:
+            tracemalloc.stop()
+    phases = []
+    mib = 1.0 / (1024.0 * 1024.0)
+    for a, b in zip(marks[:-1], marks[1:]):
+        vals = [m for ts, m in sampler.samples if a[1] <= ts < b[1]]
+        row = {'phase': a[0], 'wall_s': b[2] - a[2], 'cpu_s': b[3] - a[3],
+               'rss_start_mib': a[5], 'rss_peak_mib': max(vals) if vals else float('nan'),
+               'vmhwm_end_mib': b[4]}
+        if trace:
+            row.update(traced_start_mib=a[6] * mib, traced_peak_mib=b[7] * mib)
+        phases.append(row)
+    st = out.stats
+    return {'scans': len(result.best_trajectory), 'landmarks': len(result.landmarks),
+            'rss_before_mib': rss0, 'vmhwm_before_mib': hwm0, 'phases': phases,
+            'traced': trace, 'source_run': str(run), 'log': str(log),
+            'refine': {k: st.get(k) for k in (
+                'nodes', 'odometry_edges', 'odometry_edges_fallback', 'loop_edges_proposed',
+                'loop_edges_accepted', 'loop_edges_pruned', 'loop_edges_kept',
+                'optimizer_iterations', 'rounds', 'keyframe_points_bytes', 'landmarks_moved',
+                'timings_s')}}
 
 
 def _proc_status_mib(field: str) -> float:

@@ -21,17 +21,15 @@ PATH = 2         # the filter path's relative pose over a few keyframes (robust,
 
 @dataclass
 class PoseGraph:
-    """Nodes (N, 3) and a growing list of edges.
+    """Nodes (N, 3) and a growing set of edges, stored as array chunks (one per ``add_edges``
+    call; ``add_edge`` adds a chunk of one).
 
     Attributes:
         nodes: (N, 3) current pose estimates [m, m, rad].
     """
     nodes: F64
-    _i: list = field(default_factory=list)
-    _j: list = field(default_factory=list)
-    _z: list = field(default_factory=list)
-    _info: list = field(default_factory=list)
-    _kind: list = field(default_factory=list)
+    _chunks: list = field(default_factory=list)    # (i (E,), j (E,), z (E, 3), info (E, 3, 3), kind (E,))
+    _count: int = 0
 
     def __post_init__(self) -> None:
         self.nodes = np.array(self.nodes, float).reshape(-1, 3)
@@ -42,7 +40,7 @@ class PoseGraph:
 
     @property
     def num_edges(self) -> int:
-        return len(self._i)
+        return self._count
 
     def add_edge(self, i: int, j: int, z: ArrayLike, info: ArrayLike, kind: int = ODOMETRY) -> int:
         """Add edge i → j with measurement z (3,) and information (3, 3); returns its index.
@@ -50,30 +48,48 @@ class PoseGraph:
         Raises:
             ValueError: node index out of range, i == j, or information not SPD.
         """
+        return int(self.add_edges([i], [j], np.asarray(z, float).reshape(1, 3),
+                                  np.asarray(info, float).reshape(1, 3, 3), kind)[0])
+
+    def add_edges(self, i: ArrayLike, j: ArrayLike, z: ArrayLike, info: ArrayLike,
+                  kind: int | ArrayLike = ODOMETRY) -> NDArray[np.int64]:
+        """Add edges i[e] → j[e] with measurements z (E, 3) and information (E, 3, 3) at once
+        (symmetrised, angles of z wrapped, as ``add_edge``); returns their indices (E,).
+
+        Raises:
+            ValueError: a node index out of range, i == j, or an information not SPD.
+        """
+        i = np.asarray(i, np.int64).reshape(-1)
+        j = np.asarray(j, np.int64).reshape(-1)
+        E = i.shape[0]
+        if E == 0:
+            return np.zeros(0, np.int64)
         n = self.num_nodes
-        if not (0 <= i < n and 0 <= j < n) or i == j:
-            raise ValueError(f'edge {i} -> {j}: nodes must be distinct and in [0, {n})')
-        om = np.asarray(info, float).reshape(3, 3)
-        om = 0.5 * (om + om.T)
-        if np.linalg.eigvalsh(om)[0] <= 0:
-            raise ValueError(f'edge {i} -> {j}: information matrix is not positive definite')
-        self._i.append(int(i))
-        self._j.append(int(j))
-        z = np.asarray(z, float).reshape(3).copy()
-        z[2] = (z[2] + np.pi) % (2 * np.pi) - np.pi
-        self._z.append(z)
-        self._info.append(om)
-        self._kind.append(int(kind))
-        return len(self._i) - 1
+        bad = (i < 0) | (i >= n) | (j < 0) | (j >= n) | (i == j)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(f'edge {i[k]} -> {j[k]}: nodes must be distinct and in [0, {n})')
+        om = np.asarray(info, float).reshape(E, 3, 3)
+        om = 0.5 * (om + om.transpose(0, 2, 1))
+        notpd = np.linalg.eigvalsh(om)[:, 0] <= 0
+        if notpd.any():
+            k = int(np.flatnonzero(notpd)[0])
+            raise ValueError(f'edge {i[k]} -> {j[k]}: information matrix is not positive definite')
+        z = np.array(z, float).reshape(E, 3)
+        z[:, 2] = (z[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        kinds = np.broadcast_to(np.asarray(kind, np.int8), (E,)).copy()
+        self._chunks.append((i.copy(), j.copy(), z, om, kinds))
+        self._count += E
+        return np.arange(self._count - E, self._count, dtype=np.int64)
 
     def arrays(self) -> tuple[NDArray[np.int64], NDArray[np.int64], F64, F64, NDArray[np.int8]]:
         """(i (E,), j (E,), z (E, 3), info (E, 3, 3), kind (E,)) of all edges."""
-        E = self.num_edges
-        if E == 0:
+        if self._count == 0:
             return (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),
                     np.zeros((0, 3, 3)), np.zeros(0, np.int8))
-        return (np.asarray(self._i, np.int64), np.asarray(self._j, np.int64), np.stack(self._z),
-                np.stack(self._info), np.asarray(self._kind, np.int8))
+        if len(self._chunks) > 1:
+            self._chunks = [tuple(np.concatenate(parts) for parts in zip(*self._chunks))]
+        return self._chunks[0]
 
 
 def edge_residuals(nodes: F64, ei: NDArray[np.int64], ej: NDArray[np.int64], z: F64) -> F64:

@@ -259,32 +259,42 @@ def path_edges(path_nodes: F64, cfg, jumps: NDArray[np.bool_] | None = None) -> 
     return [(k, k + s, z[k], om) for k in range(K - s) if c[k + s] == c[k]]
 
 
+def _edge_arrays(edges: list) -> tuple:
+    """(i (E,), j (E,), z (E, 3), Ω (E, 3, 3)) of a list of (i, j, z, Ω) edges."""
+    if not edges:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
+    return (np.fromiter((e[0] for e in edges), np.int64, len(edges)),
+            np.fromiter((e[1] for e in edges), np.int64, len(edges)),
+            np.stack([e[2] for e in edges]), np.stack([e[3] for e in edges]))
+
+
 def _graph(nodes: F64, odo: list, loops: list, active: list, extra: list = ()) -> PoseGraph:
     g = PoseGraph(nodes)
-    for i, j, z, om in odo:
-        g.add_edge(i, j, z, om, ODOMETRY)
-    for i, j, z, om in extra:
-        g.add_edge(i, j, z, om, PATH)
-    for (i, j, z, om), a in zip(loops, active):
-        if a:
-            g.add_edge(i, j, z, om, LOOP)
+    g.add_edges(*_edge_arrays(odo), ODOMETRY)
+    g.add_edges(*_edge_arrays(list(extra)), PATH)
+    g.add_edges(*_edge_arrays([e for e, a in zip(loops, active) if a]), LOOP)
     return g
 
 
 def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel: F64, cfg,
                      should_stop: Callable[[], bool] | None = None,
-                     edges_out: dict | None = None) -> tuple[F64, dict]:
+                     edges_out: dict | None = None,
+                     on_phase: Callable[[str], None] | None = None) -> tuple[F64, dict]:
     """Build and optimise the graph over the keyframes; (K, 3) optimised poses and stats.
 
     ``edges_out``, if given, receives ``odometry`` and ``loops`` (lists of (i, j, z, Ω)) and
-    ``loops_active`` (list of bool) for diagnostics and tests.
+    ``loops_active`` (list of bool) for diagnostics and tests. ``on_phase(name)``, if given,
+    is called as each phase starts (``odometry_edges``, ``loop_search_<round>``,
+    ``optimize_<round>``): the memory benchmark's marks (``bench.longlog``).
     """
     from stsoslam_offline.errors import Interrupted
+    mark = on_phase if on_phase is not None else (lambda name: None)
     st = settings_from_config(cfg)
     stats = EdgeStats()
     timings: dict = {}
     K = len(kfs.index)
     w0, c0 = time.perf_counter(), time.process_time()
+    mark('odometry_edges')
     odo = odometry_edges(kfs, path_nodes, raw_nodes, st, stats)
     timings['odometry_edges_s'] = time.perf_counter() - w0
     timings['odometry_edges_cpu_s'] = time.process_time() - c0
@@ -310,6 +320,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     for rnd in range(max(cfg.loop_rounds, 1)):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while refining the pose graph')
+        mark(f'loop_search_{rnd}')
         w1, c1 = time.perf_counter(), time.process_time()
         new = 0
         submaps: dict = {}            # the nodes are fixed during a round's search
@@ -335,6 +346,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
                     new += 1
         t_match += time.perf_counter() - w1
         c_match += time.process_time() - c1
+        mark(f'optimize_{rnd}')
         w2, c2 = time.perf_counter(), time.process_time()
         g = _graph(nodes, odo, loops, active, shape)
         rep = optimize(g, cauchy_c=cfg.cauchy_c, prune_chi2=cfg.prune_chi2,
@@ -373,7 +385,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
 
 
 def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
-                  should_stop: Callable[[], bool] | None = None) -> RefineOutput:
+                  should_stop: Callable[[], bool] | None = None,
+                  on_phase: Callable[[str], None] | None = None) -> RefineOutput:
     """Refine ``result.best_trajectory`` with a pose graph (module docstring).
 
     Args:
@@ -383,12 +396,16 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
         cfg: the ``RefineConfig`` section.
         max_range_m: beams beyond this are not used (``frontend.max_range_m``).
         should_stop: polled while streaming and between rounds.
+        on_phase: called with each phase's name as it starts (``keyframes``, then those of
+            ``refine_keyframes``, ``propagate``, ``landmarks``; ``end`` last).
     Returns:
         RefineOutput; ``stats['timings_s']`` has wall and CPU seconds per stage.
     Raises:
         Interrupted: ``should_stop`` returned True.
     """
+    mark = on_phase if on_phase is not None else (lambda name: None)
     w0, c0 = time.perf_counter(), time.process_time()
+    mark('keyframes')
     path = result.best_trajectory.poses
     raw = result.odometry.poses
     kf_index = select_keyframes(path, cfg.keyframe_distance_m, cfg.keyframe_angle_deg)
@@ -400,9 +417,11 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
     travel = path_travel(raw)[kf_index]
     edges: dict = {}
     if len(kf_index) >= 2:
-        after, stats = refine_keyframes(kfs, before, raw[kf_index], travel, cfg, should_stop, edges)
+        after, stats = refine_keyframes(kfs, before, raw[kf_index], travel, cfg, should_stop, edges,
+                                        on_phase)
     else:
         after, stats = before.copy(), {'nodes': len(kf_index), 'timings_s': {}}
+    mark('propagate')
     w1, c1 = time.perf_counter(), time.process_time()
     jumps = None
     if cfg.path_jump_m is not None and edges.get('odometry'):
@@ -410,6 +429,7 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
                            raw[kf_index] if cfg.path_jump_wheels else None)
         stats['path_jumps'] = int(jumps.sum())
     poses = propagate_to_scans(path, kf_index, before, after, raw, jumps)
+    mark('landmarks')
     landmarks, moved = move_landmarks(result.landmarks, before, after, cfg.landmark_radius_m,
                                       kfs if cfg.landmark_refit else None)
     stats['landmarks_moved'] = moved
@@ -424,5 +444,6 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
     tm['propagate_cpu_s'] = time.process_time() - c1
     tm['total_s'] = time.perf_counter() - w0
     tm['total_cpu_s'] = time.process_time() - c0
+    mark('end')
     return RefineOutput(Trajectory(result.best_trajectory.stamps.copy(), poses), landmarks,
                         kf_index, after, before, stats)
