@@ -92,15 +92,24 @@ def _frame_parts(frame: str) -> tuple[str, str]:
 
 def stage_of(stack: list[str]) -> str:
     """The stage of one sampled stack (outermost frame first): innermost matching rule wins;
-    reading under ``render_grid`` is the render pass's second read of the log."""
+    reading under ``render_grid`` is the render pass's second read of the log; everything under
+    the pose-graph refinement (``posegraph/``, ``mapjob.refine_run``) is a ``refine: ...`` stage
+    (its own code, or the reading / ICP it calls)."""
+    refine = any('posegraph/' in _frame_parts(f)[1] or f.startswith('refine_run ')
+                 for f in stack)
     for frame in reversed(stack):
         func, path = _frame_parts(frame)
+        if refine and 'posegraph/' in path:
+            return 'refine: pose graph (posegraph/)'
         for stage, frag, name in RULES:
             if frag in path and (name is None or name == func or func.startswith(name + '.')):
+                if refine:
+                    # the refinement's own reading / ICP / imports (posegraph/ calls them)
+                    return f'refine: {stage}'
                 if stage == 'reading' and any('render_grid' in f for f in stack):
                     return 'render: reading the log again'
                 return stage
-    return 'other'
+    return 'refine: other' if refine else 'other'
 
 
 def parse_raw(path: Path) -> dict[str, int]:
