@@ -457,8 +457,7 @@ class LoopCloser:
             return state
         xbar = geometry.compose(state.poses, np.asarray(u, float)[None, :])      # (P, 3)
         cols = np.flatnonzero(old.any(axis=0))          # only slots old in some particle
-        near = np.zeros_like(old)
-        near[:, cols] = old[:, cols] & self._in_reach(xbar, lm.means[:, cols], lm.extents[:, cols])
+        near_c = old[:, cols] & self._in_reach(xbar, lm.means[:, cols], lm.extents[:, cols])
         z, ends = obs.z[lines], obs.endpoints[lines]
         T = np.zeros((state.num_particles, 3))
         moved = np.zeros(state.num_particles, bool)
@@ -473,16 +472,28 @@ class LoopCloser:
         clusters: dict[bytes, list[int]] = {}
         # only the slots in reach of some particle can count (the test masks the rest with
         # ``near``): the (P, M, slots) work follows what is in reach, not the whole map
-        reach_cols = cols[near[:, cols].any(axis=0)]
-        for p in np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, reach_cols],
-                                                   near[:, reach_cols])):
-            sl = np.flatnonzero(near[p])
-            key = sl.tobytes() + lm.means[p, sl].tobytes() + lm.extents[p, sl].tobytes()
-            clusters.setdefault(key, []).append(int(p))
+        in_reach = near_c.any(axis=0)
+        reach_cols = cols[in_reach]                     # ascending slot indices
+        near = near_c[:, in_reach]                      # (P, R) old and in reach, per particle
+        tries = np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, reach_cols], near))
+        if tries.size:
+            # the key of a particle: its slots in reach (all within reach_cols) and their means
+            # and extents, bit for bit; built for all tried particles at once (one row each:
+            # the flags, then the means and extents with 0.0 where a slot is not in reach)
+            nr = near[tries]                                                  # (W, R)
+            keep = nr[:, :, None]
+            rows = np.concatenate((
+                nr.view(np.uint8),
+                np.where(keep, lm.means[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
+                .reshape(tries.size, -1),
+                np.where(keep, lm.extents[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
+                .reshape(tries.size, -1)), axis=1)
+            for i, p in enumerate(tries.tolist()):
+                clusters.setdefault(rows[i].tobytes(), []).append(p)
         self.clusters += len(clusters)
         for members in clusters.values():
             p = members[0]
-            sl = np.flatnonzero(near[p])
+            sl = reach_cols[np.flatnonzero(near[p])]
             self.checks += 1
             reg = register_lines(
                 xbar[p], z, ends, lm.means[p, sl], lm.extents[p, sl],
