@@ -30,6 +30,12 @@ class StfStatistic(str, enum.Enum):
     PER_PARTICLE_SCALAR = 'per_particle_scalar'
 
 
+class ProposalFold(str, enum.Enum):
+    """How the proposal update folds a step's observations in (ALGORITHM §4 step 3)."""
+    SEQUENTIAL = 'sequential'  # one after another, each about the posterior of the earlier ones
+    STACKED = 'stacked'        # all in one update about the prior (exact for linear models)
+
+
 @dataclass(frozen=True)
 class InputConfig:
     format: str = 'auto'               # key into formats.READERS, or 'auto'
@@ -231,6 +237,9 @@ class FilterConfig:
     sensor_max_range_m: float | None = None  # for the landmark life cycle (None: never prune)
     sensor_fov_deg: float = 360.0      # field of view for 'expected in view' (pruning)
     compose_max_steps: int = 16        # sigma-point filters: predict-only steps composed into one DD step
+    # proposal update (FastSLAM 2.0, CDFastSLAM, STSOSLAM): the step's observations folded in one
+    # after another ('sequential', the paper's) or as one stacked observation ('stacked')
+    proposal_fold: ProposalFold = ProposalFold.SEQUENTIAL
 
     def __post_init__(self) -> None:
         if self.num_particles < 1:
@@ -268,6 +277,9 @@ class FilterConfig:
             raise ConfigError(f'filter.sensor_fov_deg must be in (0, 360], got {self.sensor_fov_deg}')
         if self.compose_max_steps < 1:
             raise ConfigError(f'filter.compose_max_steps must be >= 1, got {self.compose_max_steps}')
+        if self.proposal_fold not in tuple(ProposalFold):
+            raise ConfigError(f"filter.proposal_fold must be 'sequential' or 'stacked', got "
+                              f'{self.proposal_fold!r}')
 
 
 @dataclass(frozen=True)

@@ -157,8 +157,11 @@ def run_pythonrobotics(mod, particles: int, seed: int, sim_time: float | None = 
             'Q_filter': np.array(mod.Q, float)}
 
 
-def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam2') -> dict:
-    """Our estimator on the recorded stream (known association); ``step`` + ``estimate`` timed."""
+def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam2',
+             proposal_fold: str = 'sequential') -> dict:
+    """Our estimator on the recorded stream (known association); ``step`` + ``estimate`` timed.
+
+    ``proposal_fold``: ``filter.proposal_fold`` ('sequential' or 'stacked')."""
     from stsoslam_offline.config import Association, FilterConfig
     from stsoslam_offline.filters import make_filter
     from stsoslam_offline.types import ControlInput, LandmarkObservations
@@ -167,7 +170,8 @@ def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam
     Qf = stream['Q_filter']            # PythonRobotics' observation noise (r, b), its name Q
     motion = UnicycleModel(math.sqrt(Rf[0, 0]), math.sqrt(Rf[1, 1]))
     f = make_filter(FilterConfig(algorithm=algorithm, num_particles=particles, seed=seed,
-                                 association=Association.KNOWN, resample_ess_ratio=1.0 / 1.5),
+                                 association=Association.KNOWN, resample_ess_ratio=1.0 / 1.5,
+                                 proposal_fold=proposal_fold),
                     motion)
     rng = np.random.default_rng(seed)
     steps = []

@@ -176,9 +176,35 @@ class FastSLAM2(ParticleFilter):
         P_new = IKH @ P @ IKH.mT + K @ Rm @ K.mT          # eq. 29 (Joseph form)
         return x, sym(P_new), gauss_loglik(nu, Sinv, S)
 
+    def _pose_factor(self, P):
+        return psd_sqrt3(P)
+
+    def _stacked_terms(self, xbar, T, mu, Sig, z, R, R_sqrt, model):
+        """Stacked EKF terms: H_x, H_m of every observation at the prior mean x̄, W = H_x T
+        (so that W Wᵀ = H_x P H_xᵀ), D = H_m Σ H_mᵀ + R (eq. 27's S = W Wᵀ + blkdiag D)."""
+        zh, Hx, Hm = _h_jac(model, xbar[:, None, :], mu)                    # (P, K, ...)
+        D = Hm @ Sig @ Hm.mT + R
+        nu = z - zh
+        nu[..., 1] = _wrap(nu[..., 1])
+        return nu, Hx @ T[:, None], D
+
+    def _stacked_info(self, xbar, T, mu, Sig, z, R, R_sqrt, model, mask):
+        """``stacked_information`` of the stacked EKF terms; closed form for range-bearing."""
+        if isinstance(model, RangeBearingModel):
+            return _rb_stacked_info(xbar, T, mu, Sig, z, R, mask)
+        return super()._stacked_info(xbar, T, mu, Sig, z, R, R_sqrt, model, mask)
+
+    def _from_factor(self, F):
+        P = F @ F.mT
+        self._factor_of = (P, F)                 # the sampler draws with F (P = F Fᵀ)
+        return P
+
     def _sample(self, xbar, P, rng):
         xi = rng.standard_normal(xbar.shape)
-        x = xbar + (psd_sqrt3(P) * xi[:, None, :]).sum(axis=-1)
+        f = self.__dict__.get('_factor_of')
+        F = f[1] if f is not None and f[0] is P else psd_sqrt3(P)
+        self._factor_of = None
+        x = xbar + (F * xi[:, None, :]).sum(axis=-1)
         x[..., 2] = _wrap(x[..., 2])
         return x
 
@@ -259,6 +285,91 @@ def _rb_proposal(xbar: F64, P: F64, mu: F64, Sig: F64, z: F64, R: F64) -> tuple[
     P_new = P - (a[:, :, None] * a[:, None, :] + b[:, :, None] * b[:, None, :])   # eq. 29
     ll = -0.5 * (e0 * e0 + e1 * e1) - _LOG_2PI - 0.5 * np.log(det)         # eq. 36
     return x, P_new, ll
+
+
+def _rb_stacked_info(xbar: F64, L: F64, mu: F64, Sig: F64, z: F64, R: F64,
+                     mask: NDArray[np.bool_] | None) -> tuple[F64, F64, F64, F64, F64]:
+    """``sigma_points.stacked_information`` of the stacked EKF terms for range-bearing
+    observations, elementwise over (particle, observation) (the values of ``_stacked_terms``).
+
+    H_m = [[c, s], [−s/r, c/r]], H_x = [−H_m | (0, −1)ᵀ] at the prior mean (as ``_rb_proposal``),
+    D = H_m Σ H_mᵀ + R, W = H_x L; masked pairs get D⁻¹ = 0.
+
+    Args:
+        xbar: (P, 3) prior means; L: (P, 3, 3) factor of the prior covariance; mu: (P, K, 2)
+        landmark means; Sig: (P, K, 2, 2) their covariances; z: (K, 2) observations;
+        R: (K, 2, 2) noise; mask: (P, K) or None (all).
+    Returns:
+        A (P, 3, 3), b (P, 3), νᵀD⁻¹ν (P,), Σ log|D| (P,), observation count (P,).
+    """
+    P, K = mu.shape[:2]
+    xT = xbar.T[:, :, None]                      # (3, P, 1): contiguous component planes
+    m = np.moveaxis(mu, -1, 0)
+    dx = m[0] - xT[0]
+    dy = m[1] - xT[1]
+    r = np.hypot(dx, dy)
+    c = dx / r
+    s = dy / r
+    sr = s / r
+    cr = c / r
+    Sg = np.moveaxis(Sig.reshape(P, K, 4), -1, 0).copy()                # (4, P, K)
+    s00, s01, s11 = Sg[0], Sg[1], Sg[3]
+    t0 = c * s00 + s * s01
+    t1 = c * s01 + s * s11
+    u0 = cr * s01 - sr * s00
+    u1 = cr * s11 - sr * s01
+    D00 = t0 * c + t1 * s + R[:, 0, 0]
+    D01 = cr * t1 - sr * t0 + R[:, 0, 1]
+    D11 = cr * u1 - sr * u0 + R[:, 1, 1]
+    det = D00 * D11 - D01 * D01
+    if mask is None:
+        idet = 1.0 / det
+        logdetD = np.log(det).sum(axis=1)
+        n_obs = np.full(P, float(K))
+    else:
+        idet = mask / det
+        logdetD = np.log(np.where(mask, det, 1.0)).sum(axis=1)
+        n_obs = mask.sum(axis=1).astype(float)
+    i00 = D11 * idet
+    i01 = -D01 * idet
+    i11 = D00 * idet
+    nu0 = z[:, 0] - r
+    nu1 = _wrap(z[:, 1] - np.arctan2(dy, dx) + xT[2])                    # wrap(z_b − ẑ_b)
+    # pose space: A' = H_xᵀ D⁻¹ H_x, b' = H_xᵀ D⁻¹ ν with the rows h₀ = (−c, −s, 0),
+    # h₁ = (s/r, −c/r, −1) of H_x and g = D⁻¹ H_x (rows g₀ = i₀₀h₀ + i₀₁h₁, g₁ = i₀₁h₀ + i₁₁h₁)
+    g00 = i01 * sr - i00 * c
+    g01 = -(i00 * s + i01 * cr)
+    g10 = i11 * sr - i01 * c
+    g11 = -(i01 * s + i11 * cr)
+    e0 = i00 * nu0 + i01 * nu1                                           # D⁻¹ ν
+    e1 = i01 * nu0 + i11 * nu1
+    terms = np.empty((10, P, K))                 # summed over the observations in one call
+    np.subtract(sr * g10, c * g00, out=terms[0])                         # A'₀₀
+    np.subtract(sr * g11, c * g01, out=terms[1])                         # A'₀₁
+    np.subtract(c * i01, sr * i11, out=terms[2])                         # A'₀₂
+    np.add(s * g01, cr * g11, out=terms[3])                              # −A'₁₁
+    np.add(s * i01, cr * i11, out=terms[4])                              # A'₁₂
+    terms[5] = i11                                                       # A'₂₂
+    np.subtract(sr * e1, c * e0, out=terms[6])                           # b'₀
+    np.add(s * e0, cr * e1, out=terms[7])                                # −b'₁
+    terms[8] = e1                                                        # −b'₂
+    np.add(nu0 * e0, nu1 * e1, out=terms[9])                             # νᵀ D⁻¹ ν
+    a00, a01, a02, m11, a12, a22, b0, mb1, mb2, quad0 = terms.sum(axis=2)
+    Ap = np.empty((P, 3, 3))
+    Ap[:, 0, 0] = a00
+    Ap[:, 0, 1] = Ap[:, 1, 0] = a01
+    Ap[:, 0, 2] = Ap[:, 2, 0] = a02
+    Ap[:, 1, 1] = -m11
+    Ap[:, 1, 2] = Ap[:, 2, 1] = a12
+    Ap[:, 2, 2] = a22
+    bp = np.empty((P, 3, 1))
+    bp[:, 0, 0] = b0
+    bp[:, 1, 0] = -mb1
+    bp[:, 2, 0] = -mb2
+    Lt = L.mT
+    A = Lt @ Ap @ L                                                      # Wᵀ D⁻¹ W, W = H_x L
+    b = (Lt @ bp)[..., 0]
+    return A, b, quad0, logdetD, n_obs
 
 
 def _rb_landmark_update(pose: F64, mu: F64, Sig: F64, z: F64, R: F64) -> tuple[F64, F64, F64]:

@@ -41,13 +41,15 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from stsoslam_offline.config import Association, FilterConfig
+from stsoslam_offline.config import Association, FilterConfig, ProposalFold
 from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
 from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments,
                                                    factor_cov, joint_points, noise_points, other_columns,
-                                                   sigma_points, sr_measurement_update, sym, triag)
+                                                   sigma_points, sr_measurement_update, stacked_information,
+                                                   stacked_solve,
+                                                   sym, triag)
 from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
                                                  systematic_resample)
 from stsoslam_offline.geometry import transform_points
@@ -229,34 +231,15 @@ class ParticleFilter(abc.ABC):
             lam, stf_v = self._fading(xbar, U, lm, obs, slot, confirmed, stf_v, groups)
             U = self._inflate(U, lam)
 
-        # ---- proposal: fold the confirmed observations in one after another (eqs. 18–29)
-        if self.uses_proposal:
-            # the landmarks do not change during the proposal: gather them for all j at once
-            mu_all = lm.means[ar[:, None], slot]                            # (P, M, 2)
-            Sig_all = lm.covs[ar[:, None], slot]                            # (P, M, 2, 2)
-            col_any = confirmed.any(axis=0).tolist()
-            col_all = confirmed.all(axis=0).tolist()
-            kinds = obs.kind.tolist()
-            for j in range(M):
-                if not col_any[j]:
-                    continue
-                mask = confirmed[:, j]
-                model = self.models[LandmarkKind(kinds[j])]
-                z_j = obs.z[j]
-                mu, Sig = mu_all[:, j], Sig_all[:, j]
-                if not col_all[j]:
-                    mu = np.where(mask[:, None], mu, model.g(xbar, z_j[None], normalise=False))
-                    Sig = np.where(mask[:, None, None], Sig, np.eye(2))
-                xn, Un, ll = self._proposal_update(xbar, U, mu, Sig, z_j, obs.R[j],
-                                                   None if R_sqrt is None else R_sqrt[j],
-                                                   model)                   # ll: eq. 36, before the update
-                if col_all[j]:
-                    xbar, U = xn, Un
-                    log_w += ll
-                else:
-                    xbar = np.where(mask[:, None], xn, xbar)
-                    U = np.where(mask[:, None, None], Un, U)
-                    log_w += np.where(mask, ll, 0.0)
+        # ---- proposal: fold the confirmed observations in (eqs. 18–29), one after another
+        # (``filter.proposal_fold = 'sequential'``) or stacked into one update ('stacked')
+        if self.uses_proposal and cfg.proposal_fold == ProposalFold.STACKED:
+            if confirmed.any():
+                xbar, U, ll = self._stacked_proposal(xbar, U, lm, obs, slot, confirmed, groups,
+                                                     R_sqrt)
+                log_w += ll
+        elif self.uses_proposal:
+            xbar, U = self._sequential_proposal(xbar, U, lm, obs, slot, confirmed, R_sqrt, log_w)
 
         # ---- sample the pose; its uncertainty becomes zero (§4 steps 1, 4)
         poses = self._sample(xbar, U, rng)
@@ -366,6 +349,104 @@ class ParticleFilter(abc.ABC):
                         parents)
         return new, info
 
+    def _sequential_proposal(self, xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
+                             slot: NDArray[np.intp], confirmed: NDArray[np.bool_], R_sqrt: F64 | None,
+                             log_w: F64) -> tuple[F64, F64]:
+        """The proposal update folding the confirmed observations in one after another
+        (``filter.proposal_fold = 'sequential'``, the paper's; eqs. 18–29, 36): each one uses
+        the pose posterior updated by the earlier ones, and its weight factor is taken before
+        its own update. Particles without observation j keep their state through step j.
+        Each factor is added to ``log_w`` (P,) in place.
+
+        Returns:
+            x⁺ (P, 3), U⁺.
+        """
+        P = xbar.shape[0]
+        M = obs.count
+        ar = np.arange(P)
+        # the landmarks do not change during the proposal: gather them for all j at once
+        mu_all = lm.means[ar[:, None], slot]                            # (P, M, 2)
+        Sig_all = lm.covs[ar[:, None], slot]                            # (P, M, 2, 2)
+        col_any = confirmed.any(axis=0).tolist()
+        col_all = confirmed.all(axis=0).tolist()
+        kinds = obs.kind.tolist()
+        for j in range(M):
+            if not col_any[j]:
+                continue
+            mask = confirmed[:, j]
+            model = self.models[LandmarkKind(kinds[j])]
+            z_j = obs.z[j]
+            mu, Sig = mu_all[:, j], Sig_all[:, j]
+            if not col_all[j]:
+                mu = np.where(mask[:, None], mu, model.g(xbar, z_j[None], normalise=False))
+                Sig = np.where(mask[:, None, None], Sig, np.eye(2))
+            xn, Un, ll = self._proposal_update(xbar, U, mu, Sig, z_j, obs.R[j],
+                                               None if R_sqrt is None else R_sqrt[j],
+                                               model)                   # ll: eq. 36, before the update
+            if col_all[j]:
+                xbar, U = xn, Un
+                log_w += ll
+            else:
+                xbar = np.where(mask[:, None], xn, xbar)
+                U = np.where(mask[:, None, None], Un, U)
+                log_w += np.where(mask, ll, 0.0)
+        return xbar, U
+
+    def _stacked_proposal(self, xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
+                          slot: NDArray[np.intp], confirmed: NDArray[np.bool_], groups: list,
+                          R_sqrt: F64 | None) -> tuple[F64, F64, F64]:
+        """The proposal update with all of the step's confirmed observations as one stacked
+        observation (``filter.proposal_fold = 'stacked'``; ALGORITHM §4 step 3, eqs. 18–29, 36).
+
+        Every observation is linearised (FastSLAM 2.0) or pushed through the sigma set
+        (CDFastSLAM, STSOSLAM) about the same prior (x̄, P) — the sequential fold uses each
+        posterior in turn; the two agree exactly for a linear model and to second order
+        otherwise. The hook ``_stacked_terms`` gives each observation's innovation ν, latent
+        columns W and landmark + sensor covariance D; ``sigma_points.stacked_update`` does the
+        update. Unconfirmed (particle, observation) pairs get zero gain and no weight factor
+        (stand-in landmarks keep their arithmetic finite); a particle with none keeps its prior.
+
+        Returns:
+            x⁺ (P, 3), U⁺ (the filter's pose uncertainty representation), log-likelihood (P,)
+            of the stacked innovation before the update (0 without confirmed observations).
+        """
+        P = xbar.shape[0]
+        ar = np.arange(P)
+        T = self._pose_factor(U)
+        info = None
+        some = None
+        for k, J in groups:
+            c = confirmed[:, J]
+            if not c.any():
+                continue
+            model = self.models[LandmarkKind(k)]
+            z = obs.z[J]                                                    # (K, 2)
+            mu = lm.means[ar[:, None], slot[:, J]]                          # (P, K, 2)
+            Sig = lm.covs[ar[:, None], slot[:, J]]
+            all_c = bool(c.all())
+            if not all_c:                            # stand-ins where nothing is confirmed
+                mu = np.where(c[..., None], mu, model.g(xbar[:, None, :], z[None], normalise=False))
+                Sig = np.where(c[..., None, None], Sig, np.eye(2))
+                s_k = c.any(axis=1)
+                some = s_k if some is None else some | s_k
+            else:
+                some = np.ones(P, bool)
+            inf = self._stacked_info(xbar, T, mu, Sig, z, obs.R[J],
+                                     None if R_sqrt is None else R_sqrt[J], model,
+                                     None if all_c else c)
+            info = inf if info is None else tuple(a + b for a, b in zip(info, inf))
+        x, F, ll = stacked_solve(xbar, T, *info)
+        Un = self._from_factor(F)
+        if not some.all():                           # particles without any: prior kept exactly
+            x = np.where(some[:, None], x, xbar)
+            Un = np.where(some[:, None, None], Un, U)
+        return x, Un, ll
+
+    def _stacked_info(self, xbar: F64, T: F64, mu: F64, Sig: F64, z: F64, R: F64,
+                      R_sqrt: F64 | None, model, mask: NDArray[np.bool_] | None) -> tuple:
+        """``sigma_points.stacked_information`` of one group's ``_stacked_terms``."""
+        return stacked_information(*self._stacked_terms(xbar, T, mu, Sig, z, R, R_sqrt, model), mask)
+
     # ------------------------------------------------------------------ helpers
 
     @staticmethod
@@ -462,6 +543,21 @@ class ParticleFilter(abc.ABC):
     def _proposal_update(self, xbar: F64, U: F64, mu: F64, Sig: F64, z: F64, R: F64, R_sqrt: F64,
                          model) -> tuple[F64, F64, F64]:
         """Condition the pose proposal on one observation: (x̄⁺, U⁺, log-likelihood before it)."""
+
+    def _pose_factor(self, U: F64) -> F64:
+        """(P, 3, 3) square-root factor T of the pose covariance (P = T Tᵀ) from U."""
+        raise NotImplementedError(f'{type(self).__name__} has no stacked proposal')
+
+    def _stacked_terms(self, xbar: F64, T: F64, mu: F64, Sig: F64, z: F64, R: F64,
+                       R_sqrt: F64 | None, model) -> tuple[F64, F64, F64]:
+        """Per observation of the stacked proposal (``sigma_points.stacked_update``):
+        innovations ν (P, K, 2), latent columns W (P, K, 2, q) and D (P, K, 2, 2), for landmarks
+        ``mu`` (P, K, 2), ``Sig`` (P, K, 2, 2), observations ``z`` (K, 2), noise ``R`` (K, 2, 2)."""
+        raise NotImplementedError(f'{type(self).__name__} has no stacked proposal')
+
+    def _from_factor(self, F: F64) -> F64:
+        """U from a (P, 3, q) factor F of the pose covariance (P = F Fᵀ)."""
+        raise NotImplementedError(f'{type(self).__name__} has no stacked proposal')
 
     @abc.abstractmethod
     def _sample(self, xbar: F64, U: F64, rng: np.random.Generator) -> F64:
@@ -647,6 +743,29 @@ class SigmaPointParticleFilter(ParticleFilter):
         x_new = xbar + np.einsum('...ij,...j->...i', K, nu)                # eq. 28
         x_new[..., 2] = _wrap(x_new[..., 2])
         return x_new, S_new, gauss_loglik(nu, Sinv, Szz)
+
+    def _pose_factor(self, S):
+        return S
+
+    def _stacked_terms(self, xbar, S, mu, Sig, z, R, R_sqrt, model):
+        """Stacked DD moments (eqs. 18–21): the pose ⊕ landmark set of every observation about
+        the same (x̄, S) in one call ((P, K, 2N+1) points, N = 5). Because the DD weights of
+        eq. 17 do not depend on N, these are exactly the moments of the joint set
+        [pose; m₁; …; m_K] (N = 3 + 2K): W = [Z₁ˣ, Z₂ˣ] (DD1: Z₁ˣ), D = Z₁ᵐZ₁ᵐᵀ + Z₂ᵐZ₂ᵐᵀ + R."""
+        P, K = mu.shape[:2]
+        Xp, Xm = joint_points(np.broadcast_to(xbar[:, None, :], (P, K, 3)),
+                              np.broadcast_to(S[:, None], (P, K, 3, 3)), mu, chol2(Sig), self.h)
+        Z = model.h(Xp, Xm)                                                 # (P, K, 11, 2)
+        zh, Z1, Z2 = dd_moments(Z, self.h, self.order, model.z_angle)
+        nu = z - zh
+        nu[..., 1] = _wrap(nu[..., 1])
+        if Z2 is None:
+            return nu, Z1[..., :3], factor_cov(Z1[..., 3:]) + R
+        return nu, np.concatenate((Z1[..., :3], Z2[..., :3]), axis=-1), \
+            factor_cov(Z1[..., 3:], Z2[..., 3:]) + R
+
+    def _from_factor(self, F):
+        return triag(F)
 
     def _sample(self, xbar, S, rng):
         """x = x̄ + S̄ ξ, ξ ~ N(0, I) (§4 step 4)."""

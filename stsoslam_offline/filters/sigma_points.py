@@ -353,3 +353,135 @@ def other_columns(Z1: F64, Z2: F64 | None, n: int, R_sqrt: F64) -> F64:
         out[..., a:b] = Z2
     out[..., b:] = R_sqrt                                # broadcast over the batch
     return out
+
+
+# --------------------------------------------------------------------------- stacked proposal update
+
+def inv_lower3(C: F64) -> F64:
+    """Closed-form inverse of lower-triangular (..., 3, 3) matrices with a non-zero diagonal."""
+    a, d, f = C[..., 0, 0], C[..., 1, 1], C[..., 2, 2]
+    b, c, e = C[..., 1, 0], C[..., 2, 0], C[..., 2, 1]
+    ia, id_, if_ = 1.0 / a, 1.0 / d, 1.0 / f
+    i10 = -b * ia * id_
+    i21 = -e * id_ * if_
+    i20 = -(c * ia + e * i10) * if_
+    return _lower3(C.shape, ia, i10, i20, id_, i21, if_)
+
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+def stacked_information(nu: F64, W: F64, D: F64, mask: NDArray[np.bool_] | None = None
+                        ) -> tuple[F64, F64, F64, F64, F64]:
+    """The sums over observations that ``stacked_solve`` needs (additive over observations, so
+    groups of observations — e.g. points and lines — are summed).
+
+    Args:
+        nu: (P, K, 2) innovations wrap(z − ẑ) (finite everywhere, also where masked).
+        W: (P, K, 2, q) latent columns of each observation (finite everywhere).
+        D: (P, K, 2, 2) per-observation noise not through the latent directions (landmark +
+            sensor), SPD where ``mask`` is True (any finite values elsewhere).
+        mask: (P, K) which observations enter (None: all); the others get D⁻¹ = 0.
+    Returns:
+        A = Wᵀ D⁻¹ W (P, q, q), b = Wᵀ D⁻¹ ν (P, q), νᵀ D⁻¹ ν (P,), Σₖ log|Dₖ| (P,),
+        number of observations entering (P,) (float).
+    """
+    P, K = nu.shape[:2]
+    Dinv, detD = inv2(D)
+    if mask is not None:
+        Dinv = Dinv * mask[..., None, None]
+        logdetD = np.where(mask, np.log(np.where(mask, detD, 1.0)), 0.0).sum(axis=1)
+        n_obs = mask.sum(axis=1).astype(float)
+    else:
+        logdetD = np.log(detD).sum(axis=1)
+        n_obs = np.full(P, float(K))
+    DW = Dinv @ W                                                   # (P, K, 2, q)
+    A = np.einsum('pkiq,pkir->pqr', W, DW)
+    b = np.einsum('pkiq,pki->pq', DW, nu)
+    quad0 = np.einsum('pki,pkij,pkj->p', nu, Dinv, nu)
+    return A, b, quad0, logdetD, n_obs
+
+
+def chol3_spd(M: F64) -> F64:
+    """Closed-form lower Cholesky factor of (..., 3, 3) matrices known to be positive definite
+    with pivots bounded away from zero (e.g. M ⪰ I): no guards."""
+    l00 = np.sqrt(M[..., 0, 0])
+    l10 = M[..., 1, 0] / l00
+    l20 = M[..., 2, 0] / l00
+    l11 = np.sqrt(M[..., 1, 1] - l10 * l10)
+    l21 = (M[..., 2, 1] - l20 * l10) / l11
+    l22 = np.sqrt(M[..., 2, 2] - l20 * l20 - l21 * l21)
+    return _lower3(M.shape, l00, l10, l20, l11, l21, l22)
+
+
+def stacked_solve(xbar: F64, T: F64, A: F64, b: F64, quad0: F64, logdetD: F64, n_obs: F64
+                  ) -> tuple[F64, F64, F64]:
+    """One Kalman update of the pose with all K observations of a step stacked into one vector.
+
+    The linearised (or sigma-point) stacked observation model, in a latent parametrisation:
+    x = x̄ + T ζ₁:₃, z = ẑ + W ζ + ε, ζ ~ N(0, I_q), ε ~ N(0, blkdiag D₁ … D_K). The first three
+    latent directions are the pose's (T is a square-root factor of the pose covariance P = T Tᵀ);
+    any further ones (q > 3: DD2's second-order columns Z₂ˣ) move z only. Hence
+    S = W Wᵀ + blkdiag D (2K × 2K, full: the pose couples the observations) and
+    P_xz = T W₁:₃ᵀ — FastSLAM 2.0's S = H P Hᵀ + blkdiag(H_m Σ H_mᵀ + R), P_xz = P Hᵀ with
+    W = H T, and the DD filters' stacked S_zz, P_xz of eqs. 18–21 with W = [Z₁ˣ, Z₂ˣ].
+    The gain K = P_xz S⁻¹ (eq. 27), x⁺ = x̄ + K ν (eq. 28), P⁺ = P − K S Kᵀ (eq. 29) and the
+    weight log N(ν; 0, S) (eq. 36, before the update) are evaluated through the q × q matrix
+    M = I + Wᵀ D⁻¹ W (Woodbury and the determinant lemma; no 2K × 2K matrix and no P⁻¹ — P may
+    be singular): with M = C Cᵀ, y = C⁻¹ Wᵀ D⁻¹ ν and F = T (C⁻¹)₍:,1:3₎ᵀ (3 × q),
+
+        x⁺ = x̄ + F y,   P⁺ = F Fᵀ,   νᵀ S⁻¹ ν = νᵀ D⁻¹ ν − ‖y‖²,
+        log|S| = Σₖ log|Dₖ| + 2 Σ log diag C.
+
+    M ⪰ I, so its Cholesky never fails, and P⁺ = F Fᵀ is positive semi-definite by construction.
+    For a linear model this equals folding the observations in one after another (each factor
+    of eq. 36 with the posterior of the earlier ones): the product of those factors is the joint
+    density of the stacked vector.
+
+    Args:
+        xbar: (P, 3) prior pose means (heading [rad]).
+        T: (P, 3, 3) square-root factors of the prior pose covariances (zero columns allowed).
+        A, b, quad0, logdetD, n_obs: ``stacked_information`` (summed over groups).
+    Returns:
+        x⁺ (P, 3) (heading wrapped), F (P, 3, q) with P⁺ = F Fᵀ, log N(ν; 0, S) (P,)
+        (0 for a particle without observations).
+    """
+    q = A.shape[-1]
+    if q == 3:                                  # closed form: C = chol(M), C⁻¹, y = C⁻¹ b
+        l00 = np.sqrt(A[:, 0, 0] + 1.0)
+        l10 = A[:, 1, 0] / l00
+        l20 = A[:, 2, 0] / l00
+        l11 = np.sqrt((A[:, 1, 1] + 1.0) - l10 * l10)
+        l21 = (A[:, 2, 1] - l20 * l10) / l11
+        l22 = np.sqrt((A[:, 2, 2] + 1.0) - l20 * l20 - l21 * l21)
+        ia, id_, if_ = 1.0 / l00, 1.0 / l11, 1.0 / l22
+        i10 = -l10 * ia * id_
+        i21 = -l21 * id_ * if_
+        i20 = -(l20 * ia + l21 * i10) * if_
+        b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+        y = np.empty((A.shape[0], 3, 1))
+        y[:, 0, 0] = ia * b0
+        y[:, 1, 0] = i10 * b0 + id_ * b1
+        y[:, 2, 0] = i20 * b0 + i21 * b1 + if_ * b2
+        F = T @ _lower3(A.shape, ia, i10, i20, id_, i21, if_).mT       # (P, 3, 3)
+        logdetM = 2.0 * np.log(l00 * l11 * l22)
+    else:
+        M = A.copy()
+        M[:, range(q), range(q)] += 1.0                             # I + Wᵀ D⁻¹ W
+        C = np.linalg.cholesky(M)
+        Ci = np.linalg.inv(C)
+        logdetM = 2.0 * np.log(np.diagonal(C, axis1=-2, axis2=-1)).sum(axis=-1)
+        y = Ci @ b[..., None]
+        F = T @ Ci[:, :, :3].mT                                      # (P, 3, q)
+    x = xbar + (F @ y)[..., 0]                                      # eq. 28
+    x[:, 2] = _wrap(x[:, 2])
+    quad = quad0 - (y * y).sum(axis=(1, 2))
+    ll = -0.5 * quad - n_obs * _LOG_2PI - 0.5 * (logdetD + logdetM)  # eq. 36 (stacked)
+    return x, F, ll
+
+
+def stacked_update(xbar: F64, T: F64, nu: F64, W: F64, D: F64, mask: NDArray[np.bool_] | None = None
+                   ) -> tuple[F64, F64, F64]:
+    """``stacked_solve`` of ``stacked_information``: the stacked proposal update of one group of
+    observations (shapes there). Returns x⁺ (P, 3), F (P, 3, q) with P⁺ = F Fᵀ, log N(ν; 0, S) (P,)."""
+    return stacked_solve(xbar, T, *stacked_information(nu, W, D, mask))
