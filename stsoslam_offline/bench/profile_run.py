@@ -312,6 +312,49 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+def summarise_run_folders(folders: list[Path], out_csv: Path,
+                          time_logs: dict[str, Path] | None = None) -> list[dict]:
+    """One row per finished ``map`` run folder (its run.json): relations error (refined and as
+    filtered), loop-closure counts and CPU, the refinement's CPU, distance checks; with
+    ``time_logs`` (folder name -> a ``/usr/bin/time -v`` log) the command's user + sys CPU,
+    wall and max RSS too. Written to ``out_csv`` (for studies run with the CLI, e.g. the
+    loop closer on / off)."""
+    rows = []
+    for f in folders:
+        info = json.loads((Path(f) / 'run.json').read_text())
+        t, c = info.get('timings_s') or {}, info.get('counts') or {}
+        cfg = info.get('config') or {}
+        rel = (info.get('relations') or {}).get('translational_m') or {}
+        rel_u = (info.get('relations_unrefined') or {}).get('translational_m') or {}
+        dc = info.get('distance_checks') or {}
+        row = {'run': Path(f).name, 'seed': info.get('seed'),
+               'loop_closure': (cfg.get('frontend') or {}).get('loop_closure'),
+               'refine': (cfg.get('refine') or {}).get('posegraph'),
+               'relations_m': rel.get('mean'), 'relations_n': rel.get('n'),
+               'relations_unrefined_m': rel_u.get('mean'),
+               'loop_checks': c.get('loop_checks'), 'loop_corrections': c.get('loop_corrections'),
+               'loop_closure_cpu_s': t.get('slam.loop_closure_cpu_s'),
+               'refine_cpu_s': t.get('refine_cpu_s'), 'landmarks': c.get('landmarks'),
+               'checks_found': dc.get('found'), 'checks_rmse_mm': dc.get('rmse_mm'),
+               'trajectory_sha': _sha(Path(f) / 'trajectory.tum')}
+        log = (time_logs or {}).get(Path(f).name)
+        if log is not None and Path(log).exists():
+            text = Path(log).read_text()
+            def grab(label: str) -> str:
+                for line in text.splitlines():
+                    if line.strip().startswith(label):
+                        return line.split(': ', 1)[1].strip()
+                return ''
+            user, sys_ = grab('User time (seconds)'), grab('System time (seconds)')
+            row['cpu_s'] = round(float(user) + float(sys_), 2) if user and sys_ else None
+            row['wall'] = grab('Elapsed (wall clock) time')
+            rss = grab('Maximum resident set size (kbytes)')
+            row['max_rss_mib'] = round(int(rss) / 1024.0, 1) if rss else None
+        rows.append(row)
+    _write_csv(Path(out_csv), rows)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--data', type=Path, required=True)

@@ -29,3 +29,27 @@ def test_parse_raw_splits_child_processes(tmp_path):
     child = 'process 1:"python";process 2:"python";' + ';'.join(_REFINE)
     f.write_text(f'{main} 7\n{child} 3\nbroken line\n')
     assert parse_raw(f) == {'ICP': 7, '[child] refine: pose graph (posegraph/)': 3}
+
+
+def test_summarise_run_folders_reads_run_json_and_time_logs(tmp_path):
+    import csv
+    import json
+
+    from stsoslam_offline.bench.profile_run import summarise_run_folders
+    run = tmp_path / 'a'
+    run.mkdir()
+    (run / 'trajectory.tum').write_text('0 0 0 0 0 0 0 1\n')
+    (run / 'run.json').write_text(json.dumps({
+        'seed': 1, 'config': {'frontend': {'loop_closure': False}, 'refine': {'posegraph': True}},
+        'relations': {'translational_m': {'mean': 0.25, 'n': 9}},
+        'timings_s': {'refine_cpu_s': 3.5}, 'counts': {'landmarks': 7}}))
+    log = tmp_path / 'a.time'
+    log.write_text('\tUser time (seconds): 10.50\n\tSystem time (seconds): 0.25\n'
+                   '\tElapsed (wall clock) time (h:mm:ss or m:ss): 0:12.00\n'
+                   '\tMaximum resident set size (kbytes): 204800\n')
+    rows = summarise_run_folders([run], tmp_path / 'out.csv', {'a': log})
+    assert rows[0]['relations_m'] == 0.25 and rows[0]['loop_closure'] is False
+    assert rows[0]['cpu_s'] == 10.75 and rows[0]['max_rss_mib'] == 200.0
+    assert rows[0]['refine_cpu_s'] == 3.5 and rows[0]['loop_checks'] is None
+    back = list(csv.DictReader(open(tmp_path / 'out.csv')))
+    assert back[0]['run'] == 'a' and back[0]['relations_n'] == '9'
