@@ -227,16 +227,26 @@ class ParticleFilter(abc.ABC):
         # ---- strong tracking fading (STSOSLAM, §3)
         lam = np.ones(P)
         stf_v = state.stf_v
+        stacked = self.uses_proposal and cfg.proposal_fold == ProposalFold.STACKED
+        pre = None
         if self.stf and confirmed.any():
-            lam, stf_v = self._fading(xbar, U, lm, obs, slot, confirmed, stf_v, groups)
+            if stacked and not cfg.stf_whiten:
+                # the stacked terms at the un-faded prior serve the fading statistics too; the
+                # proposal recomputes them only for the particles that λ > 1 inflates
+                pre = self._stacked_terms_groups(xbar, self._pose_factor(U), lm, obs, slot,
+                                                 confirmed, groups, R_sqrt)
+                lam, stf_v = self._fading(xbar, U, lm, obs, slot, confirmed, stf_v, groups,
+                                          terms=[(g[1], g[-3], g[-2], g[-1]) for g in pre])
+            else:
+                lam, stf_v = self._fading(xbar, U, lm, obs, slot, confirmed, stf_v, groups)
             U = self._inflate(U, lam)
 
         # ---- proposal: fold the confirmed observations in (eqs. 18–29), one after another
         # (``filter.proposal_fold = 'sequential'``) or stacked into one update ('stacked')
-        if self.uses_proposal and cfg.proposal_fold == ProposalFold.STACKED:
+        if stacked:
             if confirmed.any():
                 xbar, U, ll = self._stacked_proposal(xbar, U, lm, obs, slot, confirmed, groups,
-                                                     R_sqrt)
+                                                     R_sqrt, pre, lam)
                 log_w += ll
         elif self.uses_proposal:
             xbar, U = self._sequential_proposal(xbar, U, lm, obs, slot, confirmed, R_sqrt, log_w)
@@ -392,9 +402,38 @@ class ParticleFilter(abc.ABC):
                 log_w += np.where(mask, ll, 0.0)
         return xbar, U
 
+    def _stacked_groups(self, xbar: F64, lm: LandmarkSet, obs: LandmarkObservations,
+                        slot: NDArray[np.intp], confirmed: NDArray[np.bool_], groups: list):
+        """Per kind group with a confirmed observation: (J, c, all_c, model, mu, Sig) —
+        observation indices, their (P, K) confirmed mask, whether all are, the model and the
+        landmarks (P, K, 2), (P, K, 2, 2) (stand-ins where unconfirmed keep the arithmetic finite)."""
+        ar = np.arange(xbar.shape[0])
+        for k, J in groups:
+            c = confirmed[:, J]
+            if not c.any():
+                continue
+            model = self.models[LandmarkKind(k)]
+            mu = lm.means[ar[:, None], slot[:, J]]                          # (P, K, 2)
+            Sig = lm.covs[ar[:, None], slot[:, J]]
+            all_c = bool(c.all())
+            if not all_c:
+                mu = np.where(c[..., None], mu, model.g(xbar[:, None, :], obs.z[J][None],
+                                                        normalise=False))
+                Sig = np.where(c[..., None, None], Sig, np.eye(2))
+            yield J, c, all_c, model, mu, Sig
+
+    def _stacked_terms_groups(self, xbar: F64, T: F64, lm: LandmarkSet, obs: LandmarkObservations,
+                              slot: NDArray[np.intp], confirmed: NDArray[np.bool_], groups: list,
+                              R_sqrt: F64 | None) -> list[tuple]:
+        """``_stacked_groups`` with each group's ``_stacked_terms`` appended: (…, ν, W, D)."""
+        return [g + self._stacked_terms(xbar, T, g[4], g[5], obs.z[g[0]], obs.R[g[0]],
+                                        None if R_sqrt is None else R_sqrt[g[0]], g[3])
+                for g in self._stacked_groups(xbar, lm, obs, slot, confirmed, groups)]
+
     def _stacked_proposal(self, xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
                           slot: NDArray[np.intp], confirmed: NDArray[np.bool_], groups: list,
-                          R_sqrt: F64 | None) -> tuple[F64, F64, F64]:
+                          R_sqrt: F64 | None, pre: list | None = None, lam: F64 | None = None
+                          ) -> tuple[F64, F64, F64]:
         """The proposal update with all of the step's confirmed observations as one stacked
         observation (``filter.proposal_fold = 'stacked'``; ALGORITHM §4 step 3, eqs. 18–29, 36).
 
@@ -402,39 +441,40 @@ class ParticleFilter(abc.ABC):
         (CDFastSLAM, STSOSLAM) about the same prior (x̄, P) — the sequential fold uses each
         posterior in turn; the two agree exactly for a linear model and to second order
         otherwise. The hook ``_stacked_terms`` gives each observation's innovation ν, latent
-        columns W and landmark + sensor covariance D; ``sigma_points.stacked_update`` does the
-        update. Unconfirmed (particle, observation) pairs get zero gain and no weight factor
-        (stand-in landmarks keep their arithmetic finite); a particle with none keeps its prior.
+        columns W and landmark + sensor covariance D (``_stacked_info`` their sums);
+        ``sigma_points.stacked_solve`` does the update. Unconfirmed (particle, observation)
+        pairs get zero gain and no weight factor; a particle with none keeps its prior.
+
+        ``pre``: ``_stacked_terms_groups`` at the un-faded prior (STSOSLAM's fading used them);
+        the particles with ``lam`` > 1 (whose U was inflated since) get theirs recomputed.
 
         Returns:
             x⁺ (P, 3), U⁺ (the filter's pose uncertainty representation), log-likelihood (P,)
             of the stacked innovation before the update (0 without confirmed observations).
         """
         P = xbar.shape[0]
-        ar = np.arange(P)
         T = self._pose_factor(U)
         info = None
-        some = None
-        for k, J in groups:
-            c = confirmed[:, J]
-            if not c.any():
-                continue
-            model = self.models[LandmarkKind(k)]
-            z = obs.z[J]                                                    # (K, 2)
-            mu = lm.means[ar[:, None], slot[:, J]]                          # (P, K, 2)
-            Sig = lm.covs[ar[:, None], slot[:, J]]
-            all_c = bool(c.all())
-            if not all_c:                            # stand-ins where nothing is confirmed
-                mu = np.where(c[..., None], mu, model.g(xbar[:, None, :], z[None], normalise=False))
-                Sig = np.where(c[..., None, None], Sig, np.eye(2))
-                s_k = c.any(axis=1)
-                some = s_k if some is None else some | s_k
-            else:
-                some = np.ones(P, bool)
-            inf = self._stacked_info(xbar, T, mu, Sig, z, obs.R[J],
-                                     None if R_sqrt is None else R_sqrt[J], model,
-                                     None if all_c else c)
-            info = inf if info is None else tuple(a + b for a, b in zip(info, inf))
+        some = np.zeros(P, bool)
+        if pre is None:
+            for J, c, all_c, model, mu, Sig in self._stacked_groups(xbar, lm, obs, slot, confirmed,
+                                                                    groups):
+                some |= c.any(axis=1)
+                inf = self._stacked_info(xbar, T, mu, Sig, obs.z[J], obs.R[J],
+                                         None if R_sqrt is None else R_sqrt[J], model,
+                                         None if all_c else c)
+                info = inf if info is None else tuple(a + b for a, b in zip(info, inf))
+        else:
+            redo = np.flatnonzero(lam > 1.0)
+            for J, c, all_c, model, mu, Sig, nu, W, D in pre:
+                some |= c.any(axis=1)
+                if redo.size:
+                    nu, W = nu.copy(), W.copy()
+                    nu[redo], W[redo], _ = self._stacked_terms(
+                        xbar[redo], T[redo], mu[redo], Sig[redo], obs.z[J], obs.R[J],
+                        None if R_sqrt is None else R_sqrt[J], model)
+                inf = stacked_information(nu, W, D, None if all_c else c)
+                info = inf if info is None else tuple(a + b for a, b in zip(info, inf))
         x, F, ll = stacked_solve(xbar, T, *info)
         Un = self._from_factor(F)
         if not some.all():                           # particles without any: prior kept exactly

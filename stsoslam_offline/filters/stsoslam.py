@@ -82,8 +82,13 @@ class STSOSLAM(SigmaPointParticleFilter):
 
     def _fading(self, xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
                 slot: NDArray[np.intp], confirmed: NDArray[np.bool_], stf_v: F64 | None,
-                groups: list | None = None) -> tuple[F64, F64]:
+                groups: list | None = None, terms: list | None = None) -> tuple[F64, F64]:
         """Per-particle fading factor λ (eqs. 6–10) from this step's confirmed residuals.
+
+        ``terms`` (the stacked fold, ``filter.proposal_fold = 'stacked'``, without
+        ``stf_whiten``): per kind group (c (P, K), ν, W, D) of ``_stacked_terms`` at the
+        un-faded prior — the same moments (εⱼ = νⱼ, P_zzˣ = W Wᵀ, R + P_zzᵐ = D) without
+        pushing the points through h again.
 
         v_t = (ρ v_{t−1} + x_t) / (1 + ρ), x_t = (1/m) Σⱼ εⱼᵀεⱼ (eq. 10, per-observation scalar,
         ``StfStatistic.PER_PARTICLE_SCALAR``; v₁ = x₁), εⱼ = wrap(zⱼ − n̂ⱼ) from the un-faded
@@ -110,7 +115,20 @@ class STSOSLAM(SigmaPointParticleFilter):
         sum_m = np.zeros(P)
         sum_s = np.zeros(P)
         sum_s2 = np.zeros(P)
-        if groups is None:
+        if terms is not None:
+            for c, eps, W, D in terms:
+                e2 = (eps * eps).sum(axis=-1)
+                Pzx = W @ W.mT
+                tr_m = _trace2(Pzx)
+                sum_e2 += np.where(c, e2, 0.0).sum(axis=1)
+                sum_n += np.where(c, cfg.stf_softening * _trace2(D), 0.0).sum(axis=1)
+                sum_m += np.where(c, tr_m, 0.0).sum(axis=1)
+                if cfg.stf_alpha is not None:
+                    S_tot = D + Pzx
+                    sum_s += np.where(c, _trace2(S_tot), 0.0).sum(axis=1)
+                    sum_s2 += np.where(c, 2.0 * _frob2(S_tot), 0.0).sum(axis=1)
+            groups = ()
+        elif groups is None:
             groups = [(int(k), np.flatnonzero(obs.kind == k)) for k in np.unique(obs.kind)]
         for k, J in groups:
             c = confirmed[:, J]

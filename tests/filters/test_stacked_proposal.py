@@ -325,3 +325,27 @@ def test_config():
     assert load_config(None, ['filter.proposal_fold=stacked']).filter.proposal_fold == ProposalFold.STACKED
     with pytest.raises(ConfigError, match='proposal_fold'):
         FilterConfig(proposal_fold='parallel')
+
+
+def test_fading_from_the_stacked_terms_equals_the_fading_from_the_moments():
+    """STSOSLAM's fading from the stacked terms (no second pass through h) gives the λ and V of
+    the per-group moments, and the proposal after it (terms recomputed only where λ > 1) equals
+    the one computed afresh from the inflated prior."""
+    f = _make('stsoslam', {}, fold='stacked')
+    xbar, Pc, lm, obs, slot, confirmed = _problem(np.random.default_rng(12), scale_p=0.3)
+    U = psd_sqrt3(Pc)
+    R_sqrt = chol2(obs.R)
+    groups = _kind_groups(obs.kind)
+    v0 = np.full(xbar.shape[0], 0.05)
+    lam_ref, v_ref = f._fading(xbar, U, lm, obs, slot, confirmed, v0, groups)
+    pre = f._stacked_terms_groups(xbar, U, lm, obs, slot, confirmed, groups, R_sqrt)
+    lam, v = f._fading(xbar, U, lm, obs, slot, confirmed, v0, groups,
+                       terms=[(g[1], g[-3], g[-2], g[-1]) for g in pre])
+    np.testing.assert_allclose(lam, lam_ref, rtol=1e-12)
+    np.testing.assert_allclose(v, v_ref, rtol=1e-12)
+    assert (lam > 1).any() and (lam == 1).any()                 # both paths of the reuse are taken
+    Ui = f._inflate(U, lam)
+    got = f._stacked_proposal(xbar, Ui, lm, obs, slot, confirmed, groups, R_sqrt, pre, lam)
+    ref = f._stacked_proposal(xbar, Ui, lm, obs, slot, confirmed, groups, R_sqrt)
+    for a, b in zip(got, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
