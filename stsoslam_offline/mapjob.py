@@ -242,7 +242,12 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     if streamed:
         grid, scan_points = streamed.pop('grid'), streamed.pop('points')
         render_stats.update(streamed.pop('stats'))
-        timings.update({f'render.{k}': v for k, v in streamed.pop('timings').items()})
+        rt = streamed.pop('timings')
+        # where the child's render took its scans: the front end's own read (held until their
+        # poses were final), or a second read from some scan on (the hold overflowed)
+        execution['render_buffered_scans_max'] = rt.pop('buffered_scans_max', None)
+        execution['render_second_read_from_scan'] = rt.pop('second_read_from_scan', None)
+        timings.update({f'render.{k}': v for k, v in rt.items()})
     else:
         grid, scan_points = render_grid(log_path, cfg, result.best_trajectory.poses, should_stop,
                                         stats_out=render_stats)

@@ -385,6 +385,7 @@ class PairSource:
 _BATCH = 64          # front-end items per message
 _QUEUE_BATCHES = 4   # messages in flight at most (bounded memory: <= 256 items + one batch)
 _POLL_S = 0.1        # the parent's stop-poll period while it waits for the child
+_RENDER_BUFFER_SCANS = 4096   # scans the child's render holds for their poses, at most
 
 
 def parallel_default(requested: bool | None = None) -> bool:
@@ -421,16 +422,28 @@ def parallel_default(requested: bool | None = None) -> bool:
 
 
 class _ChildRender:
-    """The render pass inside the front-end process: a second read of the log (``source``
-    iterated again) fed with the best path's final poses as the parent sends them
-    (``pose_q``: ('poses', (n, 3)) chunks in scan order, then ('done', total scans))."""
+    """The render pass inside the front-end process, fed with the best path's final poses as
+    the parent sends them (``pose_q``: ('poses', (n, 3)) chunks in scan order, then ('done',
+    total scans)).
+
+    The scans come from the front end's own read of the log (``keep``: every scan the front
+    end reads, in order), held until their poses arrive — on Intel at most a few hundred
+    (the queue's <= 256 scans plus the lineages' lag). Should more than ``_RENDER_BUFFER_SCANS``
+    wait (poses that stay undecided for long), the buffer is dropped and the pass reads the log
+    a second time from the next scan to render on (``source`` iterated again, the scans before
+    it skipped): memory stays bounded either way, and the scans are the same.
+    """
 
     def __init__(self, source: PairSource, map_cfg, pose_q) -> None:
         from collections import deque
 
         from stsoslam_offline.mapping.render_pass import RenderPass
         self.pass_ = RenderPass(map_cfg)
-        self.pairs = iter(PairSource(source.fn, source.args, {}))
+        self._source = source
+        self.scans: deque = deque()         # scans read by the front end, not yet rendered
+        self.pairs = None                   # the second read, once the buffer overflowed
+        self.buffer_max = 0                 # most scans held at once (run.json)
+        self.reread_from: int | None = None  # scan index the second read started at
         self.pose_q = pose_q
         self.poses: deque = deque()        # (n, 3) chunks not yet used
         self.offset = 0                    # rows of poses[0] already used
@@ -438,6 +451,20 @@ class _ChildRender:
         self.done_scans = 0
         self.busy_s = 0.0
         self.busy_cpu_s = 0.0
+
+    def keep(self, scan: Scan) -> None:
+        """The front end read ``scan`` (the next scan of the log): hold it until its pose comes."""
+        if self.pairs is not None:
+            return                          # rendering from the second read
+        self.scans.append(scan)
+        n = len(self.scans)
+        if n > self.buffer_max:
+            self.buffer_max = n
+        if n > _RENDER_BUFFER_SCANS:
+            self.scans.clear()
+            self.reread_from = self.done_scans
+            self.pairs = itertools.islice(iter(PairSource(self._source.fn, self._source.args, {})),
+                                          self.done_scans, None)
 
     def _take(self, block: bool, timeout: float = 0.5) -> bool:
         """Move what the parent sent into ``poses``; True if anything came."""
@@ -465,7 +492,7 @@ class _ChildRender:
         t_end = w0 + budget_s
         while self.poses and not self.finished():
             chunk = self.poses[0]
-            scan, _ = next(self.pairs)
+            scan = self.scans.popleft() if self.pairs is None else next(self.pairs)[0]
             self.pass_.add(scan, chunk[self.offset])
             self.done_scans += 1
             self.offset += 1
@@ -482,7 +509,7 @@ class _ChildRender:
         w0, c0 = _time.perf_counter(), _time.process_time()
         stats: dict = {}
         grid, points = self.pass_.finish(stats)
-        self.pairs = None           # closes the second reader
+        self.pairs = None           # closes the second reader, if there was one
         self.busy_s += _time.perf_counter() - w0
         self.busy_cpu_s += _time.process_time() - c0
         return grid, points, stats
@@ -569,6 +596,8 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
                     tm['read_sync_s'] = tm.get('read_sync_s', 0.0) + _time.perf_counter() - w
                     return
                 tm['read_sync_s'] = tm.get('read_sync_s', 0.0) + _time.perf_counter() - w
+                if render is not None:
+                    render.keep(pair[0])
                 yield pair
 
         pairs = timed(iter(source))
@@ -596,7 +625,10 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
             grid, points, stats = render.result()
             put(('render', grid, points, stats,
                  {'render_process_s': render.busy_s, 'render_process_cpu_s': render.busy_cpu_s,
-                  'child_total_cpu_s': _time.process_time()}))
+                  'child_total_cpu_s': _time.process_time(),
+                  # scans held for their poses at most; the scan a second read started at
+                  'buffered_scans_max': render.buffer_max,
+                  'second_read_from_scan': render.reread_from}))
     except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
         put(('error', _picklable(err)))
     finally:

@@ -181,6 +181,29 @@ def test_the_front_end_process_renders_the_serial_grid_and_cloud_while_the_filte
     assert out['timings']['render_process_s'] > 0
 
 
+@pytest.mark.parametrize('hold', [None, 7])
+def test_the_child_renders_from_the_front_ends_scans_or_a_second_read(monkeypatch, hold):
+    """The render takes the scans the front end read (held until their poses come); when more
+    than the hold would wait it reads the log again from the next scan to render: the same
+    grid and cloud either way."""
+    if hold is not None:
+        monkeypatch.setattr(pipeline, '_RENDER_BUFFER_SCANS', hold)   # the child is forked
+    cfg = _cfg()
+    out: dict = {}
+    res = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 200)), cfg, frontend_process=True,
+                   render_out=out)
+    grid, pts, stats = _render_here(cfg, res.best_trajectory.poses, 200)
+    assert out['grid'].log_odds.tobytes() == grid.log_odds.tobytes()
+    assert out['grid'].observed.tobytes() == grid.observed.tobytes()
+    assert out['points'].tobytes() == pts.tobytes() and out['stats'] == stats
+    t = out['timings']
+    if hold is None:
+        assert t["second_read_from_scan"] is None and 0 < t["buffered_scans_max"] <= 200
+    else:
+        assert t['second_read_from_scan'] is not None and 0 <= t['second_read_from_scan'] < 200
+        assert t['buffered_scans_max'] == hold + 1
+
+
 def test_best_path_poses_are_sent_only_once_final(monkeypatch):
     """Every row the streamer sends early equals the final best path's row, bit for bit."""
     cfg = _cfg(**{'filter.num_particles': 8})
