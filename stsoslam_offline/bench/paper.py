@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from stsoslam_offline.bench.stats import (cloud_moments, heading_rmse, mean_ci, nees, paired_ci,
                                           rmse_eq37)
-from stsoslam_offline.config import Association, FilterConfig, MotionConfig
+from stsoslam_offline.config import Association, FilterConfig, MotionConfig, ProposalFold
 from stsoslam_offline.errors import StsoslamError
 from stsoslam_offline.geometry import wrap_angle
 from stsoslam_offline.simulation.acfr import SimConfig, SimRun, World, default_world, paper_config, simulate
@@ -60,9 +60,11 @@ FilterFactory = Callable[[FilterConfig, MotionConfig], Any]
 def filter_configs(sim: SimConfig, algorithm: str, particles: int, seed: int,
                    **filter_changes: Any) -> tuple[FilterConfig, MotionConfig]:
     """The filter and motion sections for a simulated run: car model with the *assumed* noise,
-    known association, Bailey's resampling threshold N_eff < 0.75 P (data/README §2)."""
+    known association, Bailey's resampling threshold N_eff < 0.75 P (data/README §2), and the
+    paper's sequential proposal fold (pinned: the committed study was run with it)."""
     fcfg = FilterConfig(algorithm=algorithm, num_particles=particles, seed=seed,
-                        association=Association.KNOWN, resample_ess_ratio=0.75)
+                        association=Association.KNOWN, resample_ess_ratio=0.75,
+                        proposal_fold=ProposalFold.SEQUENTIAL)
     if filter_changes:
         fcfg = replace(fcfg, **filter_changes)
     mcfg = MotionConfig(model='car', wheelbase_m=sim.wheelbase_m, sigma_v_mps=sim.sigma_v_mps,
@@ -689,7 +691,9 @@ def _paper_summary(world: World, counts: dict, noise_ids: Sequence[int], sweep_i
               + '. (Bailey\'s MATLAB code under Octave: 17,382 steps, 1,931 updates — its float timer observes '
                 'every 9th step; `SimConfig(observe_timer="float")` reproduces both numbers exactly.)')
     md.append('- Settings: wheelbase 4 m, 3 m/s, range 40 m, FOV 180°, σV 0.3 m/s, σG 3°, known association, '
-              'resampling when N_eff < 0.75 P; estimate = weighted mean pose; RMSE = eq. 37 with the literal '
+              'resampling when N_eff < 0.75 P; the proposal folds a step\'s observations in one after '
+              'another (`filter.proposal_fold = sequential`, the paper\'s, pinned by the study); '
+              'estimate = weighted mean pose; RMSE = eq. 37 with the literal '
               'normalisation over every control step.')
     md.append(f'- Runs: **{runs}** paired Monte Carlo runs per noise level (the paper: 30), {sweep_runs} per '
               f'particle count; run i = `SeedSequence(i)` for the noise, the same filter seed for every '

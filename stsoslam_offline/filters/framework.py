@@ -227,7 +227,10 @@ class ParticleFilter(abc.ABC):
         # ---- strong tracking fading (STSOSLAM, §3)
         lam = np.ones(P)
         stf_v = state.stf_v
-        stacked = self.uses_proposal and cfg.proposal_fold == ProposalFold.STACKED
+        # one confirmed observation: the stacked update IS the sequential one (same maths), and the
+        # per-observation code is the cheaper evaluation of it
+        stacked = (self.uses_proposal and cfg.proposal_fold == ProposalFold.STACKED
+                   and int(np.count_nonzero(confirmed.any(axis=0))) > 1)
         pre = None
         if self.stf and confirmed.any():
             if stacked and not cfg.stf_whiten:
