@@ -21,7 +21,7 @@ compare the work each implementation does per particle per sighting, all step co
 Command line (prints, being a bench script)::
 
     python -m stsoslam_offline.bench.pythonrobotics PATH/fast_slam2.py [-o DIR] [--particles 100 20]
-        [--algorithms fastslam2 stsoslam]
+        [--algorithms fastslam2 stsoslam] [--folds sequential stacked]
 """
 from __future__ import annotations
 
@@ -198,11 +198,14 @@ _OURS = {'fastslam1': 'FastSLAM 1.0', 'fastslam2': 'FastSLAM 2.0', 'cdfastslam':
 
 
 def side_by_side(source: str | Path, particles: Sequence[int] = (100, 20), seed: int = 0,
-                 sim_time: float | None = None, algorithms: Sequence[str] = ('fastslam2',)) -> list[dict]:
+                 sim_time: float | None = None, algorithms: Sequence[str] = ('fastslam2',),
+                 folds: Sequence[str] = ('sequential',)) -> list[dict]:
     """Both implementations on PythonRobotics' scenario, per particle count.
 
     ``sim_time`` shortens the script's 50 s scenario (tests). ``algorithms``: which of our
     estimators run on the recorded stream (each its own row, ``stsoslam-offline <name>``).
+    ``folds``: ``filter.proposal_fold`` values; with more than one, each estimator has a row per
+    fold (``stsoslam-offline <name> [<fold>]``), run back to back.
 
     Returns:
         one row per (implementation, particle count): implementation, particles, steps, sightings,
@@ -215,7 +218,8 @@ def side_by_side(source: str | Path, particles: Sequence[int] = (100, 20), seed:
     for P in particles:
         pr = run_pythonrobotics(mod, P, seed, sim_time)
         runs = [('PythonRobotics FastSLAM 2.0', pr)]
-        runs += [(f'stsoslam-offline {_OURS.get(a, a)}', run_ours(pr, P, seed, a)) for a in algorithms]
+        runs += [(f'stsoslam-offline {_OURS.get(a, a)}' + (f' [{fold}]' if len(folds) > 1 else ''),
+                  run_ours(pr, P, seed, a, fold)) for a in algorithms for fold in folds]
         for name, r in runs:
             rows.append({'implementation': name, 'particles': P, 'steps': pr['steps'],
                          'sightings': pr['sightings'], 'cpu_s': r['cpu_s'], 'wall_s': r['wall_s'],
@@ -240,8 +244,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--particles', type=int, nargs='+', default=[100, 20])
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--algorithms', nargs='+', default=['fastslam2'], help='our estimators to run')
+    ap.add_argument('--folds', nargs='+', default=['sequential'], choices=['sequential', 'stacked'],
+                    help='filter.proposal_fold values to run (a row each)')
     a = ap.parse_args(argv)
-    rows = side_by_side(a.source, a.particles, a.seed, algorithms=a.algorithms)
+    rows = side_by_side(a.source, a.particles, a.seed, algorithms=a.algorithms, folds=a.folds)
     for r in rows:
         print(r)
     if a.out_dir:

@@ -37,7 +37,8 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
                     particles: Sequence[int] | None = None, data_dir: Path | None = None, *,
                     max_steps: int | None = None, seed: int = 0, factory: FilterFactory | None = None,
                     progress: Callable[[str], None] | None = None,
-                    baseline: tuple[str, Path] | None = None) -> list[dict]:
+                    baseline: tuple[str, Path] | None = None,
+                    folds: Sequence[str] = ('sequential',)) -> list[dict]:
     """Time each estimator on the paper's full run (two laps of the webmap, σr 0.4 m, σb 5°).
 
     Args:
@@ -52,8 +53,12 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
         baseline: (label, path of an earlier run's ``speed_detail.csv``) for a before/after table
             in SECTION.md; ``out_dir/pythonrobotics.csv`` (``bench.pythonrobotics``), when present,
             adds the side-by-side PythonRobotics figures.
+        folds: ``filter.proposal_fold`` values to time (the paper's 'sequential' by default). The
+            first fold's rows are the main tables (``speed.csv``, ``speed_detail.csv``); each
+            further fold writes ``speed_detail_<fold>.csv`` and a fold-against-fold table in
+            SECTION.md (the same simulated run, the same filter seed).
     Returns:
-        The ``speed_detail.csv`` rows as dicts.
+        The ``speed_detail.csv`` rows (first fold) as dicts.
     """
     code = load_estimators(factory)
     out_dir = Path(out_dir)
@@ -63,26 +68,72 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
     world = default_world(data_dir)
     sim = simulate(world, paper_config(max_steps=max_steps), seed)
     sightings = int(sim.obs_z.shape[0])
-    rows: list[dict] = []
+    by_fold: dict[str, list[dict]] = {f: [] for f in folds}
     for alg in algs:
         for P in Ps:
-            r = run_estimator(sim, alg, P, seed, factory=factory)
-            rows.append({'algorithm': alg, 'particles': P, 'steps': sim.num_steps,
-                         'observation_updates': sim.num_observation_updates, 'sightings': sightings,
-                         'wall_s': r.wall_s, 'cpu_s': r.cpu_s,
-                         'us_per_particle_sighting': 1e6 * r.cpu_s / (P * max(sightings, 1)),
-                         'rmse_m': r.rmse_m})
-            if progress is not None:
-                progress(f'{alg} P={P}: {r.wall_s:.2f} s wall, {r.cpu_s:.2f} s CPU, RMSE {r.rmse_m:.3f} m'
-                         + (f' FAILED {r.failed}' if r.failed else ''))
+            for fold in folds:               # the folds of one setting back to back (same load)
+                r = run_estimator(sim, alg, P, seed, factory=factory, proposal_fold=fold)
+                by_fold[fold].append({'algorithm': alg, 'particles': P, 'steps': sim.num_steps,
+                                      'observation_updates': sim.num_observation_updates,
+                                      'sightings': sightings, 'wall_s': r.wall_s, 'cpu_s': r.cpu_s,
+                                      'us_per_particle_sighting': 1e6 * r.cpu_s / (P * max(sightings, 1)),
+                                      'rmse_m': r.rmse_m})
+                if progress is not None:
+                    progress(f'{alg} P={P} {fold}: {r.wall_s:.2f} s wall, {r.cpu_s:.2f} s CPU, '
+                             f'RMSE {r.rmse_m:.3f} m' + (f' FAILED {r.failed}' if r.failed else ''))
+    rows = by_fold[folds[0]]
     write_csv(out_dir / 'speed.csv', SPEED_COLUMNS, rows)
+    for fold in folds[1:]:
+        write_csv(out_dir / f'speed_detail_{fold}.csv', DETAIL_COLUMNS,
+                  [{**r, 'rmse_m': repr(float(r['rmse_m']))} for r in by_fold[fold]])
     # the RMSE at full precision, so that a later before/after table can tell last-bit changes apart
     write_csv(out_dir / 'speed_detail.csv', DETAIL_COLUMNS, [{**r, 'rmse_m': repr(float(r['rmse_m']))} for r in rows])
     _speed_plot(out_dir, rows, algs)
     _atomic_write(out_dir / 'SECTION.md', speed_section(rows, sim.counts(), world.source, world.generated,
-                                                         max_steps, code)
+                                                         max_steps, code, fold=folds[0])
+                  + fold_section(by_fold, sim.counts())
                   + extra_sections(out_dir, rows, sim.counts(), baseline))
     return rows
+
+
+def fold_section(by_fold: dict[str, list[dict]], counts: dict) -> str:
+    """The folds side by side (``run_speed_bench(folds=…)``): CPU, speed-up against the first
+    fold, µs per particle-sighting and RMSE per (algorithm, particles), and each fold's
+    fixed / per-particle split. Empty with a single fold."""
+    folds = list(by_fold)
+    if len(folds) < 2:
+        return ''
+    L = LABELS
+    f0 = folds[0]
+    ref = {(r['algorithm'], r['particles']): r for r in by_fold[f0]}
+    md = ['', f'#### Proposal fold: {" vs ".join(folds)} (`filter.proposal_fold`; the same run and filter seed, '
+          'back to back per setting)', '',
+          '| algorithm | particles | ' + ' | '.join(f'{f} CPU [s]' for f in folds) + ' | '
+          + ' | '.join(f'speed-up {f}' for f in folds[1:]) + ' | '
+          + ' | '.join(f'{f} µs / particle / sighting' for f in folds) + ' | '
+          + ' | '.join(f'{f} RMSE [m]' for f in folds) + ' |',
+          '|---|---:|' + '---:|' * (len(folds) * 3 + len(folds) - 1)]
+    other = {f: {(r['algorithm'], r['particles']): r for r in by_fold[f]} for f in folds}
+    for key, r0 in ref.items():
+        rs = [other[f].get(key) for f in folds]
+        if any(r is None for r in rs):
+            continue
+        md.append(f'| {L.get(key[0], key[0])} | {key[1]} | '
+                  + ' | '.join(f"{r['cpu_s']:.2f}" for r in rs) + ' | '
+                  + ' | '.join(f"{r0['cpu_s'] / r['cpu_s']:.2f}×" for r in rs[1:]) + ' | '
+                  + ' | '.join(f"{r['us_per_particle_sighting']:.1f}" for r in rs) + ' | '
+                  + ' | '.join(f"{r['rmse_m']:.3f}" for r in rs) + ' |')
+    steps, sightings = max(counts['steps'], 1), max(counts['observations'], 1)
+    md += ['', '| algorithm | fold | a [s] | a per control step [µs] | b per particle per sighting [µs] |',
+           '|---|---|---:|---:|---:|']
+    for alg in dict.fromkeys(r['algorithm'] for r in by_fold[f0]):
+        for f in folds:
+            g = growth(by_fold[f], alg)
+            if math.isfinite(g['a_s']):
+                md.append(f"| {L.get(alg, alg)} | {f} | {g['a_s']:.2f} | {1e6 * g['a_s'] / steps:.0f} | "
+                          f"{1e6 * g['b_s_per_particle'] / sightings:.2f} |")
+    return '\n'.join(md) + '\n'
+
 
 
 def read_detail_csv(path: Path) -> list[dict]:
@@ -198,9 +249,11 @@ def _speed_plot(out_dir: Path, rows: list[dict], algs: Sequence[str]) -> None:
 
 
 def speed_section(rows: list[dict], counts: dict, world: str, generated: bool, max_steps: int | None,
-                  code: str = '') -> str:
+                  code: str = '', fold: str = 'sequential') -> str:
     L = LABELS
     md = ['### Speed (ACFR simulator, one run per estimator)', '']
+    md.append(f'Proposal fold of the main tables: `filter.proposal_fold = {fold}`.')
+    md.append('')
     md.append(f"World: {world}{' — NOT the paper map' if generated else ''}; {counts['steps']} control steps, "
               f"{counts['observation_updates']} observation updates, {counts['observations']} landmark sightings"
               + (f' (truncated to {max_steps} steps)' if max_steps else ' (the full two laps)') + '.')

@@ -43,3 +43,15 @@ def test_side_by_side_on_a_short_scenario():
     assert rows[0]['steps'] == rows[1]['steps'] > 50 and rows[0]['sightings'] > 0
     assert all(r['cpu_s'] > 0 and np.isfinite(r['pos_rmse_m']) for r in rows)
     assert rows[1]['pos_rmse_m'] < 3.0                     # our filter tracks the toy route
+
+
+@pytest.mark.skipif(not os.environ.get('PYTHONROBOTICS_FASTSLAM2')
+                    or not Path(os.environ['PYTHONROBOTICS_FASTSLAM2']).is_file(),
+                    reason="PYTHONROBOTICS_FASTSLAM2 does not name a copy of PythonRobotics' fast_slam2.py")
+def test_side_by_side_both_folds():
+    rows = side_by_side(os.environ['PYTHONROBOTICS_FASTSLAM2'], particles=(5,), sim_time=4.0,
+                        algorithms=('fastslam2', 'stsoslam'), folds=('sequential', 'stacked'))
+    assert [r['implementation'] for r in rows[1:]] == [
+        'stsoslam-offline FastSLAM 2.0 [sequential]', 'stsoslam-offline FastSLAM 2.0 [stacked]',
+        'stsoslam-offline STSOSLAM [sequential]', 'stsoslam-offline STSOSLAM [stacked]']
+    assert all(r['cpu_s'] > 0 and r['pos_rmse_m'] < 3.0 for r in rows[1:])

@@ -41,3 +41,14 @@ def test_interleaved_ab_runs_both_trees_alternately(tmp_path):
     assert [r['code'] for r in rows] == ['before', 'after']
     assert len({r['rmse_m'] for r in rows}) == 1                     # same code, same seed: same run
     assert (tmp_path / 'ab.csv').read_text().startswith('algorithm,particles,rep,code,cpu_s')
+
+
+def test_fold_section_sets_the_folds_side_by_side():
+    from stsoslam_offline.bench.speed import fold_section
+    seq, stk = _rows(1.0, 0.02), _rows(1.0, 0.01)
+    counts = {'steps': 1000, 'observations': 200}
+    assert fold_section({'sequential': seq}, counts) == ''
+    md = fold_section({'sequential': seq, 'stacked': stk}, counts)
+    assert '| FastSLAM 2.0 | 40 | 1.80 | 1.40 | 1.29× |' in md         # 1 + 0.02·40 vs 1 + 0.01·40
+    assert '| FastSLAM 2.0 | stacked | 1.00 | 1000 | 50.00 |' in md       # b = 10 ms / 200 sightings
+    assert '| FastSLAM 2.0 | sequential | 1.00 | 1000 | 100.00 |' in md
