@@ -180,6 +180,8 @@ def load_inputs(npz: Path) -> dict:
 _STAGES = {
     'associate': ('framework_module', 'associate_unknown'),
     'proposal': ('filter', '_proposal_update'),
+    'proposal_sequential': ('filter', '_sequential_proposal'),
+    'proposal_stacked': ('filter', '_stacked_proposal'),
     'landmark_update': ('filter', '_landmark_update'),
     'landmark_init': ('filter', '_landmark_init'),
     'life_cycle': ('filter', '_life_cycle'),
@@ -190,7 +192,8 @@ _STAGES = {
 
 
 def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = None,
-           max_steps: int | None = None, stages: bool = False, inputs: dict | None = None) -> dict:
+           max_steps: int | None = None, stages: bool = False, inputs: dict | None = None,
+           proposal_fold: str | None = None) -> dict:
     """Feed the recorded steps through a fresh estimator; time them and keep the outputs.
 
     Args:
@@ -199,6 +202,7 @@ def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = 
         max_steps: replay only the first steps.
         stages: also time the main stages (wrapping adds a little overhead per call).
         inputs: ``load_inputs(npz)`` already done.
+        proposal_fold: override ``filter.proposal_fold`` ('sequential' / 'stacked').
     Returns:
         dict with ``poses`` (T, P, 3), ``log_weights`` (T, P), ``landmarks`` (best particle's
         ``MapLandmarks`` fields), ``wall_s`` / ``cpu_s`` (sum over steps), per-stage
@@ -212,6 +216,8 @@ def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = 
     fcfg = d['filter_cfg']
     if algorithm is not None:
         fcfg = dataclasses.replace(fcfg, algorithm=algorithm)
+    if proposal_fold is not None:
+        fcfg = dataclasses.replace(fcfg, proposal_fold=proposal_fold)
     P = d['num_particles'] if num_particles is None else int(num_particles)
     f = make_filter(fcfg, make_motion_model(d['motion_cfg']))
     steps = d['steps'] if max_steps is None else d['steps'][:max_steps]
@@ -269,6 +275,7 @@ def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = 
             'landmarks': {k: getattr(lm, k) for k in ('kind', 'means', 'covs', 'seen', 'segments', 'ids')},
             'wall_s': wall, 'cpu_s': cpu, 'obs_wall_s': obs_wall, 'obs_cpu_s': obs_cpu,
             'obs_steps': n_obs, 'steps': T, 'particles': P, 'algorithm': fcfg.algorithm,
+            'proposal_fold': str(getattr(fcfg.proposal_fold, 'value', fcfg.proposal_fold)),
             'stage_wall_s': st_wall, 'stage_cpu_s': st_cpu, 'stage_calls': st_n}
 
 
@@ -491,6 +498,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--particles', type=int)
     p.add_argument('--max-steps', type=int)
     p.add_argument('--stages', action='store_true')
+    p.add_argument('--fold', choices=['sequential', 'stacked'], help='filter.proposal_fold')
     c = sub.add_parser('compare')
     c.add_argument('ref')
     c.add_argument('new')
@@ -509,10 +517,11 @@ def main(argv: list[str] | None = None) -> int:
         info = record_inputs(Path(a.log), Path(a.out), load_config(overrides=a.set))
         print(json.dumps(info))
     elif a.cmd == 'run':
-        out = replay(Path(a.inputs), a.algorithm, a.particles, a.max_steps, a.stages)
+        out = replay(Path(a.inputs), a.algorithm, a.particles, a.max_steps, a.stages,
+                     proposal_fold=a.fold)
         if a.out:
             save_replay(out, Path(a.out))
-        print(json.dumps({k: out[k] for k in ('algorithm', 'particles', 'steps', 'obs_steps', 'wall_s',
+        print(json.dumps({k: out[k] for k in ('algorithm', 'proposal_fold', 'particles', 'steps', 'obs_steps', 'wall_s',
                                                 'cpu_s', 'obs_wall_s', 'obs_cpu_s')}))
         if a.stages:
             for k in sorted(out['stage_cpu_s'], key=out['stage_cpu_s'].get, reverse=True):

@@ -196,7 +196,7 @@ class FastSLAM2(ParticleFilter):
 
     def _from_factor(self, F):
         P = F @ F.mT
-        self._factor_of = (P, F)                 # the sampler draws with F (P = F Fᵀ)
+        self._factor_of = (P, F)                 # the sampler draws with F, P⁺'s lower factor
         return P
 
     def _sample(self, xbar, P, rng):

@@ -599,7 +599,7 @@ class ParticleFilter(abc.ABC):
         raise NotImplementedError(f'{type(self).__name__} has no stacked proposal')
 
     def _from_factor(self, F: F64) -> F64:
-        """U from a (P, 3, q) factor F of the pose covariance (P = F Fᵀ)."""
+        """U from the (P, 3, 3) lower factor F of the pose covariance (P = F Fᵀ)."""
         raise NotImplementedError(f'{type(self).__name__} has no stacked proposal')
 
     @abc.abstractmethod
@@ -808,7 +808,7 @@ class SigmaPointParticleFilter(ParticleFilter):
             factor_cov(Z1[..., 3:], Z2[..., 3:]) + R
 
     def _from_factor(self, F):
-        return triag(F)
+        return F                # stacked_solve's F is lower triangular: the factor itself
 
     def _sample(self, xbar, S, rng):
         """x = x̄ + S̄ ξ, ξ ~ N(0, I) (§4 step 4)."""

@@ -420,60 +420,64 @@ def stacked_solve(xbar: F64, T: F64, A: F64, b: F64, quad0: F64, logdetD: F64, n
 
     The linearised (or sigma-point) stacked observation model, in a latent parametrisation:
     x = x̄ + T ζ₁:₃, z = ẑ + W ζ + ε, ζ ~ N(0, I_q), ε ~ N(0, blkdiag D₁ … D_K). The first three
-    latent directions are the pose's (T is a square-root factor of the pose covariance P = T Tᵀ);
-    any further ones (q > 3: DD2's second-order columns Z₂ˣ) move z only. Hence
+    latent directions are the pose's (T is a lower square-root factor of the pose covariance
+    P = T Tᵀ); any further ones (q > 3: DD2's second-order columns Z₂ˣ) move z only. Hence
     S = W Wᵀ + blkdiag D (2K × 2K, full: the pose couples the observations) and
     P_xz = T W₁:₃ᵀ — FastSLAM 2.0's S = H P Hᵀ + blkdiag(H_m Σ H_mᵀ + R), P_xz = P Hᵀ with
     W = H T, and the DD filters' stacked S_zz, P_xz of eqs. 18–21 with W = [Z₁ˣ, Z₂ˣ].
     The gain K = P_xz S⁻¹ (eq. 27), x⁺ = x̄ + K ν (eq. 28), P⁺ = P − K S Kᵀ (eq. 29) and the
     weight log N(ν; 0, S) (eq. 36, before the update) are evaluated through the q × q matrix
     M = I + Wᵀ D⁻¹ W (Woodbury and the determinant lemma; no 2K × 2K matrix and no P⁻¹ — P may
-    be singular): with M = C Cᵀ, y = C⁻¹ Wᵀ D⁻¹ ν and F = T (C⁻¹)₍:,1:3₎ᵀ (3 × q),
+    be singular). With the UPPER triangular factor M = G Gᵀ, y = G⁻¹ Wᵀ D⁻¹ ν and
+    F = T (G⁻¹)₁:₃,₁:₃ᵀ (lower triangular: G⁻ᵀ is lower, so only its leading 3 × 3 block reaches
+    the pose),
 
-        x⁺ = x̄ + F y,   P⁺ = F Fᵀ,   νᵀ S⁻¹ ν = νᵀ D⁻¹ ν − ‖y‖²,
-        log|S| = Σₖ log|Dₖ| + 2 Σ log diag C.
+        x⁺ = x̄ + F y₁:₃,   P⁺ = F Fᵀ,   νᵀ S⁻¹ ν = νᵀ D⁻¹ ν − ‖y‖²,
+        log|S| = Σₖ log|Dₖ| + 2 Σ log diag G.
 
-    M ⪰ I, so its Cholesky never fails, and P⁺ = F Fᵀ is positive semi-definite by construction.
-    For a linear model this equals folding the observations in one after another (each factor
-    of eq. 36 with the posterior of the earlier ones): the product of those factors is the joint
-    density of the stacked vector.
+    M ⪰ I, so its factor never fails, and P⁺ = F Fᵀ is positive semi-definite by construction;
+    F is P⁺'s lower Cholesky factor (non-negative diagonal when T's is), the one the sequential
+    fold samples with. For a linear model this equals folding the observations in one after
+    another (each factor of eq. 36 with the posterior of the earlier ones): the product of those
+    factors is the joint density of the stacked vector.
 
     Args:
         xbar: (P, 3) prior pose means (heading [rad]).
-        T: (P, 3, 3) square-root factors of the prior pose covariances (zero columns allowed).
+        T: (P, 3, 3) lower square-root factors of the prior pose covariances (zero columns allowed).
         A, b, quad0, logdetD, n_obs: ``stacked_information`` (summed over groups).
     Returns:
-        x⁺ (P, 3) (heading wrapped), F (P, 3, q) with P⁺ = F Fᵀ, log N(ν; 0, S) (P,)
-        (0 for a particle without observations).
+        x⁺ (P, 3) (heading wrapped), F (P, 3, 3) lower triangular with P⁺ = F Fᵀ,
+        log N(ν; 0, S) (P,) (0 for a particle without observations).
     """
     q = A.shape[-1]
-    if q == 3:                                  # closed form: C = chol(M), C⁻¹, y = C⁻¹ b
-        l00 = np.sqrt(A[:, 0, 0] + 1.0)
-        l10 = A[:, 1, 0] / l00
-        l20 = A[:, 2, 0] / l00
-        l11 = np.sqrt((A[:, 1, 1] + 1.0) - l10 * l10)
-        l21 = (A[:, 2, 1] - l20 * l10) / l11
-        l22 = np.sqrt((A[:, 2, 2] + 1.0) - l20 * l20 - l21 * l21)
-        ia, id_, if_ = 1.0 / l00, 1.0 / l11, 1.0 / l22
-        i10 = -l10 * ia * id_
-        i21 = -l21 * id_ * if_
-        i20 = -(l20 * ia + l21 * i10) * if_
-        b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-        y = np.empty((A.shape[0], 3, 1))
-        y[:, 0, 0] = ia * b0
-        y[:, 1, 0] = i10 * b0 + id_ * b1
-        y[:, 2, 0] = i20 * b0 + i21 * b1 + if_ * b2
-        F = T @ _lower3(A.shape, ia, i10, i20, id_, i21, if_).mT       # (P, 3, 3)
-        logdetM = 2.0 * np.log(l00 * l11 * l22)
+    if q == 3:
+        # closed form: M = G Gᵀ, G upper = the Cholesky factor of M with the index order reversed
+        f = np.sqrt(A[:, 2, 2] + 1.0)                                   # G₂₂
+        e = A[:, 1, 2] / f                                              # G₁₂
+        c = A[:, 0, 2] / f                                              # G₀₂
+        d = np.sqrt((A[:, 1, 1] + 1.0) - e * e)                         # G₁₁
+        bb = (A[:, 0, 1] - c * e) / d                                   # G₀₁
+        a = np.sqrt((A[:, 0, 0] + 1.0) - c * c - bb * bb)               # G₀₀
+        ia, id_, if_ = 1.0 / a, 1.0 / d, 1.0 / f
+        y = np.empty((A.shape[0], 3, 1))                                # y = G⁻¹ b (back substitution)
+        y2 = b[:, 2] * if_
+        y1 = (b[:, 1] - e * y2) * id_
+        y[:, 2, 0] = y2
+        y[:, 1, 0] = y1
+        y[:, 0, 0] = (b[:, 0] - bb * y1 - c * y2) * ia
+        # (G⁻¹)ᵀ: lower, entries of the upper inverse [[1/a, −b/(ad), (be − cd)/(adf)], [0, 1/d, −e/(df)], [0, 0, 1/f]]
+        Git = _lower3(A.shape, ia, -bb * ia * id_, (bb * e - c * d) * ia * id_ * if_, id_, -e * id_ * if_, if_)
+        F = T @ Git
+        logdetM = 2.0 * np.log(a * d * f)
     else:
         M = A.copy()
         M[:, range(q), range(q)] += 1.0                             # I + Wᵀ D⁻¹ W
-        C = np.linalg.cholesky(M)
-        Ci = np.linalg.inv(C)
-        logdetM = 2.0 * np.log(np.diagonal(C, axis1=-2, axis2=-1)).sum(axis=-1)
-        y = Ci @ b[..., None]
-        F = T @ Ci[:, :, :3].mT                                      # (P, 3, q)
-    x = xbar + (F @ y)[..., 0]                                      # eq. 28
+        G = np.linalg.cholesky(M[:, ::-1, ::-1])[:, ::-1, ::-1]       # upper, M = G Gᵀ
+        Gi = np.linalg.inv(G)                                       # upper
+        logdetM = 2.0 * np.log(np.diagonal(G, axis1=-2, axis2=-1)).sum(axis=-1)
+        y = Gi @ b[..., None]
+        F = T @ Gi[:, :3, :3].mT                                     # (P, 3, 3) lower
+    x = xbar + (F @ y[:, :3])[..., 0]                               # eq. 28
     x[:, 2] = _wrap(x[:, 2])
     quad = quad0 - (y * y).sum(axis=(1, 2))
     ll = -0.5 * quad - n_obs * _LOG_2PI - 0.5 * (logdetD + logdetM)  # eq. 36 (stacked)
@@ -483,5 +487,5 @@ def stacked_solve(xbar: F64, T: F64, A: F64, b: F64, quad0: F64, logdetD: F64, n
 def stacked_update(xbar: F64, T: F64, nu: F64, W: F64, D: F64, mask: NDArray[np.bool_] | None = None
                    ) -> tuple[F64, F64, F64]:
     """``stacked_solve`` of ``stacked_information``: the stacked proposal update of one group of
-    observations (shapes there). Returns x⁺ (P, 3), F (P, 3, q) with P⁺ = F Fᵀ, log N(ν; 0, S) (P,)."""
+    observations (shapes there). Returns x⁺ (P, 3), F (P, 3, 3) lower with P⁺ = F Fᵀ, log N(ν; 0, S) (P,)."""
     return stacked_solve(xbar, T, *stacked_information(nu, W, D, mask))

@@ -349,3 +349,20 @@ def test_fading_from_the_stacked_terms_equals_the_fading_from_the_moments():
     ref = f._stacked_proposal(xbar, Ui, lm, obs, slot, confirmed, groups, R_sqrt)
     for a, b in zip(got, ref):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize('q', [3, 6])
+def test_stacked_factor_is_the_lower_cholesky_factor(q):
+    """F is lower triangular with a non-negative diagonal (P⁺'s Cholesky factor, the one the
+    sequential fold samples with), also for a rank-2 prior."""
+    rng = np.random.default_rng(13)
+    P, K = 8, 3
+    A = rng.normal(size=(P, 3, 2))
+    T = psd_sqrt3(A @ A.mT)
+    W = rng.normal(size=(P, K, 2, q))
+    B = rng.normal(size=(P, K, 2, 2))
+    D = B @ B.mT + 0.1 * np.eye(2)
+    x, F, ll = stacked_update(rng.normal(size=(P, 3)), T, rng.normal(size=(P, K, 2)), W, D)
+    np.testing.assert_array_equal(np.triu(F, 1), 0.0)
+    assert (np.diagonal(F, axis1=1, axis2=2) >= 0).all()
+    np.testing.assert_allclose(F, psd_sqrt3(F @ F.mT), atol=1e-7)   # √eps in the null direction
