@@ -605,10 +605,12 @@ class LoopCloser:
         # |ρ| comparison: the landmark's ρ sign depends on its branch, the observed ρ' ≥ 0
         b = np.abs(rho_pred) - z[None, :, None, 0]
         nearb = near[:, None, :]
-        cand = (nearb & (np.abs(d_a) <= math.radians(cfg.loop_window_deg))
-                & (np.abs(b) <= cfg.loop_window_m)).any(axis=-1).sum(axis=-1)  # (P,)
-        ident = (nearb & (np.abs(d_a) <= math.radians(cfg.loop_inlier_deg))
-                 & (np.abs(b) <= cfg.loop_inlier_m)).any(axis=-1).sum(axis=-1)
+        np.abs(d_a, out=d_a)
+        np.abs(b, out=b)
+        cand = (nearb & (d_a <= math.radians(cfg.loop_window_deg))
+                & (b <= cfg.loop_window_m)).any(axis=-1).sum(axis=-1)  # (P,)
+        ident = (nearb & (d_a <= math.radians(cfg.loop_inlier_deg))
+                 & (b <= cfg.loop_inlier_m)).any(axis=-1).sum(axis=-1)
         return (cand >= cfg.loop_min_inliers) & (cand >= ident + cfg.loop_margin)
 
     def _in_reach(self, xbar: F64, means: F64, extents: F64) -> NDArray[np.bool_]:
