@@ -393,6 +393,8 @@ class RefineConfig:
     max_iterations_lm: int = 50           # Levenberg-Marquardt iterations per optimisation
     lm_step_tol: float = 1e-7             # LM stops when no pose moves more than this [m, rad] ...
     lm_cost_tol: float = 1e-6             # ... or the cost falls by less than this fraction
+    optimize_window: int | None = 3000    # keyframes optimised at once; a longer graph in overlapping
+                                          # windows (the factor's memory; None: always whole)
     landmark_radius_m: float = 8.0        # a landmark follows a keyframe this near ...
     landmark_refit: bool = True           # ... the one whose correction fits the refined scans best
                                           # (false: the latest one)
@@ -417,6 +419,8 @@ class RefineConfig:
             raise ConfigError(f'refine.path_edge_span must be >= 0, got {self.path_edge_span}')
         if self.loop_min_travel_m < 0 or self.retry_shift_m < 0 or self.retry_shift_deg < 0:
             raise ConfigError('refine.loop_min_travel_m, retry_shift_m and retry_shift_deg must be >= 0')
+        if self.optimize_window is not None and self.optimize_window < 2:
+            raise ConfigError(f'refine.optimize_window must be >= 2 or null, got {self.optimize_window}')
         if self.odom_max_correction_m is not None and not self.odom_max_correction_m > 0:
             raise ConfigError(f'refine.odom_max_correction_m must be > 0 or null, got {self.odom_max_correction_m}')
         if self.raw_first_m is not None and not (self.raw_first_m > 0 and self.raw_first_deg > 0):

@@ -1082,3 +1082,63 @@ def session3_section(bench_dir: Path = Path('benchmarks/longlog')) -> Path:
         collect_map_runs(bench_dir, [(c, n, p) for _, c, n, p in runs], stem='maprun_s3')
     return write_session_section(bench_dir, Path(bench_dir) / 'session3_intro.md',
                                  Path(bench_dir) / 'SECTION_session2.md')
+
+
+# --------------------------------------------------------------------------- the refinement alone
+
+REFINE_FIELDS = ['code', 'copies', 'phase', 'wall_s', 'cpu_s', 'rss_start_mib', 'rss_peak_mib',
+                 'vmhwm_end_mib', 'traced_peak_mib']
+
+
+def collect_refine_runs(out_dir: Path, results: list[tuple[str, int, Path]],
+                        stem: str = 'refine_phases') -> dict:
+    """``<stem>.csv`` / ``<stem>.json`` from result JSONs that ``measure_stage('refine')`` (or
+    ``'refine-trace'``) left (``results``: (code label, copies, JSON path)): one row per phase
+    of the refinement plus a ``total`` row (the child's CPU and VmHWM), and per run the graph's
+    size (keyframes, loop edges proposed / accepted / kept)."""
+    from stsoslam_offline.mapjob import atomic_write_text
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows, runs = [], []
+    for label, n, path in results:
+        info = json.loads(Path(path).read_text())
+        for p in info['phases']:
+            rows.append({'code': label, 'copies': n, **{k: p.get(k) for k in REFINE_FIELDS[2:]}})
+        rows.append({'code': label, 'copies': n, 'phase': 'total', 'wall_s': info.get('wall_s'),
+                     'cpu_s': info.get('cpu_s'), 'rss_start_mib': info.get('rss_before_mib'),
+                     'rss_peak_mib': None, 'vmhwm_end_mib': info.get('vmhwm_mib')})
+        ref = info.get('refine') or {}
+        runs.append({'code': label, 'copies': n, 'scans': info.get('scans'),
+                     'landmarks': info.get('landmarks'), 'traced': info.get('traced'),
+                     **{k: ref.get(k) for k in ('nodes', 'odometry_edges', 'loop_edges_proposed',
+                                                'loop_edges_accepted', 'loop_edges_kept',
+                                                'optimizer_iterations', 'keyframe_points_bytes')}})
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, REFINE_FIELDS, lineterminator='\n', extrasaction='ignore')
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f'{v:.2f}' if isinstance(v, float) else v) for k, v in r.items()})
+    atomic_write_text(out_dir / f'{stem}.csv', buf.getvalue())
+    res = {'rows': rows, 'runs': runs}
+    atomic_write_text(out_dir / f'{stem}.json', json.dumps(res, indent=1))
+    return res
+
+
+def refine_phases_markdown(res: dict) -> list[str]:
+    """Markdown table of ``collect_refine_runs``' rows (one line per phase)."""
+    md = ['| code | copies | phase | wall [s] | CPU [s] | RSS at start [MiB] | RSS peak (50 ms samples) '
+          '[MiB] | VmHWM at end [MiB] | traced peak [MiB] |', '| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |']
+    for r in res['rows']:
+        md.append(f"| {r['code']} | {r['copies']} | {r['phase']} | {_fmt_cell(r.get('wall_s'), 1)} | "
+                  f"{_fmt_cell(r.get('cpu_s'), 1)} | {_fmt_cell(r.get('rss_start_mib'), 1)} | "
+                  f"{_fmt_cell(r.get('rss_peak_mib'), 1)} | {_fmt_cell(r.get('vmhwm_end_mib'), 1)} | "
+                  f"{_fmt_cell(r.get('traced_peak_mib'), 1)} |")
+    md += ['', '| code | copies | keyframes | odometry edges | loops proposed | accepted | kept | LM it. | keyframe points [MB] |',
+           '| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |']
+    for r in res['runs']:
+        kb = r.get('keyframe_points_bytes')
+        md.append(f"| {r['code']} | {r['copies']} | {r.get('nodes')} | {r.get('odometry_edges')} | "
+                  f"{r.get('loop_edges_proposed')} | {r.get('loop_edges_accepted')} | "
+                  f"{r.get('loop_edges_kept')} | {r.get('optimizer_iterations')} | "
+                  f"{_fmt_cell(kb / 1e6 if kb else None, 1)} |")
+    return md + ['']

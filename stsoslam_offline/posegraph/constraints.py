@@ -163,11 +163,28 @@ def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: Matc
     return out
 
 
-def loop_candidates(nodes: F64, travel: F64, k: int, st: MatchSettings) -> list[int]:
-    """Earlier keyframes worth registering keyframe ``k`` against (nearest per earlier visit)."""
-    far = np.flatnonzero(travel[:k + 1] <= travel[k] - st.loop_min_travel_m)
-    if far.size == 0:
+def loop_candidates(nodes: F64, travel: F64, k: int, st: MatchSettings,
+                    tree=None) -> list[int]:
+    """Earlier keyframes worth registering keyframe ``k`` against (nearest per earlier visit).
+
+    ``tree``: a ``scipy.spatial.cKDTree`` over ``nodes[:, :2]`` (built once per search round;
+    the nodes do not move during one): the keyframes near ``k`` come from it instead of a scan
+    of all earlier keyframes (O(K) per query, O(K²) per round: Intel ×10, 18,660 keyframes).
+    The same candidates either way: the tree only pre-selects (radius widened by 1e-9
+    relative), the distance test below decides.
+    """
+    m = min(int(np.searchsorted(travel, travel[k] - st.loop_min_travel_m, side='right')), k + 1)
+    if m == 0:
         return []
+    if tree is None:
+        far = np.arange(m)
+    else:
+        r = st.loop_search_radius_m
+        near_idx = tree.query_ball_point(nodes[k, :2], r * (1.0 + 1e-9) + 1e-12)
+        far = np.sort(np.asarray(near_idx, np.int64))
+        far = far[far < m]
+        if far.size == 0:
+            return []
     d = np.hypot(nodes[far, 0] - nodes[k, 0], nodes[far, 1] - nodes[k, 1])
     near = d <= st.loop_search_radius_m
     if not near.any():

@@ -73,7 +73,8 @@ def _cost(chi2: F64, loop: NDArray[np.bool_], c2: float) -> float:
     return 0.5 * float(robust.sum())
 
 
-def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol, rel_tol):
+def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol, rel_tol,
+              fixed: int = 1):
     N = nodes.shape[0]
     x = nodes.copy()
     e = edge_residuals(x, ei, ej, z)
@@ -103,8 +104,9 @@ def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol, 
         g = np.zeros(3 * N)
         np.add.at(g, bi.ravel(), np.einsum('eji,ej->ei', Ji, We).ravel())
         np.add.at(g, bj.ravel(), np.einsum('eji,ej->ei', Jj, We).ravel())
-        H = H[3:, 3:]                                 # node 0 fixed
-        g = g[3:]
+        f3 = 3 * fixed
+        H = H[f3:, f3:]                               # node 0 (the first ``fixed``) fixed
+        g = g[f3:]
         d = H.diagonal()
         improved = False
         for _ in range(10):
@@ -114,7 +116,7 @@ def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol, 
                 lam *= 10.0
                 continue
             xn = x.copy()
-            xn[1:] += step.reshape(-1, 3)
+            xn[fixed:] += step.reshape(-1, 3)
             xn[:, 2] = (xn[:, 2] + np.pi) % (2 * np.pi) - np.pi
             en = edge_residuals(xn, ei, ej, z)
             cn = _cost(_chi2(en, info), loop, c2)
@@ -135,7 +137,7 @@ def _solve_lm(nodes: F64, ei, ej, z, info, loop, c2, lam0, max_iterations, tol, 
 def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | None = 16.0,
              max_iterations: int = 50, max_rounds: int = 4, tol: float = 1e-7,
              rel_tol: float = 1e-10,
-             lambda0: float = 1e-4) -> OptimizeReport:
+             lambda0: float = 1e-4, fixed: int = 1) -> OptimizeReport:
     """Optimise ``graph.nodes`` in place.
 
     Args:
@@ -148,6 +150,7 @@ def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | Non
         tol: stop when no state component moves more than this [m or rad] ...
         rel_tol: ... or the cost falls by less than this fraction in an iteration.
         lambda0: initial Marquardt damping.
+        fixed: the first this many nodes are held where they are (1: node 0, the gauge).
     Returns:
         OptimizeReport (iterations, costs, edges left on).
     """
@@ -159,12 +162,12 @@ def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | Non
     c2 = float(cauchy_c) ** 2
     total_it = 0
     cost0 = cost = 0.0
-    if E == 0 or graph.num_nodes < 2:
+    if E == 0 or graph.num_nodes <= fixed:
         return OptimizeReport(0, 0.0, 0.0, int(loop.sum()), 0, active)
     for rnd in range(max_rounds):
         a = active
         x, it, c0, cost = _solve_lm(graph.nodes, ei[a], ej[a], z[a], info[a], robust[a], c2,
-                                    lambda0, max_iterations, tol, rel_tol)
+                                    lambda0, max_iterations, tol, rel_tol, fixed)
         if rnd == 0:
             cost0 = c0
         total_it += it
@@ -177,3 +180,67 @@ def optimize(graph: PoseGraph, *, cauchy_c: float = 2.0, prune_chi2: float | Non
             break
         active = active & ~bad
     return OptimizeReport(total_it, cost0, cost, int(loop.sum()), int((loop & ~active).sum()), active)
+
+
+def optimize_windowed(graph: PoseGraph, window: int | None, **kw) -> OptimizeReport:
+    """``optimize`` on graphs of at most ``window`` nodes; a longer graph in overlapping
+    windows of ``window`` consecutive nodes (stride ``window // 2``), each window solved with
+    the nodes before it held fixed (their edges into the window kept) and the edges reaching
+    past it left to a later window. The nodes after a window are moved rigidly with its last
+    node before the next window starts from them.
+
+    Why: the sparse factor's fill grows faster than the graph when a long log revisits the
+    same places many times (every revisit ties the copies together: Intel ×10, 18,541 nodes
+    and 9,383 loops, SuperLU's factor held 366 / 474 MiB peak RSS in the two rounds, 344 s
+    CPU); a window bounds it by the window's size. A graph of at most ``window`` nodes is
+    solved as one (the same result as ``optimize``).
+
+    Args:
+        graph: as ``optimize``; its nodes receive the solution.
+        window: nodes per window (None: always one solve).
+        **kw: ``optimize``'s options.
+    Returns:
+        OptimizeReport over all edges (``active``: (E,) in the graph's order).
+    """
+    from stsoslam_offline.geometry import compose, inverse
+    N = graph.num_nodes
+    if window is None or N <= window:
+        return optimize(graph, **kw)
+    window = max(int(window), 2)
+    ei, ej, z, info, kind = graph.arrays()
+    E = ei.shape[0]
+    active = np.ones(E, bool)
+    lo, hi = np.minimum(ei, ej), np.maximum(ei, ej)
+    x = graph.nodes.copy()
+    total_it = 0
+    cost0 = cost = None
+    s = 0
+    stride = max(window // 2, 1)
+    while True:
+        e_ = min(s + window, N)
+        sel = np.flatnonzero(active & (hi >= s) & (hi < e_))
+        past = np.unique(lo[sel][lo[sel] < s])                 # fixed nodes the window sees
+        if s == 0:
+            past = np.zeros(0, np.int64)
+        members = np.concatenate((past, np.arange(s, e_)))
+        nfix = past.size if past.size else 1    # the first window (or none seen): its first node
+        remap = np.full(N, -1, np.int64)
+        remap[members] = np.arange(members.size)
+        sub = PoseGraph(x[members])
+        sub.add_edges(remap[ei[sel]], remap[ej[sel]], z[sel], info[sel], kind[sel])
+        rep = optimize(sub, fixed=nfix, **kw)
+        total_it += rep.iterations
+        cost0 = rep.initial_cost if cost0 is None else cost0 + rep.initial_cost
+        cost = rep.final_cost
+        active[sel[~rep.active]] = False
+        old_last = x[e_ - 1].copy()
+        x[s:e_] = sub.nodes[past.size:]
+        if e_ >= N:
+            break
+        # the nodes after the window follow its last node rigidly until their own window
+        x[e_:] = compose(compose(x[e_ - 1], inverse(old_last)), x[e_:])
+        s += stride
+    graph.nodes = x
+    loop = kind == LOOP
+    return OptimizeReport(total_it, float(cost0), float(cost), int(loop.sum()),
+                          int((loop & ~active).sum()), active)

@@ -45,7 +45,7 @@ from stsoslam_offline.posegraph.graph import LOOP, ODOMETRY, PATH, PoseGraph
 from stsoslam_offline.posegraph.keyframes import (
     KeyframeScans, collect_keyframe_scans, path_travel, select_keyframes,
 )
-from stsoslam_offline.posegraph.optimize import optimize
+from stsoslam_offline.posegraph.optimize import optimize_windowed
 from stsoslam_offline.types import LandmarkKind, MapLandmarks, SlamResult, Trajectory
 
 F64 = NDArray[np.float64]
@@ -115,9 +115,18 @@ def _landmark_samples(lm: MapLandmarks) -> list:
     return out
 
 
+def _spatial_order(xy: F64, cell_m: float) -> NDArray[np.int64]:
+    """Indices ordering points (N, 2) tile by tile (``cell_m`` square tiles, row-major), so
+    that consecutive runs of them cover compact areas."""
+    if xy.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    t = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
+    return np.lexsort((t[:, 0], t[:, 1]))
+
+
 def landmark_owners(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: float,
                     kfs: KeyframeScans | None = None, candidates: int = 24,
-                    tol_m: float = 0.05) -> NDArray[np.int64]:
+                    tol_m: float = 0.05, batch: int = 1024) -> NDArray[np.int64]:
     """(L,) the keyframe whose correction each landmark follows (-1: none within ``radius_m``).
 
     Without ``kfs``: the latest keyframe within ``radius_m`` of the landmark (its point or
@@ -126,37 +135,92 @@ def landmark_owners(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: f
     the most refined scan points (within ``tol_m``; ties to the latest) — a re-fit of which
     pass of the map the landmark belongs to, since the run does not record which update last
     observed which landmark.
+
+    Memory: the landmarks are taken ``batch`` at a time in tile order; per batch only the
+    candidate keyframes (the keyframes in reach, 32 landmarks at a time) and the refined scan
+    points inside the batch's samples' box (+ ``tol_m``) are held (a tree over all refined points and every landmark's list of
+    keyframes in reach cost ~250 MiB at Intel ×10: 2.8 M points, 7,730 landmarks with up to
+    thousands of keyframes each). The same owners as one tree over all points: every point
+    within ``tol_m`` of a sample lies in that box.
     """
     from scipy.spatial import cKDTree
     L = len(lm)
+    owner = np.full(L, -1, np.int64)
+    if L == 0:
+        return owner
     samples = _landmark_samples(lm)
-    where = np.array([s.mean(axis=0) for s in samples]) if L else np.zeros((0, 2))
-    hits = cKDTree(kf_before[:, :2]).query_ball_point(where, r=radius_m) if L else []
-    owner = np.array([max(h) if h else -1 for h in hits], np.int64)
-    if kfs is None or L == 0:
-        return owner
-    pts = [transform_points(kf_after[k], kfs.points[k][kfs.good[k]].astype(float))
-           for k in range(len(kfs.index))]
-    pts = [p for p in pts if p.shape[0]]
-    if not pts:
-        return owner
-    tree = cKDTree(np.concatenate(pts))
-    C_all = compose(kf_after, inverse(kf_before))            # (K, 3) world-frame corrections
-    for l, h in enumerate(hits):
-        if not h:
+    where = np.array([s.mean(axis=0) for s in samples])
+    kf_tree = cKDTree(kf_before[:, :2])
+    K = len(kfs.index) if kfs is not None else 0
+    boxes = None
+    if kfs is not None:
+        has_pts = np.array([bool(g.any()) for g in kfs.good], bool)
+        if L > batch:
+            # more than one batch: each keyframe's refined usable points' world box (K, 4)
+            boxes = np.full((K, 4), np.nan)
+            for k in np.flatnonzero(has_pts):
+                w = transform_points(kf_after[k], kfs.points[k][kfs.good[k]].astype(float))
+                boxes[k, :2], boxes[k, 2:] = w.min(axis=0), w.max(axis=0)
+        C_all = compose(kf_after, inverse(kf_before))        # (K, 3) world-frame corrections
+    order = _spatial_order(where, 2.0 * radius_m)
+    for b0 in range(0, L, batch):
+        ids = order[b0:b0 + batch]
+        sel: list = []
+        for h0 in range(0, ids.size, 32):
+            # keyframes in reach, 32 landmarks at a time (Python lists of up to thousands of
+            # indices each at Intel x10), reduced at once to the latest and the candidates
+            for l, h in zip(ids[h0:h0 + 32], kf_tree.query_ball_point(where[ids[h0:h0 + 32]],
+                                                                      r=radius_m)):
+                if not h:
+                    sel.append(None)
+                    continue
+                owner[l] = max(h)
+                if kfs is None:
+                    continue
+                h = np.sort(np.asarray(h))
+                if h.size > candidates:
+                    h = h[np.linspace(0, h.size - 1, candidates).round().astype(int)]
+                sel.append(h)
+        if kfs is None or not has_pts.any():
             continue
-        h = np.sort(np.asarray(h))
-        if h.size > candidates:
-            h = h[np.linspace(0, h.size - 1, candidates).round().astype(int)]
-        C = C_all[h]                                         # (H, 3)
-        sm = samples[l]
-        c, s_ = np.cos(C[:, 2]), np.sin(C[:, 2])
-        x = C[:, None, 0] + c[:, None] * sm[None, :, 0] - s_[:, None] * sm[None, :, 1]
-        y = C[:, None, 1] + s_[:, None] * sm[None, :, 0] + c[:, None] * sm[None, :, 1]
-        d, _ = tree.query(np.stack((x, y), -1).reshape(-1, 2), distance_upper_bound=tol_m)
-        score = (d <= tol_m).reshape(C.shape[0], -1).sum(axis=1)
-        best = np.flatnonzero(score == score.max())[-1]      # ties: the latest keyframe
-        owner[l] = int(h[best])
+        # the candidate-corrected samples of the batch
+        queries: list = []
+        for l, h in zip(ids, sel):
+            if h is None:
+                queries.append(None)
+                continue
+            C = C_all[h]                                     # (H, 3)
+            sm = samples[l]
+            c, s_ = np.cos(C[:, 2]), np.sin(C[:, 2])
+            x = C[:, None, 0] + c[:, None] * sm[None, :, 0] - s_[:, None] * sm[None, :, 1]
+            y = C[:, None, 1] + s_[:, None] * sm[None, :, 0] + c[:, None] * sm[None, :, 1]
+            queries.append(np.stack((x, y), -1).reshape(-1, 2))
+        live = [q for q in queries if q is not None]
+        if not live:
+            continue
+        lo = np.min([q.min(axis=0) for q in live], axis=0) - 2.0 * tol_m
+        hi = np.max([q.max(axis=0) for q in live], axis=0) + 2.0 * tol_m
+        near = np.flatnonzero(has_pts if boxes is None else (
+            has_pts & (boxes[:, 0] <= hi[0]) & (boxes[:, 2] >= lo[0])
+            & (boxes[:, 1] <= hi[1]) & (boxes[:, 3] >= lo[1])))
+        pts = []
+        for k in near:
+            w = transform_points(kf_after[k], kfs.points[k][kfs.good[k]].astype(float))
+            w = w[np.all((w >= lo) & (w <= hi), axis=1)]
+            if w.shape[0]:
+                pts.append(w)
+        tree = cKDTree(np.concatenate(pts)) if pts else None
+        del pts
+        for l, h, q in zip(ids, sel, queries):
+            if q is None:
+                continue
+            if tree is None:
+                score = np.zeros(h.size, np.int64)
+            else:
+                d, _ = tree.query(q, distance_upper_bound=tol_m)
+                score = (d <= tol_m).reshape(h.size, -1).sum(axis=1)
+            best = np.flatnonzero(score == score.max())[-1]      # ties: the latest keyframe
+            owner[l] = int(h[best])
     return owner
 
 
@@ -287,6 +351,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     is called as each phase starts (``odometry_edges``, ``loop_search_<round>``,
     ``optimize_<round>``): the memory benchmark's marks (``bench.longlog``).
     """
+    from scipy.spatial import cKDTree
+
     from stsoslam_offline.errors import Interrupted
     mark = on_phase if on_phase is not None else (lambda name: None)
     st = settings_from_config(cfg)
@@ -324,10 +390,11 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         w1, c1 = time.perf_counter(), time.process_time()
         new = 0
         submaps: dict = {}            # the nodes are fixed during a round's search
+        tree = cKDTree(nodes[:, :2])
         for k in range(0, K, max(cfg.loop_stride, 1)):
             if rnd == 0 and near_jump is not None and near_jump[k]:
                 continue
-            for j in loop_candidates(nodes, travel, k, st):
+            for j in loop_candidates(nodes, travel, k, st, tree):
                 if rnd == 0 and near_jump is not None and near_jump[j]:
                     continue
                 guess = between(nodes[j], nodes[k])
@@ -349,9 +416,9 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         mark(f'optimize_{rnd}')
         w2, c2 = time.perf_counter(), time.process_time()
         g = _graph(nodes, odo, loops, active, shape)
-        rep = optimize(g, cauchy_c=cfg.cauchy_c, prune_chi2=cfg.prune_chi2,
-                       max_iterations=cfg.max_iterations_lm, tol=cfg.lm_step_tol,
-                       rel_tol=cfg.lm_cost_tol)
+        rep = optimize_windowed(g, cfg.optimize_window, cauchy_c=cfg.cauchy_c,
+                                prune_chi2=cfg.prune_chi2, max_iterations=cfg.max_iterations_lm,
+                                tol=cfg.lm_step_tol, rel_tol=cfg.lm_cost_tol)
         iterations += rep.iterations
         # edges of this graph: odometry first, then the active loops in order
         act_idx = [n for n, a in enumerate(active) if a]
