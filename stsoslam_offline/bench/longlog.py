@@ -462,7 +462,7 @@ class _RssSampler:
 
 
 # run_map's stages in the order they run, as named in run.json timings_s
-_MAP_STAGES = (('checksum', 'checksum_s'), ('slam', 'slam_s'), ('render', 'render_s'),
+_MAP_STAGES = (('checksum', 'checksum_s'), ('slam', 'slam_s'), ('refine', 'refine_s'), ('render', 'render_s'),
                ('export+report', 'export_s'))
 
 
