@@ -27,6 +27,9 @@ from stsoslam_offline.types import LandmarkKind, LandmarkObservations, Scan
 
 
 _LINE, _POINT = int(LandmarkKind.LINE), int(LandmarkKind.POINT)   # plain ints assign faster
+# the update decision on Python floats is taken as final only this far from a threshold [m, rad]
+# (it differs from geometry.between's numpy result by a few ulps)
+_DECIDE_MARGIN = 1e-9
 
 
 @dataclass(frozen=True, slots=True)
@@ -216,11 +219,24 @@ def frontend_stream(pairs: Iterable[tuple[Scan, ArrayLike]], cfg: FrontendConfig
         if last is None:
             update, control = True, None
         else:
-            d = between(last, pose)
-            update = math.hypot(d[0], d[1]) >= min_d or abs(d[2]) >= min_a
-            control = d if update else None
+            # the decision on Python floats first (geometry.between costs ~45 us a call); where
+            # it is within _DECIDE_MARGIN of a threshold, and for every update's control, the
+            # numpy expression decides and gives the increment, so the results are the same bits
+            dx, dy = float(pose[0]) - lx, float(pose[1]) - ly
+            fd = math.hypot(lc * dx + ls * dy, -ls * dx + lc * dy)
+            fa = abs((float(pose[2]) - lt + math.pi) % (2.0 * math.pi) - math.pi)
+            if fd >= min_d + _DECIDE_MARGIN or fa >= min_a + _DECIDE_MARGIN:
+                update = True
+            elif fd < min_d - _DECIDE_MARGIN and fa < min_a - _DECIDE_MARGIN:
+                update = False
+            else:
+                d = between(last, pose)
+                update = math.hypot(d[0], d[1]) >= min_d or abs(d[2]) >= min_a
+            control = between(last, pose) if update else None
         if update:
             last = pose
+            lx, ly, lt = float(pose[0]), float(pose[1]), float(pose[2])
+            lc, ls = math.cos(lt), math.sin(lt)
             pending.append(len(buf))
         buf.append([scan, raw, pose, update, control])
         if len(pending) >= batch or len(buf) >= max_buffer:

@@ -167,6 +167,35 @@ def test_frontend_stream_equals_scan_by_scan(rng, odometry, batch, max_buffer):
     assert (tm['scan_matching_s'] > 0) == (odometry == 'icp')
 
 
+def test_frontend_stream_update_decision_at_the_thresholds(rng):
+    """Raw-odometry steps of exactly the update distance / angle and a few ulps either side: the
+    decision (taken on Python floats unless near a threshold) and the controls are the
+    scan-by-scan front end's, bit for bit."""
+    cfg = FrontendConfig()
+    min_d, min_a = cfg.min_update_distance_m, math.radians(cfg.min_update_angle_deg)
+    scans, _ = _trajectory(rng, n=60)
+    odo = [np.array([2.0, 1.5, 0.3])]
+    for k in range(1, 60):
+        eps = (k % 5 - 2) * 1e-15
+        if k % 3 == 0:          # turn on the spot by the angle threshold (+- a few ulps)
+            step = [0.0, 0.0, min_a * (1 + eps) * (1 if k % 2 else -1)]
+        elif k % 3 == 1:        # drive the distance threshold at some heading
+            h = rng.uniform(-np.pi, np.pi)
+            step = [min_d * (1 + eps) * math.cos(h), min_d * (1 + eps) * math.sin(h), 0.0]
+        else:                   # small steps that add up
+            step = [0.3 * min_d, 0.0, 0.0]
+        odo.append(compose(odo[-1], step))
+    odo = np.array(odo)
+    want = _scan_by_scan(scans, odo, cfg, None)
+    got = list(frontend_stream(zip(scans, odo), cfg, None))
+    assert 10 <= sum(w[2] for w in want) < 59
+    for g, w in zip(got, want):
+        assert g.update == w[2]
+        assert (g.control is None) == (w[3] is None)
+        if w[3] is not None:
+            assert g.control.tobytes() == w[3].tobytes()
+
+
 def test_frontend_stream_rejects_bad_sizes():
     with pytest.raises(ValueError):
         list(frontend_stream([], FrontendConfig(), batch=0))
