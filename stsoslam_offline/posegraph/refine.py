@@ -126,7 +126,7 @@ def _spatial_order(xy: F64, cell_m: float) -> NDArray[np.int64]:
 
 def landmark_owners(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: float,
                     kfs: KeyframeScans | None = None, candidates: int = 24,
-                    tol_m: float = 0.05, batch: int = 1024) -> NDArray[np.int64]:
+                    tol_m: float = 0.05, batch: int | None = None) -> NDArray[np.int64]:
     """(L,) the keyframe whose correction each landmark follows (-1: none within ``radius_m``).
 
     Without ``kfs``: the latest keyframe within ``radius_m`` of the landmark (its point or
@@ -145,6 +145,9 @@ def landmark_owners(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: f
     """
     from scipy.spatial import cKDTree
     L = len(lm)
+    if batch is None:            # one batch up to 1024 landmarks (Intel x1: 661), else 256
+        batch = L if L <= 1024 else 256
+    batch = max(int(batch), 1)
     owner = np.full(L, -1, np.int64)
     if L == 0:
         return owner
@@ -209,8 +212,11 @@ def landmark_owners(lm: MapLandmarks, kf_before: F64, kf_after: F64, radius_m: f
             w = w[np.all((w >= lo) & (w <= hi), axis=1)]
             if w.shape[0]:
                 pts.append(w)
-        tree = cKDTree(np.concatenate(pts)) if pts else None
-        del pts
+        tree = None
+        if pts:
+            flat = np.concatenate(pts)
+            del pts
+            tree = cKDTree(flat, copy_data=False)        # no third copy of the points
         for l, h, q in zip(ids, sel, queries):
             if q is None:
                 continue
