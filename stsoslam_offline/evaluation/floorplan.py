@@ -15,8 +15,14 @@ Wall-surface location (the documented choice, tested in tests/evaluation/test_fl
    the map's line-landmark segments are used instead (``source`` says which).
 2. Grid: the occupied points within a lateral band (± ``band_m``, default one cell) of the span's
    line and within ± ``window_m`` (default 1 m, at most 45 % of the span) along it around the
-   expected end are candidates. The candidate nearest the expected end picks the wall; the points
-   of that wall layer (within 1.5 cells along the line of that candidate) are fitted with
+   expected end are candidates. Optionally (``min_neighbours`` > 0, default 0 = off) a candidate
+   must be part of a wall: at least that many occupied cells among its 8 grid neighbours, so
+   an isolated cell (a stray return, a few beams of a pass mapped elsewhere) cannot take an end
+   the real wall layer a few cells further out should have. Measured on the simulated mine it
+   removed two such picks (seed 10 span D, seed 5 span F), but it also rejected a real, sparsely
+   seen wall on the corridor sample (span G +25 -> +40 mm); the effect of such rules is within
+   their own choice (benchmarks/floorplan/FINDINGS.md, session 5), so it is not the default.
+   The candidate nearest the expected end picks the wall; the points of that wall layer (within 1.5 cells along the line of that candidate) are fitted with
    ``s = s0 + k * l`` (along-line position ``s`` against lateral offset ``l``) so an oblique wall
    gives a sub-cell position ``s0`` of the layer's centre on the line itself. The surface is then
    taken ``surface_offset_cells`` (default 0.25 cell) from that centre towards the span's inside:
@@ -58,6 +64,7 @@ F64 = NDArray[np.float64]
 DEFAULT_TOLERANCE_MM = 50.0
 DEFAULT_WINDOW_M = 1.0
 DEFAULT_SURFACE_OFFSET_CELLS = 0.25
+DEFAULT_MIN_NEIGHBOURS = 0           # off: measured, not kept (module docstring, step 2)
 KINDS = ('wall', 'distance', 'point', 'start')
 
 
@@ -398,8 +405,22 @@ def _estimate_resolution(points: F64) -> float:
     return float(np.median(d)) if d.size else 0.05
 
 
+def _wall_support(pts: F64, res: float) -> NDArray[np.int64]:
+    """(N,) number of other occupied cells among each cell's 8 grid neighbours.
+
+    ``pts`` are cell centres of one grid (any orientation of its axes): neighbours are the
+    centres within 1.5 cells (the 4 edge neighbours at 1 cell, the 4 corner ones at √2 cells).
+    """
+    from scipy.spatial import cKDTree
+    if pts.shape[0] < 2:
+        return np.zeros(pts.shape[0], np.int64)
+    tree = cKDTree(pts)
+    counts = tree.query_ball_point(pts, r=1.5 * res, return_length=True)
+    return np.asarray(counts, np.int64) - 1
+
+
 def _locate_on_grid(pts: F64, origin: F64, u: F64, n: F64, s_expect: float, lo: float, hi: float,
-                    band: float, res: float) -> float | None:
+                    band: float, res: float, min_neighbours: int = 0) -> float | None:
     """Along-line position of the wall surface nearest ``s_expect`` from occupied points.
 
     Args:
@@ -407,13 +428,27 @@ def _locate_on_grid(pts: F64, origin: F64, u: F64, n: F64, s_expect: float, lo: 
         origin, u, n: the line's origin, unit direction and unit normal (map frame).
         s_expect: expected along-line position of the end [m]; candidates in [lo, hi].
         band: lateral half-width [m]; res: cell size [m].
+        min_neighbours: a candidate cell must have at least this many occupied cells among its 8
+            grid neighbours (counted over all of ``pts``, not only the band): a wall surface is a
+            connected run of cells, an isolated cell (a stray return, one beam of a displaced
+            pass) is not (module docstring, step 2).
     Returns:
         The along-line position s0 of the located surface [m], or None.
     """
     d = pts - origin
     s = d @ u
     lat = d @ n
-    sel = (np.abs(lat) <= band) & (s >= lo) & (s <= hi)
+    if min_neighbours > 0:
+        # neighbours are counted within a box 1.5 cells wider than the search region
+        m = 1.5 * res
+        wide = (np.abs(lat) <= band + m) & (s >= lo - m) & (s <= hi + m)
+        if not np.any(wide):
+            return None
+        support = _wall_support(pts[wide], res)
+        s, lat = s[wide], lat[wide]
+        sel = (np.abs(lat) <= band) & (s >= lo) & (s <= hi) & (support >= min_neighbours)
+    else:
+        sel = (np.abs(lat) <= band) & (s >= lo) & (s <= hi)
     if not np.any(sel):
         return None
     s, lat = s[sel], lat[sel]
@@ -463,8 +498,8 @@ def _locate_on_lines(segs: F64, origin: F64, u: F64, s_expect: float, lo: float,
 
 def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F64,
                  resolution_m: float, window_m: float = DEFAULT_WINDOW_M,
-                 band_m: float | None = None, surface_offset_cells: float = DEFAULT_SURFACE_OFFSET_CELLS
-                 ) -> tuple[F64 | None, str, str]:
+                 band_m: float | None = None, surface_offset_cells: float = DEFAULT_SURFACE_OFFSET_CELLS,
+                 min_neighbours: int = DEFAULT_MIN_NEIGHBOURS) -> tuple[F64 | None, str, str]:
     """Measure one span in the map (map frame).
 
     Args:
@@ -476,6 +511,8 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
         band_m: lateral half-width of the grid search band [m] (default: one cell).
         surface_offset_cells: surface position inside the occupied layer, from its centre towards
             the span's inside [cells] (see the module docstring).
+        min_neighbours: occupied 8-neighbours a grid cell needs to count as wall surface
+            (default 0: every occupied cell; 2 rejects isolated cells).
     Returns:
         ``(ends (2, 2) or None, source, note)``; ``ends`` are the located wall points on the line.
     """
@@ -489,7 +526,8 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
     notes = []
     for s_expect, end in ((0.0, 'first'), (length, 'second')):
         lo, hi = s_expect - w, s_expect + w
-        s0 = _locate_on_grid(occupied_points, a_map, u, n, s_expect, lo, hi, band, resolution_m) \
+        s0 = _locate_on_grid(occupied_points, a_map, u, n, s_expect, lo, hi, band, resolution_m,
+                             min_neighbours) \
             if occupied_points.shape[0] else None
         src = 'grid'
         if s0 is not None:
@@ -516,7 +554,8 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
                     plan: FloorPlan, *, tolerance_mm: float | None = None,
                     window_m: float = DEFAULT_WINDOW_M, resolution_m: float | None = None,
                     transform: F64 | None = None,
-                    surface_offset_cells: float = DEFAULT_SURFACE_OFFSET_CELLS) -> CheckReport:
+                    surface_offset_cells: float = DEFAULT_SURFACE_OFFSET_CELLS,
+                    min_neighbours: int = DEFAULT_MIN_NEIGHBOURS) -> CheckReport:
     """Check a built map against a floor plan (FLOORPLAN.md).
 
     Args:
@@ -530,7 +569,7 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
         window_m: search window around each span end [m].
         resolution_m: grid cell size [m] (estimated from the point spacing when None).
         transform: (3,) known pose of the map frame in the plan frame: skips registration.
-        surface_offset_cells: see :func:`measure_span`.
+        surface_offset_cells, min_neighbours: see :func:`measure_span`.
     Returns:
         The :class:`CheckReport`; ``transform`` maps map points into the plan frame.
     Raises:
@@ -564,7 +603,8 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
         tol = sp.tolerance_mm if sp.tolerance_mm is not None else tol_default
         a_m, b_m = transform_points(T_inv, np.stack([sp.a, sp.b]))
         ends, source, note = measure_span(a_m, b_m, occ, segs, res, window_m,
-                                          surface_offset_cells=surface_offset_cells)
+                                          surface_offset_cells=surface_offset_cells,
+                                          min_neighbours=min_neighbours)
         if ends is None:
             nan = np.full((2, 2), np.nan)
             results.append(CheckResult(sp.name, sp.surveyed_mm, None, None, None, tol, False, False,

@@ -307,3 +307,36 @@ def test_true_pose_grid_is_unbiased(rot):
     assert rep.found == rep.total == 7
     assert abs(rep.mean_error_mm) < 0.25 * RES * 1000
     assert rep.max_abs_error_mm < 0.6 * RES * 1000
+
+
+@pytest.mark.parametrize('rot', [0.0, 0.6])
+def test_isolated_cell_is_not_a_wall_with_min_neighbours(plan, rot):
+    """``min_neighbours``: a lone occupied cell nearer the expected end than the wall layer takes
+    the end under the default rule, not when a wall cell must have two occupied 8-neighbours."""
+    T = np.array([1.3, -0.7, rot])                          # map frame in the plan frame
+    # the map lies 0.2 m north of where the given transform puts it (a displaced map) ...
+    occ_plan = _raster(plan.walls) + np.array([0.0, 0.2])
+    # ... and span A (x = 14, y = 0 -> 6) has a stray cell at its expected first end, 0.2 m
+    # inside the wall layer that end should find
+    stray = np.array([[14.025, 0.025]])
+    occ = transform_points(inverse(T), np.vstack([occ_plan, stray]))
+    kw = dict(resolution_m=RES, transform=T)
+    plain = check_floorplan(np.zeros((0, 2, 2)), occ, np.zeros(3), plan, **kw)
+    strict = check_floorplan(np.zeros((0, 2, 2)), occ, np.zeros(3), plan, min_neighbours=2, **kw)
+    a0, a2 = plain.checks[0], strict.checks[0]
+    assert a0.found and a0.error_mm > 150                   # the stray cell took the end
+    assert a2.found and abs(a2.error_mm) <= RES * 1000      # the wall did
+    # the walls themselves keep their support: every other span reads the same either way
+    for c0, c2 in zip(plain.checks[1:], strict.checks[1:]):
+        assert c0.found and c2.found
+        assert c2.error_mm == pytest.approx(c0.error_mm, abs=1e-6)
+
+
+def test_wall_support_counts_eight_neighbours():
+    from stsoslam_offline.evaluation.floorplan import _wall_support
+    line = np.column_stack((np.arange(5) * RES, np.zeros(5)))          # a 5-cell wall
+    lone = np.array([[1.0, 1.0]])
+    diag = np.array([[2.0, 2.0], [2.0 + RES, 2.0 + RES]])               # corner neighbours
+    c, s = math.cos(0.4), math.sin(0.4)
+    pts = np.vstack([line, lone, diag]) @ np.array([[c, s], [-s, c]])  # any grid orientation
+    assert _wall_support(pts, RES).tolist() == [1, 2, 2, 2, 1, 0, 1, 1]
