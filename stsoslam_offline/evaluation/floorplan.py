@@ -22,7 +22,8 @@ Wall-surface location (the documented choice, tested in tests/evaluation/test_fl
    removed two such picks (seed 10 span D, seed 5 span F), but it also rejected a real, sparsely
    seen wall on the corridor sample (span G +25 -> +40 mm); the effect of such rules is within
    their own choice (benchmarks/floorplan/FINDINGS.md, session 5), so it is not the default.
-   The candidate nearest the expected end picks the wall; the points of that wall layer (within 1.5 cells along the line of that candidate) are fitted with
+   The candidate nearest the expected end picks the wall; the points of that wall layer
+   (within 1.5 cells along the line of that candidate) are fitted with
    ``s = s0 + k * l`` (along-line position ``s`` against lateral offset ``l``) so an oblique wall
    gives a sub-cell position ``s0`` of the layer's centre on the line itself. The surface is then
    taken ``surface_offset_cells`` (default 0.25 cell) from that centre towards the span's inside:
