@@ -208,3 +208,32 @@ def test_odometry_max_step_flags_a_log_whose_odometry_jumps_back(tmp_path):
     (tmp_path / 'odometry.tum').write_text(
         ''.join(f'{t} {x} {y} 0 0 0 0 1\n' for t, x, y in rows[:3]))
     assert odometry_max_step_m(tmp_path) == pytest.approx(0.5)
+
+
+def test_refine_stage_measures_each_phase_of_the_refinement(tmp_path):
+    """bench.longlog's 'refine' stage: the refinement alone on a finished run folder, in a
+    fresh process, one row per phase (corridor sample, refinement off in the run)."""
+    from stsoslam_offline.bench.longlog import (collect_refine_runs, measure_stage,
+                                                refine_phases_markdown)
+    from stsoslam_offline.config import load_config
+    from stsoslam_offline.mapjob import run_map
+    log = Path(__file__).resolve().parents[2] / 'sample_logs' / 'corridor.clf'
+    if not log.is_file():
+        pytest.skip(f'{log} not found')
+    run = tmp_path / 'run'
+    run_map(log, run, load_config(overrides=['refine.posegraph=false']), parallel=False)
+    info = measure_stage('refine', run, tmp_path / 'm')
+    names = [p['phase'] for p in info['phases']]
+    assert names[:3] == ['keyframes', 'odometry_edges', 'loop_search_0']
+    assert names[-2:] == ['propagate', 'landmarks'] and 'optimize_0' in names
+    for p in info['phases']:
+        assert p['cpu_s'] >= 0 and p['wall_s'] >= 0
+        assert p['vmhwm_end_mib'] >= p['rss_start_mib'] > 10
+    hwm = [p['vmhwm_end_mib'] for p in info['phases']]
+    assert hwm == sorted(hwm) and info['vmhwm_mib'] >= hwm[-1]      # a high-water mark only rises
+    assert info['refine']['nodes'] > 50 and info['refine']['loop_edges_kept'] >= 3
+    (tmp_path / 'r.json').write_text(__import__('json').dumps(info))
+    res = collect_refine_runs(tmp_path / 'out', [('test', 1, tmp_path / 'r.json')])
+    assert [r['phase'] for r in res['rows']] == names + ['total']
+    assert (tmp_path / 'out' / 'refine_phases.csv').read_text().count('\n') == len(names) + 2
+    assert any('| test | 1 | landmarks |' in line for line in refine_phases_markdown(res))
