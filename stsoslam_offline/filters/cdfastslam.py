@@ -10,7 +10,9 @@ CDKF (DD2 moments) instead — results must say which order they used (``CDFastS
 Implements eqs. 11–16 (augmented prediction, ȳ = f(x̄) and Y₁ for DD1), eqs. 18–21 and 26–29
 (proposal update with the pose ⊕ landmark sigma set, square-root form), eq. 36 (weight before each
 update), eqs. 30–35 (landmark update, N = 2) and landmark initialisation — the same square-root
-machinery as STSOSLAM (``framework.SigmaPointParticleFilter``) without the fading factor.
+machinery as STSOSLAM (``framework.SigmaPointParticleFilter``) without the fading factor,
+including the stacked proposal fold (``filter.proposal_fold = 'stacked'``: one update with all of
+the step's observations, ``sigma_points.stacked_solve``).
 Symbols: Q control noise, R observation noise, S pose square-root factor (P = S Sᵀ),
 Z₁/Z₂ first/second-order observation factors, K gain.
 """

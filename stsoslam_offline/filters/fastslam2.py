@@ -15,6 +15,11 @@ Symbols: Q control noise (paper's Q), R observation noise (paper's R), P pose co
 Σ landmark covariance, H_x/H_m observation Jacobians wrt pose/landmark.
 Covariance updates use the Joseph form so P and Σ stay symmetric positive semi-definite; the
 proposal is sampled with a semi-definite closed-form Cholesky (P may be rank 2 with the car model).
+With ``filter.proposal_fold = 'stacked'`` the step's observations form one stacked EKF update:
+H_x (2K × 3) and H_m of every observation at the prior mean, S = H_x P H_xᵀ + blkdiag(H_m Σ H_mᵀ + R)
+(eqs. 27–29 for the stacked vector) and the weight of eq. 36 as one stacked Gaussian, evaluated
+through a 3 × 3 information matrix (``sigma_points.stacked_solve``; closed form for range-bearing,
+``_rb_stacked_info``); P⁺ = F Fᵀ with F its lower Cholesky factor, which the sampler then uses.
 """
 from __future__ import annotations
 

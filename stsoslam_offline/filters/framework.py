@@ -8,10 +8,15 @@ One step, for all particles at once (P particles, M observations):
    next observation step sees the whole motion since the last sample.
 2. associate (known by id, or per-particle maximum likelihood, ``association.py``);
 3. STSOSLAM only: strong-tracking fading of the predicted uncertainty (§3);
-4. proposal update with the confirmed landmarks, observation after observation (the loop over
-   observations is sequential by the algorithm: each one uses the pose posterior updated by the
-   earlier ones, §4 step 3) — with the importance weight of each factor taken before its update
-   (eq. 36);
+4. proposal update with the confirmed landmarks (eqs. 18–29), with the importance weight taken
+   before the update (eq. 36). ``filter.proposal_fold`` chooses how a step's observations enter
+   (§4 step 3): 'sequential' (the paper's, the default) folds them in one after another, each
+   about the pose posterior of the earlier ones and with its own weight factor; 'stacked' makes
+   them one stacked observation, linearised / pushed through the sigma set about the prior, in one
+   update with one stacked Gaussian weight (``sigma_points.stacked_solve``: no Python loop over
+   observations; the same result for a linear model, the sequential one's up to the change of
+   linearisation point otherwise). A step with a single confirmed observation column is the same
+   update either way and takes the per-observation code;
 5. sample the pose from the proposal, set its uncertainty to zero (§4 steps 1, 4);
 6. landmark updates with the sampled pose, batched over all (particle, observation) pairs —
    mutual exclusion guarantees each landmark is touched at most once per step;

@@ -17,6 +17,11 @@ Implements (paper numbering, clean forms in ALGORITHM §2–§4):
 - eqs. 18–21, 23–29: proposal update with the pose ⊕ landmark set (N = 5, 11 points), P_xz from
   the pose rows of the factor (eq. 21 with Sᵢ), square-root gain and factor update;
 - eq. 36: importance weight N(ν; 0, S) before each update, S the faded innovation covariance;
+- ``filter.proposal_fold = 'stacked'``: eqs. 18–29 and 36 for all of the step's observations at
+  once — the joint set [pose; m₁; …; m_K] about the (faded) prior, whose DD moments are the
+  per-landmark N = 5 sets' (the weights of eq. 17 do not depend on N), one square-root update
+  (``sigma_points.stacked_solve``) and one stacked weight; the fading (eqs. 6–10) reads the same
+  stacked moments at the un-faded prior;
 - eqs. 30–35: landmark update with the sampled pose (N = 2, 5 points), square-root form;
   new landmarks μ = g(x, z), Σ the DD2 covariance of g(x, z + v).
 Symbols: Q control noise (paper's Q), R observation noise (paper's R), S square-root factor of
