@@ -184,6 +184,57 @@ def targets_markdown(summary: list[dict]) -> list[str]:
     return lines
 
 
+def per_span_markdown(rows: list[dict]) -> list[str]:
+    """Per world: for each span, the mean |relative error| [%] over the seeds per algorithm, the
+    largest one (with its seed) and the truth-pose map's — which spans carry the error, and how
+    much of it the grid and the measurement cost by themselves (the ``truth`` column)."""
+    lines: list[str] = []
+    order = (*ALGORITHMS, *REFERENCES)
+    for w in sorted({r['world'] for r in rows}):
+        rw = [r for r in rows if r['world'] == w]
+        algs = [a for a in order if any(r['algorithm'] == a for r in rw)]
+        spans = list(dict.fromkeys(r['span'] for r in rw))
+        sv = {r['span']: r['surveyed_mm'] for r in rw}
+        lines += [f'### {w}: relative span error per span, mean over seeds (%; largest, with its seed)', '',
+                  '| span | surveyed (mm) | ' + ' | '.join(algs) + ' |',
+                  '|---|---:|' + '---:|' * len(algs)]
+        for sp in spans:
+            cells = []
+            for a in algs:
+                v = [(abs(r['error_mm']) / r['surveyed_mm'] * 100.0, r['seed']) for r in rw
+                     if r['span'] == sp and r['algorithm'] == a and r['span_found']]
+                n_all = sum(1 for r in rw if r['span'] == sp and r['algorithm'] == a)
+                if not v:
+                    cells.append(f'not found ×{n_all}')
+                    continue
+                mx = max(v)
+                miss = '' if len(v) == n_all else f', {n_all - len(v)} not found'
+                cells.append(f'{np.mean([x for x, _ in v]):.2f} ({mx[0]:.2f}, s{mx[1]}{miss})')
+            lines.append(f'| {sp} | {sv[sp]:.0f} | ' + ' | '.join(cells) + ' |')
+        lines.append('')
+    return lines
+
+
+def rows_from_csv(path: str | os.PathLike) -> list[dict]:
+    """The rows of a ``spans.csv`` this module wrote, with numbers and flags typed again."""
+    ints = ('seed', 'scans', 'found', 'total')
+    out = []
+    with open(path, newline='') as fh:
+        for r in csv.DictReader(fh):
+            row: dict = {}
+            for k, v in r.items():
+                if k in ints:
+                    row[k] = int(v)
+                elif k in ('world', 'algorithm', 'span'):
+                    row[k] = v
+                elif k == 'span_found':
+                    row[k] = v == 'True'
+                else:
+                    row[k] = float(v) if v != '' else None
+            out.append(row)
+    return out
+
+
 def _csv(rows: list[dict]) -> str:
     buf = io.StringIO()
     if rows:
@@ -247,6 +298,7 @@ def section_markdown(rows: list[dict], summary: list[dict], command: str, partic
                      f"{_f(s['scale'], 4)} | {_f(s['rmse_scale_removed_mm'])} | {_f(s['ate_m'], 3)} | "
                      f"{_f(s['wall_s'])} | {_f(s['cpu_s'])} |")
     lines.append('')
+    lines += per_span_markdown(rows)
     lines += targets_markdown(summary)
     lines += ['Wall times on the shared 2-core development machine (other jobs running); CPU time '
               'beside them. The references (odometry, icp_odometry, truth) only (refine,) render and check.', '']
@@ -291,6 +343,9 @@ def main(argv: list[str] | None = None) -> int:
                     help='skip the odometry / icp_odometry / truth maps (option studies)')
     ap.add_argument('--set', action='append', default=[], metavar='SECTION.KEY=VALUE',
                     help='config override for every filter run (repeatable; default: the defaults)')
+    ap.add_argument('--from-csv', action='store_true',
+                    help='rebuild summary.csv and SECTION.md from OUT/spans.csv (no runs); give the '
+                         'options of the run that wrote it so the command in SECTION.md is its own')
     args = ap.parse_args(argv)
     from stsoslam_offline.config import load_config
     base = load_config(None, args.set)
@@ -305,6 +360,14 @@ def main(argv: list[str] | None = None) -> int:
     refs = () if args.no_references else REFERENCES
     if args.no_references:
         alg_opt += ' --no-references'
+    if args.from_csv:
+        rows = rows_from_csv(args.out / 'spans.csv')
+        summary = summarise_rows(rows)
+        _atomic(args.out / 'summary.csv', _csv(summary))
+        _atomic(args.out / 'SECTION.md', section_markdown(
+            rows, summary, f'python -m stsoslam_offline.bench.floorplan {args.out} --seeds {args.seeds}'
+                           f'{alg_opt}{extra}', args.particles, tuple(args.set), base))
+        return 0
     if args.quick:
         run_floorplan_bench(args.out, worlds=('office',), seeds=(1,), particles=args.particles,
                             algorithms=algs, base=base, overrides=tuple(args.set), references=refs,

@@ -103,3 +103,34 @@ def test_floorplan_bench_without_references(tmp_path):
     assert {r['algorithm'] for r in res['rows']} == {'fastslam2'} and len(res['rows']) == 8
     assert [s['algorithm'] for s in res['summary']] == ['fastslam2']
     assert '| truth |' not in (tmp_path / 'SECTION.md').read_text()
+
+
+def test_per_span_table_and_csv_round_trip(tmp_path):
+    """``per_span_markdown`` gives each span's mean / largest |relative error| per algorithm, and
+    ``--from-csv`` rebuilds the same summary from ``spans.csv``."""
+    from stsoslam_offline.bench.floorplan import (
+        _csv, main, per_span_markdown, rows_from_csv, summarise_rows)
+
+    def row(alg, seed, span, err, found=True):
+        return {'world': 'mine', 'seed': seed, 'algorithm': alg, 'scans': 10, 'found': 2, 'total': 2,
+                'rmse_mm': 1.0, 'mae_mm': 1.0, 'mean_error_mm': 0.0, 'max_abs_error_mm': 1.0,
+                'scale': 1.0, 'rmse_scale_removed_mm': 1.0, 'ate_m': 0.1, 'wall_s': 1.0, 'cpu_s': 1.0,
+                'span': span, 'surveyed_mm': 5000.0, 'measured_mm': 5000.0 + err if found else None,
+                'error_mm': err if found else None, 'span_found': found}
+    rows = [row('stsoslam', 1, 'A', 50.0), row('stsoslam', 2, 'A', -150.0),
+            row('stsoslam', 1, 'B', 10.0), row('stsoslam', 2, 'B', 0.0, found=False),
+            row('truth', 1, 'A', 20.0), row('truth', 2, 'A', 20.0),
+            row('truth', 1, 'B', -5.0), row('truth', 2, 'B', 5.0)]
+    md = '\n'.join(per_span_markdown(rows))
+    assert '| A | 5000 | 2.00 (3.00, s2) | 0.40 (0.40, s2) |' in md     # (1 + 3) / 2 %, max 3 % on seed 2
+    assert '| B | 5000 | 0.20 (0.20, s1, 1 not found) | 0.10 (0.10, s2) |' in md
+    (tmp_path / 'spans.csv').write_text(_csv(rows))
+    back = rows_from_csv(tmp_path / 'spans.csv')
+    assert [r['span_found'] for r in back] == [r['span_found'] for r in rows]
+    assert back[3]['measured_mm'] is None and back[1]['error_mm'] == -150.0 and back[1]['seed'] == 2
+    assert main([str(tmp_path), '--seeds', '2', '--from-csv']) == 0
+    summary = list(csv.DictReader(open(tmp_path / 'summary.csv')))
+    want = summarise_rows(rows)
+    assert [s['algorithm'] for s in summary] == [s['algorithm'] for s in want]
+    assert float(summary[0]['rel_mean_pct']) == pytest.approx(want[0]['rel_mean_pct'], abs=1e-4)
+    assert '| A | 5000 |' in (tmp_path / 'SECTION.md').read_text()
