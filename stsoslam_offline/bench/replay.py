@@ -23,6 +23,7 @@ Command line (prints, being a bench script)::
     python -m stsoslam_offline.bench.replay compare /tmp/ref.npz /tmp/out.npz
     python -m stsoslam_offline.bench.replay bench   /tmp/intel_inputs.npz benchmarks/filters --before COMMIT
     python -m stsoslam_offline.bench.replay acfr    /tmp/acfr.npz    # known-association outputs
+    python -m stsoslam_offline.bench.replay fold-agreement /tmp/intel_inputs.npz [--max-steps N]
 """
 from __future__ import annotations
 
@@ -279,6 +280,63 @@ def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = 
             'stage_wall_s': st_wall, 'stage_cpu_s': st_cpu, 'stage_calls': st_n}
 
 
+def fold_agreement(npz: Path, max_steps: int | None = None, inputs: dict | None = None) -> dict:
+    """Per-step agreement of the two proposal folds on recorded inputs.
+
+    Replays the steps with the sequential fold; at every step with more than one confirmed
+    observation column the stacked proposal is also evaluated on exactly the same inputs (the
+    same associated landmarks and, for STSOSLAM, the same faded prior) and compared with the
+    sequential one: pose means, covariances and the log-weight factors up to a common offset
+    (which normalisation removes).
+
+    Returns:
+        dict: ``steps_compared`` and, for each of ``dxy_m`` (max |Δ position| over particles),
+        ``dtheta_rad``, ``dx_over_sd`` (max |Δ| in prior-posterior standard deviations),
+        ``rel_dP`` (max |ΔP| / max |P|), ``dlogw`` (max |Δ log-weight − mean|) and
+        ``logw_spread`` (the sequential factors' max − min over particles): median, p90, max.
+    """
+    from stsoslam_offline.filters import make_filter
+    from stsoslam_offline.filters.framework import _kind_groups
+    from stsoslam_offline.models.motion import make_motion_model
+    d = load_inputs(npz) if inputs is None else inputs
+    fcfg = dataclasses.replace(d['filter_cfg'], proposal_fold='sequential')
+    f = make_filter(fcfg, make_motion_model(d['motion_cfg']))
+    if not f.uses_proposal:
+        raise ValueError(f'{fcfg.algorithm} has no proposal update')
+    seq = f._sequential_proposal
+    rows: list[tuple] = []
+
+    def both(xbar, U, lm, obs, slot, confirmed, R_sqrt, log_w):
+        lw0 = log_w.copy()
+        xs, Us = seq(xbar, U, lm, obs, slot, confirmed, R_sqrt, log_w)
+        if np.count_nonzero(confirmed.any(axis=0)) > 1:
+            xk, Uk, llk = f._stacked_proposal(xbar, U, lm, obs, slot, confirmed, _kind_groups(obs.kind), R_sqrt)
+            lls = log_w - lw0
+            Ps = Us @ Us.mT if f.sqrt_form else Us
+            Pk = Uk @ Uk.mT if f.sqrt_form else Uk
+            dx = np.abs(xk - xs)
+            dx[:, 2] = np.abs((xk[:, 2] - xs[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+            sd = np.sqrt(np.einsum('pii->pi', Ps))
+            dll = llk - lls
+            rows.append((dx[:, :2].max(), dx[:, 2].max(), (dx / np.maximum(sd, 1e-12)).max(),
+                         np.abs(Pk - Ps).max() / max(np.abs(Ps).max(), 1e-300),
+                         np.abs(dll - dll.mean()).max(), np.ptp(lls)))
+        return xs, Us
+
+    f._sequential_proposal = both
+    rng = np.random.default_rng(d['seed'])
+    state = f.initial_state(d['num_particles'], d['pose0'])
+    for u, obs in (d['steps'] if max_steps is None else d['steps'][:max_steps]):
+        state, _ = f.step(state, u, obs, rng)
+    out: dict = {'steps_compared': len(rows)}
+    if rows:
+        S = np.array(rows)
+        for i, name in enumerate(('dxy_m', 'dtheta_rad', 'dx_over_sd', 'rel_dP', 'dlogw', 'logw_spread')):
+            out[name] = {'median': float(np.median(S[:, i])), 'p90': float(np.percentile(S[:, i], 90)),
+                         'max': float(S[:, i].max())}
+    return out
+
+
 def save_replay(out: dict, path: Path) -> None:
     """Write a replay's outputs (poses, weights, map, timings) to an ``.npz``."""
     arrays = {'poses': out['poses'], 'log_weights': out['log_weights']}
@@ -508,6 +566,9 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument('--before', required=True)
     b.add_argument('--after')
     b.add_argument('--overlay', action='append', default=[])
+    fa = sub.add_parser('fold-agreement')
+    fa.add_argument('inputs')
+    fa.add_argument('--max-steps', type=int)
     s_ = sub.add_parser('acfr')
     s_.add_argument('out')
     s_.add_argument('--steps', type=int, default=4000)
@@ -527,6 +588,8 @@ def main(argv: list[str] | None = None) -> int:
             for k in sorted(out['stage_cpu_s'], key=out['stage_cpu_s'].get, reverse=True):
                 print(f"  {k:16s} cpu {out['stage_cpu_s'][k]:8.3f} s  wall {out['stage_wall_s'][k]:8.3f} s"
                       f"  calls {out['stage_calls'][k]}")
+    elif a.cmd == 'fold-agreement':
+        print(json.dumps(fold_agreement(Path(a.inputs), a.max_steps), indent=1))
     elif a.cmd == 'acfr':
         print(json.dumps(acfr_known_outputs(Path(a.out), a.steps, a.particles)))
     elif a.cmd == 'bench':

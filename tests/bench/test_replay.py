@@ -30,3 +30,14 @@ def test_record_then_replay_is_deterministic_and_compare_sees_changes(tmp_path):
     c = replay(npz, inputs=d2)
     diff = compare(a, c)
     assert not diff['identical'] and not diff['poses']['equal'] and diff['poses']['max_abs_diff'] > 0
+
+
+def test_fold_agreement_on_recorded_inputs(tmp_path):
+    from stsoslam_offline.bench.replay import fold_agreement
+    log = short_sample_copy(tmp_path / 'log', scans=60)
+    npz = tmp_path / 'inputs.npz'
+    record_inputs(log, npz, load_config(overrides=['filter.num_particles=6']))
+    res = fold_agreement(npz)
+    assert res['steps_compared'] > 0
+    # the same update up to the change of linearisation point: sub-millimetre on a real log
+    assert res['dxy_m']['max'] < 1e-3 and res['dlogw']['max'] < res['logw_spread']['max'] + 1.0
