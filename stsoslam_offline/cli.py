@@ -238,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument('-o', '--out', type=Path, required=True)
     b.add_argument('--algorithm', action='append', default=None)
     b.add_argument('--particles', type=int, action='append', default=None)
+    b.add_argument('--fold', nargs='+', choices=['sequential', 'stacked'], default=['sequential'],
+                   help="proposal fold(s) to time back to back (filter.proposal_fold); the main tables use the first")
     b = bsub.add_parser('mismatch', help='model-mismatch study (noise, slip, outliers) and NEES')
     b.add_argument('-o', '--out', type=Path, required=True)
     b.add_argument('--runs', type=int, default=10)
@@ -483,7 +485,7 @@ def cmd_bench(args) -> int:
     elif args.bench == 'speed':
         from stsoslam_offline.bench.speed import run_speed_bench
         run_speed_bench(args.out, algorithms=args.algorithm, particles=args.particles,
-                        data_dir=_shared_data())
+                        data_dir=_shared_data(), folds=tuple(args.fold))
     elif args.bench == 'mismatch':
         from stsoslam_offline.bench.mismatch import run_mismatch_bench
         run_mismatch_bench(args.out, runs=args.runs, quick=args.quick, data_dir=_shared_data())
