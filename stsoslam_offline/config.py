@@ -398,6 +398,8 @@ class RefineConfig:
     landmark_radius_m: float = 8.0        # a landmark follows a keyframe this near ...
     landmark_refit: bool = True           # ... the one whose correction fits the refined scans best
                                           # (false: the latest one)
+    verify_max_sigma_m: float | None = None  # loops whose graph σ along the weakest axis is above
+                                          # this are rejected (posegraph/verify.py; None: off)
 
     def __post_init__(self) -> None:
         positive = ('keyframe_distance_m', 'keyframe_angle_deg', 'cell_m', 'max_correspondence_m',
@@ -419,6 +421,8 @@ class RefineConfig:
             raise ConfigError(f'refine.path_edge_span must be >= 0, got {self.path_edge_span}')
         if self.loop_min_travel_m < 0 or self.retry_shift_m < 0 or self.retry_shift_deg < 0:
             raise ConfigError('refine.loop_min_travel_m, retry_shift_m and retry_shift_deg must be >= 0')
+        if self.verify_max_sigma_m is not None and not self.verify_max_sigma_m > 0:
+            raise ConfigError(f'refine.verify_max_sigma_m must be > 0 or null, got {self.verify_max_sigma_m}')
         if self.optimize_window is not None and self.optimize_window < 2:
             raise ConfigError(f'refine.optimize_window must be >= 2 or null, got {self.optimize_window}')
         if self.odom_max_correction_m is not None and not self.odom_max_correction_m > 0:
