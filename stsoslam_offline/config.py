@@ -398,7 +398,7 @@ class RefineConfig:
     landmark_radius_m: float = 8.0        # a landmark follows a keyframe this near ...
     landmark_refit: bool = True           # ... the one whose correction fits the refined scans best
                                           # (false: the latest one)
-    verify_max_sigma_m: float | None = None  # loops whose graph σ along the weakest axis is above
+    verify_max_sigma_m: float | None = 0.05  # loops whose graph σ along the weakest axis is above
                                           # this are rejected (posegraph/verify.py; None: off)
 
     def __post_init__(self) -> None:

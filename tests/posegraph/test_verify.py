@@ -35,7 +35,8 @@ def test_accept_loop_threshold_and_off():
 
 
 def test_config_field():
-    assert RefineConfig().verify_max_sigma_m is None
+    assert RefineConfig().verify_max_sigma_m == 0.05          # the default since session 5
+    assert RefineConfig(verify_max_sigma_m=None).verify_max_sigma_m is None
     assert RefineConfig(verify_max_sigma_m=0.05).verify_max_sigma_m == 0.05
     with pytest.raises(ConfigError, match='verify_max_sigma_m'):
         RefineConfig(verify_max_sigma_m=0.0)
