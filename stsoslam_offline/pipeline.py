@@ -434,7 +434,7 @@ class _ChildRender:
     it skipped): memory stays bounded either way, and the scans are the same.
     """
 
-    def __init__(self, source: PairSource, map_cfg, pose_q) -> None:
+    def __init__(self, source: PairSource, map_cfg, pose_q, hold: int = _RENDER_BUFFER_SCANS) -> None:
         from collections import deque
 
         from stsoslam_offline.mapping.render_pass import RenderPass
@@ -445,6 +445,7 @@ class _ChildRender:
         self.buffer_max = 0                 # most scans held at once (run.json)
         self.reread_from: int | None = None  # scan index the second read started at
         self.pose_q = pose_q
+        self.hold = hold                   # at most this many scans held (_RENDER_BUFFER_SCANS)
         self.poses: deque = deque()        # (n, 3) chunks not yet used
         self.offset = 0                    # rows of poses[0] already used
         self.total: int | None = None      # scans in the run (known at 'done')
@@ -460,7 +461,7 @@ class _ChildRender:
         n = len(self.scans)
         if n > self.buffer_max:
             self.buffer_max = n
-        if n > _RENDER_BUFFER_SCANS:
+        if n > self.hold:
             self.scans.clear()
             self.reread_from = self.done_scans
             self.pairs = itertools.islice(iter(PairSource(self._source.fn, self._source.args, {})),
@@ -516,7 +517,7 @@ class _ChildRender:
 
 
 def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
-                     pose_q=None) -> None:
+                     pose_q=None, render_hold: int = _RENDER_BUFFER_SCANS) -> None:
     """Child process: run ``frontend_stream`` and put its items on ``q`` in batches; with
     ``map_cfg`` also the render pass along the poses the parent sends on ``pose_q``, in the
     time the front end would otherwise wait for the filter (the queue is full).
@@ -561,7 +562,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
 
     try:
         if map_cfg is not None:
-            render = _ChildRender(source, map_cfg, pose_q)
+            render = _ChildRender(source, map_cfg, pose_q, render_hold)
         from stsoslam_offline.frontend.degeneracy import degenerate_directions
         from stsoslam_offline.frontend.extract import frontend_stream
         w0, c0 = _time.perf_counter(), _time.process_time()
@@ -684,7 +685,8 @@ class ProcessFrontend:
         self.renders = map_cfg is not None
         self._sent: list[np.ndarray] = []
         self._proc = ctx.Process(target=_frontend_worker,
-                                 args=(source, fcfg, self._q, os.getpid(), map_cfg, self._pose_q),
+                                 args=(source, fcfg, self._q, os.getpid(), map_cfg, self._pose_q,
+                                       _RENDER_BUFFER_SCANS),   # the parent's value, whatever the start method
                                  name='stsoslam-frontend', daemon=True)
         self._proc.start()
         try:

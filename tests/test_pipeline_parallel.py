@@ -187,7 +187,7 @@ def test_the_child_renders_from_the_front_ends_scans_or_a_second_read(monkeypatc
     than the hold would wait it reads the log again from the next scan to render: the same
     grid and cloud either way."""
     if hold is not None:
-        monkeypatch.setattr(pipeline, '_RENDER_BUFFER_SCANS', hold)   # the child is forked
+        monkeypatch.setattr(pipeline, '_RENDER_BUFFER_SCANS', hold)   # passed to the child at start
     cfg = _cfg()
     out: dict = {}
     res = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 200)), cfg, frontend_process=True,
