@@ -71,18 +71,22 @@ def folder_rows(out_dir: Path, name: str, seed: int | str, off_dir: Path | None 
     ref = j.get('refine')
     if ref is None:
         raise SystemExit(f'{out_dir}: run.json has no refine section (run with --set refine.posegraph=true)')
-    t = ref.get('timings_s', {})
     common = {'run': name, 'seed': seed, 'run_wall_s': j['timings_s'].get('total_s')}
     off = {**common, 'refine': 'off', **_rel(j.get('relations_unrefined')),
            **_ate(j.get('groundtruth_unrefined')), **off_spans}
     on = {**common, 'refine': 'on', **_rel(j.get('relations')), **_ate(j.get('groundtruth')),
-          **_spans(j.get('distance_checks')),
-          'nodes': ref.get('nodes'), 'loop_proposed': ref.get('loop_edges_proposed'),
-          'loop_accepted': ref.get('loop_edges_accepted'), 'loop_pruned': ref.get('loop_edges_pruned'),
-          'loop_kept': ref.get('loop_edges_kept'), 'odometry_fallback': ref.get('odometry_edges_fallback'),
-          'lm_iterations': ref.get('optimizer_iterations'), 'refine_wall_s': t.get('total_s'),
-          'refine_cpu_s': t.get('total_cpu_s'), 'keyframe_bytes': ref.get('keyframe_points_bytes')}
+          **_spans(j.get('distance_checks')), **_refine_columns(ref)}
     return [off, on]
+
+
+def _refine_columns(ref: dict) -> dict:
+    """The refinement's own columns of a row, from its stats (run.json ``refine``)."""
+    t = ref.get('timings_s', {})
+    return {'nodes': ref.get('nodes'), 'loop_proposed': ref.get('loop_edges_proposed'),
+            'loop_accepted': ref.get('loop_edges_accepted'), 'loop_pruned': ref.get('loop_edges_pruned'),
+            'loop_kept': ref.get('loop_edges_kept'), 'odometry_fallback': ref.get('odometry_edges_fallback'),
+            'lm_iterations': ref.get('optimizer_iterations'), 'refine_wall_s': t.get('total_s'),
+            'refine_cpu_s': t.get('total_cpu_s'), 'keyframe_bytes': ref.get('keyframe_points_bytes')}
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
@@ -156,15 +160,11 @@ def rerefine_rows(run_dir: Path, log: Path, relations: Path, name: str = 'intel'
     # refine_result reads only these three fields of a SlamResult
     result = SimpleNamespace(best_trajectory=path, odometry=raw, landmarks=empty)
     out = refine_result(result, paired_scans(log, cfg), cfg.refine, cfg.frontend.max_range_m)
-    ref, t = out.stats, out.stats.get('timings_s', {})
+    ref = out.stats
     common = {'run': name, 'seed': j.get('seed'), 'run_wall_s': None}
     off = {**common, 'refine': 'off', **_rel(evaluate_relations(path, relations))}
     on = {**common, 'refine': 'on', **_rel(evaluate_relations(out.trajectory, relations)),
-          'nodes': ref.get('nodes'), 'loop_proposed': ref.get('loop_edges_proposed'),
-          'loop_accepted': ref.get('loop_edges_accepted'), 'loop_pruned': ref.get('loop_edges_pruned'),
-          'loop_kept': ref.get('loop_edges_kept'), 'odometry_fallback': ref.get('odometry_edges_fallback'),
-          'lm_iterations': ref.get('optimizer_iterations'), 'refine_wall_s': t.get('total_s'),
-          'refine_cpu_s': t.get('total_cpu_s'), 'keyframe_bytes': ref.get('keyframe_points_bytes')}
+          **_refine_columns(ref)}
     return [off, on]
 
 
