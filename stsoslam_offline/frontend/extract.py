@@ -226,13 +226,13 @@ def frontend_stream(pairs: Iterable[tuple[Scan, ArrayLike]], cfg: FrontendConfig
             fd = math.hypot(lc * dx + ls * dy, -ls * dx + lc * dy)
             fa = abs((float(pose[2]) - lt + math.pi) % (2.0 * math.pi) - math.pi)
             if fd >= min_d + _DECIDE_MARGIN or fa >= min_a + _DECIDE_MARGIN:
-                update = True
+                update, control = True, between(last, pose)
             elif fd < min_d - _DECIDE_MARGIN and fa < min_a - _DECIDE_MARGIN:
-                update = False
+                update, control = False, None
             else:
                 d = between(last, pose)
                 update = math.hypot(d[0], d[1]) >= min_d or abs(d[2]) >= min_a
-            control = between(last, pose) if update else None
+                control = d if update else None
         if update:
             last = pose
             lx, ly, lt = float(pose[0]), float(pose[1]), float(pose[2])
