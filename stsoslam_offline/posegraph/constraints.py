@@ -44,6 +44,7 @@ from stsoslam_offline.config import RefineConfig
 from stsoslam_offline.frontend.scanmatch import GridMap, IcpResult, icp_point_to_line
 from stsoslam_offline.geometry import between, transform_points
 from stsoslam_offline.posegraph.keyframes import KeyframeScans
+from stsoslam_offline.posegraph.verify import accept_loop
 
 F64 = NDArray[np.float64]
 
@@ -199,7 +200,8 @@ def loop_candidates(nodes: F64, travel: F64, k: int, st: MatchSettings,
 
 def loop_edge(kfs: KeyframeScans, nodes: F64, travel: F64, j: int, k: int, st: MatchSettings,
               stats: EdgeStats, cache: dict | None = None) -> tuple[int, int, F64, F64] | None:
-    """Register keyframe k against the submap around j; the edge (j, k, z, Ω) or None.
+    """Register keyframe k against the submap around j; the edge (j, k, z, Ω) or None
+    (also None when ``verify.accept_loop`` refuses it: ``refine.verify_max_sigma_m``).
 
     ``cache`` (a dict kept while ``nodes`` do not change) reuses the submaps already built.
     """
@@ -241,8 +243,12 @@ def loop_edge(kfs: KeyframeScans, nodes: F64, travel: F64, j: int, k: int, st: M
     if np.hypot(corr[0], corr[1]) > st.loop_search_radius_m:
         stats.reject('correction too large')
         return None
+    edge = (j, k, res.pose.copy(), edge_information(res, st))
+    if not accept_loop(edge, st.verify_max_sigma_m):
+        stats.reject('weak (verify)')
+        return None
     stats.loop_accepted += 1
-    return j, k, res.pose.copy(), edge_information(res, st)
+    return edge
 
 
 __all__ = ['MatchSettings', 'EdgeStats', 'build_submap', 'odometry_edges', 'loop_candidates',

@@ -45,7 +45,6 @@ from stsoslam_offline.posegraph.graph import LOOP, ODOMETRY, PATH, PoseGraph
 from stsoslam_offline.posegraph.keyframes import (
     KeyframeScans, collect_keyframe_scans, path_travel, select_keyframes,
 )
-from stsoslam_offline.posegraph.verify import accept_loop
 from stsoslam_offline.posegraph.optimize import optimize_windowed
 from stsoslam_offline.types import LandmarkKind, MapLandmarks, SlamResult, Trajectory
 
@@ -411,10 +410,6 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
                         and abs(wrap_angle(prev[2] - guess[2])) < np.deg2rad(cfg.retry_shift_deg))):
                     continue
                 e = loop_edge(kfs, nodes, travel, j, k, st, stats, submaps)
-                if e is not None and not accept_loop(e, cfg.verify_max_sigma_m):
-                    stats.loop_accepted -= 1
-                    stats.reject('weak (verify)')
-                    e = None
                 if e is None:
                     tried[(j, k)] = guess
                 else:

@@ -43,7 +43,8 @@ def test_config_field():
 
 
 def test_refinement_rejects_weak_loops_on_a_corridor(monkeypatch):
-    """In refine_keyframes, a loop edge failing the check is counted as rejected, not added."""
+    """In the refinement, a loop edge failing the check is counted as rejected, not added."""
+    import stsoslam_offline.posegraph.constraints as C
     import stsoslam_offline.posegraph.refine as R
     seen = []
 
@@ -51,7 +52,7 @@ def test_refinement_rejects_weak_loops_on_a_corridor(monkeypatch):
         seen.append(max_sigma)
         return False
 
-    monkeypatch.setattr(R, 'accept_loop', fake_accept)
+    monkeypatch.setattr(C, 'accept_loop', fake_accept)
     from stsoslam_offline.simulation.floorplan_world import simulate
     from stsoslam_offline.simulation.worlds import make_world
     from stsoslam_offline.config import SlamConfig
