@@ -30,6 +30,12 @@ class StfStatistic(str, enum.Enum):
     PER_PARTICLE_SCALAR = 'per_particle_scalar'
 
 
+class Kernels(str, enum.Enum):
+    """How the filter's per-step arithmetic is evaluated (``filter.kernels``)."""
+    NUMPY = 'numpy'   # the reference: numpy array code vectorised over particles
+    NUMBA = 'numba'   # compiled loops over particles (stsoslam_offline/jit.py); same equations
+
+
 class ProposalFold(str, enum.Enum):
     """How the proposal update folds a step's observations in (ALGORITHM §4 step 3)."""
     SEQUENTIAL = 'sequential'  # one after another, each about the posterior of the earlier ones
@@ -240,6 +246,8 @@ class FilterConfig:
     # proposal update (FastSLAM 2.0, CDFastSLAM, STSOSLAM): the step's observations folded in one
     # after another ('sequential', the paper's) or as one stacked observation ('stacked')
     proposal_fold: ProposalFold = ProposalFold.SEQUENTIAL
+    # 'numpy' (the reference implementation) or 'numba' (compiled kernels of the same equations)
+    kernels: Kernels = Kernels.NUMPY
 
     def __post_init__(self) -> None:
         if self.num_particles < 1:
@@ -280,6 +288,8 @@ class FilterConfig:
         if self.proposal_fold not in tuple(ProposalFold):
             raise ConfigError(f"filter.proposal_fold must be 'sequential' or 'stacked', got "
                               f'{self.proposal_fold!r}')
+        if self.kernels not in tuple(Kernels):
+            raise ConfigError(f"filter.kernels must be 'numpy' or 'numba', got {self.kernels!r}")
 
 
 @dataclass(frozen=True)
