@@ -194,7 +194,7 @@ _STAGES = {
 
 def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = None,
            max_steps: int | None = None, stages: bool = False, inputs: dict | None = None,
-           proposal_fold: str | None = None) -> dict:
+           proposal_fold: str | None = None, kernels: str | None = None) -> dict:
     """Feed the recorded steps through a fresh estimator; time them and keep the outputs.
 
     Args:
@@ -204,6 +204,7 @@ def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = 
         stages: also time the main stages (wrapping adds a little overhead per call).
         inputs: ``load_inputs(npz)`` already done.
         proposal_fold: override ``filter.proposal_fold`` ('sequential' / 'stacked').
+        kernels: override ``filter.kernels`` ('numpy' / 'numba').
     Returns:
         dict with ``poses`` (T, P, 3), ``log_weights`` (T, P), ``landmarks`` (best particle's
         ``MapLandmarks`` fields), ``wall_s`` / ``cpu_s`` (sum over steps), per-stage
@@ -219,6 +220,8 @@ def replay(npz: Path, algorithm: str | None = None, num_particles: int | None = 
         fcfg = dataclasses.replace(fcfg, algorithm=algorithm)
     if proposal_fold is not None:
         fcfg = dataclasses.replace(fcfg, proposal_fold=proposal_fold)
+    if kernels is not None:
+        fcfg = dataclasses.replace(fcfg, kernels=kernels)
     P = d['num_particles'] if num_particles is None else int(num_particles)
     f = make_filter(fcfg, make_motion_model(d['motion_cfg']))
     steps = d['steps'] if max_steps is None else d['steps'][:max_steps]
@@ -557,6 +560,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--max-steps', type=int)
     p.add_argument('--stages', action='store_true')
     p.add_argument('--fold', choices=['sequential', 'stacked'], help='filter.proposal_fold')
+    p.add_argument('--kernels', choices=['numpy', 'numba'], help='filter.kernels')
     c = sub.add_parser('compare')
     c.add_argument('ref')
     c.add_argument('new')
@@ -579,7 +583,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(info))
     elif a.cmd == 'run':
         out = replay(Path(a.inputs), a.algorithm, a.particles, a.max_steps, a.stages,
-                     proposal_fold=a.fold)
+                     proposal_fold=a.fold, kernels=a.kernels)
         if a.out:
             save_replay(out, Path(a.out))
         print(json.dumps({k: out[k] for k in ('algorithm', 'proposal_fold', 'particles', 'steps', 'obs_steps', 'wall_s',
