@@ -46,7 +46,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from stsoslam_offline.config import Association, FilterConfig, ProposalFold
+from stsoslam_offline.config import Association, FilterConfig, Kernels, ProposalFold
 from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
@@ -58,8 +58,9 @@ from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_m
 from stsoslam_offline.filters.resampling import (effective_sample_size, normalise_log_weights,
                                                  systematic_resample)
 from stsoslam_offline.geometry import transform_points
-from stsoslam_offline.models.observation import (LineModel, TrigCache, default_observation_models,
-                                                 line_coordinate)
+from stsoslam_offline.models.motion import OdometryModel
+from stsoslam_offline.models.observation import (LineModel, RangeBearingModel, TrigCache,
+                                                 default_observation_models, line_coordinate)
 from stsoslam_offline.types import (ControlInput, FilterState, LandmarkKind, LandmarkObservations,
                                     LandmarkSet, StepInfo)
 
@@ -641,6 +642,27 @@ def gauss_loglik(nu: F64, Sinv: F64, S: F64) -> F64:
         return -0.5 * q - _LOG_2PI - 0.5 * np.log(det)
 
 
+def _dd():
+    """The compiled kernels (``filters/dd_kernels.py``), imported on first use so that runs with
+    ``filter.kernels = 'numpy'`` never import numba."""
+    from stsoslam_offline.filters import dd_kernels
+    return dd_kernels
+
+
+def _c64(a) -> F64:
+    """A C-contiguous, writeable float64 array of ``a`` (one numba signature per kernel)."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
+def _rows(lead: tuple, a, tail: int) -> F64:
+    """``a`` broadcast to ``lead`` + its last ``tail`` axes, flattened to (n, …) rows (``_c64``)."""
+    t = a.shape[a.ndim - tail:]
+    if a.shape[:a.ndim - tail] != lead:
+        a = np.broadcast_to(a, lead + t)
+    return _c64(a.reshape((-1,) + t))
+
+
 class SigmaPointParticleFilter(ParticleFilter):
     """Derivative-free hooks: Stirling sigma points in square-root form (ALGORITHM §2, §4).
 
@@ -700,13 +722,40 @@ class SigmaPointParticleFilter(ParticleFilter):
         """Eqs. 11–16 for one control step (``_predict_many`` with k = 1)."""
         return self._predict_many(poses, S, (u,))
 
+    def _kernel_code(self, model) -> int | None:
+        """The ``dd_kernels`` model code of ``model`` when the compiled kernels serve this call
+        (``filter.kernels = 'numba'`` and one of the shipped observation models), else None."""
+        if self.cfg.kernels != Kernels.NUMBA:
+            return None
+        t = type(model)
+        if t is RangeBearingModel:
+            return 0
+        if t is LineModel:
+            return 1
+        return None
+
+    def _kernel_codes(self, kind: NDArray[np.int8]) -> NDArray[np.int64] | None:
+        """(M,) ``dd_kernels`` model codes of observations of ``kind`` when the kernels serve
+        all of them and each kind's code is its value (the default models), else None."""
+        if self.cfg.kernels != Kernels.NUMBA:
+            return None
+        for k in set(kind.tolist()):
+            if self._kernel_code(self.models.get(LandmarkKind(k))) != k:
+                return None
+        return kind.astype(np.int64)
+
     def _predict_many(self, poses: F64, S: F64, controls: tuple) -> tuple[F64, F64]:
         """Eqs. 11–16: augmented set [x; v₁ … v_k] with blkdiag(S, chol Q₁ … chol Q_k) through f.
 
         One fused pass for mean and factor: 2N+1 points (N = 3 + r·k), DD moments (heading
-        differenced with wrapping), S_t|t−1 = triag([Y₁, Y₂]).
+        differenced with wrapping), S_t|t−1 = triag([Y₁, Y₂]). ``filter.kernels = 'numba'``
+        with the odometry model: ``dd_kernels.predict_odometry`` (the same equations).
         """
         h = self.h
+        if self.cfg.kernels == Kernels.NUMBA and type(self.motion) is OdometryModel:
+            us = _c64(np.array([c.u for c in controls], float).reshape(len(controls), 3))
+            Qs = _c64(np.stack([self.motion.Q_sqrt(c.u, c.dt) for c in controls]))
+            return _dd().predict_odometry(int(self.order), float(h), _c64(poses), _c64(S), us, Qs)
         Qs = [self.motion.Q_sqrt(c.u, c.dt) for c in controls]              # (r, r) each
         r = Qs[0].shape[0]
         k = len(controls)
@@ -777,6 +826,13 @@ class SigmaPointParticleFilter(ParticleFilter):
         return dd_moments(Z, self.h, self.order, model.z_angle)
 
     def _innovation(self, xbar, S, mu, Sig, model):
+        code = self._kernel_code(model)
+        if code is not None:
+            lead = np.broadcast_shapes(xbar.shape[:-1], S.shape[:-2], mu.shape[:-1], Sig.shape[:-2])
+            zh, Pzx, Pzm = _dd().innovation_rows(code, int(self.order), float(self.h),
+                                                 _rows(lead, xbar, 1), _rows(lead, S, 2),
+                                                 _rows(lead, mu, 1), _rows(lead, Sig, 2))
+            return zh.reshape(lead + (2,)), Pzx.reshape(lead + (2, 2)), Pzm.reshape(lead + (2, 2))
         zh, Z1, Z2 = self._joint_moments(xbar, S, mu, Sig, model)
         Pzx = factor_cov(Z1[..., :3], None if Z2 is None else Z2[..., :3])
         Pzm = factor_cov(Z1[..., 3:], None if Z2 is None else Z2[..., 3:])
@@ -784,6 +840,17 @@ class SigmaPointParticleFilter(ParticleFilter):
 
     def _proposal_update(self, xbar, S, mu, Sig, z, R, R_sqrt, model):
         """Eqs. 26–29 in square-root form (sigma_points.sr_measurement_update)."""
+        code = self._kernel_code(model)
+        if code is not None:
+            if R_sqrt is None:
+                R_sqrt = chol2(R)
+            lead = np.broadcast_shapes(xbar.shape[:-1], S.shape[:-2], mu.shape[:-1], Sig.shape[:-2],
+                                       z.shape[:-1], R_sqrt.shape[:-2])
+            x, Sn, ll = _dd().proposal_rows(code, int(self.order), float(self.h),
+                                            _rows(lead, xbar, 1), _rows(lead, S, 2),
+                                            _rows(lead, mu, 1), _rows(lead, Sig, 2),
+                                            _rows(lead, z, 1), _rows(lead, R_sqrt, 2))
+            return x.reshape(lead + (3,)), Sn.reshape(lead + (3, 3)), ll.reshape(lead)
         zh, Z1, Z2 = self._joint_moments(xbar, S, mu, Sig, model)
         K, Szz, Sinv, S_new = sr_measurement_update(S, Z1[..., :3], other_columns(Z1, Z2, 3, R_sqrt))
         nu = z - zh
@@ -791,6 +858,25 @@ class SigmaPointParticleFilter(ParticleFilter):
         x_new = xbar + np.einsum('...ij,...j->...i', K, nu)                # eq. 28
         x_new[..., 2] = _wrap(x_new[..., 2])
         return x_new, S_new, gauss_loglik(nu, Sinv, Szz)
+
+    def _sequential_proposal(self, xbar, U, lm, obs, slot, confirmed, R_sqrt, log_w):
+        """``ParticleFilter._sequential_proposal`` (the reference); with ``filter.kernels =
+        'numba'`` the whole fold in one compiled call (``dd_kernels.sequential_fold``: the same
+        updates, observation by observation, skipping the pairs the reference masks out)."""
+        codes = self._kernel_codes(obs.kind)
+        if codes is None:
+            return super()._sequential_proposal(xbar, U, lm, obs, slot, confirmed, R_sqrt, log_w)
+        if R_sqrt is None:
+            R_sqrt = chol2(obs.R)
+        lw = _c64(log_w)
+        x, S = _dd().sequential_fold(codes, int(self.order), float(self.h), _c64(xbar), _c64(U),
+                                     _c64(lm.means), _c64(lm.covs),
+                                     np.ascontiguousarray(slot, dtype=np.int64),
+                                     np.ascontiguousarray(confirmed, dtype=np.bool_),
+                                     _c64(obs.z), _c64(R_sqrt), lw)
+        if lw is not log_w:
+            log_w[...] = lw
+        return x, S
 
     def _pose_factor(self, S):
         return S
@@ -824,6 +910,16 @@ class SigmaPointParticleFilter(ParticleFilter):
 
     def _landmark_update(self, pose, mu, Sig, z, R, R_sqrt, model):
         """Eqs. 30–35: landmark-only set (N = 2, 5 points) with the pose fixed, square-root form."""
+        code = self._kernel_code(model)
+        if code is not None:
+            if R_sqrt is None:
+                R_sqrt = chol2(R)
+            lead = np.broadcast_shapes(pose.shape[:-1], mu.shape[:-1], Sig.shape[:-2],
+                                       z.shape[:-1], R_sqrt.shape[:-2])
+            mu_n, Sig_n, ll = _dd().landmark_update_rows(
+                code, int(self.order), float(self.h), _rows(lead, pose, 1), _rows(lead, mu, 1),
+                _rows(lead, Sig, 2), _rows(lead, z, 1), _rows(lead, R_sqrt, 2))
+            return mu_n.reshape(lead + (2,)), Sig_n.reshape(lead + (2, 2)), ll.reshape(lead)
         Sm = chol2(Sig)
         Xm = sigma_points(mu, Sm, self.h)                                   # (..., 5, 2)
         Z = model.h(pose[..., None, :], Xm)
@@ -836,6 +932,13 @@ class SigmaPointParticleFilter(ParticleFilter):
 
     def _landmark_init(self, pose, z, R, model):
         """μ = g(x, z); Σ = DD covariance of g(x, z + v), v ~ N(0, R) (N = 2, 5 points)."""
+        code = self._kernel_code(model)
+        if code is not None:
+            lead = np.broadcast_shapes(pose.shape[:-1], z.shape[:-1], R.shape[:-2])
+            mu0, Sig0 = _dd().landmark_init_rows(code, int(self.order), float(self.h),
+                                                 _rows(lead, pose, 1), _rows(lead, z, 1),
+                                                 _rows(lead, R, 2))
+            return mu0.reshape(lead + (2,)), Sig0.reshape(lead + (2, 2))
         Zp = sigma_points(z, chol2(R), self.h)                              # (K, 5, 2)
         G = model.g(pose[..., None, :], Zp, normalise=False)
         _, G1, G2 = dd_moments(G, self.h, self.order, model.m_angle)

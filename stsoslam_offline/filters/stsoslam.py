@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import gammaincinv
 
-from stsoslam_offline.filters.framework import SigmaPointParticleFilter
+from stsoslam_offline.filters.framework import SigmaPointParticleFilter, _c64
 from stsoslam_offline.filters.sigma_points import chol2
 from stsoslam_offline.types import LandmarkKind, LandmarkObservations, LandmarkSet
 
@@ -120,7 +120,19 @@ class STSOSLAM(SigmaPointParticleFilter):
         sum_m = np.zeros(P)
         sum_s = np.zeros(P)
         sum_s2 = np.zeros(P)
-        if terms is not None:
+        codes = None if (terms is not None or cfg.stf_whiten) else self._kernel_codes(obs.kind)
+        if codes is not None:
+            # filter.kernels = 'numba': the same sums in one compiled pass over the confirmed pairs
+            from stsoslam_offline.filters.dd_kernels import fading_sums
+            order_g = (np.unique(codes) if groups is None
+                       else np.array([int(k) for k, _ in groups], np.int64))
+            sum_e2, sum_n, sum_m, sum_s, sum_s2 = fading_sums(
+                codes, order_g, int(self.order), float(self.h), float(cfg.stf_softening),
+                _c64(xbar), _c64(U), _c64(lm.means), _c64(lm.covs),
+                np.ascontiguousarray(slot, dtype=np.int64),
+                np.ascontiguousarray(confirmed, dtype=np.bool_), _c64(obs.z), _c64(obs.R))
+            groups = ()
+        elif terms is not None:
             for c, eps, W, D in terms:
                 e2 = (eps * eps).sum(axis=-1)
                 Pzx = W @ W.mT
