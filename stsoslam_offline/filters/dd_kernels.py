@@ -93,6 +93,16 @@ def _h(code, px, py, pt, m0, m1):
 
 
 @_jit
+def _h_line_cs(px, py, pt, m0, m1, ca, sa):
+    """``LineModel.h`` with cos α, sin α of the landmark at hand (the same values as ``_h``)."""
+    rho = m0 - (px * ca + py * sa)
+    al = m1 - pt
+    if rho < 0.0:
+        return abs(rho), _wrap(al + _PI)
+    return abs(rho), _wrap(al + 0.0)
+
+
+@_jit
 def _g(code, px, py, pt, z0, z1):
     """Inverse model g (``normalise=False``) for one pose and observation."""
     if code == POINT:
@@ -188,6 +198,8 @@ def _joint_moments(code, order, h, x, S, m, Sig, Z, Y1, Y2):
     Point i: 0 the centre; 1–3 / 6–8 the pose ± h S[:, i] (the landmark at its mean); 4–5 /
     9–10 the landmark ± h chol(Σ)[:, i] (the pose at its mean)."""
     l00, l10, l11 = _chol2(Sig[0, 0], Sig[1, 0], Sig[1, 1])
+    ca = math.cos(m[1])         # lines: cos α, sin α of the points with the landmark at its mean
+    sa = math.sin(m[1])
     for i in range(11):
         p0 = x[0]
         p1 = x[1]
@@ -217,7 +229,10 @@ def _joint_moments(code, order, h, x, S, m, Sig, Z, Y1, Y2):
                 else:
                     q0 = q0 - b0
                     q1 = q1 - b1
-        Z[i, 0], Z[i, 1] = _h(code, p0, p1, p2, q0, q1)
+        if code == LINE and q1 == m[1]:
+            Z[i, 0], Z[i, 1] = _h_line_cs(p0, p1, p2, q0, q1, ca, sa)
+        else:
+            Z[i, 0], Z[i, 1] = _h(code, p0, p1, p2, q0, q1)
     return _moments(Z, 5, order, h, False, True, Y1, Y2)
 
 
