@@ -87,6 +87,7 @@ def _lower3(rng, n):
     S[0::4, :, 1] *= 1e-7
     S[1::4, :, 2] = 0.0
     S[2::4] = 0.0
+    S[3::8, :, 1:] = 0.0                 # rank one: the second pivot of the update is round-off
     return S
 
 
@@ -270,11 +271,13 @@ def test_fading_matches_numpy(alpha):
     _close(lam_np, lam_nb)
     _close(v_np, v_nb)
     assert lam_nb[3] == 1.0 and np.isnan(v_nb[3]) == np.isnan(stf_v[3])
-    # a step where λ > 1 somewhere (the clip is not all that is compared)
+    # λ strictly inside (1, λ_max), so that every sum reaches the compared value (not the clip)
+    f_np, f_nb = _filters('stsoslam', stf_alpha=alpha, stf_lambda_max=1e12)
     S_small = S * 1e-3
     lam_np, _ = f_np._fading(xbar, S_small, lm, obs, slot, confirmed, stf_v)
     lam_nb, _ = f_nb._fading(xbar, S_small, lm, obs, slot, confirmed, stf_v)
-    assert (lam_np > 1.0).any()
+    inside = (lam_np > 1.0) & (lam_np < 1e12)
+    assert inside.sum() >= P // 2
     _close(lam_np, lam_nb)
 
 
