@@ -669,6 +669,13 @@ class SigmaPointParticleFilter(ParticleFilter):
     ``order`` 1 = DD1 (CDFastSLAM), 2 = DD2 (STSOSLAM). U is the lower square-root factor of the
     pose covariance. The measurement sigma set is the pose augmented with the landmark
     (N = 5, 11 points — the paper's "N = 5"); P_xz uses only the pose rows.
+
+    ``filter.kernels = 'numba'``: the hooks ``_innovation``, ``_proposal_update``, the sequential
+    fold (``_sequential_proposal``, one compiled call per step), ``_landmark_update``,
+    ``_landmark_init`` and, with the odometry model, ``_predict_many`` run the compiled kernels of
+    ``filters/dd_kernels.py`` (the same equations; tested against this numpy code, the
+    reference). Observation models other than the shipped two, the car model and the stacked
+    fold keep the numpy code.
     """
 
     sqrt_form = True

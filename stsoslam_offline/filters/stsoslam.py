@@ -24,6 +24,9 @@ Implements (paper numbering, clean forms in ALGORITHM §2–§4):
   stacked moments at the un-faded prior;
 - eqs. 30–35: landmark update with the sampled pose (N = 2, 5 points), square-root form;
   new landmarks μ = g(x, z), Σ the DD2 covariance of g(x, z + v).
+``filter.kernels = 'numba'``: the fading sums (eqs. 6–10, the δ statistics) come from one compiled
+pass over the confirmed pairs (``dd_kernels.fading_sums``; not with ``stf_whiten`` or the stacked
+fold's precomputed terms, which keep the numpy code), the rest of ``_fading`` is shared.
 Symbols: Q control noise (paper's Q), R observation noise (paper's R), S square-root factor of
 the pose covariance P, Z₁ˣ/Z₁ᵐ (Z₂ˣ/Z₂ᵐ) first- (second-) order observation factors of the pose
 and landmark directions, V the residual statistic, λ the fading factor.
