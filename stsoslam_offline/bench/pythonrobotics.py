@@ -158,10 +158,16 @@ def run_pythonrobotics(mod, particles: int, seed: int, sim_time: float | None = 
 
 
 def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam2',
-             proposal_fold: str = 'sequential') -> dict:
+             proposal_fold: str = 'sequential', kernels: str = 'numpy') -> dict:
     """Our estimator on the recorded stream (known association); ``step`` + ``estimate`` timed.
 
-    ``proposal_fold``: ``filter.proposal_fold`` ('sequential' or 'stacked')."""
+    ``proposal_fold``: ``filter.proposal_fold`` ('sequential' or 'stacked'); ``kernels``:
+    ``filter.kernels`` ('numpy' or 'numba'; a compiled kernel's first call in a fresh cache
+    compiles it — ``warm_kernels`` runs a short stream first so the timed run is warm).
+
+    Returns:
+        cpu_s, wall_s, estimates (T + 1, 3), poses (T + 1, P, 3) of every particle, resampled
+        (T,) bool per step."""
     from stsoslam_offline.config import Association, FilterConfig
     from stsoslam_offline.filters import make_filter
     from stsoslam_offline.types import ControlInput, LandmarkObservations
@@ -171,7 +177,7 @@ def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam
     motion = UnicycleModel(math.sqrt(Rf[0, 0]), math.sqrt(Rf[1, 1]))
     f = make_filter(FilterConfig(algorithm=algorithm, num_particles=particles, seed=seed,
                                  association=Association.KNOWN, resample_ess_ratio=1.0 / 1.5,
-                                 proposal_fold=proposal_fold),
+                                 proposal_fold=proposal_fold, kernels=kernels),
                     motion)
     rng = np.random.default_rng(seed)
     steps = []
@@ -182,11 +188,31 @@ def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam
         steps.append((ControlInput(u.copy(), dt), obs))
     state = f.initial_state(particles, np.zeros(3))
     est = [f.estimate(state)]
+    poses = [state.poses]
+    resampled = []
     c0, w0 = time.process_time(), time.perf_counter()
     for u, obs in steps:
-        state, _ = f.step(state, u, obs, rng)
+        state, info = f.step(state, u, obs, rng)
         est.append(f.estimate(state))
-    return {'cpu_s': time.process_time() - c0, 'wall_s': time.perf_counter() - w0, 'estimates': np.array(est)}
+        poses.append(state.poses)
+        resampled.append(info.resampled)
+    return {'cpu_s': time.process_time() - c0, 'wall_s': time.perf_counter() - w0, 'estimates': np.array(est),
+            'poses': np.array(poses), 'resampled': np.array(resampled, bool)}
+
+
+def warm_kernels(stream: dict, algorithms: Sequence[str], folds: Sequence[str], particles: int = 4,
+                 steps: int = 20) -> float:
+    """Run each (algorithm, fold) with ``kernels='numba'`` on the first ``steps`` steps so every
+    kernel is compiled (or loaded from numba's cache) before anything is timed.
+
+    Returns:
+        the wall time it took [s] (with a fresh ``NUMBA_CACHE_DIR``: the first-run compile time)."""
+    short = {**stream, 'ud': stream['ud'][:steps], 'z': stream['z'][:steps]}
+    w0 = time.perf_counter()
+    for a in algorithms:
+        for fold in folds:
+            run_ours(short, particles, 0, a, fold, 'numba')
+    return time.perf_counter() - w0
 
 
 def _pos_rmse(truth: F64, est: F64) -> float:

@@ -20,18 +20,45 @@ H_x (2K × 3) and H_m of every observation at the prior mean, S = H_x P H_xᵀ +
 (eqs. 27–29 for the stacked vector) and the weight of eq. 36 as one stacked Gaussian, evaluated
 through a 3 × 3 information matrix (``sigma_points.stacked_solve``; closed form for range-bearing,
 ``_rb_stacked_info``); P⁺ = F Fᵀ with F its lower Cholesky factor, which the sampler then uses.
+With ``filter.kernels = 'numba'`` the range-bearing hooks (prediction, proposal, sampling,
+landmark update / init) run as the compiled kernels of ``filters/ekf_kernels.py`` (same
+equations, same random numbers), and the known-association observation step of range-bearing
+points runs as one fused kernel (``ekf_kernels.observe_known_rb``; sequential fold, or a step
+with at most one associated observation column under the stacked fold).
 """
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
 
+from stsoslam_offline.config import Kernels, ProposalFold
+from stsoslam_offline.errors import FilterError
+from stsoslam_offline.filters import ekf_kernels as ek
 from stsoslam_offline.filters.framework import _LOG_2PI, ParticleFilter, _wrap, gauss_loglik
+from stsoslam_offline.filters.landmarks import ensure_free, mutable_copy
+from stsoslam_offline.filters.resampling import systematic_resample
 from stsoslam_offline.filters.sigma_points import inv2, psd_sqrt3, sym
 from stsoslam_offline.models.observation import RangeBearingModel
-from stsoslam_offline.types import ControlInput, FilterState, StepInfo
+from stsoslam_offline.types import ControlInput, FilterState, LandmarkKind, StepInfo
 
 F64 = NDArray[np.float64]
+_C = np.ascontiguousarray
+_POINT = int(LandmarkKind.POINT)
+
+
+def _repeated_ids(ids) -> bool:
+    """An id ≥ 0 occurs twice among a step's observations (the fused kernel assumes distinct ids:
+    the reference's batched scatter resolves a repeat by its last write)."""
+    pos = [i for i in ids.tolist() if i >= 0]
+    return len(set(pos)) != len(pos)
+
+
+def _flat_call(kernel, lead: tuple, *arrays, tails: tuple):
+    """``kernel`` on ``arrays`` broadcast to the leading shape ``lead`` and flattened to one
+    contiguous leading axis (one compiled signature); outputs reshaped back to ``lead``."""
+    n = int(np.prod(lead, dtype=np.int64))
+    flat = [_C(np.broadcast_to(a, lead + t).reshape((n,) + t)) for a, t in zip(arrays, tails)]
+    return tuple(o.reshape(lead + o.shape[1:]) for o in kernel(*flat))
 
 def _h_jac(model, pose, m):
     """(ẑ, H_x, H_m): the model's fused ``h_jac`` when it has one (same values), else the three calls."""
@@ -145,6 +172,8 @@ class FastSLAM2(ParticleFilter):
         qd = getattr(self.motion, 'Q_diag', None)
         if fs is not None and qd is not None:   # closed form (eq. 16, shear_predict)
             x, w, Fv = fs(poses, u.u, u.dt)
+            if self.cfg.kernels == Kernels.NUMBA:
+                return x, ek.shear_predict(_C(P), _C(w), _C(Fv * np.sqrt(qd(u.u, u.dt))))
             return x, shear_predict(P, w, Fv * np.sqrt(qd(u.u, u.dt)))
         fj = getattr(self.motion, 'f_jac', None)
         if fj is not None:                      # one pass, the same arithmetic
@@ -166,6 +195,8 @@ class FastSLAM2(ParticleFilter):
     def _proposal_update(self, xbar, P, mu, Sig, z, R, R_sqrt, model):
         """Eqs. 27–29 and the weight of eq. 36 for one observation of every particle."""
         if isinstance(model, RangeBearingModel):
+            if self.cfg.kernels == Kernels.NUMBA and xbar.ndim == 2:
+                return ek.rb_proposal(_C(xbar), _C(P), _C(mu), _C(Sig), _C(z), _C(R))
             return _rb_proposal(xbar, P, mu, Sig, z, R)
         zh, Hx, Hm = _h_jac(model, xbar, mu)
         Rm = Hm @ Sig @ Hm.mT + R                                 # landmark + sensor part
@@ -199,6 +230,55 @@ class FastSLAM2(ParticleFilter):
             return _rb_stacked_info(xbar, T, mu, Sig, z, R, mask)
         return super()._stacked_info(xbar, T, mu, Sig, z, R, R_sqrt, model, mask)
 
+    # ------------------------------------------------------------------ fused known-association step
+
+    def _fused_ok(self, obs) -> bool:
+        """The fused kernel applies: numba kernels, known association, range-bearing points only."""
+        return (self.cfg.kernels == Kernels.NUMBA and self.known and not self.stf
+                and type(self.models.get(LandmarkKind.POINT)) is RangeBearingModel
+                and not (obs.kind != _POINT).any())
+
+    def _observe(self, state, xbar, U, obs, rng):
+        """``ParticleFilter._observe``; with ``filter.kernels = 'numba'`` and known association of
+        range-bearing points, one fused kernel (``ekf_kernels.observe_known_rb``) does the
+        association, proposal, sampling, landmark updates / initialisation and weight factors;
+        normalisation and systematic resampling follow as in the reference (same rng draws:
+        the sampler's normals, then the resampling offset)."""
+        if not self._fused_ok(obs) or _repeated_ids(obs.ids):
+            return super()._observe(state, xbar, U, obs, rng)
+        cfg = self.cfg
+        lm0 = ensure_free(state.landmarks, obs.count)
+        if self.uses_proposal and cfg.proposal_fold == ProposalFold.STACKED:
+            a = ek.known_slots(lm0.ids, lm0.active, lm0.kind, obs.ids, obs.kind)
+            if int(np.count_nonzero((a >= 0).any(axis=0))) > 1:
+                return super()._observe(state, xbar, U, obs, rng)
+        P = state.num_particles
+        M = obs.count
+        lm = mutable_copy(lm0)
+        log_w = state.log_weights.copy()
+        xi = rng.standard_normal((P, 3)) if self.uses_proposal else np.zeros((P, 3))
+        poses, n_has, n_new = ek.observe_known_rb(
+            _C(xbar), _C(U), lm.means, lm.covs, lm.active, lm.kind, lm.ids, lm.seen, lm.missed,
+            lm.extents, _C(obs.z), _C(obs.R), _C(obs.ids), _C(obs.kind), xi, log_w,
+            self.uses_proposal, _POINT)
+        if n_has[0] < 0:                        # excluded above (_repeated_ids)
+            raise FilterError(f'observation ids repeat within the step at t={obs.stamp:.3f} s')
+        log_w, ess, ok = ek.normalise_ess(log_w)
+        if not ok:
+            raise FilterError('every particle weight vanished (all log-weights are -inf or NaN); '
+                              'the observations are inconsistent with every particle '
+                              f'(step {state.step + 1}, t={obs.stamp:.3f} s)')
+        best = int(np.argmax(log_w))
+        parents = None
+        if ess < cfg.resample_ess_ratio * P:
+            parents = systematic_resample(log_w, rng)
+            poses = poses[parents]
+            lm = lm.take(parents)
+            log_w = np.full(P, -np.log(P))
+        new = FilterState(poses, np.zeros((P, 3, 3)), log_w, lm, state.step + 1, state.stf_v, None)
+        info = StepInfo(ess, parents is not None, M, int(n_has[best]), int(n_new[best]), 1.0, parents)
+        return new, info
+
     def _from_factor(self, F):
         P = F @ F.mT
         self._factor_of = (P, F)                 # the sampler draws with F, P⁺'s lower factor
@@ -207,14 +287,22 @@ class FastSLAM2(ParticleFilter):
     def _sample(self, xbar, P, rng):
         xi = rng.standard_normal(xbar.shape)
         f = self.__dict__.get('_factor_of')
-        F = f[1] if f is not None and f[0] is P else psd_sqrt3(P)
+        stacked_factor = f is not None and f[0] is P
         self._factor_of = None
+        if not stacked_factor and self.cfg.kernels == Kernels.NUMBA and xbar.ndim == 2:
+            return ek.sample_psd(_C(xbar), _C(P), xi)
+        F = f[1] if stacked_factor else psd_sqrt3(P)
         x = xbar + (F * xi[:, None, :]).sum(axis=-1)
         x[..., 2] = _wrap(x[..., 2])
         return x
 
     def _landmark_update(self, pose, mu, Sig, z, R, R_sqrt, model):
         if isinstance(model, RangeBearingModel):
+            if self.cfg.kernels == Kernels.NUMBA:
+                lead = np.broadcast_shapes(pose.shape[:-1], mu.shape[:-1], Sig.shape[:-2],
+                                           z.shape[:-1], R.shape[:-2])
+                return _flat_call(ek.rb_landmark_update, lead, pose, mu, Sig, z, R,
+                                  tails=((3,), (2,), (2, 2), (2,), (2, 2)))
             return _rb_landmark_update(pose, mu, Sig, z, R)
         zh, _, Hm = _h_jac(model, pose, mu)
         SHt = Sig @ Hm.mT
@@ -229,6 +317,9 @@ class FastSLAM2(ParticleFilter):
         return mu_new, sym(Sig_new), gauss_loglik(nu, Sinv, S)
 
     def _landmark_init(self, pose, z, R, model):
+        if isinstance(model, RangeBearingModel) and self.cfg.kernels == Kernels.NUMBA:
+            lead = np.broadcast_shapes(pose.shape[:-1], z.shape[:-1], R.shape[:-2])
+            return _flat_call(ek.rb_landmark_init, lead, pose, z, R, tails=((3,), (2,), (2, 2)))
         Gz = model.jac_g_z(pose, z, normalise=False)
         return model.g(pose, z, normalise=False), sym(Gz @ R @ Gz.mT)
 
