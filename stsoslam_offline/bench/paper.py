@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from stsoslam_offline.bench.stats import (cloud_moments, heading_rmse, mean_ci, nees, paired_ci,
                                           rmse_eq37)
-from stsoslam_offline.config import Association, FilterConfig, MotionConfig, ProposalFold
+from stsoslam_offline.config import Association, FilterConfig, Kernels, MotionConfig, ProposalFold
 from stsoslam_offline.errors import StsoslamError
 from stsoslam_offline.geometry import wrap_angle
 from stsoslam_offline.simulation.acfr import SimConfig, SimRun, World, default_world, paper_config, simulate
@@ -60,11 +60,14 @@ FilterFactory = Callable[[FilterConfig, MotionConfig], Any]
 def filter_configs(sim: SimConfig, algorithm: str, particles: int, seed: int,
                    **filter_changes: Any) -> tuple[FilterConfig, MotionConfig]:
     """The filter and motion sections for a simulated run: car model with the *assumed* noise,
-    known association, Bailey's resampling threshold N_eff < 0.75 P (data/README §2), and the
-    paper's sequential proposal fold (pinned: the committed study was run with it)."""
+    known association, Bailey's resampling threshold N_eff < 0.75 P (data/README §2), the
+    paper's sequential proposal fold and the numpy kernels (both pinned: the committed study was
+    run with them; the compiled kernels agree to round-off, which resampling and the chaotic
+    growth of differences would turn into different RMSE on some runs, so the recheck could not
+    reproduce the committed figures — ``filter_changes`` may still ask for them, as bench.speed does)."""
     fcfg = FilterConfig(algorithm=algorithm, num_particles=particles, seed=seed,
                         association=Association.KNOWN, resample_ess_ratio=0.75,
-                        proposal_fold=ProposalFold.SEQUENTIAL)
+                        proposal_fold=ProposalFold.SEQUENTIAL, kernels=Kernels.NUMPY)
     if filter_changes:
         fcfg = replace(fcfg, **filter_changes)
     mcfg = MotionConfig(model='car', wheelbase_m=sim.wheelbase_m, sigma_v_mps=sim.sigma_v_mps,
@@ -692,7 +695,8 @@ def _paper_summary(world: World, counts: dict, noise_ids: Sequence[int], sweep_i
                 'every 9th step; `SimConfig(observe_timer="float")` reproduces both numbers exactly.)')
     md.append('- Settings: wheelbase 4 m, 3 m/s, range 40 m, FOV 180°, σV 0.3 m/s, σG 3°, known association, '
               'resampling when N_eff < 0.75 P; the proposal folds a step\'s observations in one after '
-              'another (`filter.proposal_fold = sequential`, the paper\'s, pinned by the study); '
+              'another (`filter.proposal_fold = sequential`, the paper\'s, and `filter.kernels = numpy`, '
+              'the reference, both pinned by the study); '
               'estimate = weighted mean pose; RMSE = eq. 37 with the literal '
               'normalisation over every control step.')
     md.append(f'- Runs: **{runs}** paired Monte Carlo runs per noise level (the paper: 30), {sweep_runs} per '

@@ -21,7 +21,7 @@ compare the work each implementation does per particle per sighting, all step co
 Command line (prints, being a bench script)::
 
     python -m stsoslam_offline.bench.pythonrobotics PATH/fast_slam2.py [-o DIR] [--particles 100 20]
-        [--algorithms fastslam2 stsoslam] [--folds sequential stacked]
+        [--algorithms fastslam2 stsoslam] [--folds sequential stacked] [--kernels numpy numba]
 """
 from __future__ import annotations
 
@@ -225,13 +225,17 @@ _OURS = {'fastslam1': 'FastSLAM 1.0', 'fastslam2': 'FastSLAM 2.0', 'cdfastslam':
 
 def side_by_side(source: str | Path, particles: Sequence[int] = (100, 20), seed: int = 0,
                  sim_time: float | None = None, algorithms: Sequence[str] = ('fastslam2',),
-                 folds: Sequence[str] = ('sequential',)) -> list[dict]:
+                 folds: Sequence[str] = ('sequential',), kernels: Sequence[str] = ('numpy',),
+                 timings: dict | None = None) -> list[dict]:
     """Both implementations on PythonRobotics' scenario, per particle count.
 
     ``sim_time`` shortens the script's 50 s scenario (tests). ``algorithms``: which of our
     estimators run on the recorded stream (each its own row, ``stsoslam-offline <name>``).
     ``folds``: ``filter.proposal_fold`` values; with more than one, each estimator has a row per
-    fold (``stsoslam-offline <name> [<fold>]``), run back to back.
+    fold (``stsoslam-offline <name> [<fold>]``), run back to back. ``kernels``: ``filter.kernels``
+    values, likewise (``[<fold>, <kernels>]`` or ``[<kernels>]``); with 'numba' every kernel is
+    compiled / loaded from numba's cache first (``warm_kernels``, not timed), and its wall time is
+    put in ``timings['numba_warmup_s']`` when ``timings`` is given.
 
     Returns:
         one row per (implementation, particle count): implementation, particles, steps, sightings,
@@ -241,11 +245,21 @@ def side_by_side(source: str | Path, particles: Sequence[int] = (100, 20), seed:
     """
     mod = load_pythonrobotics(source)
     rows = []
+    warm = None
+
+    def label(a, fold, k):
+        tags = ([fold] if len(folds) > 1 else []) + ([k] if len(kernels) > 1 else [])
+        return f'stsoslam-offline {_OURS.get(a, a)}' + (f" [{', '.join(tags)}]" if tags else '')
+
     for P in particles:
         pr = run_pythonrobotics(mod, P, seed, sim_time)
+        if 'numba' in kernels and warm is None:
+            warm = warm_kernels(pr, algorithms, folds)
+            if timings is not None:
+                timings['numba_warmup_s'] = warm
         runs = [('PythonRobotics FastSLAM 2.0', pr)]
-        runs += [(f'stsoslam-offline {_OURS.get(a, a)}' + (f' [{fold}]' if len(folds) > 1 else ''),
-                  run_ours(pr, P, seed, a, fold)) for a in algorithms for fold in folds]
+        runs += [(label(a, fold, k), run_ours(pr, P, seed, a, fold, k))
+                 for a in algorithms for fold in folds for k in kernels]
         for name, r in runs:
             rows.append({'implementation': name, 'particles': P, 'steps': pr['steps'],
                          'sightings': pr['sightings'], 'cpu_s': r['cpu_s'], 'wall_s': r['wall_s'],
@@ -272,10 +286,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--algorithms', nargs='+', default=['fastslam2'], help='our estimators to run')
     ap.add_argument('--folds', nargs='+', default=['sequential'], choices=['sequential', 'stacked'],
                     help='filter.proposal_fold values to run (a row each)')
+    ap.add_argument('--kernels', nargs='+', default=['numpy'], choices=['numpy', 'numba'],
+                    help='filter.kernels values to run (a row each; numba is warmed up untimed first)')
     a = ap.parse_args(argv)
-    rows = side_by_side(a.source, a.particles, a.seed, algorithms=a.algorithms, folds=a.folds)
+    timings: dict = {}
+    rows = side_by_side(a.source, a.particles, a.seed, algorithms=a.algorithms, folds=a.folds,
+                        kernels=a.kernels, timings=timings)
     for r in rows:
         print(r)
+    if timings:
+        print(f"numba kernels compiled / loaded before timing: {timings['numba_warmup_s']:.2f} s wall "
+              f"(NUMBA_CACHE_DIR={os.environ.get('NUMBA_CACHE_DIR', '(default)')})")
     if a.out_dir:
         out = Path(a.out_dir)
         out.mkdir(parents=True, exist_ok=True)

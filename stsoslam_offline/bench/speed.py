@@ -9,6 +9,7 @@ Bailey's ACFR MATLAB FastSLAM 2.0 under GNU Octave takes about 70 s CPU at 20 pa
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -38,7 +39,8 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
                     max_steps: int | None = None, seed: int = 0, factory: FilterFactory | None = None,
                     progress: Callable[[str], None] | None = None,
                     baseline: tuple[str, Path] | None = None,
-                    folds: Sequence[str] = ('sequential',)) -> list[dict]:
+                    folds: Sequence[str] = ('sequential',),
+                    kernels: Sequence[str] = ('numpy',)) -> list[dict]:
     """Time each estimator on the paper's full run (two laps of the webmap, σr 0.4 m, σb 5°).
 
     Args:
@@ -57,6 +59,11 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
             first fold's rows are the main tables (``speed.csv``, ``speed_detail.csv``); each
             further fold writes ``speed_detail_<fold>.csv`` and a fold-against-fold table in
             SECTION.md (the same simulated run, the same filter seed).
+        kernels: ``filter.kernels`` values ('numpy' the reference, 'numba' the compiled kernels);
+            with more than one, each (fold, kernels) pair is a variant named ``<kernels>`` (one
+            fold) or ``<fold>+<kernels>``, timed back to back like the folds. Before anything is
+            timed, every numba kernel is compiled or loaded from numba's cache by a short untimed
+            run per (algorithm, fold); its wall time is stated in SECTION.md.
     Returns:
         The ``speed_detail.csv`` rows (first fold) as dicts.
     """
@@ -68,11 +75,20 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
     world = default_world(data_dir)
     sim = simulate(world, paper_config(max_steps=max_steps), seed)
     sightings = int(sim.obs_z.shape[0])
-    by_fold: dict[str, list[dict]] = {f: [] for f in folds}
+    variants = {_variant_name(f, k, folds, kernels): (f, k) for f in folds for k in kernels}
+    by_fold: dict[str, list[dict]] = {v: [] for v in variants}
+    warm_s = None
+    if 'numba' in kernels:
+        short = simulate(world, paper_config(max_steps=min(max_steps or 400, 400)), seed)
+        w0 = time.perf_counter()
+        for alg in algs:
+            for fold in folds:
+                run_estimator(short, alg, min(Ps), seed, factory=factory, proposal_fold=fold, kernels='numba')
+        warm_s = time.perf_counter() - w0
     for alg in algs:
         for P in Ps:
-            for fold in folds:               # the folds of one setting back to back (same load)
-                r = run_estimator(sim, alg, P, seed, factory=factory, proposal_fold=fold)
+            for fold, (fold_, kern) in variants.items():   # the variants of one setting back to back
+                r = run_estimator(sim, alg, P, seed, factory=factory, proposal_fold=fold_, kernels=kern)
                 by_fold[fold].append({'algorithm': alg, 'particles': P, 'steps': sim.num_steps,
                                       'observation_updates': sim.num_observation_updates,
                                       'sightings': sightings, 'wall_s': r.wall_s, 'cpu_s': r.cpu_s,
@@ -81,19 +97,31 @@ def run_speed_bench(out_dir: Path, algorithms: Sequence[str] | None = None,
                 if progress is not None:
                     progress(f'{alg} P={P} {fold}: {r.wall_s:.2f} s wall, {r.cpu_s:.2f} s CPU, '
                              f'RMSE {r.rmse_m:.3f} m' + (f' FAILED {r.failed}' if r.failed else ''))
-    rows = by_fold[folds[0]]
+    names = list(variants)
+    rows = by_fold[names[0]]
     write_csv(out_dir / 'speed.csv', SPEED_COLUMNS, rows)
-    for fold in folds[1:]:
+    for fold in names[1:]:
         write_csv(out_dir / f'speed_detail_{fold}.csv', DETAIL_COLUMNS,
                   [{**r, 'rmse_m': repr(float(r['rmse_m']))} for r in by_fold[fold]])
     # the RMSE at full precision, so that a later before/after table can tell last-bit changes apart
     write_csv(out_dir / 'speed_detail.csv', DETAIL_COLUMNS, [{**r, 'rmse_m': repr(float(r['rmse_m']))} for r in rows])
     _speed_plot(out_dir, rows, algs)
     _atomic_write(out_dir / 'SECTION.md', speed_section(rows, sim.counts(), world.source, world.generated,
-                                                         max_steps, code, fold=folds[0])
+                                                         max_steps, code, fold=folds[0], kernels=kernels[0])
                   + fold_section(by_fold, sim.counts())
+                  + ('' if warm_s is None else
+                     f'\nnumba kernels compiled or loaded from the cache before timing: {warm_s:.2f} s wall '
+                     '(untimed; a fresh clone pays the compilation once).\n')
                   + extra_sections(out_dir, rows, sim.counts(), baseline))
     return rows
+
+
+def _variant_name(fold: str, kern: str, folds: Sequence[str], kernels: Sequence[str]) -> str:
+    """A (fold, kernels) variant's name: the fold alone with one kernels value (as before), the
+    kernels alone with one fold, else ``<fold>+<kernels>``."""
+    if len(kernels) == 1:
+        return fold
+    return kern if len(folds) == 1 else f'{fold}+{kern}'
 
 
 def fold_section(by_fold: dict[str, list[dict]], counts: dict) -> str:
@@ -106,8 +134,8 @@ def fold_section(by_fold: dict[str, list[dict]], counts: dict) -> str:
     L = LABELS
     f0 = folds[0]
     ref = {(r['algorithm'], r['particles']): r for r in by_fold[f0]}
-    md = ['', f'#### Proposal fold: {" vs ".join(folds)} (`filter.proposal_fold`; the same run and filter seed, '
-          'back to back per setting)', '',
+    md = ['', f'#### Variants: {" vs ".join(folds)} (`filter.proposal_fold` / `filter.kernels`; the same run and '
+          'filter seed, back to back per setting)', '',
           '| algorithm | particles | ' + ' | '.join(f'{f} CPU [s]' for f in folds) + ' | '
           + ' | '.join(f'speed-up {f}' for f in folds[1:]) + ' | '
           + ' | '.join(f'{f} µs / particle / sighting' for f in folds) + ' | '
@@ -249,10 +277,10 @@ def _speed_plot(out_dir: Path, rows: list[dict], algs: Sequence[str]) -> None:
 
 
 def speed_section(rows: list[dict], counts: dict, world: str, generated: bool, max_steps: int | None,
-                  code: str = '', fold: str = 'sequential') -> str:
+                  code: str = '', fold: str = 'sequential', kernels: str = 'numpy') -> str:
     L = LABELS
     md = ['### Speed (ACFR simulator, one run per estimator)', '']
-    md.append(f'Proposal fold of the main tables: `filter.proposal_fold = {fold}`.')
+    md.append(f'Main tables: `filter.proposal_fold = {fold}`, `filter.kernels = {kernels}`.')
     md.append('')
     md.append(f"World: {world}{' — NOT the paper map' if generated else ''}; {counts['steps']} control steps, "
               f"{counts['observation_updates']} observation updates, {counts['observations']} landmark sightings"

@@ -55,3 +55,20 @@ def test_side_by_side_both_folds():
         'stsoslam-offline FastSLAM 2.0 [sequential]', 'stsoslam-offline FastSLAM 2.0 [stacked]',
         'stsoslam-offline STSOSLAM [sequential]', 'stsoslam-offline STSOSLAM [stacked]']
     assert all(r['cpu_s'] > 0 and r['pos_rmse_m'] < 3.0 for r in rows[1:])
+
+
+@pytest.mark.skipif(not os.environ.get('PYTHONROBOTICS_FASTSLAM2')
+                    or not Path(os.environ['PYTHONROBOTICS_FASTSLAM2']).is_file(),
+                    reason="PYTHONROBOTICS_FASTSLAM2 does not name a copy of PythonRobotics' fast_slam2.py")
+def test_side_by_side_both_kernels():
+    timings = {}
+    rows = side_by_side(os.environ['PYTHONROBOTICS_FASTSLAM2'], particles=(5,), sim_time=4.0,
+                        algorithms=('fastslam2',), folds=('sequential', 'stacked'),
+                        kernels=('numpy', 'numba'), timings=timings)
+    assert [r['implementation'] for r in rows[1:]] == [
+        'stsoslam-offline FastSLAM 2.0 [sequential, numpy]', 'stsoslam-offline FastSLAM 2.0 [sequential, numba]',
+        'stsoslam-offline FastSLAM 2.0 [stacked, numpy]', 'stsoslam-offline FastSLAM 2.0 [stacked, numba]']
+    assert timings['numba_warmup_s'] > 0
+    # same recorded stream, same seed: the kernels follow the reference's path
+    assert rows[1]['pos_rmse_m'] == pytest.approx(rows[2]['pos_rmse_m'], rel=1e-6)
+    assert rows[3]['pos_rmse_m'] == pytest.approx(rows[4]['pos_rmse_m'], rel=1e-6)

@@ -52,3 +52,17 @@ def test_fold_section_sets_the_folds_side_by_side():
     assert '| FastSLAM 2.0 | 40 | 1.80 | 1.40 | 1.29× |' in md         # 1 + 0.02·40 vs 1 + 0.01·40
     assert '| FastSLAM 2.0 | stacked | 1.00 | 1000 | 50.00 |' in md       # b = 10 ms / 200 sightings
     assert '| FastSLAM 2.0 | sequential | 1.00 | 1000 | 100.00 |' in md
+
+
+def test_speed_bench_times_both_kernels(tmp_path):
+    """``kernels=('numpy', 'numba')``: a variant per kernels value, the same simulated run and
+    filter seed, so the RMSE agrees (the kernels follow the reference's path); numba warmed up first."""
+    from stsoslam_offline.bench.speed import run_speed_bench
+    rows = run_speed_bench(tmp_path / 'sp', algorithms=['fastslam2'], particles=[5], max_steps=400,
+                           data_dir=tmp_path / 'nowhere', kernels=('numpy', 'numba'))
+    numba = read_detail_csv(tmp_path / 'sp' / 'speed_detail_numba.csv')
+    assert len(rows) == len(numba) == 1
+    assert numba[0]['rmse_m'] == rows[0]['rmse_m'] or \
+        abs(numba[0]['rmse_m'] - float(rows[0]['rmse_m'])) < 1e-6 * float(rows[0]['rmse_m'])
+    md = (tmp_path / 'sp' / 'SECTION.md').read_text()
+    assert '`filter.kernels = numpy`' in md and 'numpy vs numba' in md and 'compiled or loaded' in md
