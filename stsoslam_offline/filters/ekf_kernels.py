@@ -34,7 +34,8 @@ _TINY = 1e-300          # as sigma_points._TINY (psd_sqrt3's guard)
 NEW = -1                # as association.NEW / IGNORE
 IGNORE = -2
 
-__all__ = ['rb_proposal', 'rb_landmark_update', 'rb_landmark_init', 'shear_predict', 'sample_psd',
+__all__ = ['rb_proposal', 'rb_landmark_update', 'rb_landmark_init', 'shear_predict', 'composed_shear_cov',
+           'sample_psd',
            'known_slots', 'observe_known_rb', 'normalise_ess']
 
 
@@ -300,6 +301,53 @@ def shear_predict(P, w, Fq):
                 X = w[m, i] * P[m, j, 2]
                 Xt = w[m, j] * P[m, i, 2]
                 out[m, i, j] = P[m, i, j] + ((X + Xt) + P[m, 2, 2] * (w[m, i] * w[m, j])) + g
+    return out
+
+
+@njit
+def composed_shear_cov(W, Fq):
+    """``fastslam2.composed_shear_cov`` row by row: eq. 16 over k steps from a zero covariance,
+    P_k = Σ_j A_j G_j A_jᵀ with A_j = I + (Σ_{i>j} w_i) e₂ᵀ and G_j = Fq_j Fq_jᵀ (the suffix sums
+    and the sum over the steps in the reference's order).
+
+    Args:
+        W: (k, M, 3) heading columns w_j (w₂ = 0); Fq: (k, M, 3, r) F_v diag(√q) of each step.
+    Returns:
+        (M, 3, 3) P_k.
+    """
+    k, M = W.shape[0], W.shape[1]
+    r = Fq.shape[3]
+    out = np.zeros((M, 3, 3))
+    suf = np.empty(3)
+    G = np.empty((3, 3))
+    for m in range(M):
+        for j in range(k):
+            # Σ_{i>j} w_i accumulated from the last step down (the reference's reversed cumsum)
+            for a in range(3):
+                acc = 0.0
+                first = True
+                for i in range(k - 1, j, -1):
+                    if first:
+                        acc = W[i, m, a]
+                        first = False
+                    else:
+                        acc = acc + W[i, m, a]
+                suf[a] = acc
+            for a in range(3):
+                for b in range(3):
+                    g = 0.0
+                    for q in range(r):
+                        g += Fq[j, m, a, q] * Fq[j, m, b, q]
+                    G[a, b] = g
+            for a in range(3):
+                for b in range(3):
+                    X = suf[a] * G[b, 2]
+                    Xt = suf[b] * G[a, 2]
+                    t = G[a, b] + ((X + Xt) + G[2, 2] * (suf[a] * suf[b]))
+                    if j == 0:
+                        out[m, a, b] = t
+                    else:
+                        out[m, a, b] = out[m, a, b] + t
     return out
 
 

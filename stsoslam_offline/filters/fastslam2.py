@@ -157,7 +157,9 @@ class FastSLAM2(ParticleFilter):
         if not state.pending:
             return state
         head0, *terms = state.pending_lin
-        P = composed_shear_cov(*self.motion.shear_batch(terms, state.pending))
+        W, Fq = self.motion.shear_batch(terms, state.pending)
+        P = ek.composed_shear_cov(_C(W), _C(Fq)) if self.cfg.kernels == Kernels.NUMBA \
+            else composed_shear_cov(W, Fq)
         phi = _wrap(state.base_poses[:, 2] - head0)
         if phi.any():                            # a rigid world correction since the base
             c, s = np.cos(phi), np.sin(phi)

@@ -15,7 +15,8 @@ from stsoslam_offline.config import Association, FilterConfig, Kernels
 from stsoslam_offline.filters import ekf_kernels as ek
 from stsoslam_offline.filters import make_filter
 from stsoslam_offline.filters.association import known_slots
-from stsoslam_offline.filters.fastslam2 import _rb_landmark_update, _rb_proposal, shear_predict
+from stsoslam_offline.filters.fastslam2 import (_rb_landmark_update, _rb_proposal, composed_shear_cov,
+                                                shear_predict)
 from stsoslam_offline.filters.resampling import effective_sample_size, normalise_log_weights
 from stsoslam_offline.filters.sigma_points import psd_sqrt3
 from stsoslam_offline.models.observation import RangeBearingModel
@@ -118,6 +119,16 @@ def test_shear_predict_equals_the_reference_and_keeps_zero_shortcut():
     close(ek.shear_predict(P, w, Fq), shear_predict(P, w, Fq), atol=1e-17)
     Z = np.zeros_like(P)
     assert np.array_equal(ek.shear_predict(Z, w, Fq), shear_predict(Z, w, Fq))   # = Fq Fqᵀ bitwise
+
+
+@pytest.mark.parametrize('k', [1, 2, 16])
+def test_composed_shear_cov_equals_the_reference(k):
+    rng = np.random.default_rng(k)
+    W = rng.standard_normal((k, 30, 3)) * np.array([1.0, 1e-6, 0.0])       # w₂ = 0; badly scaled
+    Fq = rng.standard_normal((k, 30, 3, 2)) * 1e-3
+    got = ek.composed_shear_cov(W, Fq)
+    close(got, composed_shear_cov(W, Fq), atol=1e-20)
+    assert np.array_equal(got, got.transpose(0, 2, 1))
 
 
 def test_sample_equals_psd_sqrt3_sampling_on_degenerate_covariances():
@@ -246,3 +257,20 @@ def test_seeded_run_follows_the_same_path(alg, fold):
     assert all(np.array_equal(x, y) for x, y in zip(pa, pb))
     close(eb, ea, rtol=0, atol=1e-7)
     close(sb.landmarks.means, sa.landmarks.means, rtol=0, atol=1e-7)
+
+
+def test_unknown_association_hooks_follow_the_reference():
+    """Unknown association is not fused: the generic step calls the kernel hooks (prediction,
+    proposal, sampler, landmark update / init); the run stays on the reference's path."""
+    run = tw.point_world(seed=3, T=160, known=False)
+    out = []
+    for k in (Kernels.NUMPY, Kernels.NUMBA):
+        f = make_filter(FilterConfig(algorithm='fastslam2', association=Association.UNKNOWN,
+                                     landmark_min_seen=2, kernels=k),
+                        tw.car())
+        est, state, infos = tw.run_filter(f, run, P=10, seed=4)
+        out.append((est, state, sum(i.resampled for i in infos)))
+    (ea, sa, ra), (eb, sb, rb) = out
+    assert ra == rb
+    close(eb, ea, rtol=0, atol=1e-7)
+    assert np.array_equal(sa.landmarks.active, sb.landmarks.active)
