@@ -152,7 +152,7 @@ def fold_section(by_fold: dict[str, list[dict]], counts: dict) -> str:
                   + ' | '.join(f"{r['us_per_particle_sighting']:.1f}" for r in rs) + ' | '
                   + ' | '.join(f"{r['rmse_m']:.3f}" for r in rs) + ' |')
     steps, sightings = max(counts['steps'], 1), max(counts['observations'], 1)
-    md += ['', '| algorithm | fold | a [s] | a per control step [µs] | b per particle per sighting [µs] |',
+    md += ['', '| algorithm | variant | a [s] | a per control step [µs] | b per particle per sighting [µs] |',
            '|---|---|---:|---:|---:|']
     for alg in dict.fromkeys(r['algorithm'] for r in by_fold[f0]):
         for f in folds:
@@ -417,3 +417,76 @@ def ab_section(ab_csv: Path, steps: int, sightings: int) -> str:
             a = c0 - b * p0
             md.append(f"| {L.get(alg, alg)} | {code} | {a:.2f} | {1e6 * a / steps:.0f} | {1e6 * b / sightings:.2f} |")
     return '\n'.join(md) + '\n'
+
+
+COMPILE_COLUMNS = ['cache', 'kernels', 'wall_s', 'cpu_s', 'import_wall_s']
+
+
+def _compile_ekf_kernels_json() -> str:
+    """Call every ``filters.ekf_kernels`` entry point once on tiny inputs of the filter's types
+    (compiling each, or loading it from numba's cache) in this process: JSON timings."""
+    import json
+    import time
+    w0 = time.perf_counter()
+    from stsoslam_offline.filters import ekf_kernels as ek
+    from stsoslam_offline.types import LandmarkKind
+    w1, c1 = time.perf_counter(), time.process_time()
+    n, L = 4, 4
+    x = np.zeros((n, 3))
+    P = np.tile(np.eye(3), (n, 1, 1))
+    mu = np.ones((n, 2))
+    S = np.tile(np.eye(2), (n, 1, 1))
+    R = np.eye(2) * 0.01
+    Rs = np.tile(R, (n, 1, 1))
+    ek.rb_proposal(x, P, mu, S, np.array([1.0, 0.1]), R)
+    ek.rb_landmark_update(x, mu, S, np.ones((n, 2)), Rs)
+    ek.rb_landmark_init(x, np.ones((n, 2)), Rs)
+    ek.shear_predict(P, x, np.ones((n, 3, 2)))
+    ek.composed_shear_cov(np.zeros((2, n, 3)), np.ones((2, n, 3, 2)))
+    ek.sample_psd(x, P, x)
+    ids, kinds = np.arange(2, dtype=np.int64), np.zeros(2, np.int8)
+    ek.known_slots(np.zeros((n, L), np.int64), np.zeros((n, L), bool), np.zeros((n, L), np.int8), ids, kinds)
+    ek.normalise_ess(np.zeros(n))
+    ek.observe_known_rb(x, P, np.zeros((n, L, 2)), np.zeros((n, L, 2, 2)), np.zeros((n, L), bool),
+                        np.zeros((n, L), np.int8), np.zeros((n, L), np.int64), np.zeros((n, L), np.int32),
+                        np.zeros((n, L), np.int32), np.zeros((n, L, 2)), np.ones((2, 2)), Rs[:2].copy(), ids,
+                        kinds, x.copy(), np.zeros(n), True, int(LandmarkKind.POINT))
+    return json.dumps({'kernels': 9, 'wall_s': time.perf_counter() - w1, 'cpu_s': time.process_time() - c1,
+                       'import_wall_s': w1 - w0})
+
+
+def kernel_compile_times(out_csv: Path | None = None, root: Path | None = None, fresh: bool = True
+                         ) -> list[dict]:
+    """The numba kernels' first-run compile time and their warm-cache load time.
+
+    Two child processes (``_compile_ekf_kernels_json``) share one fresh, empty ``NUMBA_CACHE_DIR``:
+    the first compiles every ``filters.ekf_kernels`` entry point (what a fresh clone or CI pays
+    once), the second loads them from that cache (what every later run pays).
+
+    Args:
+        out_csv: written atomically when given (``COMPILE_COLUMNS``).
+        root: package root put first on the children's ``PYTHONPATH`` (default this package's).
+        fresh: False: both children use numba's default cache instead (rows 'default', 'default';
+            the tests: no compilation when the kernels are cached already).
+    Returns:
+        [first row, second row]: cache, kernels, wall_s, cpu_s (of the calls), import_wall_s.
+    """
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    root = Path(root) if root is not None else Path(__file__).resolve().parents[2]
+    rows = []
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, 'PYTHONPATH': str(root)}
+        if fresh:
+            env['NUMBA_CACHE_DIR'] = cache
+        for label in (('fresh', 'warm') if fresh else ('default', 'default')):
+            res = subprocess.run([sys.executable, '-c', 'from stsoslam_offline.bench.speed import '
+                                  '_compile_ekf_kernels_json as f; print(f())'],
+                                 env=env, capture_output=True, text=True, check=True, cwd=str(root))
+            rows.append({'cache': label, **json.loads(res.stdout.strip().splitlines()[-1])})
+    if out_csv is not None:
+        write_csv(Path(out_csv), COMPILE_COLUMNS, rows)
+    return rows

@@ -66,3 +66,13 @@ def test_speed_bench_times_both_kernels(tmp_path):
         abs(numba[0]['rmse_m'] - float(rows[0]['rmse_m'])) < 1e-6 * float(rows[0]['rmse_m'])
     md = (tmp_path / 'sp' / 'SECTION.md').read_text()
     assert '`filter.kernels = numpy`' in md and 'numpy vs numba' in md and 'compiled or loaded' in md
+
+
+def test_kernel_compile_times_in_child_processes(tmp_path):
+    """Both children load the kernels (numba's default cache: compiled at most once, by the first)."""
+    from stsoslam_offline.bench.speed import kernel_compile_times
+    rows = kernel_compile_times(tmp_path / 'compile.csv', fresh=False)
+    assert [r['cache'] for r in rows] == ['default', 'default'] and rows[0]['kernels'] == 9
+    assert all(r['cpu_s'] > 0 and r['import_wall_s'] > 0 for r in rows)
+    assert rows[1]['cpu_s'] < 2.0                            # loaded from the cache, not compiled
+    assert (tmp_path / 'compile.csv').read_text().startswith('cache,kernels,wall_s,cpu_s')
