@@ -445,13 +445,12 @@ def _compile_ekf_kernels_json() -> str:
     ek.composed_shear_cov(np.zeros((2, n, 3)), np.ones((2, n, 3, 2)))
     ek.sample_psd(x, P, x)
     ids, kinds = np.arange(2, dtype=np.int64), np.zeros(2, np.int8)
-    ek.known_slots(np.zeros((n, L), np.int64), np.zeros((n, L), bool), np.zeros((n, L), np.int8), ids, kinds)
     ek.normalise_ess(np.zeros(n))
     ek.observe_known_rb(x, P, np.zeros((n, L, 2)), np.zeros((n, L, 2, 2)), np.zeros((n, L), bool),
                         np.zeros((n, L), np.int8), np.zeros((n, L), np.int64), np.zeros((n, L), np.int32),
                         np.zeros((n, L), np.int32), np.zeros((n, L, 2)), np.ones((2, 2)), Rs[:2].copy(), ids,
-                        kinds, x.copy(), np.zeros(n), True, int(LandmarkKind.POINT))
-    return json.dumps({'kernels': 9, 'wall_s': time.perf_counter() - w1, 'cpu_s': time.process_time() - c1,
+                        kinds, x.copy(), np.zeros(n), True, int(LandmarkKind.POINT), False)
+    return json.dumps({'kernels': 8, 'wall_s': time.perf_counter() - w1, 'cpu_s': time.process_time() - c1,
                        'import_wall_s': w1 - w0})
 
 

@@ -1,8 +1,9 @@
 """Compiled kernels of FastSLAM 2.0 / 1.0's EKF steps (``filter.kernels = 'numba'``, issue 3).
 
 The same equations as the numpy reference in ``filters/fastslam2.py`` (``_rb_proposal``,
-``_rb_landmark_update``, ``shear_predict``, ``FastSLAM2._landmark_init``, ``_sample``,
-``association.known_slots``, ``landmarks.allocate_slots``), written as plain loops over the
+``_rb_landmark_update``, ``shear_predict``, ``composed_shear_cov``, ``FastSLAM2._landmark_init``,
+``_sample``, ``_rb_stacked_info`` + ``sigma_points.stacked_solve``, ``association.known_slots``,
+``landmarks.allocate_slots``), written as plain loops over the
 particles (or (particle, observation) pairs) with explicit 2×2 / 3×3 arithmetic in the numpy
 code's order of operations, so results agree with the reference to round-off (the libm of the
 compiled code may differ from numpy's by an ulp in ``hypot``/``atan2``/``log``; tested to 1e-12
@@ -11,7 +12,7 @@ eqs. 14–16, proposal eqs. 27–29, weight eq. 36, landmark update eqs. 30–35
 Σ = G_z R G_zᵀ.
 
 ``observe_known_rb`` fuses the whole known-association observation step for range-bearing point
-observations (simulation, PythonRobotics' toy): association by id, the sequential proposal fold,
+observations (simulation, PythonRobotics' toy): association by id, the proposal (either fold),
 sampling with pre-drawn normals, the landmark updates, new landmarks and the weight factors —
 one call per step instead of some hundred numpy calls on arrays of a few tens of elements.
 
@@ -35,8 +36,7 @@ NEW = -1                # as association.NEW / IGNORE
 IGNORE = -2
 
 __all__ = ['rb_proposal', 'rb_landmark_update', 'rb_landmark_init', 'shear_predict', 'composed_shear_cov',
-           'sample_psd',
-           'known_slots', 'observe_known_rb', 'normalise_ess']
+           'sample_psd', 'observe_known_rb', 'normalise_ess']
 
 
 # --------------------------------------------------------------------------- scalar helpers
@@ -368,26 +368,6 @@ def sample_psd(xbar, C, xi):
 
 
 @njit
-def known_slots(lm_ids, lm_active, lm_kind, ids, kind):
-    """``association.known_slots``: (P, M) slot holding each observation's id, NEW, IGNORE (id < 0)."""
-    P, L = lm_ids.shape
-    M = ids.shape[0]
-    out = np.empty((P, M), np.intp)
-    for p in range(P):
-        for j in range(M):
-            if ids[j] < 0:
-                out[p, j] = IGNORE
-                continue
-            s = NEW
-            for l in range(L):
-                if lm_active[p, l] and lm_ids[p, l] == ids[j] and lm_kind[p, l] == kind[j]:
-                    s = l
-                    break
-            out[p, j] = s
-    return out
-
-
-@njit
 def normalise_ess(log_w):
     """Log weights shifted to logsumexp = 0 and N_eff = 1 / Σ w² (``resampling``'s two steps);
     non-finite entries become −∞ first. Returns (log_w, N_eff, ok); ok False: every weight vanished."""
@@ -418,16 +398,159 @@ def normalise_ess(log_w):
 # --------------------------------------------------------------------------- the fused step
 
 @njit
+def _chol3_row(C, L):
+    """``psd_sqrt3`` for one (3, 3) C into L (lower; the general branch's values, as ``_sample_row``)."""
+    l00 = math.sqrt(max(C[0, 0], 0.0) + _TINY)
+    if l00 > 1e-140:
+        l10 = C[1, 0] / l00
+        l20 = C[2, 0] / l00
+    else:
+        l10 = 0.0
+        l20 = 0.0
+        l00 = 0.0
+    l11 = math.sqrt(max(C[1, 1] - l10 * l10, 0.0))
+    if l11 > 1e-12 * math.sqrt(abs(C[1, 1]) + _TINY):
+        l21 = (C[2, 1] - l20 * l10) / l11
+    else:
+        l21 = 0.0
+    l22 = math.sqrt(max(C[2, 2] - l20 * l20 - l21 * l21, 0.0))
+    L[0, 0], L[0, 1], L[0, 2] = l00, 0.0, 0.0
+    L[1, 0], L[1, 1], L[1, 2] = l10, l11, 0.0
+    L[2, 0], L[2, 1], L[2, 2] = l20, l21, l22
+
+
+@njit
+def _sample_factor_row(x, F, xi, xo):
+    """x⁺ = x̄ + F ξ with a given lower factor F (the stacked fold's), heading wrapped."""
+    xo[0] = x[0] + ((F[0, 0] * xi[0] + F[0, 1] * xi[1]) + F[0, 2] * xi[2])
+    xo[1] = x[1] + ((F[1, 0] * xi[0] + F[1, 1] * xi[1]) + F[1, 2] * xi[2])
+    xo[2] = _wrap(x[2] + ((F[2, 0] * xi[0] + F[2, 1] * xi[1]) + F[2, 2] * xi[2]))
+
+
+@njit
+def _stacked_row(x, C, means_p, covs_p, slots, z, R, xo, F):
+    """The stacked proposal of one particle (``filter.proposal_fold = 'stacked'``): every
+    associated range-bearing observation linearised about the prior (x̄, P = T Tᵀ), the 3 × 3
+    information A = Tᵀ (Σ_k H_xᵀ D⁻¹ H_x) T, b = Tᵀ Σ_k H_xᵀ D⁻¹ ν with D = H_m Σ H_mᵀ + R
+    (``fastslam2._rb_stacked_info``) and the closed-form update through M = I + A = G Gᵀ
+    (``sigma_points.stacked_solve``, eqs. 27–29, 36 for the stacked vector).
+
+    Args:
+        x: (3,) prior mean; C: (3, 3) prior covariance; means_p (L, 2), covs_p (L, 2, 2): the
+        particle's landmarks; slots: (M,) slot per observation (< 0: not associated); z: (M, 2);
+        R: (M, 2, 2); xo: (3,) output mean; F: (3, 3) output lower factor of P⁺ = F Fᵀ.
+    Returns:
+        log N(ν; 0, S) of the stacked innovation (0 without associated observations).
+    """
+    T = np.empty((3, 3))
+    _chol3_row(C, T)
+    x0, x1, x2 = x[0], x[1], x[2]
+    a00 = a01 = a02 = m11 = a12 = a22 = 0.0
+    b0 = mb1 = mb2 = quad0 = 0.0
+    logdetD = 0.0
+    n_obs = 0.0
+    for j in range(slots.shape[0]):
+        sl = slots[j]
+        if sl < 0:
+            continue
+        dx = means_p[sl, 0] - x0
+        dy = means_p[sl, 1] - x1
+        r = math.hypot(dx, dy)
+        c = dx / r
+        s = dy / r
+        sr = s / r
+        cr = c / r
+        s00, s01, s11 = covs_p[sl, 0, 0], covs_p[sl, 0, 1], covs_p[sl, 1, 1]
+        t0 = c * s00 + s * s01
+        t1 = c * s01 + s * s11
+        u0 = cr * s01 - sr * s00
+        u1 = cr * s11 - sr * s01
+        D00 = t0 * c + t1 * s + R[j, 0, 0]
+        D01 = cr * t1 - sr * t0 + R[j, 0, 1]
+        D11 = cr * u1 - sr * u0 + R[j, 1, 1]
+        det = D00 * D11 - D01 * D01
+        idet = 1.0 / det
+        logdetD += math.log(det)
+        n_obs += 1.0
+        i00 = D11 * idet
+        i01 = -D01 * idet
+        i11 = D00 * idet
+        nu0 = z[j, 0] - r
+        nu1 = _wrap(z[j, 1] - math.atan2(dy, dx) + x2)
+        g00 = i01 * sr - i00 * c
+        g01 = -(i00 * s + i01 * cr)
+        g10 = i11 * sr - i01 * c
+        g11 = -(i01 * s + i11 * cr)
+        e0 = i00 * nu0 + i01 * nu1
+        e1 = i01 * nu0 + i11 * nu1
+        a00 += sr * g10 - c * g00
+        a01 += sr * g11 - c * g01
+        a02 += c * i01 - sr * i11
+        m11 += s * g01 + cr * g11
+        a12 += s * i01 + cr * i11
+        a22 += i11
+        b0 += sr * e1 - c * e0
+        mb1 += s * e0 + cr * e1
+        mb2 += e1
+        quad0 += nu0 * e0 + nu1 * e1
+    Ap = np.empty((3, 3))
+    Ap[0, 0] = a00
+    Ap[0, 1] = Ap[1, 0] = a01
+    Ap[0, 2] = Ap[2, 0] = a02
+    Ap[1, 1] = -m11
+    Ap[1, 2] = Ap[2, 1] = a12
+    Ap[2, 2] = a22
+    bp0, bp1, bp2 = b0, -mb1, -mb2
+    Tm = np.empty((3, 3))                      # Tᵀ Ap
+    for i in range(3):
+        for l in range(3):
+            Tm[i, l] = (T[0, i] * Ap[0, l] + T[1, i] * Ap[1, l]) + T[2, i] * Ap[2, l]
+    A = np.empty((3, 3))                       # Tᵀ Ap T
+    for i in range(3):
+        for k in range(3):
+            A[i, k] = (Tm[i, 0] * T[0, k] + Tm[i, 1] * T[1, k]) + Tm[i, 2] * T[2, k]
+    bv0 = (T[0, 0] * bp0 + T[1, 0] * bp1) + T[2, 0] * bp2
+    bv1 = (T[0, 1] * bp0 + T[1, 1] * bp1) + T[2, 1] * bp2
+    bv2 = (T[0, 2] * bp0 + T[1, 2] * bp1) + T[2, 2] * bp2
+    # M = I + A = G Gᵀ, G upper (stacked_solve's closed form, q = 3)
+    f = math.sqrt(A[2, 2] + 1.0)
+    e = A[1, 2] / f
+    cc = A[0, 2] / f
+    d = math.sqrt((A[1, 1] + 1.0) - e * e)
+    bb = (A[0, 1] - cc * e) / d
+    a = math.sqrt((A[0, 0] + 1.0) - cc * cc - bb * bb)
+    ia, id_, if_ = 1.0 / a, 1.0 / d, 1.0 / f
+    y2 = bv2 * if_
+    y1 = (bv1 - e * y2) * id_
+    y0 = (bv0 - bb * y1 - cc * y2) * ia
+    g00, g10, g20 = ia, -bb * ia * id_, (bb * e - cc * d) * ia * id_ * if_
+    g11, g21, g22 = id_, -e * id_ * if_, if_
+    for i in range(3):                         # F = T (G⁻¹)ᵀ, lower
+        F[i, 0] = (T[i, 0] * g00 + T[i, 1] * g10) + T[i, 2] * g20
+        F[i, 1] = (T[i, 0] * 0.0 + T[i, 1] * g11) + T[i, 2] * g21
+        F[i, 2] = (T[i, 0] * 0.0 + T[i, 1] * 0.0) + T[i, 2] * g22
+    logdetM = 2.0 * math.log(a * d * f)
+    xo[0] = x0 + ((F[0, 0] * y0 + F[0, 1] * y1) + F[0, 2] * y2)
+    xo[1] = x1 + ((F[1, 0] * y0 + F[1, 1] * y1) + F[1, 2] * y2)
+    xo[2] = _wrap(x2 + ((F[2, 0] * y0 + F[2, 1] * y1) + F[2, 2] * y2))
+    quad = quad0 - ((y0 * y0 + y1 * y1) + y2 * y2)
+    return -0.5 * quad - n_obs * _LOG_2PI - 0.5 * (logdetD + logdetM)
+
+
+@njit
 def observe_known_rb(xbar, Pc, means, covs, active, kind, ids, seen, missed, extents, z, R,
-                     obs_ids, obs_kind, xi, log_w, proposal, point_kind):
+                     obs_ids, obs_kind, xi, log_w, proposal, point_kind, stacked):
     """The known-association observation step for range-bearing points, all particles.
 
-    Per particle p, in the order of ``ParticleFilter._observe``: the slot of each observation's
-    id (``known_slots``); with ``proposal`` (FastSLAM 2.0) the sequential proposal fold over the
-    associated observations (eqs. 27–29, each weight factor of eq. 36 before its own update,
-    added to ``log_w[p]``) and the sample x = x̄ + F ξ (F the semi-definite Cholesky of the
-    proposal covariance); without (FastSLAM 1.0) the pose is x̄ and the weight is the sum of the
-    landmark updates' factors; then the EKF landmark updates with the sampled pose (eqs. 30–35,
+    In the order of ``ParticleFilter._observe``: the slot of each observation's id per particle
+    (``known_slots``); with ``proposal`` (FastSLAM 2.0) the proposal over the associated
+    observations — the sequential fold (eqs. 27–29, each weight factor of eq. 36 before its own
+    update, added to ``log_w[p]``), or with ``stacked`` and more than one associated observation
+    column the stacked fold (``_stacked_row``; a particle without associated observations keeps
+    its prior) — and the sample x = x̄ + F ξ (F the semi-definite Cholesky of the proposal
+    covariance; the stacked fold's own factor when every particle was updated, as the reference's
+    sampler); without ``proposal`` (FastSLAM 1.0) the pose is x̄ and the weight is the sum of the
+    landmark updates' factors. Then the EKF landmark updates with the sampled pose (eqs. 30–35,
     seen += 1) and, for ids the particle has not met, new landmarks in the particle's free slots
     in increasing slot order (``allocate_slots``; μ = g(x, z), Σ = sym(G_z R G_zᵀ), seen 1,
     missed 0, extents NaN). Landmark arrays and ``log_w`` are modified in place (the caller's
@@ -440,7 +563,7 @@ def observe_known_rb(xbar, Pc, means, covs, active, kind, ids, seen, missed, ext
         z: (M, 2), R: (M, 2, 2), obs_ids: (M,) int64, obs_kind: (M,) int8: the observations;
         xi: (P, 3) standard normals for the sampler (ignored without ``proposal``);
         log_w: (P,) log weights; proposal: FastSLAM 2.0 (True) or 1.0 (False);
-        point_kind: the ``LandmarkKind.POINT`` value (int8).
+        point_kind: the ``LandmarkKind.POINT`` value; stacked: ``proposal_fold == 'stacked'``.
     Returns:
         poses (P, 3), associated count (P,), new-landmark count (P,); an observation id repeated
         within the step (which the reference's batched scatter resolves differently) returns at
@@ -451,46 +574,81 @@ def observe_known_rb(xbar, Pc, means, covs, active, kind, ids, seen, missed, ext
     poses = np.empty((P, 3))
     n_has = np.zeros(P, np.int64)
     n_new = np.zeros(P, np.int64)
-    slots = np.empty(M, np.intp)
-    x = np.empty(3)
-    C = np.empty((3, 3))
     for j in range(M):                  # ids distinct within the step (mutual exclusion)
         for i in range(j):
             if obs_ids[j] >= 0 and obs_ids[i] == obs_ids[j] and obs_kind[i] == obs_kind[j]:
                 n_has[0] = -1           # nothing modified: the caller takes the reference path
                 return poses, n_has, n_new
+    slots = np.empty((P, M), np.intp)
+    col = np.zeros(M, np.bool_)
     for p in range(P):
         for j in range(M):
             if obs_ids[j] < 0:
-                slots[j] = IGNORE
+                slots[p, j] = IGNORE
                 continue
             s = NEW
             for l in range(L):
                 if active[p, l] and ids[p, l] == obs_ids[j] and kind[p, l] == obs_kind[j]:
                     s = l
                     break
-            slots[j] = s
-        if proposal:
-            for i in range(3):
-                x[i] = xbar[p, i]
-                for k in range(3):
-                    C[i, k] = Pc[p, i, k]
-            for j in range(M):
-                s = slots[j]
-                if s < 0:
-                    continue
-                log_w[p] += _proposal_row(x, C, means[p, s, 0], means[p, s, 1], covs[p, s, 0, 0],
-                                          covs[p, s, 0, 1], covs[p, s, 1, 1], z[j, 0], z[j, 1],
-                                          R[j, 0, 0], R[j, 0, 1], R[j, 1, 1], x, C)
-            _sample_row(x, C, xi[p], poses[p])
+            slots[p, j] = s
+            if s >= 0:
+                col[j] = True
+    if proposal:
+        x = np.empty(3)
+        C = np.empty((3, 3))
+        ncol = 0
+        for j in range(M):
+            if col[j]:
+                ncol += 1
+        if stacked and ncol > 1:
+            xs = np.empty((P, 3))
+            Fs = np.empty((P, 3, 3))
+            some = np.zeros(P, np.bool_)
+            for p in range(P):
+                for j in range(M):
+                    if slots[p, j] >= 0:
+                        some[p] = True
+                log_w[p] += _stacked_row(xbar[p], Pc[p], means[p], covs[p], slots[p], z, R, xs[p], Fs[p])
+            every = True
+            for p in range(P):
+                if not some[p]:
+                    every = False
+            for p in range(P):
+                if every:
+                    _sample_factor_row(xs[p], Fs[p], xi[p], poses[p])
+                elif some[p]:                   # the reference samples with psd_sqrt3(F Fᵀ) then
+                    for i in range(3):
+                        for k in range(3):
+                            C[i, k] = (Fs[p, i, 0] * Fs[p, k, 0] + Fs[p, i, 1] * Fs[p, k, 1]) \
+                                + Fs[p, i, 2] * Fs[p, k, 2]
+                    _sample_row(xs[p], C, xi[p], poses[p])
+                else:
+                    _sample_row(xbar[p], Pc[p], xi[p], poses[p])
         else:
+            for p in range(P):
+                for i in range(3):
+                    x[i] = xbar[p, i]
+                    for k in range(3):
+                        C[i, k] = Pc[p, i, k]
+                for j in range(M):
+                    s = slots[p, j]
+                    if s < 0:
+                        continue
+                    log_w[p] += _proposal_row(x, C, means[p, s, 0], means[p, s, 1], covs[p, s, 0, 0],
+                                              covs[p, s, 0, 1], covs[p, s, 1, 1], z[j, 0], z[j, 1],
+                                              R[j, 0, 0], R[j, 0, 1], R[j, 1, 1], x, C)
+                _sample_row(x, C, xi[p], poses[p])
+    else:
+        for p in range(P):
             for i in range(3):
                 poses[p, i] = xbar[p, i]
+    for p in range(P):
         p0, p1, p2 = poses[p, 0], poses[p, 1], poses[p, 2]
         acc = 0.0
         free = 0
         for j in range(M):
-            s = slots[j]
+            s = slots[p, j]
             if s >= 0:
                 ll = _landmark_row(p0, p1, p2, means[p, s], covs[p, s], z[j, 0], z[j, 1],
                                    R[j, 0, 0], R[j, 0, 1], R[j, 1, 1], means[p, s], covs[p, s])

@@ -23,8 +23,7 @@ through a 3 × 3 information matrix (``sigma_points.stacked_solve``; closed form
 With ``filter.kernels = 'numba'`` the range-bearing hooks (prediction, proposal, sampling,
 landmark update / init) run as the compiled kernels of ``filters/ekf_kernels.py`` (same
 equations, same random numbers), and the known-association observation step of range-bearing
-points runs as one fused kernel (``ekf_kernels.observe_known_rb``; sequential fold, or a step
-with at most one associated observation column under the stacked fold).
+points runs as one fused kernel (``ekf_kernels.observe_known_rb``, either proposal fold).
 """
 from __future__ import annotations
 
@@ -250,10 +249,6 @@ class FastSLAM2(ParticleFilter):
             return super()._observe(state, xbar, U, obs, rng)
         cfg = self.cfg
         lm0 = ensure_free(state.landmarks, obs.count)
-        if self.uses_proposal and cfg.proposal_fold == ProposalFold.STACKED:
-            a = ek.known_slots(lm0.ids, lm0.active, lm0.kind, obs.ids, obs.kind)
-            if int(np.count_nonzero((a >= 0).any(axis=0))) > 1:
-                return super()._observe(state, xbar, U, obs, rng)
         P = state.num_particles
         M = obs.count
         lm = mutable_copy(lm0)
@@ -262,7 +257,7 @@ class FastSLAM2(ParticleFilter):
         poses, n_has, n_new = ek.observe_known_rb(
             _C(xbar), _C(U), lm.means, lm.covs, lm.active, lm.kind, lm.ids, lm.seen, lm.missed,
             lm.extents, _C(obs.z), _C(obs.R), _C(obs.ids), _C(obs.kind), xi, log_w,
-            self.uses_proposal, _POINT)
+            self.uses_proposal, _POINT, cfg.proposal_fold == ProposalFold.STACKED)
         if n_has[0] < 0:                        # excluded above (_repeated_ids)
             raise FilterError(f'observation ids repeat within the step at t={obs.stamp:.3f} s')
         log_w, ess, ok = ek.normalise_ess(log_w)

@@ -72,7 +72,7 @@ def test_kernel_compile_times_in_child_processes(tmp_path):
     """Both children load the kernels (numba's default cache: compiled at most once, by the first)."""
     from stsoslam_offline.bench.speed import kernel_compile_times
     rows = kernel_compile_times(tmp_path / 'compile.csv', fresh=False)
-    assert [r['cache'] for r in rows] == ['default', 'default'] and rows[0]['kernels'] == 9
+    assert [r['cache'] for r in rows] == ['default', 'default'] and rows[0]['kernels'] == 8
     assert all(r['cpu_s'] > 0 and r['import_wall_s'] > 0 for r in rows)
     assert rows[1]['cpu_s'] < 2.0                            # loaded from the cache, not compiled
     assert (tmp_path / 'compile.csv').read_text().startswith('cache,kernels,wall_s,cpu_s')

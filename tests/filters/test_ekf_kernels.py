@@ -14,7 +14,6 @@ import pytest
 from stsoslam_offline.config import Association, FilterConfig, Kernels
 from stsoslam_offline.filters import ekf_kernels as ek
 from stsoslam_offline.filters import make_filter
-from stsoslam_offline.filters.association import known_slots
 from stsoslam_offline.filters.fastslam2 import (_rb_landmark_update, _rb_proposal, composed_shear_cov,
                                                 shear_predict)
 from stsoslam_offline.filters.resampling import effective_sample_size, normalise_log_weights
@@ -149,18 +148,8 @@ def test_sample_equals_psd_sqrt3_sampling_on_degenerate_covariances():
     close(got, ref, atol=1e-14)
 
 
-def test_known_slots_and_normalise_equal_the_reference():
-    from stsoslam_offline.types import LandmarkSet
+def test_normalise_equals_the_reference():
     rng = np.random.default_rng(6)
-    lm = LandmarkSet.empty(7, 9)
-    lm.active[:] = rng.random((7, 9)) < 0.6
-    lm.ids[:] = rng.integers(0, 12, (7, 9))
-    lm.kind[:] = rng.integers(0, 2, (7, 9))
-    ids = np.array([3, -1, 5, 11, 0, 7], np.int64)
-    kind = np.array([0, 0, 1, 0, 0, 1], np.int8)
-    obs = LandmarkObservations(0.0, np.zeros((6, 2)), np.tile(np.eye(2), (6, 1, 1)), kind, ids,
-                               np.full((6, 2, 2), np.nan))
-    assert np.array_equal(ek.known_slots(lm.ids, lm.active, lm.kind, ids, kind), known_slots(lm, obs))
     lw = rng.standard_normal(30) * 50
     lw[[2, 5]] = -np.inf
     lw[7] = np.nan
@@ -178,7 +167,7 @@ def _one_step_case(seed=7, P=12):
     whose observations hit known, new and ignored (id < 0) landmarks."""
     rng = np.random.default_rng(seed)
     f = _f2(Kernels.NUMPY)
-    run = tw.point_world(seed=seed, T=40, obs_every=4)
+    run = tw.point_world(seed=seed, T=40, obs_every=4, max_range=40.0)
     state = f.initial_state(P, run.truth[0])
     r = np.random.default_rng(0)
     for u, obs in run.steps[:20]:
@@ -196,10 +185,16 @@ def _one_step_case(seed=7, P=12):
     return state, u, obs
 
 
-@pytest.mark.parametrize('alg', ['fastslam2', 'fastslam1'])
-def test_fused_known_association_step_equals_the_reference(alg):
+@pytest.mark.parametrize('alg, fold, empty', [('fastslam2', 'sequential', False), ('fastslam1', 'sequential', False),
+                                              ('fastslam2', 'stacked', False), ('fastslam2', 'stacked', True)])
+def test_fused_known_association_step_equals_the_reference(alg, fold, empty):
+    """``empty``: particle 0 holds no landmark, so it has no associated observation (the stacked
+    fold keeps its prior and the reference samples every particle from psd_sqrt3(P⁺))."""
     state, u, obs = _one_step_case()
-    f_np, f_nb = _f2(Kernels.NUMPY, algorithm=alg), _f2(Kernels.NUMBA, algorithm=alg)
+    if empty:
+        state.landmarks.active[0] = False
+    f_np = _f2(Kernels.NUMPY, algorithm=alg, proposal_fold=fold)
+    f_nb = _f2(Kernels.NUMBA, algorithm=alg, proposal_fold=fold)
     before = (state.poses.copy(), state.landmarks.means.copy(), state.landmarks.seen.copy())
     for ratio in (1e-9, 1.0):                                             # without and with resampling
         f_np.cfg = replace(f_np.cfg, resample_ess_ratio=ratio)
