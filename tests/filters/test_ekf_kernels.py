@@ -19,7 +19,7 @@ from stsoslam_offline.filters.fastslam2 import (_rb_landmark_update, _rb_proposa
 from stsoslam_offline.filters.resampling import effective_sample_size, normalise_log_weights
 from stsoslam_offline.filters.sigma_points import psd_sqrt3
 from stsoslam_offline.models.observation import RangeBearingModel
-from stsoslam_offline.types import ControlInput, LandmarkKind, LandmarkObservations
+from stsoslam_offline.types import LandmarkKind
 
 from . import toy_world as tw
 
