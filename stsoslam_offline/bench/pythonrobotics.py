@@ -21,7 +21,7 @@ compare the work each implementation does per particle per sighting, all step co
 Command line (prints, being a bench script)::
 
     python -m stsoslam_offline.bench.pythonrobotics PATH/fast_slam2.py [-o DIR] [--particles 100 20]
-        [--algorithms fastslam2 stsoslam] [--folds sequential stacked]
+        [--algorithms fastslam2 stsoslam] [--folds sequential stacked] [--kernels numpy numba]
 """
 from __future__ import annotations
 
@@ -158,10 +158,16 @@ def run_pythonrobotics(mod, particles: int, seed: int, sim_time: float | None = 
 
 
 def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam2',
-             proposal_fold: str = 'sequential') -> dict:
+             proposal_fold: str = 'sequential', kernels: str = 'numpy') -> dict:
     """Our estimator on the recorded stream (known association); ``step`` + ``estimate`` timed.
 
-    ``proposal_fold``: ``filter.proposal_fold`` ('sequential' or 'stacked')."""
+    ``proposal_fold``: ``filter.proposal_fold`` ('sequential' or 'stacked'); ``kernels``:
+    ``filter.kernels`` ('numpy' or 'numba'; a compiled kernel's first call in a fresh cache
+    compiles it — ``warm_kernels`` runs a short stream first so the timed run is warm).
+
+    Returns:
+        cpu_s, wall_s, estimates (T + 1, 3), poses (T + 1, P, 3) of every particle, resampled
+        (T,) bool per step."""
     from stsoslam_offline.config import Association, FilterConfig
     from stsoslam_offline.filters import make_filter
     from stsoslam_offline.types import ControlInput, LandmarkObservations
@@ -171,7 +177,7 @@ def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam
     motion = UnicycleModel(math.sqrt(Rf[0, 0]), math.sqrt(Rf[1, 1]))
     f = make_filter(FilterConfig(algorithm=algorithm, num_particles=particles, seed=seed,
                                  association=Association.KNOWN, resample_ess_ratio=1.0 / 1.5,
-                                 proposal_fold=proposal_fold),
+                                 proposal_fold=proposal_fold, kernels=kernels),
                     motion)
     rng = np.random.default_rng(seed)
     steps = []
@@ -182,11 +188,31 @@ def run_ours(stream: dict, particles: int, seed: int, algorithm: str = 'fastslam
         steps.append((ControlInput(u.copy(), dt), obs))
     state = f.initial_state(particles, np.zeros(3))
     est = [f.estimate(state)]
+    poses = [state.poses]
+    resampled = []
     c0, w0 = time.process_time(), time.perf_counter()
     for u, obs in steps:
-        state, _ = f.step(state, u, obs, rng)
+        state, info = f.step(state, u, obs, rng)
         est.append(f.estimate(state))
-    return {'cpu_s': time.process_time() - c0, 'wall_s': time.perf_counter() - w0, 'estimates': np.array(est)}
+        poses.append(state.poses)
+        resampled.append(info.resampled)
+    return {'cpu_s': time.process_time() - c0, 'wall_s': time.perf_counter() - w0, 'estimates': np.array(est),
+            'poses': np.array(poses), 'resampled': np.array(resampled, bool)}
+
+
+def warm_kernels(stream: dict, algorithms: Sequence[str], folds: Sequence[str], particles: int = 4,
+                 steps: int = 20) -> float:
+    """Run each (algorithm, fold) with ``kernels='numba'`` on the first ``steps`` steps so every
+    kernel is compiled (or loaded from numba's cache) before anything is timed.
+
+    Returns:
+        the wall time it took [s] (with a fresh ``NUMBA_CACHE_DIR``: the first-run compile time)."""
+    short = {**stream, 'ud': stream['ud'][:steps], 'z': stream['z'][:steps]}
+    w0 = time.perf_counter()
+    for a in algorithms:
+        for fold in folds:
+            run_ours(short, particles, 0, a, fold, 'numba')
+    return time.perf_counter() - w0
 
 
 def _pos_rmse(truth: F64, est: F64) -> float:
@@ -199,13 +225,17 @@ _OURS = {'fastslam1': 'FastSLAM 1.0', 'fastslam2': 'FastSLAM 2.0', 'cdfastslam':
 
 def side_by_side(source: str | Path, particles: Sequence[int] = (100, 20), seed: int = 0,
                  sim_time: float | None = None, algorithms: Sequence[str] = ('fastslam2',),
-                 folds: Sequence[str] = ('sequential',)) -> list[dict]:
+                 folds: Sequence[str] = ('sequential',), kernels: Sequence[str] = ('numpy',),
+                 timings: dict | None = None) -> list[dict]:
     """Both implementations on PythonRobotics' scenario, per particle count.
 
     ``sim_time`` shortens the script's 50 s scenario (tests). ``algorithms``: which of our
     estimators run on the recorded stream (each its own row, ``stsoslam-offline <name>``).
     ``folds``: ``filter.proposal_fold`` values; with more than one, each estimator has a row per
-    fold (``stsoslam-offline <name> [<fold>]``), run back to back.
+    fold (``stsoslam-offline <name> [<fold>]``), run back to back. ``kernels``: ``filter.kernels``
+    values, likewise (``[<fold>, <kernels>]`` or ``[<kernels>]``); with 'numba' every kernel is
+    compiled / loaded from numba's cache first (``warm_kernels``, not timed), and its wall time is
+    put in ``timings['numba_warmup_s']`` when ``timings`` is given.
 
     Returns:
         one row per (implementation, particle count): implementation, particles, steps, sightings,
@@ -215,11 +245,21 @@ def side_by_side(source: str | Path, particles: Sequence[int] = (100, 20), seed:
     """
     mod = load_pythonrobotics(source)
     rows = []
+    warm = None
+
+    def label(a, fold, k):
+        tags = ([fold] if len(folds) > 1 else []) + ([k] if len(kernels) > 1 else [])
+        return f'stsoslam-offline {_OURS.get(a, a)}' + (f" [{', '.join(tags)}]" if tags else '')
+
     for P in particles:
         pr = run_pythonrobotics(mod, P, seed, sim_time)
+        if 'numba' in kernels and warm is None:
+            warm = warm_kernels(pr, algorithms, folds)
+            if timings is not None:
+                timings['numba_warmup_s'] = warm
         runs = [('PythonRobotics FastSLAM 2.0', pr)]
-        runs += [(f'stsoslam-offline {_OURS.get(a, a)}' + (f' [{fold}]' if len(folds) > 1 else ''),
-                  run_ours(pr, P, seed, a, fold)) for a in algorithms for fold in folds]
+        runs += [(label(a, fold, k), run_ours(pr, P, seed, a, fold, k))
+                 for a in algorithms for fold in folds for k in kernels]
         for name, r in runs:
             rows.append({'implementation': name, 'particles': P, 'steps': pr['steps'],
                          'sightings': pr['sightings'], 'cpu_s': r['cpu_s'], 'wall_s': r['wall_s'],
@@ -246,10 +286,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--algorithms', nargs='+', default=['fastslam2'], help='our estimators to run')
     ap.add_argument('--folds', nargs='+', default=['sequential'], choices=['sequential', 'stacked'],
                     help='filter.proposal_fold values to run (a row each)')
+    ap.add_argument('--kernels', nargs='+', default=['numpy'], choices=['numpy', 'numba'],
+                    help='filter.kernels values to run (a row each; numba is warmed up untimed first)')
     a = ap.parse_args(argv)
-    rows = side_by_side(a.source, a.particles, a.seed, algorithms=a.algorithms, folds=a.folds)
+    timings: dict = {}
+    rows = side_by_side(a.source, a.particles, a.seed, algorithms=a.algorithms, folds=a.folds,
+                        kernels=a.kernels, timings=timings)
     for r in rows:
         print(r)
+    if timings:
+        print(f"numba kernels compiled / loaded before timing: {timings['numba_warmup_s']:.2f} s wall "
+              f"(NUMBA_CACHE_DIR={os.environ.get('NUMBA_CACHE_DIR', '(default)')})")
     if a.out_dir:
         out = Path(a.out_dir)
         out.mkdir(parents=True, exist_ok=True)
