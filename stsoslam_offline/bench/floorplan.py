@@ -48,18 +48,40 @@ def _ate(est_xy: np.ndarray, true_poses: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((est_xy - true_poses[:, :2]) ** 2, axis=1))))
 
 
+def render_for_check(scans, poses: np.ndarray, map_cfg, surface: str = 'cloud'):
+    """The map products a check reads, rendered along ``poses`` as the map job does.
+
+    Returns:
+        ``(grid, surface_points, surface_weights)``: the occupancy grid; with ``surface ==
+        'cloud'`` the cloud's voxel centroids (what ``cloud.ply`` holds) and, when
+        ``map_cfg.cloud_counts``, their return counts (``cloud.ply``'s ``count``), else None;
+        with ``'grid'`` both None (the grid rule alone).
+    """
+    from stsoslam_offline.mapping.render_pass import RenderPass
+    rp = RenderPass(map_cfg)
+    for sc, p in zip(scans, poses):
+        rp.add(sc, p)
+    grid, pts = rp.finish()
+    if surface == 'grid':
+        return grid, None, None
+    if pts.ndim == 2 and pts.shape[1] == 3:
+        return grid, pts[:, :2], pts[:, 2]
+    return grid, pts, None
+
+
 def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: int,
             duration_s: float | None = None, base: SlamConfig | None = None,
-            references: Sequence[str] = REFERENCES) -> list[dict]:
+            references: Sequence[str] = REFERENCES, surface: str = 'cloud') -> list[dict]:
     """Simulate one log and map/check it with every algorithm and both references.
 
     ``base`` is the configuration the filters run with (default: the defaults); the references
-    use its front end (ICP) and map sections.
+    use its front end (ICP) and map sections. ``surface``: ``'cloud'`` (the wall surfaces placed
+    by the cloud's returns, as ``check`` does on a run folder with ``cloud.ply``; weighted by
+    the return counts when ``base.map.cloud_counts``) or ``'grid'`` (session 5's grid rule).
 
     Returns:
         one dict per (algorithm, span) with the run's summary fields repeated.
     """
-    from stsoslam_offline.mapping.occupancy import render_occupancy
     from stsoslam_offline.pipeline import run_slam
     from stsoslam_offline.simulation.floorplan_world import simulate
     from stsoslam_offline.frontend.scanmatch import refine_odometry
@@ -97,9 +119,10 @@ def run_one(world_name: str, seed: int, algorithms: Sequence[str], particles: in
                 poses = ref.trajectory.poses
                 lm = ref.landmarks
             segs = lm.segments[lm.kind == LandmarkKind.LINE]
-        grid = render_occupancy(log.scans, poses, base.map)
+        grid, hits, hit_w = render_for_check(log.scans, poses, base.map, surface)
         rep = check_floorplan(segs, occupied_cell_centres(grid), poses[0], plan,
-                              resolution_m=grid.resolution)
+                              resolution_m=grid.resolution, surface_points=hits,
+                              surface_weights=hit_w)
         wall = time.perf_counter() - t0
         cpu = time.process_time() - c0
         # trajectory error in the plan frame, through the first pose
@@ -246,7 +269,8 @@ def _csv(rows: list[dict]) -> str:
 
 
 def section_markdown(rows: list[dict], summary: list[dict], command: str, particles: int,
-                     overrides: Sequence[str] = (), base: SlamConfig | None = None) -> str:
+                     overrides: Sequence[str] = (), base: SlamConfig | None = None,
+                     surface: str = 'cloud') -> str:
     """The Markdown section; ``overrides`` (``--set`` items) are named in the title and text,
     ``base`` (the configuration run; default: the defaults) gives the odometry / loop closure named."""
     fe = (base or SlamConfig()).frontend
@@ -265,7 +289,13 @@ def section_markdown(rows: list[dict], summary: list[dict], command: str, partic
                 'map job does)' if refined else '')
              + ', 5 cm cells, plus line landmarks) is checked against '
              'the world\'s floor plan: each span is measured in the map between the wall surfaces found '
-             'near its ends (evaluation/floorplan.py). `odometry` is the map rendered along raw odometry, '
+             'near its ends (evaluation/floorplan.py; '
+             + ('the grid picks each end\'s wall layer, the cloud\'s scan returns (cloud.ply) place '
+                'its surface, ' + ('weighted by their counts (map.cloud_counts)'
+                                   if (base or SlamConfig()).map.cloud_counts else
+                                   'unweighted voxel centroids')
+                if surface == 'cloud' else 'the grid rule alone')
+             + '). `odometry` is the map rendered along raw odometry, '
              '`truth` along the true poses (the grid\'s own measurement error). Errors are signed '
              '(measured − surveyed); `scale` is the least-squares factor measured/surveyed.', '']
     worlds = sorted({r['world'] for r in rows})
@@ -310,9 +340,14 @@ def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('of
                         particles: int = 30, duration_s: float | None = None,
                         command: str = 'python -m stsoslam_offline.bench.floorplan benchmarks/floorplan',
                         base: SlamConfig | None = None, overrides: Sequence[str] = (),
-                        references: Sequence[str] = REFERENCES) -> dict:
+                        references: Sequence[str] = REFERENCES, surface: str = 'cloud',
+                        append: bool = False) -> dict:
     """Run the study and write ``spans.csv``, ``summary.csv`` and ``SECTION.md`` into ``out_dir``.
 
+    Args:
+        surface: the span measurement's surface rule (``run_one``).
+        append: keep the rows of ``out_dir/spans.csv`` for the (world, seed, algorithm) runs
+            not run now (a study run in chunks, e.g. seeds 1-5 then 6-10).
     Returns:
         ``{'rows': [...], 'summary': [...], 'files': [paths]}``.
     """
@@ -321,12 +356,17 @@ def run_floorplan_bench(out_dir: str | os.PathLike, worlds: Sequence[str] = ('of
     rows: list[dict] = []
     for w in worlds:
         for s in seeds:
-            rows += run_one(w, s, algorithms, particles, duration_s, base, references)
+            rows += run_one(w, s, algorithms, particles, duration_s, base, references, surface)
+    if append and (out / 'spans.csv').is_file():
+        done = {(r['world'], r['seed'], r['algorithm']) for r in rows}
+        old = [r for r in rows_from_csv(out / 'spans.csv')
+               if (r['world'], r['seed'], r['algorithm']) not in done]
+        rows = sorted(old + rows, key=lambda r: (r['world'], r['seed']))   # stable: spans in order
     summary = summarise_rows(rows)
     files = [out / 'spans.csv', out / 'summary.csv', out / 'SECTION.md']
     _atomic(files[0], _csv(rows))
     _atomic(files[1], _csv(summary))
-    _atomic(files[2], section_markdown(rows, summary, command, particles, overrides, base))
+    _atomic(files[2], section_markdown(rows, summary, command, particles, overrides, base, surface))
     return {'rows': rows, 'summary': summary, 'files': files}
 
 
@@ -335,6 +375,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('out', type=Path)
     ap.add_argument('--quick', action='store_true', help='office only, one seed')
     ap.add_argument('--seeds', type=int, default=3)
+    ap.add_argument('--first-seed', type=int, default=1,
+                    help='run seeds FIRST_SEED..SEEDS (with --append: a study run in chunks)')
+    ap.add_argument('--append', action='store_true',
+                    help='merge into OUT/spans.csv (runs of other seeds / worlds / algorithms kept)')
+    ap.add_argument('--surface', choices=('cloud', 'grid'), default='cloud',
+                    help="wall-surface rule of the span measurement: 'cloud' (the default: the "
+                         "cloud's returns place the surface in the wall layer the grid picks, "
+                         "weighted by their counts with --set map.cloud_counts=true) or 'grid' "
+                         "(session 5's grid rule)")
     ap.add_argument('--particles', type=int, default=30)
     ap.add_argument('--algorithms', default=','.join(ALGORITHMS),
                     help='comma-separated filters to run (default: all four)')
@@ -351,7 +400,8 @@ def main(argv: list[str] | None = None) -> int:
     base = load_config(None, args.set)
     worlds = tuple(w for w in args.worlds.split(',') if w)
     extra = ('' if worlds == ('office', 'mine') else f' --worlds {args.worlds}') \
-        + ''.join(f' --set {x}' for x in args.set)
+        + ''.join(f' --set {x}' for x in args.set) \
+        + ('' if args.surface == 'cloud' else f' --surface {args.surface}')
     algs = tuple(a for a in args.algorithms.split(',') if a)
     bad = [a for a in algs if a not in ALGORITHMS]
     if bad:
@@ -366,16 +416,19 @@ def main(argv: list[str] | None = None) -> int:
         _atomic(args.out / 'summary.csv', _csv(summary))
         _atomic(args.out / 'SECTION.md', section_markdown(
             rows, summary, f'python -m stsoslam_offline.bench.floorplan {args.out} --seeds {args.seeds}'
-                           f'{alg_opt}{extra}', args.particles, tuple(args.set), base))
+                           f'{alg_opt}{extra}', args.particles, tuple(args.set), base, args.surface))
         return 0
     if args.quick:
         run_floorplan_bench(args.out, worlds=('office',), seeds=(1,), particles=args.particles,
                             algorithms=algs, base=base, overrides=tuple(args.set), references=refs,
+                            surface=args.surface,
                             command=f'python -m stsoslam_offline.bench.floorplan {args.out} --quick{alg_opt}{extra}')
     else:
-        run_floorplan_bench(args.out, worlds=worlds, seeds=tuple(range(1, args.seeds + 1)),
+        run_floorplan_bench(args.out, worlds=worlds,
+                            seeds=tuple(range(args.first_seed, args.seeds + 1)),
                             particles=args.particles, algorithms=algs, base=base,
-                            overrides=tuple(args.set), references=refs,
+                            overrides=tuple(args.set), references=refs, surface=args.surface,
+                            append=args.append,
                             command=f'python -m stsoslam_offline.bench.floorplan {args.out} '
                                     f'--seeds {args.seeds}{alg_opt}{extra}')
     return 0

@@ -66,6 +66,8 @@ DEFAULT_TOLERANCE_MM = 50.0
 DEFAULT_WINDOW_M = 1.0
 DEFAULT_SURFACE_OFFSET_CELLS = 0.25
 DEFAULT_MIN_NEIGHBOURS = 0           # off: measured, not kept (module docstring, step 2)
+DEFAULT_SURFACE_WINDOW_CELLS = 1.5   # returns' window about the surface, ± cells (step 2b)
+DEFAULT_SURFACE = 'cloud'            # check_run_folder: cloud.ply places the surfaces (step 2b)
 KINDS = ('wall', 'distance', 'point', 'start')
 
 
@@ -358,6 +360,7 @@ class CheckReport:
     plan_path: str = '<memory>'
     plan: FloorPlan | None = field(default=None, repr=False, compare=False)        # for the writers
     grid: OccupancyGrid | None = field(default=None, repr=False, compare=False)    # for the overlay
+    surface_evidence: str = ''          # what placed the wall surfaces (run folders: which file)
 
     def to_dict(self) -> dict:
         def r(v: float | None, nd: int = 2) -> float | None:
@@ -369,7 +372,7 @@ class CheckReport:
                 'transform_map_to_plan': {'x_m': round(float(self.transform[0]), 4),
                                           'y_m': round(float(self.transform[1]), 4),
                                           'theta_deg': round(math.degrees(float(self.transform[2])), 4)},
-                'registration': self.registration,
+                'registration': self.registration, 'surface_evidence': self.surface_evidence,
                 'checks': [c.to_dict() for c in self.checks]}
 
 
@@ -467,6 +470,71 @@ def _locate_on_grid(pts: F64, origin: F64, u: F64, n: F64, s_expect: float, lo: 
     return float(np.mean(sl))
 
 
+def _refine_on_hits(hp: F64, hw: F64 | None, origin: F64, u: F64, n: F64, s_layer: float,
+                    band: float, res: float, half_window: float) -> float | None:
+    """Along-line position of a wall surface from the scan returns around its grid layer.
+
+    The grid picks the wall layer (``s_layer``, the layer's centre from :func:`_locate_on_grid`);
+    the returns say where its surface is inside that layer. Range noise is symmetric about the
+    surface, and so is the density of the returns that hit it, whereas the occupied layer of a
+    log-odds grid grows outwards (cells behind the surface collect hits but few misses, cells in
+    front of it are cleared): the centre of the return density is an unbiased estimate of the
+    surface where the layer is not (module docstring, step 2b; tested on synthetic walls with
+    symmetric noise in tests/evaluation/test_floorplan.py).
+
+    The centre is found by a weighted mean shift with a flat window: starting at ``s_layer``, the
+    returns within ``half_window`` (along the line, of the current line ``s = s0 + k l``) and the
+    lateral band are fitted with ``s = s0 + k l`` (weighted least squares; ``k`` only when they
+    spread across the band, so an oblique wall crosses the line at ``s0``), until ``s0`` stops
+    moving. For a density symmetric about the surface the fixed point is the surface whatever the
+    window; the window only keeps other walls and clutter out.
+
+    Args:
+        hp: (M, 2) return positions in the map frame [m] (e.g. ``cloud.ply``'s voxel centroids).
+        hw: (M,) weights (returns behind each point, ``cloud.ply``'s ``count``), or None (1 each).
+        origin, u, n: the span line's origin, unit direction and unit normal (map frame).
+        s_layer: the grid layer's centre along the line [m] (where to start).
+        band: lateral half-width [m]; res: grid cell size [m].
+        half_window: half-width of the window along the line [m].
+    Returns:
+        ``s0`` [m], or None when fewer than 3 returns lie in the window or the centre wandered
+        more than two cells from the layer (then the grid rule applies).
+    """
+    d = hp - origin
+    s = d @ u
+    near = np.abs(s - s_layer) <= half_window + 2.0 * res
+    lat = d[near] @ n
+    keep = np.abs(lat) <= band
+    s, lat = s[near][keep], lat[keep]
+    w = np.ones_like(s) if hw is None else np.asarray(hw, float)[near][keep]
+    if s.size < 3:
+        return None
+    s0, k = float(s_layer), 0.0
+    for _ in range(50):
+        win = np.abs(s - (s0 + k * lat)) <= half_window
+        if np.count_nonzero(win) < 3:
+            return None
+        sw, lw, ww = s[win], lat[win], w[win]
+        wsum = float(ww.sum())
+        lm = float(ww @ lw) / wsum
+        sm = float(ww @ sw) / wsum
+        var_l = float(ww @ (lw - lm) ** 2) / wsum
+        if np.ptp(lw) > 0.5 * res and var_l > 1e-12:
+            k_new = float(ww @ ((lw - lm) * (sw - sm))) / (wsum * var_l)
+            if abs(k_new) > 1.0:          # steeper than 45° to the line: not this wall's face
+                k_new = 0.0
+        else:
+            k_new = 0.0
+        s_new = sm - k_new * lm
+        done = abs(s_new - s0) < 1e-6 and abs(k_new - k) < 1e-6
+        s0, k = s_new, k_new
+        if done:
+            break
+    if abs(s0 - s_layer) > 2.0 * res:
+        return None
+    return s0
+
+
 def _locate_on_lines(segs: F64, origin: F64, u: F64, s_expect: float, lo: float, hi: float,
                      grace: float) -> float | None:
     """Along-line position of the line-landmark intersection nearest ``s_expect``, or None.
@@ -500,7 +568,9 @@ def _locate_on_lines(segs: F64, origin: F64, u: F64, s_expect: float, lo: float,
 def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F64,
                  resolution_m: float, window_m: float = DEFAULT_WINDOW_M,
                  band_m: float | None = None, surface_offset_cells: float = DEFAULT_SURFACE_OFFSET_CELLS,
-                 min_neighbours: int = DEFAULT_MIN_NEIGHBOURS) -> tuple[F64 | None, str, str]:
+                 min_neighbours: int = DEFAULT_MIN_NEIGHBOURS,
+                 surface_points: F64 | None = None, surface_weights: F64 | None = None,
+                 surface_window_m: float | None = None) -> tuple[F64 | None, str, str]:
     """Measure one span in the map (map frame).
 
     Args:
@@ -514,6 +584,12 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
             the span's inside [cells] (see the module docstring).
         min_neighbours: occupied 8-neighbours a grid cell needs to count as wall surface
             (default 0: every occupied cell; 2 rejects isolated cells).
+        surface_points: (M, 2) scan returns in the map frame [m] (``cloud.ply``), or None: the
+            grid picks the wall layer, the returns place its surface
+            (:func:`_refine_on_hits`; source ``cloud``); where they do not, the grid rule does.
+        surface_weights: (M,) returns behind each point (``cloud.ply``'s ``count``), or None.
+        surface_window_m: half-width of the window along the line for the returns [m]
+            (default ``DEFAULT_SURFACE_WINDOW_CELLS`` cells).
     Returns:
         ``(ends (2, 2) or None, source, note)``; ``ends`` are the located wall points on the line.
     """
@@ -523,6 +599,8 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
     n = np.array([-u[1], u[0]])
     w = min(window_m, 0.45 * length)
     band = resolution_m if band_m is None else band_m
+    hw_window = (DEFAULT_SURFACE_WINDOW_CELLS * resolution_m if surface_window_m is None
+                 else float(surface_window_m))
     srcs, found = [], []
     notes = []
     for s_expect, end in ((0.0, 'first'), (length, 'second')):
@@ -532,8 +610,15 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
             if occupied_points.shape[0] else None
         src = 'grid'
         if s0 is not None:
-            inward = 1.0 if s_expect == 0.0 else -1.0
-            s0 += inward * surface_offset_cells * resolution_m
+            s_hit = None
+            if surface_points is not None and surface_points.shape[0]:
+                s_hit = _refine_on_hits(surface_points, surface_weights, a_map, u, n, s0, band,
+                                        resolution_m, hw_window)
+            if s_hit is not None:
+                s0, src = s_hit, 'cloud'
+            else:
+                inward = 1.0 if s_expect == 0.0 else -1.0
+                s0 += inward * surface_offset_cells * resolution_m
         if s0 is None:
             s0 = _locate_on_lines(wall_segments, a_map, u, s_expect, lo, hi, grace=0.3)
             src = 'lines'
@@ -547,7 +632,7 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
     if any(f is None for f in found):
         return None, '', '; '.join(notes)
     ends = np.stack([a_map + found[0] * u, a_map + found[1] * u])
-    source = srcs[0] if srcs[0] == srcs[1] else 'grid+lines'
+    source = srcs[0] if srcs[0] == srcs[1] else '+'.join(sorted(set(srcs)))
     return ends, source, ''
 
 
@@ -556,7 +641,9 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
                     window_m: float = DEFAULT_WINDOW_M, resolution_m: float | None = None,
                     transform: F64 | None = None,
                     surface_offset_cells: float = DEFAULT_SURFACE_OFFSET_CELLS,
-                    min_neighbours: int = DEFAULT_MIN_NEIGHBOURS) -> CheckReport:
+                    min_neighbours: int = DEFAULT_MIN_NEIGHBOURS,
+                    surface_points: F64 | None = None, surface_weights: F64 | None = None,
+                    surface_window_m: float | None = None) -> CheckReport:
     """Check a built map against a floor plan (FLOORPLAN.md).
 
     Args:
@@ -570,7 +657,9 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
         window_m: search window around each span end [m].
         resolution_m: grid cell size [m] (estimated from the point spacing when None).
         transform: (3,) known pose of the map frame in the plan frame: skips registration.
-        surface_offset_cells, min_neighbours: see :func:`measure_span`.
+        surface_offset_cells, min_neighbours, surface_points, surface_weights,
+            surface_window_m: see :func:`measure_span` (the surface points are not used by the
+            registration, which stays on the grid and the lines).
     Returns:
         The :class:`CheckReport`; ``transform`` maps map points into the plan frame.
     Raises:
@@ -599,13 +688,23 @@ def check_floorplan(map_walls_segments: F64, occupied_points: F64, trajectory_st
         T = np.asarray(transform, float)
         reg_info = {'method': 'given'}
     T_inv = inverse(T)
+    hits = hit_w = None
+    if surface_points is not None:
+        hits = np.asarray(surface_points, float).reshape(-1, 2)
+        if surface_weights is not None:
+            hit_w = np.asarray(surface_weights, float).reshape(-1)
+            if hit_w.shape[0] != hits.shape[0]:
+                raise EvaluationError(f'{plan.path}: {hit_w.shape[0]} surface weights for '
+                                      f'{hits.shape[0]} surface points')
     results: list[CheckResult] = []
     for sp in plan.spans:
         tol = sp.tolerance_mm if sp.tolerance_mm is not None else tol_default
         a_m, b_m = transform_points(T_inv, np.stack([sp.a, sp.b]))
         ends, source, note = measure_span(a_m, b_m, occ, segs, res, window_m,
                                           surface_offset_cells=surface_offset_cells,
-                                          min_neighbours=min_neighbours)
+                                          min_neighbours=min_neighbours,
+                                          surface_points=hits, surface_weights=hit_w,
+                                          surface_window_m=surface_window_m)
         if ends is None:
             nan = np.full((2, 2), np.nan)
             results.append(CheckResult(sp.name, sp.surveyed_mm, None, None, None, tol, False, False,
@@ -771,17 +870,121 @@ def read_tum_first_pose(path: str | os.PathLike) -> F64:
     raise EvaluationError(f'{p}: no poses in the trajectory file', path=str(p))
 
 
-def check_run_folder(out_dir: str | os.PathLike, plan_path: str | os.PathLike,
-                     tolerance_mm: float | None = None, window_m: float = DEFAULT_WINDOW_M
-                     ) -> CheckReport:
-    """Check a finished run folder (map.yaml + map.pgm, landmarks.geojson, trajectory.tum).
+_PLY_TYPES = {'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1', 'short': 'i2',
+              'int16': 'i2', 'ushort': 'u2', 'uint16': 'u2', 'int': 'i4', 'int32': 'i4',
+              'uint': 'u4', 'uint32': 'u4', 'float': 'f4', 'float32': 'f4', 'double': 'f8',
+              'float64': 'f8'}
 
-    ``landmarks.geojson`` and ``trajectory.tum`` are optional (without the first, only the grid
-    is used; without the second, the plan's start pose is taken as the map origin's pose).
 
+def load_cloud_ply(path: str | os.PathLike) -> tuple[F64, F64 | None]:
+    """The vertices of a run's ``cloud.ply`` (binary or ASCII PLY) as map-frame points.
+
+    Returns:
+        ``(points (K, 2) [m], counts (K,) or None)``: x, y of every vertex, and its ``count``
+        property (returns behind a voxel centroid, written with ``map.cloud_counts``) when the
+        file has one.
     Raises:
-        EvaluationError: missing map, malformed files or plan.
+        EvaluationError: unreadable or malformed file (names the file and the header line or
+            byte offset), or a vertex element without x and y.
     """
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as err:
+        raise EvaluationError(f'{p}: cannot read: {err.strerror or err}', path=str(p)) from err
+    end = data.find(b'end_header')
+    if not data.startswith(b'ply') or end < 0:
+        raise EvaluationError(f'{p}: not a PLY file (no ply magic / end_header)', path=str(p))
+    body = end + len(b'end_header')
+    if data[body:body + 2] == b'\r\n':
+        body += 2
+    elif data[body:body + 1] in (b'\n', b'\r'):
+        body += 1
+    fmt = None
+    elements: list[tuple[str, int, list[tuple[str, str]], int]] = []   # name, count, props, line
+    for line_no, raw in enumerate(data[:end].decode('ascii', 'replace').splitlines(), 1):
+        tok = raw.split()
+        if not tok or tok[0] in ('ply', 'comment', 'obj_info'):
+            continue
+        try:
+            if tok[0] == 'format':
+                fmt = tok[1]
+            elif tok[0] == 'element':
+                elements.append((tok[1], int(tok[2]), [], line_no))
+            elif tok[0] == 'property':
+                if not elements:
+                    raise ValueError('property before any element')
+                if tok[1] == 'list':
+                    elements[-1][2].append((tok[4], 'list'))
+                elif tok[1] in _PLY_TYPES:
+                    elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
+                else:
+                    raise ValueError(f'unknown property type {tok[1]!r}')
+        except (IndexError, ValueError) as err:
+            raise EvaluationError(f'{p}:{line_no}: bad PLY header line {raw!r}: {err}',
+                                  path=str(p), line=line_no) from err
+    vert = next((e for e in elements if e[0] == 'vertex'), None)
+    if vert is None or fmt not in ('binary_little_endian', 'binary_big_endian', 'ascii'):
+        raise EvaluationError(f'{p}: a PLY point cloud needs a vertex element and a known format '
+                              f'(got format {fmt!r})', path=str(p))
+    _name, count, props, line_no = vert
+    names = [n for n, _t in props]
+    if 'x' not in names or 'y' not in names:
+        raise EvaluationError(f'{p}:{line_no}: the vertex element has no x / y properties',
+                              path=str(p), line=line_no)
+    if any(t == 'list' for _n, t in props) or elements[0][0] != 'vertex':
+        raise EvaluationError(f'{p}:{line_no}: only a leading vertex element of scalar '
+                              'properties is supported', path=str(p), line=line_no)
+    if fmt == 'ascii':
+        try:
+            vals = np.array(data[body:].split()[:count * len(props)], dtype=float)
+        except ValueError as err:
+            raise EvaluationError(f'{p}: offset {body}: non-numeric vertex data', path=str(p),
+                                  offset=body) from err
+        if vals.size != count * len(props):
+            raise EvaluationError(f'{p}: offset {body}: {vals.size} vertex values, expected '
+                                  f'{count * len(props)}', path=str(p), offset=body)
+        table = vals.reshape(count, len(props))
+        col = {n: table[:, i] for i, n in enumerate(names)}
+    else:
+        order = '<' if fmt == 'binary_little_endian' else '>'
+        dt = np.dtype([(n, order + t) for n, t in props])
+        if len(data) - body < count * dt.itemsize:
+            raise EvaluationError(f'{p}: offset {body}: {len(data) - body} bytes of vertex data, '
+                                  f'expected {count * dt.itemsize}', path=str(p), offset=body)
+        rec = np.frombuffer(data, dt, count=count, offset=body)
+        col = {n: rec[n] for n in names}
+    pts = np.column_stack((col['x'], col['y'])).astype(float)
+    counts = col['count'].astype(float) if 'count' in col else None
+    ok = np.all(np.isfinite(pts), axis=1)
+    return pts[ok], (None if counts is None else counts[ok])
+
+
+SURFACE_RULES = ('cloud', 'grid')
+
+
+def check_run_folder(out_dir: str | os.PathLike, plan_path: str | os.PathLike,
+                     tolerance_mm: float | None = None, window_m: float = DEFAULT_WINDOW_M,
+                     surface: str = DEFAULT_SURFACE) -> CheckReport:
+    """Check a finished run folder (map.yaml + map.pgm, landmarks.geojson, trajectory.tum,
+    cloud.ply).
+
+    ``landmarks.geojson``, ``trajectory.tum`` and ``cloud.ply`` are optional (without the first,
+    only the grid is used; without the second, the plan's start pose is taken as the map
+    origin's pose; without the third, the grid alone places the wall surfaces, and the report
+    says so).
+
+    Args:
+        surface: ``'cloud'`` (the default): the grid picks each end's wall layer and the scan
+            returns of ``cloud.ply`` place its surface (weighted by their ``count`` when the file
+            has one; module docstring, step 2b), falling back to the grid rule where the cloud
+            has too few returns or the folder has no ``cloud.ply``; ``'grid'``: the grid rule
+            alone (session 5's measurement).
+    Raises:
+        EvaluationError: missing map, malformed files or plan, unknown ``surface``.
+    """
+    if surface not in SURFACE_RULES:
+        raise EvaluationError(f"surface must be one of {', '.join(SURFACE_RULES)}, got {surface!r}")
     out = Path(out_dir)
     plan = parse_floorplan(plan_path)
     yaml_path = out / 'map.yaml'
@@ -793,9 +996,22 @@ def check_run_folder(out_dir: str | os.PathLike, plan_path: str | os.PathLike,
     segs = load_landmark_segments(lm_path) if lm_path.is_file() else np.zeros((0, 2, 2))
     tum = out / 'trajectory.tum'
     start = read_tum_first_pose(tum) if tum.is_file() else np.zeros(3)
+    hits = weights = None
+    cloud = out / 'cloud.ply'
+    if surface == 'grid':
+        evidence = 'occupancy grid (surface rule "grid" asked for; cloud.ply not used)'
+    elif not cloud.is_file():
+        evidence = ('occupancy grid only: no cloud.ply in the run folder (fallback; the grid '
+                    'rule places each wall a quarter cell inside its occupied layer)')
+    else:
+        hits, weights = load_cloud_ply(cloud)
+        evidence = ('cloud.ply: the grid picks each wall layer, the scan returns place its '
+                    'surface, ' + ('weighted by their return counts' if weights is not None else
+                               'unweighted (the file has no count property)'))
     report = check_floorplan(segs, occ, start, plan, tolerance_mm=tolerance_mm, window_m=window_m,
-                             resolution_m=grid.resolution)
-    return dataclasses.replace(report, grid=grid)
+                             resolution_m=grid.resolution, surface_points=hits,
+                             surface_weights=weights)
+    return dataclasses.replace(report, grid=grid, surface_evidence=evidence)
 
 
 # --------------------------------------------------------------------------- writers
@@ -844,6 +1060,10 @@ def report_markdown(report: CheckReport) -> str:
               '(or line landmarks where the grid has nothing). Errors are signed '
               '(measured − surveyed); a scale different from 1 with a small scale-removed RMSE '
               'points at a calibration (odometry / range scale) error rather than a mapping error.', '']
+    if report.surface_evidence:
+        lines += [f'Wall surfaces placed by: {report.surface_evidence}. Evidence column: `cloud` = '
+                  'the wall layer picked on the grid, its surface at the centre of the scan '
+                  'returns in it; `grid` = the grid rule; `lines` = line landmarks.', '']
     return '\n'.join(lines)
 
 

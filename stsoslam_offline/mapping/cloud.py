@@ -195,6 +195,13 @@ class PointCloudAccumulator:
         self._merge()
         return self._sum / self._cnt[:, None] if self._cnt.size else np.zeros((0, 2))
 
+    def counts(self) -> NDArray[np.float64]:
+        """(K,) returns behind each of ``points()``'s centroids, in the same order (the voxel
+        counts; with them the centroids keep the returns' density, e.g. for
+        ``evaluation.floorplan``'s wall-surface estimate)."""
+        self._merge()
+        return self._cnt.astype(np.float64)
+
     def summary(self) -> dict:
         """What ``run.json`` records about the cloud: returns seen, points kept, voxel side."""
         self._merge()

@@ -272,7 +272,7 @@ def _write_ply(path: Path, vertices: np.ndarray, faces: NDArray[np.uint32] | Non
         count, blocks: instead of ``vertices`` (then only its dtype is used), ``count`` rows
             arriving as structured arrays from the iterable ``blocks``.
     """
-    names = {'<f8': 'double', '<f4': 'float'}
+    names = {'<f8': 'double', '<f4': 'float', '<u4': 'uint'}
     props = ''.join(f'property {names[vertices.dtype[n].str]} {n}\n' for n in vertices.dtype.names)
     header = ('ply\nformat binary_little_endian 1.0\ncomment Created by stsoslam-offline\n'
               f'element vertex {vertices.shape[0] if count is None else count}\n{props}')
@@ -316,15 +316,30 @@ def write_cloud_ply(path: Path, points_xy: F64, cfg: MapConfig) -> Path:
     The points normally come voxel-filtered from ``mapping.cloud.PointCloudAccumulator``;
     more than ``cfg.cloud_max_points`` are thinned here (evenly strided). The vertex rows
     are built block by block (``_CLOUD_BLOCK`` rows), never as one K-row array.
+
+    With ``cfg.cloud_counts`` the points are (K, 3), x, y and the returns behind each voxel
+    centroid (``RenderPass.finish``), written as a ``uint count`` vertex property after x/y/z
+    (viewers ignore it; ``evaluation.floorplan`` weights the wall-surface estimate by it).
+    Without it the file is what it always was (x, y, z only).
     """
-    pts = decimate_points(np.asarray(points_xy, float).reshape(-1, 2), cfg.cloud_max_points)
-    dtype = np.dtype([('x', '<f8'), ('y', '<f8'), ('z', '<f8')])      # sensor height 0
+    arr = np.asarray(points_xy, float)
+    if arr.ndim == 2 and arr.shape[1] == 3:           # x, y, count (RenderPass with counts)
+        with_counts = bool(cfg.cloud_counts)
+        arr = arr if with_counts else arr[:, :2]
+    else:
+        with_counts = False
+        arr = arr.reshape(-1, 2)
+    pts = decimate_points(arr, cfg.cloud_max_points)
+    fields = [('x', '<f8'), ('y', '<f8'), ('z', '<f8')]                # sensor height 0
+    dtype = np.dtype(fields + [('count', '<u4')] if with_counts else fields)
 
     def blocks():
         for a in range(0, pts.shape[0], _CLOUD_BLOCK):
             part = pts[a:a + _CLOUD_BLOCK]
             v = np.zeros(part.shape[0], dtype=dtype)
             v['x'], v['y'] = part[:, 0], part[:, 1]
+            if with_counts:
+                v['count'] = np.rint(part[:, 2]).astype(np.uint32)
             yield v
 
     return _write_ply(path, np.zeros(0, dtype), count=pts.shape[0], blocks=blocks())

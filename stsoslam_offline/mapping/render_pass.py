@@ -28,6 +28,7 @@ class RenderPass:
 
         self.builder = OccupancyBuilder(cfg)
         self.cloud = PointCloudAccumulator(cfg.cloud_max_points, cfg.cloud_voxel_m)
+        self.counts = bool(cfg.cloud_counts)
         self.scans = 0
 
     def add(self, scan: Scan, pose: np.ndarray) -> None:
@@ -37,11 +38,15 @@ class RenderPass:
         self.scans += 1
 
     def finish(self, stats_out: dict | None = None) -> tuple[OccupancyGrid, np.ndarray]:
-        """(OccupancyGrid, (K, 2) cloud points [m]); ``stats_out`` receives
-        ``{'grid': {...}, 'cloud': {...}}`` for run.json's ``map_products``."""
+        """(OccupancyGrid, (K, 2) cloud points [m]); with ``map.cloud_counts`` the points are
+        (K, 3): x, y [m] and the returns behind each voxel centroid (``cloud.ply``'s ``count``).
+        ``stats_out`` receives ``{'grid': {...}, 'cloud': {...}}`` for run.json's
+        ``map_products``."""
         builder, cloud = self.builder, self.cloud
         grid = builder.grid()
         points = cloud.points()
+        if self.counts:
+            points = np.column_stack((points, cloud.counts()))
         if stats_out is not None:
             stats_out['grid'] = {'scans_seen': builder.scans_seen,
                                  'scans_rendered': builder.scans_used,
