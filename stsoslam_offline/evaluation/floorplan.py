@@ -34,6 +34,22 @@ Wall-surface location (the documented choice, tested in tests/evaluation/test_fl
    (tests/evaluation/test_floorplan.py::test_true_pose_grid_is_unbiased) this removes a +25 mm
    per-span bias at 5 cm cells; on a map whose walls are rasterised lines the estimate is then
    a quarter cell short at each end, still within one cell.
+2b. Surface from the scan returns (``surface_points``; on a run folder ``cloud.ply``, the
+   default of :func:`check_run_folder`): the grid still picks the wall layer as in step 2 (the
+   candidate nearest the expected end, FLOORPLAN.md's rule), and the returns then place the
+   surface inside it: the centre of the returns' density along the line, found by a weighted
+   mean shift with a flat window of ± ``surface_window_m`` (default 0.075 m) started at the
+   layer's centre, fitting ``s = s0 + k l`` for an oblique wall (:func:`_refine_on_hits`).
+   Why: range noise is symmetric about the surface and so is the density of the returns, but
+   the occupied layer of a log-odds grid grows outwards (cells behind a surface collect hits and
+   few misses; cells in front of it are cleared), so the quarter-cell rule of step 2 is biased by
+   an amount that depends on the noise (session 5: +17–22 mm per span in the simulated mine at
+   σ = 3 cm, −8 mm in the office at 1 cm). The returns are voxel centroids (``map.cloud_voxel_m``,
+   2 cm); with ``map.cloud_counts`` the file carries the returns behind each centroid and the
+   centre is their weighted mean (exactly the mean of the raw returns in the window); without
+   the counts every centroid weighs one (still symmetric, noisier). Where fewer than 3 returns
+   lie in the window, or the centre wanders more than two cells from the layer, the end keeps
+   the grid rule (source ``grid``); the report says which evidence placed the surfaces.
 3. A check with no evidence at an end is reported with ``found = False``, never dropped.
 
 Summary statistics are over found checks: RMSE, MAE, largest |error|, mean (bias) error, the
@@ -66,7 +82,7 @@ DEFAULT_TOLERANCE_MM = 50.0
 DEFAULT_WINDOW_M = 1.0
 DEFAULT_SURFACE_OFFSET_CELLS = 0.25
 DEFAULT_MIN_NEIGHBOURS = 0           # off: measured, not kept (module docstring, step 2)
-DEFAULT_SURFACE_WINDOW_CELLS = 1.5   # returns' window about the surface, ± cells (step 2b)
+DEFAULT_SURFACE_WINDOW_M = 0.075     # returns' window about the surface, ± m (step 2b)
 DEFAULT_SURFACE = 'cloud'            # check_run_folder: cloud.ply places the surfaces (step 2b)
 KINDS = ('wall', 'distance', 'point', 'start')
 
@@ -427,6 +443,17 @@ def _locate_on_grid(pts: F64, origin: F64, u: F64, n: F64, s_expect: float, lo: 
                     band: float, res: float, min_neighbours: int = 0) -> float | None:
     """Along-line position of the wall surface nearest ``s_expect`` from occupied points.
 
+    The same as :func:`_grid_layer`'s first value (its arguments and rule).
+    """
+    got = _grid_layer(pts, origin, u, n, s_expect, lo, hi, band, res, min_neighbours)
+    return None if got is None else got[0]
+
+
+def _grid_layer(pts: F64, origin: F64, u: F64, n: F64, s_expect: float, lo: float, hi: float,
+                band: float, res: float, min_neighbours: int = 0
+                ) -> tuple[float, float, float] | None:
+    """The wall layer nearest ``s_expect`` among occupied points: its position and extent.
+
     Args:
         pts: (N, 2) occupied cell centres (map frame).
         origin, u, n: the line's origin, unit direction and unit normal (map frame).
@@ -437,7 +464,11 @@ def _locate_on_grid(pts: F64, origin: F64, u: F64, n: F64, s_expect: float, lo: 
             connected run of cells, an isolated cell (a stray return, one beam of a displaced
             pass) is not (module docstring, step 2).
     Returns:
-        The along-line position s0 of the located surface [m], or None.
+        ``(s0, run_lo, run_hi)`` [m] or None: the along-line position s0 of the layer's centre
+        (the module docstring, step 2), and the extent of the contiguous run of occupied
+        candidate cells along the line that holds the picked cell (cell edges; neighbouring
+        cells less than 1.5 cells apart along the line belong to one run) — where the wall's
+        surface can be when the returns place it (:func:`_refine_on_hits`).
     """
     d = pts - origin
     s = d @ u
@@ -457,6 +488,13 @@ def _locate_on_grid(pts: F64, origin: F64, u: F64, n: F64, s_expect: float, lo: 
         return None
     s, lat = s[sel], lat[sel]
     j = int(np.argmin(np.abs(s - s_expect)))
+    # the contiguous run of candidate cells along the line through the picked one
+    ss = np.sort(s)
+    i = int(np.searchsorted(ss, s[j]))
+    gaps = np.flatnonzero(np.diff(ss) > 1.5 * res)          # run breaks: after index g
+    first = int(gaps[gaps < i].max() + 1) if np.any(gaps < i) else 0
+    last = int(gaps[gaps >= i].min()) if np.any(gaps >= i) else ss.size - 1
+    run = (float(ss[first] - 0.5 * res), float(ss[last] + 0.5 * res))
     layer = np.abs(s - s[j]) <= 1.5 * res
     sl, ll = s[layer], lat[layer]
     if np.ptp(ll) > 0.5 * res and sl.size >= 3:
@@ -466,12 +504,13 @@ def _locate_on_grid(pts: F64, origin: F64, u: F64, n: F64, s_expect: float, lo: 
         s0 = float(coef[0])
         if abs(s0 - s[j]) > 2.0 * res:    # a poor fit (corner, clutter): keep the plain mean
             s0 = float(np.mean(sl))
-        return s0
-    return float(np.mean(sl))
+        return s0, run[0], run[1]
+    return float(np.mean(sl)), run[0], run[1]
 
 
 def _refine_on_hits(hp: F64, hw: F64 | None, origin: F64, u: F64, n: F64, s_layer: float,
-                    band: float, res: float, half_window: float) -> float | None:
+                    band: float, res: float, half_window: float,
+                    run: tuple[float, float] | None = None) -> float | None:
     """Along-line position of a wall surface from the scan returns around its grid layer.
 
     The grid picks the wall layer (``s_layer``, the layer's centre from :func:`_locate_on_grid`);
@@ -496,13 +535,19 @@ def _refine_on_hits(hp: F64, hw: F64 | None, origin: F64, u: F64, n: F64, s_laye
         s_layer: the grid layer's centre along the line [m] (where to start).
         band: lateral half-width [m]; res: grid cell size [m].
         half_window: half-width of the window along the line [m].
+        run: ``(lo, hi)`` extent of the layer's occupied run along the line [m]
+            (:func:`_grid_layer`); the surface may lie up to a cell outside it (a surface in
+            the outer part of a cell leaves that cell free); default: two cells either side of
+            ``s_layer``.
     Returns:
-        ``s0`` [m], or None when fewer than 3 returns lie in the window or the centre wandered
-        more than two cells from the layer (then the grid rule applies).
+        ``s0`` [m], or None when fewer than 3 returns lie in the window or the centre left the
+        layer's run (then the grid rule applies): the returns place the surface of the wall the
+        grid picked, they do not pick another one.
     """
     d = hp - origin
     s = d @ u
-    near = np.abs(s - s_layer) <= half_window + 2.0 * res
+    reach = 2.0 * res if run is None else max(s_layer - run[0], run[1] - s_layer) + res
+    near = np.abs(s - s_layer) <= half_window + reach
     lat = d[near] @ n
     keep = np.abs(lat) <= band
     s, lat = s[near][keep], lat[keep]
@@ -530,7 +575,11 @@ def _refine_on_hits(hp: F64, hw: F64 | None, origin: F64, u: F64, n: F64, s_laye
         s0, k = s_new, k_new
         if done:
             break
-    if abs(s0 - s_layer) > 2.0 * res:
+    # a surface in the outer part of its cell leaves that cell free (beams cross it) and the
+    # next one occupied: the surface may lie up to a cell outside the run's cells
+    lo, hi = (s_layer - 2.0 * res, s_layer + 2.0 * res) if run is None else \
+        (run[0] - res, run[1] + res)
+    if not lo <= s0 <= hi:
         return None
     return s0
 
@@ -589,7 +638,8 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
             (:func:`_refine_on_hits`; source ``cloud``); where they do not, the grid rule does.
         surface_weights: (M,) returns behind each point (``cloud.ply``'s ``count``), or None.
         surface_window_m: half-width of the window along the line for the returns [m]
-            (default ``DEFAULT_SURFACE_WINDOW_CELLS`` cells).
+            (default ``DEFAULT_SURFACE_WINDOW_M``, 0.075 m: about ±2.5 σ of a 3 cm range noise,
+            and half of a 15 cm partition, so the far face of a thin wall stays out).
     Returns:
         ``(ends (2, 2) or None, source, note)``; ``ends`` are the located wall points on the line.
     """
@@ -599,21 +649,20 @@ def measure_span(a_map: F64, b_map: F64, occupied_points: F64, wall_segments: F6
     n = np.array([-u[1], u[0]])
     w = min(window_m, 0.45 * length)
     band = resolution_m if band_m is None else band_m
-    hw_window = (DEFAULT_SURFACE_WINDOW_CELLS * resolution_m if surface_window_m is None
-                 else float(surface_window_m))
+    hw_window = DEFAULT_SURFACE_WINDOW_M if surface_window_m is None else float(surface_window_m)
     srcs, found = [], []
     notes = []
     for s_expect, end in ((0.0, 'first'), (length, 'second')):
         lo, hi = s_expect - w, s_expect + w
-        s0 = _locate_on_grid(occupied_points, a_map, u, n, s_expect, lo, hi, band, resolution_m,
-                             min_neighbours) \
-            if occupied_points.shape[0] else None
+        layer = _grid_layer(occupied_points, a_map, u, n, s_expect, lo, hi, band, resolution_m,
+                            min_neighbours) if occupied_points.shape[0] else None
+        s0 = None if layer is None else layer[0]
         src = 'grid'
         if s0 is not None:
             s_hit = None
             if surface_points is not None and surface_points.shape[0]:
                 s_hit = _refine_on_hits(surface_points, surface_weights, a_map, u, n, s0, band,
-                                        resolution_m, hw_window)
+                                        resolution_m, hw_window, run=layer[1:])
             if s_hit is not None:
                 s0, src = s_hit, 'cloud'
             else:
