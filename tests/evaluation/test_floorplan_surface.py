@@ -196,3 +196,25 @@ def test_load_cloud_ply_reads_counts_and_names_bad_files(tmp_path):
     (tmp_path / 'not.ply').write_text('hello')
     with pytest.raises(EvaluationError, match='not a PLY file'):
         load_cloud_ply(tmp_path / 'not.ply')
+
+
+@pytest.mark.parametrize('rot', [0.0, 0.5])
+def test_true_pose_corridor_measured_from_the_returns(rot):
+    """The simulator's corridor from its true poses, map frame turned against the plan: with the
+    returns (counts) every span within 5 mm and the mean within 1.5 mm, where the grid rule's
+    largest error is several times that (18 / 24 mm measured at 0 / 0.5 rad)."""
+    from stsoslam_offline.geometry import compose
+    from stsoslam_offline.simulation.floorplan_world import simulate
+    from stsoslam_offline.simulation.worlds import make_world
+    w = make_world('corridor')
+    log = simulate(w, 1)
+    poses = compose(np.array([0.37, -0.21, rot]), log.truth.poses)
+    grid, cloud = _products(log.scans, poses, MapConfig(resolution_m=RES, cloud_counts=True))
+    occ = occupied_cell_centres(grid)
+    kw = dict(resolution_m=RES)
+    old = check_floorplan(np.zeros((0, 2, 2)), occ, poses[0], w.floorplan(), **kw)
+    new = check_floorplan(np.zeros((0, 2, 2)), occ, poses[0], w.floorplan(), **kw,
+                          surface_points=cloud[:, :2], surface_weights=cloud[:, 2])
+    assert new.found == new.total == 7 and {c.source for c in new.checks} == {'cloud'}
+    assert abs(new.mean_error_mm) < 1.5 and new.max_abs_error_mm < 5.0
+    assert old.max_abs_error_mm > 3 * new.max_abs_error_mm
