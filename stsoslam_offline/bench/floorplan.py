@@ -1,14 +1,19 @@
 """Surveyed-distance study in the floor-plan simulator: the paper's Table 1 (section 5), simulated.
 
 For each world and seed one log is simulated and every algorithm maps the *same* log (paired);
-each map (occupancy grid rendered along the best particle's path, plus its line landmarks) is
-checked against the world's floor plan with :func:`~stsoslam_offline.evaluation.floorplan.check_floorplan`.
+each map (occupancy grid and point cloud rendered along the best particle's path, as the map job
+does, plus its line landmarks) is checked against the world's floor plan with
+:func:`~stsoslam_offline.evaluation.floorplan.check_floorplan` — by default (``--surface cloud``)
+as ``check`` measures a run folder with ``cloud.ply``: the grid picks each end's wall layer, the
+cloud's returns place its surface (weighted by their counts with ``--set map.cloud_counts=true``);
+``--surface grid`` is session 5's grid rule.
 References: the map rendered along the raw odometry (dead reckoning), along the ICP-refined
 odometry that the filters take as their control by default (``frontend.scanmatch``; what the
 filter adds over its own input), and along the true poses (what the grid and the measurement
 themselves cost).
 
-Run: ``python -m stsoslam_offline.bench.floorplan benchmarks/floorplan [--quick]``; writes
+Run: ``python -m stsoslam_offline.bench.floorplan benchmarks/floorplan [--quick]`` (in chunks:
+``--first-seed 6 --seeds 10 --append`` merges into the folder's ``spans.csv``); writes
 ``spans.csv`` (every span of every run), ``summary.csv`` (per world × algorithm) and
 ``SECTION.md``. Numbers are measured, nothing is filled in.
 """
