@@ -134,3 +134,25 @@ def test_per_span_table_and_csv_round_trip(tmp_path):
     assert [s['algorithm'] for s in summary] == [s['algorithm'] for s in want]
     assert float(summary[0]['rel_mean_pct']) == pytest.approx(want[0]['rel_mean_pct'], abs=1e-4)
     assert '| A | 5000 |' in (tmp_path / 'SECTION.md').read_text()
+
+
+def test_floorplan_bench_in_chunks_appends_and_measures_from_the_cloud(tmp_path, monkeypatch):
+    """``append``: a second chunk's runs join the first's in spans.csv (neither lost); the surface
+    rule reaches the check (cloud: the returns place the surfaces; grid: the grid rule alone)."""
+    import stsoslam_offline.bench.floorplan as fb
+    seen = []
+    real = fb.check_floorplan
+
+    def spy(*a, **kw):
+        seen.append(kw.get('surface_points') is not None)
+        return real(*a, **kw)
+    monkeypatch.setattr(fb, 'check_floorplan', spy)
+    kw = dict(worlds=('office',), algorithms=(), particles=5, duration_s=8.0, references=('truth',))
+    run_floorplan_bench(tmp_path, seeds=(1,), **kw)
+    assert seen == [True]
+    res = run_floorplan_bench(tmp_path, seeds=(2,), surface='grid', append=True, **kw)
+    assert seen == [True, False]
+    assert sorted({(r['seed'], r['algorithm']) for r in res['rows']}) == [(1, 'truth'), (2, 'truth')]
+    assert len(fb.rows_from_csv(tmp_path / 'spans.csv')) == 16
+    again = run_floorplan_bench(tmp_path, seeds=(2,), append=True, **kw)     # a rerun replaces
+    assert len(again['rows']) == 16
