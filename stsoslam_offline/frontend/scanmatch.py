@@ -49,6 +49,7 @@ from scipy.spatial import cKDTree
 from stsoslam_offline.config import FrontendConfig
 from stsoslam_offline.frontend.icp_gate import IcpGate
 from stsoslam_offline.geometry import transform_points
+from stsoslam_offline.jit import njit
 from stsoslam_offline.types import Scan
 
 F64 = NDArray[np.float64]
@@ -95,6 +96,137 @@ def _solve_spd3(a11: float, a12: float, a13: float, a22: float, a23: float, a33:
     x2 = (y2 - l32 * x3) / l22
     x1 = (y1 - l21 * x2 - l31 * x3) / l11
     return x1, x2, x3
+
+
+# How icp_point_to_line finds a GridMap's correspondences: 'numba' (the compiled loop, the
+# default) or 'numpy' (the reference the kernel is tested against; the same poses bit for bit)
+ICP_KERNEL = 'numba'
+
+
+def _resolve_kernel(kernel: str | None) -> str:
+    k = ICP_KERNEL if kernel is None else str(kernel)
+    if k not in ('numba', 'numpy'):
+        raise ValueError(f"icp kernel must be 'numba' or 'numpy', got {k!r}")
+    return k
+
+
+def _grid_correspond_numpy(rot: F64, xy: F64, table: F64, cells: NDArray[np.int64], origin: F64,
+                           shape: tuple[int, int], inv_cell: float, gate: float, reach: float,
+                           oriented: bool, c: float, s: float, sensor: tuple[float, float],
+                           w_res: float) -> tuple[F64, F64]:
+    """One ICP iteration's correspondences against a ``GridMap`` (numpy reference).
+
+    Args:
+        rot: (K, 2) the scan points rotated by the pose's heading (R s) [m].
+        xy: (2,) the pose's translation [m]; c, s: cos / sin of its heading.
+        table, cells, origin, shape, inv_cell: the map's element table (E + 1, 4), cell -> element
+            (-1: none), grid origin (2,) [m], (H, W) and 1 / cell size [1/m].
+        gate: gate on |r| [m]; ``gate + reach`` gates the distance to the element's centroid.
+        oriented, sensor: match only elements facing the scanner at ``sensor`` (robot frame).
+        w_res: information of one residual [1/m^2] (the Huber weight's ceiling).
+    Returns:
+        A (I, 4): the inlier rows (n_x, n_y, n . perp(R s), -r) in scan order, and
+        Aw (I, 3): their first three columns times the Huber weight of r.
+    """
+    q = rot + xy
+    # GridMap.query inlined: the same cell, element and distances, fewer numpy calls
+    ij = ((q - origin) * inv_cell).astype(np.int64)
+    # the cell, clamped to the grid per axis (GridMap.query's maximum / minimum), flat
+    flat = np.ravel_multi_index((ij[:, 0], ij[:, 1]), shape, mode='clip')
+    # (K, 4): p_x, p_y, n_x, n_y (take: a third of fancy indexing's cost on rows)
+    P = table.take(cells.take(flat), axis=0)
+    n = P[:, 2:]
+    dq = P[:, :2] - q                              # element - point
+    d = np.hypot(dq[:, 0], dq[:, 1])
+    e = n * dq
+    J = np.empty((q.shape[0], 4))
+    # J[:, 3] = n . (element - point) = -r exactly (IEEE negation commutes with * and +);
+    # |r|, the Huber weights and r . r are unchanged and the caller negates M[:, 3] back
+    np.add(e[:, 0], e[:, 1], out=J[:, 3])
+    J[:, 0:2] = n
+    f = rot * P[:, 3:1:-1]                         # (rot_x n_y, rot_y n_x)
+    np.subtract(f[:, 0], f[:, 1], out=J[:, 2])
+    use = (d <= gate + reach) & (np.abs(J[:, 3]) <= gate)
+    if oriented:
+        # the element must not face away from the scanner: a wall's far face is not what
+        # the beam hit (grazing elements, whose sign is uncertain, are let through)
+        sx = xy[0] + c * sensor[0] - s * sensor[1]
+        sy = xy[1] + s * sensor[0] + c * sensor[1]
+        vx, vy = q[:, 0] - sx, q[:, 1] - sy
+        use &= (n[:, 0] * vx + n[:, 1] * vy) < _FACING_COS * np.hypot(vx, vy)
+    A = J.compress(use, axis=0)                    # J[use], faster on rows
+    w = np.minimum(w_res, (w_res * _HUBER_M) / np.maximum(np.abs(A[:, 3]), 1e-12))   # Huber
+    return A, A[:, :3] * w[:, None]
+
+
+@njit
+def _grid_correspond_kernel(rot, x, y, table, cells, ox, oy, H, W, inv_cell, gate, dist_gate,
+                            oriented, sx, sy, w_res, huber_num, A, Aw):
+    """``_grid_correspond_numpy`` as one loop over the scan points: the same cells, elements,
+    gates and arithmetic (element by element, in the same order of operations), written into
+    the first I rows of ``A`` (K, 4) and ``Aw`` (K, 3); returns I.
+
+    ``dist_gate`` = gate + reach [m]; (sx, sy): the scanner in the map frame [m]; ``huber_num``
+    = w_res * Huber threshold. ``cells`` (H * W,) int64, ``table`` (E + 1, 4) with the far
+    sentinel last (what index -1 takes in the reference).
+    """
+    K = rot.shape[0]
+    last = table.shape[0] - 1
+    dist_gate2_lo = dist_gate * dist_gate * (1.0 - 1e-9)
+    dist_gate2_hi = dist_gate * dist_gate * (1.0 + 1e-9)
+    n = 0
+    for k in range(K):
+        rx = rot[k, 0]
+        ry = rot[k, 1]
+        qx = rx + x
+        qy = ry + y
+        i = np.int64((qx - ox) * inv_cell)       # truncation toward zero, as astype(int64)
+        j = np.int64((qy - oy) * inv_cell)
+        if i < 0:
+            i = 0
+        elif i > H - 1:
+            i = H - 1
+        if j < 0:
+            j = 0
+        elif j > W - 1:
+            j = W - 1
+        e = cells[i * W + j]
+        if e < 0:
+            e = last
+        nx = table[e, 2]
+        ny = table[e, 3]
+        dqx = table[e, 0] - qx
+        dqy = table[e, 1] - qy
+        rr = nx * dqx + ny * dqy                    # -r
+        if not abs(rr) <= gate:
+            continue
+        # hypot(dqx, dqy) <= dist_gate, decided on the squared distance when it is clear by far
+        # more than its rounding (a few ulp), else by hypot itself: the reference's decisions
+        d2 = dqx * dqx + dqy * dqy
+        if d2 > dist_gate2_hi:
+            continue
+        if d2 >= dist_gate2_lo and not math.hypot(dqx, dqy) <= dist_gate:
+            continue
+        if oriented:
+            vx = qx - sx
+            vy = qy - sy
+            if not (nx * vx + ny * vy < _FACING_COS * math.hypot(vx, vy)):
+                continue
+        A[n, 0] = nx
+        A[n, 1] = ny
+        A[n, 2] = rx * ny - ry * nx
+        A[n, 3] = rr
+        a = abs(rr)
+        if a < 1e-12:                               # np.maximum(|r|, 1e-12)
+            a = 1e-12
+        w = huber_num / a                           # Huber: np.minimum(w_res, w) (no NaN here)
+        if w > w_res:
+            w = w_res
+        Aw[n, 0] = nx * w
+        Aw[n, 1] = ny * w
+        Aw[n, 2] = A[n, 2] * w
+        n += 1
+    return n
 
 
 @dataclass(frozen=True, slots=True)
@@ -370,7 +502,7 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
                       max_correspondence_m: float = 0.5, prior: ArrayLike | None = None,
                       min_correspondence_m: float | None = None,
                       min_information: float | None = _MIN_INFORMATION,
-                      sensor_xy: ArrayLike | None = None) -> IcpResult:
+                      sensor_xy: ArrayLike | None = None, kernel: str | None = None) -> IcpResult:
     """Register robot-frame points ``src`` (K, 2) to ``local_map`` starting from pose ``init`` (3,).
 
     The correspondence gate on the point-to-line residual shrinks from ``max_correspondence_m``
@@ -379,6 +511,9 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
     of the final data information below ``min_information`` are reset to the prior (None: never).
     ``sensor_xy`` (2,) is the scanner's position in the robot frame (default the origin); with an
     oriented map (``GridMap(oriented=True)``) only elements facing it are matched.
+    ``kernel`` ('numba' | 'numpy'; None: ``ICP_KERNEL``) picks how a ``GridMap``'s
+    correspondences are found each iteration: the compiled loop (``_grid_correspond_kernel``)
+    or the numpy reference (``_grid_correspond_numpy``); the results are the same bit for bit.
     """
     x0, y0, t0 = (float(v) for v in init)
     xp, yp, tp = (x0, y0, t0) if prior is None else (float(v) for v in prior)
@@ -395,13 +530,20 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
     # point; the point-to-line residual |r| is what the gate applies to.
     reach = getattr(local_map, 'cell', 0.0) * 1.5
     K = src.shape[0]
-    J = np.empty((K, 4))              # columns: n_x, n_y, n . perp(R s), r (or -r: see below)
     grid = isinstance(local_map, GridMap)
+    numba_kernel = grid and _resolve_kernel(kernel) == 'numba'
     if grid:
         # one gather from the (E + 1, 4) element table per iteration; cells without an element
         # (-1) index its far sentinel row, which the Euclidean gate rejects
         table, cells, origin, shape = local_map.table, local_map._grid, local_map._origin, local_map._shape
         inv_cell = 1.0 / local_map.cell
+        if numba_kernel:
+            # the kernel writes the inlier rows of J and of the Huber-weighted J here
+            A_buf = np.empty((K, 4))
+            Aw_buf = np.empty((K, 3))
+    else:
+        J = np.empty((K, 4))          # columns: n_x, n_y, n . perp(R s), r
+    huber_num = w_res * _HUBER_M
     R = np.empty((2, 2))
     xy = np.empty(2)
     x, y, t = x0, y0, t0
@@ -419,29 +561,24 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         R[0, 1] = s
         R[1, 0] = -s
         R[1, 1] = c
-        rot = src @ R                                      # (K, 2) R s
+        # (K, 2) R s: numpy's matmul (BLAS, fused multiply-adds on most CPUs) in both paths, so
+        # the kernel sees the very rotated points the numpy reference does
+        rot = src @ R
         xy[0] = x
         xy[1] = y
-        q = rot + xy
         if grid:
-            # GridMap.query inlined: the same cell, element and distances, fewer numpy calls
-            ij = ((q - origin) * inv_cell).astype(np.int64)
-            # the cell, clamped to the grid per axis (GridMap.query's maximum / minimum), flat
-            flat = np.ravel_multi_index((ij[:, 0], ij[:, 1]), shape, mode='clip')
-            # (K, 4): p_x, p_y, n_x, n_y (take: a third of fancy indexing's cost on rows)
-            P = table.take(cells.take(flat), axis=0)
-            n = P[:, 2:]
-            dq = P[:, :2] - q                              # element - point
-            d = np.hypot(dq[:, 0], dq[:, 1])
-            e = n * dq
-            # J[:, 3] = n . (element - point) = -r exactly (IEEE negation commutes with * and +);
-            # |r|, the Huber weights and r . r are unchanged and M[:, 3] is negated back below
-            np.add(e[:, 0], e[:, 1], out=J[:, 3])
-            J[:, 0:2] = n
-            f = rot * P[:, 3:1:-1]                         # (rot_x n_y, rot_y n_x)
-            np.subtract(f[:, 0], f[:, 1], out=J[:, 2])
-            use = (d <= gate + reach) & (np.abs(J[:, 3]) <= gate)
+            if numba_kernel:
+                inl = _grid_correspond_kernel(
+                    rot, x, y, table, cells, origin[0], origin[1], shape[0], shape[1], inv_cell,
+                    gate, gate + reach, oriented, x + c * sensor[0] - s * sensor[1],
+                    y + s * sensor[0] + c * sensor[1], w_res, huber_num, A_buf, Aw_buf)
+                A, Aw = A_buf[:inl], Aw_buf[:inl]
+            else:
+                A, Aw = _grid_correspond_numpy(rot, xy, table, cells, origin, shape, inv_cell,
+                                               gate, reach, oriented, c, s, sensor, w_res)
+                inl = A.shape[0]
         else:
+            q = rot + xy
             d, j = local_map.query(q, gate + reach)
             n = mn[j]
             diff = q - mp[j]
@@ -449,20 +586,21 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
             np.subtract(rot[:, 0] * n[:, 1], rot[:, 1] * n[:, 0], out=J[:, 2])
             np.add(n[:, 0] * diff[:, 0], n[:, 1] * diff[:, 1], out=J[:, 3])
             use = (d < np.inf) & (np.abs(J[:, 3]) <= gate)
-        if oriented:
-            # the element must not face away from the scanner: a wall's far face is not what
-            # the beam hit (grazing elements, whose sign is uncertain, are let through)
-            sx = x + c * sensor[0] - s * sensor[1]
-            sy = y + s * sensor[0] + c * sensor[1]
-            vx, vy = q[:, 0] - sx, q[:, 1] - sy
-            use &= (n[:, 0] * vx + n[:, 1] * vy) < _FACING_COS * np.hypot(vx, vy)
-        inl = int(np.count_nonzero(use))
+            if oriented:
+                sx = x + c * sensor[0] - s * sensor[1]
+                sy = y + s * sensor[0] + c * sensor[1]
+                vx, vy = q[:, 0] - sx, q[:, 1] - sy
+                use &= (n[:, 0] * vx + n[:, 1] * vy) < _FACING_COS * np.hypot(vx, vy)
+            A = J.compress(use, axis=0)                    # J[use], faster on rows
+            inl = A.shape[0]
+            w = np.minimum(w_res, huber_num / np.maximum(np.abs(A[:, 3]), 1e-12))   # Huber
+            Aw = A[:, :3] * w[:, None]
         if inl < 3:
             return IcpResult(np.array([x, y, t]), inl, float('nan'), it, False)
-        A = J.compress(use, axis=0)                        # J[use], faster on rows
         r = A[:, 3]
-        w = np.minimum(w_res, (w_res * _HUBER_M) / np.maximum(np.abs(r), 1e-12))   # Huber
-        M = (A[:, :3] * w[:, None]).T @ A                   # (3, 4): [H | g] of the data
+        # (3, 4): [H | g] of the data; numpy's matmul in both paths (its BLAS sums in its own
+        # order: the kernel leaves the reduction to it, so the poses are bit for bit the same)
+        M = Aw.T @ A
         # on Python floats from here (numpy scalars cost more than the arithmetic)
         (h11, h12, h13, g1), (_, h22, h23, g2), (_, _, h33, g3) = M.tolist()
         if grid:
