@@ -1,0 +1,177 @@
+"""ICP's compiled correspondence loop (``_grid_correspond_kernel``) against its numpy reference
+(``_grid_correspond_numpy``): the same rows bit for bit, on ray-cast scans, degenerate cases and
+real Intel scans; whole registrations give the same IcpResult either way."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from frontend_scenes import raycast, room
+from stsoslam_offline.config import FrontendConfig
+from stsoslam_offline.frontend import scanmatch as sm
+from stsoslam_offline.frontend.scanmatch import (GridMap, IcpOdometry, icp_point_to_line,
+                                                 scan_normals, scan_points)
+from stsoslam_offline.geometry import transform_points
+from stsoslam_offline.types import Scan
+
+WALLS = np.concatenate((room(10.0, 7.0), [[[4.0, 3.0], [5.0, 3.0]], [[5.0, 3.0], [5.0, 4.0]],
+                                          [[5.0, 4.0], [4.0, 4.0]], [[4.0, 4.0], [4.0, 3.0]]]))
+W_RES = 1.0 / 0.03 ** 2
+
+
+def _map(pose, oriented=False, cell=0.1):
+    scan = raycast(WALLS, pose)
+    pts = scan_points(scan, 30.0)
+    nrm, good = scan_normals(pts, viewpoint=(0.0, 0.0) if oriented else None)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    m = GridMap(8, cell, oriented=oriented)
+    m.add(transform_points(pose, pts[good]), nrm[good] @ np.array([[c, s], [-s, c]]))
+    return m
+
+
+def _both(src, m, pose, gate, sensor=(0.0, 0.0)):
+    """(A, Aw) from the numpy reference and from the kernel, for one iteration at ``pose``."""
+    x, y, t = (float(v) for v in pose)
+    c, s = math.cos(t), math.sin(t)
+    rot = src @ np.array([[c, s], [-s, c]])
+    xy = np.array([x, y])
+    reach = m.cell * 1.5
+    inv = 1.0 / m.cell
+    A0, Aw0 = sm._grid_correspond_numpy(rot, xy, m.table, m._grid, m._origin, m._shape, inv, gate,
+                                        reach, m.oriented, c, s, sensor, W_RES)
+    K = src.shape[0]
+    A_buf, Aw_buf = np.full((K, 4), np.nan), np.full((K, 3), np.nan)
+    n = sm._grid_correspond_kernel(rot, x, y, m.table, m._grid, m._origin[0], m._origin[1],
+                                   m._shape[0], m._shape[1], inv, gate, gate + reach, m.oriented,
+                                   x + c * sensor[0] - s * sensor[1],
+                                   y + s * sensor[0] + c * sensor[1], W_RES, W_RES * sm._HUBER_M,
+                                   A_buf, Aw_buf)
+    return (A0, Aw0), (A_buf[:n], Aw_buf[:n])
+
+
+def _assert_same_bits(a, b):
+    assert a.shape == b.shape
+    assert a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize('oriented', [False, True])
+def test_kernel_rows_equal_numpy_on_random_poses(rng, oriented):
+    m = _map(np.array([2.0, 2.0, 0.3]), oriented=oriented)
+    for _ in range(40):
+        true = np.array([rng.uniform(1.5, 2.5), rng.uniform(1.5, 2.5), rng.uniform(0.0, 0.6)])
+        src = scan_points(raycast(WALLS, true), 30.0)
+        guess = true + rng.normal(0.0, [0.15, 0.15, 0.08])
+        for gate in (0.5, 0.3, 1.0 / 6.0):
+            ref, ker = _both(src, m, guess, gate, sensor=tuple(rng.normal(0, 0.2, 2)))
+            assert ref[0].shape[0] > 0
+            _assert_same_bits(ref[0], ker[0])
+            _assert_same_bits(ref[1], ker[1])
+
+
+def test_kernel_degenerate_cases(rng):
+    m = _map(np.array([2.0, 2.0, 0.0]))
+    # every point far outside the map (clamped to border cells holding the sentinel or far
+    # elements): no inliers in both
+    far = rng.uniform(100.0, 200.0, (50, 2))
+    ref, ker = _both(far, m, np.zeros(3), 0.5)
+    assert ref[0].shape[0] == 0 and ker[0].shape[0] == 0
+    # one point exactly on a map element (r = 0: the Huber weight's floor |r| >= 1e-12), and
+    # points at the element's centroid from the far negative side of the grid
+    on = m.points[:5].copy()
+    ref, ker = _both(on, m, np.zeros(3), 0.5)
+    assert ref[0].shape[0] == 5
+    _assert_same_bits(ref[0], ker[0])
+    _assert_same_bits(ref[1], ker[1])
+    assert np.all(ref[1][:, :2] == ref[0][:, :2] * W_RES)     # the weight is capped at w_res
+    # no point at all
+    ref, ker = _both(np.zeros((0, 2)), m, np.zeros(3), 0.5)
+    assert ref[0].shape == ker[0].shape == (0, 4)
+
+
+class _OneElementMap:
+    """Every cell of a 40 x 40 grid of 0.1 m holds the same element (n = +y at ``e``), so the
+    distance gate, not the cell lookup, decides (a GridMap's 3 x 3 dilation never reaches the
+    default gates' distance limit)."""
+
+    def __init__(self, e):
+        self.cell = 0.1
+        self.oriented = False
+        self.table = np.array([[e[0], e[1], 0.0, 1.0], [sm._SENTINEL_M, sm._SENTINEL_M, 0.0, 0.0]])
+        self._grid = np.zeros(40 * 40, np.int64)
+        self._origin = np.array([e[0] - 2.0, e[1] - 2.0])
+        self._shape = (40, 40)
+
+
+def test_kernel_distance_gate_at_its_boundary(rng):
+    # points around the element at distances within a few ulp of gate + reach, within 14 deg of
+    # the wall (|r| under the gate): the kernel's squared-distance shortcut must decide as
+    # hypot does in the reference (a plain d^2 <= (gate + reach)^2 would not)
+    e = np.array([1.0, 0.5])
+    m = _OneElementMap(e)
+    gate = 0.05
+    lim = gate + m.cell * 1.5
+    phi = rng.uniform(-0.24, 0.24, 4000) + np.where(rng.random(4000) < 0.5, 0.0, np.pi)
+    dist = lim * (1.0 + rng.integers(-8, 9, 4000) * 2.0 ** -53)
+    src = e + dist[:, None] * np.column_stack((np.cos(phi), np.sin(phi)))
+    ref, ker = _both(src, m, np.zeros(3), gate)
+    dq = e - src
+    d = np.hypot(dq[:, 0], dq[:, 1])
+    assert 0 < ref[0].shape[0] < src.shape[0]
+    # the sample straddles the boundary where rounding decides: squared and hypot disagree
+    assert np.any((d <= lim) != ((dq[:, 0] ** 2 + dq[:, 1] ** 2) <= lim * lim))
+    _assert_same_bits(ref[0], ker[0])
+    _assert_same_bits(ref[1], ker[1])
+
+
+@pytest.mark.parametrize('oriented', [False, True])
+def test_registration_identical_with_either_kernel(rng, oriented):
+    m = _map(np.array([2.0, 2.0, 0.3]), oriented=oriented)
+    for _ in range(15):
+        true = np.array([rng.uniform(1.5, 2.5), rng.uniform(1.5, 2.5), rng.uniform(0.0, 0.6)])
+        src = scan_points(raycast(WALLS, true), 30.0)
+        guess = true + rng.normal(0.0, [0.1, 0.1, 0.05])
+        a = icp_point_to_line(src, m, guess, kernel='numpy')
+        b = icp_point_to_line(src, m, guess, kernel='numba')
+        assert a.pose.tobytes() == b.pose.tobytes()
+        assert (a.inliers, a.iterations, a.converged, a.weak_directions) == \
+               (b.inliers, b.iterations, b.converged, b.weak_directions)
+        assert np.array_equal(a.rmse_m, b.rmse_m, equal_nan=True)
+        assert a.information.tobytes() == b.information.tobytes()
+        assert np.linalg.norm(b.pose[:2] - true[:2]) < 0.02   # and it still registers
+
+
+def test_unknown_kernel_is_refused():
+    m = _map(np.array([2.0, 2.0, 0.0]))
+    with pytest.raises(ValueError, match='numba'):
+        icp_point_to_line(m.points[:10], m, np.zeros(3), kernel='fortran')
+
+
+@pytest.mark.realdata
+def test_intel_icp_odometry_identical_with_either_kernel(shared_data, monkeypatch):
+    from formats import open_log
+    from stsoslam_offline.sync import odometry_at
+    bag = shared_data / 'intel-lab' / 'intel.orig.bag'
+    if not bag.is_file():
+        pytest.skip(f'{bag} not found')
+    scans, ot, op = [], [], []
+    with open_log(bag) as reader:
+        for rec in reader.records():
+            if isinstance(rec, Scan):
+                scans.append(rec)
+                if len(scans) >= 600:
+                    break
+            else:
+                ot.append(rec.stamp)
+                op.append(rec.pose)
+    odo, ok = odometry_at(np.array([s.stamp for s in scans]), np.array(ot), np.array(op))
+    out = {}
+    for kernel in ('numpy', 'numba'):
+        monkeypatch.setattr(sm, 'ICP_KERNEL', kernel)
+        icp = IcpOdometry(FrontendConfig())
+        poses = np.array([icp.update(s, p) for s, p, g in zip(scans, odo, ok) if g])
+        out[kernel] = (poses, icp.stats.as_dict())
+    assert out['numpy'][1]['matched'] > 500
+    assert out['numpy'][0].tobytes() == out['numba'][0].tobytes()
+    assert out['numpy'][1] == out['numba'][1]
