@@ -49,6 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.errors import StsoslamError
+from stsoslam_offline.jit import njit
 from stsoslam_offline.types import OccupancyGrid, Scan
 
 F64 = NDArray[np.float64]
@@ -62,6 +63,10 @@ _TILE_BITS = 2 * _TILE_SHIFT   # cell bits of a tile-major key
 _MAX_CELLS = 300_000_000       # ~1.5 GB of grid: beyond it a pose is surely wild, not a mine
 
 OCCUPIED, FREE, UNKNOWN = 1, 0, -1
+
+# How a batch's ray samples are counted: 'numba' (the compiled loop, the default) or 'numpy'
+# (the reference the kernel is tested against; the same grid bit for bit)
+_RAY_KERNEL = 'numba'
 
 
 class OccupancyBuilder:
@@ -284,35 +289,14 @@ class OccupancyBuilder:
         del gx, gy, hx, hy, ex, ey, xmajor, cm, dx, dy, g_major, m0, m_end, sgn, off
         del r0, r1, c0, c1, diff, cover
 
-        order = np.argsort(-n_samp, kind='stable')                     # longest rays first
-        n_sorted = n_samp[order]
-        n_miss = np.zeros(length, np.int64)
-        chunk: list[NDArray[np.int32]] = []
-        n_chunk = 0
-        a, nb = 0, order.shape[0]
-        while a < nb and n_sorted[a] > 0:
-            w = int(n_sorted[a])
-            b = min(nb, a + max(1, _BLOCK_SAMPLES // w))
-            idx = order[a:b]
-            k = np.arange(w, dtype=np.float32)                          # (w,)
-            px = dx32[idx, None] * k
-            px += sx0[idx, None]                                        # (n, w) cells
-            py = dy32[idx, None] * k
-            py += sy0[idx, None]
-            row = py.astype(np.int32)
-            row += dj
-            col = px.astype(np.int32)
-            col += di
-            key = _slot_key(row, col, ntx, rank)
-            chunk.append(key[k < n_sorted[a:b, None]])
-            n_chunk += chunk[-1].shape[0]
-            if n_chunk >= _COUNT_CHUNK:             # bincount copies its input to int64
-                n_miss += np.bincount(np.concatenate(chunk), minlength=length)
-                chunk, n_chunk = [], 0
-            a = b
-        if chunk:
-            n_miss += np.bincount(np.concatenate(chunk), minlength=length)
-        del chunk
+        if _RAY_KERNEL == 'numba':
+            n_miss = _count_ray_samples(np.ascontiguousarray(sx0), np.ascontiguousarray(sy0),
+                                        np.ascontiguousarray(dx32), np.ascontiguousarray(dy32),
+                                        n_samp, int(di), int(dj), int(ntx), rank, int(length),
+                                        _TILE_SHIFT)
+        else:
+            n_miss = _count_ray_samples_numpy(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank,
+                                              length)
         n_hit = np.bincount(hit_key, minlength=length)
         l_hit, l_miss = self.cfg.log_odds_hit, self.cfg.log_odds_miss
         clamp = self.cfg.log_odds_clamp
@@ -352,6 +336,95 @@ def _slot_key(row: NDArray[np.int32], col: NDArray[np.int32], ntx: int,
     col &= _TILE - 1
     key |= col
     return key
+
+
+def _count_ray_samples_numpy(sx0: NDArray[np.float32], sy0: NDArray[np.float32],
+                             dx32: NDArray[np.float32], dy32: NDArray[np.float32],
+                             n_samp: NDArray[np.int64], di: np.int32, dj: np.int32, ntx: int,
+                             rank: NDArray[np.int32], length: int) -> NDArray[np.int64]:
+    """Misses per cell of one batch (numpy reference of ``_count_ray_samples``).
+
+    Ray b's sample k (0 <= k < ``n_samp[b]``) sits at batch-local cell coordinates
+    ``(sx0[b] + k dx32[b], sy0[b] + k dy32[b])`` in float32 (truncated to cells, offset by
+    ``di`` / ``dj`` to the tile corner); every sample adds one miss to its cell's slot key
+    (``_slot_key``). Rays are processed longest first in padded (rays × steps) blocks of
+    ``_BLOCK_SAMPLES`` samples and counted with ``np.bincount``.
+
+    Returns:
+        (length,) int64 misses per slot key.
+    """
+    order = np.argsort(-n_samp, kind='stable')                     # longest rays first
+    n_sorted = n_samp[order]
+    n_miss = np.zeros(length, np.int64)
+    chunk: list[NDArray[np.int32]] = []
+    n_chunk = 0
+    a, nb = 0, order.shape[0]
+    while a < nb and n_sorted[a] > 0:
+        w = int(n_sorted[a])
+        b = min(nb, a + max(1, _BLOCK_SAMPLES // w))
+        idx = order[a:b]
+        k = np.arange(w, dtype=np.float32)                          # (w,)
+        px = dx32[idx, None] * k
+        px += sx0[idx, None]                                        # (n, w) cells
+        py = dy32[idx, None] * k
+        py += sy0[idx, None]
+        row = py.astype(np.int32)
+        row += dj
+        col = px.astype(np.int32)
+        col += di
+        key = _slot_key(row, col, ntx, rank)
+        chunk.append(key[k < n_sorted[a:b, None]])
+        n_chunk += chunk[-1].shape[0]
+        if n_chunk >= _COUNT_CHUNK:             # bincount copies its input to int64
+            n_miss += np.bincount(np.concatenate(chunk), minlength=length)
+            chunk, n_chunk = [], 0
+        a = b
+    if chunk:
+        n_miss += np.bincount(np.concatenate(chunk), minlength=length)
+    return n_miss
+
+
+@njit
+def _count_ray_samples(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, length, tile_shift):
+    """``_count_ray_samples_numpy`` as one loop over rays and samples: the same float32 sample
+    positions (one multiply, one add, each rounded to float32), the same truncation to cells
+    and slot keys; counts are integers, so the order of the loop does not change them.
+    ``tile_shift``: log2 of the tile side (``_TILE_SHIFT``, an argument rather than a compiled-in
+    global so that tests may shrink the tiles).
+
+    Raises:
+        ValueError: a sample falls outside the batch's tiles (cannot happen for the DDA's
+            samples; a guard instead of a silent wrap-around).
+    """
+    # int32: a beam crosses a cell once, so a count is at most the batch's beams
+    n_miss = np.zeros(length, np.int32)
+    n_tiles = rank.shape[0]
+    mask = (1 << tile_shift) - 1
+    bits = 2 * tile_shift
+    for b in range(sx0.shape[0]):
+        x0 = sx0[b]
+        y0 = sy0[b]
+        ddx = dx32[b]
+        ddy = dy32[b]
+        for k in range(n_samp[b]):
+            kf = np.float32(k)
+            px = ddx * kf + x0
+            py = ddy * kf + y0
+            row = np.int32(py) + np.int32(dj)
+            col = np.int32(px) + np.int32(di)
+            tile = (row >> tile_shift) * ntx + (col >> tile_shift)
+            if tile < 0:
+                tile = 0
+            elif tile > n_tiles - 1:
+                tile = n_tiles - 1
+            slot = rank[tile]
+            if slot < 0:
+                raise ValueError('occupancy: a ray sample fell outside the batch tiles')
+            key = (np.int64(slot) << bits) | ((row & mask) << tile_shift) | (col & mask)
+            if key >= length:
+                raise ValueError('occupancy: a ray sample fell outside the batch tiles')
+            n_miss[key] += 1
+    return n_miss
 
 
 def render_occupancy(scans: Iterable[Scan], robot_poses: ArrayLike, cfg: MapConfig,
