@@ -106,6 +106,10 @@ class FrontendConfig:
     icp_gate_window: int = 10
     icp_gate_rmse_m: float = 0.04
     icp_gate_max_turn_deg: float = 5.0
+    # the first read's scans kept in memory (float32 where exact, at most this many MiB) for the
+    # pose-graph refinement and the render pass, instead of reading and decoding the log twice
+    # more (pipeline.ScanStore; the same scans, so the same outputs); 0: read the log again
+    reuse_scans_mib: float = 64.0
     # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
     # on: Intel 0.786 -> 0.164 m (seed 0), 0.206 m seed 1; simulated office unchanged (no
     # correction passes the drift bound and confirmation), mine 382 -> 303 mm span RMSE (3 seeds)
@@ -156,7 +160,8 @@ class FrontendConfig:
                               f'{self.corner_min_angle_deg}')
         for key in ('line_rho_floor_m', 'line_alpha_floor_deg', 'corner_range_floor_m',
                     'corner_bearing_floor_deg', 'icp_min_distance_m', 'icp_min_angle_deg',
-                    'icp_keyframe_distance_m', 'icp_keyframe_angle_deg', 'icp_burst_gap_s'):
+                    'icp_keyframe_distance_m', 'icp_keyframe_angle_deg', 'icp_burst_gap_s',
+                    'reuse_scans_mib'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
         for key in ('icp_local_map_keyframes', 'icp_max_iterations', 'icp_min_inliers',

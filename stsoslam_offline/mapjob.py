@@ -216,7 +216,14 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     # with the front end in a second process, that process also renders the grid and cloud
     # along the best path while the filter runs (not when the refinement will move the path)
     streamed: dict | None = {} if execution['frontend_process'] and not cfg.refine.posegraph else None
-    result = run_slam(PairSource(paired_scans, (log_path, cfg), meta), cfg, progress=progress,
+    # serial runs keep the scans they read (bounded: frontend.reuse_scans_mib) for the
+    # refinement and the render pass below, instead of reading and decoding the log again
+    store = None
+    if not execution['frontend_process'] and getattr(cfg.frontend, 'reuse_scans_mib', 0) > 0:
+        from stsoslam_offline.pipeline import ScanStore
+        store = ScanStore(cfg.frontend.reuse_scans_mib)
+    source = PairSource(paired_scans, (log_path, cfg), meta)
+    result = run_slam(source if store is None else store.record(source), cfg, progress=progress,
                       should_stop=should_stop, frontend_process=execution['frontend_process'],
                       render_out=streamed)
     execution['render_in_frontend_process'] = bool(streamed)
@@ -230,7 +237,9 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     unrefined = None
     refine_stats = None
     if cfg.refine.posegraph:
-        result, unrefined, refine_stats = refine_run(log_path, cfg, result, should_stop)
+        result, unrefined, refine_stats = refine_run(
+            log_path, cfg, result, should_stop,
+            pairs=store.replay() if store is not None and store.available else None)
         timings['refine_s'] = refine_stats['timings_s']['total_s']
         timings['refine_cpu_s'] = refine_stats['timings_s']['total_cpu_s']
         release_free_memory()
@@ -249,8 +258,13 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         execution['render_second_read_from_scan'] = rt.pop('second_read_from_scan', None)
         timings.update({f'render.{k}': v for k, v in rt.items()})
     else:
-        grid, scan_points = render_grid(log_path, cfg, result.best_trajectory.poses, should_stop,
-                                        stats_out=render_stats)
+        grid, scan_points = render_grid(
+            log_path, cfg, result.best_trajectory.poses, should_stop, stats_out=render_stats,
+            pairs=store.replay() if store is not None and store.available else None)
+    if store is not None:
+        execution['scans_reused'] = store.summary()
+        store.release()
+        del store
     timings['render_s'] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -396,9 +410,10 @@ class _PlotHelper:
         self._conn.close()
 
 
-def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None) -> tuple:
+def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None, pairs=None) -> tuple:
     """Pose-graph refinement of a finished run (``posegraph.refine_result``), streaming the log
-    a second time for the keyframe scans.
+    a second time for the keyframe scans (or ``pairs``: the same (scan, odometry pose) stream
+    kept from the first read, ``pipeline.ScanStore.replay()``).
 
     Returns:
         (result with the refined best trajectory and moved landmarks, the filter's best
@@ -407,7 +422,7 @@ def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None) -> tup
     import dataclasses
     from stsoslam_offline.posegraph import refine_result
 
-    out = refine_result(result, paired_scans(log_path, cfg), cfg.refine,
+    out = refine_result(result, paired_scans(log_path, cfg) if pairs is None else pairs, cfg.refine,
                         cfg.frontend.max_range_m, should_stop)
     refined = dataclasses.replace(result, best_trajectory=out.trajectory, landmarks=out.landmarks)
     return refined, result.best_trajectory, out.stats
@@ -415,8 +430,9 @@ def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None) -> tup
 
 def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
                 should_stop: Callable[[], bool] | None = None,
-                stats_out: dict | None = None) -> tuple:
-    """Stream the log again: the occupancy grid along ``poses`` (one per scan) and the
+                stats_out: dict | None = None, pairs=None) -> tuple:
+    """Stream the log again (or ``pairs``: the same (scan, odometry pose) stream kept from the
+    first read, ``pipeline.ScanStore.replay()``): the occupancy grid along ``poses`` (one per scan) and the
     scan points in the map frame for ``cloud.ply``, voxel-filtered (one centroid per
     ``map.cloud_voxel_m`` voxel, at most ``map.cloud_max_points``; ``mapping.cloud``), so
     memory follows the map's area, not the log's length.
@@ -432,7 +448,7 @@ def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
 
     rp = RenderPass(cfg.map)
     n_poses = len(poses)
-    for i, (scan, _pose) in enumerate(paired_scans(log_path, cfg)):
+    for i, (scan, _pose) in enumerate(paired_scans(log_path, cfg) if pairs is None else pairs):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while rendering the map')
         if i >= n_poses:

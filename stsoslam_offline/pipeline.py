@@ -366,6 +366,86 @@ class _PoseStreamer:
         self.sent_scans = n_dec
 
 
+class ScanStore:
+    """The first read's (scan, odometry pose) pairs, kept for the passes after the filter (the
+    pose-graph refinement, the render pass) so that they need not read and decode the log again.
+
+    ``record(pairs)`` passes the pairs through and keeps them; ``replay()`` yields them again,
+    each scan equal to the one read (same field values, float64 ranges and intensities). Ranges
+    and intensities that survive a float32 round trip bit for bit (every ROS ``LaserScan``:
+    float32 on the wire) are held as float32, others as they are. Memory is bounded: past
+    ``budget_mib`` the store drops what it holds and ``replay()`` is no longer available
+    (``complete`` False), so the later passes read the log as before.
+
+    Args:
+        budget_mib: the most the kept arrays and their objects may take [MiB]; 0: keep nothing.
+    """
+
+    _OVERHEAD_B = 400          # per pair: the Scan, its small arrays, the list slots (measured ~350)
+
+    def __init__(self, budget_mib: float) -> None:
+        self.budget_b = int(float(budget_mib) * 2 ** 20)
+        self.bytes = 0
+        self.pairs = 0
+        self.dropped_at: int | None = None     # pairs read when the budget ran out
+        self.complete = False                  # the whole stream was kept
+        self._kept: list | None = [] if self.budget_b > 0 else None
+
+    @staticmethod
+    def _compact(a):
+        """``a`` as float32 if that round trip is exact bit for bit (NaN payloads too), else ``a``."""
+        if a is None or a.dtype != np.float64:
+            return a, False
+        a32 = a.astype(np.float32)
+        if a32.astype(np.float64).tobytes() == a.tobytes():
+            return a32, True
+        return a, False
+
+    def record(self, pairs: Iterable) -> Iterator:
+        """Yield ``pairs`` unchanged (the very objects), keeping each while the budget lasts."""
+        for scan, pose in pairs:
+            kept = self._kept
+            if kept is not None:
+                r, r32 = self._compact(scan.ranges)
+                it, i32 = self._compact(scan.intensities)
+                self.bytes += r.nbytes + (0 if it is None else it.nbytes) + self._OVERHEAD_B
+                if self.bytes > self.budget_b:
+                    self.dropped_at = self.pairs
+                    self._kept = None           # the later passes read the log again
+                else:
+                    small = dataclasses.replace(scan, ranges=r, intensities=it) if r32 or i32 else scan
+                    kept.append((small, pose, r32, i32))
+            self.pairs += 1
+            yield scan, pose
+        self.complete = self._kept is not None
+
+    def replay(self) -> Iterator:
+        """The kept pairs again, in order (only when ``complete`` and not released)."""
+        if not self.complete or self._kept is None:
+            raise RuntimeError('ScanStore.replay: the stream was not kept whole')
+        for scan, pose, r32, i32 in self._kept:
+            if r32 or i32:
+                scan = dataclasses.replace(
+                    scan, ranges=scan.ranges.astype(np.float64) if r32 else scan.ranges,
+                    intensities=scan.intensities.astype(np.float64) if i32 else scan.intensities)
+            yield scan, pose
+
+    @property
+    def available(self) -> bool:
+        """Whether ``replay()`` can serve a pass (the whole stream kept, not released)."""
+        return self.complete and self._kept is not None
+
+    def release(self) -> None:
+        """Drop the kept pairs (after the last pass that needs them)."""
+        self._kept = None
+
+    def summary(self) -> dict:
+        """For run.json: pairs seen, MiB kept, whether replayed passes could use it."""
+        return {'pairs': self.pairs, 'kept_mib': round(self.bytes / 2 ** 20, 1),
+                'budget_mib': round(self.budget_b / 2 ** 20, 1), 'complete': self.complete,
+                'dropped_at_pair': self.dropped_at}
+
+
 class PairSource:
     """A picklable recipe for a run's (scan, odometry pose) pairs: iterating it calls
     ``fn(*args, meta_out)``, a generator that yields the pairs and fills ``meta_out`` (a dict)

@@ -239,7 +239,10 @@ def test_map_run_parallel_writes_the_serial_products(tmp_path):
     cfg = _cfg(**{'refine.posegraph': 'false'})     # the render moves into the child only unrefined
     s = run_map(log, tmp_path / 'serial', cfg, parallel=False)
     p = run_map(log, tmp_path / 'parallel', cfg, parallel=True)
+    reused = s['execution'].pop('scans_reused')      # serial: the render replays the first read
+    assert reused['complete'] and reused['pairs'] == 60
     assert s['execution'] == {'frontend_process': False, 'render_in_frontend_process': False}
+    assert 'scans_reused' not in p['execution']
     assert p['execution']['frontend_process'] and p['execution']['render_in_frontend_process']
     names = sorted(f.name for f in (tmp_path / 'serial').iterdir())
     assert names == sorted(f.name for f in (tmp_path / 'parallel').iterdir())
