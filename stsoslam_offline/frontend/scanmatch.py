@@ -41,16 +41,19 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from stsoslam_offline.config import FrontendConfig
 from stsoslam_offline.frontend.icp_gate import IcpGate
 from stsoslam_offline.geometry import transform_points
 from stsoslam_offline.jit import njit
 from stsoslam_offline.types import Scan
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 F64 = NDArray[np.float64]
 
@@ -271,7 +274,7 @@ def scan_points(scan: Scan, max_range_m: float) -> F64:
     return np.column_stack((scan.sensor_pose[0] + r * np.cos(a), scan.sensor_pose[1] + r * np.sin(a)))
 
 
-def estimate_normals(pts: F64, tree: cKDTree, k: int = _NORMAL_NEIGHBOURS) -> tuple[F64, NDArray[np.bool_]]:
+def estimate_normals(pts: F64, tree: 'cKDTree', k: int = _NORMAL_NEIGHBOURS) -> tuple[F64, NDArray[np.bool_]]:
     """Unit normals (M, 2) of map points by PCA of their k nearest neighbours, and which are usable.
 
     A normal is usable when the neighbourhood is line-like: the smaller eigenvalue of the local
@@ -421,22 +424,12 @@ class GridMap:
         ukey = ukey[keep]
         # Dilate: every cell in the 3x3 neighbourhood of an element points to the element whose
         # centroid is nearest to the cell centre, so that a query is one gather.
-        target = (ukey[:, None] + (_OFF[:, 0] * W + _OFF[:, 1])).ravel()          # (E*9,)
-        src = np.repeat(np.arange(ukey.shape[0]), _OFF.shape[0])
-        tc_i, tc_j = np.divmod(target, W)
-        d2 = ((tc_i + 0.5) * g + self._origin[0] - self.points[src, 0]) ** 2 \
-            + ((tc_j + 0.5) * g + self._origin[1] - self.points[src, 1]) ** 2
-        # per target cell the element of least d2, ties to the first in (element, offset) order
-        # (what np.lexsort((d2, target)) and taking each target's first gives), by ranking d2
-        # once and a scatter-min of the ranks, without the second sort
-        nt = target.shape[0]
-        o = np.argsort(d2, kind='stable')
-        rank = np.empty(nt, np.int64)
-        rank[o] = np.arange(nt)
-        best = np.full(H * W, nt, np.int64)
-        np.minimum.at(best, target, rank)
-        grid = np.full(H * W, -1, np.int64)
-        grid[target] = src[o[best[target]]]        # every write to a cell writes the same value
+        if ICP_KERNEL == 'numba':
+            grid = _dilate_kernel(ukey, np.ascontiguousarray(self.points), int(W), int(H * W), g,
+                                  float(self._origin[0]), float(self._origin[1]),
+                                  _OFF[:, 0] * W + _OFF[:, 1])
+        else:
+            grid = _dilate_numpy(ukey, self.points, W, H * W, g, self._origin)
         self._grid = grid
         self._shape = (H, W)
         self._hi = np.array([H - 1, W - 1], np.int64)
@@ -469,6 +462,62 @@ class GridMap:
 _OFF = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], np.int64)
 
 
+def _dilate_numpy(ukey: NDArray[np.int64], points: F64, W: int, HW: int, g: float,
+                  origin: F64) -> NDArray[np.int64]:
+    """GridMap's cell -> element table (numpy reference of ``_dilate_kernel``).
+
+    Every cell in the 3x3 neighbourhood of an element's cell (``ukey`` (E,), flat over ``W``
+    columns) points to the element whose centroid (``points`` (E, 2) [m]) is nearest to the
+    cell centre (grid of ``g`` [m] cells from ``origin`` (2,)), ties to the first in (element,
+    offset) order; other cells hold -1.
+
+    Returns:
+        (HW,) int64 element index per cell.
+    """
+    target = (ukey[:, None] + (_OFF[:, 0] * W + _OFF[:, 1])).ravel()          # (E*9,)
+    src = np.repeat(np.arange(ukey.shape[0]), _OFF.shape[0])
+    tc_i, tc_j = np.divmod(target, W)
+    d2 = ((tc_i + 0.5) * g + origin[0] - points[src, 0]) ** 2 \
+        + ((tc_j + 0.5) * g + origin[1] - points[src, 1]) ** 2
+    # per target cell the element of least d2, ties to the first in (element, offset) order
+    # (what np.lexsort((d2, target)) and taking each target's first gives), by ranking d2
+    # once and a scatter-min of the ranks, without the second sort
+    nt = target.shape[0]
+    o = np.argsort(d2, kind='stable')
+    rank = np.empty(nt, np.int64)
+    rank[o] = np.arange(nt)
+    best = np.full(HW, nt, np.int64)
+    np.minimum.at(best, target, rank)
+    grid = np.full(HW, -1, np.int64)
+    grid[target] = src[o[best[target]]]        # every write to a cell writes the same value
+    return grid
+
+
+@njit
+def _dilate_kernel(ukey, points, W, HW, g, ox, oy, off):
+    """``_dilate_numpy`` as one loop over (element, offset) pairs in order, keeping per cell
+    the least squared distance seen so far (strictly less replaces: ties stay with the first,
+    as the reference's stable ranking does; a NaN distance loses to any number, as NaN sorts
+    last). ``off`` (9,): the flat offsets of the 3x3 neighbourhood in ``_OFF`` order."""
+    grid = np.full(HW, -1, np.int64)
+    best = np.empty(HW)
+    for e in range(ukey.shape[0]):
+        px = points[e, 0]
+        py = points[e, 1]
+        for o in range(off.shape[0]):
+            tgt = ukey[e] + off[o]
+            ti = tgt // W
+            tj = tgt - ti * W
+            ax = (np.float64(ti) + 0.5) * g + ox - px
+            ay = (np.float64(tj) + 0.5) * g + oy - py
+            d2 = ax * ax + ay * ay
+            cur = grid[tgt]
+            if cur < 0 or d2 < best[tgt] or (best[tgt] != best[tgt] and d2 == d2):
+                grid[tgt] = e
+                best[tgt] = d2
+    return grid
+
+
 class LocalMap:
     """Points of the last N keyframes (map frame) with a KD-tree and k-NN normals (reference
     implementation; ``GridMap`` is the one ``IcpOdometry`` uses)."""
@@ -477,9 +526,11 @@ class LocalMap:
         self.frames: deque[F64] = deque(maxlen=max_keyframes)
         self.points = np.zeros((0, 2))
         self.normals = np.zeros((0, 2))
-        self.tree: cKDTree | None = None
+        self.tree = None              # scipy.spatial.cKDTree (imported here only: ~0.1 s)
 
     def add(self, pts_world: F64, normals_world: F64 | None = None) -> None:
+        from scipy.spatial import cKDTree
+
         self.frames.append(pts_world)
         pts = np.concatenate(list(self.frames))
         tree = cKDTree(pts)

@@ -142,6 +142,50 @@ def test_registration_identical_with_either_kernel(rng, oriented):
         assert np.linalg.norm(b.pose[:2] - true[:2]) < 0.02   # and it still registers
 
 
+def _grids(frames, monkeypatch):
+    out = {}
+    for kernel in ('numpy', 'numba'):
+        monkeypatch.setattr(sm, 'ICP_KERNEL', kernel)
+        m = GridMap(3, 0.1)
+        got = []
+        for pts, nrm in frames:
+            m.add(pts, nrm)
+            got.append((m._grid.copy(), m.table.copy(), m._shape))
+        out[kernel] = got
+    return out
+
+
+def test_dilation_kernel_equals_numpy(rng, monkeypatch):
+    # ray-cast keyframes of the room, then a grid of points whose element centroids sit exactly
+    # between cell centres (equal distances: the tie rule decides)
+    frames = []
+    for _ in range(5):
+        pose = np.array([rng.uniform(1.5, 2.5), rng.uniform(1.5, 2.5), rng.uniform(-1, 1)])
+        pts = scan_points(raycast(WALLS, pose), 30.0)
+        nrm, good = scan_normals(pts)
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        frames.append((transform_points(pose, pts[good]), nrm[good] @ np.array([[c, s], [-s, c]])))
+    out = _grids(frames, monkeypatch)
+    # exact ties (dyadic coordinates, 0.125 m cells): the cell between two elements two cells
+    # apart is exactly as far from both and goes to the first element
+    tie = np.array([(0.0, 0.5), (1.0625 - 0.09375, 0.5), (1.0625 + 0.09375, 0.5)])
+    tie_out = {}
+    for kernel in ('numpy', 'numba'):
+        monkeypatch.setattr(sm, 'ICP_KERNEL', kernel)
+        m = GridMap(3, 0.125)
+        m.add(tie, np.tile([0.0, 1.0], (3, 1)))
+        tie_out[kernel] = m._grid.copy()
+        H, W = m._shape
+        mid = int(np.floor((1.0625 - m._origin[0]) / 0.125)) * W + 2       # the cell between
+        assert m._grid[mid] == 1
+    assert tie_out['numpy'].tobytes() == tie_out['numba'].tobytes()
+    for (g0, t0, s0), (g1, t1, s1) in zip(out['numpy'], out['numba']):
+        assert s0 == s1
+        assert g0.tobytes() == g1.tobytes()
+        assert t0.tobytes() == t1.tobytes()
+    assert (out['numpy'][-1][0] >= 0).sum() > 0
+
+
 def test_unknown_kernel_is_refused():
     m = _map(np.array([2.0, 2.0, 0.0]))
     with pytest.raises(ValueError, match='numba'):
@@ -171,7 +215,9 @@ def test_intel_icp_odometry_identical_with_either_kernel(shared_data, monkeypatc
         monkeypatch.setattr(sm, 'ICP_KERNEL', kernel)
         icp = IcpOdometry(FrontendConfig())
         poses = np.array([icp.update(s, p) for s, p, g in zip(scans, odo, ok) if g])
-        out[kernel] = (poses, icp.stats.as_dict())
+        out[kernel] = (poses, icp.stats.as_dict(), icp.map._grid.copy(), icp.map.table.copy())
     assert out['numpy'][1]['matched'] > 500
     assert out['numpy'][0].tobytes() == out['numba'][0].tobytes()
     assert out['numpy'][1] == out['numba'][1]
+    assert out['numpy'][2].tobytes() == out['numba'][2].tobytes()     # the last local map
+    assert out['numpy'][3].tobytes() == out['numba'][3].tobytes()
