@@ -109,7 +109,7 @@ class FrontendConfig:
     # the first read's scans kept in memory (float32 where exact, at most this many MiB) for the
     # pose-graph refinement and the render pass, instead of reading and decoding the log twice
     # more (pipeline.ScanStore; the same scans, so the same outputs); 0: read the log again
-    reuse_scans_mib: float = 64.0
+    reuse_scans_mib: float = 32.0
     # loop closure (frontend.loop_closure): register each particle's lines to its old landmarks
     # on: Intel 0.786 -> 0.164 m (seed 0), 0.206 m seed 1; simulated office unchanged (no
     # correction passes the drift bound and confirmation), mine 382 -> 303 mm span RMSE (3 seeds)

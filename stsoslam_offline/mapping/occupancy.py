@@ -290,10 +290,12 @@ class OccupancyBuilder:
         del r0, r1, c0, c1, diff, cover
 
         if _RAY_KERNEL == 'numba':
-            n_miss = _count_ray_samples(np.ascontiguousarray(sx0), np.ascontiguousarray(sy0),
-                                        np.ascontiguousarray(dx32), np.ascontiguousarray(dy32),
-                                        n_samp, int(di), int(dj), int(ntx), rank, int(length),
-                                        _TILE_SHIFT)
+            # a beam crosses a cell once, so a count is at most the batch's beams: 16 bits
+            # whenever they fit (half the memory the increments walk), else 32
+            n_miss = np.zeros(length, np.uint16 if n_samp.shape[0] <= 0xFFFF else np.int32)
+            _count_ray_samples(np.ascontiguousarray(sx0), np.ascontiguousarray(sy0),
+                               np.ascontiguousarray(dx32), np.ascontiguousarray(dy32), n_samp,
+                               int(di), int(dj), int(ntx), rank, _TILE_SHIFT, n_miss)
         else:
             n_miss = _count_ray_samples_numpy(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank,
                                               length)
@@ -385,47 +387,50 @@ def _count_ray_samples_numpy(sx0: NDArray[np.float32], sy0: NDArray[np.float32],
 
 
 @njit
-def _count_ray_samples(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, length, tile_shift):
-    """``_count_ray_samples_numpy`` as one loop over rays and samples: the same float32 sample
-    positions (one multiply, one add, each rounded to float32), the same truncation to cells
-    and slot keys; counts are integers, so the order of the loop does not change them.
-    ``tile_shift``: log2 of the tile side (``_TILE_SHIFT``, an argument rather than a compiled-in
-    global so that tests may shrink the tiles).
+def _count_ray_samples(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, tile_shift, n_miss):
+    """``_count_ray_samples_numpy`` as one loop over rays and samples, adding into ``n_miss``
+    (zeros, (length,) uint16 or int32: the caller picks a type that holds the batch's beams):
+    the same float32 sample positions (one multiply, one add, each rounded to float32), the
+    same truncation to cells and slot keys; counts are integers, so the order of the loop does
+    not change them. A ray's tile slot is looked up again only when the ray enters a new tile.
+    ``tile_shift``: log2 of the tile side (``_TILE_SHIFT``, an argument rather than a
+    compiled-in global so that tests may shrink the tiles).
 
     Raises:
         ValueError: a sample falls outside the batch's tiles (cannot happen for the DDA's
             samples; a guard instead of a silent wrap-around).
     """
-    # int32: a beam crosses a cell once, so a count is at most the batch's beams
-    n_miss = np.zeros(length, np.int32)
     n_tiles = rank.shape[0]
     mask = (1 << tile_shift) - 1
     bits = 2 * tile_shift
+    di32 = np.int32(di)
+    dj32 = np.int32(dj)
     for b in range(sx0.shape[0]):
         x0 = sx0[b]
         y0 = sy0[b]
         ddx = dx32[b]
         ddy = dy32[b]
+        last_tile = -1
+        base = 0
         for k in range(n_samp[b]):
             kf = np.float32(k)
             px = ddx * kf + x0
             py = ddy * kf + y0
-            row = np.int32(py) + np.int32(dj)
-            col = np.int32(px) + np.int32(di)
+            row = np.int32(py) + dj32
+            col = np.int32(px) + di32
             tile = (row >> tile_shift) * ntx + (col >> tile_shift)
-            if tile < 0:
-                tile = 0
-            elif tile > n_tiles - 1:
-                tile = n_tiles - 1
-            slot = rank[tile]
-            if slot < 0:
-                raise ValueError('occupancy: a ray sample fell outside the batch tiles')
-            key = (np.int64(slot) << bits) | ((row & mask) << tile_shift) | (col & mask)
-            if key >= length:
-                raise ValueError('occupancy: a ray sample fell outside the batch tiles')
-            n_miss[key] += 1
-    return n_miss
-
+            if tile != last_tile:
+                t = tile
+                if t < 0:                            # rank.take(tile, mode='clip')
+                    t = 0
+                elif t > n_tiles - 1:
+                    t = n_tiles - 1
+                slot = rank[t]
+                if slot < 0:
+                    raise ValueError('occupancy: a ray sample fell outside the batch tiles')
+                base = np.int64(slot) << bits
+                last_tile = tile
+            n_miss[base | ((row & mask) << tile_shift) | (col & mask)] += 1
 
 def render_occupancy(scans: Iterable[Scan], robot_poses: ArrayLike, cfg: MapConfig,
                      every_k: int | None = None) -> OccupancyGrid:

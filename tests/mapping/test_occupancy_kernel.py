@@ -56,13 +56,15 @@ def test_counts_equal_numpy_per_batch(rng, monkeypatch):
     calls = []
     ref, ker = occ._count_ray_samples_numpy, occ._count_ray_samples
 
-    def both(*args):
-        a = ker(*args)
-        b = ref(*args[:-1])            # the kernel also takes the tile shift
-        assert a.shape == b.shape
-        assert np.array_equal(a, b)
-        calls.append(int(a.sum()))
-        return a
+    def both(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, tile_shift, n_miss):
+        assert n_miss.dtype == np.uint16 and not n_miss.any()    # < 65,536 beams a batch
+        ker(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, tile_shift, n_miss)
+        b = ref(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, n_miss.shape[0])
+        assert np.array_equal(n_miss, b)
+        wide = np.zeros(n_miss.shape[0], np.int32)              # the type for larger batches
+        ker(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, tile_shift, wide)
+        assert np.array_equal(wide, b)
+        calls.append(int(b.sum()))
 
     monkeypatch.setattr(occ, '_count_ray_samples', both)
     scans, poses = _noisy_scans(rng, 40)
@@ -101,7 +103,8 @@ def test_sample_outside_the_tiles_is_an_error():
     one = np.zeros(1, np.float32)
     with pytest.raises(ValueError, match='outside the batch tiles'):
         occ._count_ray_samples(one, one, one + 1, one, np.array([3], np.int64), 0, 0, 1,
-                               np.full(1, -1, np.int32), occ._TILE * occ._TILE, occ._TILE_SHIFT)
+                               np.full(1, -1, np.int32), occ._TILE_SHIFT,
+                               np.zeros(occ._TILE * occ._TILE, np.uint16))
 
 
 @pytest.mark.realdata
