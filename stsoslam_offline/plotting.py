@@ -28,6 +28,19 @@ def _figure(width_in: float, height_in: float):
     return fig
 
 
+def _margins(fig, left_in: float, right_in: float, top_in: float, bottom_in: float,
+             hspace_in: float = 0.0) -> None:
+    """Subplot margins [in] fixed in inches (room for tick labels of up to ~6 characters, the
+    axis labels, a title on top and, below, a legend): what ``tight_layout`` would find for
+    these figures, without drawing every tick label once more to measure it."""
+    w, h = fig.get_size_inches()
+    rows = max(1, len(fig.axes))
+    avail = h - top_in - bottom_in
+    ax_h = max((avail - hspace_in * (rows - 1)) / rows, 0.1 * h)
+    fig.subplots_adjust(left=left_in / w, right=1.0 - right_in / w, bottom=bottom_in / h,
+                        top=1.0 - top_in / h, hspace=hspace_in / ax_h if rows > 1 else 0.0)
+
+
 def _save(fig, out_png: Path, dpi: int) -> Path:
     out_png = Path(out_png)
     with atomic_path(out_png) as tmp:
@@ -182,6 +195,16 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
     height = float(np.clip(width * aspect, 4.0, 14.0)) + 0.8
     fig = _figure(width, height)
     ax = fig.add_subplot(1, 1, 1)
+    # fixed margins [in] (tight_layout would measure every tick label: a third of the figure's
+    # cost); the legend's strip is reserved below the axes until we know there is none
+    margins = dict(left_in=0.85, right_in=0.25, top_in=0.45, bottom_in=0.6)
+    legend_in = 0.45
+    # pixels per metre of the equal-aspect axes inside those margins (the smaller of the two
+    # directions), so the grid image is never given more rows or columns than it gets pixels:
+    # nearest-neighbour resampling would drop whole rows, and one-cell walls with them
+    ax_w_px = (width - margins['left_in'] - margins['right_in']) * dpi
+    ax_h_px = (height - margins['top_in'] - margins['bottom_in'] - legend_in) * dpi
+    px_per_m = max(min(ax_w_px / max(x1 - x0, 1e-9), ax_h_px / max(y1 - y0, 1e-9)), 1e-9)
     if cls is not None:
         # only the cells inside the view
         res = float(grid.resolution)
@@ -194,11 +217,11 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
         view = cls[r0:r1, c0:c1]
         del cls
         if view.size:
-            # matplotlib's memory follows the image's pixels: never hand it more pixels
-            # than the axes have (about 0.9 of the figure's width in pixels)
-            scale = min(1.0, 0.9 * width * dpi / max(view.shape))
-            img = _grey_image(reduce_classes(view, int(np.ceil(view.shape[0] * scale)),
-                                             int(np.ceil(view.shape[1] * scale))))
+            # matplotlib's memory follows the image's pixels: never hand it more rows or
+            # columns than the axes have pixels along them (reduce_classes keeps occupied)
+            px = view.shape[0] * res * px_per_m, view.shape[1] * res * px_per_m
+            img = _grey_image(reduce_classes(view, int(min(view.shape[0], max(1.0, np.floor(px[0])))),
+                                             int(min(view.shape[1], max(1.0, np.floor(px[1]))))))
             if stats_out is not None:
                 stats_out['png_cells_per_pixel'] = round(view.shape[1] / img.shape[1], 3)
             # one grey channel resampled as data (~20 bytes per pixel in matplotlib; an RGB
@@ -253,7 +276,8 @@ def plot_map(out_png: Path, grid: OccupancyGrid | None, result: SlamResult, cfg:
         # below the axes, so it never hides a part of the map
         fig.legend(handles, labels, loc='lower center', ncol=min(len(handles), 4), fontsize=8,
                    frameon=False)
-    fig.tight_layout(rect=(0.0, 0.06 if handles else 0.0, 1.0, 1.0))
+    margins['bottom_in'] += legend_in if handles else 0.0
+    _margins(fig, **margins)
     return _save(fig, out_png, dpi)
 
 
@@ -331,5 +355,5 @@ def plot_uncertainty(out_png: Path, stamps: ArrayLike, pose_std: ArrayLike,
     for ax in axes:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc='upper right', fontsize=8, framealpha=0.85)
-    fig.tight_layout()
+    _margins(fig, left_in=0.85, right_in=0.25, top_in=0.4, bottom_in=0.55, hspace_in=0.35)
     return _save(fig, out_png, dpi)
