@@ -232,6 +232,35 @@ def _grid_correspond_kernel(rot, x, y, table, cells, ox, oy, H, W, inv_cell, gat
     return n
 
 
+@njit
+def _points_kernel(dirs, r, rmin, hi, hi_is_range_max, sx, sy, out):
+    """``IcpOdometry._points``'s numpy path as one loop: the returns with ``rmin <= r`` and
+    ``r < hi`` (``hi_is_range_max``: the scan's own range_max, exclusive) or ``r <= hi``
+    (max_range_m, inclusive), NaN failing both, as ``dirs[i] * r[i]`` plus the sensor's
+    offset (sx, sy) when it is not zero; written into the first K rows of ``out`` (N, 2),
+    returns K."""
+    n = 0
+    shift = sx != 0.0 or sy != 0.0
+    for i in range(r.shape[0]):
+        v = r[i]
+        if not v >= rmin:
+            continue
+        if hi_is_range_max:
+            if not v < hi:
+                continue
+        elif not v <= hi:
+            continue
+        px = dirs[i, 0] * v
+        py = dirs[i, 1] * v
+        if shift:
+            px += sx
+            py += sy
+        out[n, 0] = px
+        out[n, 1] = py
+        n += 1
+    return n
+
+
 @dataclass(frozen=True, slots=True)
 class IcpResult:
     """One ICP registration."""
@@ -746,6 +775,13 @@ class IcpOdometry:
         # range_min <= r < range_max and r <= max_range_m (NaN fails both): the tighter upper
         # bound alone decides
         hi = self.cfg.max_range_m
+        if ICP_KERNEL == 'numba':
+            out = np.empty((r.shape[0], 2))
+            n = _points_kernel(dirs, np.ascontiguousarray(r, dtype=np.float64),
+                               float(scan.range_min), float(min(hi, scan.range_max)),
+                               not hi < scan.range_max, float(scan.sensor_pose[0]),
+                               float(scan.sensor_pose[1]), out)
+            return out[:n]
         with np.errstate(invalid='ignore'):
             if hi < scan.range_max:
                 ok = (r >= scan.range_min) & (r <= hi)

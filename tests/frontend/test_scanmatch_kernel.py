@@ -186,6 +186,31 @@ def test_dilation_kernel_equals_numpy(rng, monkeypatch):
     assert (out['numpy'][-1][0] >= 0).sum() > 0
 
 
+@pytest.mark.parametrize('range_max,sensor', [(30.0, (0.0, 0.0, 0.0)), (8.0, (0.2, -0.1, 0.05)),
+                                                (60.0, (-0.0, 0.0, 0.0))])
+def test_points_kernel_equals_numpy(rng, monkeypatch, range_max, sensor):
+    # NaN, +-inf, below range_min, exactly range_min / range_max / max_range_m (30 m): the
+    # kernel keeps the same returns and computes the same points bit for bit
+    r = rng.uniform(0.0, 40.0, 361)
+    r[::17] = np.nan
+    r[1::19] = np.inf
+    r[2::23] = -np.inf
+    r[3::29] = 0.02
+    r[4::31] = 0.1
+    r[5::37] = range_max
+    r[6::41] = 30.0
+    r[7::43] = np.nextafter(30.0, 40.0)
+    scan = Scan(0.0, r, -np.pi / 2, np.pi / 360, 0.1, range_max, np.array(sensor))
+    out = {}
+    for kernel in ('numpy', 'numba'):
+        monkeypatch.setattr(sm, 'ICP_KERNEL', kernel)
+        icp = IcpOdometry(FrontendConfig())
+        out[kernel] = icp._points(scan)
+    assert out['numpy'].shape == out['numba'].shape and out['numpy'].shape[0] > 30
+    assert out['numpy'].tobytes() == out['numba'].tobytes()
+    assert out['numba'].flags.c_contiguous
+
+
 def test_unknown_kernel_is_refused():
     m = _map(np.array([2.0, 2.0, 0.0]))
     with pytest.raises(ValueError, match='numba'):
