@@ -399,16 +399,10 @@ class GridMap:
         # zero normal) that grid cells without an element (-1) index: one gather per ICP iteration
         self.table = np.zeros((0, 4))
 
-    def add(self, pts_world: F64, normals_world: F64) -> None:
-        """Add one keyframe (its usable points and their normals, map frame) and rebuild."""
-        self.frames.append((pts_world, normals_world))
-        pts = np.concatenate([f[0] for f in self.frames])
-        nrm = np.concatenate([f[1] for f in self.frames])
-        self.points = np.zeros((0, 2))
-        self.table = np.zeros((0, 4))
-        if pts.shape[0] == 0:
-            return
-        g = self.cell
+    def _cells_numpy(self, pts: F64, g: float) -> tuple:
+        """The occupied cells of ``pts`` (N, 2) [m] on a ``g`` grid (numpy reference of
+        ``_cells_kernel``; sets ``_origin``): sorted flat cell keys (C,), each point's cell
+        (N,), points per cell (C,), the cells' centroids x, y (C,) [m], and (H, W)."""
         # two empty cells of border: every 3x3 neighbourhood of a clamped query is inside
         # column minima (pts.min(0) on an (N, 2) array costs ~6x more; min is exact either way)
         self._origin = np.array((pts[:, 0].min(), pts[:, 1].min())) - 2 * g
@@ -428,6 +422,26 @@ class GridMap:
             ukey, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
         cx = np.bincount(inv, pts[:, 0]) / cnt
         cy = np.bincount(inv, pts[:, 1]) / cnt
+        return ukey, inv, cnt, cx, cy, H, W
+
+    def add(self, pts_world: F64, normals_world: F64) -> None:
+        """Add one keyframe (its usable points and their normals, map frame) and rebuild."""
+        self.frames.append((pts_world, normals_world))
+        pts = np.concatenate([f[0] for f in self.frames])
+        nrm = np.concatenate([f[1] for f in self.frames])
+        self.points = np.zeros((0, 2))
+        self.table = np.zeros((0, 4))
+        if pts.shape[0] == 0:
+            return
+        g = self.cell
+        if ICP_KERNEL == 'numba':
+            pts = np.ascontiguousarray(pts, dtype=np.float64)
+            ox, oy, H, W, ukey, inv, cnt, cx, cy = _cells_kernel(pts, g)
+            self._origin = np.array((ox, oy))
+            if ukey.shape[0] == 0:                  # a sparse extent: np.unique's sort
+                ukey, inv, cnt, cx, cy, H, W = self._cells_numpy(pts, g)
+        else:
+            ukey, inv, cnt, cx, cy, H, W = self._cells_numpy(pts, g)
         phi2 = 2.0 * np.arctan2(nrm[:, 1], nrm[:, 0])
         c2 = np.bincount(inv, np.cos(phi2)) / cnt
         s2 = np.bincount(inv, np.sin(phi2)) / cnt
@@ -520,6 +534,77 @@ def _dilate_numpy(ukey: NDArray[np.int64], points: F64, W: int, HW: int, g: floa
     grid = np.full(HW, -1, np.int64)
     grid[target] = src[o[best[target]]]        # every write to a cell writes the same value
     return grid
+
+
+@njit
+def _cells_kernel(pts, g):
+    """``GridMap._cells_numpy``'s dense path in loops: the same origin (column minima less two
+    cells), cells (floor of (p - origin) / g), sorted unique keys, inverse, counts and
+    centroids (each cell's x and y summed in point order, as ``np.bincount`` does, then divided
+    by the count). ``pts`` (N >= 1, 2).
+
+    Returns:
+        (origin x, origin y, H, W, keys (C,), inverse (N,), counts (C,), cx (C,), cy (C,));
+        keys empty when the grid is sparse (H W > 64 N), where the caller's np.unique sorts.
+    """
+    n = pts.shape[0]
+    mx = pts[0, 0]
+    my = pts[0, 1]
+    for i in range(1, n):                     # np.min: NaN would win there; none here
+        if pts[i, 0] < mx:
+            mx = pts[i, 0]
+        if pts[i, 1] < my:
+            my = pts[i, 1]
+    ox = mx - 2 * g
+    oy = my - 2 * g
+    ii = np.empty(n, np.int64)
+    jj = np.empty(n, np.int64)
+    imax = 0
+    jmax = 0
+    for i in range(n):
+        a = np.int64(math.floor((pts[i, 0] - ox) / g))
+        b = np.int64(math.floor((pts[i, 1] - oy) / g))
+        ii[i] = a
+        jj[i] = b
+        if i == 0 or a > imax:
+            imax = a
+        if i == 0 or b > jmax:
+            jmax = b
+    H = imax + 3
+    W = jmax + 3
+    empty = np.zeros(0, np.int64)
+    if H * W > 64 * n:                        # sparse: the caller sorts (np.unique) instead
+        return ox, oy, H, W, empty, empty, empty, np.zeros(0), np.zeros(0)
+    # a dense count over the grid: the sorted cells, inverse and counts of np.unique
+    lut = np.full(H * W, -1, np.int64)
+    key = ii * W + jj
+    for i in range(n):
+        lut[key[i]] = 0
+    C = 0
+    for c in range(H * W):
+        if lut[c] == 0:
+            lut[c] = C
+            C += 1
+    ukey = np.empty(C, np.int64)
+    for c in range(H * W):
+        if lut[c] >= 0:
+            ukey[lut[c]] = c
+    inv = np.empty(n, np.int64)
+    cnt = np.zeros(C, np.int64)
+    sx = np.zeros(C)
+    sy = np.zeros(C)
+    for i in range(n):
+        k = lut[key[i]]
+        inv[i] = k
+        cnt[k] += 1
+        sx[k] += pts[i, 0]
+        sy[k] += pts[i, 1]
+    cx = np.empty(C)
+    cy = np.empty(C)
+    for k in range(C):
+        cx[k] = sx[k] / cnt[k]
+        cy[k] = sy[k] / cnt[k]
+    return ox, oy, H, W, ukey, inv, cnt, cx, cy
 
 
 @njit

@@ -103,6 +103,10 @@ class _OneElementMap:
         self._origin = np.array([e[0] - 2.0, e[1] - 2.0])
         self._shape = (40, 40)
 
+    @staticmethod
+    def line(x0):
+        return np.column_stack((np.linspace(x0, x0 + 1.0, 21), np.zeros(21)))
+
 
 def test_kernel_distance_gate_at_its_boundary(rng):
     # points around the element at distances within a few ulp of gate + reach, within 14 deg of
@@ -166,6 +170,17 @@ def test_dilation_kernel_equals_numpy(rng, monkeypatch):
         c, s = math.cos(pose[2]), math.sin(pose[2])
         frames.append((transform_points(pose, pts[good]), nrm[good] @ np.array([[c, s], [-s, c]])))
     out = _grids(frames, monkeypatch)
+    # a sparse extent (two short walls 50 m apart, 20 m across: more grid cells than 64 per
+    # point), where the kernel hands over to np.unique's sort
+    far = np.vstack((_OneElementMap.line(0.0), _OneElementMap.line(50.0) + [0.0, 20.0]))
+    sparse = {}
+    for kernel in ('numpy', 'numba'):
+        monkeypatch.setattr(sm, 'ICP_KERNEL', kernel)
+        m = GridMap(1, 0.1)
+        m.add(far, np.tile([0.0, 1.0], (far.shape[0], 1)))
+        assert m._shape[0] * m._shape[1] > 64 * far.shape[0]
+        sparse[kernel] = (m._grid.tobytes(), m.table.tobytes(), m._origin.tobytes())
+    assert sparse['numpy'] == sparse['numba']
     # exact ties (dyadic coordinates, 0.125 m cells): the cell between two elements two cells
     # apart is exactly as far from both and goes to the first element
     tie = np.array([(0.0, 0.5), (1.0625 - 0.09375, 0.5), (1.0625 + 0.09375, 0.5)])
