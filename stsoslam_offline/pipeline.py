@@ -163,7 +163,7 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
 
 def _local_items(stream: Iterable) -> Iterator[tuple]:
     """``FrontendItem`` -> (stamp, raw pose, pose, update, control, observations, degenerate);
-    degenerate None: the filter loop works it out (``degeneracy.degenerate_directions``)."""
+    degenerate None: the filter loop works it out (``degeneracy.is_degenerate``)."""
     for it in stream:
         yield it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, it.observations, None
 
@@ -172,7 +172,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
                 fe_times: dict, progress, should_stop) -> SlamResult:
     """The filter loop of ``run_slam`` over front-end items (local or from the child)."""
     from stsoslam_offline.filters import best_particle_landmarks, make_filter
-    from stsoslam_offline.frontend.degeneracy import degenerate_directions
+    from stsoslam_offline.frontend.degeneracy import is_degenerate
     from stsoslam_offline.models.motion import make_motion_model
 
     fcfg = cfg.frontend
@@ -231,7 +231,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
             trace.add_update(stamp, odom_pose, mean, state.poses, info.parents, info.ess,
                              info.fading_mean,
                              float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))),
-                             bool(degenerate_directions(obs).degenerate) if degen is None else degen)
+                             is_degenerate(obs) if degen is None else degen)
             last_stamp = stamp
             if streamer is not None and (trace.num_updates & 15) == 0:
                 streamer.send_final()
@@ -643,7 +643,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
     try:
         if map_cfg is not None:
             render = _ChildRender(source, map_cfg, pose_q, render_hold)
-        from stsoslam_offline.frontend.degeneracy import degenerate_directions
+        from stsoslam_offline.frontend.degeneracy import is_degenerate
         from stsoslam_offline.frontend.extract import frontend_stream
         w0, c0 = _time.perf_counter(), _time.process_time()
         icp = None
@@ -661,7 +661,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
             upd = np.fromiter((b.update for b in buf), bool, n)
             # the degeneracy flag depends on the observations only: worked out here, off the
             # filter's critical path
-            degen = [bool(degenerate_directions(b.observations).degenerate) if b.update else None
+            degen = [is_degenerate(b.observations) if b.update else None
                      for b in buf]
             put(('batch', stamps, raw, pose, upd, [b.control for b in buf],
                  [b.observations for b in buf], degen))

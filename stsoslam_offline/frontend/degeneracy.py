@@ -23,11 +23,13 @@ corridor only seen side-on while turning on the spot is not flagged.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from stsoslam_offline.jit import njit
 from stsoslam_offline.types import LandmarkKind, LandmarkObservations
 
 F64 = NDArray[np.float64]
@@ -117,3 +119,88 @@ def degenerate_directions(obs: LandmarkObservations, travel_direction: ArrayLike
     return DegeneracyInfo(degenerate=bool(decisive > max_sigma_m), info_xy=Ixy, eigenvalues=w,
                           weak_direction=v[:, 0].copy(), sigma_weak_m=sigma_weak,
                           sigma_along_travel_m=sigma_travel, threshold_m=float(max_sigma_m))
+
+
+# How is_degenerate decides: 'numba' (a compiled closed form, falling back to
+# degenerate_directions whenever its answer could depend on rounding) or 'numpy' (always
+# degenerate_directions, the reference); the same decisions either way
+DECISION_KERNEL = 'numba'
+
+# the closed form's smallest eigenvalue is trusted when it is farther from the threshold
+# than this share of the threshold plus this share of the largest eigenvalue (LAPACK's and the
+# closed form's eigenvalues differ by a few ulp of the largest; the margins are 10^6 times that)
+_MARGIN_REL = 1e-6
+_MARGIN_SPREAD = 1e-9
+
+
+def is_degenerate(obs: LandmarkObservations, max_sigma_m: float = 0.5) -> bool:
+    """``degenerate_directions(obs, None, max_sigma_m).degenerate`` (no travel direction): the
+    decision the filter loop records per update, without the DegeneracyInfo around it.
+
+    With ``DECISION_KERNEL == 'numba'`` the information and the 2x2 Schur complement's smallest
+    eigenvalue come from a closed form in one compiled loop (``_min_eigenvalue_kernel``), and
+    the decision sigma_weak > max_sigma_m is read as lambda_min < 1 / max_sigma_m^2; when
+    lambda_min lies within a margin of that threshold (see ``_MARGIN_REL``), or anything is not
+    finite, ``degenerate_directions`` decides, so the answer is the reference's.
+    """
+    if DECISION_KERNEL != 'numba' or obs.count == 0 or not max_sigma_m > 0:
+        return bool(degenerate_directions(obs, None, max_sigma_m).degenerate)
+    lam_min, lam_max = _min_eigenvalue_kernel(np.ascontiguousarray(obs.z, dtype=np.float64),
+                                              np.ascontiguousarray(obs.R, dtype=np.float64),
+                                              np.ascontiguousarray(obs.kind == _LINE))
+    thr = 1.0 / (max_sigma_m * max_sigma_m)
+    margin = _MARGIN_REL * thr + _MARGIN_SPREAD * abs(lam_max)
+    if not (np.isfinite(lam_min) and np.isfinite(lam_max)) or thr <= 1e-9 \
+            or abs(lam_min - thr) <= margin:
+        return bool(degenerate_directions(obs, None, max_sigma_m).degenerate)
+    return bool(lam_min < thr)
+
+
+@njit
+def _min_eigenvalue_kernel(z, R, line):
+    """Smallest and largest eigenvalue of ``degenerate_directions``'s heading-marginalised
+    position information (module docstring), from the same H_j and R_j^-1 (2x2 closed form)
+    summed over the observations; ``z`` (M, 2), ``R`` (M, 2, 2), ``line`` (M,) bool."""
+    i00 = i01 = i02 = i11 = i12 = i22 = 0.0
+    for m in range(z.shape[0]):
+        a = z[m, 1]
+        ca = math.cos(a)
+        sa = math.sin(a)
+        # H = [[h0, h1, 0], [h3, h4, -1]]
+        h0 = -ca
+        h1 = -sa
+        if line[m]:
+            h3 = 0.0
+            h4 = 0.0
+        else:
+            r = max(z[m, 0], 1e-6)
+            h3 = sa / r
+            h4 = -ca / r
+        r00 = R[m, 0, 0]
+        r01 = 0.5 * (R[m, 0, 1] + R[m, 1, 0])
+        r11 = R[m, 1, 1]
+        det = r00 * r11 - r01 * r01
+        if not det > 0.0:
+            return math.nan, math.nan
+        q00 = r11 / det
+        q01 = -r01 / det
+        q11 = r00 / det
+        # H^T Q H for H's columns c0 = (h0, h3), c1 = (h1, h4), c2 = (0, -1)
+        i00 += h0 * (q00 * h0 + q01 * h3) + h3 * (q01 * h0 + q11 * h3)
+        i01 += h0 * (q00 * h1 + q01 * h4) + h3 * (q01 * h1 + q11 * h4)
+        i11 += h1 * (q00 * h1 + q01 * h4) + h4 * (q01 * h1 + q11 * h4)
+        i02 += -(h0 * q01 + h3 * q11)
+        i12 += -(h1 * q01 + h4 * q11)
+        i22 += q11
+    if i22 > 1e-12:
+        a00 = i00 - i02 * i02 / i22
+        a01 = i01 - i02 * i12 / i22
+        a11 = i11 - i12 * i12 / i22
+    else:
+        a00, a01, a11 = i00, i01, i11
+    half_tr = 0.5 * (a00 + a11)
+    disc = math.sqrt(0.25 * (a00 - a11) ** 2 + a01 * a01)
+    lo = half_tr - disc
+    hi = half_tr + disc
+    # eigh's eigenvalues clipped at 0 (degenerate_directions: np.maximum(w, 0))
+    return max(lo, 0.0), max(hi, 0.0)
