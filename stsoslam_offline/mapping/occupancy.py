@@ -303,18 +303,30 @@ class OccupancyBuilder:
         l_hit, l_miss = self.cfg.log_odds_hit, self.cfg.log_odds_miss
         clamp = self.cfg.log_odds_clamp
         tj0, ti0 = ja // t, ia // t
+        kernel = _RAY_KERNEL == 'numba'
+        if kernel:
+            any_seen = _slots_seen(n_miss, n_hit, area)
+            lo32, hi32 = np.float32(-clamp), np.float32(clamp)   # np.clip's bounds on float32
         for slot, tid in enumerate(tile_ids.tolist()):
-            hm = n_miss[slot * area:(slot + 1) * area]
-            hh = n_hit[slot * area:(slot + 1) * area]
-            seen = (hh + hm) > 0
-            if not seen.any():                       # inside a ray's box, crossed by none
-                continue
+            if kernel:
+                if not any_seen[slot]:               # inside a ray's box, crossed by none
+                    continue
+            else:
+                hm = n_miss[slot * area:(slot + 1) * area]
+                hh = n_hit[slot * area:(slot + 1) * area]
+                seen = (hh + hm) > 0
+                if not seen.any():                   # inside a ray's box, crossed by none
+                    continue
             tkey = (tj0 + tid // ntx, ti0 + tid % ntx)
             tile = self._tiles.get(tkey)
             if tile is None:
                 tile = (np.zeros(area, np.float32), np.zeros(area, bool))
                 self._tiles[tkey] = tile
             tlo, tob = tile
+            if kernel:
+                _apply_tile(n_miss, n_hit, slot * area, float(l_hit), float(l_miss), lo32, hi32,
+                            tlo, tob)
+                continue
             # a cell both crossed and hit within one batch gets both updates (sum of log-odds)
             tlo += (hh * l_hit + hm * l_miss).astype(np.float32)
             np.clip(tlo, -clamp, clamp, out=tlo)
@@ -431,6 +443,38 @@ def _count_ray_samples(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, tile_shi
                 base = np.int64(slot) << bits
                 last_tile = tile
             n_miss[base | ((row & mask) << tile_shift) | (col & mask)] += 1
+
+
+@njit
+def _slots_seen(n_miss, n_hit, area):
+    """(slots,) bool: does any cell of the slot's tile have a miss or a hit this batch."""
+    n = n_miss.shape[0] // area
+    out = np.zeros(n, np.bool_)
+    for slot in range(n):
+        for i in range(slot * area, (slot + 1) * area):
+            if n_miss[i] != 0 or n_hit[i] != 0:
+                out[slot] = True
+                break
+    return out
+
+
+@njit
+def _apply_tile(n_miss, n_hit, start, l_hit, l_miss, lo32, hi32, tlo, tob):
+    """One tile's batch update, as ``_flush``'s numpy lines do it cell by cell: the float64
+    sum hits * l_hit + misses * l_miss rounded to float32, added to the float32 log-odds,
+    clamped to [lo32, hi32] (np.clip: max, then min), observed |= any count."""
+    for i in range(tlo.shape[0]):
+        hh = n_hit[start + i]
+        hm = n_miss[start + i]
+        d = np.float32(np.float64(hh) * l_hit + np.float64(hm) * l_miss)
+        v = tlo[i] + d
+        if v < lo32:
+            v = lo32
+        if v > hi32:
+            v = hi32
+        tlo[i] = v
+        if hh + hm > 0:
+            tob[i] = True
 
 def render_occupancy(scans: Iterable[Scan], robot_poses: ArrayLike, cfg: MapConfig,
                      every_k: int | None = None) -> OccupancyGrid:

@@ -72,15 +72,20 @@ def test_counts_equal_numpy_per_batch(rng, monkeypatch):
     assert len(calls) >= 4 and min(calls) > 0
 
 
-@pytest.mark.parametrize('invalid,noreturn', [('clear', 'clear'), ('ignore', 'ignore')])
-def test_grid_identical_with_either_kernel(rng, monkeypatch, invalid, noreturn):
-    cfg = MapConfig(resolution_m=0.05, invalid_beams=invalid, noreturn_beams=noreturn)
+@pytest.mark.parametrize('invalid,noreturn,clamp', [('clear', 'clear', None),
+                                                    ('ignore', 'ignore', None),
+                                                    ('clear', 'clear', 1.3)])
+def test_grid_identical_with_either_kernel(rng, monkeypatch, invalid, noreturn, clamp):
+    extra = {} if clamp is None else {'log_odds_clamp': clamp}     # clamped cells too
+    cfg = MapConfig(resolution_m=0.05, invalid_beams=invalid, noreturn_beams=noreturn, **extra)
     # far into negative coordinates: tiles on both sides of the world origin
     scans, poses = _noisy_scans(rng, 30, centre=(-317.3, -52.9))
     a = _grid(scans, poses, cfg, 'numpy', monkeypatch, flush=3000)
     b = _grid(scans, poses, cfg, 'numba', monkeypatch, flush=3000)
     _same_grid(a, b)
     assert (a.log_odds > 0).sum() > 100 and (a.log_odds < 0).sum() > 1000
+    if clamp is not None:
+        assert (np.abs(a.log_odds) == np.float32(clamp)).sum() > 100
 
 
 def test_degenerate_rays_identical(monkeypatch):
