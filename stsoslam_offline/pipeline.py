@@ -390,6 +390,7 @@ class ScanStore:
         self.dropped_at: int | None = None     # pairs read when the budget ran out
         self.complete = False                  # the whole stream was kept
         self._kept: list | None = [] if self.budget_b > 0 else None
+        self._slots = (0, 0)                   # positions of ranges / intensities in a kept row
 
     @staticmethod
     def _compact(a):
@@ -402,7 +403,17 @@ class ScanStore:
         return a, False
 
     def record(self, pairs: Iterable) -> Iterator:
-        """Yield ``pairs`` unchanged (the very objects), keeping each while the budget lasts."""
+        """Yield ``pairs`` unchanged (the very objects), keeping each while the budget lasts.
+
+        A kept scan is its field values (``Scan``'s order), ranges and intensities compacted,
+        so that the float64 arrays of the read are not held; ``replay`` builds the Scan again.
+        """
+        from operator import attrgetter
+
+        from stsoslam_offline.types import Scan
+        names = tuple(f.name for f in dataclasses.fields(Scan))
+        i_r, i_i = names.index('ranges'), names.index('intensities')
+        get = attrgetter(*names)
         for scan, pose in pairs:
             kept = self._kept
             if kept is not None:
@@ -413,22 +424,29 @@ class ScanStore:
                     self.dropped_at = self.pairs
                     self._kept = None           # the later passes read the log again
                 else:
-                    small = dataclasses.replace(scan, ranges=r, intensities=it) if r32 or i32 else scan
-                    kept.append((small, pose, r32, i32))
+                    vals = list(get(scan))
+                    vals[i_r], vals[i_i] = r, it
+                    kept.append((tuple(vals), pose, r32, i32))
             self.pairs += 1
             yield scan, pose
         self.complete = self._kept is not None
+        self._slots = (i_r, i_i)
 
     def replay(self) -> Iterator:
         """The kept pairs again, in order (only when ``complete`` and not released)."""
         if not self.complete or self._kept is None:
             raise RuntimeError('ScanStore.replay: the stream was not kept whole')
-        for scan, pose, r32, i32 in self._kept:
+        from stsoslam_offline.types import Scan
+        i_r, i_i = self._slots
+        f64 = np.float64
+        for vals, pose, r32, i32 in self._kept:
             if r32 or i32:
-                scan = dataclasses.replace(
-                    scan, ranges=scan.ranges.astype(np.float64) if r32 else scan.ranges,
-                    intensities=scan.intensities.astype(np.float64) if i32 else scan.intensities)
-            yield scan, pose
+                vals = list(vals)
+                if r32:
+                    vals[i_r] = vals[i_r].astype(f64)
+                if i32:
+                    vals[i_i] = vals[i_i].astype(f64)
+            yield Scan(*vals), pose
 
     @property
     def available(self) -> bool:

@@ -63,7 +63,7 @@ def test_record_passes_the_pairs_through_and_replay_gives_them_again(rng):
             _same_scan(s0, s1)
             assert p1.tobytes() == p0.tobytes()
     # float32-exact ranges are held as float32 (half the memory), the others as they are
-    kinds = [k[0].ranges.dtype for k in store._kept]
+    kinds = [k[0][store._slots[0]].dtype for k in store._kept]
     assert kinds.count(np.float32) == 7 and kinds.count(np.float64) == 13
     store.release()
     assert not store.available
