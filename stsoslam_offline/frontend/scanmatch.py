@@ -15,11 +15,14 @@ axis stays with odometry instead of sliding). A scan becomes a keyframe after
 matched with an RMS residual under 2 cm (unless the map would fall out of sight), so that a
 bad match does not corrupt the map for the following scans.
 
-Budget (measured on Intel, ``stsoslam_offline.bench.frontend``, on a 2-core machine shared with
-other jobs): ~0.6 ms CPU per scan, ~8.5 s CPU to match all 13,631 scans (11.3 s before the
-iteration was cut to one table gather and ~30 numpy calls, with bitwise-identical poses;
-benchmarks/frontend speed.csv). Per iteration, numpy's per-call overhead on ~180-point arrays,
-not arithmetic, is the cost; mean 3.9 iterations (the gate schedule needs 3). Matching every scan is
+Budget (measured on Intel on a 2-core machine shared with other jobs): ~0.25 ms CPU per scan,
+~3.3 s CPU to match all 13,631 scans (session 6: numba loops for a GridMap's correspondences,
+its cells and its dilation, and the scan's points — ``ICP_KERNEL``; 7.9 s with the numpy
+reference, 11.3 s before session 5's table gather; the poses are bitwise-identical either way:
+benchmarks/profile/frontend_render_s6.csv). The two matrix products of an iteration (R s and
+J^T W J) stay numpy's: its BLAS sums in its own order (fused multiply-adds), and the kernels
+leave those sums to it so that nothing changes by a bit. Mean 3.9 iterations (the gate
+schedule needs 3). Matching every scan is
 the default because Intel's scan stamps come in bursts (34 % of consecutive gaps < 20 ms): the
 odometry at a late stamp is wrong while turning, and only a match recovers the scan's pose.
 ``icp_min_distance_m`` / ``icp_min_angle_deg`` > 0 skip scans after little odometry motion (their

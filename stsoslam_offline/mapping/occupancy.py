@@ -20,13 +20,16 @@ then polar):
   ``cfg.invalid_beams == 'clear'`` (the default) and are dropped when it is ``'ignore'``;
 - log-odds are clamped to ``±cfg.log_odds_clamp``.
 
-Ray casting is a vectorised DDA (the Bresenham stepping rule): every ray advances exactly
-one cell along its major axis per sample and the minor coordinate follows the ray, so each
-beam updates each cell it crosses once and never its own endpoint cell as a miss. There is
-no Python loop per beam: beams are sorted by length and processed in padded (beams × steps)
-blocks of ~10^5 samples; the samples' cells are keyed tile-major and counted with
-``np.bincount`` over the tiles the batch touched only (memory follows the area a batch of
-scans touched, not its bounding box), then added to those tiles whole.
+Ray casting is a DDA (the Bresenham stepping rule): every ray advances exactly one cell
+along its major axis per sample and the minor coordinate follows the ray, so each beam
+updates each cell it crosses once and never its own endpoint cell as a miss. The per-beam
+set-up is vectorised over a batch; the samples' cells are keyed tile-major and counted over
+the tiles the batch touched only (memory follows the area a batch of scans touched, not its
+bounding box), then added to those tiles whole. The counting and the tile updates run as
+numba loops (``_count_ray_samples``, ``_apply_tile``; Intel: 159 M samples at ~3.7 ns each);
+the numpy reference (``_RAY_KERNEL = 'numpy'``: rays sorted by length in padded (beams ×
+steps) blocks of ~10^5 samples, ``np.bincount``) gives the same grid bit for bit (the same
+float32 sample positions, integer counts, the same float32 accumulation and clamp).
 
 Clamping is applied after every batch of scans (``_FLUSH_BEAMS`` beams, a few hundred
 scans) rather than after every single scan: a deviation from the textbook's per-update
