@@ -74,11 +74,21 @@ def _first_use() -> None:
                           np.zeros(9, np.int64))
     if hasattr(sm, '_points_kernel'):
         sm._points_kernel(np.ones((1, 2)), np.ones(1), 0.0, 2.0, True, 0.0, 0.0, np.empty((1, 2)))
+    if hasattr(sm, '_cells_kernel'):
+        sm._cells_kernel(np.zeros((2, 2)), 0.1)
     if hasattr(occ, '_count_ray_samples'):
         one = np.zeros(1, np.float32)
+        area = occ._TILE * occ._TILE
         occ._count_ray_samples(one, one, one, one, np.zeros(1, np.int64), 0, 0, 1,
-                               np.zeros(1, np.int32), occ._TILE_SHIFT,
-                               np.zeros(occ._TILE * occ._TILE, np.uint16))
+                               np.zeros(1, np.int32), occ._TILE_SHIFT, np.zeros(area, np.uint16))
+    if hasattr(occ, '_apply_tile'):
+        miss, hit = np.zeros(area, np.uint16), np.zeros(area, np.int64)
+        occ._slots_seen(miss, hit, area)
+        occ._apply_tile(miss, hit, 0, 0.85, -0.4, np.float32(-10), np.float32(10),
+                        np.zeros(area, np.float32), np.zeros(area, bool))
+    from stsoslam_offline.frontend import degeneracy as dg
+    if hasattr(dg, '_min_eigenvalue_kernel'):
+        dg._min_eigenvalue_kernel(np.ones((1, 2)), np.eye(2)[None], np.ones(1, bool))
 
 
 def worker(data: Path) -> list[dict]:
