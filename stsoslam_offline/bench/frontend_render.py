@@ -17,6 +17,8 @@ by the first pass of a warm-up process) — the warm figures are the run's cost.
   the refined poses (sha of log-odds + observed / of the points);
 - ``plots``: ``plot_map`` and ``plot_uncertainty`` on that grid (the PNG bytes may differ
   between versions: the figures' layout is not part of the byte-identity);
+- ``degeneracy``: the per-update degeneracy flag on every 4th scan's observations
+  (``degeneracy.is_degenerate`` where the code has it, else ``degenerate_directions``);
 - ``replay``: ``pipeline.ScanStore`` record + two replays (where the code has it), against the
   two extra reads of the log it replaces;
 - ``process``: the worker's whole CPU (imports and numba's first use included).
@@ -133,6 +135,16 @@ def worker(data: Path) -> list[dict]:
     rows.append({'stage': 'render: cloud (PointCloudAccumulator)', 'n': len(pairs), 'cpu_s': cpu,
                  'wall_s': wall, 'sha256_16': _sha(pts)})
 
+    from stsoslam_offline.frontend import degeneracy as dg
+    from stsoslam_offline.frontend.extract import extract_observations_batch
+    sub = [s for s, _ in pairs[::4]]
+    obs = [o for i in range(0, len(sub), 64)
+           for o in extract_observations_batch(sub[i:i + 64], cfg.frontend)]
+    decide = getattr(dg, 'is_degenerate', None) or (lambda o: bool(dg.degenerate_directions(o).degenerate))
+    flags, cpu, wall = _timed(lambda: np.array([decide(o) for o in obs]))
+    rows.append({'stage': 'degeneracy flag (every 4th scan; the filter loop: once per update)',
+                 'n': len(obs), 'cpu_s': cpu, 'wall_s': wall, 'sha256_16': _sha(flags),
+                 'note': json.dumps({'degenerate': int(flags.sum())})})
     from stsoslam_offline.plotting import plot_map, plot_uncertainty
     from stsoslam_offline.types import MapLandmarks, SlamResult, Trajectory
     stamps = np.array([s.stamp for s, _ in pairs])
