@@ -112,3 +112,9 @@ def test_run_map_reads_the_log_once_and_writes_the_same_products(tmp_path, monke
     reused = got[64.0][2]['scans_reused']
     assert reused['complete'] and reused['pairs'] == 60
     assert 'scans_reused' not in got[0.0][2]
+
+
+def test_negative_budget_is_a_config_error():
+    from stsoslam_offline.errors import ConfigError
+    with pytest.raises(ConfigError, match='reuse_scans_mib'):
+        load_config(None, ['frontend.reuse_scans_mib=-1'])
