@@ -163,7 +163,7 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
 
 def _local_items(stream: Iterable) -> Iterator[tuple]:
     """``FrontendItem`` -> (stamp, raw pose, pose, update, control, observations, degenerate);
-    degenerate None: the filter loop works it out (``degeneracy.degenerate_directions``)."""
+    degenerate None: the filter loop works it out (``degeneracy.is_degenerate``)."""
     for it in stream:
         yield it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, it.observations, None
 
@@ -172,7 +172,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
                 fe_times: dict, progress, should_stop) -> SlamResult:
     """The filter loop of ``run_slam`` over front-end items (local or from the child)."""
     from stsoslam_offline.filters import best_particle_landmarks, make_filter
-    from stsoslam_offline.frontend.degeneracy import degenerate_directions
+    from stsoslam_offline.frontend.degeneracy import is_degenerate
     from stsoslam_offline.models.motion import make_motion_model
 
     fcfg = cfg.frontend
@@ -231,7 +231,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
             trace.add_update(stamp, odom_pose, mean, state.poses, info.parents, info.ess,
                              info.fading_mean,
                              float(np.sqrt(max(w @ ((pos - mu) ** 2).sum(axis=1), 0.0))),
-                             bool(degenerate_directions(obs).degenerate) if degen is None else degen)
+                             is_degenerate(obs) if degen is None else degen)
             last_stamp = stamp
             if streamer is not None and (trace.num_updates & 15) == 0:
                 streamer.send_final()
@@ -364,6 +364,104 @@ class _PoseStreamer:
         self.remote.send_poses(geometry.compose(seg[su - (self.decided + 1)], rel))
         self.decided = kk
         self.sent_scans = n_dec
+
+
+class ScanStore:
+    """The first read's (scan, odometry pose) pairs, kept for the passes after the filter (the
+    pose-graph refinement, the render pass) so that they need not read and decode the log again.
+
+    ``record(pairs)`` passes the pairs through and keeps them; ``replay()`` yields them again,
+    each scan equal to the one read (same field values, float64 ranges and intensities). Ranges
+    and intensities that survive a float32 round trip bit for bit (every ROS ``LaserScan``:
+    float32 on the wire) are held as float32, others as they are. Memory is bounded: past
+    ``budget_mib`` the store drops what it holds and ``replay()`` is no longer available
+    (``complete`` False), so the later passes read the log as before.
+
+    Args:
+        budget_mib: the most the kept arrays and their objects may take [MiB]; 0: keep nothing.
+    """
+
+    _OVERHEAD_B = 400          # per pair: the Scan, its small arrays, the list slots (measured ~350)
+
+    def __init__(self, budget_mib: float) -> None:
+        self.budget_b = int(float(budget_mib) * 2 ** 20)
+        self.bytes = 0
+        self.pairs = 0
+        self.dropped_at: int | None = None     # pairs read when the budget ran out
+        self.complete = False                  # the whole stream was kept
+        self._kept: list | None = [] if self.budget_b > 0 else None
+        self._slots = (0, 0)                   # positions of ranges / intensities in a kept row
+
+    @staticmethod
+    def _compact(a):
+        """``a`` as float32 if that round trip is exact bit for bit (NaN payloads too), else ``a``."""
+        if a is None or a.dtype != np.float64:
+            return a, False
+        a32 = a.astype(np.float32)
+        if a32.astype(np.float64).tobytes() == a.tobytes():
+            return a32, True
+        return a, False
+
+    def record(self, pairs: Iterable) -> Iterator:
+        """Yield ``pairs`` unchanged (the very objects), keeping each while the budget lasts.
+
+        A kept scan is its field values (``Scan``'s order), ranges and intensities compacted,
+        so that the float64 arrays of the read are not held; ``replay`` builds the Scan again.
+        """
+        from operator import attrgetter
+
+        from stsoslam_offline.types import Scan
+        names = tuple(f.name for f in dataclasses.fields(Scan))
+        i_r, i_i = names.index('ranges'), names.index('intensities')
+        get = attrgetter(*names)
+        for scan, pose in pairs:
+            kept = self._kept
+            if kept is not None:
+                r, r32 = self._compact(scan.ranges)
+                it, i32 = self._compact(scan.intensities)
+                self.bytes += r.nbytes + (0 if it is None else it.nbytes) + self._OVERHEAD_B
+                if self.bytes > self.budget_b:
+                    self.dropped_at = self.pairs
+                    self._kept = None           # the later passes read the log again
+                else:
+                    vals = list(get(scan))
+                    vals[i_r], vals[i_i] = r, it
+                    kept.append((tuple(vals), pose, r32, i32))
+            self.pairs += 1
+            yield scan, pose
+        self.complete = self._kept is not None
+        self._slots = (i_r, i_i)
+
+    def replay(self) -> Iterator:
+        """The kept pairs again, in order (only when ``complete`` and not released)."""
+        if not self.complete or self._kept is None:
+            raise RuntimeError('ScanStore.replay: the stream was not kept whole')
+        from stsoslam_offline.types import Scan
+        i_r, i_i = self._slots
+        f64 = np.float64
+        for vals, pose, r32, i32 in self._kept:
+            if r32 or i32:
+                vals = list(vals)
+                if r32:
+                    vals[i_r] = vals[i_r].astype(f64)
+                if i32:
+                    vals[i_i] = vals[i_i].astype(f64)
+            yield Scan(*vals), pose
+
+    @property
+    def available(self) -> bool:
+        """Whether ``replay()`` can serve a pass (the whole stream kept, not released)."""
+        return self.complete and self._kept is not None
+
+    def release(self) -> None:
+        """Drop the kept pairs (after the last pass that needs them)."""
+        self._kept = None
+
+    def summary(self) -> dict:
+        """For run.json: pairs seen, MiB kept, whether replayed passes could use it."""
+        return {'pairs': self.pairs, 'kept_mib': round(self.bytes / 2 ** 20, 1),
+                'budget_mib': round(self.budget_b / 2 ** 20, 1), 'complete': self.complete,
+                'dropped_at_pair': self.dropped_at}
 
 
 class PairSource:
@@ -563,7 +661,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
     try:
         if map_cfg is not None:
             render = _ChildRender(source, map_cfg, pose_q, render_hold)
-        from stsoslam_offline.frontend.degeneracy import degenerate_directions
+        from stsoslam_offline.frontend.degeneracy import is_degenerate
         from stsoslam_offline.frontend.extract import frontend_stream
         w0, c0 = _time.perf_counter(), _time.process_time()
         icp = None
@@ -581,7 +679,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
             upd = np.fromiter((b.update for b in buf), bool, n)
             # the degeneracy flag depends on the observations only: worked out here, off the
             # filter's critical path
-            degen = [bool(degenerate_directions(b.observations).degenerate) if b.update else None
+            degen = [is_degenerate(b.observations) if b.update else None
                      for b in buf]
             put(('batch', stamps, raw, pose, upd, [b.control for b in buf],
                  [b.observations for b in buf], degen))

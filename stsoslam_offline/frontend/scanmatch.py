@@ -15,11 +15,14 @@ axis stays with odometry instead of sliding). A scan becomes a keyframe after
 matched with an RMS residual under 2 cm (unless the map would fall out of sight), so that a
 bad match does not corrupt the map for the following scans.
 
-Budget (measured on Intel, ``stsoslam_offline.bench.frontend``, on a 2-core machine shared with
-other jobs): ~0.6 ms CPU per scan, ~8.5 s CPU to match all 13,631 scans (11.3 s before the
-iteration was cut to one table gather and ~30 numpy calls, with bitwise-identical poses;
-benchmarks/frontend speed.csv). Per iteration, numpy's per-call overhead on ~180-point arrays,
-not arithmetic, is the cost; mean 3.9 iterations (the gate schedule needs 3). Matching every scan is
+Budget (measured on Intel on a 2-core machine shared with other jobs): ~0.25 ms CPU per scan,
+~3.3 s CPU to match all 13,631 scans (session 6: numba loops for a GridMap's correspondences,
+its cells and its dilation, and the scan's points — ``ICP_KERNEL``; 7.9 s with the numpy
+reference, 11.3 s before session 5's table gather; the poses are bitwise-identical either way:
+benchmarks/profile/frontend_render_s6.csv). The two matrix products of an iteration (R s and
+J^T W J) stay numpy's: its BLAS sums in its own order (fused multiply-adds), and the kernels
+leave those sums to it so that nothing changes by a bit. Mean 3.9 iterations (the gate
+schedule needs 3). Matching every scan is
 the default because Intel's scan stamps come in bursts (34 % of consecutive gaps < 20 ms): the
 odometry at a late stamp is wrong while turning, and only a match recovers the scan's pose.
 ``icp_min_distance_m`` / ``icp_min_angle_deg`` > 0 skip scans after little odometry motion (their
@@ -41,15 +44,19 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from stsoslam_offline.config import FrontendConfig
 from stsoslam_offline.frontend.icp_gate import IcpGate
 from stsoslam_offline.geometry import transform_points
+from stsoslam_offline.jit import njit
 from stsoslam_offline.types import Scan
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 F64 = NDArray[np.float64]
 
@@ -97,6 +104,166 @@ def _solve_spd3(a11: float, a12: float, a13: float, a22: float, a23: float, a33:
     return x1, x2, x3
 
 
+# How icp_point_to_line finds a GridMap's correspondences: 'numba' (the compiled loop, the
+# default) or 'numpy' (the reference the kernel is tested against; the same poses bit for bit)
+ICP_KERNEL = 'numba'
+
+
+def _resolve_kernel(kernel: str | None) -> str:
+    k = ICP_KERNEL if kernel is None else str(kernel)
+    if k not in ('numba', 'numpy'):
+        raise ValueError(f"icp kernel must be 'numba' or 'numpy', got {k!r}")
+    return k
+
+
+def _grid_correspond_numpy(rot: F64, xy: F64, table: F64, cells: NDArray[np.int64], origin: F64,
+                           shape: tuple[int, int], inv_cell: float, gate: float, reach: float,
+                           oriented: bool, c: float, s: float, sensor: tuple[float, float],
+                           w_res: float) -> tuple[F64, F64]:
+    """One ICP iteration's correspondences against a ``GridMap`` (numpy reference).
+
+    Args:
+        rot: (K, 2) the scan points rotated by the pose's heading (R s) [m].
+        xy: (2,) the pose's translation [m]; c, s: cos / sin of its heading.
+        table, cells, origin, shape, inv_cell: the map's element table (E + 1, 4), cell -> element
+            (-1: none), grid origin (2,) [m], (H, W) and 1 / cell size [1/m].
+        gate: gate on |r| [m]; ``gate + reach`` gates the distance to the element's centroid.
+        oriented, sensor: match only elements facing the scanner at ``sensor`` (robot frame).
+        w_res: information of one residual [1/m^2] (the Huber weight's ceiling).
+    Returns:
+        A (I, 4): the inlier rows (n_x, n_y, n . perp(R s), -r) in scan order, and
+        Aw (I, 3): their first three columns times the Huber weight of r.
+    """
+    q = rot + xy
+    # GridMap.query inlined: the same cell, element and distances, fewer numpy calls
+    ij = ((q - origin) * inv_cell).astype(np.int64)
+    # the cell, clamped to the grid per axis (GridMap.query's maximum / minimum), flat
+    flat = np.ravel_multi_index((ij[:, 0], ij[:, 1]), shape, mode='clip')
+    # (K, 4): p_x, p_y, n_x, n_y (take: a third of fancy indexing's cost on rows)
+    P = table.take(cells.take(flat), axis=0)
+    n = P[:, 2:]
+    dq = P[:, :2] - q                              # element - point
+    d = np.hypot(dq[:, 0], dq[:, 1])
+    e = n * dq
+    J = np.empty((q.shape[0], 4))
+    # J[:, 3] = n . (element - point) = -r exactly (IEEE negation commutes with * and +);
+    # |r|, the Huber weights and r . r are unchanged and the caller negates M[:, 3] back
+    np.add(e[:, 0], e[:, 1], out=J[:, 3])
+    J[:, 0:2] = n
+    f = rot * P[:, 3:1:-1]                         # (rot_x n_y, rot_y n_x)
+    np.subtract(f[:, 0], f[:, 1], out=J[:, 2])
+    use = (d <= gate + reach) & (np.abs(J[:, 3]) <= gate)
+    if oriented:
+        # the element must not face away from the scanner: a wall's far face is not what
+        # the beam hit (grazing elements, whose sign is uncertain, are let through)
+        sx = xy[0] + c * sensor[0] - s * sensor[1]
+        sy = xy[1] + s * sensor[0] + c * sensor[1]
+        vx, vy = q[:, 0] - sx, q[:, 1] - sy
+        use &= (n[:, 0] * vx + n[:, 1] * vy) < _FACING_COS * np.hypot(vx, vy)
+    A = J.compress(use, axis=0)                    # J[use], faster on rows
+    w = np.minimum(w_res, (w_res * _HUBER_M) / np.maximum(np.abs(A[:, 3]), 1e-12))   # Huber
+    return A, A[:, :3] * w[:, None]
+
+
+@njit
+def _grid_correspond_kernel(rot, x, y, table, cells, ox, oy, H, W, inv_cell, gate, dist_gate,
+                            oriented, sx, sy, w_res, huber_num, A, Aw):
+    """``_grid_correspond_numpy`` as one loop over the scan points: the same cells, elements,
+    gates and arithmetic (element by element, in the same order of operations), written into
+    the first I rows of ``A`` (K, 4) and ``Aw`` (K, 3); returns I.
+
+    ``dist_gate`` = gate + reach [m]; (sx, sy): the scanner in the map frame [m]; ``huber_num``
+    = w_res * Huber threshold. ``cells`` (H * W,) int64, ``table`` (E + 1, 4) with the far
+    sentinel last (what index -1 takes in the reference).
+    """
+    K = rot.shape[0]
+    last = table.shape[0] - 1
+    dist_gate2_lo = dist_gate * dist_gate * (1.0 - 1e-9)
+    dist_gate2_hi = dist_gate * dist_gate * (1.0 + 1e-9)
+    n = 0
+    for k in range(K):
+        rx = rot[k, 0]
+        ry = rot[k, 1]
+        qx = rx + x
+        qy = ry + y
+        i = np.int64((qx - ox) * inv_cell)       # truncation toward zero, as astype(int64)
+        j = np.int64((qy - oy) * inv_cell)
+        if i < 0:
+            i = 0
+        elif i > H - 1:
+            i = H - 1
+        if j < 0:
+            j = 0
+        elif j > W - 1:
+            j = W - 1
+        e = cells[i * W + j]
+        if e < 0:
+            e = last
+        nx = table[e, 2]
+        ny = table[e, 3]
+        dqx = table[e, 0] - qx
+        dqy = table[e, 1] - qy
+        rr = nx * dqx + ny * dqy                    # -r
+        if not abs(rr) <= gate:
+            continue
+        # hypot(dqx, dqy) <= dist_gate, decided on the squared distance when it is clear by far
+        # more than its rounding (a few ulp), else by hypot itself: the reference's decisions
+        d2 = dqx * dqx + dqy * dqy
+        if d2 > dist_gate2_hi:
+            continue
+        if d2 >= dist_gate2_lo and not math.hypot(dqx, dqy) <= dist_gate:
+            continue
+        if oriented:
+            vx = qx - sx
+            vy = qy - sy
+            if not (nx * vx + ny * vy < _FACING_COS * math.hypot(vx, vy)):
+                continue
+        A[n, 0] = nx
+        A[n, 1] = ny
+        A[n, 2] = rx * ny - ry * nx
+        A[n, 3] = rr
+        a = abs(rr)
+        if a < 1e-12:                               # np.maximum(|r|, 1e-12)
+            a = 1e-12
+        w = huber_num / a                           # Huber: np.minimum(w_res, w) (no NaN here)
+        if w > w_res:
+            w = w_res
+        Aw[n, 0] = nx * w
+        Aw[n, 1] = ny * w
+        Aw[n, 2] = A[n, 2] * w
+        n += 1
+    return n
+
+
+@njit
+def _points_kernel(dirs, r, rmin, hi, hi_is_range_max, sx, sy, out):
+    """``IcpOdometry._points``'s numpy path as one loop: the returns with ``rmin <= r`` and
+    ``r < hi`` (``hi_is_range_max``: the scan's own range_max, exclusive) or ``r <= hi``
+    (max_range_m, inclusive), NaN failing both, as ``dirs[i] * r[i]`` plus the sensor's
+    offset (sx, sy) when it is not zero; written into the first K rows of ``out`` (N, 2),
+    returns K."""
+    n = 0
+    shift = sx != 0.0 or sy != 0.0
+    for i in range(r.shape[0]):
+        v = r[i]
+        if not v >= rmin:
+            continue
+        if hi_is_range_max:
+            if not v < hi:
+                continue
+        elif not v <= hi:
+            continue
+        px = dirs[i, 0] * v
+        py = dirs[i, 1] * v
+        if shift:
+            px += sx
+            py += sy
+        out[n, 0] = px
+        out[n, 1] = py
+        n += 1
+    return n
+
+
 @dataclass(frozen=True, slots=True)
 class IcpResult:
     """One ICP registration."""
@@ -139,7 +306,7 @@ def scan_points(scan: Scan, max_range_m: float) -> F64:
     return np.column_stack((scan.sensor_pose[0] + r * np.cos(a), scan.sensor_pose[1] + r * np.sin(a)))
 
 
-def estimate_normals(pts: F64, tree: cKDTree, k: int = _NORMAL_NEIGHBOURS) -> tuple[F64, NDArray[np.bool_]]:
+def estimate_normals(pts: F64, tree: 'cKDTree', k: int = _NORMAL_NEIGHBOURS) -> tuple[F64, NDArray[np.bool_]]:
     """Unit normals (M, 2) of map points by PCA of their k nearest neighbours, and which are usable.
 
     A normal is usable when the neighbourhood is line-like: the smaller eigenvalue of the local
@@ -235,16 +402,10 @@ class GridMap:
         # zero normal) that grid cells without an element (-1) index: one gather per ICP iteration
         self.table = np.zeros((0, 4))
 
-    def add(self, pts_world: F64, normals_world: F64) -> None:
-        """Add one keyframe (its usable points and their normals, map frame) and rebuild."""
-        self.frames.append((pts_world, normals_world))
-        pts = np.concatenate([f[0] for f in self.frames])
-        nrm = np.concatenate([f[1] for f in self.frames])
-        self.points = np.zeros((0, 2))
-        self.table = np.zeros((0, 4))
-        if pts.shape[0] == 0:
-            return
-        g = self.cell
+    def _cells_numpy(self, pts: F64, g: float) -> tuple:
+        """The occupied cells of ``pts`` (N, 2) [m] on a ``g`` grid (numpy reference of
+        ``_cells_kernel``; sets ``_origin``): sorted flat cell keys (C,), each point's cell
+        (N,), points per cell (C,), the cells' centroids x, y (C,) [m], and (H, W)."""
         # two empty cells of border: every 3x3 neighbourhood of a clamped query is inside
         # column minima (pts.min(0) on an (N, 2) array costs ~6x more; min is exact either way)
         self._origin = np.array((pts[:, 0].min(), pts[:, 1].min())) - 2 * g
@@ -264,6 +425,26 @@ class GridMap:
             ukey, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
         cx = np.bincount(inv, pts[:, 0]) / cnt
         cy = np.bincount(inv, pts[:, 1]) / cnt
+        return ukey, inv, cnt, cx, cy, H, W
+
+    def add(self, pts_world: F64, normals_world: F64) -> None:
+        """Add one keyframe (its usable points and their normals, map frame) and rebuild."""
+        self.frames.append((pts_world, normals_world))
+        pts = np.concatenate([f[0] for f in self.frames])
+        nrm = np.concatenate([f[1] for f in self.frames])
+        self.points = np.zeros((0, 2))
+        self.table = np.zeros((0, 4))
+        if pts.shape[0] == 0:
+            return
+        g = self.cell
+        if ICP_KERNEL == 'numba':
+            pts = np.ascontiguousarray(pts, dtype=np.float64)
+            ox, oy, H, W, ukey, inv, cnt, cx, cy = _cells_kernel(pts, g)
+            self._origin = np.array((ox, oy))
+            if ukey.shape[0] == 0:                  # a sparse extent: np.unique's sort
+                ukey, inv, cnt, cx, cy, H, W = self._cells_numpy(pts, g)
+        else:
+            ukey, inv, cnt, cx, cy, H, W = self._cells_numpy(pts, g)
         phi2 = 2.0 * np.arctan2(nrm[:, 1], nrm[:, 0])
         c2 = np.bincount(inv, np.cos(phi2)) / cnt
         s2 = np.bincount(inv, np.sin(phi2)) / cnt
@@ -289,22 +470,12 @@ class GridMap:
         ukey = ukey[keep]
         # Dilate: every cell in the 3x3 neighbourhood of an element points to the element whose
         # centroid is nearest to the cell centre, so that a query is one gather.
-        target = (ukey[:, None] + (_OFF[:, 0] * W + _OFF[:, 1])).ravel()          # (E*9,)
-        src = np.repeat(np.arange(ukey.shape[0]), _OFF.shape[0])
-        tc_i, tc_j = np.divmod(target, W)
-        d2 = ((tc_i + 0.5) * g + self._origin[0] - self.points[src, 0]) ** 2 \
-            + ((tc_j + 0.5) * g + self._origin[1] - self.points[src, 1]) ** 2
-        # per target cell the element of least d2, ties to the first in (element, offset) order
-        # (what np.lexsort((d2, target)) and taking each target's first gives), by ranking d2
-        # once and a scatter-min of the ranks, without the second sort
-        nt = target.shape[0]
-        o = np.argsort(d2, kind='stable')
-        rank = np.empty(nt, np.int64)
-        rank[o] = np.arange(nt)
-        best = np.full(H * W, nt, np.int64)
-        np.minimum.at(best, target, rank)
-        grid = np.full(H * W, -1, np.int64)
-        grid[target] = src[o[best[target]]]        # every write to a cell writes the same value
+        if ICP_KERNEL == 'numba':
+            grid = _dilate_kernel(ukey, np.ascontiguousarray(self.points), int(W), int(H * W), g,
+                                  float(self._origin[0]), float(self._origin[1]),
+                                  _OFF[:, 0] * W + _OFF[:, 1])
+        else:
+            grid = _dilate_numpy(ukey, self.points, W, H * W, g, self._origin)
         self._grid = grid
         self._shape = (H, W)
         self._hi = np.array([H - 1, W - 1], np.int64)
@@ -337,6 +508,133 @@ class GridMap:
 _OFF = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], np.int64)
 
 
+def _dilate_numpy(ukey: NDArray[np.int64], points: F64, W: int, HW: int, g: float,
+                  origin: F64) -> NDArray[np.int64]:
+    """GridMap's cell -> element table (numpy reference of ``_dilate_kernel``).
+
+    Every cell in the 3x3 neighbourhood of an element's cell (``ukey`` (E,), flat over ``W``
+    columns) points to the element whose centroid (``points`` (E, 2) [m]) is nearest to the
+    cell centre (grid of ``g`` [m] cells from ``origin`` (2,)), ties to the first in (element,
+    offset) order; other cells hold -1.
+
+    Returns:
+        (HW,) int64 element index per cell.
+    """
+    target = (ukey[:, None] + (_OFF[:, 0] * W + _OFF[:, 1])).ravel()          # (E*9,)
+    src = np.repeat(np.arange(ukey.shape[0]), _OFF.shape[0])
+    tc_i, tc_j = np.divmod(target, W)
+    d2 = ((tc_i + 0.5) * g + origin[0] - points[src, 0]) ** 2 \
+        + ((tc_j + 0.5) * g + origin[1] - points[src, 1]) ** 2
+    # per target cell the element of least d2, ties to the first in (element, offset) order
+    # (what np.lexsort((d2, target)) and taking each target's first gives), by ranking d2
+    # once and a scatter-min of the ranks, without the second sort
+    nt = target.shape[0]
+    o = np.argsort(d2, kind='stable')
+    rank = np.empty(nt, np.int64)
+    rank[o] = np.arange(nt)
+    best = np.full(HW, nt, np.int64)
+    np.minimum.at(best, target, rank)
+    grid = np.full(HW, -1, np.int64)
+    grid[target] = src[o[best[target]]]        # every write to a cell writes the same value
+    return grid
+
+
+@njit
+def _cells_kernel(pts, g):
+    """``GridMap._cells_numpy``'s dense path in loops: the same origin (column minima less two
+    cells), cells (floor of (p - origin) / g), sorted unique keys, inverse, counts and
+    centroids (each cell's x and y summed in point order, as ``np.bincount`` does, then divided
+    by the count). ``pts`` (N >= 1, 2).
+
+    Returns:
+        (origin x, origin y, H, W, keys (C,), inverse (N,), counts (C,), cx (C,), cy (C,));
+        keys empty when the grid is sparse (H W > 64 N), where the caller's np.unique sorts.
+    """
+    n = pts.shape[0]
+    mx = pts[0, 0]
+    my = pts[0, 1]
+    for i in range(1, n):                     # np.min: NaN would win there; none here
+        if pts[i, 0] < mx:
+            mx = pts[i, 0]
+        if pts[i, 1] < my:
+            my = pts[i, 1]
+    ox = mx - 2 * g
+    oy = my - 2 * g
+    ii = np.empty(n, np.int64)
+    jj = np.empty(n, np.int64)
+    imax = 0
+    jmax = 0
+    for i in range(n):
+        a = np.int64(math.floor((pts[i, 0] - ox) / g))
+        b = np.int64(math.floor((pts[i, 1] - oy) / g))
+        ii[i] = a
+        jj[i] = b
+        if i == 0 or a > imax:
+            imax = a
+        if i == 0 or b > jmax:
+            jmax = b
+    H = imax + 3
+    W = jmax + 3
+    empty = np.zeros(0, np.int64)
+    if H * W > 64 * n:                        # sparse: the caller sorts (np.unique) instead
+        return ox, oy, H, W, empty, empty, empty, np.zeros(0), np.zeros(0)
+    # a dense count over the grid: the sorted cells, inverse and counts of np.unique
+    lut = np.full(H * W, -1, np.int64)
+    key = ii * W + jj
+    for i in range(n):
+        lut[key[i]] = 0
+    C = 0
+    for c in range(H * W):
+        if lut[c] == 0:
+            lut[c] = C
+            C += 1
+    ukey = np.empty(C, np.int64)
+    for c in range(H * W):
+        if lut[c] >= 0:
+            ukey[lut[c]] = c
+    inv = np.empty(n, np.int64)
+    cnt = np.zeros(C, np.int64)
+    sx = np.zeros(C)
+    sy = np.zeros(C)
+    for i in range(n):
+        k = lut[key[i]]
+        inv[i] = k
+        cnt[k] += 1
+        sx[k] += pts[i, 0]
+        sy[k] += pts[i, 1]
+    cx = np.empty(C)
+    cy = np.empty(C)
+    for k in range(C):
+        cx[k] = sx[k] / cnt[k]
+        cy[k] = sy[k] / cnt[k]
+    return ox, oy, H, W, ukey, inv, cnt, cx, cy
+
+
+@njit
+def _dilate_kernel(ukey, points, W, HW, g, ox, oy, off):
+    """``_dilate_numpy`` as one loop over (element, offset) pairs in order, keeping per cell
+    the least squared distance seen so far (strictly less replaces: ties stay with the first,
+    as the reference's stable ranking does; a NaN distance loses to any number, as NaN sorts
+    last). ``off`` (9,): the flat offsets of the 3x3 neighbourhood in ``_OFF`` order."""
+    grid = np.full(HW, -1, np.int64)
+    best = np.empty(HW)
+    for e in range(ukey.shape[0]):
+        px = points[e, 0]
+        py = points[e, 1]
+        for o in range(off.shape[0]):
+            tgt = ukey[e] + off[o]
+            ti = tgt // W
+            tj = tgt - ti * W
+            ax = (np.float64(ti) + 0.5) * g + ox - px
+            ay = (np.float64(tj) + 0.5) * g + oy - py
+            d2 = ax * ax + ay * ay
+            cur = grid[tgt]
+            if cur < 0 or d2 < best[tgt] or (best[tgt] != best[tgt] and d2 == d2):
+                grid[tgt] = e
+                best[tgt] = d2
+    return grid
+
+
 class LocalMap:
     """Points of the last N keyframes (map frame) with a KD-tree and k-NN normals (reference
     implementation; ``GridMap`` is the one ``IcpOdometry`` uses)."""
@@ -345,9 +643,11 @@ class LocalMap:
         self.frames: deque[F64] = deque(maxlen=max_keyframes)
         self.points = np.zeros((0, 2))
         self.normals = np.zeros((0, 2))
-        self.tree: cKDTree | None = None
+        self.tree = None              # scipy.spatial.cKDTree (imported here only: ~0.1 s)
 
     def add(self, pts_world: F64, normals_world: F64 | None = None) -> None:
+        from scipy.spatial import cKDTree
+
         self.frames.append(pts_world)
         pts = np.concatenate(list(self.frames))
         tree = cKDTree(pts)
@@ -370,7 +670,7 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
                       max_correspondence_m: float = 0.5, prior: ArrayLike | None = None,
                       min_correspondence_m: float | None = None,
                       min_information: float | None = _MIN_INFORMATION,
-                      sensor_xy: ArrayLike | None = None) -> IcpResult:
+                      sensor_xy: ArrayLike | None = None, kernel: str | None = None) -> IcpResult:
     """Register robot-frame points ``src`` (K, 2) to ``local_map`` starting from pose ``init`` (3,).
 
     The correspondence gate on the point-to-line residual shrinks from ``max_correspondence_m``
@@ -379,6 +679,9 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
     of the final data information below ``min_information`` are reset to the prior (None: never).
     ``sensor_xy`` (2,) is the scanner's position in the robot frame (default the origin); with an
     oriented map (``GridMap(oriented=True)``) only elements facing it are matched.
+    ``kernel`` ('numba' | 'numpy'; None: ``ICP_KERNEL``) picks how a ``GridMap``'s
+    correspondences are found each iteration: the compiled loop (``_grid_correspond_kernel``)
+    or the numpy reference (``_grid_correspond_numpy``); the results are the same bit for bit.
     """
     x0, y0, t0 = (float(v) for v in init)
     xp, yp, tp = (x0, y0, t0) if prior is None else (float(v) for v in prior)
@@ -395,13 +698,20 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
     # point; the point-to-line residual |r| is what the gate applies to.
     reach = getattr(local_map, 'cell', 0.0) * 1.5
     K = src.shape[0]
-    J = np.empty((K, 4))              # columns: n_x, n_y, n . perp(R s), r (or -r: see below)
     grid = isinstance(local_map, GridMap)
+    numba_kernel = grid and _resolve_kernel(kernel) == 'numba'
     if grid:
         # one gather from the (E + 1, 4) element table per iteration; cells without an element
         # (-1) index its far sentinel row, which the Euclidean gate rejects
         table, cells, origin, shape = local_map.table, local_map._grid, local_map._origin, local_map._shape
         inv_cell = 1.0 / local_map.cell
+        if numba_kernel:
+            # the kernel writes the inlier rows of J and of the Huber-weighted J here
+            A_buf = np.empty((K, 4))
+            Aw_buf = np.empty((K, 3))
+    else:
+        J = np.empty((K, 4))          # columns: n_x, n_y, n . perp(R s), r
+    huber_num = w_res * _HUBER_M
     R = np.empty((2, 2))
     xy = np.empty(2)
     x, y, t = x0, y0, t0
@@ -419,29 +729,24 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
         R[0, 1] = s
         R[1, 0] = -s
         R[1, 1] = c
-        rot = src @ R                                      # (K, 2) R s
+        # (K, 2) R s: numpy's matmul (BLAS, fused multiply-adds on most CPUs) in both paths, so
+        # the kernel sees the very rotated points the numpy reference does
+        rot = src @ R
         xy[0] = x
         xy[1] = y
-        q = rot + xy
         if grid:
-            # GridMap.query inlined: the same cell, element and distances, fewer numpy calls
-            ij = ((q - origin) * inv_cell).astype(np.int64)
-            # the cell, clamped to the grid per axis (GridMap.query's maximum / minimum), flat
-            flat = np.ravel_multi_index((ij[:, 0], ij[:, 1]), shape, mode='clip')
-            # (K, 4): p_x, p_y, n_x, n_y (take: a third of fancy indexing's cost on rows)
-            P = table.take(cells.take(flat), axis=0)
-            n = P[:, 2:]
-            dq = P[:, :2] - q                              # element - point
-            d = np.hypot(dq[:, 0], dq[:, 1])
-            e = n * dq
-            # J[:, 3] = n . (element - point) = -r exactly (IEEE negation commutes with * and +);
-            # |r|, the Huber weights and r . r are unchanged and M[:, 3] is negated back below
-            np.add(e[:, 0], e[:, 1], out=J[:, 3])
-            J[:, 0:2] = n
-            f = rot * P[:, 3:1:-1]                         # (rot_x n_y, rot_y n_x)
-            np.subtract(f[:, 0], f[:, 1], out=J[:, 2])
-            use = (d <= gate + reach) & (np.abs(J[:, 3]) <= gate)
+            if numba_kernel:
+                inl = _grid_correspond_kernel(
+                    rot, x, y, table, cells, origin[0], origin[1], shape[0], shape[1], inv_cell,
+                    gate, gate + reach, oriented, x + c * sensor[0] - s * sensor[1],
+                    y + s * sensor[0] + c * sensor[1], w_res, huber_num, A_buf, Aw_buf)
+                A, Aw = A_buf[:inl], Aw_buf[:inl]
+            else:
+                A, Aw = _grid_correspond_numpy(rot, xy, table, cells, origin, shape, inv_cell,
+                                               gate, reach, oriented, c, s, sensor, w_res)
+                inl = A.shape[0]
         else:
+            q = rot + xy
             d, j = local_map.query(q, gate + reach)
             n = mn[j]
             diff = q - mp[j]
@@ -449,20 +754,21 @@ def icp_point_to_line(src: F64, local_map: 'GridMap | LocalMap', init: ArrayLike
             np.subtract(rot[:, 0] * n[:, 1], rot[:, 1] * n[:, 0], out=J[:, 2])
             np.add(n[:, 0] * diff[:, 0], n[:, 1] * diff[:, 1], out=J[:, 3])
             use = (d < np.inf) & (np.abs(J[:, 3]) <= gate)
-        if oriented:
-            # the element must not face away from the scanner: a wall's far face is not what
-            # the beam hit (grazing elements, whose sign is uncertain, are let through)
-            sx = x + c * sensor[0] - s * sensor[1]
-            sy = y + s * sensor[0] + c * sensor[1]
-            vx, vy = q[:, 0] - sx, q[:, 1] - sy
-            use &= (n[:, 0] * vx + n[:, 1] * vy) < _FACING_COS * np.hypot(vx, vy)
-        inl = int(np.count_nonzero(use))
+            if oriented:
+                sx = x + c * sensor[0] - s * sensor[1]
+                sy = y + s * sensor[0] + c * sensor[1]
+                vx, vy = q[:, 0] - sx, q[:, 1] - sy
+                use &= (n[:, 0] * vx + n[:, 1] * vy) < _FACING_COS * np.hypot(vx, vy)
+            A = J.compress(use, axis=0)                    # J[use], faster on rows
+            inl = A.shape[0]
+            w = np.minimum(w_res, huber_num / np.maximum(np.abs(A[:, 3]), 1e-12))   # Huber
+            Aw = A[:, :3] * w[:, None]
         if inl < 3:
             return IcpResult(np.array([x, y, t]), inl, float('nan'), it, False)
-        A = J.compress(use, axis=0)                        # J[use], faster on rows
         r = A[:, 3]
-        w = np.minimum(w_res, (w_res * _HUBER_M) / np.maximum(np.abs(r), 1e-12))   # Huber
-        M = (A[:, :3] * w[:, None]).T @ A                   # (3, 4): [H | g] of the data
+        # (3, 4): [H | g] of the data; numpy's matmul in both paths (its BLAS sums in its own
+        # order: the kernel leaves the reduction to it, so the poses are bit for bit the same)
+        M = Aw.T @ A
         # on Python floats from here (numpy scalars cost more than the arithmetic)
         (h11, h12, h13, g1), (_, h22, h23, g2), (_, _, h33, g3) = M.tolist()
         if grid:
@@ -557,6 +863,13 @@ class IcpOdometry:
         # range_min <= r < range_max and r <= max_range_m (NaN fails both): the tighter upper
         # bound alone decides
         hi = self.cfg.max_range_m
+        if ICP_KERNEL == 'numba':
+            out = np.empty((r.shape[0], 2))
+            n = _points_kernel(dirs, np.ascontiguousarray(r, dtype=np.float64),
+                               float(scan.range_min), float(min(hi, scan.range_max)),
+                               not hi < scan.range_max, float(scan.sensor_pose[0]),
+                               float(scan.sensor_pose[1]), out)
+            return out[:n]
         with np.errstate(invalid='ignore'):
             if hi < scan.range_max:
                 ok = (r >= scan.range_min) & (r <= hi)

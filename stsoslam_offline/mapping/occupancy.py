@@ -20,13 +20,16 @@ then polar):
   ``cfg.invalid_beams == 'clear'`` (the default) and are dropped when it is ``'ignore'``;
 - log-odds are clamped to ``±cfg.log_odds_clamp``.
 
-Ray casting is a vectorised DDA (the Bresenham stepping rule): every ray advances exactly
-one cell along its major axis per sample and the minor coordinate follows the ray, so each
-beam updates each cell it crosses once and never its own endpoint cell as a miss. There is
-no Python loop per beam: beams are sorted by length and processed in padded (beams × steps)
-blocks of ~10^5 samples; the samples' cells are keyed tile-major and counted with
-``np.bincount`` over the tiles the batch touched only (memory follows the area a batch of
-scans touched, not its bounding box), then added to those tiles whole.
+Ray casting is a DDA (the Bresenham stepping rule): every ray advances exactly one cell
+along its major axis per sample and the minor coordinate follows the ray, so each beam
+updates each cell it crosses once and never its own endpoint cell as a miss. The per-beam
+set-up is vectorised over a batch; the samples' cells are keyed tile-major and counted over
+the tiles the batch touched only (memory follows the area a batch of scans touched, not its
+bounding box), then added to those tiles whole. The counting and the tile updates run as
+numba loops (``_count_ray_samples``, ``_apply_tile``; Intel: 159 M samples at ~3.7 ns each);
+the numpy reference (``_RAY_KERNEL = 'numpy'``: rays sorted by length in padded (beams ×
+steps) blocks of ~10^5 samples, ``np.bincount``) gives the same grid bit for bit (the same
+float32 sample positions, integer counts, the same float32 accumulation and clamp).
 
 Clamping is applied after every batch of scans (``_FLUSH_BEAMS`` beams, a few hundred
 scans) rather than after every single scan: a deviation from the textbook's per-update
@@ -49,6 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stsoslam_offline.config import MapConfig
 from stsoslam_offline.errors import StsoslamError
+from stsoslam_offline.jit import njit
 from stsoslam_offline.types import OccupancyGrid, Scan
 
 F64 = NDArray[np.float64]
@@ -62,6 +66,10 @@ _TILE_BITS = 2 * _TILE_SHIFT   # cell bits of a tile-major key
 _MAX_CELLS = 300_000_000       # ~1.5 GB of grid: beyond it a pose is surely wild, not a mine
 
 OCCUPIED, FREE, UNKNOWN = 1, 0, -1
+
+# How a batch's ray samples are counted: 'numba' (the compiled loop, the default) or 'numpy'
+# (the reference the kernel is tested against; the same grid bit for bit)
+_RAY_KERNEL = 'numba'
 
 
 class OccupancyBuilder:
@@ -284,51 +292,44 @@ class OccupancyBuilder:
         del gx, gy, hx, hy, ex, ey, xmajor, cm, dx, dy, g_major, m0, m_end, sgn, off
         del r0, r1, c0, c1, diff, cover
 
-        order = np.argsort(-n_samp, kind='stable')                     # longest rays first
-        n_sorted = n_samp[order]
-        n_miss = np.zeros(length, np.int64)
-        chunk: list[NDArray[np.int32]] = []
-        n_chunk = 0
-        a, nb = 0, order.shape[0]
-        while a < nb and n_sorted[a] > 0:
-            w = int(n_sorted[a])
-            b = min(nb, a + max(1, _BLOCK_SAMPLES // w))
-            idx = order[a:b]
-            k = np.arange(w, dtype=np.float32)                          # (w,)
-            px = dx32[idx, None] * k
-            px += sx0[idx, None]                                        # (n, w) cells
-            py = dy32[idx, None] * k
-            py += sy0[idx, None]
-            row = py.astype(np.int32)
-            row += dj
-            col = px.astype(np.int32)
-            col += di
-            key = _slot_key(row, col, ntx, rank)
-            chunk.append(key[k < n_sorted[a:b, None]])
-            n_chunk += chunk[-1].shape[0]
-            if n_chunk >= _COUNT_CHUNK:             # bincount copies its input to int64
-                n_miss += np.bincount(np.concatenate(chunk), minlength=length)
-                chunk, n_chunk = [], 0
-            a = b
-        if chunk:
-            n_miss += np.bincount(np.concatenate(chunk), minlength=length)
-        del chunk
+        if _RAY_KERNEL == 'numba':
+            # a beam crosses a cell once, so a count is at most the batch's beams: 16 bits
+            # whenever they fit (half the memory the increments walk), else 32
+            n_miss = np.zeros(length, np.uint16 if n_samp.shape[0] <= 0xFFFF else np.int32)
+            _count_ray_samples(np.ascontiguousarray(sx0), np.ascontiguousarray(sy0),
+                               np.ascontiguousarray(dx32), np.ascontiguousarray(dy32), n_samp,
+                               int(di), int(dj), int(ntx), rank, _TILE_SHIFT, n_miss)
+        else:
+            n_miss = _count_ray_samples_numpy(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank,
+                                              length)
         n_hit = np.bincount(hit_key, minlength=length)
         l_hit, l_miss = self.cfg.log_odds_hit, self.cfg.log_odds_miss
         clamp = self.cfg.log_odds_clamp
         tj0, ti0 = ja // t, ia // t
+        kernel = _RAY_KERNEL == 'numba'
+        if kernel:
+            any_seen = _slots_seen(n_miss, n_hit, area)
+            lo32, hi32 = np.float32(-clamp), np.float32(clamp)   # np.clip's bounds on float32
         for slot, tid in enumerate(tile_ids.tolist()):
-            hm = n_miss[slot * area:(slot + 1) * area]
-            hh = n_hit[slot * area:(slot + 1) * area]
-            seen = (hh + hm) > 0
-            if not seen.any():                       # inside a ray's box, crossed by none
-                continue
+            if kernel:
+                if not any_seen[slot]:               # inside a ray's box, crossed by none
+                    continue
+            else:
+                hm = n_miss[slot * area:(slot + 1) * area]
+                hh = n_hit[slot * area:(slot + 1) * area]
+                seen = (hh + hm) > 0
+                if not seen.any():                   # inside a ray's box, crossed by none
+                    continue
             tkey = (tj0 + tid // ntx, ti0 + tid % ntx)
             tile = self._tiles.get(tkey)
             if tile is None:
                 tile = (np.zeros(area, np.float32), np.zeros(area, bool))
                 self._tiles[tkey] = tile
             tlo, tob = tile
+            if kernel:
+                _apply_tile(n_miss, n_hit, slot * area, float(l_hit), float(l_miss), lo32, hi32,
+                            tlo, tob)
+                continue
             # a cell both crossed and hit within one batch gets both updates (sum of log-odds)
             tlo += (hh * l_hit + hm * l_miss).astype(np.float32)
             np.clip(tlo, -clamp, clamp, out=tlo)
@@ -353,6 +354,130 @@ def _slot_key(row: NDArray[np.int32], col: NDArray[np.int32], ntx: int,
     key |= col
     return key
 
+
+def _count_ray_samples_numpy(sx0: NDArray[np.float32], sy0: NDArray[np.float32],
+                             dx32: NDArray[np.float32], dy32: NDArray[np.float32],
+                             n_samp: NDArray[np.int64], di: np.int32, dj: np.int32, ntx: int,
+                             rank: NDArray[np.int32], length: int) -> NDArray[np.int64]:
+    """Misses per cell of one batch (numpy reference of ``_count_ray_samples``).
+
+    Ray b's sample k (0 <= k < ``n_samp[b]``) sits at batch-local cell coordinates
+    ``(sx0[b] + k dx32[b], sy0[b] + k dy32[b])`` in float32 (truncated to cells, offset by
+    ``di`` / ``dj`` to the tile corner); every sample adds one miss to its cell's slot key
+    (``_slot_key``). Rays are processed longest first in padded (rays × steps) blocks of
+    ``_BLOCK_SAMPLES`` samples and counted with ``np.bincount``.
+
+    Returns:
+        (length,) int64 misses per slot key.
+    """
+    order = np.argsort(-n_samp, kind='stable')                     # longest rays first
+    n_sorted = n_samp[order]
+    n_miss = np.zeros(length, np.int64)
+    chunk: list[NDArray[np.int32]] = []
+    n_chunk = 0
+    a, nb = 0, order.shape[0]
+    while a < nb and n_sorted[a] > 0:
+        w = int(n_sorted[a])
+        b = min(nb, a + max(1, _BLOCK_SAMPLES // w))
+        idx = order[a:b]
+        k = np.arange(w, dtype=np.float32)                          # (w,)
+        px = dx32[idx, None] * k
+        px += sx0[idx, None]                                        # (n, w) cells
+        py = dy32[idx, None] * k
+        py += sy0[idx, None]
+        row = py.astype(np.int32)
+        row += dj
+        col = px.astype(np.int32)
+        col += di
+        key = _slot_key(row, col, ntx, rank)
+        chunk.append(key[k < n_sorted[a:b, None]])
+        n_chunk += chunk[-1].shape[0]
+        if n_chunk >= _COUNT_CHUNK:             # bincount copies its input to int64
+            n_miss += np.bincount(np.concatenate(chunk), minlength=length)
+            chunk, n_chunk = [], 0
+        a = b
+    if chunk:
+        n_miss += np.bincount(np.concatenate(chunk), minlength=length)
+    return n_miss
+
+
+@njit
+def _count_ray_samples(sx0, sy0, dx32, dy32, n_samp, di, dj, ntx, rank, tile_shift, n_miss):
+    """``_count_ray_samples_numpy`` as one loop over rays and samples, adding into ``n_miss``
+    (zeros, (length,) uint16 or int32: the caller picks a type that holds the batch's beams):
+    the same float32 sample positions (one multiply, one add, each rounded to float32), the
+    same truncation to cells and slot keys; counts are integers, so the order of the loop does
+    not change them. A ray's tile slot is looked up again only when the ray enters a new tile.
+    ``tile_shift``: log2 of the tile side (``_TILE_SHIFT``, an argument rather than a
+    compiled-in global so that tests may shrink the tiles).
+
+    Raises:
+        ValueError: a sample falls outside the batch's tiles (cannot happen for the DDA's
+            samples; a guard instead of a silent wrap-around).
+    """
+    n_tiles = rank.shape[0]
+    mask = (1 << tile_shift) - 1
+    bits = 2 * tile_shift
+    di32 = np.int32(di)
+    dj32 = np.int32(dj)
+    for b in range(sx0.shape[0]):
+        x0 = sx0[b]
+        y0 = sy0[b]
+        ddx = dx32[b]
+        ddy = dy32[b]
+        last_tile = -1
+        base = 0
+        for k in range(n_samp[b]):
+            kf = np.float32(k)
+            px = ddx * kf + x0
+            py = ddy * kf + y0
+            row = np.int32(py) + dj32
+            col = np.int32(px) + di32
+            tile = (row >> tile_shift) * ntx + (col >> tile_shift)
+            if tile != last_tile:
+                t = tile
+                if t < 0:                            # rank.take(tile, mode='clip')
+                    t = 0
+                elif t > n_tiles - 1:
+                    t = n_tiles - 1
+                slot = rank[t]
+                if slot < 0:
+                    raise ValueError('occupancy: a ray sample fell outside the batch tiles')
+                base = np.int64(slot) << bits
+                last_tile = tile
+            n_miss[base | ((row & mask) << tile_shift) | (col & mask)] += 1
+
+
+@njit
+def _slots_seen(n_miss, n_hit, area):
+    """(slots,) bool: does any cell of the slot's tile have a miss or a hit this batch."""
+    n = n_miss.shape[0] // area
+    out = np.zeros(n, np.bool_)
+    for slot in range(n):
+        for i in range(slot * area, (slot + 1) * area):
+            if n_miss[i] != 0 or n_hit[i] != 0:
+                out[slot] = True
+                break
+    return out
+
+
+@njit
+def _apply_tile(n_miss, n_hit, start, l_hit, l_miss, lo32, hi32, tlo, tob):
+    """One tile's batch update, as ``_flush``'s numpy lines do it cell by cell: the float64
+    sum hits * l_hit + misses * l_miss rounded to float32, added to the float32 log-odds,
+    clamped to [lo32, hi32] (np.clip: max, then min), observed |= any count."""
+    for i in range(tlo.shape[0]):
+        hh = n_hit[start + i]
+        hm = n_miss[start + i]
+        d = np.float32(np.float64(hh) * l_hit + np.float64(hm) * l_miss)
+        v = tlo[i] + d
+        if v < lo32:
+            v = lo32
+        if v > hi32:
+            v = hi32
+        tlo[i] = v
+        if hh + hm > 0:
+            tob[i] = True
 
 def render_occupancy(scans: Iterable[Scan], robot_poses: ArrayLike, cfg: MapConfig,
                      every_k: int | None = None) -> OccupancyGrid:
