@@ -196,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('out', type=Path)
     p.add_argument('--floorplan', type=Path, required=True)
     p.add_argument('--tolerance-mm', type=float, default=None)
+    p.add_argument('--surface', choices=['cloud', 'grid'], default='cloud',
+                   help="what places each wall surface inside the wall the grid picks: the scan returns "
+                        "of cloud.ply (default; unbiased under range noise) or the grid cells (session 5's rule)")
     p.add_argument('--json', action='store_true')
 
     p = sub.add_parser('evaluate', help='score a run: SLAM-benchmark relations or a TUM ground truth')
@@ -240,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument('--particles', type=int, action='append', default=None)
     b.add_argument('--fold', nargs='+', choices=['sequential', 'stacked'], default=['sequential'],
                    help="proposal fold(s) to time back to back (filter.proposal_fold); the main tables use the first")
+    b.add_argument('--kernels', nargs='+', choices=['numpy', 'numba'], default=['numba'],
+                   help='filter.kernels variant(s) to time back to back (numba is warmed up untimed first)')
     b = bsub.add_parser('mismatch', help='model-mismatch study (noise, slip, outliers) and NEES')
     b.add_argument('-o', '--out', type=Path, required=True)
     b.add_argument('--runs', type=int, default=10)
@@ -396,7 +401,8 @@ def cmd_render(args) -> int:
 
 def cmd_check(args) -> int:
     from stsoslam_offline.evaluation.floorplan import check_run_folder, write_check_outputs
-    report = check_run_folder(args.out, args.floorplan, tolerance_mm=args.tolerance_mm)
+    report = check_run_folder(args.out, args.floorplan, tolerance_mm=args.tolerance_mm,
+                              surface=args.surface)
     write_check_outputs(args.out, report)
     d = report.to_dict()
     if args.json:
@@ -409,6 +415,8 @@ def cmd_check(args) -> int:
             print(f"{c['name']:<10}{c['surveyed_mm']:>13.0f}{c['measured_mm']:>13.0f}{c['error_mm']:>+10.0f}  {res}")
         else:
             print(f"{c['name']:<10}{c['surveyed_mm']:>13.0f}{'-':>13}{'-':>10}  walls not found in the map")
+    if report.surface_evidence:
+        print(f'wall surfaces placed by: {report.surface_evidence}')
     _print_checks_summary(d)
     return 0
 
@@ -485,7 +493,7 @@ def cmd_bench(args) -> int:
     elif args.bench == 'speed':
         from stsoslam_offline.bench.speed import run_speed_bench
         run_speed_bench(args.out, algorithms=args.algorithm, particles=args.particles,
-                        data_dir=_shared_data(), folds=tuple(args.fold))
+                        data_dir=_shared_data(), folds=tuple(args.fold), kernels=tuple(args.kernels))
     elif args.bench == 'mismatch':
         from stsoslam_offline.bench.mismatch import run_mismatch_bench
         run_mismatch_bench(args.out, runs=args.runs, quick=args.quick, data_dir=_shared_data())

@@ -252,7 +252,7 @@ class FilterConfig:
     # after another ('sequential', the paper's) or as one stacked observation ('stacked')
     proposal_fold: ProposalFold = ProposalFold.SEQUENTIAL
     # 'numpy' (the reference implementation) or 'numba' (compiled kernels of the same equations)
-    kernels: Kernels = Kernels.NUMPY
+    kernels: Kernels = Kernels.NUMBA
 
     def __post_init__(self) -> None:
         if self.num_particles < 1:
@@ -314,7 +314,7 @@ class MapConfig:
     noreturn_beams: str = 'clear'      # >= range_max: 'clear' to max range | 'ignore' (dropouts)
     cloud_max_points: int = 1_000_000  # cloud.ply: at most this many points (voxel side doubled to fit)
     cloud_voxel_m: float = 0.02        # cloud.ply voxel filter: one point (centroid) per voxel [m]
-    cloud_counts: bool = False         # cloud.ply: a 'count' property per point (returns in its voxel)
+    cloud_counts: bool = True          # cloud.ply: a 'count' property per point (returns in its voxel)
     dxf_occupied: bool = True          # OCCUPIED layer in map.dxf (one POINT per occupied cell)
 
     def __post_init__(self) -> None:
