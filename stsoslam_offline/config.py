@@ -134,6 +134,7 @@ class FrontendConfig:
     loop_confirm_updates: int = 3              # ... within this many updates (1: at once)
     loop_smoothing: bool = False               # spread accepted corrections back along the best path (Intel: worse, see benchmarks/intel)
     loop_smooth_angle_weight_m: float = 0.2    # metres of travel one radian of turning counts as there
+    loop_kernels: Kernels = Kernels.NUMBA      # the closer's compiled kernels | 'numpy' (the reference; same results)
 
     def __post_init__(self) -> None:
         if self.odometry not in ('raw', 'icp'):
@@ -177,6 +178,9 @@ class FrontendConfig:
                     'loop_apply_per_cluster'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
+        if self.loop_kernels not in tuple(Kernels):
+            raise ConfigError(f"frontend.loop_kernels must be 'numpy' or 'numba', got "
+                              f'{self.loop_kernels!r}')
 
 
 @dataclass(frozen=True)
@@ -410,6 +414,8 @@ class RefineConfig:
                                           # (false: the latest one)
     verify_max_sigma_m: float | None = 0.05  # loops whose graph σ along the weakest axis is above
                                           # this are rejected (posegraph/verify.py; None: off)
+    lm_solver: str = 'superlu'            # LM step: 'superlu' (spsolve, COLAMD) | 'spd' (one
+                                          # ordering per solve, no pivoting; posegraph/optimize.py)
 
     def __post_init__(self) -> None:
         positive = ('keyframe_distance_m', 'keyframe_angle_deg', 'cell_m', 'max_correspondence_m',
@@ -431,6 +437,8 @@ class RefineConfig:
             raise ConfigError(f'refine.path_edge_span must be >= 0, got {self.path_edge_span}')
         if self.loop_min_travel_m < 0 or self.retry_shift_m < 0 or self.retry_shift_deg < 0:
             raise ConfigError('refine.loop_min_travel_m, retry_shift_m and retry_shift_deg must be >= 0')
+        if self.lm_solver not in ('superlu', 'spd'):
+            raise ConfigError(f"refine.lm_solver must be 'superlu' or 'spd', got {self.lm_solver!r}")
         if self.verify_max_sigma_m is not None and not self.verify_max_sigma_m > 0:
             raise ConfigError(f'refine.verify_max_sigma_m must be > 0 or null, got {self.verify_max_sigma_m}')
         if self.optimize_window is not None and self.optimize_window < 2:

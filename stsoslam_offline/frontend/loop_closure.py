@@ -127,7 +127,8 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
                    extent_gap_m: float, min_inliers: int, margin: int, min_spread: float,
                    max_hypotheses: int, min_correction_m: float, min_correction_rad: float,
                    rng: np.random.Generator, num_rotation_modes: int = 2,
-                   full_checks: int = 12, min_inlier_fraction: float = 0.0) -> Registration:
+                   full_checks: int = 12, min_inlier_fraction: float = 0.0,
+                   use_kernels: bool = True) -> Registration:
     """Register observed lines (robot frame) to map lines (world frame) around a predicted pose.
 
     Args:
@@ -153,6 +154,9 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         min_correction_m, min_correction_rad: smaller corrections are not applied (the normal
             association handles them).
         rng: for the hypothesis subset.
+        use_kernels: the candidate pairs and the hypothesis scores by the compiled kernels of
+            ``loop_closure_kernels`` (bit for bit the numpy code's results, ~4x cheaper on
+            Intel); False: the numpy reference.
     Returns:
         The Registration (``accepted`` False with a ``reason`` when rejected).
     """
@@ -162,20 +166,31 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         return Registration(False, none, 0, 0, 0, 'too few lines')
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     a_obs = geometry.wrap_angle(th + z[:, 1])                                   # (M,) world normal
-    # pair every observation with every landmark; flip the landmark to face the observation
-    d_raw = geometry.wrap_angle(lm_means[None, :, 1] - a_obs[:, None])          # (M, K)
-    flip = np.abs(d_raw) > _HALF_PI
-    a_lm = np.where(flip, lm_means[None, :, 1] - np.pi, lm_means[None, :, 1])   # (M, K)
-    r_lm = np.where(flip, -lm_means[None, :, 0], lm_means[None, :, 0])
-    d_a = _wrap_half(d_raw)                                                     # (M, K)
-    ca, sa = np.cos(a_lm), np.sin(a_lm)
-    b = r_lm - z[:, None, 0] - x * ca - y * sa                                  # (M, K) needed shift
-    ok = (np.abs(d_a) <= window_rad) & (np.abs(b) <= window_m)
-    ii, jj = np.nonzero(ok)
+    kern = None
+    if use_kernels:
+        from stsoslam_offline.frontend import loop_closure_kernels as kern
+        lm_a = np.ascontiguousarray(lm_means[:, 1], dtype=float)
+        lm_c, lm_s = np.cos(lm_a), np.sin(lm_a)                                 # (K,)
+        lm_f = lm_a - np.pi
+        ii, jj, pa, pca, psa, pb = kern.candidate_pairs_kernel(
+            x, y, np.ascontiguousarray(a_obs), np.ascontiguousarray(z[:, 0], dtype=float),
+            np.ascontiguousarray(lm_means[:, 0], dtype=float), lm_a, lm_c, lm_s,
+            np.cos(lm_f), np.sin(lm_f), float(window_m), float(window_rad))
+    else:
+        # pair every observation with every landmark; flip the landmark to face the observation
+        d_raw = geometry.wrap_angle(lm_means[None, :, 1] - a_obs[:, None])      # (M, K)
+        flip = np.abs(d_raw) > _HALF_PI
+        a_lm = np.where(flip, lm_means[None, :, 1] - np.pi, lm_means[None, :, 1])   # (M, K)
+        r_lm = np.where(flip, -lm_means[None, :, 0], lm_means[None, :, 0])
+        d_a = _wrap_half(d_raw)                                                 # (M, K)
+        ca, sa = np.cos(a_lm), np.sin(a_lm)
+        b = r_lm - z[:, None, 0] - x * ca - y * sa                              # (M, K) needed shift
+        ok = (np.abs(d_a) <= window_rad) & (np.abs(b) <= window_m)
+        ii, jj = np.nonzero(ok)
+        pa, pca, psa, pb = d_a[ii, jj], ca[ii, jj], sa[ii, jj], b[ii, jj]
     C = ii.size
     if C < 2:
         return Registration(False, none, 0, 0, 0, 'no candidate pairs')
-    pa, pca, psa, pb = d_a[ii, jj], ca[ii, jj], sa[ii, jj], b[ii, jj]
     # ii is sorted (np.nonzero is row-major): the pairs of observation m are one run
     starts = np.flatnonzero(np.r_[True, ii[1:] != ii[:-1]])
     # rotation first: vote over the direction differences in bins of inlier_rad, one vote per
@@ -216,19 +231,25 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         return Registration(False, none, 0, 0, 0, 'hypotheses outside the window')
     hyp = np.vstack((none[None, :], hyp))                                       # row 0: identity
     pair = (ii, jj, pa, pca, psa, pb)
-    # cheap score (residuals only) for all; the extent check only for the best few
-    cheap = _obs_counts(_residual_ok(hyp, pair, inlier_m, inlier_rad), starts)  # (H,)
+    if kern is not None:
+        ext = _ExtentInputs(endpoints, lm_c, lm_s, lm_extents)
+        # cheap score (residuals only) for all; the extent check only for the best few
+        cheap = kern.residual_counts_kernel(np.ascontiguousarray(hyp), starts.astype(np.int64),
+                                            pa, pca, psa, pb, float(inlier_m), float(inlier_rad))
+    else:
+        ext = None
+        cheap = _obs_counts(_residual_ok(hyp, pair, inlier_m, inlier_rad), starts)  # (H,)
     cheap[0] = cheap.max() + 1                                                  # keep identity
     top = np.argsort(-cheap, kind='stable')[:max(int(full_checks), 2) + 1]
     hyp = hyp[top]
     inl = _inliers(hyp, pair, pose, endpoints, lm_means, lm_extents, inlier_m, inlier_rad,
-                   extent_gap_m)                                                # (K, C)
+                   extent_gap_m, ext)                                           # (K, C)
     counts = _obs_counts(inl, starts)                                           # (K,)
     identity = int(counts[0])
     best = int(np.argmax(counts[1:])) + 1
     h = _refine(hyp[best], inl[best], pair)
     inl_h = _inliers(h[None], pair, pose, endpoints, lm_means, lm_extents, inlier_m, inlier_rad,
-                     extent_gap_m)[0]
+                     extent_gap_m, ext)[0]
     n_best = int(_obs_counts(inl_h[None], starts)[0])
     if n_best < int(counts[best]):            # refinement made it worse: keep the raw hypothesis
         h, inl_h, n_best = hyp[best], inl[best], int(counts[best])
@@ -262,10 +283,29 @@ def _residual_ok(hyp: F64, pair: tuple, inlier_m: float, inlier_rad: float) -> N
     return (np.abs(e_a) <= inlier_rad) & (np.abs(e_r) <= inlier_m)
 
 
+class _ExtentInputs:
+    """The extent check's per-call inputs for ``inliers_kernel``, made contiguous once."""
+
+    def __init__(self, endpoints: F64, lm_c: F64, lm_s: F64, lm_extents: F64) -> None:
+        self.ends = np.ascontiguousarray(endpoints, dtype=float)
+        self.m_c, self.m_s = lm_c, lm_s
+        self.tmin = np.ascontiguousarray(lm_extents[:, 0], dtype=float)
+        self.tmax = np.ascontiguousarray(lm_extents[:, 1], dtype=float)
+
+
 def _inliers(hyp: F64, pair: tuple, pose: F64, endpoints: F64, lm_means: F64, lm_extents: F64,
-             inlier_m: float, inlier_rad: float, extent_gap_m: float) -> NDArray[np.bool_]:
-    """(H, C) inlier flags of the candidate pairs under each correction hypothesis (H, 3)."""
+             inlier_m: float, inlier_rad: float, extent_gap_m: float,
+             ext: _ExtentInputs | None = None) -> NDArray[np.bool_]:
+    """(H, C) inlier flags of the candidate pairs under each correction hypothesis (H, 3);
+    with ``ext`` by ``loop_closure_kernels.inliers_kernel`` (the same flags)."""
     ii, jj = pair[0], pair[1]
+    if ext is not None:
+        from stsoslam_offline.frontend.loop_closure_kernels import inliers_kernel
+        cp = _corrected_poses(pose, hyp)                                        # (H, 3)
+        return inliers_kernel(np.ascontiguousarray(hyp, dtype=float), cp[:, 0].copy(),
+                              cp[:, 1].copy(), np.cos(cp[:, 2]), np.sin(cp[:, 2]), *pair,
+                              ext.ends, ext.m_c, ext.m_s, ext.tmin, ext.tmax, float(inlier_m),
+                              float(inlier_rad), float(extent_gap_m))
     ok = _residual_ok(hyp, pair, inlier_m, inlier_rad)
     # extent: observed segment ends at the corrected pose, projected on the stored landmark line
     cp = _corrected_poses(pose, hyp)                                            # (H, 3)
@@ -345,6 +385,9 @@ class LoopCloser:
 
     def __init__(self, cfg) -> None:
         self.cfg = cfg
+        # compiled kernels (frontend.loop_kernels; 'numpy': the reference code, same results)
+        self._kernels = str(getattr(getattr(cfg, 'loop_kernels', 'numba'), 'value',
+                                    getattr(cfg, 'loop_kernels', 'numba'))) == 'numba'
         self._seen: NDArray[np.int32] | None = None      # (P, L) seen counts after the last call
         self._last: F64 | None = None                    # (P, L) stamp last associated [s]
         self._stamp: float | None = None                 # stamp of the previous call
@@ -503,7 +546,7 @@ class LoopCloser:
                 margin=cfg.loop_margin, min_spread=cfg.loop_min_spread,
                 max_hypotheses=cfg.loop_max_hypotheses, min_correction_m=cfg.loop_min_correction_m,
                 min_correction_rad=min_corr_rad, rng=rng,
-                min_inlier_fraction=cfg.loop_min_inlier_fraction)
+                min_inlier_fraction=cfg.loop_min_inlier_fraction, use_kernels=self._kernels)
             if not reg.accepted:
                 continue
             target = _corrected_poses(xbar[p], reg.correction[None])[0]
@@ -598,6 +641,15 @@ class LoopCloser:
         particle is skipped a little more often than strictly needed.
         """
         cfg = self.cfg
+        if self._kernels:
+            from stsoslam_offline.frontend.loop_closure_kernels import worth_trying_kernel
+            m = np.ascontiguousarray(means, dtype=float)
+            return worth_trying_kernel(
+                np.ascontiguousarray(xbar, dtype=float), np.ascontiguousarray(z[:, 0], dtype=float),
+                np.ascontiguousarray(z[:, 1], dtype=float), m, np.cos(m[..., 1]), np.sin(m[..., 1]),
+                np.ascontiguousarray(near), float(cfg.loop_window_m),
+                math.radians(cfg.loop_window_deg), float(cfg.loop_inlier_m),
+                math.radians(cfg.loop_inlier_deg), int(cfg.loop_min_inliers), int(cfg.loop_margin))
         a_obs = xbar[:, None, 2] + z[None, :, 1]                                 # (P, M)
         d_a = _wrap_half(means[:, None, :, 1] - a_obs[:, :, None])               # (P, M, L)
         ca, sa = np.cos(means[:, None, :, 1]), np.sin(means[:, None, :, 1])
@@ -618,6 +670,12 @@ class LoopCloser:
         cfg = self.cfg
         reach = cfg.max_range_m + cfg.loop_window_m
         ca, sa = np.cos(means[..., 1]), np.sin(means[..., 1])
+        if self._kernels:
+            from stsoslam_offline.frontend.loop_closure_kernels import in_reach_kernel
+            c = np.ascontiguousarray
+            return in_reach_kernel(c(xbar, dtype=float), c(means[..., 0], dtype=float), ca, sa,
+                                   c(extents[..., 0], dtype=float), c(extents[..., 1], dtype=float),
+                                   float(reach))
         # robot position projected on each line: signed distance and coordinate along it
         d = means[..., 0] - (xbar[:, None, 0] * ca + xbar[:, None, 1] * sa)
         t = -xbar[:, None, 0] * sa + xbar[:, None, 1] * ca

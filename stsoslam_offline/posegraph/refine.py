@@ -424,7 +424,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         g = _graph(nodes, odo, loops, active, shape)
         rep = optimize_windowed(g, cfg.optimize_window, cauchy_c=cfg.cauchy_c,
                                 prune_chi2=cfg.prune_chi2, max_iterations=cfg.max_iterations_lm,
-                                tol=cfg.lm_step_tol, rel_tol=cfg.lm_cost_tol)
+                                tol=cfg.lm_step_tol, rel_tol=cfg.lm_cost_tol,
+                                solver=getattr(cfg, 'lm_solver', 'superlu'))
         iterations += rep.iterations
         # edges of this graph: odometry first, then the active loops in order
         act_idx = [n for n, a in enumerate(active) if a]

@@ -1,0 +1,229 @@
+"""Compiled kernels of the loop closer (``frontend/loop_closure.py``, ``frontend.loop_kernels``).
+
+Each kernel is a loop over the closer's (observation × landmark) or (hypothesis × candidate
+pair) work that the numpy reference in ``loop_closure.py`` writes as broadcast arrays: the same
+expressions in the same order, element by element, so the results are bit for bit those of the
+reference (tests/frontend/test_loop_closure_kernels.py). Transcendental functions (cos, sin) are
+evaluated by numpy in the callers and passed in, so the kernels use only IEEE +, −, ×, ÷, the
+floored modulo of ``wrap_angle`` (numba's float ``%`` is Python's, numpy's ``remainder`` the
+same algorithm) and comparisons — no libm call whose result could differ from numpy's SIMD one
+on another CPU. ``math.hypot`` (``_in_reach_kernel``) is the C library's in both numpy and numba.
+
+Signatures are kept few (float64 / int64 / bool contiguous arrays, float scalars): each
+compiles once per machine into numba's cache.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from stsoslam_offline.jit import njit
+
+_PI = np.pi
+_TWO_PI = 2.0 * np.pi
+_HALF_PI = 0.5 * np.pi
+
+
+@njit
+def _wrap(a):
+    return (a + _PI) % _TWO_PI - _PI
+
+
+@njit
+def _wrap_half(a):
+    # bit for bit (a + π/2) % π − π/2: in [0, π) the floored modulo returns its argument
+    # exactly, so the costly fmod runs only outside (as loop_closure._wrap_half does)
+    x = a + _HALF_PI
+    if x >= 0.0 and x < _PI:
+        return x - _HALF_PI
+    return x % _PI - _HALF_PI
+
+
+@njit
+def candidate_pairs_kernel(x, y, a_obs, z_rho, lm_rho, lm_alpha, c0, s0, c1, s1,
+                           window_m, window_rad):
+    """Candidate (observation, landmark) pairs of ``register_lines`` step 1.
+
+    Args:
+        x, y: predicted position [m].
+        a_obs: (M,) observed line normals in the world frame (wrapped) [rad].
+        z_rho: (M,) observed ρ' [m].
+        lm_rho, lm_alpha: (K,) map lines (ρ [m], α [rad]).
+        c0, s0: (K,) cos, sin of α; c1, s1: of α − π (the flipped landmark).
+        window_m, window_rad: the search window.
+    Returns:
+        (ii, jj, pa, pca, psa, pb): pair indices (row-major order, as ``np.nonzero``), the
+        direction difference, cos / sin of the (flipped) landmark normal and the needed shift.
+    """
+    M, K = a_obs.shape[0], lm_rho.shape[0]
+    n = M * K
+    ii = np.empty(n, np.int64)
+    jj = np.empty(n, np.int64)
+    pa = np.empty(n)
+    pca = np.empty(n)
+    psa = np.empty(n)
+    pb = np.empty(n)
+    C = 0
+    for i in range(M):
+        for j in range(K):
+            d_raw = _wrap(lm_alpha[j] - a_obs[i])
+            if abs(d_raw) > _HALF_PI:
+                ca, sa, r = c1[j], s1[j], -lm_rho[j]
+            else:
+                ca, sa, r = c0[j], s0[j], lm_rho[j]
+            d_a = _wrap_half(d_raw)
+            b = r - z_rho[i] - x * ca - y * sa
+            if abs(d_a) <= window_rad and abs(b) <= window_m:
+                ii[C] = i
+                jj[C] = j
+                pa[C] = d_a
+                pca[C] = ca
+                psa[C] = sa
+                pb[C] = b
+                C += 1
+    return ii[:C], jj[:C], pa[:C], pca[:C], psa[:C], pb[:C]
+
+
+@njit
+def residual_counts_kernel(hyp, starts, pa, pca, psa, pb, inlier_m, inlier_rad):
+    """(H,) observations with an inlier pair under each hypothesis, residuals only
+    (``_obs_counts(_residual_ok(...))``).
+
+    Args:
+        hyp: (H, 3) corrections (δx, δy, δθ).
+        starts: (R,) first pair of each observation's run (pairs sorted by observation).
+        pa, pca, psa, pb: (C,) the candidate pairs (``candidate_pairs_kernel``).
+    """
+    H, C, R = hyp.shape[0], pa.shape[0], starts.shape[0]
+    out = np.zeros(H, np.int64)
+    for h in range(H):
+        hx, hy, ht = hyp[h, 0], hyp[h, 1], hyp[h, 2]
+        n = 0
+        for r in range(R):
+            end = starts[r + 1] if r + 1 < R else C
+            for c in range(starts[r], end):
+                if (abs(pb[c] - (pca[c] * hx + psa[c] * hy)) <= inlier_m
+                        and abs(_wrap_half(pa[c] - ht)) <= inlier_rad):
+                    n += 1
+                    break
+        out[h] = n
+    return out
+
+
+@njit
+def inliers_kernel(hyp, cp_x, cp_y, cp_c, cp_s, ii, jj, pa, pca, psa, pb, ends, m_c, m_s,
+                   tmin, tmax, inlier_m, inlier_rad, extent_gap_m):
+    """(H, C) inlier flags with the extent check (``loop_closure._inliers``).
+
+    Args:
+        hyp: (H, 3) corrections; cp_x, cp_y, cp_c, cp_s: (H,) the corrected poses' position and
+            cos / sin of their heading.
+        ii, jj, pa, pca, psa, pb: (C,) the candidate pairs.
+        ends: (M, 2, 2) observed segment ends, robot frame [m].
+        m_c, m_s: (K,) cos, sin of the stored landmark normals α (not flipped).
+        tmin, tmax: (K,) the landmarks' extents along (−sin α, cos α) [m] (NaN: unknown).
+    """
+    H, C = hyp.shape[0], pa.shape[0]
+    out = np.zeros((H, C), np.bool_)
+    for h in range(H):
+        hx, hy, ht = hyp[h, 0], hyp[h, 1], hyp[h, 2]
+        px, py, c, s = cp_x[h], cp_y[h], cp_c[h], cp_s[h]
+        for k in range(C):
+            if not (abs(pb[k] - (pca[k] * hx + psa[k] * hy)) <= inlier_m
+                    and abs(_wrap_half(pa[k] - ht)) <= inlier_rad):
+                continue
+            i, j = ii[k], jj[k]
+            lo_e, hi_e = tmin[j], tmax[j]
+            t0 = t1 = 0.0
+            for e in range(2):
+                qx, qy = ends[i, e, 0], ends[i, e, 1]
+                wx = px + c * qx - s * qy
+                wy = py + s * qx + c * qy
+                t = -wx * m_s[j] + wy * m_c[j]
+                if e == 0:
+                    t0 = t
+                else:
+                    t1 = t
+            if math.isnan(t0) or math.isnan(t1) or math.isnan(lo_e) or math.isnan(hi_e):
+                out[h, k] = True
+                continue
+            lo, hi = min(t0, t1), max(t0, t1)
+            out[h, k] = hi >= lo_e - extent_gap_m and lo <= hi_e + extent_gap_m
+    return out
+
+
+@njit
+def worth_trying_kernel(xbar, z_rho, z_alpha, means, cos_a, sin_a, near, window_m, window_rad,
+                        inlier_m, inlier_rad, min_inliers, margin):
+    """(P,) particles where a registration could be accepted (``LoopCloser._worth_trying``).
+
+    Args:
+        xbar: (P, 3) predicted poses.
+        z_rho, z_alpha: (M,) observed lines.
+        means: (P, L, 2) the landmarks in reach (ρ, α); cos_a, sin_a: (P, L) of α.
+        near: (P, L) old and in reach.
+    """
+    P, M, L = xbar.shape[0], z_rho.shape[0], means.shape[1]
+    out = np.zeros(P, np.bool_)
+    for p in range(P):
+        x, y, th = xbar[p, 0], xbar[p, 1], xbar[p, 2]
+        cand = 0
+        ident = 0
+        for m in range(M):
+            a_obs = th + z_alpha[m]
+            got_c = False
+            got_i = False
+            for l in range(L):
+                if not near[p, l]:
+                    continue
+                rho_pred = means[p, l, 0] - x * cos_a[p, l] - y * sin_a[p, l]
+                b = abs(abs(rho_pred) - z_rho[m])
+                if b > window_m and b > inlier_m:
+                    continue                    # the direction cannot matter
+                d_a = abs(_wrap_half(means[p, l, 1] - a_obs))
+                if d_a <= window_rad and b <= window_m:
+                    got_c = True
+                if d_a <= inlier_rad and b <= inlier_m:
+                    got_i = True
+                if got_c and got_i:
+                    break
+            cand += got_c
+            ident += got_i
+        out[p] = cand >= min_inliers and cand >= ident + margin
+    return out
+
+
+@njit
+def in_reach_kernel(xbar, rho, cos_a, sin_a, ext_lo, ext_hi, reach):
+    """(P, L) lines whose known extent passes within ``reach`` of the pose
+    (``LoopCloser._in_reach``).
+
+    Args:
+        xbar: (P, 3) predicted poses; rho, cos_a, sin_a, ext_lo, ext_hi: (P, L).
+    """
+    P, L = rho.shape
+    out = np.zeros((P, L), np.bool_)
+    for p in range(P):
+        x, y = xbar[p, 0], xbar[p, 1]
+        for l in range(L):
+            ca, sa = cos_a[p, l], sin_a[p, l]
+            d = rho[p, l] - (x * ca + y * sa)
+            t = -x * sa + y * ca
+            lo, hi = ext_lo[p, l], ext_hi[p, l]
+            if math.isnan(lo):
+                along = 0.0
+            else:
+                # np.maximum propagates NaN (hi may be NaN alone)
+                a1, a2 = lo - t, t - hi
+                if math.isnan(a1) or math.isnan(a2):
+                    along = math.nan
+                else:
+                    along = max(max(a1, a2), 0.0)
+            # hypot(d, ±0) is |d| exactly (IEEE 754); the library call only otherwise
+            out[p, l] = (abs(d) if along == 0.0 else math.hypot(d, along)) <= reach
+    return out
+
+
+__all__ = ['candidate_pairs_kernel', 'residual_counts_kernel', 'inliers_kernel',
+           'worth_trying_kernel', 'in_reach_kernel']
