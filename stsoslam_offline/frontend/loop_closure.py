@@ -210,26 +210,27 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
     # hypotheses from two pairs of one mode: distinct observations and landmarks, non-parallel
     # walls, direction differences that agree; all combinations when few, else a random draw
     cm = np.flatnonzero(in_mode)
-    if cm.size * (cm.size - 1) // 2 <= max_hypotheses:
-        u1, u2 = np.triu_indices(cm.size, k=1)
+    all_pairs = cm.size * (cm.size - 1) // 2 <= max_hypotheses
+    if all_pairs:
+        u1 = u2 = None
     else:
         u1 = rng.integers(0, cm.size, size=4 * max_hypotheses)
         u2 = rng.integers(0, cm.size, size=4 * max_hypotheses)
-    c1, c2 = cm[u1], cm[u2]
-    det = pca[c1] * psa[c2] - psa[c1] * pca[c2]                                 # sin of the angle
-    good = ((ii[c1] != ii[c2]) & (jj[c1] != jj[c2]) & (np.abs(det) >= math.sqrt(min_spread))
-            & (np.abs(_wrap_half(pa[c1] - pa[c2])) <= 2.0 * inlier_rad))
-    c1, c2, det = c1[good][:max_hypotheses], c2[good][:max_hypotheses], det[good][:max_hypotheses]
-    if c1.size == 0:
-        return Registration(False, none, 0, 0, 0, 'no non-parallel pair of pairs')
-    dth = pa[c1] + 0.5 * _wrap_half(pa[c2] - pa[c1])
-    dx = (pb[c1] * psa[c2] - psa[c1] * pb[c2]) / det                            # Cramer's rule
-    dy = (pca[c1] * pb[c2] - pb[c1] * pca[c2]) / det
-    hyp = np.stack((dx, dy, dth), axis=-1)                                      # (H, 3)
-    hyp = hyp[(np.hypot(dx, dy) <= window_m)]
-    if hyp.shape[0] == 0:
-        return Registration(False, none, 0, 0, 0, 'hypotheses outside the window')
-    hyp = np.vstack((none[None, :], hyp))                                       # row 0: identity
+    if kern is not None:
+        e = np.zeros(0, np.int64)
+        n_good, hyp = kern.hypotheses_kernel(
+            cm, all_pairs, e if all_pairs else u1, e if all_pairs else u2, ii, jj, pa, pca,
+            psa, pb, math.sqrt(min_spread), 2.0 * inlier_rad, int(max_hypotheses),
+            float(window_m))
+        if n_good == 0:
+            return Registration(False, none, 0, 0, 0, 'no non-parallel pair of pairs')
+        if hyp.shape[0] == 1:
+            return Registration(False, none, 0, 0, 0, 'hypotheses outside the window')
+    else:
+        hyp = _hypotheses(cm, u1, u2, (ii, jj, pa, pca, psa, pb), min_spread, inlier_rad,
+                          max_hypotheses, window_m)
+        if isinstance(hyp, str):
+            return Registration(False, none, 0, 0, 0, hyp)
     pair = (ii, jj, pa, pca, psa, pb)
     if kern is not None:
         ext = _ExtentInputs(endpoints, lm_c, lm_s, lm_extents)
@@ -273,6 +274,31 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
     if math.hypot(h[0], h[1]) < min_correction_m and abs(h[2]) < min_correction_rad:
         return Registration(False, h, n_best, runner, identity, 'correction too small')
     return Registration(True, h, n_best, runner, identity, 'accepted', np.unique(jj[sel]))
+
+
+def _hypotheses(cm: NDArray[np.intp], u1: NDArray[np.intp] | None, u2: NDArray[np.intp] | None,
+                pair: tuple, min_spread: float, inlier_rad: float, max_hypotheses: int,
+                window_m: float) -> F64 | str:
+    """(1 + H, 3) two-pair hypotheses, the identity first (``register_lines`` step 2), or the
+    rejection's reason. ``u1``, ``u2`` None: all combinations of the pairs ``cm``."""
+    ii, jj, pa, pca, psa, pb = pair
+    if u1 is None:
+        u1, u2 = np.triu_indices(cm.size, k=1)
+    c1, c2 = cm[u1], cm[u2]
+    det = pca[c1] * psa[c2] - psa[c1] * pca[c2]                                 # sin of the angle
+    good = ((ii[c1] != ii[c2]) & (jj[c1] != jj[c2]) & (np.abs(det) >= math.sqrt(min_spread))
+            & (np.abs(_wrap_half(pa[c1] - pa[c2])) <= 2.0 * inlier_rad))
+    c1, c2, det = c1[good][:max_hypotheses], c2[good][:max_hypotheses], det[good][:max_hypotheses]
+    if c1.size == 0:
+        return 'no non-parallel pair of pairs'
+    dth = pa[c1] + 0.5 * _wrap_half(pa[c2] - pa[c1])
+    dx = (pb[c1] * psa[c2] - psa[c1] * pb[c2]) / det                            # Cramer's rule
+    dy = (pca[c1] * pb[c2] - pb[c1] * pca[c2]) / det
+    hyp = np.stack((dx, dy, dth), axis=-1)                                      # (H, 3)
+    hyp = hyp[(np.hypot(dx, dy) <= window_m)]
+    if hyp.shape[0] == 0:
+        return 'hypotheses outside the window'
+    return np.vstack((np.zeros((1, 3)), hyp))                                   # row 0: identity
 
 
 def _residual_ok(hyp: F64, pair: tuple, inlier_m: float, inlier_rad: float) -> NDArray[np.bool_]:

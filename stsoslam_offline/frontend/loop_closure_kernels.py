@@ -86,6 +86,58 @@ def candidate_pairs_kernel(x, y, a_obs, z_rho, lm_rho, lm_alpha, c0, s0, c1, s1,
 
 
 @njit
+def hypotheses_kernel(cm, all_pairs, u1, u2, ii, jj, pa, pca, psa, pb, sqrt_spread,
+                      max_dir_diff, max_hypotheses, window_m):
+    """Two-pair hypotheses of ``register_lines`` step 2 (δx, δy by Cramer's rule, δθ the mean
+    direction difference).
+
+    Args:
+        cm: (N,) candidate pairs in the rotation modes.
+        all_pairs: every combination of two of them (``np.triu_indices`` order), else the
+            drawn ones ``(cm[u1], cm[u2])`` (u1, u2: (D,) indices into cm).
+        ii, jj, pa, pca, psa, pb: (C,) the candidate pairs.
+        sqrt_spread: least |sin| of the angle between the two walls.
+        max_dir_diff: largest |direction difference| between the two pairs [rad].
+        max_hypotheses: the first this many good combinations are used.
+        window_m: hypotheses with a translation beyond this are dropped.
+    Returns:
+        (number of good combinations, (1 + H, 3) hypotheses with the identity first).
+    """
+    N = cm.shape[0]
+    D = N * (N - 1) // 2 if all_pairs else u1.shape[0]
+    out = np.zeros((min(D, max_hypotheses) + 1, 3))
+    n_good = 0
+    H = 1
+    a = 0
+    b = 1
+    for d in range(D):
+        if all_pairs:
+            c1, c2 = cm[a], cm[b]
+            b += 1
+            if b == N:
+                a += 1
+                b = a + 1
+        else:
+            c1, c2 = cm[u1[d]], cm[u2[d]]
+        det = pca[c1] * psa[c2] - psa[c1] * pca[c2]                 # sin of the angle
+        if not (ii[c1] != ii[c2] and jj[c1] != jj[c2] and abs(det) >= sqrt_spread
+                and abs(_wrap_half(pa[c1] - pa[c2])) <= max_dir_diff):
+            continue
+        n_good += 1
+        dth = pa[c1] + 0.5 * _wrap_half(pa[c2] - pa[c1])
+        dx = (pb[c1] * psa[c2] - psa[c1] * pb[c2]) / det
+        dy = (pca[c1] * pb[c2] - pb[c1] * pca[c2]) / det
+        if math.hypot(dx, dy) <= window_m:
+            out[H, 0] = dx
+            out[H, 1] = dy
+            out[H, 2] = dth
+            H += 1
+        if n_good == max_hypotheses:
+            break
+    return n_good, out[:H]
+
+
+@njit
 def residual_counts_kernel(hyp, starts, pa, pca, psa, pb, inlier_m, inlier_rad):
     """(H,) observations with an inlier pair under each hypothesis, residuals only
     (``_obs_counts(_residual_ok(...))``).
@@ -225,5 +277,5 @@ def in_reach_kernel(xbar, rho, cos_a, sin_a, ext_lo, ext_hi, reach):
     return out
 
 
-__all__ = ['candidate_pairs_kernel', 'residual_counts_kernel', 'inliers_kernel',
+__all__ = ['candidate_pairs_kernel', 'hypotheses_kernel', 'residual_counts_kernel', 'inliers_kernel',
            'worth_trying_kernel', 'in_reach_kernel']
