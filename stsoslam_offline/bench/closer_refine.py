@@ -11,9 +11,13 @@ the results stay the same, each is replayed on fixed inputs:
    the cached items, as ``run_slam`` runs it; prints the closer's CPU, the filter's, the
    registrations / corrections and sha256 of the best path and landmark map; the
    ``SlamResult`` is pickled to ``RESULT`` (the refinement's input).
-3. ``refine RESULT LOG``: ``mapjob.refine_run`` on that result (it reads the log again for the
+3. ``refine RESULT LOG [--relations R]``: ``mapjob.refine_run`` on that result (it reads the log again for the
    keyframe scans, as in a run); prints CPU per phase (its own stats and ``on_phase`` marks)
    and sha256 of the refined path and landmarks. ``--profile N`` prints cProfile's top N.
+
+4. ``compile``: CPU seconds to compile (fresh ``NUMBA_CACHE_DIR``) or load the closer's kernels.
+5. ``bench CACHE LOG --before WORKTREE --after WORKTREE --csv FILE [--relations R]``: all of the
+   above, before and after, one fresh process each (benchmarks/profile/closer_refine_s6.csv).
 
 Both replays are deterministic, so two code snapshots are compared by their hashes (identical
 = a pure cost change) and their CPU (``time.process_time``: this process; no children).
@@ -98,8 +102,10 @@ def replay_closer(cache: Path, result_out: Path | None, overrides: list[str]) ->
     return info
 
 
-def replay_refine(result_pkl: Path, log: Path, overrides: list[str], profile: int = 0) -> dict:
-    """``mapjob.refine_run`` on a pickled result; CPU per phase and result hashes."""
+def replay_refine(result_pkl: Path, log: Path, overrides: list[str], profile: int = 0,
+                  relations: Path | None = None) -> dict:
+    """``mapjob.refine_run`` on a pickled result; CPU per phase and result hashes (and the
+    relations error of the refined path with ``relations``)."""
     from stsoslam_offline.posegraph import refine_result
     from stsoslam_offline.mapjob import paired_scans
     with open(result_pkl, 'rb') as f:
@@ -141,7 +147,127 @@ def replay_refine(result_pkl: Path, log: Path, overrides: list[str], profile: in
                  'trajectory_sha': _sha(out.trajectory.poses),
                  'keyframes_sha': _sha(out.keyframe_poses),
                  'landmarks_sha': landmarks_sha(out.landmarks)})
+    if relations is not None:
+        from stsoslam_offline.evaluation.relations import evaluate_relations
+        r = evaluate_relations(out.trajectory, relations)
+        info['relations_m'] = r['translational_m']['mean']
+        info['relations_deg'] = r['rotational_deg']['mean']
     return info
+
+
+def compile_times() -> dict:
+    """Seconds (CPU) to compile each loop-closer kernel on first use (run it with a fresh
+    ``NUMBA_CACHE_DIR`` for the first-run cost, again for the warm-cache load)."""
+    c0 = time.process_time()
+    from stsoslam_offline.frontend import loop_closure_kernels as k
+    out = {'import_s': time.process_time() - c0}
+    f = np.zeros(1)
+    i = np.zeros(1, np.int64)
+    b = np.ones((1, 1), np.bool_)
+    calls = {
+        'candidate_pairs_kernel': lambda: k.candidate_pairs_kernel(0.0, 0.0, f, f, f, f, f, f, f,
+                                                                   f, 1.0, 1.0),
+        'hypotheses_kernel': lambda: k.hypotheses_kernel(i, True, i, i, i, i, f, f, f, f, 0.5,
+                                                         0.1, 4, 1.0),
+        'residual_counts_kernel': lambda: k.residual_counts_kernel(np.zeros((1, 3)), i, f, f, f,
+                                                                   f, 0.1, 0.1),
+        'inliers_kernel': lambda: k.inliers_kernel(np.zeros((1, 3)), f, f, f, f, i, i, f, f, f, f,
+                                                   np.zeros((1, 2, 2)), f, f, f, f, 0.1, 0.1,
+                                                   0.5),
+        'worth_trying_kernel': lambda: k.worth_trying_kernel(np.zeros((1, 3)), f, f,
+                                                             np.zeros((1, 1, 2)), np.zeros((1, 1)),
+                                                             np.zeros((1, 1)), b, 1.0, 1.0, 0.1,
+                                                             0.1, 1, 1),
+        'in_reach_kernel': lambda: k.in_reach_kernel(np.zeros((1, 3)), np.zeros((1, 1)),
+                                                     np.zeros((1, 1)), np.zeros((1, 1)),
+                                                     np.zeros((1, 1)), np.zeros((1, 1)), 1.0),
+    }
+    for name, fn in calls.items():
+        c0 = time.process_time()
+        fn()
+        out[name + '_s'] = time.process_time() - c0
+    out['total_s'] = sum(out.values())
+    return out
+
+
+def _child(code: Path, args: list[str], env_extra: dict | None = None) -> dict:
+    """Run this module's ``args`` with ``code`` first on the path (a worktree); its JSON."""
+    import os
+    import subprocess
+    import tempfile
+    fd, out = tempfile.mkstemp(suffix='.json')
+    os.close(fd)
+    env = dict(os.environ, PYTHONPATH=str(code), **(env_extra or {}))
+    c0 = os.times()
+    subprocess.run([sys.executable, '-m', 'stsoslam_offline.bench.closer_refine', *args,
+                    '--json', out], check=True, env=env, cwd=str(code), stdout=subprocess.DEVNULL)
+    c1 = os.times()
+    info = json.loads(Path(out).read_text())
+    info['process_cpu_s'] = (c1.children_user - c0.children_user
+                             + c1.children_system - c0.children_system)
+    Path(out).unlink()
+    return info
+
+
+def run_bench(cache: Path, log: Path, before: Path, after: Path, out_csv: Path,
+              relations: Path | None = None) -> list[dict]:
+    """Before/after rows: the closer replay (``before`` code; ``after`` with
+    ``frontend.loop_kernels`` numpy and numba) and the refinement on the after-numba closer's
+    result (``before`` code; ``after`` with ``refine.lm_solver`` superlu and spd), one fresh
+    process each, one after the other; plus the kernels' compile time with a fresh numba cache
+    and with the warm one. Written to ``out_csv``."""
+    import csv
+    import os
+    import tempfile
+    rows = []
+    work = Path(tempfile.mkdtemp(prefix='closer_refine_'))
+    res = work / 'result.pkl'
+    for label, code, sets in (('before', before, []),
+                              ('after, loop_kernels=numpy', after, ['frontend.loop_kernels=numpy']),
+                              ('after, loop_kernels=numba', after, ['frontend.loop_kernels=numba'])):
+        extra = ['--set=' + x for x in sets]
+        keep = [str(res)] if label.endswith('numba') else []
+        info = _child(code, ['closer', str(cache), *keep, *extra])
+        rows.append({'part': 'loop closer', 'variant': label, 'code': str(code),
+                     'cpu_s': info['loop_closure_cpu_s'], 'wall_s': info['loop_closure_s'],
+                     'process_cpu_s': info['process_cpu_s'],
+                     'registrations': info['loop_registrations'],
+                     'corrections': info['loop_corrections'],
+                     'path_sha': info['best_path_sha'], 'landmarks_sha': info['landmarks_sha']})
+    rel = ['--relations', str(relations)] if relations is not None else []
+    for label, code, sets in (('before', before, []),
+                              ('after, lm_solver=superlu', after, ['refine.lm_solver=superlu']),
+                              ('after, lm_solver=spd', after, ['refine.lm_solver=spd'])):
+        info = _child(code, ['refine', str(res), str(log), *rel, *['--set=' + x for x in sets]])
+        ph = info['phases_cpu_s']
+        rows.append({'part': 'refinement', 'variant': label, 'code': str(code),
+                     'cpu_s': info['cpu_s'], 'wall_s': info['wall_s'],
+                     'process_cpu_s': info['process_cpu_s'],
+                     'collect_cpu_s': ph.get('keyframes'),
+                     'odometry_edges_cpu_s': ph.get('odometry_edges'),
+                     'loop_search_cpu_s': sum(v for k, v in ph.items() if k.startswith('loop_search')),
+                     'optimize_cpu_s': sum(v for k, v in ph.items() if k.startswith('optimize')),
+                     'propagate_landmarks_cpu_s': ph.get('propagate', 0.0) + ph.get('landmarks', 0.0),
+                     'loops_kept': info['loop_edges_kept'], 'lm_iterations': info['optimizer_iterations'],
+                     'relations_m': info.get('relations_m'),
+                     'path_sha': info['trajectory_sha'], 'landmarks_sha': info['landmarks_sha']})
+    fresh = tempfile.mkdtemp(prefix='numba_cache_')
+    for label in ('compile, fresh cache', 'compile, warm cache'):
+        info = _child(after, ['compile'], {'NUMBA_CACHE_DIR': fresh})
+        rows.append({'part': 'loop-closer kernels', 'variant': label, 'code': str(after),
+                     'cpu_s': info['total_s'], 'process_cpu_s': info['process_cpu_s']})
+    fields = []
+    for r in rows:
+        fields += [k for k in r if k not in fields]
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_csv.with_suffix('.tmp')
+    with open(tmp, 'w', newline='') as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
+    os.replace(tmp, out_csv)
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,16 +283,32 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument('result', type=Path)
     f.add_argument('log', type=Path)
     f.add_argument('--profile', type=int, default=0)
-    for p in (r, c, f):
+    f.add_argument('--relations', type=Path, default=None)
+    k = sub.add_parser('compile')
+    b = sub.add_parser('bench')
+    b.add_argument('cache', type=Path)
+    b.add_argument('log', type=Path)
+    b.add_argument('--before', type=Path, required=True, help='worktree of the before code')
+    b.add_argument('--after', type=Path, required=True, help='worktree of the after code')
+    b.add_argument('--csv', type=Path, required=True)
+    b.add_argument('--relations', type=Path, default=None)
+    for p in (r, c, f, k):
         p.add_argument('--set', action='append', default=[], dest='overrides')
         p.add_argument('--json', type=Path, default=None, help='also write the figures here')
     a = ap.parse_args(argv)
-    if a.cmd == 'record':
+    if a.cmd == 'bench':
+        rows = run_bench(a.cache, a.log, a.before, a.after, a.csv, a.relations)
+        for row in rows:
+            print(json.dumps(row, default=str))
+        return 0
+    if a.cmd == 'compile':
+        info = compile_times()
+    elif a.cmd == 'record':
         info = record(a.log, a.cache, a.overrides)
     elif a.cmd == 'closer':
         info = replay_closer(a.cache, a.result, a.overrides)
     else:
-        info = replay_refine(a.result, a.log, a.overrides, a.profile)
+        info = replay_refine(a.result, a.log, a.overrides, a.profile, a.relations)
     prof = info.pop('profile', None)
     print(json.dumps(info, indent=1, default=str))
     if prof:

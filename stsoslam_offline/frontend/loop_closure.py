@@ -526,7 +526,10 @@ class LoopCloser:
             return state
         xbar = geometry.compose(state.poses, np.asarray(u, float)[None, :])      # (P, 3)
         cols = np.flatnonzero(old.any(axis=0))          # only slots old in some particle
-        near_c = old[:, cols] & self._in_reach(xbar, lm.means[:, cols], lm.extents[:, cols])
+        m_cols = lm.means[:, cols]                      # (P, C, 2)
+        # cos, sin of the normals once for the reach test and the pre-test (kernels)
+        trig = (np.cos(m_cols[..., 1]), np.sin(m_cols[..., 1])) if self._kernels else None
+        near_c = old[:, cols] & self._in_reach(xbar, m_cols, lm.extents[:, cols], trig)
         z, ends = obs.z[lines], obs.endpoints[lines]
         T = np.zeros((state.num_particles, 3))
         moved = np.zeros(state.num_particles, bool)
@@ -544,7 +547,9 @@ class LoopCloser:
         in_reach = near_c.any(axis=0)
         reach_cols = cols[in_reach]                     # ascending slot indices
         near = near_c[:, in_reach]                      # (P, R) old and in reach, per particle
-        tries = np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, reach_cols], near))
+        tries = np.flatnonzero(self._worth_trying(
+            xbar, z, lm.means[:, reach_cols], near,
+            None if trig is None else (trig[0][:, in_reach], trig[1][:, in_reach])))
         if tries.size:
             # the key of a particle: its slots in reach (all within reach_cols) and their means
             # and extents, bit for bit; built for all tried particles at once (one row each:
@@ -657,22 +662,24 @@ class LoopCloser:
         max_rad = math.radians(cfg.loop_drift_deg + cfg.loop_drift_deg_per_m * travelled_m)
         return math.hypot(c[0], c[1]) <= max_m and abs(c[2]) <= max_rad
 
-    def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_]
-                      ) -> NDArray[np.bool_]:
+    def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_],
+                      trig: tuple[F64, F64] | None = None) -> NDArray[np.bool_]:
         """(P,) particles where a registration could be accepted (a cheap test for all at once).
 
         An accepted correction needs ``loop_min_inliers`` observations with a candidate pair in
         the window and ``loop_margin`` more than match without correction; the count without
         correction here skips the extent check (it can only be higher than the full count), so a
-        particle is skipped a little more often than strictly needed.
+        particle is skipped a little more often than strictly needed. ``trig``: (P, L) cos and
+        sin of ``means[..., 1]`` if already computed (kernels only).
         """
         cfg = self.cfg
         if self._kernels:
             from stsoslam_offline.frontend.loop_closure_kernels import worth_trying_kernel
             m = np.ascontiguousarray(means, dtype=float)
+            ca, sa = (np.cos(m[..., 1]), np.sin(m[..., 1])) if trig is None else trig
             return worth_trying_kernel(
                 np.ascontiguousarray(xbar, dtype=float), np.ascontiguousarray(z[:, 0], dtype=float),
-                np.ascontiguousarray(z[:, 1], dtype=float), m, np.cos(m[..., 1]), np.sin(m[..., 1]),
+                np.ascontiguousarray(z[:, 1], dtype=float), m, ca, sa,
                 np.ascontiguousarray(near), float(cfg.loop_window_m),
                 math.radians(cfg.loop_window_deg), float(cfg.loop_inlier_m),
                 math.radians(cfg.loop_inlier_deg), int(cfg.loop_min_inliers), int(cfg.loop_margin))
@@ -691,11 +698,13 @@ class LoopCloser:
                  & (b <= cfg.loop_inlier_m)).any(axis=-1).sum(axis=-1)
         return (cand >= cfg.loop_min_inliers) & (cand >= ident + cfg.loop_margin)
 
-    def _in_reach(self, xbar: F64, means: F64, extents: F64) -> NDArray[np.bool_]:
-        """(P, L) lines whose known extent passes within sensor range + window of the pose."""
+    def _in_reach(self, xbar: F64, means: F64, extents: F64,
+                  trig: tuple[F64, F64] | None = None) -> NDArray[np.bool_]:
+        """(P, L) lines whose known extent passes within sensor range + window of the pose
+        (``trig``: cos and sin of ``means[..., 1]`` if already computed)."""
         cfg = self.cfg
         reach = cfg.max_range_m + cfg.loop_window_m
-        ca, sa = np.cos(means[..., 1]), np.sin(means[..., 1])
+        ca, sa = (np.cos(means[..., 1]), np.sin(means[..., 1])) if trig is None else trig
         if self._kernels:
             from stsoslam_offline.frontend.loop_closure_kernels import in_reach_kernel
             c = np.ascontiguousarray

@@ -138,6 +138,12 @@ def test_worth_trying_and_in_reach_kernels_equal_numpy(seed):
     np.testing.assert_array_equal(ref._worth_trying(xbar, z, means, near),
                                   fast._worth_trying(xbar, z, means, near))
     np.testing.assert_array_equal(ref._in_reach(xbar, means, ext), fast._in_reach(xbar, means, ext))
+    # with the normals' cos and sin given (as LoopCloser.correct shares them): the same
+    trig = (np.cos(means[..., 1]), np.sin(means[..., 1]))
+    np.testing.assert_array_equal(ref._worth_trying(xbar, z, means, near),
+                                  fast._worth_trying(xbar, z, means, near, trig))
+    np.testing.assert_array_equal(ref._in_reach(xbar, means, ext),
+                                  fast._in_reach(xbar, means, ext, trig))
 
 
 def test_worth_trying_kernel_finds_true_matches():
