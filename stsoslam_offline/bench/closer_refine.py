@@ -176,11 +176,10 @@ def compile_times() -> dict:
                                                    0.5),
         'worth_trying_kernel': lambda: k.worth_trying_kernel(np.zeros((1, 3)), f, f,
                                                              np.zeros((1, 1, 2)), np.zeros((1, 1)),
-                                                             np.zeros((1, 1)), b, 1.0, 1.0, 0.1,
+                                                             np.zeros((1, 1)), b, i, 1.0, 1.0, 0.1,
                                                              0.1, 1, 1),
-        'in_reach_kernel': lambda: k.in_reach_kernel(np.zeros((1, 3)), np.zeros((1, 1)),
-                                                     np.zeros((1, 1)), np.zeros((1, 1)),
-                                                     np.zeros((1, 1)), np.zeros((1, 1)), 1.0),
+        'in_reach_kernel': lambda: k.in_reach_kernel(np.zeros((1, 3)), np.zeros((1, 1, 2)),
+                                                     np.zeros((1, 1, 2)), i, i, f, f, 1.0),
     }
     for name, fn in calls.items():
         c0 = time.process_time()

@@ -525,12 +525,36 @@ class LoopCloser:
         if not old.any():
             return state
         xbar = geometry.compose(state.poses, np.asarray(u, float)[None, :])      # (P, 3)
-        cols = np.flatnonzero(old.any(axis=0))          # only slots old in some particle
-        m_cols = lm.means[:, cols]                      # (P, C, 2)
-        # cos, sin of the normals once for the reach test and the pre-test (kernels)
-        trig = (np.cos(m_cols[..., 1]), np.sin(m_cols[..., 1])) if self._kernels else None
-        near_c = old[:, cols] & self._in_reach(xbar, m_cols, lm.extents[:, cols], trig)
         z, ends = obs.z[lines], obs.endpoints[lines]
+        if self._kernels:
+            # the same masks as below, computed at the old slots only (no (P, slots) copies):
+            # near_full (P, L) is old & in reach, so its columns with any True are reach_cols
+            from stsoslam_offline.frontend.loop_closure_kernels import in_reach_kernel
+            pi, li = np.nonzero(old)
+            a_o = lm.means[pi, li, 1]
+            cos_o, sin_o = np.cos(a_o), np.sin(a_o)
+            means_c = np.ascontiguousarray(lm.means, dtype=float)
+            near_full = in_reach_kernel(np.ascontiguousarray(xbar, dtype=float), means_c,
+                                        np.ascontiguousarray(lm.extents, dtype=float), pi, li,
+                                        cos_o, sin_o,
+                                        float(cfg.max_range_m + cfg.loop_window_m))
+            reach_cols = np.flatnonzero(near_full.any(axis=0))
+            near = near_full[:, reach_cols]
+            ca_full = np.zeros(old.shape)
+            sa_full = np.zeros(old.shape)
+            ca_full[pi, li] = cos_o
+            sa_full[pi, li] = sin_o
+            tries = np.flatnonzero(self._worth_trying_k(xbar, z, means_c, ca_full, sa_full,
+                                                        near_full, reach_cols))
+        else:
+            cols = np.flatnonzero(old.any(axis=0))      # only slots old in some particle
+            near_c = old[:, cols] & self._in_reach(xbar, lm.means[:, cols], lm.extents[:, cols])
+            # only the slots in reach of some particle can count (the test masks the rest with
+            # ``near``): the (P, M, slots) work follows what is in reach, not the whole map
+            in_reach = near_c.any(axis=0)
+            reach_cols = cols[in_reach]                 # ascending slot indices
+            near = near_c[:, in_reach]                  # (P, R) old and in reach, per particle
+            tries = np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, reach_cols], near))
         T = np.zeros((state.num_particles, 3))
         moved = np.zeros(state.num_particles, bool)
         window_rad = math.radians(cfg.loop_window_deg)
@@ -542,14 +566,6 @@ class LoopCloser:
         # the direction mean fix it absolutely), so this is the per-particle result up to
         # members whose window holds different candidate pairs.
         clusters: dict[bytes, list[int]] = {}
-        # only the slots in reach of some particle can count (the test masks the rest with
-        # ``near``): the (P, M, slots) work follows what is in reach, not the whole map
-        in_reach = near_c.any(axis=0)
-        reach_cols = cols[in_reach]                     # ascending slot indices
-        near = near_c[:, in_reach]                      # (P, R) old and in reach, per particle
-        tries = np.flatnonzero(self._worth_trying(
-            xbar, z, lm.means[:, reach_cols], near,
-            None if trig is None else (trig[0][:, in_reach], trig[1][:, in_reach])))
         if tries.size:
             # the key of a particle: its slots in reach (all within reach_cols) and their means
             # and extents, bit for bit; built for all tried particles at once (one row each:
@@ -674,15 +690,10 @@ class LoopCloser:
         """
         cfg = self.cfg
         if self._kernels:
-            from stsoslam_offline.frontend.loop_closure_kernels import worth_trying_kernel
             m = np.ascontiguousarray(means, dtype=float)
             ca, sa = (np.cos(m[..., 1]), np.sin(m[..., 1])) if trig is None else trig
-            return worth_trying_kernel(
-                np.ascontiguousarray(xbar, dtype=float), np.ascontiguousarray(z[:, 0], dtype=float),
-                np.ascontiguousarray(z[:, 1], dtype=float), m, ca, sa,
-                np.ascontiguousarray(near), float(cfg.loop_window_m),
-                math.radians(cfg.loop_window_deg), float(cfg.loop_inlier_m),
-                math.radians(cfg.loop_inlier_deg), int(cfg.loop_min_inliers), int(cfg.loop_margin))
+            return self._worth_trying_k(xbar, z, m, ca, sa, near,
+                                        np.arange(m.shape[1], dtype=np.int64))
         a_obs = xbar[:, None, 2] + z[None, :, 1]                                 # (P, M)
         d_a = _wrap_half(means[:, None, :, 1] - a_obs[:, :, None])               # (P, M, L)
         ca, sa = np.cos(means[:, None, :, 1]), np.sin(means[:, None, :, 1])
@@ -698,6 +709,18 @@ class LoopCloser:
                  & (b <= cfg.loop_inlier_m)).any(axis=-1).sum(axis=-1)
         return (cand >= cfg.loop_min_inliers) & (cand >= ident + cfg.loop_margin)
 
+    def _worth_trying_k(self, xbar: F64, z: F64, means: F64, ca: F64, sa: F64,
+                        near: NDArray[np.bool_], cols: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """``_worth_trying`` by ``worth_trying_kernel`` over the slots ``cols`` of (P, L, 2)
+        ``means`` (``ca``, ``sa``, ``near``: (P, L))."""
+        from stsoslam_offline.frontend.loop_closure_kernels import worth_trying_kernel
+        cfg = self.cfg
+        return worth_trying_kernel(
+            np.ascontiguousarray(xbar, dtype=float), np.ascontiguousarray(z[:, 0], dtype=float),
+            np.ascontiguousarray(z[:, 1], dtype=float), means, ca, sa, near, cols,
+            float(cfg.loop_window_m), math.radians(cfg.loop_window_deg), float(cfg.loop_inlier_m),
+            math.radians(cfg.loop_inlier_deg), int(cfg.loop_min_inliers), int(cfg.loop_margin))
+
     def _in_reach(self, xbar: F64, means: F64, extents: F64,
                   trig: tuple[F64, F64] | None = None) -> NDArray[np.bool_]:
         """(P, L) lines whose known extent passes within sensor range + window of the pose
@@ -707,10 +730,11 @@ class LoopCloser:
         ca, sa = (np.cos(means[..., 1]), np.sin(means[..., 1])) if trig is None else trig
         if self._kernels:
             from stsoslam_offline.frontend.loop_closure_kernels import in_reach_kernel
-            c = np.ascontiguousarray
-            return in_reach_kernel(c(xbar, dtype=float), c(means[..., 0], dtype=float), ca, sa,
-                                   c(extents[..., 0], dtype=float), c(extents[..., 1], dtype=float),
-                                   float(reach))
+            pi, li = np.nonzero(np.ones(means.shape[:2], bool))
+            return in_reach_kernel(np.ascontiguousarray(xbar, dtype=float),
+                                   np.ascontiguousarray(means, dtype=float),
+                                   np.ascontiguousarray(extents, dtype=float), pi, li,
+                                   ca[pi, li], sa[pi, li], float(reach))
         # robot position projected on each line: signed distance and coordinate along it
         d = means[..., 0] - (xbar[:, None, 0] * ca + xbar[:, None, 1] * sa)
         t = -xbar[:, None, 0] * sa + xbar[:, None, 1] * ca

@@ -206,17 +206,19 @@ def inliers_kernel(hyp, cp_x, cp_y, cp_c, cp_s, ii, jj, pa, pca, psa, pb, ends, 
 
 
 @njit
-def worth_trying_kernel(xbar, z_rho, z_alpha, means, cos_a, sin_a, near, window_m, window_rad,
-                        inlier_m, inlier_rad, min_inliers, margin):
+def worth_trying_kernel(xbar, z_rho, z_alpha, means, cos_a, sin_a, near, cols, window_m,
+                        window_rad, inlier_m, inlier_rad, min_inliers, margin):
     """(P,) particles where a registration could be accepted (``LoopCloser._worth_trying``).
 
     Args:
         xbar: (P, 3) predicted poses.
         z_rho, z_alpha: (M,) observed lines.
-        means: (P, L, 2) the landmarks in reach (ρ, α); cos_a, sin_a: (P, L) of α.
+        means: (P, L, 2) the landmark slots (ρ, α); cos_a, sin_a: (P, L) cos, sin of α (read
+            only where ``near``).
         near: (P, L) old and in reach.
+        cols: (R,) the slots to look at (the others are not in reach of any particle).
     """
-    P, M, L = xbar.shape[0], z_rho.shape[0], means.shape[1]
+    P, M, R = xbar.shape[0], z_rho.shape[0], cols.shape[0]
     out = np.zeros(P, np.bool_)
     for p in range(P):
         x, y, th = xbar[p, 0], xbar[p, 1], xbar[p, 2]
@@ -226,7 +228,8 @@ def worth_trying_kernel(xbar, z_rho, z_alpha, means, cos_a, sin_a, near, window_
             a_obs = th + z_alpha[m]
             got_c = False
             got_i = False
-            for l in range(L):
+            for r in range(R):
+                l = cols[r]
                 if not near[p, l]:
                     continue
                 rho_pred = means[p, l, 0] - x * cos_a[p, l] - y * sin_a[p, l]
@@ -247,33 +250,34 @@ def worth_trying_kernel(xbar, z_rho, z_alpha, means, cos_a, sin_a, near, window_
 
 
 @njit
-def in_reach_kernel(xbar, rho, cos_a, sin_a, ext_lo, ext_hi, reach):
-    """(P, L) lines whose known extent passes within ``reach`` of the pose
-    (``LoopCloser._in_reach``).
+def in_reach_kernel(xbar, means, extents, pi, li, cos_o, sin_o, reach):
+    """(P, L): slots (pi[k], li[k]) whose line's known extent passes within ``reach`` of the
+    particle's pose (``LoopCloser._in_reach``); every other slot False.
 
     Args:
-        xbar: (P, 3) predicted poses; rho, cos_a, sin_a, ext_lo, ext_hi: (P, L).
+        xbar: (P, 3) predicted poses; means, extents: (P, L, 2).
+        pi, li: (N,) the slots to test; cos_o, sin_o: (N,) cos, sin of their α.
     """
-    P, L = rho.shape
+    P, L = means.shape[0], means.shape[1]
     out = np.zeros((P, L), np.bool_)
-    for p in range(P):
+    for k in range(pi.shape[0]):
+        p, l = pi[k], li[k]
         x, y = xbar[p, 0], xbar[p, 1]
-        for l in range(L):
-            ca, sa = cos_a[p, l], sin_a[p, l]
-            d = rho[p, l] - (x * ca + y * sa)
-            t = -x * sa + y * ca
-            lo, hi = ext_lo[p, l], ext_hi[p, l]
-            if math.isnan(lo):
-                along = 0.0
+        ca, sa = cos_o[k], sin_o[k]
+        d = means[p, l, 0] - (x * ca + y * sa)
+        t = -x * sa + y * ca
+        lo, hi = extents[p, l, 0], extents[p, l, 1]
+        if math.isnan(lo):
+            along = 0.0
+        else:
+            # np.maximum propagates NaN (hi may be NaN alone)
+            a1, a2 = lo - t, t - hi
+            if math.isnan(a1) or math.isnan(a2):
+                along = math.nan
             else:
-                # np.maximum propagates NaN (hi may be NaN alone)
-                a1, a2 = lo - t, t - hi
-                if math.isnan(a1) or math.isnan(a2):
-                    along = math.nan
-                else:
-                    along = max(max(a1, a2), 0.0)
-            # hypot(d, ±0) is |d| exactly (IEEE 754); the library call only otherwise
-            out[p, l] = (abs(d) if along == 0.0 else math.hypot(d, along)) <= reach
+                along = max(max(a1, a2), 0.0)
+        # hypot(d, ±0) is |d| exactly (IEEE 754); the library call only otherwise
+        out[p, l] = (abs(d) if along == 0.0 else math.hypot(d, along)) <= reach
     return out
 
 

@@ -156,7 +156,8 @@ def test_worth_trying_kernel_finds_true_matches():
     near = np.array([[True] * 4, [False] * 4])
     got = kern.worth_trying_kernel(xbar, z[:, 0].copy(), z[:, 1].copy(), means,
                                    np.cos(means[..., 1]), np.sin(means[..., 1]), near,
-                                   1.0, math.radians(10), 0.1, math.radians(3), 4, 3)
+                                   np.arange(4, dtype=np.int64), 1.0, math.radians(10), 0.1,
+                                   math.radians(3), 4, 3)
     np.testing.assert_array_equal(got, [True, False])
 
 
@@ -167,3 +168,44 @@ def test_loop_kernels_config_switch():
     from stsoslam_offline.errors import ConfigError
     with pytest.raises(ConfigError):
         load_config(None, overrides=['frontend.loop_kernels=fortran'])
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_correct_kernels_equal_numpy(seed):
+    """LoopCloser.correct end to end on particles with drifted poses, per-particle map changes
+    (so clusters differ), inactive and young slots and NaN extents: the same poses, counts and
+    events with either setting."""
+    from tests.frontend.test_loop_closure import LOOSE, ROOM, _map, _obs, _observe, _state
+    from stsoslam_offline import geometry
+    from stsoslam_offline.config import FrontendConfig
+    rng = np.random.default_rng(seed)
+    means, extents = _map(ROOM)
+    extra = np.stack((rng.uniform(-8, 8, 20), rng.uniform(-np.pi, np.pi, 20)), -1)
+    ext_extra = np.sort(rng.uniform(-5, 5, (20, 2)), axis=1)
+    ext_extra[rng.random(20) < 0.3] = np.nan
+    means = np.vstack((means, extra))
+    extents = np.vstack((extents, ext_extra))
+    true = np.array([2.0, 4.0, 0.3])
+    u = np.array([0.3, 0.0, 0.05])
+    prev_true = geometry.compose(true, geometry.inverse(u))
+    P = 12
+    offs = np.stack((rng.normal(0, 0.6, P), rng.normal(0, 0.6, P), rng.normal(0, 0.08, P)), -1)
+    poses = geometry.compose(offs, prev_true[None])
+    state = _state(poses, means, extents)
+    lm = state.landmarks
+    lm.means[rng.random(lm.active.shape) < 0.1, 0] += 0.02          # particles' maps differ
+    lm.active[rng.random(lm.active.shape) < 0.1] = False
+    lm.seen[rng.random(lm.active.shape) < 0.1] = 1                   # not old
+    z, ends = _observe(true, ROOM)
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, loop_min_age_s=30.0, **LOOSE)
+    outs = []
+    for k in ('numpy', 'numba'):
+        closer = LoopCloser(dataclasses.replace(cfg, loop_kernels=k))
+        out = closer.correct(None, state, u, _obs(100.0, z, ends), np.random.default_rng(seed))
+        outs.append((out, closer))
+    (a, ca), (b, cb) = outs
+    np.testing.assert_array_equal(a.poses, b.poses)
+    assert (ca.checks, ca.clusters, ca.corrections) == (cb.checks, cb.clusters, cb.corrections)
+    assert ca.checks > 1
+    assert [(e.particle, tuple(e.correction)) for e in ca.events] == \
+        [(e.particle, tuple(e.correction)) for e in cb.events]
