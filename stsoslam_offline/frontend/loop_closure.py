@@ -44,7 +44,11 @@ Cost and safety around that registration (``LoopCloser.correct``):
   ``loop_confirm_updates`` updates gives the same world-frame correction
   (``loop_confirmations``; a revisit repeats scan after scan, a look-alike match rarely does);
 - the closer draws from its own random stream (``pipeline.run_slam``), so a run in which it
-  corrects nothing equals the run without it.
+  corrects nothing equals the run without it;
+- compiled kernels (``frontend.loop_kernels``: 'numba', default; 'numpy' runs the reference
+  code kept here): the candidate pairs, hypotheses and their scores, the extent check, the
+  reach test and the pre-test are loops in ``loop_closure_kernels`` with the same results bit
+  for bit (tests/frontend/test_loop_closure_kernels.py; Intel: benchmarks/profile/SECTION.md).
 
 ``smooth_path`` (optional, ``frontend.loop_smoothing``, off: on Intel it made the relations
 error worse in 2 of 3 runs) spreads each accepted correction of the best particle back along its
