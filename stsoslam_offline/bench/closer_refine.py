@@ -178,6 +178,8 @@ def compile_times() -> dict:
                                                              np.zeros((1, 1, 2)), np.zeros((1, 1)),
                                                              np.zeros((1, 1)), b, i, 1.0, 1.0, 0.1,
                                                              0.1, 1, 1),
+        'cluster_rows_kernel': lambda: k.cluster_rows_kernel(i, i, b, np.zeros((1, 1, 2)),
+                                                             np.zeros((1, 1, 2))),
         'in_reach_kernel': lambda: k.in_reach_kernel(np.zeros((1, 3)), np.zeros((1, 1, 2)),
                                                      np.zeros((1, 1, 2)), i, i, f, f, 1.0),
     }

@@ -575,13 +575,23 @@ class LoopCloser:
             # and extents, bit for bit; built for all tried particles at once (one row each:
             # the flags, then the means and extents with 0.0 where a slot is not in reach)
             nr = near[tries]                                                  # (W, R)
-            keep = nr[:, :, None]
-            rows = np.concatenate((
-                nr.view(np.uint8),
-                np.where(keep, lm.means[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
-                .reshape(tries.size, -1),
-                np.where(keep, lm.extents[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
-                .reshape(tries.size, -1)), axis=1)
+            if self._kernels:
+                # the same rows by a gather loop (the keys only group particles: the same
+                # bytes, so the same clusters in the same order)
+                from stsoslam_offline.frontend.loop_closure_kernels import cluster_rows_kernel
+                vals = cluster_rows_kernel(tries.astype(np.int64), reach_cols.astype(np.int64),
+                                           near_full, means_c,
+                                           np.ascontiguousarray(lm.extents, dtype=float))
+                rows = np.concatenate((nr.view(np.uint8),
+                                       vals.view(np.uint8).reshape(tries.size, -1)), axis=1)
+            else:
+                keep = nr[:, :, None]
+                rows = np.concatenate((
+                    nr.view(np.uint8),
+                    np.where(keep, lm.means[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
+                    .reshape(tries.size, -1),
+                    np.where(keep, lm.extents[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
+                    .reshape(tries.size, -1)), axis=1)
             for i, p in enumerate(tries.tolist()):
                 clusters.setdefault(rows[i].tobytes(), []).append(p)
         self.clusters += len(clusters)

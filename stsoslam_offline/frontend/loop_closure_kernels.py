@@ -281,5 +281,29 @@ def in_reach_kernel(xbar, means, extents, pi, li, cos_o, sin_o, reach):
     return out
 
 
-__all__ = ['candidate_pairs_kernel', 'hypotheses_kernel', 'residual_counts_kernel', 'inliers_kernel',
+@njit
+def cluster_rows_kernel(tries, cols, near, means, extents):
+    """(W, 4 R) the cluster keys' values of ``LoopCloser.correct``: per tried particle, the
+    means (R, 2) then the extents (R, 2) of the slots ``cols``, 0.0 where not ``near`` — the
+    values (and bytes) of ``np.where(near, means[np.ix_(tries, cols)], 0.0)`` and likewise the
+    extents, side by side.
+
+    Args:
+        tries: (W,) particles; cols: (R,) slots; near: (P, L) bool; means, extents: (P, L, 2).
+    """
+    W, R = tries.shape[0], cols.shape[0]
+    out = np.zeros((W, 4 * R))
+    for w in range(W):
+        p = tries[w]
+        for r in range(R):
+            l = cols[r]
+            if near[p, l]:
+                out[w, 2 * r] = means[p, l, 0]
+                out[w, 2 * r + 1] = means[p, l, 1]
+                out[w, 2 * R + 2 * r] = extents[p, l, 0]
+                out[w, 2 * R + 2 * r + 1] = extents[p, l, 1]
+    return out
+
+
+__all__ = ['cluster_rows_kernel', 'candidate_pairs_kernel', 'hypotheses_kernel', 'residual_counts_kernel', 'inliers_kernel',
            'worth_trying_kernel', 'in_reach_kernel']

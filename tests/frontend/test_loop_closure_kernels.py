@@ -209,3 +209,22 @@ def test_correct_kernels_equal_numpy(seed):
     assert ca.checks > 1
     assert [(e.particle, tuple(e.correction)) for e in ca.events] == \
         [(e.particle, tuple(e.correction)) for e in cb.events]
+
+
+def test_cluster_rows_kernel_equals_the_masked_gather():
+    """The cluster keys' values: bytes of np.where(near, x[np.ix_(tries, cols)], 0.0), NaN
+    extents included (so the same particles group together)."""
+    rng = np.random.default_rng(5)
+    P, L = 9, 30
+    means = rng.normal(size=(P, L, 2))
+    ext = rng.normal(size=(P, L, 2))
+    ext[rng.random((P, L)) < 0.3] = np.nan
+    near = rng.random((P, L)) < 0.5
+    tries = np.array([0, 3, 4, 8], np.int64)
+    cols = np.flatnonzero(near.any(axis=0)).astype(np.int64)
+    got = kern.cluster_rows_kernel(tries, cols, near, means, ext)
+    keep = near[np.ix_(tries, cols)][:, :, None]
+    ref_m = np.where(keep, means[np.ix_(tries, cols)], 0.0).reshape(tries.size, -1)
+    ref_e = np.where(keep, ext[np.ix_(tries, cols)], 0.0).reshape(tries.size, -1)
+    assert got.view(np.uint8).tobytes() == np.concatenate((ref_m, ref_e), axis=1).view(
+        np.uint8).tobytes()
