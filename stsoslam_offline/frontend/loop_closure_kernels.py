@@ -220,31 +220,37 @@ def worth_trying_kernel(xbar, z_rho, z_alpha, means, cos_a, sin_a, near, cols, w
     """
     P, M, R = xbar.shape[0], z_rho.shape[0], cols.shape[0]
     out = np.zeros(P, np.bool_)
+    got_c = np.zeros(M, np.bool_)
+    got_i = np.zeros(M, np.bool_)
+    a_obs = np.empty(M)
     for p in range(P):
         x, y, th = xbar[p, 0], xbar[p, 1], xbar[p, 2]
+        for m in range(M):
+            a_obs[m] = th + z_alpha[m]
+            got_c[m] = False
+            got_i[m] = False
+        for r in range(R):
+            l = cols[r]
+            if not near[p, l]:
+                continue
+            # the predicted ρ of the slot, once for all observations
+            rho_pred = abs(means[p, l, 0] - x * cos_a[p, l] - y * sin_a[p, l])
+            for m in range(M):
+                if got_c[m] and got_i[m]:
+                    continue
+                b = abs(rho_pred - z_rho[m])
+                if b > window_m and b > inlier_m:
+                    continue                    # the direction cannot matter
+                d_a = abs(_wrap_half(means[p, l, 1] - a_obs[m]))
+                if d_a <= window_rad and b <= window_m:
+                    got_c[m] = True
+                if d_a <= inlier_rad and b <= inlier_m:
+                    got_i[m] = True
         cand = 0
         ident = 0
         for m in range(M):
-            a_obs = th + z_alpha[m]
-            got_c = False
-            got_i = False
-            for r in range(R):
-                l = cols[r]
-                if not near[p, l]:
-                    continue
-                rho_pred = means[p, l, 0] - x * cos_a[p, l] - y * sin_a[p, l]
-                b = abs(abs(rho_pred) - z_rho[m])
-                if b > window_m and b > inlier_m:
-                    continue                    # the direction cannot matter
-                d_a = abs(_wrap_half(means[p, l, 1] - a_obs))
-                if d_a <= window_rad and b <= window_m:
-                    got_c = True
-                if d_a <= inlier_rad and b <= inlier_m:
-                    got_i = True
-                if got_c and got_i:
-                    break
-            cand += got_c
-            ident += got_i
+            cand += got_c[m]
+            ident += got_i[m]
         out[p] = cand >= min_inliers and cand >= ident + margin
     return out
 
