@@ -216,11 +216,10 @@ def run_bench(cache: Path, log: Path, before: Path, after: Path, out_csv: Path,
     ``frontend.loop_kernels`` numpy and numba) and the refinement on the after-numba closer's
     result (``before`` code; ``after`` with ``refine.lm_solver`` superlu and spd), one fresh
     process each, one after the other; plus the kernels' compile time with a fresh numba cache
-    and with the warm one. Written to ``out_csv``."""
-    import csv
-    import os
+    and with the warm one. Written to ``out_csv`` (after every row). The ``before`` worktree
+    needs this module (a copy of this file) for its ``closer`` / ``refine`` subcommands."""
     import tempfile
-    rows = []
+    rows: list[dict] = []
     work = Path(tempfile.mkdtemp(prefix='closer_refine_'))
     res = work / 'result.pkl'
     for label, code, sets in (('before', before, []),
@@ -235,6 +234,7 @@ def run_bench(cache: Path, log: Path, before: Path, after: Path, out_csv: Path,
                      'registrations': info['loop_registrations'],
                      'corrections': info['loop_corrections'],
                      'path_sha': info['best_path_sha'], 'landmarks_sha': info['landmarks_sha']})
+        _write_rows(out_csv, rows)
     rel = ['--relations', str(relations)] if relations is not None else []
     for label, code, sets in (('before', before, []),
                               ('after, lm_solver=superlu', after, ['refine.lm_solver=superlu']),
@@ -252,12 +252,21 @@ def run_bench(cache: Path, log: Path, before: Path, after: Path, out_csv: Path,
                      'loops_kept': info['loop_edges_kept'], 'lm_iterations': info['optimizer_iterations'],
                      'relations_m': info.get('relations_m'),
                      'path_sha': info['trajectory_sha'], 'landmarks_sha': info['landmarks_sha']})
+        _write_rows(out_csv, rows)
     fresh = tempfile.mkdtemp(prefix='numba_cache_')
     for label in ('compile, fresh cache', 'compile, warm cache'):
         info = _child(after, ['compile'], {'NUMBA_CACHE_DIR': fresh})
         rows.append({'part': 'loop-closer kernels', 'variant': label, 'code': str(after),
                      'cpu_s': info['total_s'], 'process_cpu_s': info['process_cpu_s']})
-    fields = []
+    _write_rows(out_csv, rows)
+    return rows
+
+
+def _write_rows(out_csv: Path, rows: list[dict]) -> None:
+    """The rows so far to ``out_csv`` (atomically; the union of their columns)."""
+    import csv
+    import os
+    fields: list = []
     for r in rows:
         fields += [k for k in r if k not in fields]
     out_csv.parent.mkdir(parents=True, exist_ok=True)
@@ -268,7 +277,6 @@ def run_bench(cache: Path, log: Path, before: Path, after: Path, out_csv: Path,
         for r in rows:
             w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
     os.replace(tmp, out_csv)
-    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
