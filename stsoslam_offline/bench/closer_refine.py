@@ -97,7 +97,10 @@ def replay_closer(cache: Path, result_out: Path | None, overrides: list[str]) ->
             'landmarks_sha': landmarks_sha(res.landmarks)}
     if result_out is not None:
         with open(result_out, 'wb') as f:
-            pickle.dump({'result': res, 'overrides': d['overrides'] + list(overrides)}, f,
+            # the recording's overrides only: the closer's own (e.g. frontend.loop_kernels) do
+            # not touch the refinement and may be unknown to older code refining this result
+            pickle.dump({'result': res, 'overrides': d['overrides'],
+                         'closer_overrides': list(overrides)}, f,
                         protocol=pickle.HIGHEST_PROTOCOL)
     return info
 
@@ -211,18 +214,26 @@ def _child(code: Path, args: list[str], env_extra: dict | None = None) -> dict:
 
 
 def run_bench(cache: Path, log: Path, before: Path, after: Path, out_csv: Path,
-              relations: Path | None = None) -> list[dict]:
+              relations: Path | None = None, parts: tuple[str, ...] = ('closer', 'refine', 'compile'),
+              result: Path | None = None) -> list[dict]:
     """Before/after rows: the closer replay (``before`` code; ``after`` with
     ``frontend.loop_kernels`` numpy and numba) and the refinement on the after-numba closer's
     result (``before`` code; ``after`` with ``refine.lm_solver`` superlu and spd), one fresh
     process each, one after the other; plus the kernels' compile time with a fresh numba cache
     and with the warm one. Written to ``out_csv`` (after every row). The ``before`` worktree
     needs this module (a copy of this file) for its ``closer`` / ``refine`` subcommands."""
+    import csv
     import tempfile
     rows: list[dict] = []
+    if out_csv.exists() and set(parts) != {'closer', 'refine', 'compile'}:
+        # keep the rows of the parts not run now
+        names = {'closer': 'loop closer', 'refine': 'refinement', 'compile': 'loop-closer kernels'}
+        skip = {names[p] for p in parts}
+        with open(out_csv, newline='') as f:
+            rows = [r for r in csv.DictReader(f) if r['part'] not in skip]
     work = Path(tempfile.mkdtemp(prefix='closer_refine_'))
-    res = work / 'result.pkl'
-    for label, code, sets in (('before', before, []),
+    res = work / 'result.pkl' if result is None else Path(result)
+    for label, code, sets in () if 'closer' not in parts else (('before', before, []),
                               ('after, loop_kernels=numpy', after, ['frontend.loop_kernels=numpy']),
                               ('after, loop_kernels=numba', after, ['frontend.loop_kernels=numba'])):
         extra = ['--set=' + x for x in sets]
@@ -236,7 +247,7 @@ def run_bench(cache: Path, log: Path, before: Path, after: Path, out_csv: Path,
                      'path_sha': info['best_path_sha'], 'landmarks_sha': info['landmarks_sha']})
         _write_rows(out_csv, rows)
     rel = ['--relations', str(relations)] if relations is not None else []
-    for label, code, sets in (('before', before, []),
+    for label, code, sets in () if 'refine' not in parts else (('before', before, []),
                               ('after, lm_solver=superlu', after, ['refine.lm_solver=superlu']),
                               ('after, lm_solver=spd', after, ['refine.lm_solver=spd'])):
         info = _child(code, ['refine', str(res), str(log), *rel, *['--set=' + x for x in sets]])
@@ -254,7 +265,7 @@ def run_bench(cache: Path, log: Path, before: Path, after: Path, out_csv: Path,
                      'path_sha': info['trajectory_sha'], 'landmarks_sha': info['landmarks_sha']})
         _write_rows(out_csv, rows)
     fresh = tempfile.mkdtemp(prefix='numba_cache_')
-    for label in ('compile, fresh cache', 'compile, warm cache'):
+    for label in () if 'compile' not in parts else ('compile, fresh cache', 'compile, warm cache'):
         info = _child(after, ['compile'], {'NUMBA_CACHE_DIR': fresh})
         rows.append({'part': 'loop-closer kernels', 'variant': label, 'code': str(after),
                      'cpu_s': info['total_s'], 'process_cpu_s': info['process_cpu_s']})
@@ -301,12 +312,17 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument('--after', type=Path, required=True, help='worktree of the after code')
     b.add_argument('--csv', type=Path, required=True)
     b.add_argument('--relations', type=Path, default=None)
+    b.add_argument('--parts', default='closer,refine,compile',
+                   help='comma-separated: closer, refine, compile (rows of the others are kept)')
+    b.add_argument('--result', type=Path, default=None,
+                   help='refine this pickled result (default: the numba closer replay\'s)')
     for p in (r, c, f, k):
         p.add_argument('--set', action='append', default=[], dest='overrides')
         p.add_argument('--json', type=Path, default=None, help='also write the figures here')
     a = ap.parse_args(argv)
     if a.cmd == 'bench':
-        rows = run_bench(a.cache, a.log, a.before, a.after, a.csv, a.relations)
+        rows = run_bench(a.cache, a.log, a.before, a.after, a.csv, a.relations,
+                         tuple(a.parts.split(',')), a.result)
         for row in rows:
             print(json.dumps(row, default=str))
         return 0
