@@ -44,7 +44,11 @@ Cost and safety around that registration (``LoopCloser.correct``):
   ``loop_confirm_updates`` updates gives the same world-frame correction
   (``loop_confirmations``; a revisit repeats scan after scan, a look-alike match rarely does);
 - the closer draws from its own random stream (``pipeline.run_slam``), so a run in which it
-  corrects nothing equals the run without it.
+  corrects nothing equals the run without it;
+- compiled kernels (``frontend.loop_kernels``: 'numba', default; 'numpy' runs the reference
+  code kept here): the candidate pairs, hypotheses and their scores, the extent check, the
+  reach test and the pre-test are loops in ``loop_closure_kernels`` with the same results bit
+  for bit (tests/frontend/test_loop_closure_kernels.py; Intel: benchmarks/profile/SECTION.md).
 
 ``smooth_path`` (optional, ``frontend.loop_smoothing``, off: on Intel it made the relations
 error worse in 2 of 3 runs) spreads each accepted correction of the best particle back along its
@@ -127,7 +131,8 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
                    extent_gap_m: float, min_inliers: int, margin: int, min_spread: float,
                    max_hypotheses: int, min_correction_m: float, min_correction_rad: float,
                    rng: np.random.Generator, num_rotation_modes: int = 2,
-                   full_checks: int = 12, min_inlier_fraction: float = 0.0) -> Registration:
+                   full_checks: int = 12, min_inlier_fraction: float = 0.0,
+                   use_kernels: bool = True) -> Registration:
     """Register observed lines (robot frame) to map lines (world frame) around a predicted pose.
 
     Args:
@@ -153,6 +158,9 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         min_correction_m, min_correction_rad: smaller corrections are not applied (the normal
             association handles them).
         rng: for the hypothesis subset.
+        use_kernels: the candidate pairs and the hypothesis scores by the compiled kernels of
+            ``loop_closure_kernels`` (bit for bit the numpy code's results, ~4x cheaper on
+            Intel); False: the numpy reference.
     Returns:
         The Registration (``accepted`` False with a ``reason`` when rejected).
     """
@@ -162,20 +170,31 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
         return Registration(False, none, 0, 0, 0, 'too few lines')
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     a_obs = geometry.wrap_angle(th + z[:, 1])                                   # (M,) world normal
-    # pair every observation with every landmark; flip the landmark to face the observation
-    d_raw = geometry.wrap_angle(lm_means[None, :, 1] - a_obs[:, None])          # (M, K)
-    flip = np.abs(d_raw) > _HALF_PI
-    a_lm = np.where(flip, lm_means[None, :, 1] - np.pi, lm_means[None, :, 1])   # (M, K)
-    r_lm = np.where(flip, -lm_means[None, :, 0], lm_means[None, :, 0])
-    d_a = _wrap_half(d_raw)                                                     # (M, K)
-    ca, sa = np.cos(a_lm), np.sin(a_lm)
-    b = r_lm - z[:, None, 0] - x * ca - y * sa                                  # (M, K) needed shift
-    ok = (np.abs(d_a) <= window_rad) & (np.abs(b) <= window_m)
-    ii, jj = np.nonzero(ok)
+    kern = None
+    if use_kernels:
+        from stsoslam_offline.frontend import loop_closure_kernels as kern
+        lm_a = np.ascontiguousarray(lm_means[:, 1], dtype=float)
+        lm_c, lm_s = np.cos(lm_a), np.sin(lm_a)                                 # (K,)
+        lm_f = lm_a - np.pi
+        ii, jj, pa, pca, psa, pb = kern.candidate_pairs_kernel(
+            x, y, np.ascontiguousarray(a_obs), np.ascontiguousarray(z[:, 0], dtype=float),
+            np.ascontiguousarray(lm_means[:, 0], dtype=float), lm_a, lm_c, lm_s,
+            np.cos(lm_f), np.sin(lm_f), float(window_m), float(window_rad))
+    else:
+        # pair every observation with every landmark; flip the landmark to face the observation
+        d_raw = geometry.wrap_angle(lm_means[None, :, 1] - a_obs[:, None])      # (M, K)
+        flip = np.abs(d_raw) > _HALF_PI
+        a_lm = np.where(flip, lm_means[None, :, 1] - np.pi, lm_means[None, :, 1])   # (M, K)
+        r_lm = np.where(flip, -lm_means[None, :, 0], lm_means[None, :, 0])
+        d_a = _wrap_half(d_raw)                                                 # (M, K)
+        ca, sa = np.cos(a_lm), np.sin(a_lm)
+        b = r_lm - z[:, None, 0] - x * ca - y * sa                              # (M, K) needed shift
+        ok = (np.abs(d_a) <= window_rad) & (np.abs(b) <= window_m)
+        ii, jj = np.nonzero(ok)
+        pa, pca, psa, pb = d_a[ii, jj], ca[ii, jj], sa[ii, jj], b[ii, jj]
     C = ii.size
     if C < 2:
         return Registration(False, none, 0, 0, 0, 'no candidate pairs')
-    pa, pca, psa, pb = d_a[ii, jj], ca[ii, jj], sa[ii, jj], b[ii, jj]
     # ii is sorted (np.nonzero is row-major): the pairs of observation m are one run
     starts = np.flatnonzero(np.r_[True, ii[1:] != ii[:-1]])
     # rotation first: vote over the direction differences in bins of inlier_rad, one vote per
@@ -195,40 +214,47 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
     # hypotheses from two pairs of one mode: distinct observations and landmarks, non-parallel
     # walls, direction differences that agree; all combinations when few, else a random draw
     cm = np.flatnonzero(in_mode)
-    if cm.size * (cm.size - 1) // 2 <= max_hypotheses:
-        u1, u2 = np.triu_indices(cm.size, k=1)
+    all_pairs = cm.size * (cm.size - 1) // 2 <= max_hypotheses
+    if all_pairs:
+        u1 = u2 = None
     else:
         u1 = rng.integers(0, cm.size, size=4 * max_hypotheses)
         u2 = rng.integers(0, cm.size, size=4 * max_hypotheses)
-    c1, c2 = cm[u1], cm[u2]
-    det = pca[c1] * psa[c2] - psa[c1] * pca[c2]                                 # sin of the angle
-    good = ((ii[c1] != ii[c2]) & (jj[c1] != jj[c2]) & (np.abs(det) >= math.sqrt(min_spread))
-            & (np.abs(_wrap_half(pa[c1] - pa[c2])) <= 2.0 * inlier_rad))
-    c1, c2, det = c1[good][:max_hypotheses], c2[good][:max_hypotheses], det[good][:max_hypotheses]
-    if c1.size == 0:
-        return Registration(False, none, 0, 0, 0, 'no non-parallel pair of pairs')
-    dth = pa[c1] + 0.5 * _wrap_half(pa[c2] - pa[c1])
-    dx = (pb[c1] * psa[c2] - psa[c1] * pb[c2]) / det                            # Cramer's rule
-    dy = (pca[c1] * pb[c2] - pb[c1] * pca[c2]) / det
-    hyp = np.stack((dx, dy, dth), axis=-1)                                      # (H, 3)
-    hyp = hyp[(np.hypot(dx, dy) <= window_m)]
-    if hyp.shape[0] == 0:
-        return Registration(False, none, 0, 0, 0, 'hypotheses outside the window')
-    hyp = np.vstack((none[None, :], hyp))                                       # row 0: identity
+    if kern is not None:
+        e = np.zeros(0, np.int64)
+        n_good, hyp = kern.hypotheses_kernel(
+            cm, all_pairs, e if all_pairs else u1, e if all_pairs else u2, ii, jj, pa, pca,
+            psa, pb, math.sqrt(min_spread), 2.0 * inlier_rad, int(max_hypotheses),
+            float(window_m))
+        if n_good == 0:
+            return Registration(False, none, 0, 0, 0, 'no non-parallel pair of pairs')
+        if hyp.shape[0] == 1:
+            return Registration(False, none, 0, 0, 0, 'hypotheses outside the window')
+    else:
+        hyp = _hypotheses(cm, u1, u2, (ii, jj, pa, pca, psa, pb), min_spread, inlier_rad,
+                          max_hypotheses, window_m)
+        if isinstance(hyp, str):
+            return Registration(False, none, 0, 0, 0, hyp)
     pair = (ii, jj, pa, pca, psa, pb)
-    # cheap score (residuals only) for all; the extent check only for the best few
-    cheap = _obs_counts(_residual_ok(hyp, pair, inlier_m, inlier_rad), starts)  # (H,)
+    if kern is not None:
+        ext = _ExtentInputs(endpoints, lm_c, lm_s, lm_extents)
+        # cheap score (residuals only) for all; the extent check only for the best few
+        cheap = kern.residual_counts_kernel(np.ascontiguousarray(hyp), starts.astype(np.int64),
+                                            pa, pca, psa, pb, float(inlier_m), float(inlier_rad))
+    else:
+        ext = None
+        cheap = _obs_counts(_residual_ok(hyp, pair, inlier_m, inlier_rad), starts)  # (H,)
     cheap[0] = cheap.max() + 1                                                  # keep identity
     top = np.argsort(-cheap, kind='stable')[:max(int(full_checks), 2) + 1]
     hyp = hyp[top]
     inl = _inliers(hyp, pair, pose, endpoints, lm_means, lm_extents, inlier_m, inlier_rad,
-                   extent_gap_m)                                                # (K, C)
+                   extent_gap_m, ext)                                           # (K, C)
     counts = _obs_counts(inl, starts)                                           # (K,)
     identity = int(counts[0])
     best = int(np.argmax(counts[1:])) + 1
     h = _refine(hyp[best], inl[best], pair)
     inl_h = _inliers(h[None], pair, pose, endpoints, lm_means, lm_extents, inlier_m, inlier_rad,
-                     extent_gap_m)[0]
+                     extent_gap_m, ext)[0]
     n_best = int(_obs_counts(inl_h[None], starts)[0])
     if n_best < int(counts[best]):            # refinement made it worse: keep the raw hypothesis
         h, inl_h, n_best = hyp[best], inl[best], int(counts[best])
@@ -254,6 +280,31 @@ def register_lines(pose: F64, z: F64, endpoints: F64, lm_means: F64, lm_extents:
     return Registration(True, h, n_best, runner, identity, 'accepted', np.unique(jj[sel]))
 
 
+def _hypotheses(cm: NDArray[np.intp], u1: NDArray[np.intp] | None, u2: NDArray[np.intp] | None,
+                pair: tuple, min_spread: float, inlier_rad: float, max_hypotheses: int,
+                window_m: float) -> F64 | str:
+    """(1 + H, 3) two-pair hypotheses, the identity first (``register_lines`` step 2), or the
+    rejection's reason. ``u1``, ``u2`` None: all combinations of the pairs ``cm``."""
+    ii, jj, pa, pca, psa, pb = pair
+    if u1 is None:
+        u1, u2 = np.triu_indices(cm.size, k=1)
+    c1, c2 = cm[u1], cm[u2]
+    det = pca[c1] * psa[c2] - psa[c1] * pca[c2]                                 # sin of the angle
+    good = ((ii[c1] != ii[c2]) & (jj[c1] != jj[c2]) & (np.abs(det) >= math.sqrt(min_spread))
+            & (np.abs(_wrap_half(pa[c1] - pa[c2])) <= 2.0 * inlier_rad))
+    c1, c2, det = c1[good][:max_hypotheses], c2[good][:max_hypotheses], det[good][:max_hypotheses]
+    if c1.size == 0:
+        return 'no non-parallel pair of pairs'
+    dth = pa[c1] + 0.5 * _wrap_half(pa[c2] - pa[c1])
+    dx = (pb[c1] * psa[c2] - psa[c1] * pb[c2]) / det                            # Cramer's rule
+    dy = (pca[c1] * pb[c2] - pb[c1] * pca[c2]) / det
+    hyp = np.stack((dx, dy, dth), axis=-1)                                      # (H, 3)
+    hyp = hyp[(np.hypot(dx, dy) <= window_m)]
+    if hyp.shape[0] == 0:
+        return 'hypotheses outside the window'
+    return np.vstack((np.zeros((1, 3)), hyp))                                   # row 0: identity
+
+
 def _residual_ok(hyp: F64, pair: tuple, inlier_m: float, inlier_rad: float) -> NDArray[np.bool_]:
     """(H, C) pairs whose direction and ρ residuals are within tolerance under each hypothesis."""
     ii, jj, pa, pca, psa, pb = pair
@@ -262,10 +313,29 @@ def _residual_ok(hyp: F64, pair: tuple, inlier_m: float, inlier_rad: float) -> N
     return (np.abs(e_a) <= inlier_rad) & (np.abs(e_r) <= inlier_m)
 
 
+class _ExtentInputs:
+    """The extent check's per-call inputs for ``inliers_kernel``, made contiguous once."""
+
+    def __init__(self, endpoints: F64, lm_c: F64, lm_s: F64, lm_extents: F64) -> None:
+        self.ends = np.ascontiguousarray(endpoints, dtype=float)
+        self.m_c, self.m_s = lm_c, lm_s
+        self.tmin = np.ascontiguousarray(lm_extents[:, 0], dtype=float)
+        self.tmax = np.ascontiguousarray(lm_extents[:, 1], dtype=float)
+
+
 def _inliers(hyp: F64, pair: tuple, pose: F64, endpoints: F64, lm_means: F64, lm_extents: F64,
-             inlier_m: float, inlier_rad: float, extent_gap_m: float) -> NDArray[np.bool_]:
-    """(H, C) inlier flags of the candidate pairs under each correction hypothesis (H, 3)."""
+             inlier_m: float, inlier_rad: float, extent_gap_m: float,
+             ext: _ExtentInputs | None = None) -> NDArray[np.bool_]:
+    """(H, C) inlier flags of the candidate pairs under each correction hypothesis (H, 3);
+    with ``ext`` by ``loop_closure_kernels.inliers_kernel`` (the same flags)."""
     ii, jj = pair[0], pair[1]
+    if ext is not None:
+        from stsoslam_offline.frontend.loop_closure_kernels import inliers_kernel
+        cp = _corrected_poses(pose, hyp)                                        # (H, 3)
+        return inliers_kernel(np.ascontiguousarray(hyp, dtype=float), cp[:, 0].copy(),
+                              cp[:, 1].copy(), np.cos(cp[:, 2]), np.sin(cp[:, 2]), *pair,
+                              ext.ends, ext.m_c, ext.m_s, ext.tmin, ext.tmax, float(inlier_m),
+                              float(inlier_rad), float(extent_gap_m))
     ok = _residual_ok(hyp, pair, inlier_m, inlier_rad)
     # extent: observed segment ends at the corrected pose, projected on the stored landmark line
     cp = _corrected_poses(pose, hyp)                                            # (H, 3)
@@ -345,6 +415,9 @@ class LoopCloser:
 
     def __init__(self, cfg) -> None:
         self.cfg = cfg
+        # compiled kernels (frontend.loop_kernels; 'numpy': the reference code, same results)
+        self._kernels = str(getattr(getattr(cfg, 'loop_kernels', 'numba'), 'value',
+                                    getattr(cfg, 'loop_kernels', 'numba'))) == 'numba'
         self._seen: NDArray[np.int32] | None = None      # (P, L) seen counts after the last call
         self._last: F64 | None = None                    # (P, L) stamp last associated [s]
         self._stamp: float | None = None                 # stamp of the previous call
@@ -456,9 +529,36 @@ class LoopCloser:
         if not old.any():
             return state
         xbar = geometry.compose(state.poses, np.asarray(u, float)[None, :])      # (P, 3)
-        cols = np.flatnonzero(old.any(axis=0))          # only slots old in some particle
-        near_c = old[:, cols] & self._in_reach(xbar, lm.means[:, cols], lm.extents[:, cols])
         z, ends = obs.z[lines], obs.endpoints[lines]
+        if self._kernels:
+            # the same masks as below, computed at the old slots only (no (P, slots) copies):
+            # near_full (P, L) is old & in reach, so its columns with any True are reach_cols
+            from stsoslam_offline.frontend.loop_closure_kernels import in_reach_kernel
+            pi, li = np.nonzero(old)
+            a_o = lm.means[pi, li, 1]
+            cos_o, sin_o = np.cos(a_o), np.sin(a_o)
+            means_c = np.ascontiguousarray(lm.means, dtype=float)
+            near_full = in_reach_kernel(np.ascontiguousarray(xbar, dtype=float), means_c,
+                                        np.ascontiguousarray(lm.extents, dtype=float), pi, li,
+                                        cos_o, sin_o,
+                                        float(cfg.max_range_m + cfg.loop_window_m))
+            reach_cols = np.flatnonzero(near_full.any(axis=0))
+            near = near_full[:, reach_cols]
+            ca_full = np.zeros(old.shape)
+            sa_full = np.zeros(old.shape)
+            ca_full[pi, li] = cos_o
+            sa_full[pi, li] = sin_o
+            tries = np.flatnonzero(self._worth_trying_k(xbar, z, means_c, ca_full, sa_full,
+                                                        near_full, reach_cols))
+        else:
+            cols = np.flatnonzero(old.any(axis=0))      # only slots old in some particle
+            near_c = old[:, cols] & self._in_reach(xbar, lm.means[:, cols], lm.extents[:, cols])
+            # only the slots in reach of some particle can count (the test masks the rest with
+            # ``near``): the (P, M, slots) work follows what is in reach, not the whole map
+            in_reach = near_c.any(axis=0)
+            reach_cols = cols[in_reach]                 # ascending slot indices
+            near = near_c[:, in_reach]                  # (P, R) old and in reach, per particle
+            tries = np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, reach_cols], near))
         T = np.zeros((state.num_particles, 3))
         moved = np.zeros(state.num_particles, bool)
         window_rad = math.radians(cfg.loop_window_deg)
@@ -470,24 +570,28 @@ class LoopCloser:
         # the direction mean fix it absolutely), so this is the per-particle result up to
         # members whose window holds different candidate pairs.
         clusters: dict[bytes, list[int]] = {}
-        # only the slots in reach of some particle can count (the test masks the rest with
-        # ``near``): the (P, M, slots) work follows what is in reach, not the whole map
-        in_reach = near_c.any(axis=0)
-        reach_cols = cols[in_reach]                     # ascending slot indices
-        near = near_c[:, in_reach]                      # (P, R) old and in reach, per particle
-        tries = np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, reach_cols], near))
         if tries.size:
             # the key of a particle: its slots in reach (all within reach_cols) and their means
             # and extents, bit for bit; built for all tried particles at once (one row each:
             # the flags, then the means and extents with 0.0 where a slot is not in reach)
             nr = near[tries]                                                  # (W, R)
-            keep = nr[:, :, None]
-            rows = np.concatenate((
-                nr.view(np.uint8),
-                np.where(keep, lm.means[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
-                .reshape(tries.size, -1),
-                np.where(keep, lm.extents[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
-                .reshape(tries.size, -1)), axis=1)
+            if self._kernels:
+                # the same rows by a gather loop (the keys only group particles: the same
+                # bytes, so the same clusters in the same order)
+                from stsoslam_offline.frontend.loop_closure_kernels import cluster_rows_kernel
+                vals = cluster_rows_kernel(tries.astype(np.int64), reach_cols.astype(np.int64),
+                                           near_full, means_c,
+                                           np.ascontiguousarray(lm.extents, dtype=float))
+                rows = np.concatenate((nr.view(np.uint8),
+                                       vals.view(np.uint8).reshape(tries.size, -1)), axis=1)
+            else:
+                keep = nr[:, :, None]
+                rows = np.concatenate((
+                    nr.view(np.uint8),
+                    np.where(keep, lm.means[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
+                    .reshape(tries.size, -1),
+                    np.where(keep, lm.extents[np.ix_(tries, reach_cols)], 0.0).view(np.uint8)
+                    .reshape(tries.size, -1)), axis=1)
             for i, p in enumerate(tries.tolist()):
                 clusters.setdefault(rows[i].tobytes(), []).append(p)
         self.clusters += len(clusters)
@@ -503,7 +607,7 @@ class LoopCloser:
                 margin=cfg.loop_margin, min_spread=cfg.loop_min_spread,
                 max_hypotheses=cfg.loop_max_hypotheses, min_correction_m=cfg.loop_min_correction_m,
                 min_correction_rad=min_corr_rad, rng=rng,
-                min_inlier_fraction=cfg.loop_min_inlier_fraction)
+                min_inlier_fraction=cfg.loop_min_inlier_fraction, use_kernels=self._kernels)
             if not reg.accepted:
                 continue
             target = _corrected_poses(xbar[p], reg.correction[None])[0]
@@ -588,16 +692,22 @@ class LoopCloser:
         max_rad = math.radians(cfg.loop_drift_deg + cfg.loop_drift_deg_per_m * travelled_m)
         return math.hypot(c[0], c[1]) <= max_m and abs(c[2]) <= max_rad
 
-    def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_]
-                      ) -> NDArray[np.bool_]:
+    def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_],
+                      trig: tuple[F64, F64] | None = None) -> NDArray[np.bool_]:
         """(P,) particles where a registration could be accepted (a cheap test for all at once).
 
         An accepted correction needs ``loop_min_inliers`` observations with a candidate pair in
         the window and ``loop_margin`` more than match without correction; the count without
         correction here skips the extent check (it can only be higher than the full count), so a
-        particle is skipped a little more often than strictly needed.
+        particle is skipped a little more often than strictly needed. ``trig``: (P, L) cos and
+        sin of ``means[..., 1]`` if already computed (kernels only).
         """
         cfg = self.cfg
+        if self._kernels:
+            m = np.ascontiguousarray(means, dtype=float)
+            ca, sa = (np.cos(m[..., 1]), np.sin(m[..., 1])) if trig is None else trig
+            return self._worth_trying_k(xbar, z, m, ca, sa, near,
+                                        np.arange(m.shape[1], dtype=np.int64))
         a_obs = xbar[:, None, 2] + z[None, :, 1]                                 # (P, M)
         d_a = _wrap_half(means[:, None, :, 1] - a_obs[:, :, None])               # (P, M, L)
         ca, sa = np.cos(means[:, None, :, 1]), np.sin(means[:, None, :, 1])
@@ -613,11 +723,32 @@ class LoopCloser:
                  & (b <= cfg.loop_inlier_m)).any(axis=-1).sum(axis=-1)
         return (cand >= cfg.loop_min_inliers) & (cand >= ident + cfg.loop_margin)
 
-    def _in_reach(self, xbar: F64, means: F64, extents: F64) -> NDArray[np.bool_]:
-        """(P, L) lines whose known extent passes within sensor range + window of the pose."""
+    def _worth_trying_k(self, xbar: F64, z: F64, means: F64, ca: F64, sa: F64,
+                        near: NDArray[np.bool_], cols: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """``_worth_trying`` by ``worth_trying_kernel`` over the slots ``cols`` of (P, L, 2)
+        ``means`` (``ca``, ``sa``, ``near``: (P, L))."""
+        from stsoslam_offline.frontend.loop_closure_kernels import worth_trying_kernel
+        cfg = self.cfg
+        return worth_trying_kernel(
+            np.ascontiguousarray(xbar, dtype=float), np.ascontiguousarray(z[:, 0], dtype=float),
+            np.ascontiguousarray(z[:, 1], dtype=float), means, ca, sa, near, cols,
+            float(cfg.loop_window_m), math.radians(cfg.loop_window_deg), float(cfg.loop_inlier_m),
+            math.radians(cfg.loop_inlier_deg), int(cfg.loop_min_inliers), int(cfg.loop_margin))
+
+    def _in_reach(self, xbar: F64, means: F64, extents: F64,
+                  trig: tuple[F64, F64] | None = None) -> NDArray[np.bool_]:
+        """(P, L) lines whose known extent passes within sensor range + window of the pose
+        (``trig``: cos and sin of ``means[..., 1]`` if already computed)."""
         cfg = self.cfg
         reach = cfg.max_range_m + cfg.loop_window_m
-        ca, sa = np.cos(means[..., 1]), np.sin(means[..., 1])
+        ca, sa = (np.cos(means[..., 1]), np.sin(means[..., 1])) if trig is None else trig
+        if self._kernels:
+            from stsoslam_offline.frontend.loop_closure_kernels import in_reach_kernel
+            pi, li = np.nonzero(np.ones(means.shape[:2], bool))
+            return in_reach_kernel(np.ascontiguousarray(xbar, dtype=float),
+                                   np.ascontiguousarray(means, dtype=float),
+                                   np.ascontiguousarray(extents, dtype=float), pi, li,
+                                   ca[pi, li], sa[pi, li], float(reach))
         # robot position projected on each line: signed distance and coordinate along it
         d = means[..., 0] - (xbar[:, None, 0] * ca + xbar[:, None, 1] * sa)
         t = -xbar[:, None, 0] * sa + xbar[:, None, 1] * ca
