@@ -108,7 +108,7 @@ def test_no_returns_near_an_end_falls_back_to_the_grid_rule():
     rng = np.random.default_rng(11)
     width, y0 = 4.02, 0.013
     scans, poses = _corridor_log(width, y0, 0.02, rng, n_scans=30)
-    grid, cloud = _products(scans, poses, MapConfig(resolution_m=RES))
+    grid, cloud = _products(scans, poses, MapConfig(resolution_m=RES, cloud_counts=False))
     plan = _corridor_plan(width, y0)
     occ = occupied_cell_centres(grid)
     kw = dict(resolution_m=RES, transform=np.zeros(3))

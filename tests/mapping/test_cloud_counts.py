@@ -74,7 +74,7 @@ def test_map_products_unchanged_unless_the_option_is_on(tmp_path, rng):
         else:
             # the file the writer always wrote: x, y, z doubles, nothing else
             old = tmp_path / 'old.ply'
-            exports.write_cloud_ply(old, pts, MapConfig())
+            exports.write_cloud_ply(old, pts, MapConfig(cloud_counts=False))
             assert files[on]['cloud.ply'] == old.read_bytes()
             assert b'count' not in files[on]['cloud.ply'][:400]
     assert sorted(files[False]) == sorted(files[True])
