@@ -248,7 +248,7 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
                       line_trig: Callable[[], tuple[F64, F64]] | None = None,
                       ambiguity_margin: float = 0.0, drift_m_per_m: float = 0.0,
                       drift_rad_per_m: float = 0.0, drift_max_m: float = np.inf,
-                      drift_max_rad: float = np.inf
+                      drift_max_rad: float = np.inf, kernels: str = 'numpy'
                       ) -> tuple[NDArray[np.intp], F64 | None]:
     """Maximum-likelihood association for all particles.
 
@@ -281,25 +281,25 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
             docstring; 0: off). When either is > 0 and ``lm`` keeps ``last_seen`` and
             ``odometer``, both are updated in place (the filter passes its private copy).
         drift_max_m, drift_max_rad: caps on the drift std σ_p, σ_θ of the gate.
+        kernels: ``filter.kernels``: 'numpy' (this code, the reference) or 'numba'
+            (``_associate_unknown_numba``: the compiled kernels of ``association_kernels.py``,
+            the same results).
     Returns:
         assoc (P, M) and d2 (P, M, L) (inf where not a candidate or failing a check), or None
         for d2 when ``return_d2`` is False.
     """
+    if kernels == 'numba':
+        return _associate_unknown_numba(xbar, U, lm, obs, models, innovation, gate_reject,
+                                        gate_augment, num_candidates, extent_gap, min_rho_sigmas,
+                                        return_d2, line_trig, ambiguity_margin, drift_m_per_m,
+                                        drift_rad_per_m, drift_max_m, drift_max_rad)
     P, L = lm.active.shape
     M = obs.count
     Kmax = min(int(num_candidates), L)
     drift = ((drift_m_per_m > 0 or drift_rad_per_m > 0) and lm.last_seen is not None
              and lm.odometer is not None)
     if drift:
-        odo = lm.odometer
-        step = np.hypot(xbar[:, 0] - odo[:, 1], xbar[:, 1] - odo[:, 2])
-        odo[:, 0] = np.where(np.isnan(odo[:, 0]), 0.0, odo[:, 0] + np.nan_to_num(step))
-        odo[:, 1:] = xbar[:, :2]
-        now = odo[:, 0]                                    # (P,) [m]
-        last = lm.last_seen
-        last[~lm.active] = np.nan
-        fresh = lm.active & np.isnan(last)                 # created since the last association
-        last[fresh] = np.broadcast_to(now[:, None], last.shape)[fresh]
+        now, last = _drift_start(xbar, lm)
     slots = np.full((P, M, Kmax), -1, np.intp)
     d2c = np.full((P, M, Kmax), np.inf)
     kinds = obs.kind
@@ -403,10 +403,107 @@ def associate_unknown(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservati
         last[pa, assoc[pa, ja]] = now[pa]
     if not return_d2:
         return assoc, None
+    return assoc, _dense_d2(slots, d2c, L)
+
+
+def _dense_d2(slots: NDArray[np.intp], d2c: F64, L: int) -> F64:
+    """(P, M, L) table holding the candidates' d² ``d2c`` (P, M, K) at ``slots``, inf elsewhere."""
+    P, M, _ = slots.shape
     d2 = np.full((P, M, L), np.inf)
     pp, jj, kk = np.nonzero(slots >= 0)
     d2[pp, jj, slots[pp, jj, kk]] = d2c[pp, jj, kk]
-    return assoc, d2
+    return d2
+
+
+def _drift_start(xbar: F64, lm: LandmarkSet) -> tuple[F64, F64]:
+    """Advance each particle's odometer to ``xbar`` and stamp the slots first met active
+    (module docstring); returns (now (P,), last_seen (P, L)), views into ``lm``."""
+    odo = lm.odometer
+    step = np.hypot(xbar[:, 0] - odo[:, 1], xbar[:, 1] - odo[:, 2])
+    odo[:, 0] = np.where(np.isnan(odo[:, 0]), 0.0, odo[:, 0] + np.nan_to_num(step))
+    odo[:, 1:] = xbar[:, :2]
+    now = odo[:, 0]                                        # (P,) [m]
+    last = lm.last_seen
+    last[~lm.active] = np.nan
+    fresh = lm.active & np.isnan(last)                     # created since the last association
+    last[fresh] = np.broadcast_to(now[:, None], last.shape)[fresh]
+    return now, last
+
+
+_EMPTY_F = np.zeros(0)
+_EMPTY_PL = np.zeros((0, 0))
+
+
+def _associate_unknown_numba(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkObservations,
+                             models: dict, innovation: InnovationFn, gate_reject: float,
+                             gate_augment: float, num_candidates: int, extent_gap: float,
+                             min_rho_sigmas: float, return_d2: bool,
+                             line_trig: Callable[[], tuple[F64, F64]] | None,
+                             ambiguity_margin: float, drift_m_per_m: float, drift_rad_per_m: float,
+                             drift_max_m: float, drift_max_rad: float
+                             ) -> tuple[NDArray[np.intp], F64 | None]:
+    """``associate_unknown`` by the compiled kernels (``association_kernels.py``): the
+    pre-selection, extent / drift checks, d² with the too-close and branch checks and the greedy
+    assignment are loops over particles; the filter's ``innovation`` is called once per kind on
+    the flattened candidate pairs, as in the numpy code (the same pairs in the same order)."""
+    from stsoslam_offline.filters import association_kernels as ak
+    P, L = lm.active.shape
+    M = obs.count
+    Kmax = min(int(num_candidates), L)
+    drift = ((drift_m_per_m > 0 or drift_rad_per_m > 0) and lm.last_seen is not None
+             and lm.odometer is not None)
+    now, last = _drift_start(xbar, lm) if drift else (_EMPTY_F, _EMPTY_PL)
+    slots = np.full((P, M, Kmax), -1, np.int64)
+    d2c = np.full((P, M, Kmax), np.inf)
+    if M == 0 or Kmax == 0:
+        return greedy_assign_candidates(slots.astype(np.intp), d2c, gate_reject, gate_augment,
+                                        rounds=min(M, L)), (np.full((P, M, L), np.inf)
+                                                            if return_d2 else None)
+    x = np.ascontiguousarray(xbar, dtype=np.float64)
+    cth = np.cos(x[:, 2])
+    sth = np.sin(x[:, 2])
+    means = lm.means
+    z = obs.z
+    R = obs.R
+    invR0 = 1.0 / R[:, 0, 0]
+    invR1 = 1.0 / R[:, 1, 1]
+    endpoints = obs.endpoints
+    for kind, J in _groups(obs.kind):
+        model = models[LandmarkKind(kind)]
+        is_line = isinstance(model, LineModel)
+        if is_line:
+            ca, sa = line_trig() if line_trig is not None else (np.cos(means[..., 1]),
+                                                                np.sin(means[..., 1]))
+        else:
+            ca = sa = _EMPTY_PL
+        n, pp, jj, kk, sl, sp2, st2 = ak.preselect(
+            x, cth, sth, means, lm.active, lm.kind, ca, sa, kind, is_line, J, z, invR0, invR1,
+            Kmax, lm.extents, endpoints, extent_gap, drift, now, last, drift_m_per_m,
+            drift_rad_per_m, drift_max_m, drift_max_rad, slots)
+        if n == 0:
+            continue
+        pp, jj, kk, sl = pp[:n], jj[:n], kk[:n], sl[:n]
+        mu = means[pp, sl]                                                     # (n, 2)
+        zh, Pzx, Pzm = innovation(x[pp], U[pp], mu, lm.covs[pp, sl], model)
+        ak.pair_d2(n, pp, jj, kk, J, sl, np.ascontiguousarray(zh), np.ascontiguousarray(Pzx),
+                   np.ascontiguousarray(Pzm), z, R, x, means, ca, sa, is_line, drift, sp2, st2,
+                   float(min_rho_sigmas), d2c)
+    assoc = ak.greedy(slots, d2c, float(gate_reject), float(gate_augment), min(M, L),
+                      float(ambiguity_margin)).astype(np.intp)
+    if drift:
+        pa, ja = np.nonzero(assoc >= 0)
+        last[pa, assoc[pa, ja]] = now[pa]
+    if not return_d2:
+        return assoc, None
+    return assoc, _dense_d2(slots, d2c, L)
+
+
+def _groups(kind: NDArray[np.int8]) -> list[tuple[int, NDArray[np.int64]]]:
+    """[(kind, int64 indices of the observations of that kind)] in increasing kind."""
+    k0 = int(kind[0])
+    if not (kind != k0).any():
+        return [(k0, np.arange(kind.shape[0], dtype=np.int64))]
+    return [(int(k), np.flatnonzero(kind == k).astype(np.int64)) for k in np.unique(kind)]
 
 
 def _extent_ok_pairs(poses: F64, endpoints: F64, means: F64, extents: F64, gap: float

@@ -46,7 +46,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from stsoslam_offline.config import Association, FilterConfig, ProposalFold
+from stsoslam_offline.config import Association, FilterConfig, Kernels, ProposalFold
 from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import NEW, associate_unknown, known_slots
 from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
@@ -136,6 +136,8 @@ class ParticleFilter(abc.ABC):
         self.h = float(cfg.sigma_h)
         self.known = cfg.association == Association.KNOWN
         self._line_trig = TrigCache()          # cos/sin of the landmark directions α (lines)
+        # 'numba': the association and life-cycle kernels (filters/association_kernels.py)
+        self._kernels = Kernels(cfg.kernels).value
 
     # ------------------------------------------------------------------ protocol
 
@@ -221,7 +223,8 @@ class ParticleFilter(abc.ABC):
                                          drift_m_per_m=cfg.association_drift_m_per_m,
                                          drift_rad_per_m=math.radians(cfg.association_drift_deg_per_m),
                                          drift_max_m=cfg.association_drift_max_m,
-                                         drift_max_rad=math.radians(cfg.association_drift_max_deg))
+                                         drift_max_rad=math.radians(cfg.association_drift_max_deg),
+                                         kernels=self._kernels)
         has = assoc >= 0
         slot = np.where(has, assoc, 0)                                      # (P, M)
         if self.known:
@@ -517,6 +520,9 @@ class ParticleFilter(abc.ABC):
         if used.size == 0:
             return
         C = int(used[-1]) + 1
+        if self._kernels == 'numba':
+            self._life_cycle_numba(lm, poses, has, slot, C)
+            return
         P = lm.active.shape[0]
         act = lm.active[:, :C]
         kind_c = lm.kind[:, :C]
@@ -554,6 +560,30 @@ class ParticleFilter(abc.ABC):
             # a confirmed wall hidden behind another is "expected" but unseen: keep it
             prune &= lm.seen[:, :C] < cfg.landmark_min_seen
         act[prune] = False
+
+    def _life_cycle_numba(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
+                          slot: NDArray[np.intp], C: int) -> None:
+        """``_life_cycle`` on the slots [0, C) by the compiled kernel (the same counters and
+        pruning; ``association_kernels.life_cycle``)."""
+        from stsoslam_offline.filters import association_kernels as ak
+        cfg = self.cfg
+        point_kind = line_kind = -1
+        for kind, model in self.models.items():
+            if isinstance(model, LineModel):
+                line_kind = int(kind)
+            else:
+                point_kind = int(kind)
+        if line_kind >= 0:
+            ca, sa = self._line_trig.get(lm.means[..., 1])
+        else:
+            ca = sa = np.zeros((0, 0))
+        half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
+        x = np.ascontiguousarray(poses, dtype=np.float64)
+        ak.life_cycle(lm.active, lm.kind, lm.means, lm.extents, ca, sa, x, np.cos(x[:, 2]),
+                      np.sin(x[:, 2]), np.ascontiguousarray(has), np.ascontiguousarray(slot, np.int64),
+                      lm.seen, lm.missed, C, point_kind, line_kind, float(cfg.sensor_max_range_m),
+                      bool(half_fov < np.pi), float(np.cos(half_fov)), int(cfg.landmark_prune_missed),
+                      bool(cfg.landmark_prune_confirmed), int(cfg.landmark_min_seen))
 
     # ------------------------------------------------------------------ STF (§3)
 

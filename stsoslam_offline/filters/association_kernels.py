@@ -1,0 +1,396 @@
+"""Compiled kernels of the unknown association and the landmark life cycle (``filter.kernels =
+'numba'``; issue 6). The numpy code in ``association.py`` and ``framework.ParticleFilter`` stays
+the reference: these loops over particles compute the same values in the same floating-point
+order, so the association codes, d² and life-cycle counters are identical (tests/filters/
+test_association_kernels.py; the whole Intel replay, benchmarks/filters/SECTION.md).
+
+The association is split around the filter's ``innovation`` hook, which stays the filter's own
+(a DD / EKF moment method, possibly compiled by the filter):
+
+1. ``preselect``: per (particle, observation) of one kind the ``K`` same-kind landmarks with the
+   smallest R-normalised innovation at the mean pose (ties: lower slot first, NaN scores first,
+   as ``_k_smallest``'s rounds of ``argmin``), laid out as the numpy code lays them out (slots
+   ascending, −1 pads first); then the candidate pairs in ``np.nonzero`` order, the drift
+   terms and the line extent check;
+2. the caller gathers the pairs' landmarks and calls ``innovation`` on them;
+3. ``pair_d2``: S = Pzx + Pzm + R (+ the drift terms), d² = νᵀ S⁻¹ ν, the too-close and branch
+   checks of lines, scattered into the (P, M, K) candidate table;
+4. ``greedy``: ``association.greedy_assign_candidates`` (gates, ambiguity, mutual exclusion by
+   increasing d², first minimum in (observation, candidate) order).
+
+``life_cycle``: ``ParticleFilter._life_cycle``'s expected-in-view test, missed counters and
+pruning, in place.
+
+Trigonometry of the landmark directions (lines) and of the particle headings is computed by
+the caller with numpy (the filter's ``TrigCache``) and passed in, so the kernels use exactly the
+values the numpy code uses; the kernels' own ``atan2`` / ``hypot`` (points) are libm's, as
+numpy's (checked bitwise by the tests on this machine's inputs).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stsoslam_offline.jit import njit
+
+F64 = NDArray[np.float64]
+_TWO_PI = 2.0 * np.pi
+_INV_TWO_PI = 1.0 / _TWO_PI
+_PI = np.pi
+
+
+@njit
+def _wrap(a: float) -> float:
+    # numpy's remainder and Python's float % agree (fmod, then the divisor's sign)
+    return (a + _PI) % _TWO_PI - _PI
+
+
+@njit
+def _nanmin(a: float, b: float) -> float:
+    """np.minimum: NaN if either is NaN."""
+    if a != a or b != b:
+        return np.nan
+    return a if a <= b else b
+
+
+@njit
+def _nanmax(a: float, b: float) -> float:
+    """np.maximum: NaN if either is NaN."""
+    if a != a or b != b:
+        return np.nan
+    return a if a >= b else b
+
+
+@njit
+def preselect(x, cth, sth, means, active, lkind, ca, sa, kind, is_line, J, z, invR0, invR1,
+              Kmax, extents, endpoints, extent_gap, drift, now, last, drift_m, drift_rad,
+              drift_max_m, drift_max_rad, slots):
+    """Candidates of the observations ``J`` of one kind, their pairs and the extent check.
+
+    Args:
+        x: (P, 3) predicted pose means; cth, sth: (P,) cos θ, sin θ of them.
+        means: (P, L, 2); active: (P, L) bool; lkind: (P, L) int8 landmark kinds.
+        ca, sa: (P, L) cos α, sin α of ``means[..., 1]`` (lines; ignored for points).
+        kind: the observations' kind; is_line: 1 for ``LineModel`` (h, extents), 0 for points.
+        J: (Mk,) the observations' indices; z: (M, 2); invR0, invR1: (M,) 1 / R₀₀, 1 / R₁₁.
+        Kmax: candidate places per observation (≤ L).
+        extents: (P, L, 2); endpoints: (M, 2, 2) robot frame; extent_gap: [m].
+        drift: 1 when the drift gate is on (then ``now`` (P,), ``last`` (P, L) and the four
+            drift parameters are used).
+        slots: (P, M, Kmax) int64, −1 on entry; the rows of ``J`` are filled.
+    Returns:
+        (n, pp, jj, kk, sl, sig_p2, sig_t2): the first ``n`` entries of the (P·Mk·Kmax,)
+        arrays are the pairs that pass the extent check, in ``np.nonzero`` order — particle,
+        local observation index (into ``J``), candidate place, slot and drift variances.
+    """
+    P, L = active.shape
+    Mk = J.shape[0]
+    # the columns some particle holds of the kind (the numpy code's ``cols``), ascending
+    cols = np.empty(L, np.int64)
+    C = 0
+    for l in range(L):
+        for p in range(P):
+            if active[p, l] and lkind[p, l] == kind:
+                cols[C] = l
+                C += 1
+                break
+    cap = P * Mk * Kmax
+    pp = np.empty(cap, np.int64)
+    jj = np.empty(cap, np.int64)
+    kk = np.empty(cap, np.int64)
+    sl = np.empty(cap, np.int64)
+    sp2 = np.zeros(cap)
+    st2 = np.zeros(cap)
+    if C == 0:
+        return 0, pp, jj, kk, sl, sp2, st2
+    K = min(Kmax, C)
+    zh0 = np.empty(C)
+    zh1 = np.empty(C)
+    cand = np.empty(C, np.bool_)
+    bv = np.empty(K)
+    bi = np.empty(K, np.int64)
+    row = np.empty(K, np.int64)
+    n = 0
+    for p in range(P):
+        xp, yp, tp = x[p, 0], x[p, 1], x[p, 2]
+        for c in range(C):
+            l = cols[c]
+            cand[c] = active[p, l] and lkind[p, l] == kind
+            if is_line:
+                rho = means[p, l, 0] - (xp * ca[p, l] + yp * sa[p, l])
+                al = means[p, l, 1] - tp
+                zh0[c] = abs(rho)
+                zh1[c] = _wrap(al + (_PI if rho < 0 else 0.0))
+            else:
+                dx = means[p, l, 0] - xp
+                dy = means[p, l, 1] - yp
+                zh0[c] = math.hypot(dx, dy)
+                zh1[c] = _wrap(math.atan2(dy, dx) - tp)
+        for jl in range(Mk):
+            j = J[jl]
+            z0, z1, r0, r1 = z[j, 0], z[j, 1], invR0[j], invR1[j]
+            nb = 0
+            for c in range(C):
+                # the numpy code's operation order (association.associate_unknown)
+                b0 = z0 - zh0[c]
+                b0 = b0 * b0
+                b0 = b0 * r0
+                b1 = z1 - zh1[c]
+                b2 = np.rint(b1 * _INV_TWO_PI) * _TWO_PI
+                b1 = b1 - b2
+                b1 = b1 * b1
+                b1 = b1 * r1
+                s = b0 + b1
+                if not cand[c]:
+                    s = s + np.inf
+                # keep the K first in the order of repeated argmin: NaN first (by column),
+                # then by value, ties by column (columns come in ascending order)
+                if s == s:
+                    if nb < K:
+                        q = nb
+                        nb += 1
+                    elif s < bv[K - 1]:
+                        q = K - 1
+                    else:
+                        continue
+                    while q > 0 and s < bv[q - 1]:
+                        bv[q] = bv[q - 1]
+                        bi[q] = bi[q - 1]
+                        q -= 1
+                else:
+                    q = 0
+                    while q < nb and bv[q] != bv[q]:
+                        q += 1
+                    if q >= K:
+                        continue
+                    if nb < K:
+                        nb += 1
+                    for r in range(nb - 1, q, -1):
+                        bv[r] = bv[r - 1]
+                        bi[r] = bi[r - 1]
+                bv[q] = s
+                bi[q] = cols[c]
+            # finite picks as slots, ascending, −1 pads first (``top.sort``)
+            nf = 0
+            for q in range(nb):
+                if np.isfinite(bv[q]):
+                    row[nf] = bi[q]
+                    nf += 1
+            row[:nf].sort()
+            for q in range(K):
+                slots[p, j, q] = -1 if q < K - nf else row[q - (K - nf)]
+            for q in range(K - nf, K):
+                l = slots[p, j, q]
+                g2p = 0.0
+                g2t = 0.0
+                if drift:
+                    travel = _nanmax(now[p] - last[p, l], 0.0)
+                    g2p = _nanmin(drift_m * travel, drift_max_m)
+                    g2p = g2p * g2p
+                    g2t = _nanmin(drift_rad * travel, drift_max_rad)
+                    g2t = g2t * g2t
+                if is_line:
+                    gap = extent_gap + 2.0 * math.sqrt(g2p) if drift else extent_gap
+                    # association._extent_ok_pairs: segment ends to the world, then along the line
+                    c, s_ = cth[p], sth[p]
+                    lo = hi = 0.0
+                    for e in range(2):
+                        e0, e1 = endpoints[j, e, 0], endpoints[j, e, 1]
+                        wx = xp + c * e0 - s_ * e1
+                        wy = yp + s_ * e0 + c * e1
+                        t = -wx * sa[p, l] + wy * ca[p, l]
+                        if e == 0:
+                            lo = t
+                            hi = t
+                        else:
+                            lo = _nanmin(lo, t)
+                            hi = _nanmax(hi, t)
+                    tmin = extents[p, l, 0]
+                    tmax = extents[p, l, 1]
+                    ok = (hi >= tmin - gap) and (lo <= tmax + gap)
+                    if not (ok or lo != lo or tmin != tmin or tmax != tmax):
+                        continue
+                pp[n] = p
+                jj[n] = jl
+                kk[n] = q
+                sl[n] = l
+                sp2[n] = g2p
+                st2[n] = g2t
+                n += 1
+    return n, pp, jj, kk, sl, sp2, st2
+
+
+@njit
+def pair_d2(n, pp, jj, kk, J, sl, zh, Pzx, Pzm, z, R, x, means, ca, sa, is_line, drift, sp2, st2,
+            min_rho_sigmas, d2c):
+    """d² of the candidate pairs from the filter's innovation moments, into ``d2c`` (P, M, K).
+
+    Args:
+        n, pp, jj, kk, sl, sp2, st2: the pairs from ``preselect`` (first ``n`` entries).
+        J: (Mk,) the kind's observation indices.
+        zh: (n, 2), Pzx, Pzm: (n, 2, 2): ``innovation`` of the pairs.
+        z: (M, 2), R: (M, 2, 2) the observations.
+        x: (P, 3) predicted poses; means: (P, L, 2); ca, sa: (P, L) cos α, sin α (lines).
+        is_line, drift: flags as ``preselect``; min_rho_sigmas: ``LineModel.too_close``'s k.
+    """
+    for i in range(n):
+        p = pp[i]
+        j = J[jj[i]]
+        l = sl[i]
+        S00 = Pzx[i, 0, 0] + Pzm[i, 0, 0] + R[j, 0, 0]
+        S01 = Pzx[i, 0, 1] + Pzm[i, 0, 1] + R[j, 0, 1]
+        S10 = Pzx[i, 1, 0] + Pzm[i, 1, 0] + R[j, 1, 0]
+        S11 = Pzx[i, 1, 1] + Pzm[i, 1, 1] + R[j, 1, 1]
+        S00_gate = S00
+        if drift:
+            # the gate only: S of the update itself is unchanged
+            S00_gate = S00 + sp2[i]
+            if is_line:
+                S11 = S11 + st2[i]
+            else:
+                r = _nanmax(zh[i, 0], 0.5)
+                S11 = S11 + st2[i] + sp2[i] / (r * r)
+        n0 = z[j, 0] - zh[i, 0]
+        n1 = _wrap(z[j, 1] - zh[i, 1])
+        det = S00_gate * S11 - S01 * S10
+        dd = (S11 * n0 * n0 - (S01 + S10) * n0 * n1 + S00_gate * n1 * n1) / det
+        if is_line:
+            rho = means[p, l, 0] - (x[p, 0] * ca[p, l] + x[p, 1] * sa[p, l])   # signed ρ'
+            v = S00 if S00 >= 0.0 or S00 != S00 else 0.0
+            if abs(rho) < min_rho_sigmas * math.sqrt(v):
+                dd = np.inf
+            elif drift and not rho > 0:
+                dd = np.inf            # seen from the other side: another face
+        d2c[p, j, kk[i]] = dd
+
+
+@njit
+def greedy(slots, d2, gate_reject, gate_augment, rounds, margin):
+    """``association.greedy_assign_candidates`` (same codes, same tie-breaks).
+
+    Args:
+        slots: (P, M, K) candidate slots (−1 pads); d2: (P, M, K) (inf: impossible).
+        rounds: at most this many assignments per particle; margin: ambiguity margin (≤ 0: off).
+    Returns:
+        (P, M) int64 slot, −1 (NEW) or −2 (IGNORE).
+    """
+    P, M, K = d2.shape
+    assoc = np.full((P, M), -2, np.int64)
+    D = np.empty((M, K))
+    for p in range(P):
+        any_ok = False
+        for j in range(M):
+            best = np.inf
+            nan = False
+            for k in range(K):
+                v = d2[p, j, k]
+                if v != v:
+                    nan = True
+                elif v < best:
+                    best = v
+            if not nan and best >= gate_augment:
+                assoc[p, j] = -1
+            amb = False
+            if margin > 0 and K >= 2:
+                # the two smallest, NaN last (np.partition)
+                a = np.inf
+                b = np.inf
+                na = 0
+                for k in range(K):
+                    v = d2[p, j, k]
+                    if v != v:
+                        continue
+                    na += 1
+                    if v < a:
+                        b = a
+                        a = v
+                    elif v < b:
+                        b = v
+                if na < 2:
+                    b = np.nan
+                if na < 1:
+                    a = np.nan
+                amb = (b < gate_reject) and (b < a + margin)
+            for k in range(K):
+                v = d2[p, j, k]
+                if v < gate_reject and not amb:
+                    D[j, k] = v
+                    any_ok = True
+                else:
+                    D[j, k] = np.inf
+        if not any_ok:
+            continue
+        for _ in range(rounds):
+            bj = -1
+            bk = -1
+            bv = np.inf
+            for j in range(M):
+                for k in range(K):
+                    if D[j, k] < bv:
+                        bv = D[j, k]
+                        bj = j
+                        bk = k
+            if bj < 0:
+                break
+            l = slots[p, bj, bk]
+            assoc[p, bj] = l
+            for k in range(K):
+                D[bj, k] = np.inf
+            for j in range(M):
+                for k in range(K):
+                    if slots[p, j, k] == l:
+                        D[j, k] = np.inf
+    return assoc
+
+
+@njit
+def life_cycle(active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, seen, missed, C,
+               point_kind, line_kind, max_range, fov_test, cos_half_fov, prune_missed,
+               prune_confirmed, min_seen):
+    """``ParticleFilter._life_cycle`` on the slots [0, C): misses and pruning, in place.
+
+    Args:
+        active: (P, L) bool; lkind: (P, L) int8; means, extents: (P, L, 2).
+        ca, sa: (P, L) cos α, sin α of the line directions; x: (P, 3) poses, cth, sth: (P,)
+            cos θ, sin θ.
+        has: (P, M) associated; slot: (P, M) their slots.
+        seen, missed: (P, L) int32 (``missed`` updated in place).
+        point_kind, line_kind: the kinds the filter has a model for (−1: none).
+        max_range: [m]; fov_test: 1 when half the field of view < π, then the bearing test
+            against ``cos_half_fov``.
+        prune_missed, prune_confirmed, min_seen: the life-cycle rule (framework docstring).
+    """
+    P = active.shape[0]
+    M = has.shape[1]
+    mr2 = max_range * max_range
+    hit = np.zeros(active.shape[1], np.bool_)
+    for p in range(P):
+        hit[:] = False
+        for j in range(M):
+            if has[p, j]:
+                hit[slot[p, j]] = True
+        xp, yp = x[p, 0], x[p, 1]
+        for l in range(C):
+            if not active[p, l]:
+                continue
+            k = lkind[p, l]
+            if k == line_kind or k == point_kind:
+                if k == line_kind:
+                    # the midpoint of the known extent (NaN extent: never expected)
+                    t = 0.5 * (extents[p, l, 0] + extents[p, l, 1])
+                    dx = (means[p, l, 0] * ca[p, l] - t * sa[p, l]) - xp
+                    dy = (means[p, l, 0] * sa[p, l] + t * ca[p, l]) - yp
+                else:
+                    dx = means[p, l, 0] - xp
+                    dy = means[p, l, 1] - yp
+                d2 = dx * dx + dy * dy
+                ev = d2 < mr2
+                if ev and fov_test:
+                    ev = dx * cth[p] + dy * sth[p] >= cos_half_fov * math.sqrt(d2)
+                if ev and not hit[l]:
+                    missed[p, l] += 1
+            if missed[p, l] - seen[p, l] >= prune_missed:
+                if prune_confirmed or seen[p, l] < min_seen:
+                    active[p, l] = False
