@@ -43,8 +43,34 @@ _PI = np.pi
 
 @njit
 def _wrap(a: float) -> float:
-    # numpy's remainder and Python's float % agree (fmod, then the divisor's sign)
-    return (a + _PI) % _TWO_PI - _PI
+    """(a + π) % 2π − π exactly as numpy's remainder (and Python's float %, the same: fmod,
+    then + 2π for a negative remainder, +0 for a zero one), without fmod where it need not be
+    called (it costs tens of ns): for y = a + π in [0, 2π) fmod gives y, in [2π, 4π) it gives
+    y − 2π, which the subtraction gives exactly (Sterbenz), and in [−2π, 0) the remainder is
+    the rounded y + 2π."""
+    y = a + _PI
+    if y >= 0.0:
+        if y < _TWO_PI:
+            r = y
+        elif y < 2.0 * _TWO_PI:
+            r = y - _TWO_PI
+        else:
+            r = y % _TWO_PI
+    elif y >= -_TWO_PI:
+        r = y + _TWO_PI
+    else:
+        r = y % _TWO_PI                 # also NaN
+    return r - _PI
+
+
+@njit
+def _wrap_fast(a: float) -> float:
+    """``_wrap`` without branches in the usual range (y = a + π in [−2π, 4π)): the same
+    values (the same three cases as selects: y, y − 2π exact, y + 2π rounded)."""
+    y = a + _PI
+    if -_TWO_PI <= y < 2.0 * _TWO_PI:
+        return (y - _TWO_PI * (y >= _TWO_PI) + _TWO_PI * (y < 0.0)) - _PI
+    return y % _TWO_PI - _PI
 
 
 @njit
@@ -108,7 +134,8 @@ def preselect(x, cth, sth, means, active, lkind, ca, sa, kind, is_line, J, z, in
     K = min(Kmax, C)
     zh0 = np.empty(C)
     zh1 = np.empty(C)
-    cand = np.empty(C, np.bool_)
+    pen = np.empty(C)
+    score = np.empty(C)
     bv = np.empty(K)
     bi = np.empty(K, np.int64)
     row = np.empty(K, np.int64)
@@ -117,12 +144,13 @@ def preselect(x, cth, sth, means, active, lkind, ca, sa, kind, is_line, J, z, in
         xp, yp, tp = x[p, 0], x[p, 1], x[p, 2]
         for c in range(C):
             l = cols[c]
-            cand[c] = active[p, l] and lkind[p, l] == kind
+            # not a candidate: + inf (NaN stays NaN, as in the numpy code)
+            pen[c] = 0.0 if active[p, l] and lkind[p, l] == kind else np.inf
             if is_line:
                 rho = means[p, l, 0] - (xp * ca[p, l] + yp * sa[p, l])
                 al = means[p, l, 1] - tp
                 zh0[c] = abs(rho)
-                zh1[c] = _wrap(al + (_PI if rho < 0 else 0.0))
+                zh1[c] = _wrap_fast(al + _PI * (rho < 0.0))
             else:
                 dx = means[p, l, 0] - xp
                 dy = means[p, l, 1] - yp
@@ -131,9 +159,9 @@ def preselect(x, cth, sth, means, active, lkind, ca, sa, kind, is_line, J, z, in
         for jl in range(Mk):
             j = J[jl]
             z0, z1, r0, r1 = z[j, 0], z[j, 1], invR0[j], invR1[j]
-            nb = 0
+            # the scores first (a branch-free loop the compiler vectorises), in the numpy code's
+            # operation order (association.associate_unknown)
             for c in range(C):
-                # the numpy code's operation order (association.associate_unknown)
                 b0 = z0 - zh0[c]
                 b0 = b0 * b0
                 b0 = b0 * r0
@@ -142,19 +170,22 @@ def preselect(x, cth, sth, means, active, lkind, ca, sa, kind, is_line, J, z, in
                 b1 = b1 - b2
                 b1 = b1 * b1
                 b1 = b1 * r1
-                s = b0 + b1
-                if not cand[c]:
-                    s = s + np.inf
+                score[c] = (b0 + b1) + pen[c]
+            nb = 0
+            thr = np.inf                # the K-th best so far (inf until K are kept)
+            for c in range(C):
+                s = score[c]
                 # keep the K first in the order of repeated argmin: NaN first (by column),
-                # then by value, ties by column (columns come in ascending order)
+                # then by value, ties by column (columns come in ascending order); inf scores
+                # are never candidates and rank after every finite one: never kept
+                if s >= thr:
+                    continue            # the usual case: one comparison (False for NaN)
                 if s == s:
                     if nb < K:
                         q = nb
                         nb += 1
-                    elif s < bv[K - 1]:
-                        q = K - 1
                     else:
-                        continue
+                        q = K - 1
                     while q > 0 and s < bv[q - 1]:
                         bv[q] = bv[q - 1]
                         bi[q] = bi[q - 1]
@@ -172,6 +203,9 @@ def preselect(x, cth, sth, means, active, lkind, ca, sa, kind, is_line, J, z, in
                         bi[r] = bi[r - 1]
                 bv[q] = s
                 bi[q] = cols[c]
+                if nb == K:
+                    # K NaN kept: nothing else can enter (-inf: every number is skipped)
+                    thr = bv[K - 1] if bv[K - 1] == bv[K - 1] else -np.inf
             # finite picks as slots, ascending, −1 pads first (``top.sort``)
             nf = 0
             for q in range(nb):
@@ -394,3 +428,14 @@ def life_cycle(active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, se
             if missed[p, l] - seen[p, l] >= prune_missed:
                 if prune_confirmed or seen[p, l] < min_seen:
                     active[p, l] = False
+
+
+@njit
+def wrap_array(a):
+    """(2, n) ``_wrap`` and ``_wrap_fast`` of (n,) angles (tests: both must equal numpy's
+    (a + π) % 2π − π bitwise)."""
+    out = np.empty((2, a.shape[0]))
+    for i in range(a.shape[0]):
+        out[0, i] = _wrap(a[i])
+        out[1, i] = _wrap_fast(a[i])
+    return out

@@ -47,7 +47,10 @@ def _assert_same(ref, new):
     (a0, d0, l0), (a1, d1, l1) = ref, new
     np.testing.assert_array_equal(a1, a0)
     assert a1.dtype == a0.dtype
-    np.testing.assert_array_equal(d1, d0)             # bitwise: same arithmetic, same order
+    # the same arithmetic in the same order: bitwise equal here (libm's atan2 / hypot in both);
+    # allow the last bits where numpy's SIMD maths differs from libm (other CPUs)
+    np.testing.assert_array_equal(np.isinf(d1), np.isinf(d0))
+    np.testing.assert_allclose(d1, d0, rtol=1e-12, atol=0)
     np.testing.assert_array_equal(l1.last_seen, l0.last_seen)
     np.testing.assert_array_equal(l1.odometer, l0.odometer)
 
@@ -232,7 +235,8 @@ def test_numba_association_and_life_cycle_equal_numpy_on_intel(shared_data, monk
         ref = real(xbar, U, lm, obs, *a, **kw)
         new = real(xbar, U, lm_nb, obs, *a, **dict(kw, kernels='numba'))
         np.testing.assert_array_equal(new[0], ref[0])
-        np.testing.assert_array_equal(new[1], ref[1])
+        np.testing.assert_array_equal(np.isinf(new[1]), np.isinf(ref[1]))
+        np.testing.assert_allclose(new[1], ref[1], rtol=1e-12, atol=0)
         calls['assoc'] += 1
         calls['pairs'] += int((ref[0] >= 0).sum())
         return ref
@@ -258,3 +262,16 @@ def test_numba_association_and_life_cycle_equal_numpy_on_intel(shared_data, monk
     assert calls['assoc'] > 200 and calls['life'] == calls['assoc']
     assert calls['pairs'] > 20 * 200                  # the map is re-observed: real associations
     assert int(state.landmarks.active.sum(axis=1).max()) > 10
+
+
+def test_wrap_kernel_equals_numpy_remainder():
+    rng = np.random.default_rng(0)
+    a = np.concatenate((rng.normal(0, 4, 200_000), rng.uniform(-30, 30, 100_000),
+                        np.array([0.0, -0.0, np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 2 * np.pi,
+                                  -2 * np.pi, 5 * np.pi, np.nextafter(np.pi, 0), np.nextafter(-np.pi, 0),
+                                  np.nextafter(-3 * np.pi, 0), 1e-300, -1e-300, np.inf, np.nan])))
+    with np.errstate(invalid='ignore'):                     # inf: NaN, as the kernel's
+        ref = (a + np.pi) % (2 * np.pi) - np.pi
+    new = ak.wrap_array(a)
+    np.testing.assert_array_equal(new[0], ref)
+    np.testing.assert_array_equal(new[1], ref)
