@@ -439,3 +439,83 @@ def wrap_array(a):
         out[0, i] = _wrap(a[i])
         out[1, i] = _wrap_fast(a[i])
     return out
+
+
+# ------------------------------------------------------------------ the observation step's bookkeeping
+
+@njit
+def _segment_t(x, y, c, s, e, ca, sa):
+    """(t_min, t_max) along the line (cos α, sin α) = (ca, sa) of the segment ends ``e`` (2, 2)
+    seen from the pose (x, y) with (cos θ, sin θ) = (c, s): ``framework._segment_coords``
+    (``geometry.transform_points`` then ``line_coordinate``), reduced as np.min / np.max
+    (NaN propagates)."""
+    t0 = -(x + c * e[0, 0] - s * e[0, 1]) * sa + (y + s * e[0, 0] + c * e[0, 1]) * ca
+    t1 = -(x + c * e[1, 0] - s * e[1, 1]) * sa + (y + s * e[1, 0] + c * e[1, 1]) * ca
+    return _nanmin(t0, t1), _nanmax(t0, t1)
+
+
+@njit
+def _fmin(a, b):
+    """np.fmin: the other where one is NaN."""
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a <= b else b
+
+
+@njit
+def _fmax(a, b):
+    """np.fmax: the other where one is NaN."""
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a >= b else b
+
+
+@njit
+def scatter_updates(means, covs, seen, extents, pp, sl, mu, Sig, is_line, poses, cth, sth, ends, Jj,
+                    ca_mu, sa_mu):
+    """Write the landmark updates of the associated pairs back (``ParticleFilter._observe``):
+    means, covariances, seen + 1 and (lines) the extents widened by the observed segment.
+
+    Args:
+        means (P, L, 2), covs (P, L, 2, 2), seen (P, L), extents (P, L, 2): in place.
+        pp, sl: (n,) particle and slot of each pair; mu (n, 2), Sig (n, 2, 2) their posteriors.
+        poses: (P, 3) sampled poses, cth, sth (P,) their cos θ, sin θ.
+        ends: (M, 2, 2) observed segment ends (robot frame); Jj (n,) each pair's observation.
+        ca_mu, sa_mu: (n,) cos, sin of ``mu[:, 1]`` (lines).
+    """
+    for i in range(pp.shape[0]):
+        p = pp[i]
+        l = sl[i]
+        means[p, l, 0] = mu[i, 0]
+        means[p, l, 1] = mu[i, 1]
+        for a in range(2):
+            for b in range(2):
+                covs[p, l, a, b] = Sig[i, a, b]
+        seen[p, l] += 1
+        if is_line:
+            lo, hi = _segment_t(poses[p, 0], poses[p, 1], cth[p], sth[p], ends[Jj[i]], ca_mu[i],
+                                sa_mu[i])
+            extents[p, l, 0] = _fmin(extents[p, l, 0], lo)
+            extents[p, l, 1] = _fmax(extents[p, l, 1], hi)
+
+
+@njit
+def allocate_slots(active, new_mask):
+    """``landmarks.allocate_slots``: the free slots of each particle, lowest first, given in
+    observation order to its new landmarks ((P, M) int64, 0 where not new)."""
+    P, L = active.shape
+    M = new_mask.shape[1]
+    out = np.zeros((P, M), np.int64)
+    for p in range(P):
+        l = 0
+        for j in range(M):
+            if new_mask[p, j]:
+                while l < L and active[p, l]:
+                    l += 1
+                out[p, j] = l if l < L else 0
+                l += 1
+    return out

@@ -280,14 +280,17 @@ class ParticleFilter(abc.ABC):
                                                        lm.covs[pp, s_pj], obs.z[Jj],
                                                        obs.R[Jj], None if R_sqrt is None else R_sqrt[Jj],
                                                        model)
-                lm.means[pp, s_pj] = mu_n
-                lm.covs[pp, s_pj] = Sig_n
-                lm.seen[pp, s_pj] += 1
-                if model.kind == LandmarkKind.LINE:
-                    t = self._segment_coords(poses[pp], obs.endpoints[Jj], mu_n)
-                    ext = lm.extents[pp, s_pj]
-                    lm.extents[pp, s_pj, 0] = np.fmin(ext[:, 0], t.min(axis=-1))
-                    lm.extents[pp, s_pj, 1] = np.fmax(ext[:, 1], t.max(axis=-1))
+                if self._kernels == 'numba':
+                    self._scatter_numba(lm, poses, obs, pp, s_pj, Jj, mu_n, Sig_n, model)
+                else:
+                    lm.means[pp, s_pj] = mu_n
+                    lm.covs[pp, s_pj] = Sig_n
+                    lm.seen[pp, s_pj] += 1
+                    if model.kind == LandmarkKind.LINE:
+                        t = self._segment_coords(poses[pp], obs.endpoints[Jj], mu_n)
+                        ext = lm.extents[pp, s_pj]
+                        lm.extents[pp, s_pj, 0] = np.fmin(ext[:, 0], t.min(axis=-1))
+                        lm.extents[pp, s_pj, 1] = np.fmax(ext[:, 1], t.max(axis=-1))
             elif m_has.any():
                 sl = slot[:, J]
                 mu = lm.means[ar[:, None], sl]
@@ -313,7 +316,11 @@ class ParticleFilter(abc.ABC):
                     lm.extents[pp, sl[pp, jj], 1] = hi
         new_mask = assoc == NEW
         if new_mask.any():
-            new_slot = allocate_slots(lm.active, new_mask)
+            if self._kernels == 'numba':
+                from stsoslam_offline.filters import association_kernels as ak
+                new_slot = ak.allocate_slots(lm.active, new_mask)
+            else:
+                new_slot = allocate_slots(lm.active, new_mask)
             for k, J in groups:
                 model = self.models[LandmarkKind(k)]
                 nm = new_mask[:, J]
@@ -560,6 +567,26 @@ class ParticleFilter(abc.ABC):
             # a confirmed wall hidden behind another is "expected" but unseen: keep it
             prune &= lm.seen[:, :C] < cfg.landmark_min_seen
         act[prune] = False
+
+    def _scatter_numba(self, lm: LandmarkSet, poses: F64, obs: LandmarkObservations,
+                       pp: NDArray[np.intp], sl: NDArray[np.intp], Jj: NDArray[np.intp], mu: F64,
+                       Sig: F64, model) -> None:
+        """The landmark updates of the pairs written back by the compiled kernel (the numpy
+        branch's values: means, covariances, seen + 1, line extents)."""
+        from stsoslam_offline.filters import association_kernels as ak
+        is_line = model.kind == LandmarkKind.LINE
+        mu = np.ascontiguousarray(mu, dtype=np.float64)
+        x = np.ascontiguousarray(poses, dtype=np.float64)
+        if is_line:
+            ca, sa = np.cos(mu[:, 1]), np.sin(mu[:, 1])
+            cth, sth = np.cos(x[:, 2]), np.sin(x[:, 2])
+        else:
+            ca = sa = cth = sth = np.zeros(0)
+        ak.scatter_updates(lm.means, lm.covs, lm.seen, lm.extents, pp.astype(np.int64, copy=False),
+                           sl.astype(np.int64, copy=False), mu,
+                           np.ascontiguousarray(Sig, dtype=np.float64), is_line, x, cth, sth,
+                           np.ascontiguousarray(obs.endpoints, dtype=np.float64),
+                           Jj.astype(np.int64, copy=False), ca, sa)
 
     def _life_cycle_numba(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
                           slot: NDArray[np.intp], C: int) -> None:

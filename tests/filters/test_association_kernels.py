@@ -275,3 +275,45 @@ def test_wrap_kernel_equals_numpy_remainder():
     new = ak.wrap_array(a)
     np.testing.assert_array_equal(new[0], ref)
     np.testing.assert_array_equal(new[1], ref)
+
+
+def test_scatter_updates_kernel_equals_numpy_branch():
+    """The landmark updates written back as ``_observe``'s numpy branch writes them."""
+    from stsoslam_offline.filters.framework import ParticleFilter
+    from stsoslam_offline.filters.landmarks import allocate_slots
+    rng = np.random.default_rng(4)
+    filt = make_filter(FilterConfig(num_particles=12, kernels='numba'), OdometryModel())
+    for trial in range(20):
+        xbar, lm, obs = _scene(rng)
+        lm.seen[:] = rng.integers(1, 5, lm.seen.shape)
+        poses = xbar + rng.normal(0, 0.01, xbar.shape)
+        for model in (LineModel(), RangeBearingModel()):
+            J = np.flatnonzero(obs.kind == model.kind)
+            a, _ = associate_unknown(xbar, np.zeros((12, 3, 3)), lm, obs, MODELS,
+                                     filt._innovation, 25.0, 25.0)      # accept widely
+            m_has = a[:, J] >= 0
+            pp, jj = np.nonzero(m_has)
+            Jj = J[jj]
+            s_pj = a[pp, Jj]
+            mu_n = lm.means[pp, s_pj] + rng.normal(0, 0.01, (pp.size, 2))
+            Sig_n = lm.covs[pp, s_pj] * 0.9
+            ref = mutable_copy(lm)
+            ref.means[pp, s_pj] = mu_n
+            ref.covs[pp, s_pj] = Sig_n
+            ref.seen[pp, s_pj] += 1
+            if model.kind == LandmarkKind.LINE:
+                t = ParticleFilter._segment_coords(poses[pp], obs.endpoints[Jj], mu_n)
+                ext = ref.extents[pp, s_pj]
+                ref.extents[pp, s_pj, 0] = np.fmin(ext[:, 0], t.min(axis=-1))
+                ref.extents[pp, s_pj, 1] = np.fmax(ext[:, 1], t.max(axis=-1))
+            new = mutable_copy(lm)
+            filt._scatter_numba(new, poses, obs, pp, s_pj, Jj, mu_n, Sig_n, model)
+            for name in ('means', 'covs', 'seen', 'extents', 'active'):
+                np.testing.assert_array_equal(getattr(new, name), getattr(ref, name))
+            assert pp.size > 0
+        # new-landmark slots: the lowest free ones in observation order
+        new_mask = rng.random((12, obs.count)) < 0.4
+        lm_free = mutable_copy(lm)
+        ref_slots = allocate_slots(lm_free.active, new_mask)
+        new_slots = ak.allocate_slots(lm_free.active, new_mask)
+        np.testing.assert_array_equal(new_slots[new_mask], ref_slots[new_mask])
