@@ -459,35 +459,43 @@ def _associate_unknown_numba(xbar: F64, U: F64, lm: LandmarkSet, obs: LandmarkOb
         return greedy_assign_candidates(slots.astype(np.intp), d2c, gate_reject, gate_augment,
                                         rounds=min(M, L)), (np.full((P, M, L), np.inf)
                                                             if return_d2 else None)
-    x = np.ascontiguousarray(xbar, dtype=np.float64)
+    # contiguous float64 / int64 / bool arguments: one compiled signature per kernel
+    c64 = np.ascontiguousarray
+    x = c64(xbar, dtype=np.float64)
     cth = np.cos(x[:, 2])
     sth = np.sin(x[:, 2])
-    means = lm.means
-    z = obs.z
-    R = obs.R
+    means = c64(lm.means, dtype=np.float64)
+    active = c64(lm.active, dtype=np.bool_)
+    lkind = c64(lm.kind, dtype=np.int8)
+    extents = c64(lm.extents, dtype=np.float64)
+    z = c64(obs.z, dtype=np.float64)
+    R = c64(obs.R, dtype=np.float64)
     invR0 = 1.0 / R[:, 0, 0]
     invR1 = 1.0 / R[:, 1, 1]
-    endpoints = obs.endpoints
+    endpoints = c64(obs.endpoints, dtype=np.float64)
+    now_c = c64(now, dtype=np.float64)
     for kind, J in _groups(obs.kind):
         model = models[LandmarkKind(kind)]
         is_line = isinstance(model, LineModel)
         if is_line:
             ca, sa = line_trig() if line_trig is not None else (np.cos(means[..., 1]),
                                                                 np.sin(means[..., 1]))
+            ca, sa = c64(ca, dtype=np.float64), c64(sa, dtype=np.float64)
         else:
             ca = sa = _EMPTY_PL
         n, pp, jj, kk, sl, sp2, st2 = ak.preselect(
-            x, cth, sth, means, lm.active, lm.kind, ca, sa, kind, is_line, J, z, invR0, invR1,
-            Kmax, lm.extents, endpoints, extent_gap, drift, now, last, drift_m_per_m,
-            drift_rad_per_m, drift_max_m, drift_max_rad, slots)
+            x, cth, sth, means, active, lkind, ca, sa, int(kind), bool(is_line), J, z, invR0,
+            invR1, Kmax, extents, endpoints, float(extent_gap), bool(drift), now_c, last,
+            float(drift_m_per_m), float(drift_rad_per_m), float(drift_max_m), float(drift_max_rad),
+            slots)
         if n == 0:
             continue
         pp, jj, kk, sl = pp[:n], jj[:n], kk[:n], sl[:n]
         mu = means[pp, sl]                                                     # (n, 2)
         zh, Pzx, Pzm = innovation(x[pp], U[pp], mu, lm.covs[pp, sl], model)
-        ak.pair_d2(n, pp, jj, kk, J, sl, np.ascontiguousarray(zh), np.ascontiguousarray(Pzx),
-                   np.ascontiguousarray(Pzm), z, R, x, means, ca, sa, is_line, drift, sp2, st2,
-                   float(min_rho_sigmas), d2c)
+        ak.pair_d2(n, pp, jj, kk, J, sl, c64(zh, dtype=np.float64), c64(Pzx, dtype=np.float64),
+                   c64(Pzm, dtype=np.float64), z, R, x, means, ca, sa, bool(is_line), bool(drift),
+                   sp2, st2, float(min_rho_sigmas), d2c)
     assoc = ak.greedy(slots, d2c, float(gate_reject), float(gate_augment), min(M, L),
                       float(ambiguity_margin)).astype(np.intp)
     if drift:

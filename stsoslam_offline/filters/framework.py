@@ -582,11 +582,12 @@ class ParticleFilter(abc.ABC):
             cth, sth = np.cos(x[:, 2]), np.sin(x[:, 2])
         else:
             ca = sa = cth = sth = np.zeros(0)
-        ak.scatter_updates(lm.means, lm.covs, lm.seen, lm.extents, pp.astype(np.int64, copy=False),
-                           sl.astype(np.int64, copy=False), mu,
+        # contiguous int64 indices: one compiled signature (np.nonzero gives strided views)
+        ak.scatter_updates(lm.means, lm.covs, lm.seen, lm.extents, np.ascontiguousarray(pp, np.int64),
+                           np.ascontiguousarray(sl, np.int64), mu,
                            np.ascontiguousarray(Sig, dtype=np.float64), is_line, x, cth, sth,
                            np.ascontiguousarray(obs.endpoints, dtype=np.float64),
-                           Jj.astype(np.int64, copy=False), ca, sa)
+                           np.ascontiguousarray(Jj, np.int64), ca, sa)
 
     def _life_cycle_numba(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
                           slot: NDArray[np.intp], C: int) -> None:
