@@ -189,6 +189,66 @@ def run(log: Path, out: Path, csv_path: Path, kernels: str, seed: int, relations
     return {'row': row, 'stdout': proc.stdout}
 
 
+def _read(csv_path: Path) -> list[dict]:
+    with open(csv_path, newline='', encoding='utf-8') as fh:
+        return list(csv.DictReader(fh))
+
+
+def section(csv_path: Path) -> str:
+    """The session-6 markdown part from ``kernels_association.csv`` (replay stages, compile,
+    step-by-step check, whole runs)."""
+    rows = _read(csv_path)
+    rep = {(r['kernels'], r['stage']): r for r in rows if r['measurement'] == 'replay'}
+    md = ['### Session 6 (engineer B): association, life-cycle and bookkeeping kernels '
+          '(`filter.kernels = numba`)', '']
+    if rep:
+        stages = [k[1] for k in rep if k[0] == 'numpy' and k[1] not in ('filter_step', 'process')]
+        stages.sort(key=lambda s: -float(rep[('numpy', s)]['cpu_s']))
+        md += ['Intel filter inputs recorded once at the defaults (3,301 updates, 30 particles, STSOSLAM; '
+               '`bench.replay record`) replayed through `filter.step` with `--kernels numpy` and '
+               '`--kernels numba`, each in its own process, warm numba cache '
+               '(`python -m stsoslam_offline.bench.kernels_association stages INPUTS.npz CSV`). Stage CPU is '
+               'inclusive (wrapped functions); `associate` includes the filter\'s `innovation` hook, '
+               'which stays numpy (engineer A\'s).', '',
+               '| stage | calls | numpy CPU [s] | numba CPU [s] | speed-up |', '|---|---:|---:|---:|---:|']
+        for s in ['filter_step'] + stages:
+            a, b = rep[('numpy', s)], rep.get(('numba', s))
+            if b is None:
+                continue
+            ca, cb = float(a['cpu_s']), float(b['cpu_s'])
+            name = '**whole filter step**' if s == 'filter_step' else s
+            md.append(f"| {name} | {a['calls']} | {ca:.2f} | {cb:.2f} | {ca / cb if cb else float('inf'):.2f}× |")
+        md.append('')
+    comp = [r for r in rows if r['measurement'] == 'compile']
+    if comp:
+        c = comp[-1]
+        md += [f"Compilation (fresh `NUMBA_CACHE_DIR`): the first replay took {float(c['cpu_s']):.1f} s CPU, "
+               f"{float(c['value']):.1f} s more than with the warm cache (all of this session's association "
+               'kernels, one signature each).', '']
+    same = [r for r in rows if r['measurement'] == 'replay_outputs_identical']
+    if same:
+        md += ['Replay outputs (per-update poses and log weights of every particle, final map), numba vs '
+               'numpy: ' + ('**bitwise identical**.' if same[-1]['value'] in ('1', '1.0') else '**NOT identical**.'), '']
+    chk = {r['stage']: r['value'] for r in rows if r['measurement'] == 'check_steps'}
+    if chk:
+        md += [f"Step-by-step check over the whole replay (`check`): {chk['steps']} association calls, "
+               f"{chk['pairs']} (particle, observation) associations and {chk['new']} new-landmark codes; "
+               f"mismatching steps: assoc {chk['assoc_mismatch']}, d² table {chk['d2_mismatch']}, drift "
+               f"bookkeeping {chk['drift_mismatch']}, life cycle {chk['life_mismatch']} of {chk['life_steps']}.", '']
+    runs = [r for r in rows if r['measurement'] == 'map_run']
+    if runs:
+        md += ['Whole `map` runs of `intel.orig.bag` at the defaults (`bench.kernels_association run`, '
+               'child-process CPU; one at a time on the shared 2-core machine):', '',
+               '| kernels | seed | CPU [s] | wall [s] | relations error [m] | landmarks | output hashes |',
+               '|---|---:|---:|---:|---:|---:|---|']
+        for r in runs:
+            hashes = r['note'].split('; ')[-1].replace('calls: landmarks; ', '')
+            md.append(f"| {r['kernels']} | {r['seed']} | {float(r['cpu_s']):.1f} | {float(r['wall_s']):.1f} | "
+                      f"{float(r['value']):.3f} | {r['calls']} | {hashes} |")
+        md.append('')
+    return '\n'.join(md)
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
     ap = argparse.ArgumentParser(prog='python -m stsoslam_offline.bench.kernels_association')
@@ -207,8 +267,12 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument('--seed', type=int, default=0)
     r.add_argument('--relations')
     r.add_argument('--set', action='append', default=[])
+    m = sub.add_parser('section')
+    m.add_argument('csv')
     a = ap.parse_args(argv)
-    if a.cmd == 'stages':
+    if a.cmd == 'section':
+        print(section(Path(a.csv)))
+    elif a.cmd == 'stages':
         for row in stages(Path(a.inputs), Path(a.csv)):
             print(row)
     elif a.cmd == 'check':

@@ -94,18 +94,20 @@ def write_closed_repeated_bag(src: Path, dst: Path, copies: int, closing: np.nda
             'bytes': Path(dst).stat().st_size}
 
 
-def lap_landmarks(run_dir: Path) -> dict:
-    """Landmark counts of a finished run folder (run.json) and where each lap of the best
-    trajectory starts and ends (laps split at the gaps > 0.5 s of the stamps)."""
+def lap_landmarks(run_dir: Path, copies: int) -> dict:
+    """Landmark counts of a finished run folder (run.json) and the first and last pose of each
+    lap of its trajectory (the ``copies`` laps have the same number of scans)."""
     summary = json.loads((Path(run_dir) / 'run.json').read_text(encoding='utf-8'))
     a = np.loadtxt(Path(run_dir) / 'trajectory.tum')
-    cut = np.flatnonzero(np.diff(a[:, 0]) > 0.5) + 1
-    laps = np.split(a, cut)
+    yaw = 2.0 * np.arctan2(a[:, 6], a[:, 7])
+    laps = []
+    for lap in np.array_split(np.arange(a.shape[0]), copies):
+        i, j = lap[0], lap[-1]
+        laps.append({'start': [round(float(a[i, 1]), 2), round(float(a[i, 2]), 2), round(float(np.degrees(yaw[i])), 1)],
+                     'end': [round(float(a[j, 1]), 2), round(float(a[j, 2]), 2), round(float(np.degrees(yaw[j])), 1)]})
     return {'landmarks': summary['counts']['landmarks'],
             'landmarks_line': summary['counts'].get('landmarks_line'),
-            'landmarks_point': summary['counts'].get('landmarks_point'),
-            'laps': [{'start_xy': lp[0, 1:3].round(2).tolist(), 'end_xy': lp[-1, 1:3].round(2).tolist()}
-                     for lp in laps]}
+            'landmarks_point': summary['counts'].get('landmarks_point'), 'laps': laps}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument('--closing-from', help='TUM trajectory of a run on one copy (closed bag)')
     s = sub.add_parser('summary', help='landmark counts and laps of run folders')
     s.add_argument('runs', nargs='+')
+    s.add_argument('--copies', type=int, default=1)
     a = ap.parse_args(argv)
     if a.cmd == 'write':
         t0 = time.perf_counter()
@@ -132,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(info))
     else:
         for r in a.runs:
-            print(r, json.dumps(lap_landmarks(Path(r))))
+            print(r, json.dumps(lap_landmarks(Path(r), a.copies)))
     return 0
 
 
