@@ -33,6 +33,11 @@ slot's last association; a slot first met active — created by the previous ste
 then; an inactive slot is cleared).
 
 Codes in the (P, M) result: slot index ≥ 0, ``NEW`` (−1) or ``IGNORE`` (−2).
+
+``filter.kernels = 'numba'`` (``associate_unknown(..., kernels='numba')``) evaluates the same
+association with the compiled loops of ``association_kernels.py`` around the same call of the
+filter's ``innovation`` hook; this numpy code is the reference they are tested against
+(identical codes and d², tests/filters/test_association_kernels.py).
 """
 from __future__ import annotations
 

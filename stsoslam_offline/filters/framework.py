@@ -36,6 +36,11 @@ is not modelled (a wall behind another is "expected"), so by default only tentat
 pruned (clutter); ``landmark_prune_confirmed`` applies the rule to every landmark. Under known
 association (simulation) every landmark is confirmed at once and none is pruned; a new
 landmark's constant factor is the same in every particle, so it is left out of the weights (§4 step 5).
+
+``filter.kernels = 'numba'``: the unknown association, the life cycle, the landmark updates'
+write-back and the new landmarks' slot allocation run as compiled kernels
+(``association_kernels.py``) with the same results as the numpy code here, which stays the
+reference.
 """
 from __future__ import annotations
 
