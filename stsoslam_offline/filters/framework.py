@@ -36,6 +36,11 @@ is not modelled (a wall behind another is "expected"), so by default only tentat
 pruned (clutter); ``landmark_prune_confirmed`` applies the rule to every landmark. Under known
 association (simulation) every landmark is confirmed at once and none is pruned; a new
 landmark's constant factor is the same in every particle, so it is left out of the weights (§4 step 5).
+
+``filter.kernels = 'numba'``: the unknown association, the life cycle, the landmark updates'
+write-back and the new landmarks' slot allocation run as compiled kernels
+(``association_kernels.py``) with the same results as the numpy code here, which stays the
+reference.
 """
 from __future__ import annotations
 
@@ -137,6 +142,8 @@ class ParticleFilter(abc.ABC):
         self.h = float(cfg.sigma_h)
         self.known = cfg.association == Association.KNOWN
         self._line_trig = TrigCache()          # cos/sin of the landmark directions α (lines)
+        # 'numba': the association and life-cycle kernels (filters/association_kernels.py)
+        self._kernels = Kernels(cfg.kernels).value
 
     # ------------------------------------------------------------------ protocol
 
@@ -222,7 +229,8 @@ class ParticleFilter(abc.ABC):
                                          drift_m_per_m=cfg.association_drift_m_per_m,
                                          drift_rad_per_m=math.radians(cfg.association_drift_deg_per_m),
                                          drift_max_m=cfg.association_drift_max_m,
-                                         drift_max_rad=math.radians(cfg.association_drift_max_deg))
+                                         drift_max_rad=math.radians(cfg.association_drift_max_deg),
+                                         kernels=self._kernels)
         has = assoc >= 0
         slot = np.where(has, assoc, 0)                                      # (P, M)
         if self.known:
@@ -278,14 +286,17 @@ class ParticleFilter(abc.ABC):
                                                        lm.covs[pp, s_pj], obs.z[Jj],
                                                        obs.R[Jj], None if R_sqrt is None else R_sqrt[Jj],
                                                        model)
-                lm.means[pp, s_pj] = mu_n
-                lm.covs[pp, s_pj] = Sig_n
-                lm.seen[pp, s_pj] += 1
-                if model.kind == LandmarkKind.LINE:
-                    t = self._segment_coords(poses[pp], obs.endpoints[Jj], mu_n)
-                    ext = lm.extents[pp, s_pj]
-                    lm.extents[pp, s_pj, 0] = np.fmin(ext[:, 0], t.min(axis=-1))
-                    lm.extents[pp, s_pj, 1] = np.fmax(ext[:, 1], t.max(axis=-1))
+                if self._kernels == 'numba':
+                    self._scatter_numba(lm, poses, obs, pp, s_pj, Jj, mu_n, Sig_n, model)
+                else:
+                    lm.means[pp, s_pj] = mu_n
+                    lm.covs[pp, s_pj] = Sig_n
+                    lm.seen[pp, s_pj] += 1
+                    if model.kind == LandmarkKind.LINE:
+                        t = self._segment_coords(poses[pp], obs.endpoints[Jj], mu_n)
+                        ext = lm.extents[pp, s_pj]
+                        lm.extents[pp, s_pj, 0] = np.fmin(ext[:, 0], t.min(axis=-1))
+                        lm.extents[pp, s_pj, 1] = np.fmax(ext[:, 1], t.max(axis=-1))
             elif m_has.any():
                 sl = slot[:, J]
                 mu = lm.means[ar[:, None], sl]
@@ -311,7 +322,11 @@ class ParticleFilter(abc.ABC):
                     lm.extents[pp, sl[pp, jj], 1] = hi
         new_mask = assoc == NEW
         if new_mask.any():
-            new_slot = allocate_slots(lm.active, new_mask)
+            if self._kernels == 'numba':
+                from stsoslam_offline.filters import association_kernels as ak
+                new_slot = ak.allocate_slots(lm.active, new_mask)
+            else:
+                new_slot = allocate_slots(lm.active, new_mask)
             for k, J in groups:
                 model = self.models[LandmarkKind(k)]
                 nm = new_mask[:, J]
@@ -518,6 +533,9 @@ class ParticleFilter(abc.ABC):
         if used.size == 0:
             return
         C = int(used[-1]) + 1
+        if self._kernels == 'numba':
+            self._life_cycle_numba(lm, poses, has, slot, C)
+            return
         P = lm.active.shape[0]
         act = lm.active[:, :C]
         kind_c = lm.kind[:, :C]
@@ -555,6 +573,51 @@ class ParticleFilter(abc.ABC):
             # a confirmed wall hidden behind another is "expected" but unseen: keep it
             prune &= lm.seen[:, :C] < cfg.landmark_min_seen
         act[prune] = False
+
+    def _scatter_numba(self, lm: LandmarkSet, poses: F64, obs: LandmarkObservations,
+                       pp: NDArray[np.intp], sl: NDArray[np.intp], Jj: NDArray[np.intp], mu: F64,
+                       Sig: F64, model) -> None:
+        """The landmark updates of the pairs written back by the compiled kernel (the numpy
+        branch's values: means, covariances, seen + 1, line extents)."""
+        from stsoslam_offline.filters import association_kernels as ak
+        is_line = model.kind == LandmarkKind.LINE
+        mu = np.ascontiguousarray(mu, dtype=np.float64)
+        x = np.ascontiguousarray(poses, dtype=np.float64)
+        if is_line:
+            ca, sa = np.cos(mu[:, 1]), np.sin(mu[:, 1])
+            cth, sth = np.cos(x[:, 2]), np.sin(x[:, 2])
+        else:
+            ca = sa = cth = sth = np.zeros(0)
+        # contiguous int64 indices: one compiled signature (np.nonzero gives strided views)
+        ak.scatter_updates(lm.means, lm.covs, lm.seen, lm.extents, np.ascontiguousarray(pp, np.int64),
+                           np.ascontiguousarray(sl, np.int64), mu,
+                           np.ascontiguousarray(Sig, dtype=np.float64), is_line, x, cth, sth,
+                           np.ascontiguousarray(obs.endpoints, dtype=np.float64),
+                           np.ascontiguousarray(Jj, np.int64), ca, sa)
+
+    def _life_cycle_numba(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
+                          slot: NDArray[np.intp], C: int) -> None:
+        """``_life_cycle`` on the slots [0, C) by the compiled kernel (the same counters and
+        pruning; ``association_kernels.life_cycle``)."""
+        from stsoslam_offline.filters import association_kernels as ak
+        cfg = self.cfg
+        point_kind = line_kind = -1
+        for kind, model in self.models.items():
+            if isinstance(model, LineModel):
+                line_kind = int(kind)
+            else:
+                point_kind = int(kind)
+        if line_kind >= 0:
+            ca, sa = self._line_trig.get(lm.means[..., 1])
+        else:
+            ca = sa = np.zeros((0, 0))
+        half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
+        x = np.ascontiguousarray(poses, dtype=np.float64)
+        ak.life_cycle(lm.active, lm.kind, lm.means, lm.extents, ca, sa, x, np.cos(x[:, 2]),
+                      np.sin(x[:, 2]), np.ascontiguousarray(has), np.ascontiguousarray(slot, np.int64),
+                      lm.seen, lm.missed, C, point_kind, line_kind, float(cfg.sensor_max_range_m),
+                      bool(half_fov < np.pi), float(np.cos(half_fov)), int(cfg.landmark_prune_missed),
+                      bool(cfg.landmark_prune_confirmed), int(cfg.landmark_min_seen))
 
     # ------------------------------------------------------------------ STF (§3)
 
