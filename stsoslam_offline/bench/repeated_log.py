@@ -1,18 +1,16 @@
-"""Why the filter's map grows per lap on the repeated Intel log (issue 6), and a consistent
-repeated log (a measurement, not a library feature).
+"""Why the filter's map grows per lap on the repeated Intel log (issue 6): a measurement tool.
 
 ``bench.longlog.write_repeated_bag`` moves copy k's odometry so that it continues from where
-copy k−1 ended, assuming the robot ends its log where it started. The Intel robot does not:
-the filter's own estimate of one copy ends (−6.2 m, −3.6 m, +33°) from its start. At every
-copy boundary the laser therefore jumps back to the start's view while the odometry says the
-robot stood still: a kidnapped robot. Each lap is seen in a frame displaced by the end pose,
-the old map is nowhere near, and the filter maps the whole building again.
-
-``write_closed_repeated_bag`` writes the same repeated log but moves each copy's odometry by the
-robot's motion from the end of a copy back to its start (``closing``, in the end pose's robot
-frame, e.g. from the trajectory of a run on one copy): the odometry then jumps by the laser's
-jump, as a robot driven back to its start would report. ``run`` compares landmark counts of
-one copy, N plain copies and N closed copies (subcommands below; prints, being a bench script).
+copy k−1 ended, which assumes the robot ends its log where it started. The refined trajectory of
+a default run says it does (within 0.1–0.2 m and 3°), so that construction is consistent; an
+earlier 5-particle run (ending 7.2 m / 33° off) had suggested a "kidnapped robot" at every copy
+boundary. ``write_closed_repeated_bag`` tests that hypothesis: the same repeated log with each
+copy's odometry moved by a given motion from the end pose back to the start (``closing``, in the
+end pose's robot frame, e.g. from a trajectory's first and last poses). Measured (benchmarks/
+filters/SECTION.md, session 6): jumping the odometry does not remove the doubling of the map; the
+cause is the filter's own drift over a lap (its particles end 4–4.5 m from the place the refinement
+puts them, i.e. from its own map of the start area). ``summary`` prints a run folder's landmark
+counts and each lap's first and last pose (prints, being a bench script).
 """
 from __future__ import annotations
 
