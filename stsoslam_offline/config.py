@@ -420,7 +420,7 @@ class RefineConfig:
                                           # (false: the latest one)
     verify_max_sigma_m: float | None = 0.05  # loops whose graph σ along the weakest axis is above
                                           # this are rejected (posegraph/verify.py; None: off)
-    lm_solver: str = 'superlu'            # LM step: 'superlu' (spsolve, COLAMD) | 'spd' (one
+    lm_solver: str = 'spd'                # LM step: 'superlu' (spsolve, COLAMD) | 'spd' (one
                                           # ordering per solve, no pivoting; posegraph/optimize.py)
 
     def __post_init__(self) -> None:

@@ -55,8 +55,8 @@ def test_optimize_with_the_spd_solver_recovers_the_square():
 
 
 def test_lm_solver_config():
-    assert load_config(None).refine.lm_solver == 'superlu'
-    assert load_config(None, overrides=['refine.lm_solver=spd']).refine.lm_solver == 'spd'
+    assert load_config(None).refine.lm_solver == 'spd'
+    assert load_config(None, overrides=['refine.lm_solver=superlu']).refine.lm_solver == 'superlu'
     with pytest.raises(ConfigError):
         load_config(None, overrides=['refine.lm_solver=cholmod'])
     with pytest.raises(ValueError):
