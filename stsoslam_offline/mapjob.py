@@ -216,16 +216,18 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     # with the front end in a second process, that process also renders the grid and cloud
     # along the best path while the filter runs (not when the refinement will move the path)
     streamed: dict | None = {} if execution['frontend_process'] and not cfg.refine.posegraph else None
-    # serial runs keep the scans they read (bounded: frontend.reuse_scans_mib) for the
-    # refinement and the render pass below, instead of reading and decoding the log again
+    # the run keeps the scans it read (bounded: frontend.reuse_scans_mib) for the refinement
+    # and the render pass below, instead of reading and decoding the log again; with the
+    # front end in a second process that process keeps them and sends them here (not when it
+    # renders itself: then nothing here reads the log again)
     store = None
-    if not execution['frontend_process'] and getattr(cfg.frontend, 'reuse_scans_mib', 0) > 0:
+    if streamed is None and getattr(cfg.frontend, 'reuse_scans_mib', 0) > 0:
         from stsoslam_offline.pipeline import ScanStore
         store = ScanStore(cfg.frontend.reuse_scans_mib)
     source = PairSource(paired_scans, (log_path, cfg), meta)
-    result = run_slam(source if store is None else store.record(source), cfg, progress=progress,
+    result = run_slam(source, cfg, progress=progress,
                       should_stop=should_stop, frontend_process=execution['frontend_process'],
-                      render_out=streamed)
+                      render_out=streamed, scan_store=store)
     execution['render_in_frontend_process'] = bool(streamed)
     timings['slam_s'] = time.perf_counter() - t0
     timings.update({f'slam.{k}': v for k, v in result.timings_s.items()})

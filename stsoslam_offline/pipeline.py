@@ -85,7 +85,8 @@ def _merge_stretches(stamps: list[float], flags: list[bool], min_duration_s: flo
 def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig, *,
              progress: ProgressFn | None = None,
              should_stop: Callable[[], bool] | None = None,
-             frontend_process: bool = False, render_out: dict | None = None) -> SlamResult:
+             frontend_process: bool = False, render_out: dict | None = None,
+             scan_store: 'ScanStore | None' = None) -> SlamResult:
     """Run the configured filter over (scan, odometry pose) pairs in time order.
 
     Args:
@@ -108,6 +109,10 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
             run.json ``map_products``) and ``timings`` when the child's render is used; left
             empty (render yourself) when not (loop smoothing on, no child, or the final path
             differs from the poses sent early in any bit).
+        scan_store: keep the pairs read in this ``ScanStore`` (for the refinement and the
+            render pass after the filter): serially it records ``pairs``; with the front end
+            in a child process, the child keeps them under the same budget and sends them
+            here with its batches (the same rows, the same drop rule).
     Returns:
         The SlamResult: one pose per scan, the best particle's map, diagnostics.
     Raises:
@@ -130,7 +135,8 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         stream_render = (render_out is not None
                          and not (fcfg.loop_closure and getattr(fcfg, 'loop_smoothing', False)))
         remote = ProcessFrontend(pairs, fcfg, should_stop=should_stop,
-                                 map_cfg=cfg.map if stream_render else None)
+                                 map_cfg=cfg.map if stream_render else None,
+                                 scan_store=scan_store)
         items = remote.items()
         first_scan = remote.first_scan()
         icp = None
@@ -139,7 +145,7 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         if fcfg.odometry == 'icp':
             from stsoslam_offline.frontend.scanmatch import IcpOdometry
             icp = IcpOdometry(fcfg)
-        pairs = iter(pairs)
+        pairs = iter(pairs) if scan_store is None else scan_store.record(pairs)
         first = next(pairs, None)
         first_scan = None if first is None else first[0]
         if first is not None:
@@ -448,6 +454,36 @@ class ScanStore:
                     vals[i_i] = vals[i_i].astype(f64)
             yield Scan(*vals), pose
 
+    def take(self) -> list | None:
+        """The rows kept since the last ``take`` (removed from this store), or None once the
+        budget ran out. The front-end process sends them to the parent's store (``absorb``)."""
+        if self._kept is None:
+            return None
+        rows = self._kept[:]
+        self._kept.clear()
+        return rows
+
+    def absorb(self, rows: list | None) -> None:
+        """Append rows ``take``n from the front-end process's store; None: that store dropped
+        its pairs (over budget), so this one drops what it holds too."""
+        if rows is None:
+            self._kept = None
+        elif self._kept is not None:
+            self._kept.extend(rows)
+
+    def state(self) -> tuple:
+        """(pairs, bytes, dropped_at, complete, slots): what ``adopt`` takes over."""
+        return self.pairs, self.bytes, self.dropped_at, self.complete, self._slots
+
+    def adopt(self, state: tuple) -> None:
+        """Take over the counts of the front-end process's store at the end of its stream
+        (its ``state()``), after all its rows were ``absorb``ed."""
+        self.pairs, self.bytes, self.dropped_at, complete, slots = state
+        self.complete = bool(complete) and self._kept is not None
+        if not self.complete:
+            self._kept = None
+        self._slots = tuple(slots)
+
     @property
     def available(self) -> bool:
         """Whether ``replay()`` can serve a pass (the whole stream kept, not released)."""
@@ -615,15 +651,20 @@ class _ChildRender:
 
 
 def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
-                     pose_q=None, render_hold: int = _RENDER_BUFFER_SCANS) -> None:
+                     pose_q=None, render_hold: int = _RENDER_BUFFER_SCANS,
+                     store_mib: float = 0.0) -> None:
     """Child process: run ``frontend_stream`` and put its items on ``q`` in batches; with
     ``map_cfg`` also the render pass along the poses the parent sends on ``pose_q``, in the
-    time the front end would otherwise wait for the filter (the queue is full).
+    time the front end would otherwise wait for the filter (the queue is full). With
+    ``store_mib`` > 0 the pairs read are kept in a ``ScanStore`` of that budget and its rows go
+    to the parent with each batch (the parent's ``ScanStore.absorb``), so that the
+    refinement and the render there replay them instead of reading the log again.
 
     Messages: ('first', Scan | None), then ('batch', stamps (n,), raw (n, 3), pose (n, 3),
-    update (n,) bool, controls [n], observations [n], degenerate flags [n]) ..., then ('end', timings, meta_out,
-    icp_gate_refused), then with a render ('render', grid, points, stats, timings); or
-    ('error', exception) at any point.
+    update (n,) bool, controls [n], observations [n], degenerate flags [n], store rows
+    (list | None; None also when no store)) ..., then ('end', timings, meta_out,
+    icp_gate_refused, store rows, store state | None), then with a render ('render', grid,
+    points, stats, timings); or ('error', exception) at any point.
     """
     import os
     import queue
@@ -670,6 +711,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
             icp = IcpOdometry(fcfg)
         tm: dict = {}
         buf: list = []
+        store = ScanStore(store_mib) if store_mib > 0 else None
 
         def send() -> None:
             n = len(buf)
@@ -682,7 +724,8 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
             degen = [is_degenerate(b.observations) if b.update else None
                      for b in buf]
             put(('batch', stamps, raw, pose, upd, [b.control for b in buf],
-                 [b.observations for b in buf], degen))
+                 [b.observations for b in buf], degen,
+                 None if store is None else store.take()))
             buf.clear()
 
         def timed(it):
@@ -700,6 +743,8 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
                 yield pair
 
         pairs = timed(iter(source))
+        if store is not None:
+            pairs = store.record(pairs)
         head = next(pairs, None)
         # the first scan goes out at once (the filter is built from it), before the stream's
         # read-ahead buffers a batch of updates
@@ -715,7 +760,8 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
         tm['process_s'], tm['process_cpu_s'] = total_w, total_c
         tm['child_total_cpu_s'] = _time.process_time()     # incl. start-up (imports)
         gate = getattr(icp, 'gate', None) if icp is not None else None
-        put(('end', tm, source.meta_out, None if gate is None else int(gate.refused)))
+        put(('end', tm, source.meta_out, None if gate is None else int(gate.refused),
+             None if store is None else store.take(), None if store is None else store.state()))
         if render is not None:
             while not render.finished():
                 if not parent_alive():
@@ -766,7 +812,7 @@ class ProcessFrontend:
     """
 
     def __init__(self, source: PairSource, fcfg, should_stop: Callable[[], bool] | None = None,
-                 map_cfg=None) -> None:
+                 map_cfg=None, scan_store: 'ScanStore | None' = None) -> None:
         import multiprocessing as mp
         import os
         import threading
@@ -778,13 +824,15 @@ class ProcessFrontend:
             ctx = mp.get_context('forkserver' if 'forkserver' in methods else 'spawn')
         self._source = source
         self._should_stop = should_stop
+        self._store = scan_store
         self._q = ctx.Queue(maxsize=_QUEUE_BATCHES)
         self._pose_q = ctx.Queue() if map_cfg is not None else None
         self.renders = map_cfg is not None
         self._sent: list[np.ndarray] = []
         self._proc = ctx.Process(target=_frontend_worker,
                                  args=(source, fcfg, self._q, os.getpid(), map_cfg, self._pose_q,
-                                       _RENDER_BUFFER_SCANS),   # the parent's value, whatever the start method
+                                       _RENDER_BUFFER_SCANS,    # the parent's value, whatever the start method
+                                       0.0 if scan_store is None else scan_store.budget_b / 2 ** 20),
                                  name='stsoslam-frontend', daemon=True)
         self._proc.start()
         try:
@@ -828,12 +876,17 @@ class ProcessFrontend:
         while True:
             msg = self._get()
             if msg[0] == 'end':
-                _, self.timings, meta, self.icp_gate_refused = msg
+                _, self.timings, meta, self.icp_gate_refused, rows, state = msg
                 self._source.meta_out.update(meta)
+                if self._store is not None:
+                    self._store.absorb(rows)
+                    self._store.adopt(state)
                 if not self.renders:
                     self._proc.join(5.0)      # it exits once the queue is flushed
                 return
-            _, stamps, raw, pose, upd, ctrl, obs, degen = msg
+            _, stamps, raw, pose, upd, ctrl, obs, degen, rows = msg
+            if self._store is not None:
+                self._store.absorb(rows)
             for k in range(stamps.shape[0]):
                 yield float(stamps[k]), raw[k], pose[k], bool(upd[k]), ctrl[k], obs[k], degen[k]
 

@@ -267,3 +267,76 @@ def test_a_multithreaded_caller_gets_a_forkserver_child_with_the_same_result(mon
     assert ser.best_trajectory.poses.tobytes() == par.best_trajectory.poses.tobytes()
     assert ser.landmarks.means.tobytes() == par.landmarks.means.tobytes()
     assert out and out['stats']['grid']['scans_rendered'] == 80
+
+
+def _digest(out: Path) -> dict:
+    import hashlib
+    return {n: hashlib.sha256((out / n).read_bytes()).hexdigest()
+            for n in ('trajectory.tum', 'landmarks.geojson', 'map.pgm', 'cloud.ply')}
+
+
+def test_parallel_runs_replay_the_front_end_processs_scans_with_the_serial_products(
+        tmp_path, monkeypatch):
+    """With the refinement on, the front-end process keeps the pairs it read (ScanStore, the
+    same budget) and sends them with its batches: the refinement and the render here replay
+    them instead of reading the log again. Products: those of the serial run and of a parallel
+    run without reuse, byte for byte; over budget the store drops them and the log is read."""
+    from conftest import short_sample_copy
+
+    from stsoslam_offline import mapjob
+    log = short_sample_copy(tmp_path / 'in', scans=60)
+    here = os.getpid()
+    reads: list = []
+    real = mapjob.paired_scans
+
+    def counting(*args, **kwargs):
+        if os.getpid() == here:       # the forked child's reads are not seen here
+            reads.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(mapjob, 'paired_scans', counting)
+    got = {}
+    for name, parallel, mib in (('serial', False, 64.0), ('reuse', True, 64.0),
+                                ('none', True, 0.0), ('over', True, 0.01)):
+        reads.clear()
+        cfg = _cfg(**{'frontend.reuse_scans_mib': mib})
+        s = mapjob.run_map(log, tmp_path / name, cfg, parallel=parallel)
+        got[name] = (_digest(tmp_path / name), len(reads), s['execution'], s['map_products'])
+    assert got['serial'][1] == 1 and got['none'][1] == 2 and got['over'][1] == 2
+    assert got['reuse'][1] == 0          # the child read the log once; nothing here read it
+    for name in ('reuse', 'none', 'over'):
+        assert got[name][0] == got['serial'][0], name
+        assert got[name][3] == got['serial'][3], name
+        assert got[name][2]['frontend_process']
+        assert not got[name][2]['render_in_frontend_process']
+    assert got['reuse'][2]['scans_reused'] == got['serial'][2]['scans_reused']
+    assert got['reuse'][2]['scans_reused']['complete']
+    assert got['reuse'][2]['scans_reused']['pairs'] == 60
+    over = got['over'][2]['scans_reused']
+    assert not over['complete'] and over['pairs'] == 60 and 0 < over['dropped_at_pair'] < 60
+    assert 'scans_reused' not in got['none'][2]
+
+
+def test_the_child_keeps_its_store_within_the_budget_and_sends_every_row():
+    """run_slam's process path: the parent's store ends with the serial store's rows, equal
+    scan for scan; over budget it ends empty and says where the child dropped them."""
+    cfg = _cfg()
+    ser = pipeline.ScanStore(64.0)
+    res_s = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 150)), cfg, scan_store=ser)
+    par = pipeline.ScanStore(64.0)
+    res_p = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 150)), cfg, frontend_process=True,
+                     scan_store=par)
+    assert res_s.best_trajectory.poses.tobytes() == res_p.best_trajectory.poses.tobytes()
+    assert par.available and par.summary() == ser.summary()
+    a, b = list(ser.replay()), list(par.replay())
+    assert len(a) == len(b) == 150
+    for (s0, p0), (s1, p1) in zip(a, b):
+        assert p0.tobytes() == p1.tobytes() and s0.stamp == s1.stamp
+        assert s0.ranges.dtype == s1.ranges.dtype and s0.ranges.tobytes() == s1.ranges.tobytes()
+        assert s0.source == s1.source and s0.sensor_pose.tobytes() == s1.sensor_pose.tobytes()
+    small = pipeline.ScanStore(0.05)
+    run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 150)), cfg, frontend_process=True,
+             scan_store=small)
+    sm = small.summary()
+    assert not small.available and not sm['complete'] and 0 < sm['dropped_at_pair'] < 150
+    assert sm['pairs'] == 150 and small._kept is None
