@@ -29,8 +29,12 @@ the front end (reading, pairing, ICP, update decision, batched extraction, the d
 runs in a child process (``ProcessFrontend``) that feeds the filter through a bounded queue
 (batches of 64 scans, at most 4 in flight); with ``render_out`` the child also renders the
 occupancy grid and point cloud along the best path while the filter runs (``_PoseStreamer``
-sends each scan's final pose once all particles descend from one ancestor). Results are those of
-the serial path bit for bit (tests/test_pipeline_parallel.py; Intel: benchmarks/profile).
+sends each scan's final pose once all particles descend from one ancestor). With
+``scan_store`` (a ``ScanStore``: the refinement is on, so the render stays in the caller) the
+child keeps the pairs it read under the same budget and sends the kept rows with each batch, so
+the refinement and the render pass here replay them as in a serial run (Intel: ~13,600 rows,
+~12 MB pickled, ~0.7 s CPU in the child, ~0.2 s here). Results are those of the serial path bit
+for bit (tests/test_pipeline_parallel.py; Intel: benchmarks/profile).
 """
 from __future__ import annotations
 
