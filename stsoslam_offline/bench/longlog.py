@@ -113,7 +113,8 @@ def _patch(topic_kind: str, raw: bytes, shift_ns: int, offset: np.ndarray | None
     return bytes(buf), pose
 
 
-def write_repeated_bag(src: Path, dst: Path, copies: int, gap_s: float = 1.0) -> dict:
+def write_repeated_bag(src: Path, dst: Path, copies: int, gap_s: float = 1.0,
+                       closing: np.ndarray | None = None) -> dict:
     """Write ``src`` (a ROS 1 bag with LaserScan, Odometry, TF) ``copies`` times into ``dst``.
 
     Args:
@@ -121,6 +122,9 @@ def write_repeated_bag(src: Path, dst: Path, copies: int, gap_s: float = 1.0) ->
         dst: the new bag (must not exist).
         copies: how many times the log is repeated (>= 1).
         gap_s: pause between copies [s].
+        closing: (3,) the robot's motion from its end pose back to its start, in the end pose's
+            frame [m, m, rad]: copy k+1's odometry starts at copy k's last pose ∘ ``closing``
+            (None: at its last pose, i.e. the robot ends where it started).
 
     Returns:
         ``{'copies', 'messages', 'scans', 'span_s', 'bytes'}`` of the written bag.
@@ -144,6 +148,8 @@ def write_repeated_bag(src: Path, dst: Path, copies: int, gap_s: float = 1.0) ->
             last = p
         if first is None:
             raise ValueError(f'{src}: no odometry messages')
+        if closing is not None:                                   # end ∘ closing ∘ start⁻¹
+            last = geometry.compose(last, np.asarray(closing, float))
         loop = geometry.compose(last, geometry.inverse(first))   # end ∘ start⁻¹
         writer = Writer(Path(dst))
         writer.set_compression(Writer.CompressionFormat.LZ4)

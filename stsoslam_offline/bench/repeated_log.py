@@ -39,57 +39,11 @@ def write_closed_repeated_bag(src: Path, dst: Path, copies: int, closing: np.nda
     """``longlog.write_repeated_bag`` with the odometry of each copy moved by ``closing`` (the
     robot's motion from its end pose back to its start, robot frame) on top of the continuation:
     the copy's odometry starts at ``last ∘ closing`` instead of ``last``."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.rosbag1 import Writer
+    from stsoslam_offline.bench.longlog import write_repeated_bag
 
-    from stsoslam_offline.bench.longlog import _POSE, _header_end, _patch, _skip_string, _yaw
-
-    kinds = {'sensor_msgs/msg/LaserScan': 'scan', 'nav_msgs/msg/Odometry': 'odom',
-             'tf2_msgs/msg/TFMessage': 'tf'}
-    with AnyReader([Path(src)]) as reader:
-        span_ns = reader.end_time - reader.start_time
-        odom_conns = [c for c in reader.connections if c.msgtype == 'nav_msgs/msg/Odometry']
-        first = last = None
-        for conn, _ts, raw in reader.messages(connections=odom_conns):
-            buf = bytearray(raw)
-            off = _skip_string(buf, _header_end(buf, 0, 0))
-            x, y, _z, qx, qy, qz, qw = _POSE.unpack_from(buf, off)
-            p = np.array([x, y, _yaw(qz, qw, qx, qy)])
-            if first is None:
-                first = p
-            last = p
-        if first is None:
-            raise ValueError(f'{src}: no odometry messages')
-        # end ∘ closing ∘ start⁻¹: copy k+1's first odometry pose is copy k's last ∘ closing
-        loop = geometry.compose(geometry.compose(last, np.asarray(closing, float)),
-                                geometry.inverse(first))
-        writer = Writer(Path(dst))
-        writer.set_compression(Writer.CompressionFormat.LZ4)
-        n_msgs = n_scans = 0
-        with writer:
-            out_conns = {}
-            for c in reader.connections:
-                out_conns[c.id] = writer.add_connection(
-                    c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest,
-                    callerid=getattr(c.ext, 'callerid', None), latching=getattr(c.ext, 'latching', None))
-            offset = np.zeros(3)
-            for k in range(copies):
-                shift_ns = k * (span_ns + int(gap_s * 1e9))
-                for conn, ts, raw in reader.messages():
-                    kind = kinds.get(conn.msgtype)
-                    if conn.topic.endswith('tf_static'):
-                        if k:
-                            continue
-                        kind = None
-                    data = raw
-                    if kind is not None and (k or kind != 'tf'):
-                        data, _pose = _patch(kind, raw, shift_ns, offset if k else None)
-                    writer.write(out_conns[conn.id], ts + shift_ns, data)
-                    n_msgs += 1
-                    n_scans += kind == 'scan'
-                offset = geometry.compose(offset, loop)
-    return {'copies': copies, 'messages': n_msgs, 'scans': n_scans, 'closing': list(map(float, closing)),
-            'bytes': Path(dst).stat().st_size}
+    info = write_repeated_bag(src, dst, copies, gap_s, closing=closing)
+    return {k: info[k] for k in ('copies', 'messages', 'scans', 'bytes')} | {
+        'closing': list(map(float, closing))}
 
 
 def lap_landmarks(run_dir: Path, copies: int) -> dict:
