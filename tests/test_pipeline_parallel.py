@@ -14,6 +14,7 @@ import pytest
 
 from formats.errors import FormatError
 from stsoslam_offline import pipeline
+from stsoslam_offline.mapjob import paired_scans as _REAL_PAIRED_SCANS
 from stsoslam_offline.config import load_config
 from stsoslam_offline.errors import ConfigError, Interrupted, StsoslamError
 from stsoslam_offline.mapjob import paired_scans
@@ -275,6 +276,19 @@ def _digest(out: Path) -> dict:
             for n in ('trajectory.tum', 'landmarks.geojson', 'map.pgm', 'cloud.ply')}
 
 
+_READS: list = []
+_READER_PID: int | None = None      # set by the test in this process; None in a started child
+
+
+def _counting_paired_scans(*args, **kwargs):
+    """``mapjob.paired_scans`` that counts the reads of this process. Module level, so that the
+    front-end process can be started by forkserver / spawn too (it gets this by reference and
+    imports the module afresh: there ``_READER_PID`` is None and nothing is counted)."""
+    if os.getpid() == _READER_PID:
+        _READS.append(1)
+    return _REAL_PAIRED_SCANS(*args, **kwargs)
+
+
 def test_parallel_runs_replay_the_front_end_processs_scans_with_the_serial_products(
         tmp_path, monkeypatch):
     """With the refinement on, the front-end process keeps the pairs it read (ScanStore, the
@@ -285,16 +299,9 @@ def test_parallel_runs_replay_the_front_end_processs_scans_with_the_serial_produ
 
     from stsoslam_offline import mapjob
     log = short_sample_copy(tmp_path / 'in', scans=60)
-    here = os.getpid()
-    reads: list = []
-    real = mapjob.paired_scans
-
-    def counting(*args, **kwargs):
-        if os.getpid() == here:       # the forked child's reads are not seen here
-            reads.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(mapjob, 'paired_scans', counting)
+    reads = _READS
+    monkeypatch.setattr(sys.modules[__name__], '_READER_PID', os.getpid())
+    monkeypatch.setattr(mapjob, 'paired_scans', _counting_paired_scans)
     got = {}
     for name, parallel, mib in (('serial', False, 64.0), ('reuse', True, 64.0),
                                 ('none', True, 0.0), ('over', True, 0.01)):
