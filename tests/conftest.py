@@ -36,6 +36,32 @@ def short_sample_copy(dst_dir: Path, scans: int = 60) -> Path:
     return dst
 
 
+
+def intel_head(shared_data: Path, n: int):
+    """The first ``n`` scans of the Intel bag with the wheel odometry interpolated at their
+    stamps: (scans, stamps (n,), odometry (n, 3), ok (n,) bool — odometry available there).
+    Skips the test when the bag is absent."""
+    from formats import open_log
+    from stsoslam_offline.sync import odometry_at
+    from stsoslam_offline.types import Scan
+
+    bag = shared_data / 'intel-lab' / 'intel.orig.bag'
+    if not bag.is_file():
+        pytest.skip(f'{bag} not found')
+    scans, ot, op = [], [], []
+    with open_log(bag) as reader:
+        for rec in reader.records():
+            if isinstance(rec, Scan):
+                scans.append(rec)
+                if len(scans) >= n:
+                    break
+            else:
+                ot.append(rec.stamp)
+                op.append(rec.pose)
+    stamps = np.array([s.stamp for s in scans])
+    odo, ok = odometry_at(stamps, np.array(ot), np.array(op))
+    return scans, stamps, odo, ok
+
 @pytest.fixture(scope='session')
 def shared_data() -> Path:
     """The real public logs (../shared/data); skips with a reason when absent."""

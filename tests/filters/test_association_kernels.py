@@ -198,29 +198,15 @@ N_SCANS = 260
 def test_numba_association_and_life_cycle_equal_numpy_on_intel(shared_data, monkeypatch):
     """Step the default filter over the first Intel scans; at every step the numba association
     (and life cycle) is run beside the numpy one on the same inputs and must agree exactly."""
-    from formats import open_log
+    from conftest import intel_head
+
     import stsoslam_offline.filters.framework as fw
     from stsoslam_offline.config import FrontendConfig
     from stsoslam_offline.frontend.extract import extract_observations_batch
     from stsoslam_offline.geometry import between
-    from stsoslam_offline.sync import odometry_at
-    from stsoslam_offline.types import ControlInput, Scan
+    from stsoslam_offline.types import ControlInput
 
-    bag = shared_data / 'intel-lab' / 'intel.orig.bag'
-    if not bag.is_file():
-        pytest.skip(f'{bag} not found')
-    scans, ot, op = [], [], []
-    with open_log(bag) as reader:
-        for rec in reader.records():
-            if isinstance(rec, Scan):
-                scans.append(rec)
-                if len(scans) >= N_SCANS:
-                    break
-            else:
-                ot.append(rec.stamp)
-                op.append(rec.pose)
-    stamps = np.array([s.stamp for s in scans])
-    odo, ok = odometry_at(stamps, np.array(ot), np.array(op))
+    scans, stamps, odo, ok = intel_head(shared_data, N_SCANS)
     keep = np.flatnonzero(ok)
     obs_all = extract_observations_batch([scans[k] for k in keep], FrontendConfig())
     cfg = FilterConfig(num_particles=20, sensor_max_range_m=30.0, sensor_fov_deg=180.0)

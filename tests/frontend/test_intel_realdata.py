@@ -10,30 +10,15 @@ from stsoslam_offline.config import FrontendConfig
 from stsoslam_offline.evaluation.relations import read_relations, relation_errors
 from stsoslam_offline.frontend.extract import extract_features_batch, extract_observations
 from stsoslam_offline.frontend.scanmatch import IcpOdometry
-from stsoslam_offline.sync import odometry_at
-from stsoslam_offline.types import LandmarkKind, Scan, Trajectory
+from stsoslam_offline.types import LandmarkKind, Trajectory
 
 N_SCANS = 1500          # ~5 minutes of the log: a few rooms and the corridor
 
 
 @pytest.fixture(scope='module')
 def intel_head(shared_data):
-    from formats import open_log
-    bag = shared_data / 'intel-lab' / 'intel.orig.bag'
-    if not bag.is_file():
-        pytest.skip(f'{bag} not found')
-    scans, ot, op = [], [], []
-    with open_log(bag) as reader:
-        for rec in reader.records():
-            if isinstance(rec, Scan):
-                scans.append(rec)
-                if len(scans) >= N_SCANS:
-                    break
-            else:
-                ot.append(rec.stamp)
-                op.append(rec.pose)
-    stamps = np.array([s.stamp for s in scans])
-    odo, ok = odometry_at(stamps, np.array(ot), np.array(op))
+    from conftest import intel_head as read_intel_head
+    scans, stamps, odo, ok = read_intel_head(shared_data, N_SCANS)
     keep = np.flatnonzero(ok)
     return [scans[k] for k in keep], stamps[keep], odo[keep], shared_data
 

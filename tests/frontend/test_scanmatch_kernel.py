@@ -234,22 +234,8 @@ def test_unknown_kernel_is_refused():
 
 @pytest.mark.realdata
 def test_intel_icp_odometry_identical_with_either_kernel(shared_data, monkeypatch):
-    from formats import open_log
-    from stsoslam_offline.sync import odometry_at
-    bag = shared_data / 'intel-lab' / 'intel.orig.bag'
-    if not bag.is_file():
-        pytest.skip(f'{bag} not found')
-    scans, ot, op = [], [], []
-    with open_log(bag) as reader:
-        for rec in reader.records():
-            if isinstance(rec, Scan):
-                scans.append(rec)
-                if len(scans) >= 600:
-                    break
-            else:
-                ot.append(rec.stamp)
-                op.append(rec.pose)
-    odo, ok = odometry_at(np.array([s.stamp for s in scans]), np.array(ot), np.array(op))
+    from conftest import intel_head
+    scans, _stamps, odo, ok = intel_head(shared_data, 600)
     out = {}
     for kernel in ('numpy', 'numba'):
         monkeypatch.setattr(sm, 'ICP_KERNEL', kernel)

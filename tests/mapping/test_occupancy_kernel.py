@@ -114,22 +114,8 @@ def test_sample_outside_the_tiles_is_an_error():
 
 @pytest.mark.realdata
 def test_intel_grid_identical_with_either_kernel(shared_data, monkeypatch):
-    from formats import open_log
-    from stsoslam_offline.sync import odometry_at
-    bag = shared_data / 'intel-lab' / 'intel.orig.bag'
-    if not bag.is_file():
-        pytest.skip(f'{bag} not found')
-    scans, ot, op = [], [], []
-    with open_log(bag) as reader:
-        for rec in reader.records():
-            if isinstance(rec, Scan):
-                scans.append(rec)
-                if len(scans) >= 1500:
-                    break
-            else:
-                ot.append(rec.stamp)
-                op.append(rec.pose)
-    odo, ok = odometry_at(np.array([s.stamp for s in scans]), np.array(ot), np.array(op))
+    from conftest import intel_head
+    scans, _stamps, odo, ok = intel_head(shared_data, 1500)
     scans = [s for s, g in zip(scans, ok) if g]
     odo = odo[ok]
     cfg = MapConfig()
