@@ -22,14 +22,13 @@ import csv
 import hashlib
 import json
 import os
-import resource
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+
+from stsoslam_offline.bench.stats import timed_child
 
 COLUMNS = ['measurement', 'kernels', 'seed', 'stage', 'cpu_s', 'wall_s', 'calls', 'value', 'note']
 
@@ -58,15 +57,11 @@ def _child_replay(inputs: Path, out: Path, kernels: str, cache_dir: str | None =
     env = dict(os.environ)
     if cache_dir is not None:
         env['NUMBA_CACHE_DIR'] = cache_dir
-    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    w0 = time.perf_counter()
-    subprocess.run([sys.executable, '-m', 'stsoslam_offline.bench.replay', 'run', str(inputs), str(out),
-                    '--stages', '--kernels', kernels], check=True, env=env, capture_output=True)
-    w1 = time.perf_counter()
-    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    _, cpu, wall = timed_child([sys.executable, '-m', 'stsoslam_offline.bench.replay', 'run', str(inputs),
+                                str(out), '--stages', '--kernels', kernels], env)
     meta = json.loads(str(np.load(out)['meta']))
-    meta['process_cpu_s'] = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    meta['process_wall_s'] = w1 - w0
+    meta['process_cpu_s'] = cpu
+    meta['process_wall_s'] = wall
     return meta
 
 
@@ -171,12 +166,7 @@ def run(log: Path, out: Path, csv_path: Path, kernels: str, seed: int, relations
         cmd += ['--relations', str(relations)]
     for e in extra or ():
         cmd += ['--set', e]
-    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    w0 = time.perf_counter()
-    proc = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    wall = time.perf_counter() - w0
-    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    proc, cpu, wall = timed_child(cmd)
     summary = json.loads((Path(out) / 'run.json').read_text(encoding='utf-8'))
     rel = summary.get('relations', {}).get('translational_m', {})
     hashes = {name: _sha(Path(out) / name) for name in ('trajectory.tum', 'landmarks.geojson', 'map.pgm')}

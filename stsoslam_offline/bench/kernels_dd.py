@@ -28,14 +28,14 @@ import argparse
 import csv
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+
+from stsoslam_offline.bench.stats import timed_child
 
 COLUMNS = ['measure', 'code', 'seed', 'repeat', 'item', 'calls', 'cpu_s', 'wall_s', 'value', 'note']
 
@@ -91,16 +91,8 @@ def _env(cache_dir: str | None = None) -> dict:
 
 
 def _child(cmd: list[str], env: dict) -> tuple[subprocess.CompletedProcess, float, float]:
-    """Run ``cmd``; (result, CPU s of the child and its children, wall s)."""
-    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    w0 = time.perf_counter()
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tempfile.gettempdir())
-    w1 = time.perf_counter()
-    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    if res.returncode != 0:
-        raise RuntimeError(f'{" ".join(cmd)} failed ({res.returncode}): {res.stderr[-2000:]}')
-    return res, cpu, w1 - w0
+    """Run ``cmd`` from the temp folder; (result, CPU s of the child and its children, wall s)."""
+    return timed_child(cmd, env, cwd=tempfile.gettempdir())
 
 
 def replay_rows(inputs: Path, repeats: int = 1, workdir: Path | None = None) -> list[dict]:

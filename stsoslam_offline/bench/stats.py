@@ -168,3 +168,26 @@ def nees_bounds(dim: int, runs: int, confidence: float = 0.95) -> tuple[float, f
     lo = _st.chi2.ppf((1.0 - confidence) / 2.0, dim * runs) / runs
     hi = _st.chi2.ppf(0.5 + confidence / 2.0, dim * runs) / runs
     return float(lo), float(hi)
+
+
+def timed_child(cmd: list[str], env: dict | None = None, cwd: str | None = None):
+    """Run ``cmd`` as a child process (output captured as text); raise RuntimeError with the
+    tail of its stderr when it fails.
+
+    Returns:
+        (the CompletedProcess, CPU s of the child and its descendants (user + sys, from
+        ``RUSAGE_CHILDREN``), wall s).
+    """
+    import resource
+    import subprocess
+    import time
+
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    w0 = time.perf_counter()
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=cwd)
+    w1 = time.perf_counter()
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    if res.returncode != 0:
+        raise RuntimeError(f'{" ".join(cmd)} failed ({res.returncode}): {res.stderr[-2000:]}')
+    return res, cpu, w1 - w0
