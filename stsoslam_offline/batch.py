@@ -35,7 +35,7 @@ from stsoslam_offline import mapjob
 from stsoslam_offline.batch_index import write_index
 from stsoslam_offline.batch_inputs import BatchItem, collect_items
 from stsoslam_offline.config import SlamConfig, replace
-from stsoslam_offline.errors import Interrupted, OutputError, StsoslamError
+from stsoslam_offline.errors import Interrupted, OutputError, StsoslamError, stop_in_chain
 
 TaskFn = Callable[[dict], dict]
 
@@ -237,7 +237,10 @@ def map_task(spec: dict) -> dict:
     except StsoslamError as err:
         row['error'] = _one_line(str(err))
     except Exception as err:  # noqa: BLE001 - a bug on one log must not cost the campaign
-        row['error'] = _one_line(f'internal error (a bug): {type(err).__name__}: {err}')
+        if isinstance(stop_in_chain(err), _TaskStopped):
+            row['error'] = _one_line(f'{stop_in_chain(err)} (the run is left PARTIAL)')
+        else:
+            row['error'] = _one_line(f'internal error (a bug): {type(err).__name__}: {err}')
     row['wall_s'] = time.perf_counter() - t0
     return row
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Callable
 
 from stsoslam_offline import __version__
-from stsoslam_offline.errors import Interrupted, StsoslamError
+from stsoslam_offline.errors import Interrupted, StsoslamError, stop_in_chain
 
 EPILOG = """examples:
   stsoslam-offline info sample_logs/corridor.clf
@@ -572,6 +572,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:  # noqa: BLE001 - anything else is a bug; say so
         if args.debug:
             raise
+        if stop_in_chain(err) is not None:
+            print('stsoslam-offline: interrupted', file=sys.stderr)
+            return 130
         print(f'stsoslam-offline: internal error (a bug): {type(err).__name__}: {err}\n'
               '  rerun with --debug for the traceback, and please report it', file=sys.stderr)
         return 1

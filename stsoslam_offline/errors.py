@@ -36,3 +36,21 @@ class EvaluationError(StsoslamError):
 
 class Interrupted(StsoslamError):
     """The run was stopped by SIGINT/SIGTERM; outputs are left marked partial."""
+
+
+def stop_in_chain(err: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt (Ctrl-C, SIGTERM, a batch stop) behind ``err``, if any.
+
+    A stop signal's handler raises at the next bytecode; when that bytecode is Python code
+    run by a compiled kernel's dispatcher (numba boxing its results), the dispatcher returns
+    with the exception set and CPython reports ``SystemError: ... returned a result with an
+    exception set`` with the stop as its ``__cause__``. Such an error is the stop, not a bug.
+    """
+    seen: set[int] = set()
+    e: BaseException | None = err
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None

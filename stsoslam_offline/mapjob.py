@@ -29,7 +29,7 @@ import numpy as np
 
 from stsoslam_offline import __version__
 from stsoslam_offline.config import SlamConfig, dump_yaml, to_dict
-from stsoslam_offline.errors import OutputError, StsoslamError
+from stsoslam_offline.errors import OutputError, StsoslamError, stop_in_chain
 
 PARTIAL_MARKER = 'PARTIAL'
 COMPLETE_MARKER = 'run.json'
@@ -171,6 +171,10 @@ def run_map(log_path: Path, out: Path, cfg: SlamConfig, *, force: bool = False,
         verb = 'cannot write' if str(where).startswith(str(work)) else 'cannot read'
         raise OutputError(f'{where}: {verb}: {err.strerror or err}') from err
     except BaseException as err:  # noqa: BLE001 - the marker must say why, whatever stopped us
+        stop = stop_in_chain(err)
+        if stop is not None and stop is not err:
+            mark_partial(work, f'{type(stop).__name__}: {stop}')
+            raise stop from err
         mark_partial(work, f'{type(err).__name__}: {err}')
         raise
 

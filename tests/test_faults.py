@@ -206,3 +206,48 @@ def test_full_disk_on_write_is_a_clear_error(tmp_path, log_copy, capsys, monkeyp
     _no_final_files(out)
     assert not mapjob.is_complete(out)
     assert _sha(log_copy) == sha0
+
+
+def _stop_inside_a_kernel(stop: KeyboardInterrupt) -> SystemError:
+    """What CPython raises when a stop signal's handler runs while a numba dispatcher boxes
+    its results (seen in CI: ``SystemError: CPUDispatcher(<function preselect>) returned a
+    result with an exception set``, the stop as its ``__cause__``)."""
+    try:
+        raise stop
+    except KeyboardInterrupt as e:
+        try:
+            raise SystemError('CPUDispatcher(<function preselect>) returned a result with '
+                              'an exception set') from e
+        except SystemError as err:
+            return err
+
+
+def test_a_stop_surfacing_as_a_kernels_system_error_is_an_interruption(tmp_path, log_copy,
+                                                                      monkeypatch):
+    """``run_map`` re-raises the stop behind such an error, so ``map`` exits 130 and a batch
+    row says 'interrupted' instead of 'internal error (a bug)'; the folder stays PARTIAL."""
+    from stsoslam_offline import batch
+    from stsoslam_offline.errors import stop_in_chain
+
+    def stopped(*_a, **_k):
+        raise _stop_inside_a_kernel(batch._TaskStopped('interrupted: the batch was stopped'))
+
+    monkeypatch.setattr(mapjob, '_run_into', stopped)
+    out = tmp_path / 'out'
+    with pytest.raises(batch._TaskStopped):
+        mapjob.run_map(log_copy, out, mapjob.SlamConfig(), force=True, progress=None)
+    marker = (tmp_path / 'out.partial' / mapjob.PARTIAL_MARKER).read_text()
+    assert '_TaskStopped' in marker and 'SystemError' not in marker
+    assert not mapjob.is_complete(out)
+    assert stop_in_chain(ValueError('no stop here')) is None
+
+
+def test_cli_reports_a_stop_inside_a_kernel_as_interrupted(monkeypatch, capsys):
+    def stopped(_args):
+        raise _stop_inside_a_kernel(cli.StopRequested('stopped by SIGTERM'))
+
+    monkeypatch.setitem(cli.COMMANDS, 'info', stopped)
+    rc = cli.main(['info', 'whatever.clf'])
+    err = capsys.readouterr().err
+    assert rc == 130, err
+    assert 'interrupted' in err and 'internal error' not in err
