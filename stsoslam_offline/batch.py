@@ -36,6 +36,7 @@ from stsoslam_offline.batch_index import write_index
 from stsoslam_offline.batch_inputs import BatchItem, collect_items
 from stsoslam_offline.config import SlamConfig, replace
 from stsoslam_offline.errors import Interrupted, OutputError, StsoslamError, stop_in_chain
+from stsoslam_offline.stop_signal import cancel_retry, raise_when_safe
 
 TaskFn = Callable[[dict], dict]
 
@@ -83,7 +84,7 @@ def _watch_stop(stop_event) -> None:
 
 def _on_stop_signal(signum, frame) -> None:
     if _IN_RUN:
-        raise _TaskStopped('interrupted: the batch was stopped')
+        raise_when_safe(lambda: _TaskStopped('interrupted: the batch was stopped'), frame)
 
 
 class _DaskStop:
@@ -231,6 +232,8 @@ def map_task(spec: dict) -> dict:
                                          should_stop=_should_stop_for(spec), **opt)
             finally:
                 _IN_RUN = False
+                if _STOP_EVENT is not None:      # a local worker: no stop retry may outlive the run
+                    cancel_retry()
             row.update(row_from_summary(summary, out), status='ok')
     except _TaskStopped as err:
         row['error'] = _one_line(f'{err} (the run is left PARTIAL)')

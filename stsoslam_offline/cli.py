@@ -17,6 +17,7 @@ from typing import Callable
 
 from stsoslam_offline import __version__
 from stsoslam_offline.errors import Interrupted, StsoslamError, stop_in_chain
+from stsoslam_offline.stop_signal import cancel_retry, raise_when_safe
 
 EPILOG = """examples:
   stsoslam-offline info sample_logs/corridor.clf
@@ -40,10 +41,11 @@ class _Stop:
     Polling alone is not prompt under load: before the first scan the run imports scipy,
     checksums the log and opens it, and a loaded 2-core machine stretches those seconds
     (measured: SIGTERM 1 s after ``OUT.partial`` appeared was first polled 2.85 s later).
-    ``immediate`` suits a single in-process run (``map``): ``run_map`` catches any
-    BaseException, marks ``OUT.partial/PARTIAL`` and re-raises; being a KeyboardInterrupt,
-    the exception is not swallowed by ``except Exception`` clauses on the way (readers
-    turning errors into FormatError). ``batch`` keeps the flag, which its scheduler loop
+    The raise waits a moment when the handler interrupts numba's own Python code
+    (``stop_signal.raise_when_safe``). ``immediate`` suits a single in-process run
+    (``map``): ``run_map`` catches any BaseException, marks ``OUT.partial/PARTIAL`` and
+    re-raises; being a KeyboardInterrupt, the exception is not swallowed by ``except
+    Exception`` clauses on the way (readers turning errors into FormatError). ``batch`` keeps the flag, which its scheduler loop
     polls and forwards to the workers.
     """
 
@@ -65,9 +67,12 @@ class _Stop:
             raise KeyboardInterrupt
         self.requested = True
         if self.immediate:
-            raise StopRequested(f'stopped by {signal.Signals(signum).name}')
+            name = signal.Signals(signum).name
+            raise_when_safe(lambda: StopRequested(f'stopped by {name}'), frame)
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        if self._old:                # handlers were installed: this is the main thread
+            cancel_retry()
         for sig, old in self._old.items():
             signal.signal(sig, old)
         if (self.requested and exc_type is not None
