@@ -557,6 +557,7 @@ def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None
     with open(work / f'{stage}.stderr', 'w') as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
         t_end = time.monotonic() + timeout_s
+        tree_peak_kib = 0
         while True:
             pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
             if pid:
@@ -565,6 +566,7 @@ def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None
                 proc.kill()
                 pid, status, usage = os.wait4(proc.pid, 0)
                 break
+            tree_peak_kib = max(tree_peak_kib, tree_rss_kib(proc.pid))
             time.sleep(0.1)
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0 or not result.exists():
@@ -573,7 +575,36 @@ def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None
     info = json.loads(result.read_text())
     info['ru_maxrss_mib'] = usage.ru_maxrss / 1024.0      # Linux: KiB; includes the parent's peak
     info['cpu_s'] = usage.ru_utime + usage.ru_stime        # the child's own CPU time
+    # the stage's process and every process it started (--parallel's front end, the plot
+    # helper), summed at each 0.1 s sample: what the run holds at once
+    info['tree_peak_rss_mib'] = tree_peak_kib / 1024.0
     return _with_peak(info)
+
+
+def tree_rss_kib(root: int) -> int:
+    """Sum of VmRSS [KiB] over ``root`` and its descendants now (Linux /proc; 0 if gone).
+
+    RSS counts pages shared between the processes once per process, so the sum is an upper
+    bound of what the tree holds."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f'/proc/{entry}/status') as f:
+                fields = dict(line.split(':', 1) for line in f if ':' in line)
+        except OSError:
+            continue
+        pid = int(entry)
+        children.setdefault(int(fields.get('PPid', '0').strip() or 0), []).append(pid)
+        rss[pid] = int(fields.get('VmRSS', '0 kB').split()[0]) if 'VmRSS' in fields else 0
+    total, todo = 0, [root]
+    while todo:
+        pid = todo.pop()
+        total += rss.get(pid, 0)
+        todo.extend(children.get(pid, []))
+    return total
 
 
 def _with_peak(info: dict) -> dict:

@@ -237,3 +237,32 @@ def test_refine_stage_measures_each_phase_of_the_refinement(tmp_path):
     assert [r['phase'] for r in res['rows']] == names + ['total']
     assert (tmp_path / 'out' / 'refine_phases.csv').read_text().count('\n') == len(names) + 2
     assert any('| test | 1 | landmarks |' in line for line in refine_phases_markdown(res))
+
+
+def test_tree_rss_sums_a_process_and_its_children():
+    import subprocess
+    import sys
+    import time
+
+    from stsoslam_offline.bench.longlog import tree_rss_kib
+    # a parent holding ~60 MiB that starts a child holding ~60 MiB
+    code = ("import subprocess, sys, time; a = bytearray(60 << 20); "
+            "c = subprocess.Popen([sys.executable, '-c', 'b = bytearray(60 << 20); "
+            "import time; time.sleep(30)']); time.sleep(30)")
+    proc = subprocess.Popen([sys.executable, '-c', code])
+    try:
+        best = 0
+        t_end = time.monotonic() + 20
+        while time.monotonic() < t_end and best < 120 * 1024:
+            best = max(best, tree_rss_kib(proc.pid))
+            time.sleep(0.1)
+        own = int([line for line in open(f'/proc/{proc.pid}/status')
+                   if line.startswith('VmRSS')][0].split()[1])
+        assert best >= 120 * 1024, best          # both bytearrays counted
+        assert best > own + 50 * 1024            # more than the parent alone
+    finally:
+        for line in open(f'/proc/{proc.pid}/task/{proc.pid}/children').read().split():
+            subprocess.run(['kill', line])
+        proc.kill()
+        proc.wait()
+    assert tree_rss_kib(proc.pid) == 0           # gone
