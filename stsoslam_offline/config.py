@@ -134,6 +134,7 @@ class FrontendConfig:
     loop_drift_m: float = 0.3                  # ... the landmarks were last seen (0: no check), and
     loop_drift_deg: float = 3.0                # <= loop_drift_deg + loop_drift_deg_per_m * travel
     loop_drift_deg_per_m: float = 0.2
+    loop_drift_deg_per_rad: float = 0.0        # ... + this * odometry rotation |dtheta| summed since then [rad] (spins in place)
     loop_confirmations: int = 2                # apply a correction once this many registrations agree ...
     loop_confirm_updates: int = 3              # ... within this many updates (1: at once)
     loop_smoothing: bool = False               # spread accepted corrections back along the best path (Intel: worse, see benchmarks/intel)
@@ -179,7 +180,7 @@ class FrontendConfig:
         for key in ('loop_min_seen', 'loop_min_age_s', 'loop_extent_gap_m', 'loop_margin',
                     'loop_min_spread', 'loop_min_correction_m', 'loop_min_correction_deg',
                     'loop_min_inlier_fraction', 'loop_smooth_angle_weight_m', 'loop_drift_per_m',
-                    'loop_drift_m', 'loop_drift_deg', 'loop_drift_deg_per_m',
+                    'loop_drift_m', 'loop_drift_deg', 'loop_drift_deg_per_m', 'loop_drift_deg_per_rad',
                     'loop_apply_per_cluster'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
@@ -250,6 +251,15 @@ class FilterConfig:
     association_drift_max_m: float = 1.0       # ... capped at this std [m] ...
     association_drift_max_deg: float = 5.0     # ... and this [deg]
     sensor_max_range_m: float | None = None  # for the landmark life cycle (None: never prune)
+    # duplicate merging (issue 6, filters/landmarks.merge_duplicate_lines): every N updates each
+    # particle's confirmed lines near its pose that are one wall (direction, perpendicular offset,
+    # extents overlapping within a gap) are fused into one slot; 0: off
+    landmark_merge_every: int = 0
+    landmark_merge_offset_m: float = 0.15      # perpendicular distance over the common stretch
+    landmark_merge_deg: float = 3.0            # direction difference
+    landmark_merge_gap_m: float = 0.5          # gap between the extents along the line
+    landmark_merge_reach_m: float = 10.0       # lines passing within this of the pose are compared
+    landmark_merge_min_seen: int = 2           # both associated at least this often
     sensor_fov_deg: float = 360.0      # field of view for 'expected in view' (pruning)
     compose_max_steps: int = 16        # sigma-point filters: predict-only steps composed into one DD step
     # proposal update (FastSLAM 2.0, CDFastSLAM, STSOSLAM): the step's observations folded in one
@@ -288,6 +298,15 @@ class FilterConfig:
             raise ConfigError(f'filter.association_candidates must be >= 1, got {self.association_candidates}')
         if self.sigma_h <= 0:
             raise ConfigError(f'filter.sigma_h must be > 0, got {self.sigma_h}')
+        if self.landmark_merge_every < 0 or self.landmark_merge_min_seen < 1:
+            raise ConfigError('filter.landmark_merge_every must be >= 0 and '
+                              f'filter.landmark_merge_min_seen >= 1, got {self.landmark_merge_every}, '
+                              f'{self.landmark_merge_min_seen}')
+        for key in ('landmark_merge_offset_m', 'landmark_merge_deg', 'landmark_merge_reach_m'):
+            if not getattr(self, key) > 0.0:
+                raise ConfigError(f'filter.{key} must be > 0, got {getattr(self, key)}')
+        if not float('-inf') < self.landmark_merge_gap_m < float('inf'):
+            raise ConfigError(f'filter.landmark_merge_gap_m must be finite, got {self.landmark_merge_gap_m}')
         if self.sensor_max_range_m is not None and self.sensor_max_range_m <= 0:
             raise ConfigError(f'filter.sensor_max_range_m must be > 0, got {self.sensor_max_range_m}')
         if not 0.0 < self.sensor_fov_deg <= 360.0:

@@ -36,6 +36,9 @@ is not modelled (a wall behind another is "expected"), so by default only tentat
 pruned (clutter); ``landmark_prune_confirmed`` applies the rule to every landmark. Under known
 association (simulation) every landmark is confirmed at once and none is pruned; a new
 landmark's constant factor is the same in every particle, so it is left out of the weights (§4 step 5).
+With ``landmark_merge_every`` = N > 0, every N-th update merges each particle's confirmed lines near
+its pose that are one wall (``landmarks.merge_duplicate_lines``): a revisit that mapped walls again
+before its pose was back on the old map leaves one landmark per wall, not one per visit (issue 6).
 
 ``filter.kernels = 'numba'``: the unknown association, the life cycle, the landmark updates'
 write-back and the new landmarks' slot allocation run as compiled kernels
@@ -54,7 +57,8 @@ from numpy.typing import NDArray
 from stsoslam_offline.config import Association, FilterConfig, Kernels, ProposalFold
 from stsoslam_offline.errors import FilterError
 from stsoslam_offline.filters.association import NEW, associate_unknown, known_slots
-from stsoslam_offline.filters.landmarks import allocate_slots, ensure_free, mutable_copy
+from stsoslam_offline.filters.landmarks import (allocate_slots, ensure_free, merge_duplicate_lines,
+                                                mutable_copy)
 from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments,
                                                    factor_cov, joint_points, noise_points, other_columns,
                                                    sigma_points, sr_measurement_update, stacked_information,
@@ -144,6 +148,7 @@ class ParticleFilter(abc.ABC):
         self._line_trig = TrigCache()          # cos/sin of the landmark directions α (lines)
         # 'numba': the association and life-cycle kernels (filters/association_kernels.py)
         self._kernels = Kernels(cfg.kernels).value
+        self.merged = 0                        # duplicate landmarks merged (all particles)
 
     # ------------------------------------------------------------------ protocol
 
@@ -356,6 +361,14 @@ class ParticleFilter(abc.ABC):
             log_p0 = -0.5 * cfg.gate_augment - _LOG_2PI - 0.5 * np.log(detR)     # (M,)
             log_w += np.where(confirmed, 0.0, log_p0[None, :]).sum(axis=1)
             self._life_cycle(lm, poses, has, slot)
+            every = cfg.landmark_merge_every
+            if every > 0 and (state.step + 1) % every == 0:
+                self.merged += int(merge_duplicate_lines(
+                    lm, poses, reach_m=cfg.landmark_merge_reach_m,
+                    max_offset_m=cfg.landmark_merge_offset_m,
+                    max_angle_rad=math.radians(cfg.landmark_merge_deg),
+                    max_gap_m=cfg.landmark_merge_gap_m, min_seen=cfg.landmark_merge_min_seen,
+                    use_kernel=self._kernels == 'numba').sum())
 
         # ---- weights and resampling
         if not np.all(np.isfinite(log_w)):

@@ -435,6 +435,8 @@ class LoopCloser:
         self._travel = 0.0                               # odometry path length so far [m]
         self._trav_stamps: list[float] = []              # stamp of every call ...
         self._trav: list[float] = []                     # ... and the path length up to it [m]
+        self._turn = 0.0                                 # odometry rotation so far, |Δθ| summed [rad]
+        self._turns: list[float] = []                    # ... up to every call [rad]
 
     # ------------------------------------------------------------------ bookkeeping
 
@@ -462,7 +464,9 @@ class LoopCloser:
             else:
                 parent = self._parents(seen, old_seen)
             last = old_last[parent].copy()
-            rose = seen > old_seen[parent]
+            # a slot freed (pruned, or merged into another: its count stays high) and taken by a
+            # new landmark has NaN there: stamp it now, whatever its new count
+            rose = (seen > old_seen[parent]) | (np.isnan(last) & lm.active)
             last[rose] = self._stamp
             last[~lm.active] = np.nan
         self._seen = seen
@@ -520,6 +524,8 @@ class LoopCloser:
         self._travel += math.hypot(float(u[0]), float(u[1]))
         self._trav_stamps.append(obs.stamp)
         self._trav.append(self._travel)
+        self._turn += abs(float(u[2]))
+        self._turns.append(self._turn)
         lines = np.flatnonzero(obs.kind == int(LandmarkKind.LINE))
         if lines.size < cfg.loop_min_inliers or (self._calls - 1) % cfg.loop_check_every != 0:
             return state
@@ -629,7 +635,7 @@ class LoopCloser:
                 anchor = float(np.max(last[q, sl[reg.matched]])) if reg.matched is not None \
                     and reg.matched.size else -math.inf
                 travelled = self._travelled_since(anchor)
-                if not self._drift_plausible(c, travelled):
+                if not self._drift_plausible(c, travelled, self._turned_since(anchor)):
                     self.rejected_drift += 1
                     continue
                 T[q] = geometry.compose(target, geometry.inverse(xbar[q]))   # T ⊕ xbar = target
@@ -676,7 +682,13 @@ class LoopCloser:
         base = self._trav[i] if i < len(self._trav) else self._travel
         return self._travel - (base if math.isfinite(stamp) else 0.0)
 
-    def _drift_plausible(self, c: F64, travelled_m: float) -> bool:
+    def _turned_since(self, stamp: float) -> float:
+        """Odometry rotation [rad] (|Δθ| summed) from the update at ``stamp`` to the current one."""
+        i = int(np.searchsorted(np.asarray(self._trav_stamps), stamp, side='left'))
+        base = self._turns[i] if i < len(self._turns) else self._turn
+        return self._turn - (base if math.isfinite(stamp) else 0.0)
+
+    def _drift_plausible(self, c: F64, travelled_m: float, turned_rad: float = 0.0) -> bool:
         """Whether a correction (δx, δy, δθ) is drift the odometry can have gathered.
 
         Bound: ``loop_drift_m + loop_drift_per_m · travelled`` in translation and
@@ -689,7 +701,8 @@ class LoopCloser:
         if cfg.loop_drift_per_m <= 0:
             return True
         max_m = cfg.loop_drift_m + cfg.loop_drift_per_m * travelled_m
-        max_rad = math.radians(cfg.loop_drift_deg + cfg.loop_drift_deg_per_m * travelled_m)
+        max_rad = math.radians(cfg.loop_drift_deg + cfg.loop_drift_deg_per_m * travelled_m
+                               + getattr(cfg, 'loop_drift_deg_per_rad', 0.0) * turned_rad)
         return math.hypot(c[0], c[1]) <= max_m and abs(c[2]) <= max_rad
 
     def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_],
