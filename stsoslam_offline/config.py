@@ -135,6 +135,11 @@ class FrontendConfig:
     loop_drift_deg: float = 3.0                # <= loop_drift_deg + loop_drift_deg_per_m * travel
     loop_drift_deg_per_m: float = 0.2
     loop_drift_deg_per_rad: float = 0.0        # ... + this * odometry rotation |dtheta| summed since then [rad] (spins in place)
+    loop_retire_duplicates: bool = False       # after a correction free the drifted stretch's landmarks that repeat old ones:
+    loop_dup_offset_m: float = 0.3             # ... same wall within this perpendicular distance,
+    loop_dup_deg: float = 5.0                  # ... direction,
+    loop_dup_gap_m: float = 0.5                # ... gap between the extents,
+    loop_dup_min_seen: int = 2                 # ... of an old landmark seen at least this often
     loop_confirmations: int = 2                # apply a correction once this many registrations agree ...
     loop_confirm_updates: int = 3              # ... within this many updates (1: at once)
     loop_smoothing: bool = False               # spread accepted corrections back along the best path (Intel: worse, see benchmarks/intel)
@@ -181,6 +186,7 @@ class FrontendConfig:
                     'loop_min_spread', 'loop_min_correction_m', 'loop_min_correction_deg',
                     'loop_min_inlier_fraction', 'loop_smooth_angle_weight_m', 'loop_drift_per_m',
                     'loop_drift_m', 'loop_drift_deg', 'loop_drift_deg_per_m', 'loop_drift_deg_per_rad',
+                    'loop_dup_offset_m', 'loop_dup_deg', 'loop_dup_gap_m', 'loop_dup_min_seen',
                     'loop_apply_per_cluster'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
@@ -255,6 +261,9 @@ class FilterConfig:
     # particle's confirmed lines near its pose that are one wall (direction, perpendicular offset,
     # extents overlapping within a gap) are fused into one slot; 0: off
     landmark_merge_every: int = 0
+    # new-landmark veto (filters/landmarks.duplicate_of_confirmed): an observation the gate would
+    # map as new is ignored when it is the same wall / point as a confirmed landmark by the test below
+    landmark_new_veto: bool = False
     landmark_merge_offset_m: float = 0.15      # perpendicular distance over the common stretch
     landmark_merge_deg: float = 3.0            # direction difference
     landmark_merge_gap_m: float = 0.5          # gap between the extents along the line

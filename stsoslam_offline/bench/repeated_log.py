@@ -62,6 +62,160 @@ def lap_landmarks(run_dir: Path, copies: int) -> dict:
             'landmarks_point': summary['counts'].get('landmarks_point'), 'laps': laps}
 
 
+def trace_loop_closer(out: Path, map_argv: list[str]) -> int:
+    """Run ``stsoslam-offline map <map_argv>`` with ``LoopCloser.correct`` traced; one JSON line
+    per call to ``out``: stamp, lines observed, best particle's landmark count and pose before
+    the call, particles moved, and (when the closer tried) the particles worth trying, the most
+    old landmarks in reach of one particle, every registration's (reason, inliers, runner-up,
+    inliers without correction, correction (δx, δy, δθ rad), old landmarks given, lines), the
+    confirmation outcomes and the drift-bound outcomes (with the travel since the anchor [m]).
+
+    The trace wraps the closer's methods (a bench tool); the run itself is unchanged.
+    """
+    from stsoslam_offline import cli
+    from stsoslam_offline.frontend import loop_closure as lc
+    from stsoslam_offline.types import LandmarkKind
+
+    rec: list[dict] = []
+    cur: dict = {}
+    orig = (lc.register_lines, lc.LoopCloser._confirmed, lc.LoopCloser._drift_plausible,
+            lc.LoopCloser._worth_trying_k, lc.LoopCloser.correct)
+
+    def reg(*a, **k):
+        r = orig[0](*a, **k)
+        cur.setdefault('regs', []).append((r.reason, r.inliers, r.runner_up, r.identity,
+                                           [round(float(v), 3) for v in r.correction],
+                                           int(a[3].shape[0]), int(a[1].shape[0])))
+        return r
+
+    def confirmed(self, pred, target):
+        ok = orig[1](self, pred, target)
+        cur.setdefault('conf', []).append(bool(ok))
+        return ok
+
+    def drift(self, c, trav, *a):
+        ok = orig[2](self, c, trav, *a)
+        cur.setdefault('drift', []).append((bool(ok), round(float(trav), 1)))
+        return ok
+
+    def worth(self, xbar, z, means, ca, sa, near, cols):
+        r = orig[3](self, xbar, z, means, ca, sa, near, cols)
+        cur['near'] = int(near.sum(axis=1).max()) if near.size else 0
+        cur['tries'] = int(r.sum())
+        return r
+
+    def correct(self, slam, state, u, obs, rng):
+        cur.clear()
+        b = int(np.argmax(state.log_weights))
+        new = orig[4](self, slam, state, u, obs, rng)
+        r = {'stamp': float(obs.stamp), 'lines': int((obs.kind == int(LandmarkKind.LINE)).sum()),
+             'nlm': int(state.landmarks.active[b].sum()),
+             'pose': [round(float(v), 2) for v in state.poses[b]],
+             'moved': 0 if new is state else int(np.any(new.poses != state.poses, axis=1).sum())}
+        r.update(cur)
+        rec.append(r)
+        return new
+
+    lc.register_lines, lc.LoopCloser._confirmed, lc.LoopCloser._drift_plausible = reg, confirmed, drift
+    lc.LoopCloser._worth_trying_k, lc.LoopCloser.correct = worth, correct
+    try:
+        return cli.main(['map', *map_argv])
+    finally:
+        (lc.register_lines, lc.LoopCloser._confirmed, lc.LoopCloser._drift_plausible,
+         lc.LoopCloser._worth_trying_k, lc.LoopCloser.correct) = orig
+        with open(out, 'w', encoding='utf-8') as fh:
+            for r in rec:
+                fh.write(json.dumps(r) + '\n')
+
+
+def trace_summary(trace: Path, copy_s: float, copies: int = 2,
+                  marks_s: tuple[float, ...] = (40, 60, 300, 600, 900, 1200, 1500, 1600, 1700,
+                                                1800, 2000, 2200, 2400, 2600, 2680)) -> dict:
+    """Summarise a ``trace`` of a repeated log: per lap the registrations by outcome, the
+    confirmations and drift-bound outcomes and the updates that moved particles; and at times
+    ``marks_s`` into each copy the best particle's landmark count in lap 1 and lap k and the
+    distance between the two laps' best poses [m] (the same scan, ``copy_s`` apart: the copy
+    length plus the gap, ``longlog.write_repeated_bag``)."""
+    rows = [json.loads(line) for line in Path(trace).read_text(encoding='utf-8').splitlines()]
+    st = np.array([r['stamp'] for r in rows])
+    t0 = st[0]
+    lap = np.minimum(((st - t0 + 1.0) // copy_s).astype(int), copies - 1)
+    out: dict = {'laps': []}
+    for k in range(copies):
+        sel = [r for r, l in zip(rows, lap) if l == k]
+        reasons: dict[str, int] = {}
+        for r in sel:
+            for g in r.get('regs', ()):
+                reasons[g[0]] = reasons.get(g[0], 0) + 1
+        out['laps'].append({
+            'calls': len(sel), 'calls_tried': sum(1 for r in sel if r.get('tries')),
+            'registrations': reasons,
+            'confirmed': sum(c for r in sel for c in r.get('conf', ())),
+            'unconfirmed': sum(1 - c for r in sel for c in r.get('conf', ())),
+            'drift_ok': sum(d[0] for r in sel for d in r.get('drift', ())),
+            'drift_rejected': sum(1 - d[0] for r in sel for d in r.get('drift', ())),
+            'updates_moved': sum(1 for r in sel if r['moved'])})
+    cmp = []
+    s1, p1 = st[lap == 0] - t0, np.array([r['pose'] for r, l in zip(rows, lap) if l == 0])
+    for k in range(1, copies):
+        idx = np.flatnonzero(lap == k)
+        sk = st[idx] - t0 - k * copy_s
+        for m in marks_s:
+            i = min(int(np.searchsorted(s1, m)), s1.size - 1)
+            j = min(int(np.searchsorted(sk, m)), sk.size - 1)
+            pk = rows[idx[j]]['pose']
+            cmp.append({'lap': k + 1, 't_s': m, 'landmarks_lap1': rows[i]['nlm'],
+                        'landmarks_lapk': rows[idx[j]]['nlm'],
+                        'pose_diff_m': round(float(np.hypot(p1[i][0] - pk[0], p1[i][1] - pk[1])), 2)})
+    out['revisit'] = cmp
+    return out
+
+
+RUN_COLUMNS = ('label', 'tree', 'log', 'seed', 'sets', 'landmarks', 'landmarks_line',
+               'landmarks_point', 'relations_mean_m', 'relations_std_m', 'cpu_s', 'wall_s',
+               'filter_s', 'loop_closure_cpu_s', 'refine_cpu_s', 'total_s')
+
+
+def measure_run(label: str, tree: Path, log: Path, out: Path, seed: int, sets: list[str],
+                relations: Path | None = None) -> dict:
+    """One ``map`` run of the code in ``tree`` (``PYTHONPATH=tree``, a child process; CPU from
+    ``RUSAGE_CHILDREN``) at the defaults plus ``sets``; the row ``RUN_COLUMNS`` from its
+    run.json (landmarks of the filter's best particle, relations error of the refined path)."""
+    import os
+
+    from stsoslam_offline.bench.stats import timed_child
+    cmd = [sys.executable, '-m', 'stsoslam_offline.cli', 'map', str(log), '-o', str(out),
+           '--force', '--seed', str(seed)]
+    if relations is not None:
+        cmd += ['--relations', str(relations)]
+    for kv in sets:
+        cmd += ['--set', kv]
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    _, cpu, wall = timed_child(cmd, env=env, cwd=str(tree))
+    j = json.loads((Path(out) / 'run.json').read_text(encoding='utf-8'))
+    t = j.get('timings_s', {})
+    rel = (j.get('relations') or {}).get('translational_m') or {}
+    c = j['counts']
+    return {'label': label, 'tree': str(tree), 'log': Path(log).name, 'seed': seed,
+            'sets': ' '.join(sets), 'landmarks': c['landmarks'],
+            'landmarks_line': c.get('landmarks_line'), 'landmarks_point': c.get('landmarks_point'),
+            'relations_mean_m': rel.get('mean'), 'relations_std_m': rel.get('std'),
+            'cpu_s': round(cpu, 2), 'wall_s': round(wall, 2),
+            'filter_s': t.get('slam.filter_s'), 'loop_closure_cpu_s': t.get('slam.loop_closure_cpu_s'),
+            'refine_cpu_s': t.get('refine_cpu_s'), 'total_s': t.get('total_s')}
+
+
+def append_csv(path: Path, row: dict) -> None:
+    """Append ``row`` (``RUN_COLUMNS``) to the CSV at ``path``, writing the header when new."""
+    import csv
+    new = not Path(path).exists()
+    with open(path, 'a', newline='', encoding='utf-8') as fh:
+        w = csv.DictWriter(fh, fieldnames=RUN_COLUMNS)
+        if new:
+            w.writeheader()
+        w.writerow({k: row.get(k) for k in RUN_COLUMNS})
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
     ap = argparse.ArgumentParser(prog='python -m stsoslam_offline.bench.repeated_log')
@@ -71,6 +225,22 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument('dst')
     w.add_argument('--copies', type=int, default=3)
     w.add_argument('--closing-from', help='TUM trajectory of a run on one copy (closed bag)')
+    t = sub.add_parser('trace', help='a map run with the loop closer traced (JSON lines)')
+    t.add_argument('out')
+    t.add_argument('map_args', nargs=argparse.REMAINDER, help='the map command\'s arguments')
+    ts = sub.add_parser('trace-summary', help='per-lap summary of a trace of a repeated log')
+    ts.add_argument('trace')
+    ts.add_argument('--copy-s', type=float, required=True, help='copy length + gap [s]')
+    ts.add_argument('--copies', type=int, default=2)
+    r = sub.add_parser('run', help='one measured map run, appended as a CSV row (RUN_COLUMNS)')
+    r.add_argument('csv')
+    r.add_argument('label')
+    r.add_argument('log')
+    r.add_argument('out')
+    r.add_argument('--tree', default='.', help='code to run (a worktree; PYTHONPATH)')
+    r.add_argument('--seed', type=int, default=0)
+    r.add_argument('--relations')
+    r.add_argument('--set', action='append', default=[], dest='sets')
     s = sub.add_parser('summary', help='landmark counts and laps of run folders')
     s.add_argument('runs', nargs='+')
     s.add_argument('--copies', type=int, default=1)
@@ -85,6 +255,15 @@ def main(argv: list[str] | None = None) -> int:
             info = write_repeated_bag(Path(a.src), Path(a.dst), a.copies)
         info['wall_s'] = time.perf_counter() - t0
         print(json.dumps(info))
+    elif a.cmd == 'run':
+        row = measure_run(a.label, Path(a.tree).resolve(), Path(a.log).resolve(), Path(a.out),
+                          a.seed, a.sets, Path(a.relations).resolve() if a.relations else None)
+        append_csv(Path(a.csv), row)
+        print(json.dumps(row))
+    elif a.cmd == 'trace':
+        return trace_loop_closer(Path(a.out), [x for x in a.map_args if x != '--'])
+    elif a.cmd == 'trace-summary':
+        print(json.dumps(trace_summary(Path(a.trace), a.copy_s, a.copies), indent=1))
     else:
         for r in a.runs:
             print(r, json.dumps(lap_landmarks(Path(r), a.copies)))

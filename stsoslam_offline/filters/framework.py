@@ -56,9 +56,9 @@ from numpy.typing import NDArray
 
 from stsoslam_offline.config import Association, FilterConfig, Kernels, ProposalFold
 from stsoslam_offline.errors import FilterError
-from stsoslam_offline.filters.association import NEW, associate_unknown, known_slots
-from stsoslam_offline.filters.landmarks import (allocate_slots, ensure_free, merge_duplicate_lines,
-                                                mutable_copy)
+from stsoslam_offline.filters.association import IGNORE, NEW, associate_unknown, known_slots
+from stsoslam_offline.filters.landmarks import (allocate_slots, duplicate_of_confirmed, ensure_free,
+                                                merge_duplicate_lines, mutable_copy)
 from stsoslam_offline.filters.sigma_points import (augmented_points, chol2, dd_moments,
                                                    factor_cov, joint_points, noise_points, other_columns,
                                                    sigma_points, sr_measurement_update, stacked_information,
@@ -149,6 +149,7 @@ class ParticleFilter(abc.ABC):
         # 'numba': the association and life-cycle kernels (filters/association_kernels.py)
         self._kernels = Kernels(cfg.kernels).value
         self.merged = 0                        # duplicate landmarks merged (all particles)
+        self.vetoed = 0                        # new landmarks not created: repeats of confirmed ones
 
     # ------------------------------------------------------------------ protocol
 
@@ -236,6 +237,8 @@ class ParticleFilter(abc.ABC):
                                          drift_max_m=cfg.association_drift_max_m,
                                          drift_max_rad=math.radians(cfg.association_drift_max_deg),
                                          kernels=self._kernels)
+            if cfg.landmark_new_veto:
+                self._veto_duplicates(assoc, xbar, lm, obs)
         has = assoc >= 0
         slot = np.where(has, assoc, 0)                                      # (P, M)
         if self.known:
@@ -363,12 +366,16 @@ class ParticleFilter(abc.ABC):
             self._life_cycle(lm, poses, has, slot)
             every = cfg.landmark_merge_every
             if every > 0 and (state.step + 1) % every == 0:
+                # pairs with a landmark this step associated (a duplicate in view is seen)
+                touched = np.zeros(lm.active.shape, bool)
+                pp, jj = np.nonzero(has)
+                touched[pp, slot[pp, jj]] = True
                 self.merged += int(merge_duplicate_lines(
                     lm, poses, reach_m=cfg.landmark_merge_reach_m,
                     max_offset_m=cfg.landmark_merge_offset_m,
                     max_angle_rad=math.radians(cfg.landmark_merge_deg),
                     max_gap_m=cfg.landmark_merge_gap_m, min_seen=cfg.landmark_merge_min_seen,
-                    use_kernel=self._kernels == 'numba').sum())
+                    touched=touched, use_kernel=self._kernels == 'numba').sum())
 
         # ---- weights and resampling
         if not np.all(np.isfinite(log_w)):
@@ -531,6 +538,29 @@ class ParticleFilter(abc.ABC):
         """(K, 2) coordinates along ``lines`` (K, 2) of observed segment ends (K, 2, 2) seen from ``poses`` (K, 3)."""
         world = transform_points(poses, endpoints)                          # (K, 2, 2)
         return line_coordinate(lines[:, None, :], world)
+
+    def _veto_duplicates(self, assoc: NDArray[np.intp], xbar: F64, lm: LandmarkSet,
+                         obs: LandmarkObservations) -> None:
+        """Turn NEW codes that repeat a confirmed landmark of their particle into IGNORE
+        (``filter.landmark_new_veto``, ``landmarks.duplicate_of_confirmed``; in place)."""
+        pp, jj = np.nonzero(assoc == NEW)
+        if pp.size == 0:
+            return
+        cfg = self.cfg
+        kinds = obs.kind[jj]
+        world = np.empty((pp.size, 2))
+        for k, model in self.models.items():
+            sel = kinds == int(k)
+            if sel.any():
+                world[sel] = model.g(xbar[pp[sel]], obs.z[jj[sel]], normalise=False)
+        ends = transform_points(xbar[pp], obs.endpoints[jj])                 # (n, 2, 2)
+        dup = duplicate_of_confirmed(
+            lm, pp, kinds, world, ends, max_offset_m=cfg.landmark_merge_offset_m,
+            max_angle_rad=math.radians(cfg.landmark_merge_deg), max_gap_m=cfg.landmark_merge_gap_m,
+            min_seen=cfg.landmark_merge_min_seen, use_kernel=self._kernels == 'numba')
+        if dup.any():
+            assoc[pp[dup], jj[dup]] = IGNORE
+            self.vetoed += int(dup.sum())
 
     def _life_cycle(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
                     slot: NDArray[np.intp]) -> None:

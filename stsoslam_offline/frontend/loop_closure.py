@@ -39,7 +39,9 @@ Cost and safety around that registration (``LoopCloser.correct``):
   On Intel that is ~2,000 registrations instead of ~45,000 (loop-closure CPU ≈ 11 s, was ≈ 100+);
 - drift bound: an accepted correction must be no larger than the odometry can have drifted
   since the matched landmarks were last associated (``loop_drift_m + loop_drift_per_m ·
-  travel``, likewise in rotation); look-alike places far from the particle are refused;
+  travel``, likewise in rotation, plus ``loop_drift_deg_per_rad`` per radian turned: a heading
+  error gathers while turning on the spot, which travels no distance); look-alike places far
+  from the particle are refused;
 - confirmation: a correction is applied only when a second registration within
   ``loop_confirm_updates`` updates gives the same world-frame correction
   (``loop_confirmations``; a revisit repeats scan after scan, a look-alike match rarely does);
@@ -49,6 +51,18 @@ Cost and safety around that registration (``LoopCloser.correct``):
   code kept here): the candidate pairs, hypotheses and their scores, the extent check, the
   reach test and the pre-test are loops in ``loop_closure_kernels`` with the same results bit
   for bit (tests/frontend/test_loop_closure_kernels.py; Intel: benchmarks/profile/SECTION.md).
+
+- retirement (``loop_retire_duplicates``, optional): after a correction, the landmarks the
+  particle mapped during its drifted stretch (last associated after the anchor) that, moved by
+  the correction, repeat one of its old landmarks are freed (``_retire_duplicates``), so the
+  revisit goes on with one copy of each wall.
+
+Measured on the repeated Intel log (benchmarks/filters/SECTION.md, session 7): at the copy
+boundary the closer does fire (41 s into lap 2: a 4.5 m / 4.6° correction, confirmed; the best
+particle is then within 0.04 m of its lap-1 pose), so the map's growth per lap is not a missing
+closure at the start; it comes from walls re-mapped beside their old copy while aligned to
+0.1–1 m, and from heading jumps of 14–20° while the robot turns on the spot in lap 2, which the
+per-metre drift bound refused to correct (215 refusals in lap 2, none in lap 1).
 
 ``smooth_path`` (optional, ``frontend.loop_smoothing``, off: on Intel it made the relations
 error worse in 2 of 3 runs) spreads each accepted correction of the best particle back along its
@@ -432,6 +446,7 @@ class LoopCloser:
         self.unconfirmed = 0                             # accepted registrations waiting to repeat
         self._pending: list[tuple[int, F64]] = []        # (call, world correction T) not yet applied
         self.rejected_drift = 0                          # accepted registrations beyond the drift bound
+        self.retired = 0                                 # drifted-stretch landmarks freed (repeats of old ones)
         self._travel = 0.0                               # odometry path length so far [m]
         self._trav_stamps: list[float] = []              # stamp of every call ...
         self._trav: list[float] = []                     # ... and the path length up to it [m]
@@ -567,6 +582,7 @@ class LoopCloser:
             tries = np.flatnonzero(self._worth_trying(xbar, z, lm.means[:, reach_cols], near))
         T = np.zeros((state.num_particles, 3))
         moved = np.zeros(state.num_particles, bool)
+        anchors = np.full(state.num_particles, -math.inf)
         window_rad = math.radians(cfg.loop_window_deg)
         min_corr_rad = math.radians(cfg.loop_min_correction_deg)
         # particles descended from one ancestor share its old landmarks bit for bit (the filter
@@ -640,13 +656,81 @@ class LoopCloser:
                     continue
                 T[q] = geometry.compose(target, geometry.inverse(xbar[q]))   # T ⊕ xbar = target
                 moved[q] = True
+                anchors[q] = anchor
                 self.log.append((obs.stamp, q, c, reg.inliers, reg.runner_up))
                 self.events.append(LoopEvent(self._calls - 1, q, xbar[q, :2].copy(), c, anchor,
                                              travelled))
         if not moved.any():
             return state
         self.corrections += int(moved.sum())
-        return apply_world_correction(state, T, moved)
+        out = apply_world_correction(state, T, moved)
+        if getattr(cfg, 'loop_retire_duplicates', False):
+            out = self._retire_duplicates(out, xbar, T, moved, anchors, last)
+        return out
+
+    def _retire_duplicates(self, state: FilterState, xbar: F64, T: F64,
+                           moved: NDArray[np.bool_], anchors: F64, last: F64) -> FilterState:
+        """Free the landmarks a corrected particle mapped during its drifted stretch that, moved
+        by the correction, repeat one of its old landmarks (``frontend.loop_retire_duplicates``).
+
+        After an accepted correction T (world frame, on the left) of particle q, anchored at the
+        stamp its matched landmarks were last associated, q's landmarks last associated *after*
+        the anchor were mapped from the drifted poses. Those within sensor range plus the window
+        of the predicted pose are moved by T (lines: α' = α + δθ, ρ' = ρ + n'·t; points: T p)
+        and tested against q's landmarks last associated at or before the anchor with
+        ``landmarks.duplicate_of_confirmed`` (the thresholds of ``filter.landmark_merge_*``
+        given to the closer: ``dup_offset_m``, ``dup_angle_deg``, ``dup_gap_m``,
+        ``dup_min_seen``); repeats are freed, so the revisit goes on with the old map alone
+        (no second copy for the association to choose from). The others stay as they are.
+        """
+        from stsoslam_offline.filters.landmarks import (duplicate_of_confirmed, line_segments,
+                                                        mutable_copy)
+        cfg = self.cfg
+        lm = state.landmarks
+        line = int(LandmarkKind.LINE)
+        reach = cfg.max_range_m + cfg.loop_window_m
+        q_idx = np.flatnonzero(moved)
+        with np.errstate(invalid='ignore'):
+            recent = lm.active[q_idx] & (last[q_idx] > anchors[q_idx, None])          # (Q, L)
+            old = lm.active[q_idx] & (last[q_idx] <= anchors[q_idx, None])
+        qq, ll = np.nonzero(recent)
+        if qq.size == 0 or not old.any():
+            return state
+        pp = q_idx[qq]
+        kinds = lm.kind[pp, ll]
+        m = lm.means[pp, ll]                                                           # (n, 2)
+        Tn = T[pp]
+        is_line = kinds == line
+        ends = np.full((pp.size, 2, 2), np.nan)
+        if is_line.any():
+            ends[is_line] = line_segments(m[is_line], lm.extents[pp[is_line], ll[is_line]])
+        world = np.empty_like(m)
+        a2 = geometry.wrap_angle(m[:, 1] + Tn[:, 2])
+        world[is_line, 0] = m[is_line, 0] + (Tn[is_line, 0] * np.cos(a2[is_line])
+                                             + Tn[is_line, 1] * np.sin(a2[is_line]))
+        world[is_line, 1] = a2[is_line]
+        if (~is_line).any():
+            world[~is_line] = geometry.transform_points(Tn[~is_line], m[~is_line][:, None, :])[:, 0]
+        ends = geometry.transform_points(Tn, ends)
+        # only what the robot sees now: the stretch's far past is left alone
+        mid = world.copy()
+        mid[is_line] = ends[is_line].mean(axis=1)
+        sel = np.hypot(mid[:, 0] - xbar[pp, 0], mid[:, 1] - xbar[pp, 1]) <= reach
+        if not sel.any():
+            return state
+        pp, ll, kinds, world, ends = pp[sel], ll[sel], kinds[sel], world[sel], ends[sel]
+        cand = np.zeros(lm.active.shape, bool)
+        cand[q_idx] = old
+        dup = duplicate_of_confirmed(
+            lm, pp, kinds, world, ends, max_offset_m=cfg.loop_dup_offset_m,
+            max_angle_rad=math.radians(cfg.loop_dup_deg), max_gap_m=cfg.loop_dup_gap_m,
+            min_seen=cfg.loop_dup_min_seen, candidates=cand, use_kernel=self._kernels)
+        if not dup.any():
+            return state
+        new = mutable_copy(lm)
+        new.active[pp[dup], ll[dup]] = False
+        self.retired += int(dup.sum())
+        return dataclasses.replace(state, landmarks=new)
 
     def _confirmed(self, pred: F64, target: F64) -> bool:
         """Whether an accepted registration repeats an earlier one (``loop_confirmations``).
@@ -692,8 +776,9 @@ class LoopCloser:
         """Whether a correction (δx, δy, δθ) is drift the odometry can have gathered.
 
         Bound: ``loop_drift_m + loop_drift_per_m · travelled`` in translation and
-        ``loop_drift_deg + loop_drift_deg_per_m · travelled`` in rotation, ``travelled`` being the
-        odometry path length since the matched landmarks were last associated. A jump larger than
+        ``loop_drift_deg + loop_drift_deg_per_m · travelled + loop_drift_deg_per_rad · turned``
+        in rotation, ``travelled`` being the odometry path length and ``turned`` [rad] the
+        odometry rotation (|Δθ| summed) since the matched landmarks were last associated. A jump larger than
         that is a look-alike place, not the drift of this particle. ``loop_drift_per_m`` ≤ 0
         switches the check off.
         """

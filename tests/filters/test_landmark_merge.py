@@ -106,7 +106,7 @@ def _room_cfg(**kw):
 
 def test_filter_merges_a_drifted_copy_of_a_wall():
     """A particle that mapped a wall twice (the second time 8 cm / 0.1° off over the 32 m wall, as
-    a drifted revisit does) holds one landmark for it after the next merging update; SPD covariances."""
+    a drifted revisit does) holds one landmark for it once one copy is seen again; SPD covariances."""
     run = tw.room_world(seed=5)
     cfg = _room_cfg(landmark_merge_every=1, landmark_merge_reach_m=40.0)
     f = make_filter(cfg, tw.car())
@@ -127,7 +127,7 @@ def test_filter_merges_a_drifted_copy_of_a_wall():
     state = dataclasses.replace(state, landmarks=lm)
     assert int(state.landmarks.active.sum(axis=1).min()) == 5
     merged = f.merged
-    for u, obs in run.steps[40:48]:
+    for u, obs in run.steps[40:80]:
         state, _ = f.step(state, u, obs, rng)
     assert int(state.landmarks.active.sum(axis=1).max()) == 4
     assert f.merged - merged >= 5
@@ -159,3 +159,54 @@ def test_config_validation():
         FilterConfig(landmark_merge_offset_m=0.0)
     cfg = load_config(None, ['filter.landmark_merge_every=5'])
     assert cfg.filter.landmark_merge_every == 5
+
+
+@pytest.mark.parametrize('kernel', [True, False])
+def test_veto_finds_repeats_of_confirmed_landmarks_only(kernel):
+    from stsoslam_offline.filters.landmarks import duplicate_of_confirmed
+    lm, _ = _scene()
+    lm.seen[:, 2] = 1                              # the wall at x = 3: tentative
+    kinds = np.full(6, int(LandmarkKind.LINE), np.int8)
+    kinds[5] = int(LandmarkKind.POINT)
+    pp = np.zeros(6, np.intp)
+    # observed segments in the world: x = 2.1 (y 0..2: repeats slot 0, seen on the other branch);
+    # x = 2.4 (0.4 m off: a new wall); x = 3 (only a tentative landmark there); x = 2 but y 5..6
+    # (beyond the extent + gap); x = 2 rotated by 5°; a point 0.1 m from the confirmed point
+    ends = np.array([[[2.1, 0.0], [2.1, 2.0]], [[2.4, 0.0], [2.4, 1.0]], [[3.0, 0.0], [3.0, 1.0]],
+                     [[2.0, 5.0], [2.0, 6.0]], [[2.0, 0.0], [2.0 - 2 * math.sin(math.radians(5)),
+                                                              2 * math.cos(math.radians(5))]],
+                     [[np.nan, np.nan], [np.nan, np.nan]]])
+    world = np.array([[-2.1, math.pi], [2.4, 0.0], [3.0, 0.0], [2.0, 0.0],
+                      [2.0, math.radians(5)], [2.1, 0.0]])
+    dup = duplicate_of_confirmed(lm, pp, kinds, world, ends, max_offset_m=0.15,
+                                 max_angle_rad=math.radians(3), max_gap_m=0.5, min_seen=2,
+                                 use_kernel=kernel)
+    assert dup.tolist() == [True, False, False, False, False, True]
+
+
+def test_veto_in_the_filter_keeps_fewer_copies_of_the_walls():
+    """Walls already mapped (confirmed) and re-observed 0.5 m off with tiny landmark covariances
+    (beyond gate_augment) are mapped a second time without the veto (8 landmarks) and mostly
+    ignored with it (offset bound 1 m; the pose takes up part of the offset, which moves the
+    opposite wall further, so not every repeat is caught)."""
+    run = tw.room_world(seed=5)
+    counts = []
+    for veto in (False, True):
+        f = make_filter(_room_cfg(landmark_new_veto=veto, landmark_merge_offset_m=1.0), tw.car())
+        rng = np.random.default_rng(6)
+        state = f.initial_state(5, run.truth[0])
+        for u, obs in run.steps[:40]:
+            state, _ = f.step(state, u, obs, rng)
+        lm = mutable_copy(state.landmarks)
+        act = lm.active & (lm.kind == int(LandmarkKind.LINE))
+        # shrink the covariances and move each wall 0.5 m outwards (the room grows: not a rigid motion
+        # the pose could absorb)
+        lm.covs[act] = np.diag([1e-6, 1e-8])
+        lm.means[act, 0] += 0.5 * np.sign(lm.means[act, 0])
+        state = dataclasses.replace(state, landmarks=lm)
+        for u, obs in run.steps[40:60]:
+            state, _ = f.step(state, u, obs, rng)
+        counts.append(int(state.landmarks.active.sum(axis=1).max()))
+        if veto:
+            assert f.vetoed > 0
+    assert counts[0] == 8 and counts[1] < counts[0], counts
