@@ -11,6 +11,12 @@ filters/SECTION.md, session 6): jumping the odometry does not remove the doublin
 cause is the filter's own drift over a lap (its particles end 4–4.5 m from the place the refinement
 puts them, i.e. from its own map of the start area). ``summary`` prints a run folder's landmark
 counts and each lap's first and last pose (prints, being a bench script).
+
+Session 7: ``trace`` runs ``map`` with the loop closer traced per call (JSON lines) and
+``trace-summary`` reads a trace per lap (registration outcomes, confirmations, drift-bound
+refusals) and compares each lap's best pose with lap 1's at the same time into the copy; ``run``
+appends one measured map run (child CPU / wall, run.json landmarks and relations error) to a CSV.
+Findings: benchmarks/filters/SECTION.md, session 7.
 """
 from __future__ import annotations
 
