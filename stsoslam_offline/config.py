@@ -320,6 +320,9 @@ class MapConfig:
     cloud_voxel_m: float = 0.02        # cloud.ply voxel filter: one point (centroid) per voxel [m]
     cloud_counts: bool = True          # cloud.ply: a 'count' property per point (returns in its voxel)
     dxf_occupied: bool = True          # OCCUPIED layer in map.dxf (one POINT per occupied cell)
+    helper_process: bool = True        # map.png and uncertainty.png drawn in a forked helper while
+                                       # this process renders and writes the rest, when a second CPU
+                                       # is free (stsoslam_offline.helper; the same files)
 
     def __post_init__(self) -> None:
         if self.resolution_m <= 0:
@@ -422,6 +425,9 @@ class RefineConfig:
                                           # this are rejected (posegraph/verify.py; None: off)
     lm_solver: str = 'spd'                # LM step: 'superlu' (spsolve, COLAMD) | 'spd' (one
                                           # ordering per solve, no pivoting; posegraph/optimize.py)
+    helper_process: bool = True           # half of the odometry edges and of each round's loop
+                                          # registrations in a forked helper when a second CPU is
+                                          # free (stsoslam_offline.helper; the same edges, bit for bit)
 
     def __post_init__(self) -> None:
         positive = ('keyframe_distance_m', 'keyframe_angle_deg', 'cell_m', 'max_correspondence_m',

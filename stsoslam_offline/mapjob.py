@@ -205,9 +205,6 @@ def _metadata_dict(meta) -> dict:
 
 def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, should_stop,
               relations, groundtruth, floorplan, parallel: bool | None = None) -> dict:
-    from stsoslam_offline.evaluation.trajectory import write_tum
-    from stsoslam_offline.mapping.exports import write_map_products
-
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     checksum = input_checksum(log_path)
@@ -249,6 +246,29 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         timings['refine_s'] = refine_stats['timings_s']['total_s']
         timings['refine_cpu_s'] = refine_stats['timings_s']['total_cpu_s']
         release_free_memory()
+
+    # uncertainty.png now and map.png once the grid exists, in a forked helper
+    # (map.helper_process: matplotlib's import and the two figures, ~2 s CPU, beside the
+    # render and the exports instead of after them; None: drawn here). Started after the
+    # refinement, whose own helper uses the second CPU (on Intel, started before it: the
+    # three processes on two CPUs cost the refinement more than the figures gained).
+    figures = _FigureHelper.start(work, result, cfg) if cfg.map.helper_process else None
+    try:
+        return _finish_run(work, log_path, cfg, result, store, streamed, execution, timings,
+                           checksum, meta, should_stop, relations, groundtruth, floorplan,
+                           figures, unrefined, refine_stats)
+    finally:
+        if figures is not None:
+            figures.close()
+
+
+def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings, checksum,
+                meta, should_stop, relations, groundtruth, floorplan, figures, unrefined,
+                refine_stats) -> dict:
+    """``_run_into`` after the refinement: render, exports, report (``figures``: the
+    helper drawing map.png and uncertainty.png, or None)."""
+    from stsoslam_offline.evaluation.trajectory import write_tum
+    from stsoslam_offline.mapping.exports import write_map_products
 
     # Second pass over the log for the occupancy grid and the point cloud: streaming keeps
     # memory flat (no scan is kept from the first pass).
@@ -317,103 +337,73 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         summary['groundtruth'] = evaluate_groundtruth(result.best_trajectory, gt)
         if unrefined is not None:
             summary['groundtruth_unrefined'] = evaluate_groundtruth(unrefined, gt)
-    # map.png and uncertainty.png (matplotlib: ~2 s CPU with its import) in a forked helper
-    # while this process writes the other products (parallel runs only)
-    plots = _PlotHelper.start(work, grid, result, cfg, summary.get('particles')) \
-        if execution['frontend_process'] else None
-    try:
-        write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
-                           stats_out=render_stats,
-                           png_elsewhere=plots is not None and plots.draws_map)
-        del scan_points, grid      # the report needs neither: free them before it is drawn
-        if plots is not None:
-            render_stats.update(plots.join(should_stop))
-            execution['plots_in_helper_process'] = True
-    finally:
-        if plots is not None:
-            plots.close()
+    # map.png (matplotlib) in the helper while this process writes the other products
+    if figures is not None and figures.draws_map:
+        figures.send_map(grid, result.landmarks)
+    write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
+                       stats_out=render_stats,
+                       png_elsewhere=figures is not None and figures.draws_map)
+    del scan_points, grid      # the report needs neither: free them before it is drawn
+    if figures is not None:
+        w_wait = time.perf_counter()
+        render_stats.update(figures.result(should_stop))
+        timings['export_wait_figures_s'] = time.perf_counter() - w_wait
+        execution['plots_in_helper_process'] = True
     if floorplan is not None:
         from stsoslam_offline.evaluation.floorplan import check_run_folder, write_check_outputs
         report = check_run_folder(work, Path(floorplan))
         write_check_outputs(work, report)
         summary['distance_checks'] = report.to_dict() if hasattr(report, 'to_dict') else report
     timings['export_s'] = time.perf_counter() - t0
-    write_run_report(work, summary, result, uncertainty_drawn=plots is not None)
+    write_run_report(work, summary, result, uncertainty_drawn=figures is not None)
     return summary
 
 
-def _plot_worker(work: Path, grid, result, cfg: SlamConfig, num_particles, draw_map: bool,
-                 conn) -> None:
-    """Forked helper: map.png (if ``draw_map``) and uncertainty.png; sends ('ok', stats) or
-    ('error', exception) on ``conn``."""
-    import signal
-    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the parent decides (it terminates us)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    try:
-        from stsoslam_offline.plotting import plot_map, plot_uncertainty
-        stats: dict = {}
-        if draw_map:
-            plot_map(work / 'map.png', grid, result, cfg.map, title=None, stats_out=stats)
-        plot_uncertainty(work / 'uncertainty.png', result.trajectory.stamps, result.pose_std,
-                         result.update_stamps, result.ess, result.fading, result.degenerate,
-                         num_particles=num_particles)
-        conn.send(('ok', stats))
-    except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
-        from stsoslam_offline.pipeline import _picklable
-        conn.send(('error', _picklable(err)))
-    finally:
-        conn.close()
+def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, recv) -> dict:
+    """Helper side of ``_FigureHelper``: uncertainty.png at once, then map.png from the
+    (grid, refined landmarks) the parent sends (None: no map); returns plot_map's stats."""
+    import dataclasses
+
+    from stsoslam_offline.plotting import plot_map, plot_uncertainty
+    plot_uncertainty(work / 'uncertainty.png', result.trajectory.stamps, result.pose_std,
+                     result.update_stamps, result.ess, result.fading, result.degenerate,
+                     num_particles=cfg.filter.num_particles)
+    stats: dict = {}
+    if draw_map:
+        msg = recv()
+        if msg is not None:
+            grid, landmarks = msg
+            plot_map(work / 'map.png', grid, dataclasses.replace(result, landmarks=landmarks),
+                     cfg.map, title=None, stats_out=stats)
+    return stats
 
 
-class _PlotHelper:
-    """``map.png`` and ``uncertainty.png`` drawn in a forked process (``_plot_worker``) while
-    the caller writes the other products; the same functions and inputs as the serial path,
-    so the same files. Only started from a single-threaded process (fork start method)."""
+class _FigureHelper:
+    """``uncertainty.png`` and ``map.png`` drawn in a forked process (``helper.Forked``): the
+    first as soon as the filter is done, the second from the grid and the refined landmarks
+    the run sends it (``send_map``); the same functions and inputs as the inline path
+    (``write_map_products`` / ``write_run_report``), so the same files."""
 
-    def __init__(self, proc, conn, draws_map: bool) -> None:
-        self._proc, self._conn, self.draws_map = proc, conn, draws_map
+    def __init__(self, job, draws_map: bool) -> None:
+        self._job, self.draws_map = job, draws_map
 
     @classmethod
-    def start(cls, work: Path, grid, result, cfg: SlamConfig, num_particles) -> '_PlotHelper | None':
-        import multiprocessing as mp
-        import threading
-        if 'fork' not in mp.get_all_start_methods() or threading.active_count() != 1:
-            return None
-        ctx = mp.get_context('fork')
-        recv, send = ctx.Pipe(duplex=False)
+    def start(cls, work: Path, result, cfg: SlamConfig) -> '_FigureHelper | None':
+        from stsoslam_offline.helper import Forked
         draw_map = 'png' in set(cfg.map.exports) and cfg.map.render_png
-        proc = ctx.Process(target=_plot_worker, name='stsoslam-plots', daemon=True,
-                           args=(work, grid, result, cfg, num_particles, draw_map, send))
-        proc.start()
-        send.close()
-        return cls(proc, recv, draw_map)
+        job = Forked.start(_figures_worker, work, result, cfg, draw_map, inbox=True,
+                           name='stsoslam-plots')
+        return None if job is None else cls(job, draw_map)
 
-    def join(self, should_stop: Callable[[], bool] | None = None) -> dict:
+    def send_map(self, grid, landmarks) -> None:
+        self._job.send((grid, landmarks))
+
+    def result(self, should_stop: Callable[[], bool] | None = None) -> dict:
         """Wait for the helper; returns what plot_map put into its stats (run.json)."""
-        from stsoslam_offline.errors import Interrupted
-        while not self._conn.poll(0.1):
-            if should_stop is not None and should_stop():
-                raise Interrupted('interrupted while drawing the map')
-            if not self._proc.is_alive() and not self._conn.poll(0):
-                raise StsoslamError('the plot process ended unexpectedly (exit code '
-                                    f'{self._proc.exitcode})')
-        try:
-            msg = self._conn.recv()
-        except EOFError:
-            raise StsoslamError('the plot process ended without a result') from None
-        self._proc.join(5.0)
-        if msg[0] == 'error':
-            raise msg[1]
-        return msg[1]
+        return self._job.result(should_stop)
 
     def close(self) -> None:
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(1.0)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(1.0)
-        self._conn.close()
+        self._job.close()
 
 
 def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None, pairs=None) -> tuple:

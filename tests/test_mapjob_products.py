@@ -34,3 +34,28 @@ def test_run_json_records_cloud_voxels_and_the_files_agree(tmp_path):
     # one point per 5 cm voxel: no two points share a voxel
     keys = np.floor(pts[:, :2] / 0.05).astype(np.int64)
     assert np.unique(keys, axis=0).shape[0] == pts.shape[0]
+
+
+def test_figures_in_a_helper_process_are_the_inline_figures(tmp_path):
+    """map.helper_process / refine.helper_process: map.png and uncertainty.png drawn in a
+    forked helper, refinement registrations split with one: every product byte-identical to
+    the run without helpers (but the time-stamped DXF and the files quoting timings)."""
+    from stsoslam_offline.helper import second_cpu_free
+    if not second_cpu_free():
+        pytest.skip('this process may not fork a helper onto a second CPU')
+    log = short_sample_copy(tmp_path / 'in', scans=60)
+    runs = {}
+    for on in ('true', 'false'):
+        cfg = load_config(None, [f'map.helper_process={on}', f'refine.helper_process={on}'])
+        runs[on] = run_map(log, tmp_path / on, cfg)
+    assert runs['true']['execution'].pop('plots_in_helper_process') is True
+    assert 'plots_in_helper_process' not in runs['false']['execution']
+    assert runs['true']['execution'] == runs['false']['execution']
+    names = sorted(f.name for f in (tmp_path / 'true').iterdir())
+    assert names == sorted(f.name for f in (tmp_path / 'false').iterdir())
+    assert {'map.png', 'uncertainty.png', 'trajectory.tum', 'map.pgm', 'cloud.ply'} <= set(names)
+    for name in names:
+        if name in ('run.json', 'report.html', 'report.md', 'map.dxf', 'config.yaml'):
+            continue
+        assert (tmp_path / 'true' / name).read_bytes() == (tmp_path / 'false' / name).read_bytes(), name
+    assert runs['true']['map_products'] == runs['false']['map_products']

@@ -242,6 +242,12 @@ def test_map_run_parallel_writes_the_serial_products(tmp_path):
     p = run_map(log, tmp_path / 'parallel', cfg, parallel=True)
     reused = s['execution'].pop('scans_reused')      # serial: the render replays the first read
     assert reused['complete'] and reused['pairs'] == 60
+    # the figures are drawn in a forked helper in both modes (map.helper_process) when this
+    # machine lets the run use a second CPU
+    from stsoslam_offline.helper import second_cpu_free
+    helper = second_cpu_free()
+    assert s['execution'].pop('plots_in_helper_process', False) == helper
+    assert p['execution'].pop('plots_in_helper_process', False) == helper
     assert s['execution'] == {'frontend_process': False, 'render_in_frontend_process': False}
     assert 'scans_reused' not in p['execution']
     assert p['execution']['frontend_process'] and p['execution']['render_in_frontend_process']

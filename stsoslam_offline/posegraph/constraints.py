@@ -68,6 +68,16 @@ class EdgeStats:
     def reject(self, why: str) -> None:
         self.loop_rejected[why] = self.loop_rejected.get(why, 0) + 1
 
+    def merge(self, other: 'EdgeStats') -> None:
+        """Add ``other``'s counts (the stats of a part of the same search) to these."""
+        self.odometry_icp += other.odometry_icp
+        self.odometry_icp_second_guess += other.odometry_icp_second_guess
+        self.odometry_fallback += other.odometry_fallback
+        self.loop_candidates += other.loop_candidates
+        self.loop_accepted += other.loop_accepted
+        for why, n in other.loop_rejected.items():
+            self.loop_rejected[why] = self.loop_rejected.get(why, 0) + n
+
 
 def build_submap(kfs: KeyframeScans, members: NDArray[np.int64], anchor: int, nodes: F64,
                  cell_m: float) -> GridMap:
@@ -115,19 +125,24 @@ def _register(kfs: KeyframeScans, k: int, gm: GridMap, guess: F64, st: MatchSett
 
 
 def odometry_edges(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, st: MatchSettings,
-                   stats: EdgeStats) -> list[tuple[int, int, F64, F64]]:
+                   stats: EdgeStats, k_range: tuple[int, int] | None = None
+                   ) -> list[tuple[int, int, F64, F64]]:
     """Edges (k-1, k, z, Ω) between consecutive keyframes (see the module docstring).
 
     Args:
         path_nodes: (K, 3) the keyframes' poses on the filter's best path.
         raw_nodes: (K, 3) the keyframes' raw odometry poses (second guess).
+        k_range: (start, stop): only the edges into keyframes start .. stop-1 (default
+            (1, K): all). Each edge depends on the inputs alone, so the edges of a split range
+            are those of the whole, in order (``refine`` hands one half to a helper process).
     """
     out = []
     K = len(kfs.index)
     fallback = fallback_information(st)
     min_info = 1.0 / st.loop_degenerate_sigma_m ** 2
     prior_i = 1 if st.odom_prior == 'raw' else 0
-    for k in range(1, K):
+    k_start, k_stop = (1, K) if k_range is None else (max(1, k_range[0]), min(K, k_range[1]))
+    for k in range(k_start, k_stop):
         lo = max(0, k - st.submap_keyframes)
         members = np.arange(lo, k)
         gm = build_submap(kfs, members, k - 1, path_nodes, st.cell_m)

@@ -346,6 +346,79 @@ def _graph(nodes: F64, odo: list, loops: list, active: list, extra: list = ()) -
     return g
 
 
+# parts smaller than this stay in this process (a fork and a pipe cost a few ms)
+_HELPER_MIN_ITEMS = 64
+_WAIT = [0.0]          # seconds this process waited for its helpers (run.json: helper_wait_s)
+
+
+def _odometry_part(kfs, path_nodes, raw_nodes, st, k_range):
+    """Helper-process side of ``_odometry_edges_split``: the edges, their counts and its CPU."""
+    c0 = time.process_time()
+    stats = EdgeStats()
+    out = odometry_edges(kfs, path_nodes, raw_nodes, st, stats, k_range)
+    return out, stats, time.process_time() - c0
+
+
+def _odometry_edges_split(kfs, path_nodes, raw_nodes, st, stats, use_helper, should_stop):
+    """``odometry_edges`` over all keyframes, the second half in a forked helper when
+    ``use_helper`` and a second CPU is free (``helper.Forked``); returns (edges, the helper's
+    CPU seconds or None when it ran here alone)."""
+    K = len(kfs.index)
+    helper = None
+    if use_helper and K - 1 >= 2 * _HELPER_MIN_ITEMS:
+        from stsoslam_offline.helper import Forked
+        mid = 1 + (K - 1) // 2
+        helper = Forked.start(_odometry_part, kfs, path_nodes, raw_nodes, st, (mid, K),
+                              name='stsoslam-refine')
+    if helper is None:
+        return odometry_edges(kfs, path_nodes, raw_nodes, st, stats), None
+    try:
+        first = odometry_edges(kfs, path_nodes, raw_nodes, st, stats, (1, mid))
+        w = time.perf_counter()
+        second, st2, cpu = helper.result(should_stop)
+        _WAIT[0] += time.perf_counter() - w
+    finally:
+        helper.close()
+    stats.merge(st2)
+    return first + second, cpu
+
+
+def _loop_part(kfs, nodes, travel, pairs, st):
+    """Register the (j, k) ``pairs`` in order (one submap cache); (edges or None per pair,
+    their counts, CPU seconds)."""
+    c0 = time.process_time()
+    stats = EdgeStats()
+    submaps: dict = {}
+    out = [loop_edge(kfs, nodes, travel, j, k, st, stats, submaps) for j, k in pairs]
+    return out, stats, time.process_time() - c0
+
+
+def _loop_edges_split(kfs, nodes, travel, pairs, st, stats, use_helper, should_stop):
+    """``loop_edge`` for every (j, k) of ``pairs`` (one per pair, in order), the second half
+    in a forked helper when ``use_helper`` and a second CPU is free; returns (results, the
+    helper's CPU seconds or None)."""
+    helper = None
+    if use_helper and len(pairs) >= 2 * _HELPER_MIN_ITEMS:
+        from stsoslam_offline.helper import Forked
+        mid = len(pairs) // 2
+        helper = Forked.start(_loop_part, kfs, nodes, travel, pairs[mid:], st,
+                              name='stsoslam-refine')
+    if helper is None:
+        out, st1, _ = _loop_part(kfs, nodes, travel, pairs, st)
+        stats.merge(st1)
+        return out, None
+    try:
+        first, st1, _ = _loop_part(kfs, nodes, travel, pairs[:mid], st)
+        w = time.perf_counter()
+        second, st2, cpu = helper.result(should_stop)
+        _WAIT[0] += time.perf_counter() - w
+    finally:
+        helper.close()
+    stats.merge(st1)
+    stats.merge(st2)
+    return first + second, cpu
+
+
 def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel: F64, cfg,
                      should_stop: Callable[[], bool] | None = None,
                      edges_out: dict | None = None,
@@ -365,9 +438,17 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     stats = EdgeStats()
     timings: dict = {}
     K = len(kfs.index)
+    use_helper = bool(getattr(cfg, 'helper_process', False))
+    _WAIT[0] = 0.0
+    helper_cpu = 0.0              # CPU of the helper processes (not in this process's time)
+    helper_parts = 0
     w0, c0 = time.perf_counter(), time.process_time()
     mark('odometry_edges')
-    odo = odometry_edges(kfs, path_nodes, raw_nodes, st, stats)
+    odo, h_cpu = _odometry_edges_split(kfs, path_nodes, raw_nodes, st, stats, use_helper,
+                                       should_stop)
+    if h_cpu is not None:
+        helper_cpu += h_cpu
+        helper_parts += 1
     timings['odometry_edges_s'] = time.perf_counter() - w0
     timings['odometry_edges_cpu_s'] = time.process_time() - c0
     nodes = path_nodes.copy()
@@ -395,8 +476,12 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         mark(f'loop_search_{rnd}')
         w1, c1 = time.perf_counter(), time.process_time()
         new = 0
-        submaps: dict = {}            # the nodes are fixed during a round's search
         tree = cKDTree(nodes[:, :2])
+        # the pairs to register this round, in (k, j) order; each registration depends only
+        # on the pair and the (fixed) nodes, and a pair comes up at most once per round, so
+        # the pairs can be registered in two parts (one in a helper process) and the results
+        # taken in this order: the same loops as one pass
+        pending = []
         for k in range(0, K, max(cfg.loop_stride, 1)):
             if rnd == 0 and near_jump is not None and near_jump[k]:
                 continue
@@ -409,14 +494,20 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
                         np.hypot(*(prev[:2] - guess[:2])) < cfg.retry_shift_m
                         and abs(wrap_angle(prev[2] - guess[2])) < np.deg2rad(cfg.retry_shift_deg))):
                     continue
-                e = loop_edge(kfs, nodes, travel, j, k, st, stats, submaps)
-                if e is None:
-                    tried[(j, k)] = guess
-                else:
-                    tried[(j, k)] = True
-                    loops.append(e)
-                    active.append(True)
-                    new += 1
+                pending.append((j, k, guess))
+        found, h_cpu = _loop_edges_split(kfs, nodes, travel, [(j, k) for j, k, _ in pending], st,
+                                         stats, use_helper, should_stop)
+        if h_cpu is not None:
+            helper_cpu += h_cpu
+            helper_parts += 1
+        for (j, k, guess), e in zip(pending, found):
+            if e is None:
+                tried[(j, k)] = guess
+            else:
+                tried[(j, k)] = True
+                loops.append(e)
+                active.append(True)
+                new += 1
         t_match += time.perf_counter() - w1
         c_match += time.process_time() - c1
         mark(f'optimize_{rnd}')
@@ -444,6 +535,10 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         edges_out.update(odometry=odo, loops=loops, loops_active=active)
     timings.update({'loop_search_s': t_match, 'loop_search_cpu_s': c_match,
                     'optimize_s': t_opt, 'optimize_cpu_s': c_opt})
+    if helper_parts:
+        timings['helper_cpu_s'] = helper_cpu
+        timings['helper_parts'] = helper_parts
+        timings['helper_wait_s'] = _WAIT[0]
     out = {
         'nodes': K, 'odometry_edges': len(odo),
         'odometry_edges_icp': stats.odometry_icp,

@@ -211,3 +211,56 @@ def test_scans_inside_a_path_jump_follow_the_wheels():
     plain = propagate_to_scans(path, kf, before, after)  # without: the stuck scans stay stuck
     assert np.abs(plain[4:7, 0] - raw[4:7, 0]).max() > 0.3
     np.testing.assert_allclose(plain[kf], after, atol=1e-12)
+
+
+def test_registrations_split_with_a_helper_process_give_the_same_graph(corridor_run, monkeypatch):
+    """refine.helper_process: half of the odometry edges and of each round's loop
+    registrations in a forked helper: the same edges, stats and refined poses bit for bit
+    (parts of at least 2 items here, so the corridor's graph is split in every phase)."""
+    import dataclasses
+
+    from stsoslam_offline.helper import second_cpu_free
+    from stsoslam_offline.mapjob import paired_scans
+    from stsoslam_offline.posegraph import refine as refine_mod
+    from stsoslam_offline.posegraph import refine_result
+    if not second_cpu_free():
+        pytest.skip('this process may not fork a helper onto a second CPU')
+    cfg, log, result = corridor_run
+    monkeypatch.setattr(refine_mod, '_HELPER_MIN_ITEMS', 2)
+    outs = {}
+    for on in (False, True):
+        rcfg = dataclasses.replace(cfg.refine, helper_process=on)
+        outs[on] = refine_result(result, paired_scans(log, cfg), rcfg, cfg.frontend.max_range_m)
+    a, b = outs[False], outs[True]
+    assert b.stats['timings_s']['helper_parts'] >= 2     # odometry edges and a loop round
+    assert 'helper_parts' not in a.stats['timings_s']
+    assert np.array_equal(a.keyframe_poses, b.keyframe_poses)
+    assert np.array_equal(a.trajectory.poses, b.trajectory.poses)
+    assert np.array_equal(a.landmarks.means, b.landmarks.means)
+    for key in ('odometry_edges_icp', 'odometry_edges_fallback', 'loop_edges_proposed',
+                'loop_edges_accepted', 'loop_edges_rejected', 'loop_edges_kept', 'rounds',
+                'optimizer_iterations'):
+        assert a.stats[key] == b.stats[key], key
+    assert a.stats['loop_edges_accepted'] > 0
+
+
+def test_odometry_edges_of_split_ranges_are_those_of_the_whole(corridor_run):
+    from stsoslam_offline.mapjob import paired_scans
+    from stsoslam_offline.posegraph.constraints import EdgeStats, odometry_edges
+    from stsoslam_offline.posegraph.keyframes import collect_keyframe_scans
+    cfg, log, result = corridor_run
+    path = result.best_trajectory.poses
+    kf = select_keyframes(path, cfg.refine.keyframe_distance_m, cfg.refine.keyframe_angle_deg)
+    kfs = collect_keyframe_scans(paired_scans(log, cfg), kf, cfg.frontend.max_range_m,
+                                 cfg.refine.max_points)
+    pn, rn = path[kfs.index], result.odometry.poses[kfs.index]
+    K = len(kfs.index)
+    whole_stats, s1, s2 = EdgeStats(), EdgeStats(), EdgeStats()
+    whole = odometry_edges(kfs, pn, rn, cfg.refine, whole_stats)
+    parts = (odometry_edges(kfs, pn, rn, cfg.refine, s1, (0, K // 3))
+             + odometry_edges(kfs, pn, rn, cfg.refine, s2, (K // 3, K + 5)))
+    assert len(whole) == len(parts) == K - 1
+    for e, f in zip(whole, parts):
+        assert e[:2] == f[:2] and np.array_equal(e[2], f[2]) and np.array_equal(e[3], f[3])
+    s1.merge(s2)
+    assert s1 == whole_stats
