@@ -252,7 +252,14 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     # render and the exports instead of after them; None: drawn here). Started after the
     # refinement, whose own helper uses the second CPU (on Intel, started before it: the
     # three processes on two CPUs cost the refinement more than the figures gained).
-    figures = _FigureHelper.start(work, result, cfg) if cfg.map.helper_process else None
+    # With the render here (not in the front-end process), the helper also renders the
+    # point cloud and writes cloud.ply after uncertainty.png, while this process renders
+    # the grid.
+    cloud_from = None
+    if not streamed and 'ply' in set(cfg.map.exports):
+        cloud_from = (log_path, store if store is not None and store.available else None)
+    figures = (_FigureHelper.start(work, result, cfg, cloud_from)
+               if cfg.map.helper_process else None)
     try:
         return _finish_run(work, log_path, cfg, result, store, streamed, execution, timings,
                            checksum, meta, should_stop, relations, groundtruth, floorplan,
@@ -284,9 +291,11 @@ def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings
         execution['render_second_read_from_scan'] = rt.pop('second_read_from_scan', None)
         timings.update({f'render.{k}': v for k, v in rt.items()})
     else:
+        cloud_here = figures is None or not figures.renders_cloud
         grid, scan_points = render_grid(
             log_path, cfg, result.best_trajectory.poses, should_stop, stats_out=render_stats,
-            pairs=store.replay() if store is not None and store.available else None)
+            pairs=store.replay() if store is not None and store.available else None,
+            cloud=cloud_here)
     if store is not None:
         execution['scans_reused'] = store.summary()
         store.release()
@@ -342,12 +351,17 @@ def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings
         figures.send_map(grid, result.landmarks)
     write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
                        stats_out=render_stats,
-                       png_elsewhere=figures is not None and figures.draws_map)
+                       png_elsewhere=figures is not None and figures.draws_map,
+                       cloud_elsewhere=figures is not None and figures.renders_cloud)
     del scan_points, grid      # the report needs neither: free them before it is drawn
     if figures is not None:
         w_wait = time.perf_counter()
-        render_stats.update(figures.result(should_stop))
+        helper_stats = figures.result(should_stop)
         timings['export_wait_figures_s'] = time.perf_counter() - w_wait
+        for k in ('cloud_render_s', 'cloud_render_cpu_s', 'figures_cpu_s'):
+            if k in helper_stats:
+                timings[f'helper.{k}'] = helper_stats.pop(k)
+        render_stats.update(helper_stats)
         execution['plots_in_helper_process'] = True
     if floorplan is not None:
         from stsoslam_offline.evaluation.floorplan import check_run_folder, write_check_outputs
@@ -359,22 +373,40 @@ def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings
     return summary
 
 
-def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, recv) -> dict:
-    """Helper side of ``_FigureHelper``: uncertainty.png at once, then map.png from the
-    (grid, refined landmarks) the parent sends (None: no map); returns plot_map's stats."""
+def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, cloud_from, recv) -> dict:
+    """Helper side of ``_FigureHelper``: uncertainty.png at once; with ``cloud_from``
+    (log path, ScanStore or None) the point cloud along the final best path
+    (``render_grid`` without the grid: the scans kept by the run, or a second read) and
+    cloud.ply; then map.png from the (grid, refined landmarks) the parent sends (None: no
+    map). Returns the stats for run.json's map_products (plot_map's, the cloud's) and the
+    cloud render's seconds."""
     import dataclasses
 
     from stsoslam_offline.plotting import plot_map, plot_uncertainty
+    c0 = time.process_time()
     plot_uncertainty(work / 'uncertainty.png', result.trajectory.stamps, result.pose_std,
                      result.update_stamps, result.ess, result.fading, result.degenerate,
                      num_particles=cfg.filter.num_particles)
     stats: dict = {}
+    if cloud_from is not None:
+        from stsoslam_offline.mapping.exports import write_cloud_ply
+        log_path, store = cloud_from
+        w1, c1 = time.perf_counter(), time.process_time()
+        _, points = render_grid(log_path, cfg, result.best_trajectory.poses, None,
+                                stats_out=stats, pairs=store.replay() if store is not None else None,
+                                grid=False)
+        write_cloud_ply(work / 'cloud.ply', points, cfg.map)
+        stats['cloud_points_written'] = int(min(len(points), cfg.map.cloud_max_points))
+        del points
+        stats['cloud_render_s'] = time.perf_counter() - w1
+        stats['cloud_render_cpu_s'] = time.process_time() - c1
     if draw_map:
         msg = recv()
         if msg is not None:
             grid, landmarks = msg
             plot_map(work / 'map.png', grid, dataclasses.replace(result, landmarks=landmarks),
                      cfg.map, title=None, stats_out=stats)
+    stats['figures_cpu_s'] = time.process_time() - c0
     return stats
 
 
@@ -384,16 +416,18 @@ class _FigureHelper:
     the run sends it (``send_map``); the same functions and inputs as the inline path
     (``write_map_products`` / ``write_run_report``), so the same files."""
 
-    def __init__(self, job, draws_map: bool) -> None:
-        self._job, self.draws_map = job, draws_map
+    def __init__(self, job, draws_map: bool, renders_cloud: bool) -> None:
+        self._job, self.draws_map, self.renders_cloud = job, draws_map, renders_cloud
 
     @classmethod
-    def start(cls, work: Path, result, cfg: SlamConfig) -> '_FigureHelper | None':
+    def start(cls, work: Path, result, cfg: SlamConfig, cloud_from=None) -> '_FigureHelper | None':
+        """``cloud_from``: (log path, ScanStore or None) to render the cloud and write
+        cloud.ply there too, or None."""
         from stsoslam_offline.helper import Forked
         draw_map = 'png' in set(cfg.map.exports) and cfg.map.render_png
-        job = Forked.start(_figures_worker, work, result, cfg, draw_map, inbox=True,
+        job = Forked.start(_figures_worker, work, result, cfg, draw_map, cloud_from, inbox=True,
                            name='stsoslam-plots')
-        return None if job is None else cls(job, draw_map)
+        return None if job is None else cls(job, draw_map, cloud_from is not None)
 
     def send_map(self, grid, landmarks) -> None:
         self._job.send((grid, landmarks))
@@ -426,7 +460,8 @@ def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None, pairs=
 
 def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
                 should_stop: Callable[[], bool] | None = None,
-                stats_out: dict | None = None, pairs=None) -> tuple:
+                stats_out: dict | None = None, pairs=None, grid: bool = True,
+                cloud: bool = True) -> tuple:
     """Stream the log again (or ``pairs``: the same (scan, odometry pose) stream kept from the
     first read, ``pipeline.ScanStore.replay()``): the occupancy grid along ``poses`` (one per scan) and the
     scan points in the map frame for ``cloud.ply``, voxel-filtered (one centroid per
@@ -436,13 +471,14 @@ def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
     Args:
         stats_out: if given, receives ``{'grid': {...}, 'cloud': {...}}`` (rendered scans
             and beams; returns seen, points kept, final voxel side) for run.json.
+        grid, cloud: render the grid / the cloud (what is not rendered comes back None).
     Returns:
         (OccupancyGrid, (K, 2) cloud points [m]).
     """
     from stsoslam_offline.errors import Interrupted
     from stsoslam_offline.mapping.render_pass import RenderPass
 
-    rp = RenderPass(cfg.map)
+    rp = RenderPass(cfg.map, grid=grid, cloud=cloud)
     n_poses = len(poses)
     for i, (scan, _pose) in enumerate(paired_scans(log_path, cfg) if pairs is None else pairs):
         if should_stop is not None and should_stop():

@@ -410,7 +410,8 @@ _MALLOC_TRIM = None
 
 def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, cfg: MapConfig,
                        scan_points: np.ndarray | None = None, title: str | None = None,
-                       stats_out: dict | None = None, png_elsewhere: bool = False) -> list[Path]:
+                       stats_out: dict | None = None, png_elsewhere: bool = False,
+                       cloud_elsewhere: bool = False) -> list[Path]:
     """Write every product named in ``cfg.exports`` (except 'report') into ``out_dir``.
 
     Args:
@@ -425,6 +426,8 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
             (``png_cells_per_pixel``, ``dxf_occupied_points``, ``cloud_points_written``).
         png_elsewhere: ``map.png`` is drawn by someone else (``mapjob``'s plot helper
             process): skip it here.
+        cloud_elsewhere: ``cloud.ply`` is written by someone else (the same helper, from the
+            cloud it rendered): skip it here (``walls.ply`` is still written).
     Returns:
         The paths written, in this order: map.pgm, map.yaml, map.png, landmarks.geojson,
         landmarks.csv, map.dxf, cloud.ply, walls.ply (those enabled).
@@ -454,7 +457,7 @@ def write_map_products(out_dir: Path, result: SlamResult, grid: OccupancyGrid, c
             stats_out['dxf_occupied_points'] = int(occupied_mask(grid, cfg.occupied_thresh).sum())
         release_free_memory()    # ezdxf's entity objects
     if 'ply' in ex:
-        if scan_points is not None:
+        if scan_points is not None and not cloud_elsewhere:
             written.append(write_cloud_ply(out_dir / 'cloud.ply', scan_points, cfg))
             if stats_out is not None:
                 stats_out['cloud_points_written'] = int(min(len(scan_points), cfg.cloud_max_points))
