@@ -84,6 +84,74 @@ def _decompressor(name: str):
     return None
 
 
+# Decompress the next chunk in a background thread while the caller works through this one
+# (bz2 and lz4 release the GIL: on Intel 0.6 s of the 2 s read leaves the run's thread). The
+# same bytes in the same order either way; off with one CPU, or here for the reference path.
+PREFETCH = True
+
+
+def _two_cpus() -> bool:
+    try:
+        return len(os.sched_getaffinity(0)) >= 2
+    except (AttributeError, OSError):
+        return (os.cpu_count() or 1) >= 2
+
+
+def _decompress_into(box: list, dec, raw: bytes) -> None:
+    """Thread body: ``box`` gets [data, None] or [None, exception]."""
+    try:
+        box[:] = [dec(raw), None]
+    except Exception as err:  # noqa: BLE001 - handed to the caller, which reports it
+        box[:] = [None, err]
+
+
+class _Prefetch:
+    """Chunks of ``todo`` decompressed one ahead, in a thread (``PREFETCH``).
+
+    ``take(ci)`` returns what ``_chunk_data`` needs for ``ci`` (waiting for its thread, or
+    decompressing here when ``ci`` was not the one prefetched) and starts the thread of the
+    chunk after it in ``todo``. The file is read by the caller's thread only (one handle); at
+    most one thread runs, and none after the last chunk. A chunk that cannot be read is left
+    to ``_chunk_data`` (the same error, raised when its turn comes).
+    """
+
+    def __init__(self, reader: 'Ros1BagFile', todo: list) -> None:
+        self._r, self._todo = reader, todo
+        self._next = {id(ci): todo[i + 1] for i, ci in enumerate(todo[:-1])}
+        self._pending: tuple | None = None      # (chunk, raw tuple, thread, box)
+
+    def _start(self, ci) -> None:
+        import threading
+        try:
+            raw = self._r._chunk_raw(ci)
+        except FormatError:
+            return                       # reported when the chunk is loaded
+        box: list = [None, None]
+        t = threading.Thread(target=_decompress_into, args=(box, raw[0], raw[3]),
+                             name='stsoslam-bag-prefetch', daemon=True)
+        t.start()
+        self._pending = (ci, raw, t, box)
+
+    def take(self, ci):
+        got = None
+        if self._pending is not None:
+            pci, raw, t, box = self._pending
+            self._pending = None
+            t.join()
+            if pci is ci:
+                got = (raw, box[0], box[1])
+        if got is None:
+            raw = self._r._chunk_raw(ci)
+            try:
+                got = (raw, raw[0](raw[3]), None)
+            except Exception as err:  # noqa: BLE001 - _chunk_data reports it
+                got = (raw, None, err)
+        nxt = self._next.get(id(ci))
+        if nxt is not None:
+            self._start(nxt)
+        return got
+
+
 def parse_header(buf, at: int, end: int, where) -> dict[str, bytes]:
     """Fields ``name=value`` of a record header occupying ``buf[at:end]``; ``where(pos)`` names a
     position for errors."""
@@ -406,8 +474,9 @@ class Ros1BagFile:
         return max(s) + 1
 
     # -- chunks -----------------------------------------------------------------------------
-    def _chunk_data(self, ci: ChunkInfo) -> tuple[bytes, int, int]:
-        """(decompressed chunk data, file offset of the chunk's data, index records' offset)."""
+    def _chunk_raw(self, ci: ChunkInfo) -> tuple:
+        """(decompressor, compression name, size, compressed bytes, data offset, data length)
+        of the chunk at ``ci`` (read from the file; FormatError as ``_chunk_data``)."""
         fields, dpos, dl = self._record(ci.pos, 'chunk')
         self._op(fields, ci.pos, OP_CHUNK, 'chunk')
         comp = fields.get('compression', b'').decode('ascii', 'replace')
@@ -416,19 +485,33 @@ class Ros1BagFile:
             raise self._fail(ci.pos, f"chunk compression '{comp}' is not supported (none, bz2, lz4)")
         size = _u(fields, 'size', _U32, f'{self.path}: byte {ci.pos}: chunk')
         raw = self._read_at(dpos, dl, f'chunk ({comp})')
-        try:
-            data = dec(raw)
-        except Exception as err:    # library boundary: bz2 / lz4 errors
+        return dec, comp, size, raw, dpos, dl
+
+    def _chunk_data(self, ci: ChunkInfo, decompressed=None) -> tuple[bytes, int, int]:
+        """(decompressed chunk data, file offset of the chunk's data, index records' offset).
+
+        ``decompressed``: (``_chunk_raw``'s tuple, data or None, exception or None) when the
+        decompression already ran (``_Prefetch``); the same checks and errors follow."""
+        if decompressed is None:
+            dec, comp, size, raw, dpos, dl = self._chunk_raw(ci)
+            try:
+                data, failed = dec(raw), None
+            except Exception as err:    # library boundary: bz2 / lz4 errors
+                data, failed = None, err
+        else:
+            (dec, comp, size, raw, dpos, dl), data, failed = decompressed
+        if failed is not None:
             raise self._fail(dpos, f'chunk at byte {ci.pos}: {comp} data cannot be decompressed '
-                                   f'({type(err).__name__}: {err})') from err
+                                   f'({type(failed).__name__}: {failed})') from failed
         if len(data) != size:
             raise self._fail(dpos, f'chunk at byte {ci.pos}: decompressed to {len(data)} bytes, its header '
                                    f'says {size}')
         return data, dpos, dpos + dl
 
-    def _chunk_messages(self, ci: ChunkInfo, want: dict) -> list[tuple]:
-        """(time ns, chunk pos, offset, want[connection id], data) of the wanted messages in one chunk."""
-        data, dpos, _ = self._chunk_data(ci)
+    def _chunk_messages(self, ci: ChunkInfo, want: dict, decompressed=None) -> list[tuple]:
+        """(time ns, chunk pos, offset, want[connection id], data) of the wanted messages in one
+        chunk (``decompressed``: see ``_chunk_data``)."""
+        data, dpos, _ = self._chunk_data(ci, decompressed)
         n = len(data)
         out = []
         pos = 0
@@ -489,8 +572,12 @@ class Ros1BagFile:
         want = {c.id: c.id for c in conns}
         todo = sorted((ci for ci in self.chunks if any(cid in want for cid in ci.counts)),
                       key=lambda c: (c.start_time, c.pos))
-        return merge_chunks(todo, lambda ci: self._chunk_messages(ci, want), lambda ci: ci.start_time,
-                            on_error, located)
+        if PREFETCH and len(todo) > 1 and _two_cpus():
+            pre = _Prefetch(self, todo)
+            load = lambda ci: self._chunk_messages(ci, want, pre.take(ci))      # noqa: E731
+        else:
+            load = lambda ci: self._chunk_messages(ci, want)                    # noqa: E731
+        return merge_chunks(todo, load, lambda ci: ci.start_time, on_error, located)
 
     @staticmethod
     def chunk_location(item: tuple) -> str:

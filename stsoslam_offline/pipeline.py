@@ -442,21 +442,17 @@ class ScanStore:
         self.complete = self._kept is not None
         self._slots = (i_r, i_i)
 
-    def replay(self) -> Iterator:
-        """The kept pairs again, in order (only when ``complete`` and not released)."""
+    def replay(self) -> '_Replay':
+        """The kept pairs again, in order (only when ``complete`` and not released).
+
+        The iterator also has ``select(index)``: only the pairs at the increasing positions
+        ``index``, as (position, scan, pose), without building the Scans in between (the
+        refinement's keyframes: 1,866 of Intel's 13,631 scans).
+        """
         if not self.complete or self._kept is None:
             raise RuntimeError('ScanStore.replay: the stream was not kept whole')
-        from stsoslam_offline.types import Scan
-        i_r, i_i = self._slots
-        f64 = np.float64
-        for vals, pose, r32, i32 in self._kept:
-            if r32 or i32:
-                vals = list(vals)
-                if r32:
-                    vals[i_r] = vals[i_r].astype(f64)
-                if i32:
-                    vals[i_i] = vals[i_i].astype(f64)
-            yield Scan(*vals), pose
+        return _Replay(self._kept, self._slots)
+
 
     def take(self) -> list | None:
         """The rows kept since the last ``take`` (removed from this store), or None once the
@@ -502,6 +498,45 @@ class ScanStore:
         return {'pairs': self.pairs, 'kept_mib': round(self.bytes / 2 ** 20, 1),
                 'budget_mib': round(self.budget_b / 2 ** 20, 1), 'complete': self.complete,
                 'dropped_at_pair': self.dropped_at}
+
+
+
+class _Replay:
+    """``ScanStore.replay()``'s iterator of (scan, pose) pairs, plus ``select``."""
+
+    def __init__(self, kept: list, slots: tuple[int, int]) -> None:
+        self._kept, self._slots = kept, slots
+        self._it = None
+
+    def _pair(self, row):
+        from stsoslam_offline.types import Scan
+        vals, pose, r32, i32 = row
+        if r32 or i32:
+            i_r, i_i = self._slots
+            vals = list(vals)
+            if r32:
+                vals[i_r] = vals[i_r].astype(np.float64)
+            if i32:
+                vals[i_i] = vals[i_i].astype(np.float64)
+        return Scan(*vals), pose
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        if self._it is None:
+            self._it = iter(self._kept)
+        return self._pair(next(self._it))
+
+    def select(self, index) -> Iterator:
+        """(position, scan, pose) of the kept pairs at the increasing positions ``index``
+        (positions past the end are left out)."""
+        n = len(self._kept)
+        for i in index:
+            i = int(i)
+            if i >= n:
+                return
+            yield (i, *self._pair(self._kept[i]))
 
 
 class PairSource:

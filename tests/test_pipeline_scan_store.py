@@ -118,3 +118,28 @@ def test_negative_budget_is_a_config_error():
     from stsoslam_offline.errors import ConfigError
     with pytest.raises(ConfigError, match='reuse_scans_mib'):
         load_config(None, ['frontend.reuse_scans_mib=-1'])
+
+
+def test_keyframes_from_the_store_skip_building_the_other_scans():
+    """posegraph.keyframes.collect_keyframe_scans asks a ScanStore replay for the keyframe
+    positions alone (``select``): the same points as from the full stream."""
+    from pathlib import Path
+
+    from stsoslam_offline.config import load_config
+    from stsoslam_offline.mapjob import paired_scans
+    from stsoslam_offline.pipeline import ScanStore
+    from stsoslam_offline.posegraph.keyframes import collect_keyframe_scans
+    log = Path(__file__).resolve().parents[1] / 'sample_logs' / 'corridor.clf'
+    cfg = load_config(None, ['frontend.odometry=raw'])
+    store = ScanStore(64)
+    pairs = list(store.record(paired_scans(log, cfg)))
+    assert store.available
+    idx = np.array([0, 3, 4, 50, len(pairs) - 1, len(pairs) + 7])      # the last: past the end
+    got = collect_keyframe_scans(store.replay(), idx, 8.0, 150)
+    ref = collect_keyframe_scans(iter(pairs), idx, 8.0, 150)
+    assert np.array_equal(got.index, ref.index) and len(got.index) == 5
+    for a, b in zip(got.points + got.normals + got.good, ref.points + ref.normals + ref.good):
+        assert np.array_equal(a, b)
+    sel = list(store.replay().select([2, 9]))
+    assert [i for i, _, _ in sel] == [2, 9]
+    assert np.array_equal(sel[1][1].ranges, pairs[9][0].ranges) and np.array_equal(sel[1][2], pairs[9][1])

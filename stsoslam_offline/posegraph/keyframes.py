@@ -93,10 +93,15 @@ def collect_keyframe_scans(pairs: Iterable[tuple[Scan, object]], index: NDArray[
     pts_l, nrm_l, good_l = [], [], []
     k = 0
     K = want.shape[0]
-    for i, (scan, _pose) in enumerate(pairs):
+    # a stream that can hand out the wanted positions alone (``pipeline.ScanStore.replay()``:
+    # the same pairs, without building the others) is asked for them
+    select = getattr(pairs, 'select', None)
+    stream = (select(want) if select is not None
+              else ((i, scan, pose) for i, (scan, pose) in enumerate(pairs)))
+    for n_seen, (i, scan, _pose) in enumerate(stream):
         if k >= K:
             break
-        if should_stop is not None and (i & 63) == 0 and should_stop():
+        if should_stop is not None and (n_seen & 63) == 0 and should_stop():
             raise Interrupted('interrupted while collecting keyframe scans')
         if i != want[k]:
             continue

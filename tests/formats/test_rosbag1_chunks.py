@@ -340,3 +340,48 @@ def test_unindexed_bag_is_read_whole_leniently(tmp_path):
     assert meta.skipped_total == 1 and 'the rest of the file' not in meta.skipped[0].reason
     # the recovered sensor pose (from /tf_static inside the chunks) is the same
     np.testing.assert_array_equal(got[1].sensor_pose, want[1].sensor_pose)
+
+
+@pytest.mark.parametrize('compression', ['bz2', 'lz4'])
+def test_prefetched_chunks_read_as_without_and_corrupt_ones_fail_alike(tmp_path, compression, monkeypatch):
+    """rosbag1_chunks.PREFETCH (the next chunk decompressed in a thread): the same messages in
+    the same order, the same error for a corrupt chunk in the middle (strict and lenient), and
+    no thread left once the bag is read."""
+    import threading
+
+    import formats.rosbag1_chunks as rc
+    monkeypatch.setattr(rc, '_two_cpus', lambda: True)
+    p = shuffled_bag(tmp_path / 'sh.bag', compression)
+    out = {}
+    for on in (False, True):
+        monkeypatch.setattr(rc, 'PREFETCH', on)
+        out[on] = our_messages(p)
+    assert out[True] == out[False] == rosbags_messages(p)
+    assert threading.active_count() == 1
+    # corrupt the compressed data of a middle chunk
+    f = Ros1BagFile(p)
+    f.open()
+    ci = sorted(f.chunks, key=lambda c: (c.start_time, c.pos))[len(f.chunks) // 2]
+    _fields, dpos, dl = f._record(ci.pos, 'chunk')
+    f.close()
+    b = bytearray(p.read_bytes())
+    for q in range(dpos + 4, dpos + dl - 4):
+        b[q] ^= 0x5A
+    bad = tmp_path / 'bad.bag'
+    bad.write_bytes(bytes(b))
+    errs, lenient = {}, {}
+    for on in (False, True):
+        monkeypatch.setattr(rc, 'PREFETCH', on)
+        with pytest.raises(FormatError) as ei:
+            our_messages(bad)
+        errs[on] = (str(ei.value), ei.value.offset)
+        g = Ros1BagFile(bad)
+        g.open()
+        seen: list = []
+        try:
+            lenient[on] = [t for _, t, _ in g.messages_ids(on_error=seen.append)]
+        finally:
+            g.close()
+        assert len(seen) == 1
+    assert errs[True] == errs[False] and f'chunk at byte {ci.pos}' in errs[True][0]
+    assert lenient[True] == lenient[False] and 0 < len(lenient[True]) < 400
