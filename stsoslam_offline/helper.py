@@ -55,7 +55,7 @@ def _child(fn: Callable, args: tuple, kwargs: dict, conn, inbox) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         if inbox is not None:
-            kwargs = {**kwargs, 'recv': inbox.recv}
+            kwargs = {**kwargs, 'recv': inbox.recv, 'reply': lambda obj: conn.send(('part', obj))}
         value = fn(*args, **kwargs)
         conn.send(('ok', value))
     except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
@@ -69,8 +69,10 @@ class Forked:
     """``fn(*args, **kwargs)`` running in a forked child (see the module docstring).
 
     With ``inbox=True`` the child's ``fn`` also gets ``recv`` (a callable returning the next
-    object the parent passes to ``send``): a helper can start early (import matplotlib, draw
-    what it already has) and wait there for inputs the parent computes meanwhile.
+    object the parent passes to ``send``) and ``reply`` (sends an object back before the end,
+    taken by the parent's ``receive``): a helper can start early (import matplotlib, draw
+    what it already has), wait there for inputs the parent computes meanwhile and hand back
+    intermediate results.
     """
 
     def __init__(self, proc, conn, inbox) -> None:
@@ -102,6 +104,34 @@ class Forked:
             raise RuntimeError('this helper was started without an inbox')
         self._inbox.send(obj)
 
+    def _next(self, should_stop: Callable[[], bool] | None) -> tuple:
+        while not self._conn.poll(0.1):
+            if should_stop is not None and should_stop():
+                raise Interrupted('interrupted while waiting for the helper process')
+            if not self._proc.is_alive() and not self._conn.poll(0):
+                raise StsoslamError(f'the helper process {self._proc.name} ended unexpectedly '
+                                    f'(exit code {self._proc.exitcode})')
+        try:
+            return self._conn.recv()
+        except EOFError:
+            raise StsoslamError(f'the helper process {self._proc.name} ended without a '
+                                'result') from None
+
+    def receive(self, should_stop: Callable[[], bool] | None = None) -> Any:
+        """The next object the child passed to ``reply`` (its exception is raised here)."""
+        try:
+            msg = self._next(should_stop)
+        except BaseException:
+            self.close()
+            raise
+        if msg[0] == 'error':
+            self.close()
+            raise msg[1]
+        if msg[0] != 'part':
+            self.close()
+            raise StsoslamError(f'the helper process {self._proc.name} returned before replying')
+        return msg[1]
+
     def result(self, should_stop: Callable[[], bool] | None = None) -> Any:
         """Wait for the child's return value (its exception is raised here).
 
@@ -110,17 +140,9 @@ class Forked:
             StsoslamError: the child died without a result.
         """
         try:
-            while not self._conn.poll(0.1):
-                if should_stop is not None and should_stop():
-                    raise Interrupted('interrupted while waiting for the helper process')
-                if not self._proc.is_alive() and not self._conn.poll(0):
-                    raise StsoslamError(f'the helper process {self._proc.name} ended unexpectedly '
-                                        f'(exit code {self._proc.exitcode})')
-            try:
-                msg = self._conn.recv()
-            except EOFError:
-                raise StsoslamError(f'the helper process {self._proc.name} ended without a '
-                                    'result') from None
+            msg = self._next(should_stop)
+            while msg[0] == 'part':              # replies nobody asked for
+                msg = self._next(should_stop)
             self._proc.join(5.0)
         finally:
             self.close()

@@ -16,6 +16,7 @@ one pose per scan, refined by the pose graph unless ``refine.posegraph`` is off)
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -234,36 +235,45 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     timings.update({f'slam.{k}': v for k, v in result.timings_s.items()})
     release_free_memory()     # the filter's working set is garbage now: give it back first
 
-    # Pose-graph refinement (refine.posegraph; stsoslam_offline.posegraph): the best path and
-    # the landmark map are replaced by the refined ones before anything is drawn from them;
-    # the filter's own path is kept as trajectory_unrefined.tum.
-    unrefined = None
-    refine_stats = None
-    if cfg.refine.posegraph:
-        result, unrefined, refine_stats = refine_run(
-            log_path, cfg, result, should_stop,
-            pairs=store.replay() if store is not None and store.available else None)
-        timings['refine_s'] = refine_stats['timings_s']['total_s']
-        timings['refine_cpu_s'] = refine_stats['timings_s']['total_cpu_s']
-        release_free_memory()
-
-    # uncertainty.png now and map.png once the grid exists, in a forked helper
-    # (map.helper_process: matplotlib's import and the two figures, ~2 s CPU, beside the
-    # render and the exports instead of after them; None: drawn here). Started after the
-    # refinement, whose own helper uses the second CPU (on Intel, started before it: the
-    # three processes on two CPUs cost the refinement more than the figures gained).
-    # With the render here (not in the front-end process), the helper also renders the
-    # point cloud and writes cloud.ply after uncertainty.png, while this process renders
-    # the grid.
+    # uncertainty.png and map.png in a forked helper (map.helper_process: matplotlib's import
+    # and the two figures, ~2 s CPU, beside the refinement, the render and the exports instead
+    # of after them; None: drawn here). With the render here (not in the front-end process)
+    # the helper also renders the point cloud along the final path and writes cloud.ply
+    # while this process renders the grid. Forked now, it waits until the refinement's loop
+    # search (whose own helper uses the second CPU) is over: ``go`` at its first
+    # optimisation (on Intel, drawing at once cost the refinement more than it gained).
     cloud_from = None
     if not streamed and 'ply' in set(cfg.map.exports):
         cloud_from = (log_path, store if store is not None and store.available else None)
     figures = (_FigureHelper.start(work, result, cfg, cloud_from)
                if cfg.map.helper_process else None)
     try:
+        # Pose-graph refinement (refine.posegraph; stsoslam_offline.posegraph): the best path
+        # and the landmark map are replaced by the refined ones before anything is drawn from
+        # them; the filter's own path is kept as trajectory_unrefined.tum. With
+        # refine.helper_process the landmark re-fit finishes in a helper during the render.
+        unrefined = refine_stats = pending = None
+        if cfg.refine.posegraph:
+            result, unrefined, refine_stats, pending = refine_run(
+                log_path, cfg, result, should_stop,
+                pairs=store.replay() if store is not None and store.available else None,
+                on_phase=None if figures is None else figures.on_phase,
+                landmarks_later=figures is not None)
+            timings['refine_s'] = refine_stats['timings_s']['total_s']
+            timings['refine_cpu_s'] = refine_stats['timings_s']['total_cpu_s']
+            release_free_memory()
+        if figures is not None:
+            # the helper moves the landmarks (then renders the cloud) while this process
+            # renders the grid
+            figures.go()
+            figures.send_final(result.best_trajectory.poses if figures.renders_cloud else None,
+                               None if pending is None else pending.landmarks_inputs)
+        elif pending is not None:
+            result = dataclasses.replace(result, landmarks=pending.finish_landmarks())
+            pending = None
         return _finish_run(work, log_path, cfg, result, store, streamed, execution, timings,
                            checksum, meta, should_stop, relations, groundtruth, floorplan,
-                           figures, unrefined, refine_stats)
+                           figures, unrefined, refine_stats, pending)
     finally:
         if figures is not None:
             figures.close()
@@ -271,9 +281,10 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
 
 def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings, checksum,
                 meta, should_stop, relations, groundtruth, floorplan, figures, unrefined,
-                refine_stats) -> dict:
+                refine_stats, pending=None) -> dict:
     """``_run_into`` after the refinement: render, exports, report (``figures``: the
-    helper drawing map.png and uncertainty.png, or None)."""
+    helper drawing map.png and uncertainty.png, or None; ``pending``: the refinement's
+    output whose landmarks are still being moved, or None)."""
     from stsoslam_offline.evaluation.trajectory import write_tum
     from stsoslam_offline.mapping.exports import write_map_products
 
@@ -296,6 +307,9 @@ def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings
             log_path, cfg, result.best_trajectory.poses, should_stop, stats_out=render_stats,
             pairs=store.replay() if store is not None and store.available else None,
             cloud=cloud_here)
+    if pending is not None:
+        result = dataclasses.replace(
+            result, landmarks=pending.finish_landmarks(figures.receive(should_stop)))
     if store is not None:
         execution['scans_reused'] = store.summary()
         store.release()
@@ -373,26 +387,33 @@ def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings
     return summary
 
 
-def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, cloud_from, recv) -> dict:
-    """Helper side of ``_FigureHelper``: uncertainty.png at once; with ``cloud_from``
-    (log path, ScanStore or None) the point cloud along the final best path
-    (``render_grid`` without the grid: the scans kept by the run, or a second read) and
-    cloud.ply; then map.png from the (grid, refined landmarks) the parent sends (None: no
-    map). Returns the stats for run.json's map_products (plot_map's, the cloud's) and the
-    cloud render's seconds."""
+def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, cloud_from, recv,
+                    reply) -> dict:
+    """Helper side of ``_FigureHelper``: once the parent says go, uncertainty.png; with
+    ``cloud_from`` (log path, ScanStore or None) the point cloud along the final best path
+    the parent sends (``render_grid`` without the grid: the scans kept by the run, or a
+    second read) and cloud.ply; then map.png from the (grid, refined landmarks) the parent
+    sends (None: no map). Returns the stats for run.json's map_products (plot_map's, the
+    cloud's) and the helper's seconds."""
     import dataclasses
 
-    from stsoslam_offline.plotting import plot_map, plot_uncertainty
+    recv()                                  # 'go' (see _run_into)
     c0 = time.process_time()
+    from stsoslam_offline.plotting import plot_map, plot_uncertainty
     plot_uncertainty(work / 'uncertainty.png', result.trajectory.stamps, result.pose_std,
                      result.update_stamps, result.ess, result.fading, result.degenerate,
                      num_particles=cfg.filter.num_particles)
     stats: dict = {}
-    if cloud_from is not None:
+    poses, landmark_inputs = recv()         # the final best path (T, 3), the re-fit's inputs
+    if landmark_inputs is not None:
+        from stsoslam_offline.posegraph.refine import moved_landmarks
+        reply(moved_landmarks(landmark_inputs))
+        del landmark_inputs
+    if cloud_from is not None and poses is not None:
         from stsoslam_offline.mapping.exports import write_cloud_ply
         log_path, store = cloud_from
         w1, c1 = time.perf_counter(), time.process_time()
-        _, points = render_grid(log_path, cfg, result.best_trajectory.poses, None,
+        _, points = render_grid(log_path, cfg, poses, None,
                                 stats_out=stats, pairs=store.replay() if store is not None else None,
                                 grid=False)
         write_cloud_ply(work / 'cloud.ply', points, cfg.map)
@@ -429,6 +450,29 @@ class _FigureHelper:
                            name='stsoslam-plots')
         return None if job is None else cls(job, draw_map, cloud_from is not None)
 
+    _went = False
+
+    def go(self) -> None:
+        """Let the helper start drawing (once; later calls do nothing)."""
+        if not self._went:
+            self._went = True
+            self._job.send('go')
+
+    def on_phase(self, name: str) -> None:
+        """``refine_result``'s phase hook: go at the first optimisation."""
+        if name == 'optimize_0':
+            self.go()
+
+    def send_final(self, poses, landmark_inputs) -> None:
+        """After the refinement: the final best path (T, 3) for the cloud (None: no cloud
+        here) and the landmark re-fit's inputs (``RefineOutput.landmarks_inputs``; None:
+        nothing to move); the moved landmarks then come back by ``receive``."""
+        self._job.send((None if poses is None else np.ascontiguousarray(poses), landmark_inputs))
+
+    def receive(self, should_stop: Callable[[], bool] | None = None):
+        """The (landmarks, moved, CPU s) the helper computed from ``send_final``'s inputs."""
+        return self._job.receive(should_stop)
+
     def send_map(self, grid, landmarks) -> None:
         self._job.send((grid, landmarks))
 
@@ -440,22 +484,29 @@ class _FigureHelper:
         self._job.close()
 
 
-def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None, pairs=None) -> tuple:
+def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None, pairs=None,
+               on_phase=None, landmarks_later: bool = False) -> tuple:
     """Pose-graph refinement of a finished run (``posegraph.refine_result``), streaming the log
     a second time for the keyframe scans (or ``pairs``: the same (scan, odometry pose) stream
     kept from the first read, ``pipeline.ScanStore.replay()``).
 
+    Args:
+        on_phase: ``refine_result``'s phase hook.
+        landmarks_later: the landmark re-fit in a helper process (``refine_result``).
     Returns:
         (result with the refined best trajectory and moved landmarks, the filter's best
-        trajectory, the refinement's stats for run.json).
+        trajectory, the refinement's stats for run.json, and None — or, while the helper
+        still moves the landmarks, the ``RefineOutput`` whose ``finish_landmarks()`` gives
+        them: the result's ``landmarks`` are None until then).
     """
     import dataclasses
     from stsoslam_offline.posegraph import refine_result
 
     out = refine_result(result, paired_scans(log_path, cfg) if pairs is None else pairs, cfg.refine,
-                        cfg.frontend.max_range_m, should_stop)
+                        cfg.frontend.max_range_m, should_stop, on_phase=on_phase,
+                        landmarks_later=landmarks_later)
     refined = dataclasses.replace(result, best_trajectory=out.trajectory, landmarks=out.landmarks)
-    return refined, result.best_trajectory, out.stats
+    return refined, result.best_trajectory, out.stats, (out if out.landmarks_inputs is not None else None)
 
 
 def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,

@@ -23,7 +23,7 @@ def _fails():
     raise StsoslamError('log.bag: topic /scan message #3: broken')
 
 
-def _echo_twice(prefix, recv):
+def _echo_twice(prefix, recv, reply):
     return [prefix + recv(), prefix + recv()]
 
 
@@ -88,3 +88,24 @@ def test_no_helper_inside_a_batch_task_or_beside_another_thread(monkeypatch):
         t.join()
     monkeypatch.setattr(helper.os, 'sched_getaffinity', lambda pid: {0}, raising=False)
     assert not second_cpu_free()
+
+
+def _replies(recv, reply):
+    x = recv()
+    reply(x * 2)
+    reply(x * 3)
+    return 'done'
+
+
+@needs_fork
+def test_replies_come_back_in_order_before_the_result():
+    job = Forked.start(_replies, inbox=True)
+    job.send(7)
+    assert job.receive() == 14 and job.receive() == 21
+    assert job.result() == 'done'
+    job = Forked.start(_replies, inbox=True)       # replies nobody takes do not hide the result
+    job.send(1)
+    assert job.result() == 'done'
+    job = Forked.start(_fails)
+    with pytest.raises(StsoslamError, match='broken'):
+        job.receive()

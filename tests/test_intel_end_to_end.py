@@ -46,7 +46,8 @@ def test_intel_relations_within_bound(shared_data):
 
     # the same filter run, refined by the pose graph (about 14 s CPU more)
     cfg_refine = load_config(overrides=['refine.posegraph=true'])
-    refined, unrefined, stats = refine_run(log, cfg_refine, res)
+    refined, unrefined, stats, pending = refine_run(log, cfg_refine, res)
+    assert pending is None                         # landmarks_later off: moved already
     assert unrefined is res.best_trajectory and len(refined.best_trajectory) == 13631
     assert stats['loop_edges_kept'] > 0, stats
     score = evaluate_relations(refined.best_trajectory, rel)

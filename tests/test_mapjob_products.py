@@ -59,3 +59,7 @@ def test_figures_in_a_helper_process_are_the_inline_figures(tmp_path):
             continue
         assert (tmp_path / 'true' / name).read_bytes() == (tmp_path / 'false' / name).read_bytes(), name
     assert runs['true']['map_products'] == runs['false']['map_products']
+    # the landmark re-fit ran in the helper, and moved the same landmarks
+    assert 'landmarks_helper_cpu_s' in runs['true']['refine']['timings_s']
+    assert 'landmarks_helper_cpu_s' not in runs['false']['refine']['timings_s']
+    assert runs['true']['refine']['landmarks_moved'] == runs['false']['refine']['landmarks_moved']

@@ -64,11 +64,29 @@ class RefineOutput:
             pruned, optimiser iterations, CPU and wall seconds per stage).
     """
     trajectory: Trajectory
-    landmarks: MapLandmarks
+    landmarks: MapLandmarks | None
     keyframe_index: NDArray[np.int64]
     keyframe_poses: F64
     keyframe_poses_before: F64
     stats: dict = field(default_factory=dict)
+    # ``refine_result(landmarks_later=True)``: the landmark re-fit not done yet, its inputs
+    # (``move_landmarks``' arguments); ``landmarks`` is None until ``finish_landmarks``
+    landmarks_inputs: tuple | None = None
+
+    def finish_landmarks(self, computed: tuple | None = None) -> MapLandmarks:
+        """The moved landmark map: ``computed`` ((landmarks, moved, CPU s) from
+        ``moved_landmarks(self.landmarks_inputs)`` run elsewhere, e.g. in a helper process),
+        or the re-fit run here now; ``stats`` gets ``landmarks_moved``."""
+        if self.landmarks_inputs is not None:
+            inputs, self.landmarks_inputs = self.landmarks_inputs, None
+            here = computed is None
+            if here:
+                computed = moved_landmarks(inputs)
+            self.landmarks, moved, cpu = computed
+            self.stats['landmarks_moved'] = moved
+            tm = self.stats.setdefault('timings_s', {})
+            tm['landmarks_later_cpu_s' if here else 'landmarks_helper_cpu_s'] = cpu
+        return self.landmarks
 
 
 def settings_from_config(cfg) -> MatchSettings:
@@ -553,9 +571,18 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     return nodes, out
 
 
+def moved_landmarks(inputs: tuple) -> tuple:
+    """``move_landmarks(*inputs)`` (``RefineOutput.landmarks_inputs``): (landmarks, moved,
+    its CPU seconds)."""
+    c0 = time.process_time()
+    landmarks, moved = move_landmarks(*inputs)
+    return landmarks, moved, time.process_time() - c0
+
+
 def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
                   should_stop: Callable[[], bool] | None = None,
-                  on_phase: Callable[[str], None] | None = None) -> RefineOutput:
+                  on_phase: Callable[[str], None] | None = None,
+                  landmarks_later: bool = False) -> RefineOutput:
     """Refine ``result.best_trajectory`` with a pose graph (module docstring).
 
     Args:
@@ -567,6 +594,10 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
         should_stop: polled while streaming and between rounds.
         on_phase: called with each phase's name as it starts (``keyframes``, then those of
             ``refine_keyframes``, ``propagate``, ``landmarks``; ``end`` last).
+        landmarks_later: leave step 5 (the landmark re-fit) to the caller:
+            ``landmarks`` is then None and ``landmarks_inputs`` holds its inputs until
+            ``RefineOutput.finish_landmarks()`` (``mapjob`` has its helper process run it
+            while it renders the grid; the same landmarks bit for bit).
     Returns:
         RefineOutput; ``stats['timings_s']`` has wall and CPU seconds per stage.
     Raises:
@@ -599,9 +630,13 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
         stats['path_jumps'] = int(jumps.sum())
     poses = propagate_to_scans(path, kf_index, before, after, raw, jumps)
     mark('landmarks')
-    landmarks, moved = move_landmarks(result.landmarks, before, after, cfg.landmark_radius_m,
-                                      kfs if cfg.landmark_refit else None)
-    stats['landmarks_moved'] = moved
+    inputs = (result.landmarks, before, after, cfg.landmark_radius_m,
+              kfs if cfg.landmark_refit else None)
+    if landmarks_later:
+        landmarks = None
+    else:
+        landmarks, moved = move_landmarks(*inputs)
+        stats['landmarks_moved'] = moved
     stats['keyframe_points_bytes'] = kfs.nbytes
     corr = between(before, after)
     stats['keyframe_correction_m'] = {'mean': float(np.hypot(corr[:, 0], corr[:, 1]).mean()),
@@ -615,4 +650,4 @@ def refine_result(result: SlamResult, pairs: Iterable, cfg, max_range_m: float,
     tm['total_cpu_s'] = time.process_time() - c0
     mark('end')
     return RefineOutput(Trajectory(result.best_trajectory.stamps.copy(), poses), landmarks,
-                        kf_index, after, before, stats)
+                        kf_index, after, before, stats, inputs if landmarks_later else None)
