@@ -318,14 +318,9 @@ def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings
 
     t0 = time.perf_counter()
     write_tum(result.best_trajectory, work / 'trajectory.tum')
-    write_tum(result.trajectory, work / 'trajectory_filtered.tum')
-    write_tum(result.odometry, work / 'odometry.tum')
-    if unrefined is not None:
-        write_tum(unrefined, work / 'trajectory_unrefined.tum')
+    if figures is None:         # else the helper wrote them during the refinement
+        _write_filter_products(work, result, unrefined)
     (work / 'config.yaml').write_text(dump_yaml(cfg))
-    np.savez_compressed(work / 'diagnostics.npz', update_stamps=result.update_stamps,
-                        ess=result.ess, fading=result.fading, pose_std=result.pose_std,
-                        stamps=result.trajectory.stamps)
     summary = {
         'tool': 'stsoslam-offline', 'version': __version__,
         'python': platform.python_version(), 'numpy': np.__version__,
@@ -387,6 +382,20 @@ def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings
     return summary
 
 
+def _write_filter_products(work: Path, result, unrefined) -> None:
+    """The products that need only the filter's run: trajectory_filtered.tum, odometry.tum,
+    trajectory_unrefined.tum (``unrefined``: the filter's best path, None without the
+    refinement) and diagnostics.npz."""
+    from stsoslam_offline.evaluation.trajectory import write_tum
+    write_tum(result.trajectory, work / 'trajectory_filtered.tum')
+    write_tum(result.odometry, work / 'odometry.tum')
+    if unrefined is not None:
+        write_tum(unrefined, work / 'trajectory_unrefined.tum')
+    np.savez_compressed(work / 'diagnostics.npz', update_stamps=result.update_stamps,
+                        ess=result.ess, fading=result.fading, pose_std=result.pose_std,
+                        stamps=result.trajectory.stamps)
+
+
 def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, cloud_from, recv,
                     reply) -> dict:
     """Helper side of ``_FigureHelper``: once the parent says go, uncertainty.png; with
@@ -403,6 +412,8 @@ def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, cloud_f
     plot_uncertainty(work / 'uncertainty.png', result.trajectory.stamps, result.pose_std,
                      result.update_stamps, result.ess, result.fading, result.degenerate,
                      num_particles=cfg.filter.num_particles)
+    # forked before the refinement: ``result`` is the filter's (its best path the unrefined one)
+    _write_filter_products(work, result, result.best_trajectory if cfg.refine.posegraph else None)
     stats: dict = {}
     poses, landmark_inputs = recv()         # the final best path (T, 3), the re-fit's inputs
     if landmark_inputs is not None:
