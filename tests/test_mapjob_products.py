@@ -36,13 +36,19 @@ def test_run_json_records_cloud_voxels_and_the_files_agree(tmp_path):
     assert np.unique(keys, axis=0).shape[0] == pts.shape[0]
 
 
-def test_figures_in_a_helper_process_are_the_inline_figures(tmp_path):
+def test_figures_in_a_helper_process_are_the_inline_figures(tmp_path, monkeypatch):
     """map.helper_process / refine.helper_process: map.png and uncertainty.png drawn in a
     forked helper, refinement registrations split with one: every product byte-identical to
     the run without helpers (but the time-stamped DXF and the files quoting timings)."""
-    from stsoslam_offline.helper import second_cpu_free
-    if not second_cpu_free():
+    import multiprocessing as mp
+    import os
+
+    from stsoslam_offline import helper
+    if 'fork' not in mp.get_all_start_methods() or len(os.sched_getaffinity(0)) < 2:
         pytest.skip('this process may not fork a helper onto a second CPU')
+    # earlier tests of the suite leave threads behind (test_batch: Dask's IO loop), which
+    # makes helper.second_cpu_free refuse; the run's own checks are tested in test_helper
+    monkeypatch.setattr(helper, 'second_cpu_free', lambda: True)
     log = short_sample_copy(tmp_path / 'in', scans=60)
     runs = {}
     for on in ('true', 'false'):

@@ -219,12 +219,17 @@ def test_registrations_split_with_a_helper_process_give_the_same_graph(corridor_
     (parts of at least 2 items here, so the corridor's graph is split in every phase)."""
     import dataclasses
 
-    from stsoslam_offline.helper import second_cpu_free
+    import multiprocessing as mp
+    import os
+
+    from stsoslam_offline import helper
     from stsoslam_offline.mapjob import paired_scans
     from stsoslam_offline.posegraph import refine as refine_mod
     from stsoslam_offline.posegraph import refine_result
-    if not second_cpu_free():
+    if 'fork' not in mp.get_all_start_methods() or len(os.sched_getaffinity(0)) < 2:
         pytest.skip('this process may not fork a helper onto a second CPU')
+    # threads other tests left behind (Dask's IO loop) would make second_cpu_free refuse
+    monkeypatch.setattr(helper, 'second_cpu_free', lambda: True)
     cfg, log, result = corridor_run
     monkeypatch.setattr(refine_mod, '_HELPER_MIN_ITEMS', 2)
     outs = {}
