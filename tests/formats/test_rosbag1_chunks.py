@@ -352,12 +352,13 @@ def test_prefetched_chunks_read_as_without_and_corrupt_ones_fail_alike(tmp_path,
     import formats.rosbag1_chunks as rc
     monkeypatch.setattr(rc, '_two_cpus', lambda: True)
     p = shuffled_bag(tmp_path / 'sh.bag', compression)
+    threads_before = threading.active_count()
     out = {}
     for on in (False, True):
         monkeypatch.setattr(rc, 'PREFETCH', on)
         out[on] = our_messages(p)
     assert out[True] == out[False] == rosbags_messages(p)
-    assert threading.active_count() == 1
+    assert threading.active_count() == threads_before
     # corrupt the compressed data of a middle chunk
     f = Ros1BagFile(p)
     f.open()
