@@ -16,6 +16,7 @@ one pose per scan, refined by the pose graph unless ``refine.posegraph`` is off)
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -205,9 +206,6 @@ def _metadata_dict(meta) -> dict:
 
 def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, should_stop,
               relations, groundtruth, floorplan, parallel: bool | None = None) -> dict:
-    from stsoslam_offline.evaluation.trajectory import write_tum
-    from stsoslam_offline.mapping.exports import write_map_products
-
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     checksum = input_checksum(log_path)
@@ -237,18 +235,58 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
     timings.update({f'slam.{k}': v for k, v in result.timings_s.items()})
     release_free_memory()     # the filter's working set is garbage now: give it back first
 
-    # Pose-graph refinement (refine.posegraph; stsoslam_offline.posegraph): the best path and
-    # the landmark map are replaced by the refined ones before anything is drawn from them;
-    # the filter's own path is kept as trajectory_unrefined.tum.
-    unrefined = None
-    refine_stats = None
-    if cfg.refine.posegraph:
-        result, unrefined, refine_stats = refine_run(
-            log_path, cfg, result, should_stop,
-            pairs=store.replay() if store is not None and store.available else None)
-        timings['refine_s'] = refine_stats['timings_s']['total_s']
-        timings['refine_cpu_s'] = refine_stats['timings_s']['total_cpu_s']
-        release_free_memory()
+    # uncertainty.png and map.png in a forked helper (map.helper_process: matplotlib's import
+    # and the two figures, ~2 s CPU, beside the refinement, the render and the exports instead
+    # of after them; None: drawn here). With the render here (not in the front-end process)
+    # the helper also renders the point cloud along the final path and writes cloud.ply
+    # while this process renders the grid. Forked now, it waits until the refinement's loop
+    # search (whose own helper uses the second CPU) is over: ``go`` at its first
+    # optimisation (on Intel, drawing at once cost the refinement more than it gained).
+    cloud_from = None
+    if not streamed and 'ply' in set(cfg.map.exports):
+        cloud_from = (log_path, store if store is not None and store.available else None)
+    figures = (_FigureHelper.start(work, result, cfg, cloud_from)
+               if cfg.map.helper_process else None)
+    try:
+        # Pose-graph refinement (refine.posegraph; stsoslam_offline.posegraph): the best path
+        # and the landmark map are replaced by the refined ones before anything is drawn from
+        # them; the filter's own path is kept as trajectory_unrefined.tum. With
+        # refine.helper_process the landmark re-fit finishes in a helper during the render.
+        unrefined = refine_stats = pending = None
+        if cfg.refine.posegraph:
+            result, unrefined, refine_stats, pending = refine_run(
+                log_path, cfg, result, should_stop,
+                pairs=store.replay() if store is not None and store.available else None,
+                on_phase=None if figures is None else figures.on_phase,
+                landmarks_later=figures is not None)
+            timings['refine_s'] = refine_stats['timings_s']['total_s']
+            timings['refine_cpu_s'] = refine_stats['timings_s']['total_cpu_s']
+            release_free_memory()
+        if figures is not None:
+            # the helper moves the landmarks (then renders the cloud) while this process
+            # renders the grid
+            figures.go()
+            figures.send_final(result.best_trajectory.poses if figures.renders_cloud else None,
+                               None if pending is None else pending.landmarks_inputs)
+        elif pending is not None:
+            result = dataclasses.replace(result, landmarks=pending.finish_landmarks())
+            pending = None
+        return _finish_run(work, log_path, cfg, result, store, streamed, execution, timings,
+                           checksum, meta, should_stop, relations, groundtruth, floorplan,
+                           figures, unrefined, refine_stats, pending)
+    finally:
+        if figures is not None:
+            figures.close()
+
+
+def _finish_run(work, log_path, cfg, result, store, streamed, execution, timings, checksum,
+                meta, should_stop, relations, groundtruth, floorplan, figures, unrefined,
+                refine_stats, pending=None) -> dict:
+    """``_run_into`` after the refinement: render, exports, report (``figures``: the
+    helper drawing map.png and uncertainty.png, or None; ``pending``: the refinement's
+    output whose landmarks are still being moved, or None)."""
+    from stsoslam_offline.evaluation.trajectory import write_tum
+    from stsoslam_offline.mapping.exports import write_map_products
 
     # Second pass over the log for the occupancy grid and the point cloud: streaming keeps
     # memory flat (no scan is kept from the first pass).
@@ -264,9 +302,14 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         execution['render_second_read_from_scan'] = rt.pop('second_read_from_scan', None)
         timings.update({f'render.{k}': v for k, v in rt.items()})
     else:
+        cloud_here = figures is None or not figures.renders_cloud
         grid, scan_points = render_grid(
             log_path, cfg, result.best_trajectory.poses, should_stop, stats_out=render_stats,
-            pairs=store.replay() if store is not None and store.available else None)
+            pairs=store.replay() if store is not None and store.available else None,
+            cloud=cloud_here)
+    if pending is not None:
+        result = dataclasses.replace(
+            result, landmarks=pending.finish_landmarks(figures.receive(should_stop)))
     if store is not None:
         execution['scans_reused'] = store.summary()
         store.release()
@@ -275,14 +318,9 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
 
     t0 = time.perf_counter()
     write_tum(result.best_trajectory, work / 'trajectory.tum')
-    write_tum(result.trajectory, work / 'trajectory_filtered.tum')
-    write_tum(result.odometry, work / 'odometry.tum')
-    if unrefined is not None:
-        write_tum(unrefined, work / 'trajectory_unrefined.tum')
+    if figures is None:         # else the helper wrote them during the refinement
+        _write_filter_products(work, result, unrefined)
     (work / 'config.yaml').write_text(dump_yaml(cfg))
-    np.savez_compressed(work / 'diagnostics.npz', update_stamps=result.update_stamps,
-                        ess=result.ess, fading=result.fading, pose_std=result.pose_std,
-                        stamps=result.trajectory.stamps)
     summary = {
         'tool': 'stsoslam-offline', 'version': __version__,
         'python': platform.python_version(), 'numpy': np.__version__,
@@ -317,126 +355,175 @@ def _run_into(work: Path, log_path: Path, cfg: SlamConfig, run_slam, progress, s
         summary['groundtruth'] = evaluate_groundtruth(result.best_trajectory, gt)
         if unrefined is not None:
             summary['groundtruth_unrefined'] = evaluate_groundtruth(unrefined, gt)
-    # map.png and uncertainty.png (matplotlib: ~2 s CPU with its import) in a forked helper
-    # while this process writes the other products (parallel runs only)
-    plots = _PlotHelper.start(work, grid, result, cfg, summary.get('particles')) \
-        if execution['frontend_process'] else None
-    try:
-        write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
-                           stats_out=render_stats,
-                           png_elsewhere=plots is not None and plots.draws_map)
-        del scan_points, grid      # the report needs neither: free them before it is drawn
-        if plots is not None:
-            render_stats.update(plots.join(should_stop))
-            execution['plots_in_helper_process'] = True
-    finally:
-        if plots is not None:
-            plots.close()
+    # map.png (matplotlib) in the helper while this process writes the other products
+    if figures is not None and figures.draws_map:
+        figures.send_map(grid, result.landmarks)
+    write_map_products(work, result, grid, cfg.map, scan_points=scan_points,
+                       stats_out=render_stats,
+                       png_elsewhere=figures is not None and figures.draws_map,
+                       cloud_elsewhere=figures is not None and figures.renders_cloud)
+    del scan_points, grid      # the report needs neither: free them before it is drawn
+    if figures is not None:
+        w_wait = time.perf_counter()
+        helper_stats = figures.result(should_stop)
+        timings['export_wait_figures_s'] = time.perf_counter() - w_wait
+        for k in ('cloud_render_s', 'cloud_render_cpu_s', 'figures_cpu_s'):
+            if k in helper_stats:
+                timings[f'helper.{k}'] = helper_stats.pop(k)
+        render_stats.update(helper_stats)
+        execution['plots_in_helper_process'] = True
     if floorplan is not None:
         from stsoslam_offline.evaluation.floorplan import check_run_folder, write_check_outputs
         report = check_run_folder(work, Path(floorplan))
         write_check_outputs(work, report)
         summary['distance_checks'] = report.to_dict() if hasattr(report, 'to_dict') else report
     timings['export_s'] = time.perf_counter() - t0
-    write_run_report(work, summary, result, uncertainty_drawn=plots is not None)
+    write_run_report(work, summary, result, uncertainty_drawn=figures is not None)
     return summary
 
 
-def _plot_worker(work: Path, grid, result, cfg: SlamConfig, num_particles, draw_map: bool,
-                 conn) -> None:
-    """Forked helper: map.png (if ``draw_map``) and uncertainty.png; sends ('ok', stats) or
-    ('error', exception) on ``conn``."""
-    import signal
-    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the parent decides (it terminates us)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    try:
-        from stsoslam_offline.plotting import plot_map, plot_uncertainty
-        stats: dict = {}
-        if draw_map:
-            plot_map(work / 'map.png', grid, result, cfg.map, title=None, stats_out=stats)
-        plot_uncertainty(work / 'uncertainty.png', result.trajectory.stamps, result.pose_std,
-                         result.update_stamps, result.ess, result.fading, result.degenerate,
-                         num_particles=num_particles)
-        conn.send(('ok', stats))
-    except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
-        from stsoslam_offline.pipeline import _picklable
-        conn.send(('error', _picklable(err)))
-    finally:
-        conn.close()
+def _write_filter_products(work: Path, result, unrefined) -> None:
+    """The products that need only the filter's run: trajectory_filtered.tum, odometry.tum,
+    trajectory_unrefined.tum (``unrefined``: the filter's best path, None without the
+    refinement) and diagnostics.npz."""
+    from stsoslam_offline.evaluation.trajectory import write_tum
+    write_tum(result.trajectory, work / 'trajectory_filtered.tum')
+    write_tum(result.odometry, work / 'odometry.tum')
+    if unrefined is not None:
+        write_tum(unrefined, work / 'trajectory_unrefined.tum')
+    np.savez_compressed(work / 'diagnostics.npz', update_stamps=result.update_stamps,
+                        ess=result.ess, fading=result.fading, pose_std=result.pose_std,
+                        stamps=result.trajectory.stamps)
 
 
-class _PlotHelper:
-    """``map.png`` and ``uncertainty.png`` drawn in a forked process (``_plot_worker``) while
-    the caller writes the other products; the same functions and inputs as the serial path,
-    so the same files. Only started from a single-threaded process (fork start method)."""
+def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, cloud_from, recv,
+                    reply) -> dict:
+    """Helper side of ``_FigureHelper``: once the parent says go, uncertainty.png; with
+    ``cloud_from`` (log path, ScanStore or None) the point cloud along the final best path
+    the parent sends (``render_grid`` without the grid: the scans kept by the run, or a
+    second read) and cloud.ply; then map.png from the (grid, refined landmarks) the parent
+    sends (None: no map). Returns the stats for run.json's map_products (plot_map's, the
+    cloud's) and the helper's seconds."""
+    import dataclasses
 
-    def __init__(self, proc, conn, draws_map: bool) -> None:
-        self._proc, self._conn, self.draws_map = proc, conn, draws_map
+    recv()                                  # 'go' (see _run_into)
+    c0 = time.process_time()
+    from stsoslam_offline.plotting import plot_map, plot_uncertainty
+    plot_uncertainty(work / 'uncertainty.png', result.trajectory.stamps, result.pose_std,
+                     result.update_stamps, result.ess, result.fading, result.degenerate,
+                     num_particles=cfg.filter.num_particles)
+    # forked before the refinement: ``result`` is the filter's (its best path the unrefined one)
+    _write_filter_products(work, result, result.best_trajectory if cfg.refine.posegraph else None)
+    stats: dict = {}
+    poses, landmark_inputs = recv()         # the final best path (T, 3), the re-fit's inputs
+    if landmark_inputs is not None:
+        from stsoslam_offline.posegraph.refine import moved_landmarks
+        reply(moved_landmarks(landmark_inputs))
+        del landmark_inputs
+    if cloud_from is not None and poses is not None:
+        from stsoslam_offline.mapping.exports import write_cloud_ply
+        log_path, store = cloud_from
+        w1, c1 = time.perf_counter(), time.process_time()
+        _, points = render_grid(log_path, cfg, poses, None,
+                                stats_out=stats, pairs=store.replay() if store is not None else None,
+                                grid=False)
+        write_cloud_ply(work / 'cloud.ply', points, cfg.map)
+        stats['cloud_points_written'] = int(min(len(points), cfg.map.cloud_max_points))
+        del points
+        stats['cloud_render_s'] = time.perf_counter() - w1
+        stats['cloud_render_cpu_s'] = time.process_time() - c1
+    if draw_map:
+        msg = recv()
+        if msg is not None:
+            grid, landmarks = msg
+            plot_map(work / 'map.png', grid, dataclasses.replace(result, landmarks=landmarks),
+                     cfg.map, title=None, stats_out=stats)
+    stats['figures_cpu_s'] = time.process_time() - c0
+    return stats
+
+
+class _FigureHelper:
+    """``uncertainty.png`` and ``map.png`` drawn in a forked process (``helper.Forked``): the
+    first as soon as the filter is done, the second from the grid and the refined landmarks
+    the run sends it (``send_map``); the same functions and inputs as the inline path
+    (``write_map_products`` / ``write_run_report``), so the same files."""
+
+    def __init__(self, job, draws_map: bool, renders_cloud: bool) -> None:
+        self._job, self.draws_map, self.renders_cloud = job, draws_map, renders_cloud
 
     @classmethod
-    def start(cls, work: Path, grid, result, cfg: SlamConfig, num_particles) -> '_PlotHelper | None':
-        import multiprocessing as mp
-        import threading
-        if 'fork' not in mp.get_all_start_methods() or threading.active_count() != 1:
-            return None
-        ctx = mp.get_context('fork')
-        recv, send = ctx.Pipe(duplex=False)
+    def start(cls, work: Path, result, cfg: SlamConfig, cloud_from=None) -> '_FigureHelper | None':
+        """``cloud_from``: (log path, ScanStore or None) to render the cloud and write
+        cloud.ply there too, or None."""
+        from stsoslam_offline.helper import Forked
         draw_map = 'png' in set(cfg.map.exports) and cfg.map.render_png
-        proc = ctx.Process(target=_plot_worker, name='stsoslam-plots', daemon=True,
-                           args=(work, grid, result, cfg, num_particles, draw_map, send))
-        proc.start()
-        send.close()
-        return cls(proc, recv, draw_map)
+        job = Forked.start(_figures_worker, work, result, cfg, draw_map, cloud_from, inbox=True,
+                           name='stsoslam-plots')
+        return None if job is None else cls(job, draw_map, cloud_from is not None)
 
-    def join(self, should_stop: Callable[[], bool] | None = None) -> dict:
+    _went = False
+
+    def go(self) -> None:
+        """Let the helper start drawing (once; later calls do nothing)."""
+        if not self._went:
+            self._went = True
+            self._job.send('go')
+
+    def on_phase(self, name: str) -> None:
+        """``refine_result``'s phase hook: go at the first optimisation."""
+        if name == 'optimize_0':
+            self.go()
+
+    def send_final(self, poses, landmark_inputs) -> None:
+        """After the refinement: the final best path (T, 3) for the cloud (None: no cloud
+        here) and the landmark re-fit's inputs (``RefineOutput.landmarks_inputs``; None:
+        nothing to move); the moved landmarks then come back by ``receive``."""
+        self._job.send((None if poses is None else np.ascontiguousarray(poses), landmark_inputs))
+
+    def receive(self, should_stop: Callable[[], bool] | None = None):
+        """The (landmarks, moved, CPU s) the helper computed from ``send_final``'s inputs."""
+        return self._job.receive(should_stop)
+
+    def send_map(self, grid, landmarks) -> None:
+        self._job.send((grid, landmarks))
+
+    def result(self, should_stop: Callable[[], bool] | None = None) -> dict:
         """Wait for the helper; returns what plot_map put into its stats (run.json)."""
-        from stsoslam_offline.errors import Interrupted
-        while not self._conn.poll(0.1):
-            if should_stop is not None and should_stop():
-                raise Interrupted('interrupted while drawing the map')
-            if not self._proc.is_alive() and not self._conn.poll(0):
-                raise StsoslamError('the plot process ended unexpectedly (exit code '
-                                    f'{self._proc.exitcode})')
-        try:
-            msg = self._conn.recv()
-        except EOFError:
-            raise StsoslamError('the plot process ended without a result') from None
-        self._proc.join(5.0)
-        if msg[0] == 'error':
-            raise msg[1]
-        return msg[1]
+        return self._job.result(should_stop)
 
     def close(self) -> None:
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(1.0)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(1.0)
-        self._conn.close()
+        self._job.close()
 
 
-def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None, pairs=None) -> tuple:
+def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None, pairs=None,
+               on_phase=None, landmarks_later: bool = False) -> tuple:
     """Pose-graph refinement of a finished run (``posegraph.refine_result``), streaming the log
     a second time for the keyframe scans (or ``pairs``: the same (scan, odometry pose) stream
     kept from the first read, ``pipeline.ScanStore.replay()``).
 
+    Args:
+        on_phase: ``refine_result``'s phase hook.
+        landmarks_later: the landmark re-fit in a helper process (``refine_result``).
     Returns:
         (result with the refined best trajectory and moved landmarks, the filter's best
-        trajectory, the refinement's stats for run.json).
+        trajectory, the refinement's stats for run.json, and None — or, while the helper
+        still moves the landmarks, the ``RefineOutput`` whose ``finish_landmarks()`` gives
+        them: the result's ``landmarks`` are None until then).
     """
     import dataclasses
     from stsoslam_offline.posegraph import refine_result
 
     out = refine_result(result, paired_scans(log_path, cfg) if pairs is None else pairs, cfg.refine,
-                        cfg.frontend.max_range_m, should_stop)
+                        cfg.frontend.max_range_m, should_stop, on_phase=on_phase,
+                        landmarks_later=landmarks_later)
     refined = dataclasses.replace(result, best_trajectory=out.trajectory, landmarks=out.landmarks)
-    return refined, result.best_trajectory, out.stats
+    return refined, result.best_trajectory, out.stats, (out if out.landmarks_inputs is not None else None)
 
 
 def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
                 should_stop: Callable[[], bool] | None = None,
-                stats_out: dict | None = None, pairs=None) -> tuple:
+                stats_out: dict | None = None, pairs=None, grid: bool = True,
+                cloud: bool = True) -> tuple:
     """Stream the log again (or ``pairs``: the same (scan, odometry pose) stream kept from the
     first read, ``pipeline.ScanStore.replay()``): the occupancy grid along ``poses`` (one per scan) and the
     scan points in the map frame for ``cloud.ply``, voxel-filtered (one centroid per
@@ -446,13 +533,14 @@ def render_grid(log_path: Path, cfg: SlamConfig, poses: np.ndarray,
     Args:
         stats_out: if given, receives ``{'grid': {...}, 'cloud': {...}}`` (rendered scans
             and beams; returns seen, points kept, final voxel side) for run.json.
+        grid, cloud: render the grid / the cloud (what is not rendered comes back None).
     Returns:
         (OccupancyGrid, (K, 2) cloud points [m]).
     """
     from stsoslam_offline.errors import Interrupted
     from stsoslam_offline.mapping.render_pass import RenderPass
 
-    rp = RenderPass(cfg.map)
+    rp = RenderPass(cfg.map, grid=grid, cloud=cloud)
     n_poses = len(poses)
     for i, (scan, _pose) in enumerate(paired_scans(log_path, cfg) if pairs is None else pairs):
         if should_stop is not None and should_stop():

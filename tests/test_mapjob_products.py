@@ -34,3 +34,38 @@ def test_run_json_records_cloud_voxels_and_the_files_agree(tmp_path):
     # one point per 5 cm voxel: no two points share a voxel
     keys = np.floor(pts[:, :2] / 0.05).astype(np.int64)
     assert np.unique(keys, axis=0).shape[0] == pts.shape[0]
+
+
+def test_figures_in_a_helper_process_are_the_inline_figures(tmp_path, monkeypatch):
+    """map.helper_process / refine.helper_process: map.png and uncertainty.png drawn in a
+    forked helper, refinement registrations split with one: every product byte-identical to
+    the run without helpers (but the time-stamped DXF and the files quoting timings)."""
+    import multiprocessing as mp
+    import os
+
+    from stsoslam_offline import helper
+    if 'fork' not in mp.get_all_start_methods() or len(os.sched_getaffinity(0)) < 2:
+        pytest.skip('this process may not fork a helper onto a second CPU')
+    # earlier tests of the suite leave threads behind (test_batch: Dask's IO loop), which
+    # makes helper.second_cpu_free refuse; the run's own checks are tested in test_helper
+    monkeypatch.setattr(helper, 'second_cpu_free', lambda: True)
+    log = short_sample_copy(tmp_path / 'in', scans=60)
+    runs = {}
+    for on in ('true', 'false'):
+        cfg = load_config(None, [f'map.helper_process={on}', f'refine.helper_process={on}'])
+        runs[on] = run_map(log, tmp_path / on, cfg)
+    assert runs['true']['execution'].pop('plots_in_helper_process') is True
+    assert 'plots_in_helper_process' not in runs['false']['execution']
+    assert runs['true']['execution'] == runs['false']['execution']
+    names = sorted(f.name for f in (tmp_path / 'true').iterdir())
+    assert names == sorted(f.name for f in (tmp_path / 'false').iterdir())
+    assert {'map.png', 'uncertainty.png', 'trajectory.tum', 'map.pgm', 'cloud.ply'} <= set(names)
+    for name in names:
+        if name in ('run.json', 'report.html', 'report.md', 'map.dxf', 'config.yaml'):
+            continue
+        assert (tmp_path / 'true' / name).read_bytes() == (tmp_path / 'false' / name).read_bytes(), name
+    assert runs['true']['map_products'] == runs['false']['map_products']
+    # the landmark re-fit ran in the helper, and moved the same landmarks
+    assert 'landmarks_helper_cpu_s' in runs['true']['refine']['timings_s']
+    assert 'landmarks_helper_cpu_s' not in runs['false']['refine']['timings_s']
+    assert runs['true']['refine']['landmarks_moved'] == runs['false']['refine']['landmarks_moved']
