@@ -234,6 +234,14 @@ def _stage_child(stage: str, log: Path, out: Path, result: Path, overrides: list
         from stsoslam_offline.pipeline import run_slam
         res = run_slam(paired_scans(log, cfg), cfg)
         info.update(scans=int(res.counts.get('scans', 0)), updates=int(res.counts.get('updates', 0)))
+    elif stage == 'map-quiet':
+        # no sampler thread here: a second thread would keep the run's forked helpers
+        # (stsoslam_offline.helper) from starting; the parent samples the process tree
+        from stsoslam_offline.mapjob import run_map
+        summary = run_map(log, out, cfg, force=True)
+        info.update(scans=summary['counts']['scans'], updates=summary['counts'].get('updates'),
+                    timings_s=summary['timings_s'], execution=summary.get('execution'),
+                    landmarks=summary.get('counts', {}).get('landmarks'))
     elif stage == 'map':
         from stsoslam_offline.mapjob import run_map
         sampler = _RssSampler()
@@ -416,40 +424,9 @@ class _RssSampler:
 
     @staticmethod
     def children_rss_mib() -> float:
-        """VmRSS summed over all descendant processes (the front-end process of a parallel
-        run, ``pipeline.ProcessFrontend`` — a grandchild when the forkserver started it — and
-        the fork server itself), from ``/proc/PID/task/*/children``."""
-        def kids_of(pid: str) -> list[str]:
-            out: list[str] = []
-            try:
-                tasks = os.listdir(f'/proc/{pid}/task')
-            except OSError:
-                return out
-            for tid in tasks:
-                try:
-                    with open(f'/proc/{pid}/task/{tid}/children', encoding='ascii') as fh:
-                        out += fh.read().split()
-                except OSError:
-                    pass
-            return out
-
-        total = 0.0
-        todo, seen = kids_of(str(os.getpid())), set()
-        while todo:
-            kid = todo.pop()
-            if kid in seen:
-                continue
-            seen.add(kid)
-            try:
-                with open(f'/proc/{kid}/status', encoding='ascii') as fh:
-                    for line in fh:
-                        if line.startswith('VmRSS:'):
-                            total += int(line.split()[1]) / 1024.0
-                            break
-            except OSError:
-                continue
-            todo += kids_of(kid)
-        return total
+        """VmRSS summed over all descendant processes (``tree_rss_kib`` less this process)."""
+        me = os.getpid()
+        return max(tree_rss_kib(me) - tree_rss_kib_own(me), 0) / 1024.0
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -581,29 +558,54 @@ def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None
     return _with_peak(info)
 
 
-def tree_rss_kib(root: int) -> int:
-    """Sum of VmRSS [KiB] over ``root`` and its descendants now (Linux /proc; 0 if gone).
+def tree_rss_kib_own(pid: int) -> int:
+    """VmRSS [KiB] of process ``pid`` alone (0 when it is gone)."""
+    try:
+        with open(f'/proc/{pid}/status', encoding='ascii') as fh:
+            for line in fh:
+                if line.startswith('VmRSS:'):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
 
-    RSS counts pages shared between the processes once per process, so the sum is an upper
-    bound of what the tree holds."""
-    children: dict[int, list[int]] = {}
-    rss: dict[int, int] = {}
-    for entry in os.listdir('/proc'):
-        if not entry.isdigit():
-            continue
+
+def tree_rss_kib(root: int) -> int:
+    """Sum of VmRSS [KiB] over process ``root`` and its descendants now (Linux
+    ``/proc/PID/task/*/children``; 0 when ``root`` is gone): the front-end process of a parallel
+    run (a grandchild when the forkserver started it), the fork server, the forked helpers.
+
+    RSS counts pages shared between the processes (a fork's copy-on-write pages) once per
+    process, so the sum is an upper bound of what the tree holds."""
+    def kids_of(pid: int) -> list[int]:
+        out: list[int] = []
         try:
-            with open(f'/proc/{entry}/status') as f:
-                fields = dict(line.split(':', 1) for line in f if ':' in line)
+            tasks = os.listdir(f'/proc/{pid}/task')
         except OSError:
-            continue
-        pid = int(entry)
-        children.setdefault(int(fields.get('PPid', '0').strip() or 0), []).append(pid)
-        rss[pid] = int(fields.get('VmRSS', '0 kB').split()[0]) if 'VmRSS' in fields else 0
-    total, todo = 0, [root]
+            return out
+        for tid in tasks:
+            try:
+                with open(f'/proc/{pid}/task/{tid}/children', encoding='ascii') as fh:
+                    out += [int(k) for k in fh.read().split()]
+            except OSError:
+                pass
+        return out
+
+    total, todo, seen = 0, [root], set()
     while todo:
         pid = todo.pop()
-        total += rss.get(pid, 0)
-        todo.extend(children.get(pid, []))
+        if pid in seen:
+            continue
+        seen.add(pid)
+        try:
+            with open(f'/proc/{pid}/status', encoding='ascii') as fh:
+                for line in fh:
+                    if line.startswith('VmRSS:'):
+                        total += int(line.split()[1])
+                        break
+        except OSError:
+            continue
+        todo += kids_of(pid)
     return total
 
 
