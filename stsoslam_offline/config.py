@@ -134,8 +134,8 @@ class FrontendConfig:
     loop_drift_m: float = 0.3                  # ... the landmarks were last seen (0: no check), and
     loop_drift_deg: float = 3.0                # <= loop_drift_deg + loop_drift_deg_per_m * travel
     loop_drift_deg_per_m: float = 0.2
-    loop_drift_deg_per_rad: float = 1.0        # ... + this * odometry rotation |dtheta| summed since then [rad] (spins in place; session 7)
-    loop_retire_duplicates: bool = True        # after a correction free the drifted stretch's landmarks that repeat old ones (session 7):
+    loop_drift_deg_per_rad: float = 0.0        # ... + this * odometry rotation |dtheta| summed since then [rad] (spins in place; session 7: 1.0 with loop_retire_duplicates pushed Intel's refinement to its LM cap, +1.6 s)
+    loop_retire_duplicates: bool = False       # after a correction free the drifted stretch's landmarks that repeat old ones (session 7):
     loop_dup_offset_m: float = 0.3             # ... same wall within this perpendicular distance,
     loop_dup_deg: float = 5.0                  # ... direction,
     loop_dup_gap_m: float = 0.5                # ... gap between the extents,
