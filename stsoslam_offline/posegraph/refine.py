@@ -377,6 +377,14 @@ def _odometry_part(kfs, path_nodes, raw_nodes, st, k_range):
     return out, stats, time.process_time() - c0
 
 
+def _helper_result(helper, should_stop):
+    """The forked helper's return value; the time waited for it goes to ``_WAIT``."""
+    w = time.perf_counter()
+    value = helper.result(should_stop)
+    _WAIT[0] += time.perf_counter() - w
+    return value
+
+
 def _odometry_edges_split(kfs, path_nodes, raw_nodes, st, stats, use_helper, should_stop):
     """``odometry_edges`` over all keyframes, the second half in a forked helper when
     ``use_helper`` and a second CPU is free (``helper.Forked``); returns (edges, the helper's
@@ -392,9 +400,7 @@ def _odometry_edges_split(kfs, path_nodes, raw_nodes, st, stats, use_helper, sho
         return odometry_edges(kfs, path_nodes, raw_nodes, st, stats), None
     try:
         first = odometry_edges(kfs, path_nodes, raw_nodes, st, stats, (1, mid))
-        w = time.perf_counter()
-        second, st2, cpu = helper.result(should_stop)
-        _WAIT[0] += time.perf_counter() - w
+        second, st2, cpu = _helper_result(helper, should_stop)
     finally:
         helper.close()
     stats.merge(st2)
@@ -427,9 +433,7 @@ def _loop_edges_split(kfs, nodes, travel, pairs, st, stats, use_helper, should_s
         return out, None
     try:
         first, st1, _ = _loop_part(kfs, nodes, travel, pairs[:mid], st)
-        w = time.perf_counter()
-        second, st2, cpu = helper.result(should_stop)
-        _WAIT[0] += time.perf_counter() - w
+        second, st2, cpu = _helper_result(helper, should_stop)
     finally:
         helper.close()
     stats.merge(st1)
