@@ -54,3 +54,18 @@ def stop_in_chain(err: BaseException) -> KeyboardInterrupt | None:
         seen.add(id(e))
         e = e.__cause__ or e.__context__
     return None
+
+
+def picklable_error(err: BaseException, where: str) -> BaseException:
+    """``err`` if it survives pickling (to go back from a child process to its parent), else a
+    StsoslamError with its text or a RuntimeError naming ``where`` with its traceback."""
+    import pickle
+    import traceback
+    try:
+        pickle.loads(pickle.dumps(err))
+        return err
+    except Exception:  # noqa: BLE001
+        if isinstance(err, StsoslamError):
+            return StsoslamError(str(err))
+        return RuntimeError(f'{where}: {type(err).__name__}: {err}\n'
+                            + ''.join(traceback.format_exception(err)))

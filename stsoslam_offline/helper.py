@@ -20,7 +20,7 @@ import os
 import sys
 from typing import Any, Callable
 
-from stsoslam_offline.errors import Interrupted, StsoslamError
+from stsoslam_offline.errors import Interrupted, StsoslamError, picklable_error
 
 
 def second_cpu_free() -> bool:
@@ -59,8 +59,7 @@ def _child(fn: Callable, args: tuple, kwargs: dict, conn, inbox) -> None:
         value = fn(*args, **kwargs)
         conn.send(('ok', value))
     except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
-        from stsoslam_offline.pipeline import _picklable
-        conn.send(('error', _picklable(err)))
+        conn.send(('error', picklable_error(err, 'helper process')))
     finally:
         conn.close()
 

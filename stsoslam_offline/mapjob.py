@@ -129,7 +129,6 @@ def paired_scans(log_path: Path, cfg: SlamConfig, meta_out: dict | None = None):
 
 
 def _clip_range(scan, max_range: float):
-    import dataclasses
     return dataclasses.replace(scan, range_max=float(max_range))
 
 
@@ -188,7 +187,6 @@ def _json_default(o):
     if isinstance(o, Path):
         return str(o)
     if hasattr(o, '__dataclass_fields__'):
-        import dataclasses
         return dataclasses.asdict(o)
     return str(o)
 
@@ -196,7 +194,6 @@ def _json_default(o):
 def _metadata_dict(meta) -> dict:
     if meta is None:
         return {}
-    import dataclasses
     d = dataclasses.asdict(meta)
     skipped = d.pop('skipped', []) or []
     d['skipped_count'] = getattr(meta, 'skipped_total', len(skipped))
@@ -404,8 +401,6 @@ def _figures_worker(work: Path, result, cfg: SlamConfig, draw_map: bool, cloud_f
     second read) and cloud.ply; then map.png from the (grid, refined landmarks) the parent
     sends (None: no map). Returns the stats for run.json's map_products (plot_map's, the
     cloud's) and the helper's seconds."""
-    import dataclasses
-
     recv()                                  # 'go' (see _run_into)
     c0 = time.process_time()
     from stsoslam_offline.plotting import plot_map, plot_uncertainty
@@ -450,6 +445,7 @@ class _FigureHelper:
 
     def __init__(self, job, draws_map: bool, renders_cloud: bool) -> None:
         self._job, self.draws_map, self.renders_cloud = job, draws_map, renders_cloud
+        self._went = False
 
     @classmethod
     def start(cls, work: Path, result, cfg: SlamConfig, cloud_from=None) -> '_FigureHelper | None':
@@ -460,8 +456,6 @@ class _FigureHelper:
         job = Forked.start(_figures_worker, work, result, cfg, draw_map, cloud_from, inbox=True,
                            name='stsoslam-plots')
         return None if job is None else cls(job, draw_map, cloud_from is not None)
-
-    _went = False
 
     def go(self) -> None:
         """Let the helper start drawing (once; later calls do nothing)."""
@@ -510,7 +504,6 @@ def refine_run(log_path: Path, cfg: SlamConfig, result, should_stop=None, pairs=
         still moves the landmarks, the ``RefineOutput`` whose ``finish_landmarks()`` gives
         them: the result's ``landmarks`` are None until then).
     """
-    import dataclasses
     from stsoslam_offline.posegraph import refine_result
 
     out = refine_result(result, paired_scans(log_path, cfg) if pairs is None else pairs, cfg.refine,

@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 
 from stsoslam_offline import geometry
 from stsoslam_offline.config import SlamConfig
-from stsoslam_offline.errors import ConfigError, Interrupted
+from stsoslam_offline.errors import ConfigError, Interrupted, picklable_error
 from stsoslam_offline.trajectory_store import SlamTrace
 from stsoslam_offline.types import (
     ControlInput, LandmarkObservations, MapLandmarks, Scan, SlamResult, Trajectory,
@@ -814,26 +814,10 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
                   'buffered_scans_max': render.buffer_max,
                   'second_read_from_scan': render.reread_from}))
     except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
-        put(('error', _picklable(err)))
+        put(('error', picklable_error(err, 'front-end process')))
     finally:
         q.close()
         q.join_thread()
-
-
-def _picklable(err: BaseException) -> BaseException:
-    """``err`` if it survives pickling, else a StsoslamError / RuntimeError with its text."""
-    import pickle
-    import traceback
-
-    from stsoslam_offline.errors import StsoslamError
-    try:
-        pickle.loads(pickle.dumps(err))
-        return err
-    except Exception:  # noqa: BLE001
-        text = f'{type(err).__name__}: {err}'
-        if isinstance(err, StsoslamError):
-            return StsoslamError(str(err))
-        return RuntimeError('front-end process: ' + text + '\n' + ''.join(traceback.format_exception(err)))
 
 
 class ProcessFrontend:

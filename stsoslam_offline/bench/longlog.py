@@ -424,9 +424,8 @@ class _RssSampler:
 
     @staticmethod
     def children_rss_mib() -> float:
-        """VmRSS summed over all descendant processes (``tree_rss_kib`` less this process)."""
-        me = os.getpid()
-        return max(tree_rss_kib(me) - tree_rss_kib_own(me), 0) / 1024.0
+        """VmRSS [MiB] summed over all descendant processes (``tree_rss_kib``)."""
+        return tree_rss_kib(os.getpid(), with_root=False) / 1024.0
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -558,22 +557,11 @@ def measure_stage(stage: str, log: Path, work: Path, overrides: list[str] | None
     return _with_peak(info)
 
 
-def tree_rss_kib_own(pid: int) -> int:
-    """VmRSS [KiB] of process ``pid`` alone (0 when it is gone)."""
-    try:
-        with open(f'/proc/{pid}/status', encoding='ascii') as fh:
-            for line in fh:
-                if line.startswith('VmRSS:'):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return 0
-
-
-def tree_rss_kib(root: int) -> int:
-    """Sum of VmRSS [KiB] over process ``root`` and its descendants now (Linux
-    ``/proc/PID/task/*/children``; 0 when ``root`` is gone): the front-end process of a parallel
-    run (a grandchild when the forkserver started it), the fork server, the forked helpers.
+def tree_rss_kib(root: int, with_root: bool = True) -> int:
+    """Sum of VmRSS [KiB] over process ``root`` (unless ``with_root`` is False) and its
+    descendants now (Linux ``/proc/PID/task/*/children``; 0 when ``root`` is gone): the
+    front-end process of a parallel run (a grandchild when the forkserver started it), the
+    fork server, the forked helpers.
 
     RSS counts pages shared between the processes (a fork's copy-on-write pages) once per
     process, so the sum is an upper bound of what the tree holds."""
@@ -591,7 +579,7 @@ def tree_rss_kib(root: int) -> int:
                 pass
         return out
 
-    total, todo, seen = 0, [root], set()
+    total, todo, seen = 0, ([root] if with_root else kids_of(root)), set()
     while todo:
         pid = todo.pop()
         if pid in seen:

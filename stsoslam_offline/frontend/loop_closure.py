@@ -664,7 +664,7 @@ class LoopCloser:
             return state
         self.corrections += int(moved.sum())
         out = apply_world_correction(state, T, moved)
-        if getattr(cfg, 'loop_retire_duplicates', False):
+        if cfg.loop_retire_duplicates:
             out = self._retire_duplicates(out, xbar, T, moved, anchors, last)
         return out
 
@@ -787,7 +787,7 @@ class LoopCloser:
             return True
         max_m = cfg.loop_drift_m + cfg.loop_drift_per_m * travelled_m
         max_rad = math.radians(cfg.loop_drift_deg + cfg.loop_drift_deg_per_m * travelled_m
-                               + getattr(cfg, 'loop_drift_deg_per_rad', 0.0) * turned_rad)
+                               + cfg.loop_drift_deg_per_rad * turned_rad)
         return math.hypot(c[0], c[1]) <= max_m and abs(c[2]) <= max_rad
 
     def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_],

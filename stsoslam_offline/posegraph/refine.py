@@ -460,7 +460,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     stats = EdgeStats()
     timings: dict = {}
     K = len(kfs.index)
-    use_helper = bool(getattr(cfg, 'helper_process', False))
+    use_helper = bool(cfg.helper_process)
     _WAIT[0] = 0.0
     helper_cpu = 0.0              # CPU of the helper processes (not in this process's time)
     helper_parts = 0
