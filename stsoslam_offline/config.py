@@ -106,6 +106,9 @@ class FrontendConfig:
     icp_gate_window: int = 10
     icp_gate_rmse_m: float = 0.04
     icp_gate_max_turn_deg: float = 5.0
+    # a match refused, or accepted with an RMS residual above this, is "poor" (IcpOdometry.last_poor):
+    # its increment may carry a heading error of degrees (loop_drift_deg_per_poor_match)
+    icp_poor_rmse_m: float = 0.04
     # the first read's scans kept in memory (float32 where exact, at most this many MiB) for the
     # pose-graph refinement and the render pass, instead of reading and decoding the log twice
     # more (pipeline.ScanStore; the same scans, so the same outputs); 0: read the log again
@@ -135,6 +138,11 @@ class FrontendConfig:
     loop_drift_deg: float = 3.0                # <= loop_drift_deg + loop_drift_deg_per_m * travel
     loop_drift_deg_per_m: float = 0.2
     loop_drift_deg_per_rad: float = 0.0        # ... + this * odometry rotation |dtheta| summed since then [rad] (spins in place; session 7: 1.0 with loop_retire_duplicates pushed Intel's refinement to its LM cap, +1.6 s)
+    # ... + this per poor ICP match (icp_poor_rmse_m) since then [deg], and that heading error times
+    # the path in translation: a wrong minimum while turning fast in a stamp burst jumps the heading
+    # by 10-20 deg, travelling nothing (session 8: Intel x2 1,287 -> 1,111 landmarks, lap 2 follows
+    # lap 1; Intel x1 and the floor-plan worlds byte-identical: no refusal there to lift)
+    loop_drift_deg_per_poor_match: float = 8.0
     loop_retire_duplicates: bool = False       # after a correction free the drifted stretch's landmarks that repeat old ones (session 7):
     loop_dup_offset_m: float = 0.3             # ... same wall within this perpendicular distance,
     loop_dup_deg: float = 5.0                  # ... direction,
@@ -156,7 +164,8 @@ class FrontendConfig:
         for key in ('min_line_length_m', 'split_threshold_m', 'breakpoint_sigma_m', 'range_sigma_m',
                     'max_range_m', 'corner_max_gap_m', 'degeneracy_max_sigma_m',
                     'icp_max_correspondence_m', 'icp_max_correction_m', 'icp_max_correction_deg',
-                    'icp_cell_m', 'icp_degenerate_sigma_m', 'icp_gate_rmse_m', 'icp_gate_max_turn_deg'):
+                    'icp_cell_m', 'icp_degenerate_sigma_m', 'icp_gate_rmse_m', 'icp_gate_max_turn_deg',
+                    'icp_poor_rmse_m'):
             if getattr(self, key) <= 0:
                 raise ConfigError(f'frontend.{key} must be > 0, got {getattr(self, key)}')
         if not 0.0 < self.breakpoint_lambda_deg < 90.0:
@@ -186,6 +195,7 @@ class FrontendConfig:
                     'loop_min_spread', 'loop_min_correction_m', 'loop_min_correction_deg',
                     'loop_min_inlier_fraction', 'loop_smooth_angle_weight_m', 'loop_drift_per_m',
                     'loop_drift_m', 'loop_drift_deg', 'loop_drift_deg_per_m', 'loop_drift_deg_per_rad',
+                    'loop_drift_deg_per_poor_match',
                     'loop_dup_offset_m', 'loop_dup_deg', 'loop_dup_gap_m', 'loop_dup_min_seen',
                     'loop_apply_per_cluster'):
             if getattr(self, key) < 0:

@@ -172,10 +172,11 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
 
 
 def _local_items(stream: Iterable) -> Iterator[tuple]:
-    """``FrontendItem`` -> (stamp, raw pose, pose, update, control, observations, degenerate);
-    degenerate None: the filter loop works it out (``degeneracy.is_degenerate``)."""
+    """``FrontendItem`` -> (stamp, raw pose, pose, update, control, observations, degenerate,
+    poor matches); degenerate None: the filter loop works it out (``degeneracy.is_degenerate``)."""
     for it in stream:
-        yield it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, it.observations, None
+        yield (it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, it.observations, None,
+               it.poor_matches)
 
 
 def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple], icp, remote,
@@ -207,7 +208,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
     t_iter = time.perf_counter()
     streamer = _PoseStreamer(trace, remote) if remote is not None and remote.renders else None
 
-    for i, (stamp, raw_pose, odom_pose, do_update, u, obs, degen) in enumerate(items):
+    for i, (stamp, raw_pose, odom_pose, do_update, u, obs, degen, poor) in enumerate(items):
         timer.add('read_sync_s', time.perf_counter() - t_iter)
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted: the run was stopped before the end of the log')
@@ -227,7 +228,7 @@ def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple]
             dt = 0.0 if last_stamp is None else max(stamp - last_stamp, 0.0)
             if closer is not None:
                 t1, c1 = time.perf_counter(), time.process_time()
-                state = closer.correct(slam, state, u, obs, loop_rng)
+                state = closer.correct(slam, state, u, obs, loop_rng, poor)
                 timer.add('loop_closure_s', time.perf_counter() - t1)
                 timer.add('loop_closure_cpu_s', time.process_time() - c1)
             state, info = slam.step(state, ControlInput(u, dt), obs, rng)
@@ -700,8 +701,8 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
     refinement and the render there replay them instead of reading the log again.
 
     Messages: ('first', Scan | None), then ('batch', stamps (n,), raw (n, 3), pose (n, 3),
-    update (n,) bool, controls [n], observations [n], degenerate flags [n], store rows
-    (list | None; None also when no store)) ..., then ('end', timings, meta_out,
+    update (n,) bool, controls [n], observations [n], degenerate flags [n], poor ICP matches
+    (n,) int, store rows (list | None; None also when no store)) ..., then ('end', timings, meta_out,
     icp_gate_refused, store rows, store state | None), then with a render ('render', grid,
     points, stats, timings); or ('error', exception) at any point.
     """
@@ -764,6 +765,7 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
                      for b in buf]
             put(('batch', stamps, raw, pose, upd, [b.control for b in buf],
                  [b.observations for b in buf], degen,
+                 np.fromiter((b.poor_matches for b in buf), np.int64, n),
                  None if store is None else store.take()))
             buf.clear()
 
@@ -894,7 +896,7 @@ class ProcessFrontend:
 
     def items(self) -> Iterator[tuple]:
         """(stamp, raw pose (3,), pose (3,), update, control (3,) | None, observations | None,
-        degenerate flag | None) per scan, in log order; at the end ``timings`` / ``icp_gate_refused`` and the
+        degenerate flag | None, poor ICP matches) per scan, in log order; at the end ``timings`` / ``icp_gate_refused`` and the
         source's ``meta_out`` are filled from the child."""
         while True:
             msg = self._get()
@@ -907,11 +909,12 @@ class ProcessFrontend:
                 if not self.renders:
                     self._proc.join(5.0)      # it exits once the queue is flushed
                 return
-            _, stamps, raw, pose, upd, ctrl, obs, degen, rows = msg
+            _, stamps, raw, pose, upd, ctrl, obs, degen, poor, rows = msg
             if self._store is not None:
                 self._store.absorb(rows)
             for k in range(stamps.shape[0]):
-                yield float(stamps[k]), raw[k], pose[k], bool(upd[k]), ctrl[k], obs[k], degen[k]
+                yield (float(stamps[k]), raw[k], pose[k], bool(upd[k]), ctrl[k], obs[k], degen[k],
+                       int(poor[k]))
 
     def send_poses(self, poses: np.ndarray) -> None:
         """Final robot poses (n, 3) of the next scans, in scan order, for the child's render."""

@@ -110,10 +110,10 @@ def trace_loop_closer(out: Path, map_argv: list[str]) -> int:
         cur['tries'] = int(r.sum())
         return r
 
-    def correct(self, slam, state, u, obs, rng):
+    def correct(self, slam, state, u, obs, rng, poor_matches=0):
         cur.clear()
         b = int(np.argmax(state.log_weights))
-        new = orig[4](self, slam, state, u, obs, rng)
+        new = orig[4](self, slam, state, u, obs, rng, poor_matches)
         r = {'stamp': float(obs.stamp), 'lines': int((obs.kind == int(LandmarkKind.LINE)).sum()),
              'nlm': int(state.landmarks.active[b].sum()),
              'pose': [round(float(v), 2) for v in state.poses[b]],

@@ -145,6 +145,11 @@ class FrontendItem:
         control: (3,) ``geometry.between(pose at the last update, pose)`` at updates after the
             first (robot-frame increment), None otherwise.
         observations: the scan's ``extract_observations`` at updates, None otherwise.
+        poor_matches: at updates, how many of the scans since the previous update (this one
+            included) had a poor ICP match (``IcpOdometry.last_poor``: refused, or accepted
+            with an RMS residual above ``frontend.icp_poor_rmse_m``); 0 elsewhere and with
+            raw odometry. The loop closer's drift bound allows for the heading error such a
+            scan may have added (``frontend.loop_drift_deg_per_poor_match``).
     """
     scan: Scan
     raw_pose: np.ndarray
@@ -152,6 +157,7 @@ class FrontendItem:
     update: bool
     control: np.ndarray | None
     observations: LandmarkObservations | None
+    poor_matches: int = 0
 
 
 def frontend_stream(pairs: Iterable[tuple[Scan, ArrayLike]], cfg: FrontendConfig, icp=None,
@@ -203,11 +209,12 @@ def frontend_stream(pairs: Iterable[tuple[Scan, ArrayLike]], cfg: FrontendConfig
                 obs[k] = o
             tm['extraction_s'] += time.perf_counter() - w
             tm['extraction_cpu_s'] += time.process_time() - c
-        out = [FrontendItem(b[0], b[1], b[2], b[3], b[4], o) for b, o in zip(buf, obs)]
+        out = [FrontendItem(b[0], b[1], b[2], b[3], b[4], o, b[5]) for b, o in zip(buf, obs)]
         buf.clear()
         pending.clear()
         return out
 
+    poor = 0                        # poor ICP matches since the last update
     for scan, raw in pairs:
         raw = np.asarray(raw, float)
         pose = raw
@@ -216,6 +223,7 @@ def frontend_stream(pairs: Iterable[tuple[Scan, ArrayLike]], cfg: FrontendConfig
             pose = np.asarray(icp.update(scan, raw), float)
             tm['scan_matching_s'] += time.perf_counter() - w
             tm['scan_matching_cpu_s'] += time.process_time() - c
+            poor += icp.last_poor
         if last is None:
             update, control = True, None
         else:
@@ -238,7 +246,9 @@ def frontend_stream(pairs: Iterable[tuple[Scan, ArrayLike]], cfg: FrontendConfig
             lx, ly, lt = float(pose[0]), float(pose[1]), float(pose[2])
             lc, ls = math.cos(lt), math.sin(lt)
             pending.append(len(buf))
-        buf.append([scan, raw, pose, update, control])
+        buf.append([scan, raw, pose, update, control, poor if update else 0])
+        if update:
+            poor = 0
         if len(pending) >= batch or len(buf) >= max_buffer:
             yield from flush()
     yield from flush()

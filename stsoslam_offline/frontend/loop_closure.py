@@ -452,6 +452,8 @@ class LoopCloser:
         self._trav: list[float] = []                     # ... and the path length up to it [m]
         self._turn = 0.0                                 # odometry rotation so far, |Δθ| summed [rad]
         self._turns: list[float] = []                    # ... up to every call [rad]
+        self._poor = 0                                   # poor ICP matches so far ...
+        self._poors: list[int] = []                      # ... up to every call
 
     # ------------------------------------------------------------------ bookkeeping
 
@@ -519,7 +521,7 @@ class LoopCloser:
     # ------------------------------------------------------------------ the hook
 
     def correct(self, slam, state: FilterState, u: F64, obs: LandmarkObservations,
-                rng: np.random.Generator) -> FilterState:
+                rng: np.random.Generator, poor_matches: int = 0) -> FilterState:
         """Move particles whose lines register to their old landmarks; others unchanged.
 
         Args:
@@ -529,6 +531,8 @@ class LoopCloser:
             u: (3,) odometry increment to the current scan (robot frame) [m, m, rad].
             obs: this scan's observations (robot frame).
             rng: the run's generator.
+            poor_matches: poor ICP matches among the scans ``u`` spans
+                (``FrontendItem.poor_matches``), for the drift bound.
         Returns:
             The state with the corrected particles moved (same shapes; a new FilterState).
         """
@@ -541,6 +545,8 @@ class LoopCloser:
         self._trav.append(self._travel)
         self._turn += abs(float(u[2]))
         self._turns.append(self._turn)
+        self._poor += int(poor_matches)
+        self._poors.append(self._poor)
         lines = np.flatnonzero(obs.kind == int(LandmarkKind.LINE))
         if lines.size < cfg.loop_min_inliers or (self._calls - 1) % cfg.loop_check_every != 0:
             return state
@@ -651,7 +657,8 @@ class LoopCloser:
                 anchor = float(np.max(last[q, sl[reg.matched]])) if reg.matched is not None \
                     and reg.matched.size else -math.inf
                 travelled = self._travelled_since(anchor)
-                if not self._drift_plausible(c, travelled, self._turned_since(anchor)):
+                if not self._drift_plausible(c, travelled, self._turned_since(anchor),
+                                             self._poor_since(anchor)):
                     self.rejected_drift += 1
                     continue
                 T[q] = geometry.compose(target, geometry.inverse(xbar[q]))   # T ⊕ xbar = target
@@ -772,22 +779,36 @@ class LoopCloser:
         base = self._turns[i] if i < len(self._turns) else self._turn
         return self._turn - (base if math.isfinite(stamp) else 0.0)
 
-    def _drift_plausible(self, c: F64, travelled_m: float, turned_rad: float = 0.0) -> bool:
+    def _poor_since(self, stamp: float) -> int:
+        """Poor ICP matches from the update at ``stamp`` to the current one."""
+        i = int(np.searchsorted(np.asarray(self._trav_stamps), stamp, side='left'))
+        base = self._poors[i] if i < len(self._poors) else self._poor
+        return self._poor - (base if math.isfinite(stamp) else 0)
+
+    def _drift_plausible(self, c: F64, travelled_m: float, turned_rad: float = 0.0,
+                         poor_matches: int = 0) -> bool:
         """Whether a correction (δx, δy, δθ) is drift the odometry can have gathered.
 
-        Bound: ``loop_drift_m + loop_drift_per_m · travelled`` in translation and
-        ``loop_drift_deg + loop_drift_deg_per_m · travelled + loop_drift_deg_per_rad · turned``
-        in rotation, ``travelled`` being the odometry path length and ``turned`` [rad] the
-        odometry rotation (|Δθ| summed) since the matched landmarks were last associated. A jump larger than
-        that is a look-alike place, not the drift of this particle. ``loop_drift_per_m`` ≤ 0
-        switches the check off.
+        Bound: ``loop_drift_m + (loop_drift_per_m + δ_poor) · travelled`` in translation and
+        ``loop_drift_deg + loop_drift_deg_per_m · travelled + loop_drift_deg_per_rad · turned
+        + δ_poor`` in rotation, δ_poor = ``loop_drift_deg_per_poor_match · poor_matches``
+        (in radians where it multiplies the path: the offset such a heading error makes over
+        the path, an upper bound as the error happened somewhere along it), ``travelled`` being the
+        odometry path length, ``turned`` [rad] the odometry rotation (|Δθ| summed) and
+        ``poor_matches`` the poor ICP matches (``IcpOdometry.last_poor``) since the matched
+        landmarks were last associated. A jump larger than that is a look-alike place, not the
+        drift of this particle; but a poor match while the robot turns on the spot in a stamp
+        burst can jump the odometry's heading by 10–20° without travelling (benchmarks/filters/
+        SECTION.md, session 8). ``loop_drift_per_m`` ≤ 0 switches the check off.
         """
         cfg = self.cfg
         if cfg.loop_drift_per_m <= 0:
             return True
-        max_m = cfg.loop_drift_m + cfg.loop_drift_per_m * travelled_m
+        # a heading error δ gathered at a poor match moves the pose by ≈ δ · (path since)
+        poor_rad = math.radians(cfg.loop_drift_deg_per_poor_match * poor_matches)
+        max_m = cfg.loop_drift_m + (cfg.loop_drift_per_m + poor_rad) * travelled_m
         max_rad = math.radians(cfg.loop_drift_deg + cfg.loop_drift_deg_per_m * travelled_m
-                               + cfg.loop_drift_deg_per_rad * turned_rad)
+                               + cfg.loop_drift_deg_per_rad * turned_rad) + poor_rad
         return math.hypot(c[0], c[1]) <= max_m and abs(c[2]) <= max_rad
 
     def _worth_trying(self, xbar: F64, z: F64, means: F64, near: NDArray[np.bool_],

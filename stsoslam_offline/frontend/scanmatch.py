@@ -286,6 +286,7 @@ class IcpStats:
     rejected_correction: int = 0
     skipped_small_motion: int = 0
     keyframes: int = 0
+    poor: int = 0                      # matches refused or above icp_poor_rmse_m (last_poor)
     rmse_m: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
@@ -294,6 +295,7 @@ class IcpStats:
                 'rejected_inliers': self.rejected_inliers,
                 'rejected_correction': self.rejected_correction,
                 'skipped_small_motion': self.skipped_small_motion, 'keyframes': self.keyframes,
+                'poor': self.poor,
                 'median_rmse_m': float(np.median(r)) if r.size else None}
 
 
@@ -839,6 +841,7 @@ class IcpOdometry:
         self._dirs: dict = {}
         self._sensor = np.zeros(2)           # scanner position in the robot frame (from the scans)
         self.last_result: IcpResult | None = None
+        self.last_poor = False               # the last update's match was poor (see update)
         # local-map quality gate (frontend.icp_gate; on by default)
         self.gate = (IcpGate(cfg.icp_gate_window, cfg.icp_gate_rmse_m, cfg.icp_gate_max_turn_deg)
                      if cfg.icp_gate else None)
@@ -882,12 +885,18 @@ class IcpOdometry:
         return pts
 
     def update(self, scan: Scan, odom_pose: ArrayLike) -> F64:
-        """Refined pose of the robot at ``scan`` (3,) given its raw-odometry pose (3,)."""
+        """Refined pose of the robot at ``scan`` (3,) given its raw-odometry pose (3,).
+
+        Afterwards ``last_result`` is the match (None when the scan was not matched) and
+        ``last_poor`` says whether it was poor: refused (the pose follows the odometry guess) or
+        accepted with an RMS residual above ``icp_poor_rmse_m``.
+        """
         cfg = self.cfg
         odom = tuple(np.asarray(odom_pose, float).tolist())
         self._sensor = scan.sensor_pose[:2]
         self.stats.scans += 1
         self.last_result = None
+        self.last_poor = False
         if self._last_odom is None:
             self._last_stamp = scan.stamp
             self._last_odom = odom
@@ -938,6 +947,11 @@ class IcpOdometry:
             self.stats.matched += 1
             self.stats.rmse_m.append(res.rmse_m)
             refined = found
+        # Poor: the scan kept the odometry guess, or matched with a residual that says the
+        # local map and the scan disagree (a wrong minimum while turning fast in a stamp burst
+        # has been seen at 0.06 m): its increment may carry a heading error of degrees.
+        self.last_poor = refined is not found or not res.rmse_m <= cfg.icp_poor_rmse_m
+        self.stats.poor += self.last_poor
         self._last_refined = refined
         kf = _between3(self._last_keyframe, refined) if self._last_keyframe is not None else None
         far = kf is None or (math.hypot(kf[0], kf[1]) >= cfg.icp_keyframe_distance_m

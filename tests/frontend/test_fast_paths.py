@@ -121,10 +121,11 @@ def _trajectory(rng, n=80):
 
 def _scan_by_scan(scans, odo, cfg, icp):
     """run_slam's front end, one scan at a time (pipeline.py as of 0a128e3)."""
-    out, last = [], None
+    out, last, poor = [], None, 0
     for scan, raw in zip(scans, odo):
         raw = np.asarray(raw, float)
         pose = raw if icp is None else np.asarray(icp.update(scan, raw), float)
+        poor += 0 if icp is None else icp.last_poor
         if last is None:
             upd, u = True, None
         else:
@@ -134,7 +135,10 @@ def _scan_by_scan(scans, odo, cfg, icp):
             u = d if upd else None
         if upd:
             last = pose
-        out.append((raw, pose, upd, u, extract_observations(scan, cfg) if upd else None))
+        out.append((raw, pose, upd, u, extract_observations(scan, cfg) if upd else None,
+                    poor if upd else 0))
+        if upd:
+            poor = 0
     return out
 
 
@@ -152,7 +156,7 @@ def test_frontend_stream_equals_scan_by_scan(rng, odometry, batch, max_buffer):
     for g, w, sc in zip(got, want, scans):
         assert isinstance(g, FrontendItem) and g.scan is sc
         assert np.array_equal(g.raw_pose, w[0]) and np.array_equal(g.pose, w[1])
-        assert g.update == w[2]
+        assert g.update == w[2] and g.poor_matches == w[5]
         assert (g.control is None) == (w[3] is None)
         if w[3] is not None:
             assert np.array_equal(g.control, w[3])

@@ -110,3 +110,50 @@ def test_config_of_the_revisit_fields():
         FrontendConfig(loop_drift_deg_per_rad=-1.0)
     with pytest.raises(ConfigError, match='loop_dup_offset_m'):
         FrontendConfig(loop_dup_offset_m=-0.1)
+
+
+def test_poor_icp_matches_widen_the_drift_bound(rng):
+    """A 1.1 m / 7° offset after 2 m of travel is refused by the per-metre bound; the same offset
+    with poor ICP matches in the scans since (``poor_matches`` of ``correct``) is accepted, in
+    rotation and in the translation the heading error makes over the path."""
+    means, extents = _map(ROOM)
+    true = np.array([2.0, 4.0, 0.3])
+    drift = _offset_pose(true, (0.9, -0.6, math.radians(7)))
+    z, ends = _observe(true, ROOM)
+    res = {}
+    for per_poor, poor in ((0.0, 3), (8.0, 0), (8.0, 3)):
+        cfg = dataclasses.replace(FrontendConfig(), loop_closure=True, **dict(
+            LOOSE, loop_drift_per_m=0.05, loop_drift_m=0.2, loop_drift_deg=2.0,
+            loop_drift_deg_per_m=0.25, loop_drift_deg_per_poor_match=per_poor))
+        closer = LoopCloser(cfg)
+        state = _state(drift[None], means, extents)
+        closer.correct(None, state, np.zeros(3), LandmarkObservations.empty(0.0), rng)
+        closer.correct(None, state, np.array([2.0, 0.0, 0.0]), LandmarkObservations.empty(1.0),
+                       rng, poor_matches=poor)
+        out = closer.correct(None, state, np.zeros(3), _obs(100.0, z, ends), rng)
+        res[per_poor, poor] = (closer.corrections, closer.rejected_drift, out.poses[0])
+    assert res[0.0, 3][:2] == (0, 1)           # the allowance is off
+    assert res[8.0, 0][:2] == (0, 1)           # no poor match since the landmarks were seen
+    assert res[8.0, 3][:2] == (1, 0)
+    assert np.allclose(res[8.0, 3][2][:2], true[:2], atol=1e-6)
+    assert abs(geometry.wrap_angle(res[8.0, 3][2][2] - true[2])) < 1e-6
+
+
+def test_poor_matches_before_the_anchor_do_not_count(rng):
+    """Only the poor matches after the matched landmarks were last associated widen the bound."""
+    cfg = dataclasses.replace(FrontendConfig(), loop_closure=True,
+                              loop_drift_deg_per_poor_match=8.0)
+    closer = LoopCloser(cfg)
+    state = _state(np.zeros((1, 3)), *_map(ROOM))
+    for k, poor in enumerate((4, 0, 2, 1)):
+        closer.correct(None, state, np.zeros(3), LandmarkObservations.empty(float(k)), rng,
+                       poor_matches=poor)
+    # the matches of the scans leading to the update at the stamp came before the association
+    assert closer._poor_since(0.0) == 3 and closer._poor_since(1.0) == 3
+    assert closer._poor_since(2.0) == 1 and closer._poor_since(3.0) == 0
+    assert closer._poor_since(-math.inf) == 7
+
+
+def test_poor_match_allowance_must_not_be_negative():
+    with pytest.raises(ConfigError, match='loop_drift_deg_per_poor_match'):
+        load_config(overrides=['frontend.loop_drift_deg_per_poor_match=-1'])

@@ -103,6 +103,23 @@ def test_too_few_points_falls_back_to_odometry(rng):
     out = icp.update(dataclasses.replace(scan, ranges=r), p1)
     np.testing.assert_allclose(out, p1, atol=1e-12)
     assert icp.stats.rejected_inliers == 1
+    assert icp.last_poor and icp.stats.poor == 1          # the scan kept the odometry guess
+
+
+def test_poor_match_flag_follows_the_residual(rng):
+    """``last_poor``: False after a clean match, True when the residual exceeds
+    ``icp_poor_rmse_m`` (here: range noise of 8 cm against a threshold of 4 cm)."""
+    p0 = np.array([3.0, 2.0, 0.0])
+    p1 = compose(p0, [0.1, 0.0, 0.02])
+    flags = {}
+    for sigma in (0.005, 0.08):
+        icp = IcpOdometry(FrontendConfig(icp_min_distance_m=0.0, icp_min_angle_deg=0.0,
+                                         icp_gate=False))
+        icp.update(raycast(WALLS, p0, n_beams=361, sigma_r=0.005, rng=rng), p0)
+        icp.update(raycast(WALLS, p1, n_beams=361, sigma_r=sigma, rng=rng, stamp=0.2), p1)
+        flags[sigma] = (icp.last_poor, icp.stats.poor, icp.last_result.rmse_m)
+    assert flags[0.005][:2] == (False, 0) and flags[0.005][2] < 0.04
+    assert flags[0.08][:2] == (True, 1) and flags[0.08][2] > 0.04
 
 
 def test_corridor_keeps_odometry_along_the_axis(rng):
