@@ -106,6 +106,31 @@ class FrontendConfig:
     icp_gate_window: int = 10
     icp_gate_rmse_m: float = 0.04
     icp_gate_max_turn_deg: float = 5.0
+    # poor match (session 8, issue 6): an accepted-or-not ICP match with an RMS residual above
+    # icp_poor_rmse_m or fewer than icp_poor_inliers inliers. With icp_turn_search, such a match
+    # is checked by a coarse rotation search (±icp_turn_search_deg in icp_turn_search_step_deg
+    # steps, every icp_turn_search_stride-th point, scored by points within icp_turn_search_gate_m
+    # of a map line; Olson's correlative matching, as Cartographer's real-time matcher does before
+    # its optimisation); when a rotation scores icp_turn_search_gain times the match's own score,
+    # ICP is run again from it and the better of the two matches is kept. Off: today's
+    # behaviour. (Session 8 also measured "a poor match never becomes a keyframe unless 4x the
+    # keyframe distance / angle away": worse, Intel ICP short relations 0.0188 -> 0.0257 m.)
+    icp_poor_rmse_m: float = 0.04
+    icp_poor_inliers: int = 80
+    icp_turn_search: bool = False
+    icp_turn_search_deg: float = 20.0
+    icp_turn_search_step_deg: float = 1.0
+    icp_turn_search_stride: int = 2
+    icp_turn_search_gate_m: float = 0.05
+    icp_turn_search_gain: float = 1.25
+    # after a match that corrected its guess's rotation by icp_catchup_min_deg or more, a poor or
+    # too large match (beyond icp_max_correction_*) is checked against the "catch-up" guess (the
+    # guess less that correction: the odometry caught up with a lag the match had already
+    # corrected, Intel's stamp bursts): kept when within the limits of it, else ICP runs from
+    # it and the better match is kept (icp_catchup_retry). Off: today's behaviour.
+    icp_catchup_guess: bool = False
+    icp_catchup_min_deg: float = 5.0
+    icp_catchup_retry: bool = True             # ... False: only keep a too large match within the limits of it
     # the first read's scans kept in memory (float32 where exact, at most this many MiB) for the
     # pose-graph refinement and the render pass, instead of reading and decoding the log twice
     # more (pipeline.ScanStore; the same scans, so the same outputs); 0: read the log again
@@ -156,7 +181,9 @@ class FrontendConfig:
         for key in ('min_line_length_m', 'split_threshold_m', 'breakpoint_sigma_m', 'range_sigma_m',
                     'max_range_m', 'corner_max_gap_m', 'degeneracy_max_sigma_m',
                     'icp_max_correspondence_m', 'icp_max_correction_m', 'icp_max_correction_deg',
-                    'icp_cell_m', 'icp_degenerate_sigma_m', 'icp_gate_rmse_m', 'icp_gate_max_turn_deg'):
+                    'icp_cell_m', 'icp_degenerate_sigma_m', 'icp_gate_rmse_m', 'icp_gate_max_turn_deg',
+                    'icp_poor_rmse_m', 'icp_turn_search_deg', 'icp_turn_search_step_deg',
+                    'icp_turn_search_gate_m', 'icp_turn_search_gain', 'icp_catchup_min_deg'):
             if getattr(self, key) <= 0:
                 raise ConfigError(f'frontend.{key} must be > 0, got {getattr(self, key)}')
         if not 0.0 < self.breakpoint_lambda_deg < 90.0:
@@ -172,7 +199,7 @@ class FrontendConfig:
             if getattr(self, key) < 0:
                 raise ConfigError(f'frontend.{key} must be >= 0, got {getattr(self, key)}')
         for key in ('icp_local_map_keyframes', 'icp_max_iterations', 'icp_min_inliers',
-                    'icp_gate_window'):
+                    'icp_gate_window', 'icp_poor_inliers', 'icp_turn_search_stride'):
             if getattr(self, key) < 1:
                 raise ConfigError(f'frontend.{key} must be >= 1, got {getattr(self, key)}')
         for key in ('loop_check_every', 'loop_min_inliers', 'loop_max_hypotheses',

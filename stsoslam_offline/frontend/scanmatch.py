@@ -264,6 +264,159 @@ def _points_kernel(dirs, r, rmin, hi, hi_is_range_max, sx, sy, out):
     return n
 
 
+def _pose_scores_numpy(pts: F64, cos_t: F64, sin_t: F64, xy: F64, table: F64,
+                       cells: NDArray[np.int64], origin: F64, shape: tuple[int, int],
+                       inv_cell: float, gate: float, dist_gate: float, oriented: bool,
+                       sensor: tuple[float, float]) -> NDArray[np.int64]:
+    """How many points of ``pts`` fit a ``GridMap`` at each of P candidate poses (numpy reference
+    of ``_pose_scores_kernel``).
+
+    A point q = R(θ_p) s + t_p fits when the element its cell points to lies within ``dist_gate``
+    of it (squared distances compared) and its point-to-line residual |n . (element - q)| is at
+    most ``gate``; with ``oriented`` the element must also face the scanner (``sensor``, robot
+    frame), as in ``_grid_correspond_numpy``.
+
+    Args:
+        pts: (K, 2) robot-frame points [m].
+        cos_t, sin_t: (P,) cos / sin of the candidates' headings; xy: (P, 2) their translations [m].
+        table, cells, origin, shape, inv_cell: the map's element table (E + 1, 4), cell ->
+            element (H W,), grid origin (2,) [m], (H, W) and 1 / cell size [1/m].
+        gate: residual gate [m]; dist_gate: gate on the distance to the element's centroid [m].
+    Returns:
+        (P,) int64 counts of fitting points.
+    """
+    out = np.zeros(cos_t.shape[0], np.int64)
+    dg2 = dist_gate * dist_gate
+    for p in range(cos_t.shape[0]):
+        c, s = cos_t[p], sin_t[p]
+        x, y = xy[p, 0], xy[p, 1]
+        qx = c * pts[:, 0] - s * pts[:, 1] + x
+        qy = s * pts[:, 0] + c * pts[:, 1] + y
+        i = np.clip(((qx - origin[0]) * inv_cell).astype(np.int64), 0, shape[0] - 1)
+        j = np.clip(((qy - origin[1]) * inv_cell).astype(np.int64), 0, shape[1] - 1)
+        P = table.take(cells.take(i * shape[1] + j), axis=0)
+        dqx = P[:, 0] - qx
+        dqy = P[:, 1] - qy
+        rr = P[:, 2] * dqx + P[:, 3] * dqy
+        with np.errstate(over='ignore'):            # the far sentinel squares to inf
+            use = (np.abs(rr) <= gate) & (dqx * dqx + dqy * dqy <= dg2)
+        if oriented:
+            sx = x + c * sensor[0] - s * sensor[1]
+            sy = y + s * sensor[0] + c * sensor[1]
+            vx, vy = qx - sx, qy - sy
+            use &= (P[:, 2] * vx + P[:, 3] * vy) < _FACING_COS * np.hypot(vx, vy)
+        out[p] = np.count_nonzero(use)
+    return out
+
+
+@njit
+def _pose_scores_kernel(pts, cos_t, sin_t, xy, table, cells, ox, oy, H, W, inv_cell, gate,
+                        dist_gate, oriented, sensx, sensy, out):
+    """``_pose_scores_numpy`` as loops: the same cells, elements, gates and arithmetic (element
+    by element, in the same order of operations); the counts go to ``out`` (P,) int64."""
+    K = pts.shape[0]
+    last = table.shape[0] - 1
+    dg2 = dist_gate * dist_gate
+    for p in range(cos_t.shape[0]):
+        c = cos_t[p]
+        s = sin_t[p]
+        x = xy[p, 0]
+        y = xy[p, 1]
+        sx = x + c * sensx - s * sensy
+        sy = y + s * sensx + c * sensy
+        n = 0
+        for k in range(K):
+            qx = c * pts[k, 0] - s * pts[k, 1] + x
+            qy = s * pts[k, 0] + c * pts[k, 1] + y
+            i = np.int64((qx - ox) * inv_cell)
+            j = np.int64((qy - oy) * inv_cell)
+            if i < 0:
+                i = 0
+            elif i > H - 1:
+                i = H - 1
+            if j < 0:
+                j = 0
+            elif j > W - 1:
+                j = W - 1
+            e = cells[i * W + j]
+            if e < 0:
+                e = last
+            dqx = table[e, 0] - qx
+            dqy = table[e, 1] - qy
+            rr = table[e, 2] * dqx + table[e, 3] * dqy
+            if not abs(rr) <= gate:
+                continue
+            if not dqx * dqx + dqy * dqy <= dg2:
+                continue
+            if oriented:
+                vx = qx - sx
+                vy = qy - sy
+                if not (table[e, 2] * vx + table[e, 3] * vy < _FACING_COS * math.hypot(vx, vy)):
+                    continue
+            n += 1
+        out[p] = n
+
+
+def pose_scores(pts: F64, local_map: 'GridMap', poses: ArrayLike, gate_m: float,
+                sensor_xy: ArrayLike | None = None, kernel: str | None = None) -> NDArray[np.int64]:
+    """Correlative score of candidate poses: how many of ``pts`` fit the map at each.
+
+    The scoring of a correlative scan matcher (Olson, "Real-time correlative scan matching",
+    ICRA 2009, whose exhaustive search Cartographer's real-time matcher runs before its
+    optimisation), with a hit being a point within ``gate_m`` of a map line element (the
+    point-to-line residual of ``icp_point_to_line``) and within ``gate_m`` + 1.5 cells of its
+    centroid.
+
+    Args:
+        pts: (K, 2) robot-frame points [m].
+        local_map: a ``GridMap`` with at least one element.
+        poses: (P, 3) candidate poses (x [m], y [m], θ [rad]) in the map frame.
+        gate_m: residual gate [m].
+        sensor_xy: (2,) scanner in the robot frame (oriented maps only; default the origin).
+        kernel: 'numba' | 'numpy' (None: ``ICP_KERNEL``); the same counts either way.
+    Returns:
+        (P,) int64 counts.
+    """
+    poses = np.asarray(poses, float).reshape(-1, 3)
+    # cos / sin once, in Python's libm, for both paths
+    cos_t = np.array([math.cos(t) for t in poses[:, 2].tolist()])
+    sin_t = np.array([math.sin(t) for t in poses[:, 2].tolist()])
+    xy = np.ascontiguousarray(poses[:, :2])
+    sensor = (0.0, 0.0) if sensor_xy is None else (float(sensor_xy[0]), float(sensor_xy[1]))
+    dist_gate = gate_m + local_map.cell * 1.5
+    inv_cell = 1.0 / local_map.cell
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
+    if _resolve_kernel(kernel) == 'numba':
+        out = np.zeros(poses.shape[0], np.int64)
+        _pose_scores_kernel(pts, cos_t, sin_t, xy, local_map.table, local_map._grid,
+                            float(local_map._origin[0]), float(local_map._origin[1]),
+                            local_map._shape[0], local_map._shape[1], inv_cell, float(gate_m),
+                            dist_gate, local_map.oriented, sensor[0], sensor[1], out)
+        return out
+    return _pose_scores_numpy(pts, cos_t, sin_t, xy, local_map.table, local_map._grid,
+                              local_map._origin, local_map._shape, inv_cell, float(gate_m),
+                              dist_gate, local_map.oriented, sensor)
+
+
+def turn_candidates(guess: tuple, found: tuple, half_width_deg: float,
+                    step_deg: float) -> F64:
+    """Candidate poses of the coarse rotation search: row 0 the match ``found`` itself, then the
+    guess's translation with its heading turned by k ``step_deg``, |k ``step_deg``| <=
+    ``half_width_deg`` (k = -N..N in order).
+
+    Returns:
+        (2 N + 2, 3) poses [m, m, rad] (headings wrapped).
+    """
+    n = int(math.floor(half_width_deg / step_deg + 1e-9))
+    k = np.arange(-n, n + 1, dtype=float)
+    out = np.empty((2 * n + 2, 3))
+    out[0] = found
+    out[1:, 0] = guess[0]
+    out[1:, 1] = guess[1]
+    out[1:, 2] = (guess[2] + np.radians(k * step_deg) + math.pi) % (2 * math.pi) - math.pi
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class IcpResult:
     """One ICP registration."""
@@ -277,6 +430,32 @@ class IcpResult:
     weak_directions: int = 0         # eigen-directions left with the guess (degenerate scene)
 
 
+@dataclass(frozen=True, slots=True)
+class IcpQuality:
+    """How one ``IcpOdometry.update`` went (``IcpOdometry.last_quality``): the per-scan signal
+    for whoever uses the refined increment (e.g. a filter inflating the control noise of a scan
+    whose match is poor).
+
+    ``matched``: the refined pose is the match (False: it follows the odometry guess: skipped,
+    no map yet, or the match was rejected). ``inliers`` / ``rmse_m``: of the kept match (0 / NaN
+    without one). ``poor``: ``matched`` is False or the match is below the poor thresholds
+    (``icp_poor_rmse_m``, ``icp_poor_inliers``), judged on the match kept. ``searched`` /
+    ``retried`` / ``fired``: the coarse rotation search ran / ICP ran again from a better rotation
+    / that second match was kept. ``catchup``: the match was measured against the catch-up guess
+    (``icp_catchup_guess``). ``correction_deg``: the kept pose's turn against the guess it was
+    measured against [deg].
+    """
+    matched: bool
+    inliers: int
+    rmse_m: float
+    poor: bool
+    searched: bool = False
+    retried: bool = False
+    fired: bool = False
+    correction_deg: float = 0.0
+    catchup: bool = False
+
+
 @dataclass
 class IcpStats:
     """Counters of an ``IcpOdometry`` run (for run.json)."""
@@ -287,6 +466,13 @@ class IcpStats:
     skipped_small_motion: int = 0
     keyframes: int = 0
     rmse_m: list = field(default_factory=list)
+    poor: int = 0                # matches below the poor-match thresholds (icp_poor_*)
+    turn_searched: int = 0       # poor matches checked by the coarse rotation search
+    turn_retried: int = 0        # ... where a rotation scored better and ICP ran again from it
+    turn_fired: int = 0          # ... where the new match was kept
+    catchup_retried: int = 0     # poor or too large matches after a large correction: ICP ran from the catch-up guess
+    catchup_accepted: int = 0    # matches kept measured against the catch-up guess
+    extended: bool = False       # as_dict() lists the counters above (a session-8 option is on)
 
     def as_dict(self) -> dict:
         r = np.asarray(self.rmse_m) if self.rmse_m else np.zeros(0)
@@ -294,7 +480,12 @@ class IcpStats:
                 'rejected_inliers': self.rejected_inliers,
                 'rejected_correction': self.rejected_correction,
                 'skipped_small_motion': self.skipped_small_motion, 'keyframes': self.keyframes,
-                'median_rmse_m': float(np.median(r)) if r.size else None}
+                'median_rmse_m': float(np.median(r)) if r.size else None} | (
+                    {'poor': self.poor, 'turn_searched': self.turn_searched,
+                     'turn_retried': self.turn_retried, 'turn_fired': self.turn_fired,
+                     'catchup_retried': self.catchup_retried,
+                     'catchup_accepted': self.catchup_accepted}
+                    if self.extended else {})
 
 
 def scan_points(scan: Scan, max_range_m: float) -> F64:
@@ -836,9 +1027,12 @@ class IcpOdometry:
         self._last_refined: tuple | None = None
         self._last_match_odom: tuple | None = None
         self._last_keyframe: tuple | None = None
+        self._last_corr_rad = 0.0            # rotation the last kept match applied to its guess
         self._dirs: dict = {}
         self._sensor = np.zeros(2)           # scanner position in the robot frame (from the scans)
         self.last_result: IcpResult | None = None
+        self.last_quality: IcpQuality | None = None
+        self.stats.extended = bool(cfg.icp_turn_search or cfg.icp_catchup_guess)
         # local-map quality gate (frontend.icp_gate; on by default)
         self.gate = (IcpGate(cfg.icp_gate_window, cfg.icp_gate_rmse_m, cfg.icp_gate_max_turn_deg)
                      if cfg.icp_gate else None)
@@ -888,6 +1082,7 @@ class IcpOdometry:
         self._sensor = scan.sensor_pose[:2]
         self.stats.scans += 1
         self.last_result = None
+        self.last_quality = _NOT_MATCHED
         if self._last_odom is None:
             self._last_stamp = scan.stamp
             self._last_odom = odom
@@ -922,9 +1117,20 @@ class IcpOdometry:
         res = icp_point_to_line(pts, self.map, guess, cfg.icp_max_iterations,
                                 cfg.icp_max_correspondence_m, min_information=min_info,
                                 sensor_xy=self._sensor)
+        ref = guess                  # the guess the match's correction is measured against
+        if (cfg.icp_catchup_guess and abs(self._last_corr_rad) >= math.radians(cfg.icp_catchup_min_deg)
+                and (self._is_poor(res) or self._too_far(guess, res))):
+            # the odometry may have caught up with a lag the previous match corrected (a burst
+            # of late stamps): the guess then counts that correction twice, the catch-up guess once
+            res, ref = self._catchup_match(pts, guess, res, min_info)
+        searched = retried = fired = False
+        if (cfg.icp_turn_search and isinstance(self.map, GridMap)
+                and (self._is_poor(res) or self._too_far(ref, res))):
+            searched = True
+            res, retried, fired = self._turn_search(pts, ref, res, min_info)
         self.last_result = res
         found = (float(res.pose[0]), float(res.pose[1]), float(res.pose[2]))
-        corr = _between3(guess, found)
+        corr = _between3(ref, found)
         if res.inliers < cfg.icp_min_inliers:
             self.stats.rejected_inliers += 1
             refined = guess
@@ -939,17 +1145,116 @@ class IcpOdometry:
             self.stats.rmse_m.append(res.rmse_m)
             refined = found
         self._last_refined = refined
+        matched = refined is found
+        self._last_corr_rad = corr[2] if matched else 0.0
+        poor = not matched or self._is_poor(res)
+        self.stats.poor += poor
+        self.stats.turn_searched += searched
+        self.stats.turn_retried += retried
+        self.stats.turn_fired += fired
+        self.last_quality = IcpQuality(matched, res.inliers if matched else 0,
+                                       res.rmse_m if matched else float('nan'), poor, searched,
+                                       retried, fired and matched,
+                                       math.degrees(corr[2]) if matched else 0.0,
+                                       ref is not guess and matched)
         kf = _between3(self._last_keyframe, refined) if self._last_keyframe is not None else None
         far = kf is None or (math.hypot(kf[0], kf[1]) >= cfg.icp_keyframe_distance_m
                              or abs(kf[2]) >= math.radians(cfg.icp_keyframe_angle_deg))
         # A poorly fitting scan (people walking by, a wrong match) would corrupt the local map
         # for the next N keyframes: wait for a good one unless the map is getting out of sight.
-        good = refined is found and res.rmse_m <= _KEYFRAME_MAX_RMSE_M
+        good = matched and res.rmse_m <= _KEYFRAME_MAX_RMSE_M
         very_far = kf is None or (math.hypot(kf[0], kf[1]) >= 2 * cfg.icp_keyframe_distance_m
                                   or abs(kf[2]) >= 2 * math.radians(cfg.icp_keyframe_angle_deg))
         if far and (good or very_far) and pts.shape[0] >= cfg.icp_min_inliers:
             self._add_keyframe(np.array(refined), pts)
         return np.array(refined)
+
+    def _too_far(self, guess: tuple, res: IcpResult) -> bool:
+        """Whether the match moves ``guess`` beyond ``icp_max_correction_m`` / ``_deg``."""
+        c = _between3(guess, (float(res.pose[0]), float(res.pose[1]), float(res.pose[2])))
+        return (math.hypot(c[0], c[1]) > self.cfg.icp_max_correction_m
+                or abs(c[2]) > math.radians(self.cfg.icp_max_correction_deg))
+
+    def _catchup(self, guess: tuple) -> tuple[float, float, float]:
+        """The guess without the last kept match's rotation correction (``icp_catchup_guess``):
+        where the pose would be had the odometry been right at the previous scan and has now
+        caught up."""
+        return (guess[0], guess[1], _wrap(guess[2] - self._last_corr_rad))
+
+    def _better(self, a: IcpResult, b: IcpResult) -> bool:
+        """Whether match ``a`` beats ``b``: more inliers at an RMS residual no worse than b's (or
+        than ``icp_poor_rmse_m``)."""
+        return a.inliers > b.inliers and (a.rmse_m <= max(self.cfg.icp_poor_rmse_m, b.rmse_m)
+                                          or not b.rmse_m == b.rmse_m)
+
+    def _catchup_match(self, pts: F64, guess: tuple, res: IcpResult,
+                       min_info: float) -> tuple[IcpResult, tuple]:
+        """A poor or too large match after a large correction, checked against the catch-up
+        guess h (``_catchup``; ``icp_catchup_guess``).
+
+        A match beyond the correction limits of ``guess`` but within them of h is kept, measured
+        against h. Otherwise (with ``icp_catchup_retry``) ICP runs from h (prior h); its match
+        replaces ``res`` when it is within the limits of h and the first one is too large or
+        worse (``_better``).
+
+        Returns:
+            (the match, the guess its correction is measured against).
+        """
+        cfg = self.cfg
+        h = self._catchup(guess)
+        if self._too_far(guess, res) and not self._too_far(h, res):
+            self.stats.catchup_accepted += 1
+            return res, h
+        if not cfg.icp_catchup_retry:
+            return res, guess
+        self.stats.catchup_retried += 1
+        res_h = icp_point_to_line(pts, self.map, h, cfg.icp_max_iterations,
+                                  cfg.icp_max_correspondence_m, min_information=min_info,
+                                  sensor_xy=self._sensor)
+        if not self._too_far(h, res_h) and (self._too_far(guess, res) or self._better(res_h, res)):
+            self.stats.catchup_accepted += 1
+            return res_h, h
+        return res, guess
+
+    def _is_poor(self, res: IcpResult) -> bool:
+        """A match below the poor-match thresholds (RMS residual above ``icp_poor_rmse_m``, NaN
+        included, or fewer than ``icp_poor_inliers`` inliers)."""
+        return not (res.rmse_m <= self.cfg.icp_poor_rmse_m and res.inliers >= self.cfg.icp_poor_inliers)
+
+    def _turn_search(self, pts: F64, guess: tuple, res: IcpResult,
+                     min_info: float) -> tuple[IcpResult, bool, bool]:
+        """Check a poor match against a coarse rotation search around the guess.
+
+        The candidates (``turn_candidates``: the match itself, then the guess turned by
+        ±``icp_turn_search_deg`` in ``icp_turn_search_step_deg`` steps) are scored on every
+        ``icp_turn_search_stride``-th point (``pose_scores``). When the best rotation scores at
+        least ``icp_turn_search_gain`` times the match's own score and lies more than 1.5 steps
+        from the match's heading, ICP runs again from it (same prior: the guess); the second
+        match is kept when it has more inliers and a smaller RMS residual.
+
+        Args:
+            pts: (K, 2) the scan's robot-frame points [m]; guess: the odometry guess (3,);
+            res: the first match; min_info: the degeneracy threshold of the match.
+        Returns:
+            (the match to use, whether ICP ran again, whether the second match was kept).
+        """
+        cfg = self.cfg
+        found = (float(res.pose[0]), float(res.pose[1]), float(res.pose[2]))
+        cand = turn_candidates(guess, found, cfg.icp_turn_search_deg, cfg.icp_turn_search_step_deg)
+        sc = pose_scores(pts[::cfg.icp_turn_search_stride], self.map, cand,
+                         cfg.icp_turn_search_gate_m, sensor_xy=self._sensor)
+        j = 1 + int(np.argmax(sc[1:]))                 # the first of equal best scores
+        if not (sc[j] >= cfg.icp_turn_search_gain * sc[0] and sc[j] > sc[0]):
+            return res, False, False
+        if abs(_wrap(float(cand[j, 2]) - found[2])) <= math.radians(1.5 * cfg.icp_turn_search_step_deg):
+            return res, False, False
+        res2 = icp_point_to_line(pts, self.map, cand[j], cfg.icp_max_iterations,
+                                 cfg.icp_max_correspondence_m, prior=guess,
+                                 min_information=min_info, sensor_xy=self._sensor)
+        return (res2, True, True) if self._better(res2, res) else (res, True, False)
+
+
+_NOT_MATCHED = IcpQuality(False, 0, float('nan'), True)
 
 
 def _wrap(a: float) -> float:
