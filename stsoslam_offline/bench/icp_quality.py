@@ -168,7 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument('--set', action='append', default=[], dest='sets')
     r.add_argument('--csv', type=Path, help='append the row here')
     r.add_argument('--save', type=Path, help='keep the per-scan rows (.npy)')
+    r.add_argument('--kernel', choices=('numba', 'numpy'), default='numba',
+                   help="ICP's correspondence / scoring loops (scanmatch.ICP_KERNEL)")
     a = ap.parse_args(argv)
+    from stsoslam_offline.frontend import scanmatch
+    scanmatch.ICP_KERNEL = a.kernel
     rows, stats, cpu = run_icp(a.log, a.sets)
     out = {'label': a.label, 'log': a.log.name, 'copies': a.copies, 'sets': ' '.join(a.sets),
            'scans': int(rows.shape[0]), 'cpu_s_per_copy': round(cpu / a.copies, 3),

@@ -38,6 +38,22 @@ was more accurate on Intel (same benchmark).
 A match is rejected (the pose falls back to the odometry guess) when it has fewer than
 ``icp_min_inliers`` correspondences within the final gate, or when it moves the guess by more
 than ``icp_max_correction_m`` / ``icp_max_correction_deg``.
+
+Fast in-place turns (session 8, issue 6; both off by default). At Intel's stamp bursts the raw
+odometry at a late stamp lags and then catches up, so the guess (last refined pose ⊕ odometry
+increment) can be 13-20 deg off and, with a slightly different local map, ICP lands in a wrong
+minimum (the repeated log's lap 2 at 1,527 s: 54 inliers, RMSE 0.064 m, where lap 1 found 168 and
+0.019 m), which then becomes a keyframe and holds the error. ``icp_turn_search``: a *poor* match
+(RMS residual above ``icp_poor_rmse_m`` or fewer than ``icp_poor_inliers`` inliers, or beyond the
+correction limits) is checked by a coarse correlative rotation search around the guess
+(``pose_scores``, Olson ICRA 2009; Cartographer's real-time matcher searches likewise before its
+optimisation), and ICP runs again from a rotation that scores clearly better. ``icp_catchup_guess``:
+after a match that corrected its guess's rotation by ``icp_catchup_min_deg`` or more, the next
+poor or too large match is measured against (and, ``icp_catchup_retry``, run from) the guess
+without that correction, the pose the odometry's catch-up implies. ``IcpOdometry.last_quality``
+(``IcpQuality``) is the per-scan signal (matched, inliers, RMSE, poor, which of these fired);
+``IcpStats.poor`` counts poor updates. Measured: ``bench.icp_quality``,
+benchmarks/frontend/SECTION.md (session 8).
 """
 from __future__ import annotations
 
@@ -466,7 +482,7 @@ class IcpStats:
     skipped_small_motion: int = 0
     keyframes: int = 0
     rmse_m: list = field(default_factory=list)
-    poor: int = 0                # matches below the poor-match thresholds (icp_poor_*)
+    poor: int = 0                # updates without a good match (not matched, or below icp_poor_*)
     turn_searched: int = 0       # poor matches checked by the coarse rotation search
     turn_retried: int = 0        # ... where a rotation scored better and ICP ran again from it
     turn_fired: int = 0          # ... where the new match was kept
