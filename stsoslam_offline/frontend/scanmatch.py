@@ -485,9 +485,9 @@ class IcpStats:
     poor: int = 0                # updates without a good match (not matched, or below icp_poor_*)
     turn_searched: int = 0       # poor matches checked by the coarse rotation search
     turn_retried: int = 0        # ... where a rotation scored better and ICP ran again from it
-    turn_fired: int = 0          # ... where the new match was kept
+    turn_fired: int = 0          # ... where the new match replaced the first (it may still be refused)
     catchup_retried: int = 0     # poor or too large matches after a large correction: ICP ran from the catch-up guess
-    catchup_accepted: int = 0    # matches kept measured against the catch-up guess
+    catchup_accepted: int = 0    # matches measured against the catch-up guess (they may still be refused)
     extended: bool = False       # as_dict() lists the counters above (a session-8 option is on)
 
     def as_dict(self) -> dict:
