@@ -112,13 +112,15 @@ class FrontendConfig:
     # steps, every icp_turn_search_stride-th point, scored by points within icp_turn_search_gate_m
     # of a map line; Olson's correlative matching, as Cartographer's real-time matcher does before
     # its optimisation); when a rotation scores icp_turn_search_gain times the match's own score,
-    # ICP is run again from it and the better of the two matches is kept. Off: today's
-    # behaviour. (Session 8 also measured "a poor match never becomes a keyframe unless 4x the
+    # ICP is run again from it and the better of the two matches is kept. On since session 8
+    # (with icp_catchup_guess: Intel x2 lap 2 follows lap 1, 1,287 -> 1,081 landmarks at seed 0;
+    # x1 relations 0.0357/0.0404 -> 0.0316/0.0305 m at seeds 0/1, 4-seed mean 0.0385 -> 0.0358;
+    # +0.18 s ICP CPU per Intel copy; benchmarks/frontend/SECTION.md). (Session 8 also measured "a poor match never becomes a keyframe unless 4x the
     # keyframe distance / angle away": worse, Intel ICP short relations 0.0188 -> 0.0257 m.)
     # The loop closer's drift bound counts poor matches too (loop_drift_deg_per_poor_match).
     icp_poor_rmse_m: float = 0.04
     icp_poor_inliers: int = 80
-    icp_turn_search: bool = False
+    icp_turn_search: bool = True
     icp_turn_search_deg: float = 20.0
     icp_turn_search_step_deg: float = 1.0
     icp_turn_search_stride: int = 2
@@ -128,8 +130,8 @@ class FrontendConfig:
     # too large match (beyond icp_max_correction_*) is checked against the "catch-up" guess (the
     # guess less that correction: the odometry caught up with a lag the match had already
     # corrected, Intel's stamp bursts): kept when within the limits of it, else ICP runs from
-    # it and the better match is kept (icp_catchup_retry). Off: today's behaviour.
-    icp_catchup_guess: bool = False
+    # it and the better match is kept (icp_catchup_retry). On since session 8 (above).
+    icp_catchup_guess: bool = True
     icp_catchup_min_deg: float = 5.0
     icp_catchup_retry: bool = True             # ... False: only keep a too large match within the limits of it
     # the first read's scans kept in memory (float32 where exact, at most this many MiB) for the

@@ -30,12 +30,12 @@ def _map(pose, oriented=False):
     return m
 
 
-def test_defaults_are_off_and_stats_unchanged():
-    cfg = FrontendConfig()
-    assert not cfg.icp_turn_search and not cfg.icp_catchup_guess
+def test_defaults_are_on_and_stats_unchanged_when_off():
+    assert FrontendConfig().icp_turn_search and FrontendConfig().icp_catchup_guess   # session 8
+    cfg = FrontendConfig(icp_turn_search=False, icp_catchup_guess=False)
     keys = set(IcpOdometry(cfg).stats.as_dict())
     assert 'turn_fired' not in keys and 'catchup_accepted' not in keys
-    on = IcpOdometry(FrontendConfig(icp_turn_search=True)).stats.as_dict()
+    on = IcpOdometry(FrontendConfig(icp_turn_search=True, icp_catchup_guess=False)).stats.as_dict()
     assert {'poor', 'turn_searched', 'turn_retried', 'turn_fired', 'catchup_accepted'} <= set(on)
 
 
@@ -138,7 +138,8 @@ def _turn_in_place(cfg, rng, lag_deg=19.5, lead_deg=1.5):
 def test_catchup_guess_undoes_the_double_counted_correction(search, retry, seed):
     # today: the guess at scan 7 counts scan 6's 19.5 deg correction twice (21 deg off), the
     # match is refused as too large and the heading keeps the 21 deg error for good
-    err, _, st = _turn_in_place(FrontendConfig(icp_turn_search=search), np.random.default_rng(seed))
+    err, _, st = _turn_in_place(FrontendConfig(icp_turn_search=search, icp_catchup_guess=False),
+                                np.random.default_rng(seed))
     assert st['rejected_correction'] == 1
     assert np.all(np.abs(err[7:] - 21.0) < 0.5)
     # seed 1: ICP from the guess lands beyond the limits of both guesses, only a match from the
