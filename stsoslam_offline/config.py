@@ -270,6 +270,18 @@ class FilterConfig:
     landmark_merge_reach_m: float = 10.0       # lines passing within this of the pose are compared
     landmark_merge_min_seen: int = 2           # both associated at least this often
     sensor_fov_deg: float = 360.0      # field of view for 'expected in view' (pruning)
+    # occlusion-aware negative evidence (issue 6, framework._life_cycle): a landmark expected in
+    # view but not associated gains a miss only when the scan's beam towards it (a point; a
+    # line's extent midpoint) returns within the margin of it (something there, not associated)
+    # or passes beyond it (free space; +free_weight misses), not when the beam is shorter
+    # (occluded); every landmark, confirmed or not, then carries a net miss score in ``missed``:
+    # +1 / +free_weight per miss, -hit_weight per association clamped at -cap, pruned at
+    # >= landmark_prune_missed. Off (or a step without beams): today's rule
+    landmark_occlusion: bool = False
+    landmark_occlusion_margin_m: float = 0.3
+    landmark_occlusion_cap: int = 5
+    landmark_occlusion_free_weight: int = 1
+    landmark_occlusion_hit_weight: int = 1     # the score drops this much per association
     compose_max_steps: int = 16        # sigma-point filters: predict-only steps composed into one DD step
     # proposal update (FastSLAM 2.0, CDFastSLAM, STSOSLAM): the step's observations folded in one
     # after another ('sequential', the paper's) or as one stacked observation ('stacked')
@@ -320,6 +332,15 @@ class FilterConfig:
             raise ConfigError(f'filter.sensor_max_range_m must be > 0, got {self.sensor_max_range_m}')
         if not 0.0 < self.sensor_fov_deg <= 360.0:
             raise ConfigError(f'filter.sensor_fov_deg must be in (0, 360], got {self.sensor_fov_deg}')
+        if not self.landmark_occlusion_margin_m > 0.0:
+            raise ConfigError('filter.landmark_occlusion_margin_m must be > 0, got '
+                              f'{self.landmark_occlusion_margin_m}')
+        if (self.landmark_occlusion_cap < 0 or self.landmark_occlusion_free_weight < 0
+                or self.landmark_occlusion_hit_weight < 0):
+            raise ConfigError('filter.landmark_occlusion_cap, filter.landmark_occlusion_free_weight and '
+                              'filter.landmark_occlusion_hit_weight must be >= 0, got '
+                              f'{self.landmark_occlusion_cap}, {self.landmark_occlusion_free_weight}, '
+                              f'{self.landmark_occlusion_hit_weight}')
         if self.compose_max_steps < 1:
             raise ConfigError(f'filter.compose_max_steps must be >= 1, got {self.compose_max_steps}')
         if self.proposal_fold not in tuple(ProposalFold):

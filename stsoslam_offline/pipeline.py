@@ -53,7 +53,7 @@ from stsoslam_offline.config import SlamConfig
 from stsoslam_offline.errors import ConfigError, Interrupted, picklable_error
 from stsoslam_offline.trajectory_store import SlamTrace
 from stsoslam_offline.types import (
-    ControlInput, LandmarkObservations, MapLandmarks, Scan, SlamResult, Trajectory,
+    ControlInput, LandmarkObservations, MapLandmarks, Scan, ScanBeams, SlamResult, Trajectory,
 )
 
 ProgressFn = Callable[[int, float], None]     # (scans done, stamp)
@@ -135,12 +135,14 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         raise ConfigError(f"frontend.odometry must be 'raw' or 'icp', got '{fcfg.odometry}'")
     fe_times: dict = {}
     remote = None
+    # the occlusion-aware life cycle looks at the scan's beams: they travel with the observations
+    beams = bool(cfg.filter.landmark_occlusion)
     if frontend_process and isinstance(pairs, PairSource):
         stream_render = (render_out is not None
                          and not (fcfg.loop_closure and getattr(fcfg, 'loop_smoothing', False)))
         remote = ProcessFrontend(pairs, fcfg, should_stop=should_stop,
                                  map_cfg=cfg.map if stream_render else None,
-                                 scan_store=scan_store)
+                                 scan_store=scan_store, beams=beams)
         items = remote.items()
         first_scan = remote.first_scan()
         icp = None
@@ -155,7 +157,7 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
         if first is not None:
             # ICP, the update decision and (batched) extraction: the front end reads ahead
             items = _local_items(frontend_stream(itertools.chain([first], pairs), fcfg, icp,
-                                                 timings=fe_times))
+                                                 timings=fe_times), beams=beams)
     try:
         result = _run_filter(cfg, first_scan, items if first_scan is not None else iter(()),
                              icp, remote, fe_times, progress, should_stop)
@@ -171,11 +173,20 @@ def run_slam(pairs: Iterable[tuple[Scan, NDArray[np.float64]]], cfg: SlamConfig,
             remote.close()
 
 
-def _local_items(stream: Iterable) -> Iterator[tuple]:
+def _with_beams(obs: LandmarkObservations | None, scan: Scan) -> LandmarkObservations | None:
+    """``obs`` with the beams of ``scan`` attached (``filter.landmark_occlusion``); None stays None."""
+    if obs is None:
+        return None
+    return dataclasses.replace(obs, beams=ScanBeams.of_scan(scan))
+
+
+def _local_items(stream: Iterable, beams: bool = False) -> Iterator[tuple]:
     """``FrontendItem`` -> (stamp, raw pose, pose, update, control, observations, degenerate);
-    degenerate None: the filter loop works it out (``degeneracy.is_degenerate``)."""
+    degenerate None: the filter loop works it out (``degeneracy.is_degenerate``). ``beams``:
+    the observations carry their scan's beams (``_with_beams``)."""
     for it in stream:
-        yield it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, it.observations, None
+        obs = _with_beams(it.observations, it.scan) if beams else it.observations
+        yield it.scan.stamp, it.raw_pose, it.pose, it.update, it.control, obs, None
 
 
 def _run_filter(cfg: SlamConfig, first_scan: Scan | None, items: Iterator[tuple], icp, remote,
@@ -691,13 +702,14 @@ class _ChildRender:
 
 def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
                      pose_q=None, render_hold: int = _RENDER_BUFFER_SCANS,
-                     store_mib: float = 0.0) -> None:
+                     store_mib: float = 0.0, beams: bool = False) -> None:
     """Child process: run ``frontend_stream`` and put its items on ``q`` in batches; with
     ``map_cfg`` also the render pass along the poses the parent sends on ``pose_q``, in the
     time the front end would otherwise wait for the filter (the queue is full). With
     ``store_mib`` > 0 the pairs read are kept in a ``ScanStore`` of that budget and its rows go
     to the parent with each batch (the parent's ``ScanStore.absorb``), so that the
-    refinement and the render there replay them instead of reading the log again.
+    refinement and the render there replay them instead of reading the log again. ``beams``:
+    the observations carry their scan's beams (``_with_beams``), as in the serial path.
 
     Messages: ('first', Scan | None), then ('batch', stamps (n,), raw (n, 3), pose (n, 3),
     update (n,) bool, controls [n], observations [n], degenerate flags [n], store rows
@@ -763,7 +775,8 @@ def _frontend_worker(source: PairSource, fcfg, q, parent_pid: int, map_cfg=None,
             degen = [is_degenerate(b.observations) if b.update else None
                      for b in buf]
             put(('batch', stamps, raw, pose, upd, [b.control for b in buf],
-                 [b.observations for b in buf], degen,
+                 [_with_beams(b.observations, b.scan) if beams else b.observations
+                  for b in buf], degen,
                  None if store is None else store.take()))
             buf.clear()
 
@@ -835,7 +848,7 @@ class ProcessFrontend:
     """
 
     def __init__(self, source: PairSource, fcfg, should_stop: Callable[[], bool] | None = None,
-                 map_cfg=None, scan_store: 'ScanStore | None' = None) -> None:
+                 map_cfg=None, scan_store: 'ScanStore | None' = None, beams: bool = False) -> None:
         import multiprocessing as mp
         import os
         import threading
@@ -855,7 +868,8 @@ class ProcessFrontend:
         self._proc = ctx.Process(target=_frontend_worker,
                                  args=(source, fcfg, self._q, os.getpid(), map_cfg, self._pose_q,
                                        _RENDER_BUFFER_SCANS,    # the parent's value, whatever the start method
-                                       0.0 if scan_store is None else scan_store.budget_b / 2 ** 20),
+                                       0.0 if scan_store is None else scan_store.budget_b / 2 ** 20,
+                                       beams),
                                  name='stsoslam-frontend', daemon=True)
         self._proc.start()
         try:

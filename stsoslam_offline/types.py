@@ -247,6 +247,31 @@ class LandmarkKind(enum.IntEnum):
 
 
 @dataclass(frozen=True, slots=True)
+class ScanBeams:
+    """The beams of the scan that produced a step's observations, for the occlusion-aware
+    landmark life cycle (``filter.landmark_occlusion``; issue 6).
+
+    Beam i points at ``angle_min + i * angle_increment`` in the sensor frame, whose pose in the
+    robot frame is ``sensor_pose``. A beam is a return when finite and in
+    ``[range_min, range_max)``; at or above ``range_max`` (or +inf) it is a no-return (free
+    space up to ``range_max``); NaN or below ``range_min`` it says nothing.
+    """
+    ranges: F64                         # (N,) [m]
+    angle_min: float                    # [rad]
+    angle_increment: float              # [rad]
+    range_min: float                    # [m]
+    range_max: float                    # [m]
+    sensor_pose: F64                    # (3,) sensor in the robot frame [m, m, rad]
+
+    @staticmethod
+    def of_scan(scan: 'Scan') -> 'ScanBeams':
+        """The beam geometry and ranges of ``scan`` (arrays as float64, not copied when they are)."""
+        return ScanBeams(np.ascontiguousarray(scan.ranges, dtype=np.float64), float(scan.angle_min),
+                         float(scan.angle_increment), float(scan.range_min), float(scan.range_max),
+                         np.ascontiguousarray(scan.sensor_pose, dtype=np.float64).reshape(3))
+
+
+@dataclass(frozen=True, slots=True)
 class LandmarkObservations:
     """Everything the front end extracted from one scan, in the robot frame.
 
@@ -255,7 +280,8 @@ class LandmarkObservations:
     ``R[j]`` its 2x2 noise covariance. ``ids[j]`` is the true landmark id when the
     association is known (simulation) and -1 otherwise. ``endpoints[j]`` holds a
     line segment's two ends (robot frame, metres) and NaN for points, so that line
-    association can check extents.
+    association can check extents. ``beams``: the scan's beams when the occlusion-aware
+    life cycle asks for them (``ScanBeams``), else None.
     """
     stamp: float
     z: F64                              # (M, 2)
@@ -263,6 +289,8 @@ class LandmarkObservations:
     kind: NDArray[np.int8]              # (M,) LandmarkKind values
     ids: NDArray[np.int64]              # (M,) known landmark id or -1
     endpoints: F64                      # (M, 2, 2) segment ends [m], NaN for points
+    # the scan's beams (``filter.landmark_occlusion``); None: not given (simulation, off)
+    beams: ScanBeams | None = None
 
     @property
     def count(self) -> int:
@@ -318,7 +346,8 @@ class LandmarkSet:
     kind: NDArray[np.int8]          # (P, L) LandmarkKind values
     ids: NDArray[np.int64]          # (P, L) known id (simulation) or -1
     seen: NDArray[np.int32]         # (P, L) times associated
-    missed: NDArray[np.int32]       # (P, L) times expected in view but not associated
+    missed: NDArray[np.int32]       # (P, L) times expected in view but not associated (with
+                                    # filter.landmark_occlusion: the net miss score, may be < 0)
     extents: F64                    # (P, L, 2) line extent along the line direction [m]; NaN for points
     last_seen: F64 | None = None    # (P, L) the particle's odometer at the last association [m];
                                     # NaN: not yet (kept by filters/association.py; None: not kept)

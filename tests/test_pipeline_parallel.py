@@ -353,3 +353,27 @@ def test_the_child_keeps_its_store_within_the_budget_and_sends_every_row():
     sm = small.summary()
     assert not small.available and not sm['complete'] and 0 < sm['dropped_at_pair'] < 150
     assert sm['pairs'] == 150 and small._kept is None
+
+
+def test_occlusion_life_cycle_gets_the_scans_beams_serial_and_parallel_alike(monkeypatch):
+    """``filter.landmark_occlusion``: the observations carry their scan's beams in both paths
+    (the child attaches them before sending: the filter runs here), and the runs agree bit for
+    bit."""
+    from stsoslam_offline.filters.framework import ParticleFilter
+
+    cfg = _cfg(**{'filter.landmark_occlusion': 'true', 'filter.landmark_occlusion_cap': 0})
+    got = []
+    real = ParticleFilter._life_cycle
+
+    def spy(self, lm, poses, has, slot, beams=None):
+        got.append(beams is not None and beams.ranges.shape[0] > 0)
+        return real(self, lm, poses, has, slot, beams)
+
+    monkeypatch.setattr(ParticleFilter, '_life_cycle', spy)
+    ser = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 150), {}), cfg)
+    n_ser = len(got)
+    par = run_slam(PairSource(_first_pairs, (SAMPLE, cfg, 150), {}), cfg, frontend_process=True)
+    assert n_ser > 20 and len(got) == 2 * n_ser and all(got)
+    assert ser.best_trajectory.poses.tobytes() == par.best_trajectory.poses.tobytes()
+    assert ser.landmarks.means.tobytes() == par.landmarks.means.tobytes()
+    assert ser.counts == par.counts

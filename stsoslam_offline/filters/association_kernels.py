@@ -19,7 +19,8 @@ The association is split around the filter's ``innovation`` hook, which stays th
    increasing d², first minimum in (observation, candidate) order).
 
 ``life_cycle``: ``ParticleFilter._life_cycle``'s expected-in-view test, missed counters and
-pruning, in place.
+pruning, in place; ``life_cycle_occlusion``: its occlusion-aware variant (the scan's beams decide
+whether a landmark expected in view but not associated was missed; ``beam_evidence``).
 
 Trigonometry of the landmark directions (lines) and of the particle headings is computed by
 the caller with numpy (the filter's ``TrigCache``) and passed in, so the kernels use exactly the
@@ -428,6 +429,102 @@ def life_cycle(active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, se
             if missed[p, l] - seen[p, l] >= prune_missed:
                 if prune_confirmed or seen[p, l] < min_seen:
                     active[p, l] = False
+
+
+@njit
+def beam_evidence(px, py, xs, ys, ts, ranges, amin, inc, rmin, rmax, margin):
+    """What the beam towards the world point (px, py) says about a landmark there.
+
+    Args:
+        px, py: the point [m]; xs, ys, ts: the sensor's world pose [m, m, rad].
+        ranges: (N,) the scan's ranges [m]; amin, inc: beam i at amin + i·inc [rad];
+        rmin, rmax: valid returns lie in [rmin, rmax) [m]; margin: [m].
+    Returns:
+        0: no evidence (no beam that way, an invalid beam, or a return shorter than the
+        distance d − margin: occluded); 1: a return within ±margin of d (something is there);
+        2: the beam passed beyond d + margin, or no return while d + margin < rmax (free space).
+    """
+    dx = px - xs
+    dy = py - ys
+    d = math.sqrt(dx * dx + dy * dy)
+    if not d == d:
+        return 0
+    rel = _wrap(math.atan2(dy, dx) - ts)
+    kf = math.floor((rel - amin) / inc + 0.5)
+    if not (kf >= 0.0 and kf < ranges.shape[0]):
+        return 0
+    r = ranges[int(kf)]
+    if not r >= rmin:                        # NaN or below the minimum: says nothing
+        return 0
+    if r >= rmax:                            # no return (incl. +inf)
+        return 2 if d + margin < rmax else 0
+    if r < d - margin:
+        return 0
+    if r <= d + margin:
+        return 1
+    return 2
+
+
+@njit
+def life_cycle_occlusion(active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, missed, C,
+                         point_kind, line_kind, max_range, fov_test, cos_half_fov, prune_missed,
+                         ranges, amin, inc, rmin, rmax, spose, margin, cap, free_w, hit_w):
+    """``ParticleFilter._life_cycle_occlusion`` on the slots [0, C): the occlusion-aware net
+    miss score in ``missed`` and pruning, in place.
+
+    Args:
+        active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, point_kind, line_kind,
+            max_range, fov_test, cos_half_fov: as ``life_cycle`` (``has`` / ``slot`` include
+            the landmarks this step created).
+        missed: (P, L) int32 net miss score (updated in place).
+        prune_missed: prune at a score ≥ this.
+        ranges, amin, inc, rmin, rmax: the scan (``beam_evidence``); spose: (3,) sensor pose in
+            the robot frame; margin [m]; cap: the score's floor is −cap; free_w: misses a
+            free-space violation counts; hit_w: the score's drop per association.
+    """
+    P = active.shape[0]
+    M = has.shape[1]
+    mr2 = max_range * max_range
+    hit = np.zeros(active.shape[1], np.bool_)
+    for p in range(P):
+        hit[:] = False
+        for j in range(M):
+            if has[p, j]:
+                hit[slot[p, j]] = True
+        xp, yp = x[p, 0], x[p, 1]
+        xs = xp + (cth[p] * spose[0] - sth[p] * spose[1])
+        ys = yp + (sth[p] * spose[0] + cth[p] * spose[1])
+        ts = x[p, 2] + spose[2]
+        for l in range(C):
+            if not active[p, l]:
+                continue
+            if hit[l]:
+                m = missed[p, l] - hit_w
+                missed[p, l] = m if m > -cap else -cap
+            else:
+                k = lkind[p, l]
+                if k == line_kind or k == point_kind:
+                    if k == line_kind:
+                        t = 0.5 * (extents[p, l, 0] + extents[p, l, 1])
+                        qx = means[p, l, 0] * ca[p, l] - t * sa[p, l]
+                        qy = means[p, l, 0] * sa[p, l] + t * ca[p, l]
+                    else:
+                        qx = means[p, l, 0]
+                        qy = means[p, l, 1]
+                    dx = qx - xp
+                    dy = qy - yp
+                    d2 = dx * dx + dy * dy
+                    ev = d2 < mr2
+                    if ev and fov_test:
+                        ev = dx * cth[p] + dy * sth[p] >= cos_half_fov * math.sqrt(d2)
+                    if ev:
+                        e = beam_evidence(qx, qy, xs, ys, ts, ranges, amin, inc, rmin, rmax, margin)
+                        if e == 1:
+                            missed[p, l] += 1
+                        elif e == 2:
+                            missed[p, l] += free_w
+            if missed[p, l] >= prune_missed:
+                active[p, l] = False
 
 
 @njit

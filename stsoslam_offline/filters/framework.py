@@ -71,7 +71,7 @@ from stsoslam_offline.models.motion import OdometryModel
 from stsoslam_offline.models.observation import (LineModel, RangeBearingModel, TrigCache,
                                                  default_observation_models, line_coordinate)
 from stsoslam_offline.types import (ControlInput, FilterState, LandmarkKind, LandmarkObservations,
-                                    LandmarkSet, StepInfo)
+                                    LandmarkSet, ScanBeams, StepInfo)
 
 F64 = NDArray[np.float64]
 _LOG_2PI = float(np.log(2.0 * np.pi))
@@ -80,6 +80,41 @@ _TWO_PI = 2.0 * np.pi
 
 def _wrap(a: F64) -> F64:
     return (a + np.pi) % _TWO_PI - np.pi
+
+
+def beam_evidence(qx: F64, qy: F64, xs: F64, ys: F64, ts: F64, beams: ScanBeams,
+                  margin: float) -> NDArray[np.int8]:
+    """What the scan's beam towards each world point says about a landmark there (numpy
+    reference of ``association_kernels.beam_evidence``, the same values).
+
+    Args:
+        qx, qy: (K,) the points [m]; xs, ys, ts: (K,) the sensor's world pose [m, m, rad].
+        beams: the scan (beam i at ``angle_min + i * angle_increment``; returns in
+            [range_min, range_max)).
+        margin: [m].
+    Returns:
+        (K,) int8: 0 no evidence (no beam that way, an invalid beam, or a return shorter than
+        d − margin: occluded), 1 a return within ±margin of the distance d (something there),
+        2 the beam passed beyond d + margin, or no return while d + margin < range_max (free space).
+    """
+    dx = qx - xs
+    dy = qy - ys
+    d = np.sqrt(dx * dx + dy * dy)
+    rel = _wrap(np.arctan2(dy, dx) - ts)
+    kf = np.floor((rel - beams.angle_min) / beams.angle_increment + 0.5)
+    n = beams.ranges.shape[0]
+    ok = (kf >= 0.0) & (kf < n) & (d == d)
+    r = np.full(d.shape, np.nan)
+    r[ok] = beams.ranges[kf[ok].astype(np.int64)]
+    with np.errstate(invalid='ignore'):
+        valid = r >= beams.range_min
+        noret = valid & (r >= beams.range_max)
+        ret = valid & (r < beams.range_max)
+        code = np.zeros(d.shape, np.int8)
+        code[noret & (d + margin < beams.range_max)] = 2
+        code[ret & (r >= d - margin) & (r <= d + margin)] = 1
+        code[ret & (r > d + margin)] = 2
+    return code
 
 
 def _pose_trig(poses: F64) -> F64:
@@ -363,7 +398,15 @@ class ParticleFilter(abc.ABC):
             detR = obs.R[:, 0, 0] * obs.R[:, 1, 1] - obs.R[:, 0, 1] * obs.R[:, 1, 0]
             log_p0 = -0.5 * cfg.gate_augment - _LOG_2PI - 0.5 * np.log(detR)     # (M,)
             log_w += np.where(confirmed, 0.0, log_p0[None, :]).sum(axis=1)
-            self._life_cycle(lm, poses, has, slot)
+            if cfg.landmark_occlusion and obs.beams is not None:
+                # the landmarks this step created were seen too
+                if new_mask.any():
+                    self._life_cycle(lm, poses, has | new_mask, np.where(has, slot, new_slot),
+                                     obs.beams)
+                else:
+                    self._life_cycle(lm, poses, has, slot, obs.beams)
+            else:
+                self._life_cycle(lm, poses, has, slot)
             every = cfg.landmark_merge_every
             if every > 0 and (state.step + 1) % every == 0:
                 # pairs with a landmark this step associated (a duplicate in view is seen)
@@ -563,11 +606,21 @@ class ParticleFilter(abc.ABC):
             self.vetoed += int(dup.sum())
 
     def _life_cycle(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
-                    slot: NDArray[np.intp]) -> None:
+                    slot: NDArray[np.intp], beams: ScanBeams | None = None) -> None:
         """Count misses of landmarks expected in view but not associated; prune (in place).
 
         Works on the slots up to the last one in use (slots fill from the lowest free one), and
         per kind on the columns some particle holds of that kind, not on the whole capacity.
+        With ``beams`` (``filter.landmark_occlusion``): the occlusion-aware rule
+        (``_life_cycle_occlusion``).
+
+        Args:
+            lm: the landmark set (``missed`` and ``active`` updated in place).
+            poses: (P, 3) the sampled poses.
+            has: (P, M) observation j associated to slot ``slot[p, j]`` (with ``beams`` also the
+                landmarks created this step).
+            slot: (P, M) slots.
+            beams: the scan's beams, or None.
         """
         cfg = self.cfg
         if cfg.sensor_max_range_m is None:
@@ -576,9 +629,34 @@ class ParticleFilter(abc.ABC):
         if used.size == 0:
             return
         C = int(used[-1]) + 1
+        if beams is not None:
+            if self._kernels == 'numba':
+                self._life_cycle_occlusion_numba(lm, poses, has, slot, C, beams)
+            else:
+                self._life_cycle_occlusion(lm, poses, has, slot, C, beams)
+            return
         if self._kernels == 'numba':
             self._life_cycle_numba(lm, poses, has, slot, C)
             return
+        expected = self._expected_in_view(lm, poses, C)
+        act = lm.active[:, :C]
+        P = lm.active.shape[0]
+        hit = np.zeros((P, C), bool)
+        pp, jj = np.nonzero(has)
+        hit[pp, slot[pp, jj]] = True
+        miss = expected & ~hit
+        missed = lm.missed[:, :C]                        # views: updated in place
+        missed[miss] += 1
+        prune = act & (missed - lm.seen[:, :C] >= cfg.landmark_prune_missed)
+        if not cfg.landmark_prune_confirmed:
+            # a confirmed wall hidden behind another is "expected" but unseen: keep it
+            prune &= lm.seen[:, :C] < cfg.landmark_min_seen
+        act[prune] = False
+
+    def _expected_in_view(self, lm: LandmarkSet, poses: F64, C: int) -> NDArray[np.bool_]:
+        """(P, C) active landmarks of the slots [0, C) expected in view of ``poses`` (P, 3):
+        within ``sensor_max_range_m`` and the field of view (lines: their extent's midpoint)."""
+        cfg = self.cfg
         P = lm.active.shape[0]
         act = lm.active[:, :C]
         kind_c = lm.kind[:, :C]
@@ -605,17 +683,90 @@ class ParticleFilter(abc.ABC):
                 expected |= sel & ev
             else:
                 expected[:, cols] |= sel & ev
+        return expected
+
+    def _life_cycle_occlusion(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
+                              slot: NDArray[np.intp], C: int, beams: ScanBeams) -> None:
+        """The occlusion-aware life cycle on the slots [0, C) (numpy reference; in place).
+
+        FastSLAM's negative evidence (Montemerlo et al. 2003; the FastSLAM book's landmark
+        existence counter) with occlusion read from the scan itself: a landmark expected in view
+        (``_expected_in_view``) but not associated is looked at along the beam towards it (a
+        point; a line's extent midpoint), from the sensor's pose ``pose ⊕ beams.sensor_pose``:
+        a return shorter than its distance d − margin means it is hidden (no evidence), a return
+        within ±margin of d means something is there and the landmark lost the association
+        (one miss), a beam that passes beyond d + margin or returns nothing while d + margin is
+        within range means free space where the landmark should be (``free_weight`` misses).
+        ``missed`` holds the net score: + the misses, −hit_weight per association, clamped at
+        −``landmark_occlusion_cap`` (the clamp of occupancy grids: history protects a landmark
+        only that far), and any landmark, confirmed or not, is pruned at a score ≥
+        ``landmark_prune_missed``. Of two copies of one wall the one that keeps losing the
+        association is pruned within a few views.
+        """
+        cfg = self.cfg
+        P = lm.active.shape[0]
+        act = lm.active[:, :C]
+        expected = self._expected_in_view(lm, poses, C)
         hit = np.zeros((P, C), bool)
         pp, jj = np.nonzero(has)
         hit[pp, slot[pp, jj]] = True
-        miss = expected & ~hit
-        missed = lm.missed[:, :C]                        # views: updated in place
-        missed[miss] += 1
-        prune = act & (missed - lm.seen[:, :C] >= cfg.landmark_prune_missed)
-        if not cfg.landmark_prune_confirmed:
-            # a confirmed wall hidden behind another is "expected" but unseen: keep it
-            prune &= lm.seen[:, :C] < cfg.landmark_min_seen
-        act[prune] = False
+        score = lm.missed[:, :C]                         # a view: updated in place
+        pp, ll = np.nonzero(expected & ~hit)
+        if pp.size:
+            x = np.ascontiguousarray(poses, dtype=np.float64)
+            cth, sth = np.cos(x[:, 2]), np.sin(x[:, 2])
+            sp = beams.sensor_pose
+            xs = x[:, 0] + (cth * sp[0] - sth * sp[1])
+            ys = x[:, 1] + (sth * sp[0] + cth * sp[1])
+            ts = x[:, 2] + sp[2]
+            m = lm.means[pp, ll]
+            qx, qy = m[:, 0].copy(), m[:, 1].copy()
+            line_kind = next((int(k) for k, mod in self.models.items() if isinstance(mod, LineModel)), None)
+            if line_kind is not None:
+                li = np.flatnonzero(lm.kind[pp, ll] == line_kind)
+                if li.size:
+                    ca, sa = self._line_trig.get(lm.means[..., 1])
+                    c, s_ = ca[pp[li], ll[li]], sa[pp[li], ll[li]]
+                    ext = lm.extents[pp[li], ll[li]]
+                    t = 0.5 * (ext[:, 0] + ext[:, 1])
+                    qx[li] = m[li, 0] * c - t * s_
+                    qy[li] = m[li, 0] * s_ + t * c
+            code = beam_evidence(qx, qy, xs[pp], ys[pp], ts[pp], beams,
+                                 cfg.landmark_occlusion_margin_m)
+            add = np.where(code == 1, 1, np.where(code == 2, cfg.landmark_occlusion_free_weight, 0))
+            score[pp, ll] += add.astype(score.dtype)
+        hh = act & hit
+        score[hh] = np.maximum(score[hh] - cfg.landmark_occlusion_hit_weight, -cfg.landmark_occlusion_cap)
+        act[act & (score >= cfg.landmark_prune_missed)] = False
+
+    def _life_cycle_occlusion_numba(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
+                                    slot: NDArray[np.intp], C: int, beams: ScanBeams) -> None:
+        """``_life_cycle_occlusion`` by the compiled kernel (the same scores and pruning;
+        ``association_kernels.life_cycle_occlusion``)."""
+        from stsoslam_offline.filters import association_kernels as ak
+        cfg = self.cfg
+        point_kind = line_kind = -1
+        for kind, model in self.models.items():
+            if isinstance(model, LineModel):
+                line_kind = int(kind)
+            else:
+                point_kind = int(kind)
+        if line_kind >= 0:
+            ca, sa = self._line_trig.get(lm.means[..., 1])
+        else:
+            ca = sa = np.zeros((0, 0))
+        half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
+        x = np.ascontiguousarray(poses, dtype=np.float64)
+        ak.life_cycle_occlusion(
+            lm.active, lm.kind, lm.means, lm.extents, ca, sa, x, np.cos(x[:, 2]), np.sin(x[:, 2]),
+            np.ascontiguousarray(has), np.ascontiguousarray(slot, np.int64), lm.missed, C,
+            point_kind, line_kind, float(cfg.sensor_max_range_m), bool(half_fov < np.pi),
+            float(np.cos(half_fov)), int(cfg.landmark_prune_missed),
+            np.ascontiguousarray(beams.ranges, dtype=np.float64), float(beams.angle_min),
+            float(beams.angle_increment), float(beams.range_min), float(beams.range_max),
+            np.ascontiguousarray(beams.sensor_pose, dtype=np.float64),
+            float(cfg.landmark_occlusion_margin_m), int(cfg.landmark_occlusion_cap),
+            int(cfg.landmark_occlusion_free_weight), int(cfg.landmark_occlusion_hit_weight))
 
     def _scatter_numba(self, lm: LandmarkSet, poses: F64, obs: LandmarkObservations,
                        pp: NDArray[np.intp], sl: NDArray[np.intp], Jj: NDArray[np.intp], mu: F64,
