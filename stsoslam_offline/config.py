@@ -275,13 +275,19 @@ class FilterConfig:
     # line's extent midpoint) returns within the margin of it (something there, not associated)
     # or passes beyond it (free space; +free_weight misses), not when the beam is shorter
     # (occluded); every landmark, confirmed or not, then carries a net miss score in ``missed``:
-    # +1 / +free_weight per miss, -hit_weight per association clamped at -cap, pruned at
-    # >= landmark_prune_missed. Off (or a step without beams): today's rule
+    # +surface_weight / +free_weight per miss, -hit_weight per association clamped at -cap,
+    # pruned at >= landmark_prune_missed; a line the beam meets at less than min_incidence_deg
+    # gives no evidence (grazing). Off (or a step without beams): today's rule
     landmark_occlusion: bool = False
     landmark_occlusion_margin_m: float = 0.3
     landmark_occlusion_cap: int = 5
     landmark_occlusion_free_weight: int = 1
     landmark_occlusion_hit_weight: int = 1     # the score drops this much per association
+    landmark_occlusion_surface_weight: int = 1  # misses a return at the landmark counts
+    landmark_occlusion_min_incidence_deg: float = 0.0  # lines met by the beam at less: no evidence
+    # a miss counts only when the beam's return lies within the margin of a landmark associated
+    # (or created) this step: another landmark won (duplicates compete); no-returns give none
+    landmark_occlusion_explained: bool = False
     compose_max_steps: int = 16        # sigma-point filters: predict-only steps composed into one DD step
     # proposal update (FastSLAM 2.0, CDFastSLAM, STSOSLAM): the step's observations folded in one
     # after another ('sequential', the paper's) or as one stacked observation ('stacked')
@@ -335,12 +341,13 @@ class FilterConfig:
         if not self.landmark_occlusion_margin_m > 0.0:
             raise ConfigError('filter.landmark_occlusion_margin_m must be > 0, got '
                               f'{self.landmark_occlusion_margin_m}')
-        if (self.landmark_occlusion_cap < 0 or self.landmark_occlusion_free_weight < 0
-                or self.landmark_occlusion_hit_weight < 0):
-            raise ConfigError('filter.landmark_occlusion_cap, filter.landmark_occlusion_free_weight and '
-                              'filter.landmark_occlusion_hit_weight must be >= 0, got '
-                              f'{self.landmark_occlusion_cap}, {self.landmark_occlusion_free_weight}, '
-                              f'{self.landmark_occlusion_hit_weight}')
+        for key in ('landmark_occlusion_cap', 'landmark_occlusion_free_weight',
+                    'landmark_occlusion_hit_weight', 'landmark_occlusion_surface_weight'):
+            if getattr(self, key) < 0:
+                raise ConfigError(f'filter.{key} must be >= 0, got {getattr(self, key)}')
+        if not 0.0 <= self.landmark_occlusion_min_incidence_deg < 90.0:
+            raise ConfigError('filter.landmark_occlusion_min_incidence_deg must be in [0, 90), got '
+                              f'{self.landmark_occlusion_min_incidence_deg}')
         if self.compose_max_steps < 1:
             raise ConfigError(f'filter.compose_max_steps must be >= 1, got {self.compose_max_steps}')
         if self.proposal_fold not in tuple(ProposalFold):

@@ -433,6 +433,12 @@ def life_cycle(active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, se
 
 @njit
 def beam_evidence(px, py, xs, ys, ts, ranges, amin, inc, rmin, rmax, margin):
+    """``beam_lookup``'s evidence code alone."""
+    return beam_lookup(px, py, xs, ys, ts, ranges, amin, inc, rmin, rmax, margin)[0]
+
+
+@njit
+def beam_lookup(px, py, xs, ys, ts, ranges, amin, inc, rmin, rmax, margin):
     """What the beam towards the world point (px, py) says about a landmark there.
 
     Args:
@@ -440,35 +446,62 @@ def beam_evidence(px, py, xs, ys, ts, ranges, amin, inc, rmin, rmax, margin):
         ranges: (N,) the scan's ranges [m]; amin, inc: beam i at amin + i·inc [rad];
         rmin, rmax: valid returns lie in [rmin, rmax) [m]; margin: [m].
     Returns:
-        0: no evidence (no beam that way, an invalid beam, or a return shorter than the
-        distance d − margin: occluded); 1: a return within ±margin of d (something is there);
-        2: the beam passed beyond d + margin, or no return while d + margin < rmax (free space).
+        (code, beam): code 0: no evidence (no beam that way, an invalid beam, or a return
+        shorter than the distance d − margin: occluded); 1: a return within ±margin of d
+        (something is there); 2: the beam passed beyond d + margin, or no return while
+        d + margin < rmax (free space). beam: the beam's index (−1: none that way).
     """
     dx = px - xs
     dy = py - ys
     d = math.sqrt(dx * dx + dy * dy)
     if not d == d:
-        return 0
+        return 0, -1
     rel = _wrap(math.atan2(dy, dx) - ts)
     kf = math.floor((rel - amin) / inc + 0.5)
     if not (kf >= 0.0 and kf < ranges.shape[0]):
-        return 0
-    r = ranges[int(kf)]
+        return 0, -1
+    kb = int(kf)
+    r = ranges[kb]
     if not r >= rmin:                        # NaN or below the minimum: says nothing
-        return 0
+        return 0, kb
     if r >= rmax:                            # no return (incl. +inf)
-        return 2 if d + margin < rmax else 0
+        return (2 if d + margin < rmax else 0), kb
     if r < d - margin:
-        return 0
+        return 0, kb
     if r <= d + margin:
-        return 1
-    return 2
+        return 1, kb
+    return 2, kb
+
+
+@njit
+def _explained(p, rx, ry, has, slot, lkind, means, extents, ca, sa, line_kind, point_kind, margin):
+    """Whether the world point (rx, ry) lies within ``margin`` of a landmark particle ``p``
+    associated (or created) this step: a line (perpendicular offset, along its extent ±
+    margin) or a point."""
+    for j in range(has.shape[1]):
+        if not has[p, j]:
+            continue
+        s = slot[p, j]
+        k = lkind[p, s]
+        if k == line_kind:
+            off = means[p, s, 0] - (rx * ca[p, s] + ry * sa[p, s])
+            tt = ry * ca[p, s] - rx * sa[p, s]
+            if (abs(off) <= margin and tt >= extents[p, s, 0] - margin
+                    and tt <= extents[p, s, 1] + margin):
+                return True
+        elif k == point_kind:
+            ddx = rx - means[p, s, 0]
+            ddy = ry - means[p, s, 1]
+            if ddx * ddx + ddy * ddy <= margin * margin:
+                return True
+    return False
 
 
 @njit
 def life_cycle_occlusion(active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, missed, C,
                          point_kind, line_kind, max_range, fov_test, cos_half_fov, prune_missed,
-                         ranges, amin, inc, rmin, rmax, spose, margin, cap, free_w, hit_w):
+                         ranges, amin, inc, rmin, rmax, spose, margin, cap, free_w, hit_w,
+                         surf_w, sin_min_inc, explain, cts, sts, bc, bs):
     """``ParticleFilter._life_cycle_occlusion`` on the slots [0, C): the occlusion-aware net
     miss score in ``missed`` and pruning, in place.
 
@@ -480,7 +513,14 @@ def life_cycle_occlusion(active, lkind, means, extents, ca, sa, x, cth, sth, has
         prune_missed: prune at a score ≥ this.
         ranges, amin, inc, rmin, rmax: the scan (``beam_evidence``); spose: (3,) sensor pose in
             the robot frame; margin [m]; cap: the score's floor is −cap; free_w: misses a
-            free-space violation counts; hit_w: the score's drop per association.
+            free-space violation counts; hit_w: the score's drop per association; surf_w:
+            misses a return at the landmark counts; sin_min_inc: lines the beam meets at an angle
+            whose sine is below this give no evidence.
+        explain: 1: a miss counts only when the beam's return lies within the margin of a
+            landmark the particle associated (or created) this step (``_explained``: a twin
+            won); no-returns then give none. cts, sts: (P,) cos, sin of the sensors' world
+            headings; bc, bs: (N,) cos, sin of the beam angles in the sensor frame (used
+            with ``explain``).
     """
     P = active.shape[0]
     M = has.shape[1]
@@ -517,10 +557,26 @@ def life_cycle_occlusion(active, lkind, means, extents, ca, sa, x, cth, sth, has
                     ev = d2 < mr2
                     if ev and fov_test:
                         ev = dx * cth[p] + dy * sth[p] >= cos_half_fov * math.sqrt(d2)
+                    if ev and k == line_kind and sin_min_inc > 0.0:
+                        dxs = qx - xs
+                        dys = qy - ys
+                        ev = (abs(dxs * ca[p, l] + dys * sa[p, l])
+                              >= sin_min_inc * math.sqrt(dxs * dxs + dys * dys))
                     if ev:
-                        e = beam_evidence(qx, qy, xs, ys, ts, ranges, amin, inc, rmin, rmax, margin)
+                        e, kb = beam_lookup(qx, qy, xs, ys, ts, ranges, amin, inc, rmin, rmax,
+                                            margin)
+                        if e != 0 and explain:
+                            r = ranges[kb]
+                            if r >= rmax:
+                                e = 0
+                            else:
+                                rx = xs + r * (cts[p] * bc[kb] - sts[p] * bs[kb])
+                                ry = ys + r * (sts[p] * bc[kb] + cts[p] * bs[kb])
+                                if not _explained(p, rx, ry, has, slot, lkind, means, extents,
+                                                  ca, sa, line_kind, point_kind, margin):
+                                    e = 0
                         if e == 1:
-                            missed[p, l] += 1
+                            missed[p, l] += surf_w
                         elif e == 2:
                             missed[p, l] += free_w
             if missed[p, l] >= prune_missed:

@@ -83,7 +83,7 @@ def _wrap(a: F64) -> F64:
 
 
 def beam_evidence(qx: F64, qy: F64, xs: F64, ys: F64, ts: F64, beams: ScanBeams,
-                  margin: float) -> NDArray[np.int8]:
+                  margin: float, return_beam: bool = False):
     """What the scan's beam towards each world point says about a landmark there (numpy
     reference of ``association_kernels.beam_evidence``, the same values).
 
@@ -96,6 +96,7 @@ def beam_evidence(qx: F64, qy: F64, xs: F64, ys: F64, ts: F64, beams: ScanBeams,
         (K,) int8: 0 no evidence (no beam that way, an invalid beam, or a return shorter than
         d − margin: occluded), 1 a return within ±margin of the distance d (something there),
         2 the beam passed beyond d + margin, or no return while d + margin < range_max (free space).
+        With ``return_beam`` also (K,) int64 the beam's index (−1: no beam that way).
     """
     dx = qx - xs
     dy = qy - ys
@@ -114,7 +115,36 @@ def beam_evidence(qx: F64, qy: F64, xs: F64, ys: F64, ts: F64, beams: ScanBeams,
         code[noret & (d + margin < beams.range_max)] = 2
         code[ret & (r >= d - margin) & (r <= d + margin)] = 1
         code[ret & (r > d + margin)] = 2
+    if return_beam:
+        return code, np.where(ok, kf, -1.0).astype(np.int64)
     return code
+
+
+def _explained(rx: F64, ry: F64, pp: NDArray[np.intp], has: NDArray[np.bool_], slot: NDArray[np.intp],
+               lm: LandmarkSet, ca: F64 | None, sa: F64 | None, line_kind: int, point_kind: int,
+               margin: float) -> NDArray[np.bool_]:
+    """(K,) whether the world points (rx, ry) (K,) lie within ``margin`` of a landmark their
+    particle ``pp`` (K,) associated or created this step (``has``, ``slot``: (P, M)): a line
+    (perpendicular offset; along its extent ± margin) or a point (numpy reference of
+    ``association_kernels._explained``)."""
+    hs, sl = has[pp], slot[pp]                                  # (K, M)
+    P_ = pp[:, None]
+    m = lm.means[P_, sl]                                        # (K, M, 2)
+    kd = lm.kind[P_, sl]
+    ext = lm.extents[P_, sl]
+    X, Y = rx[:, None], ry[:, None]
+    ok = np.zeros(hs.shape, bool)
+    with np.errstate(invalid='ignore'):
+        if ca is not None:
+            c, s_ = ca[P_, sl], sa[P_, sl]
+            off = m[..., 0] - (X * c + Y * s_)
+            tt = Y * c - X * s_
+            ok |= ((kd == line_kind) & (np.abs(off) <= margin) & (tt >= ext[..., 0] - margin)
+                   & (tt <= ext[..., 1] + margin))
+        ddx = X - m[..., 0]
+        ddy = Y - m[..., 1]
+        ok |= (kd == point_kind) & (ddx * ddx + ddy * ddy <= margin * margin)
+    return (hs & ok).any(axis=1)
 
 
 def _pose_trig(poses: F64) -> F64:
@@ -185,6 +215,7 @@ class ParticleFilter(abc.ABC):
         self._kernels = Kernels(cfg.kernels).value
         self.merged = 0                        # duplicate landmarks merged (all particles)
         self.vetoed = 0                        # new landmarks not created: repeats of confirmed ones
+        self._sin_min_incidence = math.sin(math.radians(cfg.landmark_occlusion_min_incidence_deg))
 
     # ------------------------------------------------------------------ protocol
 
@@ -695,8 +726,10 @@ class ParticleFilter(abc.ABC):
         point; a line's extent midpoint), from the sensor's pose ``pose ⊕ beams.sensor_pose``:
         a return shorter than its distance d − margin means it is hidden (no evidence), a return
         within ±margin of d means something is there and the landmark lost the association
-        (one miss), a beam that passes beyond d + margin or returns nothing while d + margin is
-        within range means free space where the landmark should be (``free_weight`` misses).
+        (``surface_weight`` misses), a beam that passes beyond d + margin or returns nothing
+        while d + margin is within range means free space where the landmark should be
+        (``free_weight`` misses); a line the beam meets at less than ``min_incidence_deg``
+        gives none (grazing).
         ``missed`` holds the net score: + the misses, −hit_weight per association, clamped at
         −``landmark_occlusion_cap`` (the clamp of occupancy grids: history protects a landmark
         only that far), and any landmark, confirmed or not, is pruned at a score ≥
@@ -721,6 +754,7 @@ class ParticleFilter(abc.ABC):
             ts = x[:, 2] + sp[2]
             m = lm.means[pp, ll]
             qx, qy = m[:, 0].copy(), m[:, 1].copy()
+            use = np.ones(pp.shape, bool)
             line_kind = next((int(k) for k, mod in self.models.items() if isinstance(mod, LineModel)), None)
             if line_kind is not None:
                 li = np.flatnonzero(lm.kind[pp, ll] == line_kind)
@@ -731,9 +765,37 @@ class ParticleFilter(abc.ABC):
                     t = 0.5 * (ext[:, 0] + ext[:, 1])
                     qx[li] = m[li, 0] * c - t * s_
                     qy[li] = m[li, 0] * s_ + t * c
-            code = beam_evidence(qx, qy, xs[pp], ys[pp], ts[pp], beams,
-                                 cfg.landmark_occlusion_margin_m)
-            add = np.where(code == 1, 1, np.where(code == 2, cfg.landmark_occlusion_free_weight, 0))
+                    sin_min = self._sin_min_incidence
+                    if sin_min > 0.0:
+                        # a grazing beam: a small error of the line's direction moves where
+                        # the beam meets it far along the beam; no evidence
+                        dxs, dys = qx[li] - xs[pp[li]], qy[li] - ys[pp[li]]
+                        use[li] = np.abs(dxs * c + dys * s_) >= sin_min * np.sqrt(dxs * dxs + dys * dys)
+            code, kb = beam_evidence(qx, qy, xs[pp], ys[pp], ts[pp], beams,
+                                     cfg.landmark_occlusion_margin_m, return_beam=True)
+            code = np.where(use, code, 0)
+            if cfg.landmark_occlusion_explained:
+                # a miss counts only when a landmark associated this step explains the return
+                ev = np.flatnonzero(code != 0)
+                r = beams.ranges[kb[ev]]
+                ret = r < beams.range_max
+                ev, r = ev[ret], r[ret]
+                code[np.setdiff1d(np.flatnonzero(code != 0), ev)] = 0
+                if ev.size:
+                    cts, sts = np.cos(ts), np.sin(ts)
+                    bc, bs = self._beam_trig(beams)
+                    k, p_ = kb[ev], pp[ev]
+                    rx = xs[p_] + r * (cts[p_] * bc[k] - sts[p_] * bs[k])
+                    ry = ys[p_] + r * (sts[p_] * bc[k] + cts[p_] * bs[k])
+                    point_kind = next((int(k_) for k_, mod in self.models.items()
+                                       if not isinstance(mod, LineModel)), -1)
+                    trig = self._line_trig.get(lm.means[..., 1]) if line_kind is not None else (None, None)
+                    ex = _explained(rx, ry, p_, has, slot, lm, trig[0], trig[1],
+                                    -1 if line_kind is None else line_kind, point_kind,
+                                    cfg.landmark_occlusion_margin_m)
+                    code[ev[~ex]] = 0
+            add = np.where(code == 1, cfg.landmark_occlusion_surface_weight,
+                           np.where(code == 2, cfg.landmark_occlusion_free_weight, 0))
             score[pp, ll] += add.astype(score.dtype)
         hh = act & hit
         score[hh] = np.maximum(score[hh] - cfg.landmark_occlusion_hit_weight, -cfg.landmark_occlusion_cap)
@@ -757,6 +819,13 @@ class ParticleFilter(abc.ABC):
             ca = sa = np.zeros((0, 0))
         half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
         x = np.ascontiguousarray(poses, dtype=np.float64)
+        explain = bool(cfg.landmark_occlusion_explained)
+        if explain:
+            ts = x[:, 2] + beams.sensor_pose[2]
+            cts, sts = np.cos(ts), np.sin(ts)
+            bc, bs = self._beam_trig(beams)
+        else:
+            cts = sts = bc = bs = np.zeros(0)
         ak.life_cycle_occlusion(
             lm.active, lm.kind, lm.means, lm.extents, ca, sa, x, np.cos(x[:, 2]), np.sin(x[:, 2]),
             np.ascontiguousarray(has), np.ascontiguousarray(slot, np.int64), lm.missed, C,
@@ -766,7 +835,15 @@ class ParticleFilter(abc.ABC):
             float(beams.angle_increment), float(beams.range_min), float(beams.range_max),
             np.ascontiguousarray(beams.sensor_pose, dtype=np.float64),
             float(cfg.landmark_occlusion_margin_m), int(cfg.landmark_occlusion_cap),
-            int(cfg.landmark_occlusion_free_weight), int(cfg.landmark_occlusion_hit_weight))
+            int(cfg.landmark_occlusion_free_weight), int(cfg.landmark_occlusion_hit_weight),
+            int(cfg.landmark_occlusion_surface_weight), float(self._sin_min_incidence), explain,
+            cts, sts, bc, bs)
+
+    @staticmethod
+    def _beam_trig(beams: ScanBeams) -> tuple[F64, F64]:
+        """(N,) cos and sin of the beam angles in the sensor frame."""
+        a = beams.angle_min + beams.angle_increment * np.arange(beams.ranges.shape[0])
+        return np.cos(a), np.sin(a)
 
     def _scatter_numba(self, lm: LandmarkSet, poses: F64, obs: LandmarkObservations,
                        pp: NDArray[np.intp], sl: NDArray[np.intp], Jj: NDArray[np.intp], mu: F64,

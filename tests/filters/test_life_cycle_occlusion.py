@@ -182,12 +182,16 @@ def test_beam_evidence_numpy_equals_kernel_on_random_points():
     assert set(np.unique(code)) == {0, 1, 2}
 
 
-@pytest.mark.parametrize('fov_deg', [180.0, 360.0])
-def test_numba_occlusion_life_cycle_equals_numpy_on_random_scenes(fov_deg):
-    rng = np.random.default_rng(int(fov_deg) + 7)
+@pytest.mark.parametrize('fov_deg, explained', [(180.0, False), (360.0, False), (180.0, True),
+                                               (360.0, True)])
+def test_numba_occlusion_life_cycle_equals_numpy_on_random_scenes(fov_deg, explained):
+    rng = np.random.default_rng(int(fov_deg) + 7 + explained)
     cfg = FilterConfig(num_particles=12, sensor_max_range_m=12.0, sensor_fov_deg=fov_deg,
+                       landmark_occlusion_explained=explained,
                        landmark_occlusion=True, landmark_occlusion_free_weight=2,
-                       landmark_occlusion_margin_m=0.5, kernels='numpy')
+                       landmark_occlusion_surface_weight=3, landmark_occlusion_hit_weight=2,
+                       landmark_occlusion_min_incidence_deg=15.0 if fov_deg < 360 else 0.0,
+                       landmark_occlusion_margin_m=1.0 if explained else 0.5, kernels='numpy')
     f_np = make_filter(cfg, OdometryModel())
     f_nb = make_filter(dataclasses.replace(cfg, kernels='numba'), OdometryModel())
     moved_up = moved_down = pruned = 0
@@ -223,3 +227,54 @@ def test_config_checks_the_occlusion_fields():
         FilterConfig(landmark_occlusion_margin_m=0.0)
     with pytest.raises(ConfigError, match='cap'):
         FilterConfig(landmark_occlusion_cap=-1)
+
+
+@pytest.mark.parametrize('kernels', ['numpy', 'numba'])
+def test_a_grazing_beam_gives_no_evidence_and_the_surface_weight_applies(kernels):
+    # the wall x = 4 (ρ = 4, α = 0), extent t ∈ [1, 3]: midpoint (4, 2), met at 63° by the
+    # beam; the wall y = 1 (ρ = 1, α = π/2), extent t ∈ [-9, -7]: midpoint (8, 1), met at 7°
+    lm = LandmarkSet.empty(1, 4)
+    for s, (m, ext) in enumerate([((4.0, 0.0), (1.0, 3.0)), ((1.0, math.pi / 2), (-9.0, -7.0))]):
+        lm.means[0, s] = m
+        lm.kind[0, s] = LandmarkKind.LINE
+        lm.active[0, s] = True
+        lm.covs[0, s] = np.eye(2) * 1e-3
+        lm.extents[0, s] = ext
+        lm.seen[0, s] = 50
+    r = np.full(N, 20.0)
+    r[_beam(4.0, 2.0)] = math.hypot(4.0, 2.0)
+    r[_beam(8.0, 1.0)] = math.hypot(8.0, 1.0)
+    beams = ScanBeams(r, AMIN, INC, 0.1, RMAX, np.zeros(3))
+    for min_inc, surf, expect in [(0.0, 1, [1, 1]), (20.0, 1, [1, 0]), (20.0, 3, [3, 0]),
+                                  (70.0, 1, [0, 0]), (0.0, 0, [0, 0])]:
+        filt = _filter(kernels, landmark_occlusion_cap=0, landmark_occlusion_min_incidence_deg=min_inc,
+                       landmark_occlusion_surface_weight=surf)
+        lmc = mutable_copy(lm)
+        scores, _ = _run(filt, lmc, beams, steps=1)
+        assert list(scores[1, :2]) == expect, (min_inc, surf)
+
+
+@pytest.mark.parametrize('kernels', ['numpy', 'numba'])
+def test_explained_mode_counts_a_miss_only_when_a_twin_won_the_return(kernels):
+    # slot 1 (4, 3) and its twin slot 3 (4.05, 3.0) share the beam that returns at 5 m: the
+    # return lies on slot 3, associated this step, so slot 1 lost to it; slot 2's beam passes it
+    # and returns at 12 m on nothing associated; slot 5's beam has no return
+    filt = _filter(kernels, landmark_occlusion_explained=True, landmark_occlusion_cap=0)
+    lm = _points_scene(PTS, seen=[90] * 6, missed=[0] * 6)
+    scores, act = _run(filt, lm, _beams(), hits=[3], steps=3)
+    np.testing.assert_array_equal(scores[:, 1], [0, 1, 2, 3])
+    assert (scores[:, [0, 2, 4, 5]] == 0).all() and act[:, [0, 2, 4, 5]].all()
+    # the same return explained by an associated line: the wall y = 3 through the return
+    lm = _points_scene(PTS, seen=[90] * 6, missed=[0] * 6)
+    lm.active[0, 3] = False
+    lm.means[0, 6] = (3.0, math.pi / 2)
+    lm.kind[0, 6] = LandmarkKind.LINE
+    lm.active[0, 6] = True
+    lm.extents[0, 6] = (-5.0, -3.5)                 # x ∈ [3.5, 5]
+    lm.seen[0, 6] = 90
+    scores, _ = _run(filt, lm, _beams(), hits=[6], steps=1)
+    assert scores[1, 1] == 1 and scores[1, 2] == 0
+    lm.extents[0, 6] = (-2.0, -1.0)                 # x ∈ [1, 2]: the return is off its extent
+    lm.missed[0] = 0
+    scores, _ = _run(filt, lm, _beams(), hits=[6], steps=1)
+    assert scores[1, 1] == 0
