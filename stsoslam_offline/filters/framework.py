@@ -801,12 +801,10 @@ class ParticleFilter(abc.ABC):
         score[hh] = np.maximum(score[hh] - cfg.landmark_occlusion_hit_weight, -cfg.landmark_occlusion_cap)
         act[act & (score >= cfg.landmark_prune_missed)] = False
 
-    def _life_cycle_occlusion_numba(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
-                                    slot: NDArray[np.intp], C: int, beams: ScanBeams) -> None:
-        """``_life_cycle_occlusion`` by the compiled kernel (the same scores and pruning;
-        ``association_kernels.life_cycle_occlusion``)."""
-        from stsoslam_offline.filters import association_kernels as ak
-        cfg = self.cfg
+    def _kernel_view(self, lm: LandmarkSet, poses: F64) -> tuple:
+        """What the life-cycle kernels take besides the counters: the point and line kind codes
+        (-1: no such model), cos / sin of the line directions (the ``TrigCache``; (0, 0) without
+        lines), half the field of view [rad] and the poses as a contiguous (P, 3) float64."""
         point_kind = line_kind = -1
         for kind, model in self.models.items():
             if isinstance(model, LineModel):
@@ -817,8 +815,16 @@ class ParticleFilter(abc.ABC):
             ca, sa = self._line_trig.get(lm.means[..., 1])
         else:
             ca = sa = np.zeros((0, 0))
-        half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
-        x = np.ascontiguousarray(poses, dtype=np.float64)
+        half_fov = np.deg2rad(self.cfg.sensor_fov_deg) / 2.0
+        return point_kind, line_kind, ca, sa, half_fov, np.ascontiguousarray(poses, dtype=np.float64)
+
+    def _life_cycle_occlusion_numba(self, lm: LandmarkSet, poses: F64, has: NDArray[np.bool_],
+                                    slot: NDArray[np.intp], C: int, beams: ScanBeams) -> None:
+        """``_life_cycle_occlusion`` by the compiled kernel (the same scores and pruning;
+        ``association_kernels.life_cycle_occlusion``)."""
+        from stsoslam_offline.filters import association_kernels as ak
+        cfg = self.cfg
+        point_kind, line_kind, ca, sa, half_fov, x = self._kernel_view(lm, poses)
         explain = bool(cfg.landmark_occlusion_explained)
         if explain:
             ts = x[:, 2] + beams.sensor_pose[2]
@@ -872,18 +878,7 @@ class ParticleFilter(abc.ABC):
         pruning; ``association_kernels.life_cycle``)."""
         from stsoslam_offline.filters import association_kernels as ak
         cfg = self.cfg
-        point_kind = line_kind = -1
-        for kind, model in self.models.items():
-            if isinstance(model, LineModel):
-                line_kind = int(kind)
-            else:
-                point_kind = int(kind)
-        if line_kind >= 0:
-            ca, sa = self._line_trig.get(lm.means[..., 1])
-        else:
-            ca = sa = np.zeros((0, 0))
-        half_fov = np.deg2rad(cfg.sensor_fov_deg) / 2.0
-        x = np.ascontiguousarray(poses, dtype=np.float64)
+        point_kind, line_kind, ca, sa, half_fov, x = self._kernel_view(lm, poses)
         ak.life_cycle(lm.active, lm.kind, lm.means, lm.extents, ca, sa, x, np.cos(x[:, 2]),
                       np.sin(x[:, 2]), np.ascontiguousarray(has), np.ascontiguousarray(slot, np.int64),
                       lm.seen, lm.missed, C, point_kind, line_kind, float(cfg.sensor_max_range_m),

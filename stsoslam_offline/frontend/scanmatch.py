@@ -182,6 +182,24 @@ def _grid_correspond_numpy(rot: F64, xy: F64, table: F64, cells: NDArray[np.int6
 
 
 @njit
+def _grid_element(qx, qy, ox, oy, inv_cell, H, W, cells, last):
+    """The map element of the grid cell holding (qx, qy) (clamped to the grid; ``last``, the far
+    sentinel, for an empty cell): the lookup the ICP kernels share."""
+    i = np.int64((qx - ox) * inv_cell)       # truncation toward zero, as astype(int64)
+    j = np.int64((qy - oy) * inv_cell)
+    if i < 0:
+        i = 0
+    elif i > H - 1:
+        i = H - 1
+    if j < 0:
+        j = 0
+    elif j > W - 1:
+        j = W - 1
+    e = cells[i * W + j]
+    return last if e < 0 else e
+
+
+@njit
 def _grid_correspond_kernel(rot, x, y, table, cells, ox, oy, H, W, inv_cell, gate, dist_gate,
                             oriented, sx, sy, w_res, huber_num, A, Aw):
     """``_grid_correspond_numpy`` as one loop over the scan points: the same cells, elements,
@@ -202,19 +220,7 @@ def _grid_correspond_kernel(rot, x, y, table, cells, ox, oy, H, W, inv_cell, gat
         ry = rot[k, 1]
         qx = rx + x
         qy = ry + y
-        i = np.int64((qx - ox) * inv_cell)       # truncation toward zero, as astype(int64)
-        j = np.int64((qy - oy) * inv_cell)
-        if i < 0:
-            i = 0
-        elif i > H - 1:
-            i = H - 1
-        if j < 0:
-            j = 0
-        elif j > W - 1:
-            j = W - 1
-        e = cells[i * W + j]
-        if e < 0:
-            e = last
+        e = _grid_element(qx, qy, ox, oy, inv_cell, H, W, cells, last)
         nx = table[e, 2]
         ny = table[e, 3]
         dqx = table[e, 0] - qx
@@ -344,19 +350,7 @@ def _pose_scores_kernel(pts, cos_t, sin_t, xy, table, cells, ox, oy, H, W, inv_c
         for k in range(K):
             qx = c * pts[k, 0] - s * pts[k, 1] + x
             qy = s * pts[k, 0] + c * pts[k, 1] + y
-            i = np.int64((qx - ox) * inv_cell)
-            j = np.int64((qy - oy) * inv_cell)
-            if i < 0:
-                i = 0
-            elif i > H - 1:
-                i = H - 1
-            if j < 0:
-                j = 0
-            elif j > W - 1:
-                j = W - 1
-            e = cells[i * W + j]
-            if e < 0:
-                e = last
+            e = _grid_element(qx, qy, ox, oy, inv_cell, H, W, cells, last)
             dqx = table[e, 0] - qx
             dqy = table[e, 1] - qy
             rr = table[e, 2] * dqx + table[e, 3] * dqy
