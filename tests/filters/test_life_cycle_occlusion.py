@@ -28,7 +28,9 @@ RMAX = 30.0
 
 
 def _filter(kernels='numpy', **kw):
-    kw = {'num_particles': 1, 'sensor_max_range_m': 20.0, 'sensor_fov_deg': 180.0, **kw}
+    # the rule's unit settings (the defaults are hit weight 5, cap 50 since session 8)
+    kw = {'num_particles': 1, 'sensor_max_range_m': 20.0, 'sensor_fov_deg': 180.0,
+          'landmark_occlusion_cap': 5, 'landmark_occlusion_hit_weight': 1, **kw}
     cfg = FilterConfig(landmark_occlusion=True, kernels=kernels, **kw)
     return make_filter(cfg, OdometryModel())
 
@@ -190,6 +192,7 @@ def test_numba_occlusion_life_cycle_equals_numpy_on_random_scenes(fov_deg, expla
                        landmark_occlusion_explained=explained,
                        landmark_occlusion=True, landmark_occlusion_free_weight=2,
                        landmark_occlusion_surface_weight=3, landmark_occlusion_hit_weight=2,
+                       landmark_occlusion_cap=5,
                        landmark_occlusion_min_incidence_deg=15.0 if fov_deg < 360 else 0.0,
                        landmark_occlusion_margin_m=1.0 if explained else 0.5, kernels='numpy')
     f_np = make_filter(cfg, OdometryModel())
