@@ -314,11 +314,13 @@ class FilterConfig:
     # +surface_weight / +free_weight per miss, -hit_weight per association clamped at -cap,
     # pruned at >= landmark_prune_missed; a line the beam meets at less than min_incidence_deg
     # gives no evidence (grazing). Off (or a step without beams): the older rule (tentative only).
-    # On since session 8 with hit_weight 5, cap 50: Intel x3 laps keep 461 / +78 / +2 landmarks
-    # (x2/x1 1.17 / 1.30 at seeds 0 / 1; off: 1.65 / 1.86); Intel x1 relations 0.0309 / 0.0427 /
-    # 0.0416 / 0.0324 m at seeds 0-3 (off: 0.0316 / 0.0305 / 0.0420 / 0.0392); floor plans mine
-    # 0.208 %, office 5.80 mm (off: 0.172 %, 5.60 mm) -- benchmarks/filters/SECTION.md, session 8
-    landmark_occlusion: bool = True
+    # Session 8, on with hit_weight 5, cap 50 (the values below): Intel x3 laps keep 461 / +78 / +2
+    # landmarks (x2/x1 1.17 / 1.30 at seeds 0 / 1; off: 1.65 / 1.86), but accuracy pays: Intel x1
+    # relations 0.0309 / 0.0427 / 0.0416 / 0.0324 m at seeds 0-3 (off: 0.0316 / 0.0305 / 0.0420 /
+    # 0.0392), floor plans mine 0.208 %, office 5.80 mm (off: 0.172 %, 5.60 mm), and the corridor
+    # sample 45 / 117 / 202 / 17 mm at seeds 0-3 (off: 14 / 20 / 24 / 16 mm): off by default
+    # (benchmarks/filters/SECTION.md, session 8)
+    landmark_occlusion: bool = False
     landmark_occlusion_margin_m: float = 0.3
     landmark_occlusion_cap: int = 50
     landmark_occlusion_free_weight: int = 1
