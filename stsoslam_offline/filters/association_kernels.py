@@ -381,6 +381,37 @@ def greedy(slots, d2, gate_reject, gate_augment, rounds, margin):
 
 
 @njit
+def _mark_hits(has, slot, p, hit):
+    """``hit[l]`` = particle p associated slot l this step (``hit`` (L,) bool, reset here)."""
+    hit[:] = False
+    for j in range(has.shape[1]):
+        if has[p, j]:
+            hit[slot[p, j]] = True
+
+
+@njit
+def _view_point(means, extents, ca, sa, p, l, is_line):
+    """The world point of slot l that the in-view test looks at: a point landmark itself, a
+    line the midpoint of its known extent (NaN extent: never in view)."""
+    if is_line:
+        t = 0.5 * (extents[p, l, 0] + extents[p, l, 1])
+        return (means[p, l, 0] * ca[p, l] - t * sa[p, l],
+                means[p, l, 0] * sa[p, l] + t * ca[p, l])
+    return means[p, l, 0], means[p, l, 1]
+
+
+@njit
+def _in_view(dx, dy, c, s, mr2, fov_test, cos_half_fov):
+    """Whether the offset (dx, dy) from the robot lies within range (squared ``mr2``) and, with
+    ``fov_test``, within the field of view of a robot heading (c, s) = (cos θ, sin θ)."""
+    d2 = dx * dx + dy * dy
+    ev = d2 < mr2
+    if ev and fov_test:
+        ev = dx * c + dy * s >= cos_half_fov * math.sqrt(d2)
+    return ev
+
+
+@njit
 def life_cycle(active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, seen, missed, C,
                point_kind, line_kind, max_range, fov_test, cos_half_fov, prune_missed,
                prune_confirmed, min_seen):
@@ -398,33 +429,19 @@ def life_cycle(active, lkind, means, extents, ca, sa, x, cth, sth, has, slot, se
         prune_missed, prune_confirmed, min_seen: the life-cycle rule (framework docstring).
     """
     P = active.shape[0]
-    M = has.shape[1]
     mr2 = max_range * max_range
     hit = np.zeros(active.shape[1], np.bool_)
     for p in range(P):
-        hit[:] = False
-        for j in range(M):
-            if has[p, j]:
-                hit[slot[p, j]] = True
+        _mark_hits(has, slot, p, hit)
         xp, yp = x[p, 0], x[p, 1]
         for l in range(C):
             if not active[p, l]:
                 continue
             k = lkind[p, l]
             if k == line_kind or k == point_kind:
-                if k == line_kind:
-                    # the midpoint of the known extent (NaN extent: never expected)
-                    t = 0.5 * (extents[p, l, 0] + extents[p, l, 1])
-                    dx = (means[p, l, 0] * ca[p, l] - t * sa[p, l]) - xp
-                    dy = (means[p, l, 0] * sa[p, l] + t * ca[p, l]) - yp
-                else:
-                    dx = means[p, l, 0] - xp
-                    dy = means[p, l, 1] - yp
-                d2 = dx * dx + dy * dy
-                ev = d2 < mr2
-                if ev and fov_test:
-                    ev = dx * cth[p] + dy * sth[p] >= cos_half_fov * math.sqrt(d2)
-                if ev and not hit[l]:
+                qx, qy = _view_point(means, extents, ca, sa, p, l, k == line_kind)
+                if (not hit[l] and _in_view(qx - xp, qy - yp, cth[p], sth[p], mr2, fov_test,
+                                            cos_half_fov)):
                     missed[p, l] += 1
             if missed[p, l] - seen[p, l] >= prune_missed:
                 if prune_confirmed or seen[p, l] < min_seen:
@@ -523,14 +540,10 @@ def life_cycle_occlusion(active, lkind, means, extents, ca, sa, x, cth, sth, has
             with ``explain``).
     """
     P = active.shape[0]
-    M = has.shape[1]
     mr2 = max_range * max_range
     hit = np.zeros(active.shape[1], np.bool_)
     for p in range(P):
-        hit[:] = False
-        for j in range(M):
-            if has[p, j]:
-                hit[slot[p, j]] = True
+        _mark_hits(has, slot, p, hit)
         xp, yp = x[p, 0], x[p, 1]
         xs = xp + (cth[p] * spose[0] - sth[p] * spose[1])
         ys = yp + (sth[p] * spose[0] + cth[p] * spose[1])
@@ -544,19 +557,8 @@ def life_cycle_occlusion(active, lkind, means, extents, ca, sa, x, cth, sth, has
             else:
                 k = lkind[p, l]
                 if k == line_kind or k == point_kind:
-                    if k == line_kind:
-                        t = 0.5 * (extents[p, l, 0] + extents[p, l, 1])
-                        qx = means[p, l, 0] * ca[p, l] - t * sa[p, l]
-                        qy = means[p, l, 0] * sa[p, l] + t * ca[p, l]
-                    else:
-                        qx = means[p, l, 0]
-                        qy = means[p, l, 1]
-                    dx = qx - xp
-                    dy = qy - yp
-                    d2 = dx * dx + dy * dy
-                    ev = d2 < mr2
-                    if ev and fov_test:
-                        ev = dx * cth[p] + dy * sth[p] >= cos_half_fov * math.sqrt(d2)
+                    qx, qy = _view_point(means, extents, ca, sa, p, l, k == line_kind)
+                    ev = _in_view(qx - xp, qy - yp, cth[p], sth[p], mr2, fov_test, cos_half_fov)
                     if ev and k == line_kind and sin_min_inc > 0.0:
                         dxs = qx - xs
                         dys = qy - ys

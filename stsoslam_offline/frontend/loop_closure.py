@@ -767,23 +767,24 @@ class LoopCloser:
         self.unconfirmed += 1
         return False
 
+    def _since(self, sums: list, total, stamp: float):
+        """How much of a running sum (``sums``: its value at every call; ``total``: now) gathered
+        from the update at ``stamp`` to the current one (−inf: all of it)."""
+        i = int(np.searchsorted(np.asarray(self._trav_stamps), stamp, side='left'))
+        base = sums[i] if i < len(sums) else total
+        return total - (base if math.isfinite(stamp) else 0)
+
     def _travelled_since(self, stamp: float) -> float:
         """Odometry path length [m] from the update at ``stamp`` to the current one."""
-        i = int(np.searchsorted(np.asarray(self._trav_stamps), stamp, side='left'))
-        base = self._trav[i] if i < len(self._trav) else self._travel
-        return self._travel - (base if math.isfinite(stamp) else 0.0)
+        return self._since(self._trav, self._travel, stamp)
 
     def _turned_since(self, stamp: float) -> float:
         """Odometry rotation [rad] (|Δθ| summed) from the update at ``stamp`` to the current one."""
-        i = int(np.searchsorted(np.asarray(self._trav_stamps), stamp, side='left'))
-        base = self._turns[i] if i < len(self._turns) else self._turn
-        return self._turn - (base if math.isfinite(stamp) else 0.0)
+        return self._since(self._turns, self._turn, stamp)
 
     def _poor_since(self, stamp: float) -> int:
         """Poor ICP matches from the update at ``stamp`` to the current one."""
-        i = int(np.searchsorted(np.asarray(self._trav_stamps), stamp, side='left'))
-        base = self._poors[i] if i < len(self._poors) else self._poor
-        return self._poor - (base if math.isfinite(stamp) else 0)
+        return self._since(self._poors, self._poor, stamp)
 
     def _drift_plausible(self, c: F64, travelled_m: float, turned_rad: float = 0.0,
                          poor_matches: int = 0) -> bool:
