@@ -507,6 +507,11 @@ class RefineConfig:
     loop_degenerate_sigma_m: float = 0.05  # reject loops the scan cannot pin down this well
     loop_stride: int = 1                  # every n-th keyframe is a loop query
     loop_rounds: int = 2                  # search → optimise rounds
+    loop_thin_below: int = 4              # a round accepting fewer new loops than this registers
+                                          # its pairs again from shifted starts (0: never)
+    loop_shifts_m: tuple[float, ...] = (0.5, 1.0, 1.5)  # ... the guess shifted by ± these along the weak axis
+    loop_ambiguous_m: float = 0.25        # ... rejected when a start this far from the best ...
+    loop_ambiguous_fraction: float | None = 0.95  # ... has this share of its inliers (None: never)
     retry_shift_m: float = 0.2            # a rejected pair is retried when its guess moved this
     retry_shift_deg: float = 3.0
     cauchy_c: float = 2.0
@@ -563,6 +568,12 @@ class RefineConfig:
             raise ConfigError('refine.path_jump_m and refine.path_jump_deg must be > 0 (path_jump_m may be null)')
         if self.odom_prior not in ('raw', 'path'):
             raise ConfigError(f"refine.odom_prior must be 'raw' or 'path', got {self.odom_prior!r}")
+        if self.loop_thin_below < 0 or any(not v > 0 for v in self.loop_shifts_m):
+            raise ConfigError('refine.loop_thin_below must be >= 0 and refine.loop_shifts_m > 0')
+        if not self.loop_ambiguous_m > 0 or (self.loop_ambiguous_fraction is not None
+                                             and not 0.0 < self.loop_ambiguous_fraction <= 1.0):
+            raise ConfigError('refine.loop_ambiguous_m must be > 0 and '
+                              'refine.loop_ambiguous_fraction in (0, 1] or null')
         if self.prune_chi2 is not None and not self.prune_chi2 > 0:
             raise ConfigError(f'refine.prune_chi2 must be > 0 or null, got {self.prune_chi2}')
 

@@ -63,6 +63,7 @@ class EdgeStats:
     odometry_fallback: int = 0
     loop_candidates: int = 0
     loop_accepted: int = 0
+    loop_shifted_starts: int = 0
     loop_rejected: dict = field(default_factory=dict)
 
     def reject(self, why: str) -> None:
@@ -75,6 +76,7 @@ class EdgeStats:
         self.odometry_fallback += other.odometry_fallback
         self.loop_candidates += other.loop_candidates
         self.loop_accepted += other.loop_accepted
+        self.loop_shifted_starts += other.loop_shifted_starts
         for why, n in other.loop_rejected.items():
             self.loop_rejected[why] = self.loop_rejected.get(why, 0) + n
 
@@ -213,12 +215,65 @@ def loop_candidates(nodes: F64, travel: F64, k: int, st: MatchSettings,
     return best[:st.loop_max_candidates]
 
 
+def shift_axis(res: IcpResult, guess: F64) -> F64:
+    """(2,) unit direction [j's frame] along which a loop registration's guess is shifted
+    (``loop_edge(shifts=...)``): the weakest translational eigen-direction of the first
+    registration's data information (a corridor's axis), or the query keyframe's heading
+    (``guess[2]``) when that registration has no information."""
+    if res.information is not None and res.inliers > 0:
+        w, V = np.linalg.eigh(0.5 * (res.information[:2, :2] + res.information[:2, :2].T))
+        u = V[:, 0]
+        # a fixed sign, so that the shifted starts do not depend on eigh's sign choice
+        return -u if (u[0] < 0 or (u[0] == 0 and u[1] < 0)) else u
+    return np.array([np.cos(guess[2]), np.sin(guess[2])])
+
+
+def _best_of_shifted(kfs: KeyframeScans, k: int, gm: GridMap, guess: F64, first: IcpResult,
+                     shifts: tuple, st: MatchSettings, min_info: float,
+                     stats: EdgeStats) -> IcpResult | None:
+    """The registration from ``guess`` (``first``) or from ``guess`` shifted by ±s along
+    ``shift_axis`` for s in ``shifts`` [m] with the most inliers among the converged ones (ties:
+    the lower RMS residual, then the earlier start); ``first`` when none converged. None when
+    another converged result at least ``loop_ambiguous_m`` away has at least
+    ``loop_ambiguous_fraction`` of the best one's inliers: the scene repeats along the axis
+    and no start can be trusted."""
+    u = shift_axis(first, guess)
+    results = [first]
+    for s in shifts:
+        for sign in (1.0, -1.0):
+            start = guess.copy()
+            start[:2] += sign * float(s) * u
+            results.append(_register(kfs, k, gm, start, st, min_info))
+    stats.loop_shifted_starts += len(results) - 1
+    conv = [r for r in results if r.converged]
+    if not conv:
+        return first
+    best = conv[0]
+    for r in conv[1:]:
+        if r.inliers > best.inliers or (r.inliers == best.inliers and r.rmse_m < best.rmse_m):
+            best = r
+    frac = st.loop_ambiguous_fraction
+    if frac is not None:
+        for r in conv:
+            if (np.hypot(*(r.pose[:2] - best.pose[:2])) >= st.loop_ambiguous_m
+                    and r.inliers >= frac * best.inliers):
+                return None
+    return best
+
+
 def loop_edge(kfs: KeyframeScans, nodes: F64, travel: F64, j: int, k: int, st: MatchSettings,
-              stats: EdgeStats, cache: dict | None = None) -> tuple[int, int, F64, F64] | None:
+              stats: EdgeStats, cache: dict | None = None,
+              shifts: tuple = ()) -> tuple[int, int, F64, F64] | None:
     """Register keyframe k against the submap around j; the edge (j, k, z, Ω) or None
     (also None when ``verify.accept_loop`` refuses it: ``refine.verify_max_sigma_m``).
 
     ``cache`` (a dict kept while ``nodes`` do not change) reuses the submaps already built.
+    ``shifts`` (m, e.g. (0.5, 1.0)): the registration is also started from the guess shifted
+    by ± each along the first registration's weakest direction (``_best_of_shifted``): a guess
+    about a metre off along a corridor stays in the wrong minimum the point-to-line ICP starts
+    in (simulated corridor seed 4: a loop 1.0 m wrong with 60 of 90 points inside the gate and
+    σ 0.045 m; from +1.0 m, 79 inliers, σ 0.031 m, 5 cm off). A result that another start at
+    least ``loop_ambiguous_m`` away matches nearly as well is rejected as 'ambiguous'.
     """
     stats.loop_candidates += 1
     K = len(kfs.index)
@@ -242,6 +297,11 @@ def loop_edge(kfs: KeyframeScans, nodes: F64, travel: F64, j: int, k: int, st: M
     min_info = 1.0 / st.loop_degenerate_sigma_m ** 2
     res = _register(kfs, k, gm, guess, st, min_info)
     n_src = kfs.points[k].shape[0]
+    if shifts:
+        res = _best_of_shifted(kfs, k, gm, guess, res, shifts, st, min_info, stats)
+        if res is None:
+            stats.reject('ambiguous')
+            return None
     if not res.converged:
         stats.reject('not converged')
         return None

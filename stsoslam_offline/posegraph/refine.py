@@ -407,32 +407,32 @@ def _odometry_edges_split(kfs, path_nodes, raw_nodes, st, stats, use_helper, sho
     return first + second, cpu
 
 
-def _loop_part(kfs, nodes, travel, pairs, st):
-    """Register the (j, k) ``pairs`` in order (one submap cache); (edges or None per pair,
-    their counts, CPU seconds)."""
+def _loop_part(kfs, nodes, travel, pairs, st, shifts=()):
+    """Register the (j, k) ``pairs`` in order (one submap cache; ``shifts``: ``loop_edge``'s);
+    (edges or None per pair, their counts, CPU seconds)."""
     c0 = time.process_time()
     stats = EdgeStats()
     submaps: dict = {}
-    out = [loop_edge(kfs, nodes, travel, j, k, st, stats, submaps) for j, k in pairs]
+    out = [loop_edge(kfs, nodes, travel, j, k, st, stats, submaps, shifts) for j, k in pairs]
     return out, stats, time.process_time() - c0
 
 
-def _loop_edges_split(kfs, nodes, travel, pairs, st, stats, use_helper, should_stop):
-    """``loop_edge`` for every (j, k) of ``pairs`` (one per pair, in order), the second half
-    in a forked helper when ``use_helper`` and a second CPU is free; returns (results, the
-    helper's CPU seconds or None)."""
+def _loop_edges_split(kfs, nodes, travel, pairs, st, stats, use_helper, should_stop, shifts=()):
+    """``loop_edge`` for every (j, k) of ``pairs`` (one per pair, in order; ``shifts``:
+    ``loop_edge``'s), the second half in a forked helper when ``use_helper`` and a second CPU
+    is free; returns (results, the helper's CPU seconds or None)."""
     helper = None
     if use_helper and len(pairs) >= 2 * _HELPER_MIN_ITEMS:
         from stsoslam_offline.helper import Forked
         mid = len(pairs) // 2
-        helper = Forked.start(_loop_part, kfs, nodes, travel, pairs[mid:], st,
+        helper = Forked.start(_loop_part, kfs, nodes, travel, pairs[mid:], st, shifts,
                               name='stsoslam-refine')
     if helper is None:
-        out, st1, _ = _loop_part(kfs, nodes, travel, pairs, st)
+        out, st1, _ = _loop_part(kfs, nodes, travel, pairs, st, shifts)
         stats.merge(st1)
         return out, None
     try:
-        first, st1, _ = _loop_part(kfs, nodes, travel, pairs[:mid], st)
+        first, st1, _ = _loop_part(kfs, nodes, travel, pairs[:mid], st, shifts)
         second, st2, cpu = _helper_result(helper, should_stop)
     finally:
         helper.close()
@@ -492,6 +492,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     iterations = 0
     t_match = c_match = t_opt = c_opt = 0.0
     per_round = []
+    thin_rounds = 0
     for rnd in range(max(cfg.loop_rounds, 1)):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while refining the pose graph')
@@ -517,11 +518,28 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
                         and abs(wrap_angle(prev[2] - guess[2])) < np.deg2rad(cfg.retry_shift_deg))):
                     continue
                 pending.append((j, k, guess))
-        found, h_cpu = _loop_edges_split(kfs, nodes, travel, [(j, k) for j, k, _ in pending], st,
-                                         stats, use_helper, should_stop)
+        pair_list = [(j, k) for j, k, _ in pending]
+        round_stats = EdgeStats()
+        found, h_cpu = _loop_edges_split(kfs, nodes, travel, pair_list, st, round_stats,
+                                         use_helper, should_stop)
         if h_cpu is not None:
             helper_cpu += h_cpu
             helper_parts += 1
+        thin = (pending and cfg.loop_shifts_m
+                and sum(e is not None for e in found) < cfg.loop_thin_below)
+        if thin:
+            # too few loops to check one another (the robust kernel needs a majority): a
+            # single loop that kept its guess's error along a corridor would hold the graph
+            # there, and the next round's guesses with it. Every pair again, from shifted
+            # starts too; the first pass's counts are dropped (each pair is counted once)
+            round_stats = EdgeStats()
+            found, h_cpu = _loop_edges_split(kfs, nodes, travel, pair_list, st, round_stats,
+                                             use_helper, should_stop, tuple(cfg.loop_shifts_m))
+            thin_rounds += 1
+            if h_cpu is not None:
+                helper_cpu += h_cpu
+                helper_parts += 1
+        stats.merge(round_stats)
         for (j, k, guess), e in zip(pending, found):
             if e is None:
                 tried[(j, k)] = guess
@@ -551,6 +569,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         c_opt += time.process_time() - c2
         per_round.append({'new_loops': new, 'active_loops': int(sum(active)),
                           'iterations': rep.iterations, 'pruned': rep.loop_edges_pruned})
+        if thin:
+            per_round[-1]['shifted_starts'] = True
         if new == 0 and rnd > 0:
             break
     if edges_out is not None:
@@ -570,6 +590,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         'loop_edges_accepted': stats.loop_accepted,
         'loop_edges_rejected': dict(sorted(stats.loop_rejected.items())),
         'loop_edges_pruned': pruned, 'loop_edges_kept': int(sum(active)),
+        'loop_shifted_rounds': thin_rounds, 'loop_shifted_starts': stats.loop_shifted_starts,
         'optimizer_iterations': iterations, 'rounds': per_round, 'timings_s': timings,
     }
     return nodes, out

@@ -64,7 +64,11 @@ def test_refinement_rejects_weak_loops_on_a_corridor(monkeypatch):
     pairs = [(s, odo[s.stamp]) for s in log.scans]
     cfg = SlamConfig()
     cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, num_particles=5, seed=1),
-                              refine=dataclasses.replace(cfg.refine, verify_max_sigma_m=0.05))
+                              # every round accepts nothing: without loop_thin_below=0 each
+                              # would be registered a second time from shifted starts, whose
+                              # counts replace the first pass's (tests/posegraph/test_thin_rounds.py)
+                              refine=dataclasses.replace(cfg.refine, verify_max_sigma_m=0.05,
+                                                         loop_thin_below=0))
     res = run_slam(iter(pairs), cfg)
     out = R.refine_result(res, iter(pairs), cfg.refine, cfg.frontend.max_range_m)
     st = out.stats
