@@ -26,7 +26,10 @@ estimates, starting from the current estimate of the relative pose.
   ``loop_min_inlier_fraction`` of the scan's points within the final gate, an RMS residual
   under ``loop_max_rmse_m``, no degenerate direction (a corridor matched along its axis says
   nothing there, and aliasing ribs in a mine tunnel would make it lie), and a correction from
-  the guess within the search radius.
+  the guess within the search radius. In a round with too few loops (``refine.loop_thin_below``)
+  each pair is also registered from starts shifted along the first registration's weakest
+  direction and the start with the most inliers is kept (``loop_edge(shifts=...)``; a scene that
+  matches equally well at two places along the axis is rejected as 'ambiguous').
 
 Information: the registration's data information (``IcpResult.information``, residual σ 3 cm)
 scaled by ``information_points / inliers`` — the points of a scan are not independent, so a

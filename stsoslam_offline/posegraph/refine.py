@@ -13,7 +13,13 @@
    (``constraints``), in ``loop_rounds`` rounds: each round searches loops around the current
    estimate (so a revisit the filter left too far away for the first round can come within
    reach of the next), then optimises (``optimize``: sparse LM, Cauchy kernel on loops, pruning
-   of inconsistent loops — pruned loops are not proposed again);
+   of inconsistent loops — pruned loops are not proposed again). A round that accepts fewer
+   than ``loop_thin_below`` new loops registers its pairs again, each also from its guess
+   shifted by ± ``loop_shifts_m`` along the first registration's weakest direction
+   (``constraints.loop_edge(shifts=...)``): with so few loops the robust kernel has no majority
+   to check one against, and a loop that kept its guess's error along a corridor holds the
+   graph — and the next round's guesses — there (simulated corridor sample, seeds 4 / 11 / 13 /
+   24 before session 9: the only loop of round 1 0.6–1.0 m wrong, refined ATE 0.17–0.29 m);
 4. every scan's pose from its keyframe: scan i after keyframe k (and before k+1) gets
    x'_k ⊕ (x_k⁻¹ ⊕ x_i), the filter's relative pose to its keyframe carried over;
 5. the landmark map moved with the path: each landmark by the correction x'_k ⊕ x_k⁻¹ of one
