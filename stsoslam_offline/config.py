@@ -507,8 +507,8 @@ class RefineConfig:
     loop_degenerate_sigma_m: float = 0.05  # reject loops the scan cannot pin down this well
     loop_stride: int = 1                  # every n-th keyframe is a loop query
     loop_rounds: int = 2                  # search → optimise rounds
-    loop_thin_below: int = 4              # a round accepting fewer new loops than this registers
-                                          # its pairs again from shifted starts (0: never)
+    loop_thin_below: int = 4              # a round leaving the graph with fewer loops than this
+                                          # registers its pairs again from shifted starts (0: never)
     loop_shifts_m: tuple[float, ...] = (0.5, 1.0, 1.5)  # ... the guess shifted by ± these along the weak axis
     loop_ambiguous_m: float = 0.25        # ... rejected when a start this far from the best ...
     loop_ambiguous_fraction: float | None = 0.95  # ... has this share of its inliers (None: never)

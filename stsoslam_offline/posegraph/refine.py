@@ -13,9 +13,9 @@
    (``constraints``), in ``loop_rounds`` rounds: each round searches loops around the current
    estimate (so a revisit the filter left too far away for the first round can come within
    reach of the next), then optimises (``optimize``: sparse LM, Cauchy kernel on loops, pruning
-   of inconsistent loops — pruned loops are not proposed again). A round that accepts fewer
-   than ``loop_thin_below`` new loops registers its pairs again, each also from its guess
-   shifted by ± ``loop_shifts_m`` along the first registration's weakest direction
+   of inconsistent loops — pruned loops are not proposed again). A round after which the
+   graph would hold fewer than ``loop_thin_below`` loops registers its pairs again, each also
+   from its guess shifted by ± ``loop_shifts_m`` along the first registration's weakest direction
    (``constraints.loop_edge(shifts=...)``): with so few loops the robust kernel has no majority
    to check one against, and a loop that kept its guess's error along a corridor holds the
    graph — and the next round's guesses — there (simulated corridor sample, seeds 4 / 11 / 13 /
@@ -531,13 +531,16 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         if h_cpu is not None:
             helper_cpu += h_cpu
             helper_parts += 1
-        thin = (pending and cfg.loop_shifts_m
-                and sum(e is not None for e in found) < cfg.loop_thin_below)
+        # the graph's loops after this round: the active ones so far and the new ones
+        thin = (bool(pending) and bool(cfg.loop_shifts_m)
+                and int(sum(active)) + sum(e is not None for e in found) < cfg.loop_thin_below)
         if thin:
             # too few loops to check one another (the robust kernel needs a majority): a
             # single loop that kept its guess's error along a corridor would hold the graph
-            # there, and the next round's guesses with it. Every pair again, from shifted
-            # starts too; the first pass's counts are dropped (each pair is counted once)
+            # there, and the next round's guesses with it. Every pair of the round again, from
+            # shifted starts too; the first pass's counts are dropped (each pair counted once).
+            # Only while the whole graph has fewer than loop_thin_below loops, so the extra
+            # registrations stay off logs whose graph has loops to spare (Intel: 686 in round 1)
             round_stats = EdgeStats()
             found, h_cpu = _loop_edges_split(kfs, nodes, travel, pair_list, st, round_stats,
                                              use_helper, should_stop, tuple(cfg.loop_shifts_m))

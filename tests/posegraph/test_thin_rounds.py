@@ -1,5 +1,5 @@
-"""posegraph: a search round with too few loops registers its pairs again from shifted starts
-(``refine.loop_thin_below``, ``constraints.loop_edge(shifts=...)``)."""
+"""posegraph: a search round that leaves the graph with too few loops registers its pairs again
+from shifted starts (``refine.loop_thin_below``, ``constraints.loop_edge(shifts=...)``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -99,5 +99,14 @@ def test_corridor_seed_4_recovers_its_loop():
     ate_new, ate_old = ate_rmse(out.trajectory, gt), ate_rmse(old.trajectory, gt)
     # measured: 0.285 m with one loop kept (the failure) -> 0.033 m with 13
     assert old.stats['loop_edges_kept'] <= 2 and ate_old > 0.15, (old.stats, ate_old)
-    assert out.stats['loop_shifted_rounds'] >= 1
     assert out.stats['loop_edges_kept'] >= 8 and ate_new < 0.06, (out.stats, ate_new)
+    # only the first round was thin: after it the graph had its loop and the second round
+    # added a dozen, so the rule stays off (it counts the graph's loops, not the round's)
+    assert out.stats['loop_shifted_rounds'] == 1 and out.stats['loop_shifted_starts'] > 0
+    assert out.stats['rounds'][0].get('shifted_starts') and 'shifted_starts' not in out.stats['rounds'][1]
+    assert old.stats['loop_shifted_rounds'] == 0 and old.stats['loop_shifted_starts'] == 0
+    # with the bound never reached every round is re-registered
+    every = refine_result(result, paired_scans(log, cfg),
+                          dataclasses.replace(cfg.refine, loop_thin_below=10 ** 6),
+                          cfg.frontend.max_range_m)
+    assert every.stats['loop_shifted_rounds'] == len(every.stats['rounds']) >= 2
