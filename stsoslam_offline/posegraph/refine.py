@@ -13,7 +13,13 @@
    (``constraints``), in ``loop_rounds`` rounds: each round searches loops around the current
    estimate (so a revisit the filter left too far away for the first round can come within
    reach of the next), then optimises (``optimize``: sparse LM, Cauchy kernel on loops, pruning
-   of inconsistent loops — pruned loops are not proposed again);
+   of inconsistent loops — pruned loops are not proposed again). A round after which the
+   graph would hold fewer than ``loop_thin_below`` loops registers its pairs again, each also
+   from its guess shifted by ± ``loop_shifts_m`` along the first registration's weakest direction
+   (``constraints.loop_edge(shifts=...)``): with so few loops the robust kernel has no majority
+   to check one against, and a loop that kept its guess's error along a corridor holds the
+   graph — and the next round's guesses — there (simulated corridor sample, seeds 4 / 11 / 13 /
+   24 before session 9: the only loop of round 1 0.6–1.0 m wrong, refined ATE 0.17–0.29 m);
 4. every scan's pose from its keyframe: scan i after keyframe k (and before k+1) gets
    x'_k ⊕ (x_k⁻¹ ⊕ x_i), the filter's relative pose to its keyframe carried over;
 5. the landmark map moved with the path: each landmark by the correction x'_k ⊕ x_k⁻¹ of one
@@ -407,32 +413,32 @@ def _odometry_edges_split(kfs, path_nodes, raw_nodes, st, stats, use_helper, sho
     return first + second, cpu
 
 
-def _loop_part(kfs, nodes, travel, pairs, st):
-    """Register the (j, k) ``pairs`` in order (one submap cache); (edges or None per pair,
-    their counts, CPU seconds)."""
+def _loop_part(kfs, nodes, travel, pairs, st, shifts=()):
+    """Register the (j, k) ``pairs`` in order (one submap cache; ``shifts``: ``loop_edge``'s);
+    (edges or None per pair, their counts, CPU seconds)."""
     c0 = time.process_time()
     stats = EdgeStats()
     submaps: dict = {}
-    out = [loop_edge(kfs, nodes, travel, j, k, st, stats, submaps) for j, k in pairs]
+    out = [loop_edge(kfs, nodes, travel, j, k, st, stats, submaps, shifts) for j, k in pairs]
     return out, stats, time.process_time() - c0
 
 
-def _loop_edges_split(kfs, nodes, travel, pairs, st, stats, use_helper, should_stop):
-    """``loop_edge`` for every (j, k) of ``pairs`` (one per pair, in order), the second half
-    in a forked helper when ``use_helper`` and a second CPU is free; returns (results, the
-    helper's CPU seconds or None)."""
+def _loop_edges_split(kfs, nodes, travel, pairs, st, stats, use_helper, should_stop, shifts=()):
+    """``loop_edge`` for every (j, k) of ``pairs`` (one per pair, in order; ``shifts``:
+    ``loop_edge``'s), the second half in a forked helper when ``use_helper`` and a second CPU
+    is free; returns (results, the helper's CPU seconds or None)."""
     helper = None
     if use_helper and len(pairs) >= 2 * _HELPER_MIN_ITEMS:
         from stsoslam_offline.helper import Forked
         mid = len(pairs) // 2
-        helper = Forked.start(_loop_part, kfs, nodes, travel, pairs[mid:], st,
+        helper = Forked.start(_loop_part, kfs, nodes, travel, pairs[mid:], st, shifts,
                               name='stsoslam-refine')
     if helper is None:
-        out, st1, _ = _loop_part(kfs, nodes, travel, pairs, st)
+        out, st1, _ = _loop_part(kfs, nodes, travel, pairs, st, shifts)
         stats.merge(st1)
         return out, None
     try:
-        first, st1, _ = _loop_part(kfs, nodes, travel, pairs[:mid], st)
+        first, st1, _ = _loop_part(kfs, nodes, travel, pairs[:mid], st, shifts)
         second, st2, cpu = _helper_result(helper, should_stop)
     finally:
         helper.close()
@@ -492,6 +498,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     iterations = 0
     t_match = c_match = t_opt = c_opt = 0.0
     per_round = []
+    thin_rounds = 0
     for rnd in range(max(cfg.loop_rounds, 1)):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while refining the pose graph')
@@ -517,11 +524,31 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
                         and abs(wrap_angle(prev[2] - guess[2])) < np.deg2rad(cfg.retry_shift_deg))):
                     continue
                 pending.append((j, k, guess))
-        found, h_cpu = _loop_edges_split(kfs, nodes, travel, [(j, k) for j, k, _ in pending], st,
-                                         stats, use_helper, should_stop)
+        pair_list = [(j, k) for j, k, _ in pending]
+        round_stats = EdgeStats()
+        found, h_cpu = _loop_edges_split(kfs, nodes, travel, pair_list, st, round_stats,
+                                         use_helper, should_stop)
         if h_cpu is not None:
             helper_cpu += h_cpu
             helper_parts += 1
+        # the graph's loops after this round: the active ones so far and the new ones
+        thin = (bool(pending) and bool(cfg.loop_shifts_m)
+                and int(sum(active)) + sum(e is not None for e in found) < cfg.loop_thin_below)
+        if thin:
+            # too few loops to check one another (the robust kernel needs a majority): a
+            # single loop that kept its guess's error along a corridor would hold the graph
+            # there, and the next round's guesses with it. Every pair of the round again, from
+            # shifted starts too; the first pass's counts are dropped (each pair counted once).
+            # Only while the whole graph has fewer than loop_thin_below loops, so the extra
+            # registrations stay off logs whose graph has loops to spare (Intel: 686 in round 1)
+            round_stats = EdgeStats()
+            found, h_cpu = _loop_edges_split(kfs, nodes, travel, pair_list, st, round_stats,
+                                             use_helper, should_stop, tuple(cfg.loop_shifts_m))
+            thin_rounds += 1
+            if h_cpu is not None:
+                helper_cpu += h_cpu
+                helper_parts += 1
+        stats.merge(round_stats)
         for (j, k, guess), e in zip(pending, found):
             if e is None:
                 tried[(j, k)] = guess
@@ -551,6 +578,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         c_opt += time.process_time() - c2
         per_round.append({'new_loops': new, 'active_loops': int(sum(active)),
                           'iterations': rep.iterations, 'pruned': rep.loop_edges_pruned})
+        if thin:
+            per_round[-1]['shifted_starts'] = True
         if new == 0 and rnd > 0:
             break
     if edges_out is not None:
@@ -570,6 +599,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         'loop_edges_accepted': stats.loop_accepted,
         'loop_edges_rejected': dict(sorted(stats.loop_rejected.items())),
         'loop_edges_pruned': pruned, 'loop_edges_kept': int(sum(active)),
+        'loop_shifted_rounds': thin_rounds, 'loop_shifted_starts': stats.loop_shifted_starts,
         'optimizer_iterations': iterations, 'rounds': per_round, 'timings_s': timings,
     }
     return nodes, out
