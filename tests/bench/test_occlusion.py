@@ -20,13 +20,13 @@ def _run_dir(tmp_path, name, filter_cfg, relations=None):
 
 
 def test_rows_name_only_the_settings_that_differ_from_the_defaults(tmp_path):
-    d = _run_dir(tmp_path, 'a', {'landmark_occlusion': True, 'landmark_occlusion_cap': 20,
+    d = _run_dir(tmp_path, 'a', {'landmark_occlusion': False, 'landmark_occlusion_cap': 20,
                                  'landmark_occlusion_margin_m': 0.3, 'gate_augment': 25.0},
                  relations=0.0385)
     r = row_of('occ', d)
-    assert r['settings'] == 'landmark_occlusion=True landmark_occlusion_cap=20'
+    assert r['settings'] == 'landmark_occlusion=False landmark_occlusion_cap=20'
     assert r['landmarks'] == 374 and r['relations_mean_m'] == 0.0385 and r['seed'] == 1
-    b = _run_dir(tmp_path, 'b', {'landmark_occlusion': False})
+    b = _run_dir(tmp_path, 'b', {'landmark_occlusion': True})
     out = tmp_path / 'rows.csv'
     assert main(['collect', str(out), f'x={d}', f'y={b}']) == 0
     rows = list(csv.DictReader(out.open()))
