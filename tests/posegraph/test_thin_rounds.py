@@ -77,7 +77,9 @@ def test_thin_round_settings_are_validated():
 
 
 def test_corridor_seed_4_recovers_its_loop():
-    """Corridor sample, seed 4 (defaults): before session 9 the first round's only loop kept
+    """Corridor sample, seed 4, the filter without the occlusion-aware pruning (the filter
+    path of this failure; the pruning is on by default since session 9, and its own failing
+    seeds, e.g. 13, are fixed alike): before session 9 the first round's only loop kept
     the filter's ~1 m error along the corridor (refined ATE 0.29 m, span RMSE 258 mm, one loop
     kept); the shifted starts find the right minimum and the second round closes the loop."""
     log = SAMPLES / 'corridor.clf'
@@ -90,7 +92,7 @@ def test_corridor_seed_4_recovers_its_loop():
     from stsoslam_offline.mapjob import paired_scans
     from stsoslam_offline.pipeline import run_slam
     from stsoslam_offline.posegraph import refine_result
-    cfg = load_config(extra={'filter': {'seed': 4}})
+    cfg = load_config(extra={'filter': {'seed': 4, 'landmark_occlusion': False}})
     result = run_slam(paired_scans(log, cfg), cfg)
     gt = read_tum(SAMPLES / 'corridor.groundtruth.tum')
     out = refine_result(result, paired_scans(log, cfg), cfg.refine, cfg.frontend.max_range_m)
