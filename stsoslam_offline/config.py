@@ -321,9 +321,9 @@ class FilterConfig:
     # sample 45 / 117 / 202 / 17 mm at seeds 0-3 (off: 14 / 20 / 24 / 16 mm): off by default
     # (benchmarks/filters/SECTION.md, session 8). Session 9: on by default. Over 30 seeds the
     # corridor's failures were mostly the refinement's (4 of 30 off, 6 on; refine.loop_thin_below
-    # leaves 0 off, 1 on), the refined Intel x1 path is as good (seeds 0, 1, 4-7: 0.0339 m mean,
-    # off 0.0354 m) and Intel x10 keeps 617 landmarks against 411 at x1 (off: 7,648 vs 661). The
-    # cost: the filter's own path is worse before the refinement (same seeds 0.314 m, off 0.220 m)
+    # leaves 0 off, 2 on), the refined Intel x1 path is as good (seeds 0-7: 0.0347 m mean, off
+    # 0.0369 m) and Intel x10 keeps 617 landmarks against 411 at x1 (off: 7,648 vs 661). The
+    # cost: the filter's own path is worse before the refinement (same seeds 0.304 m, off 0.215 m)
     # and the mine's spans 0.208 % (off 0.172 %) (benchmarks/filters/SECTION.md, session 9)
     landmark_occlusion: bool = True
     landmark_occlusion_margin_m: float = 0.3
