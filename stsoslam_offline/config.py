@@ -332,6 +332,13 @@ class FilterConfig:
     landmark_occlusion_hit_weight: int = 5     # the score drops this much per association
     landmark_occlusion_surface_weight: int = 1  # misses a return at the landmark counts
     landmark_occlusion_min_incidence_deg: float = 0.0  # lines met by the beam at less: no evidence
+    # landmarks further than this [m] give no evidence either way: a far wall that few beams
+    # reach is often not extracted, and that is no evidence of its absence. Session 9, 8 m: the
+    # corridor sample's 30 seeds 0 failures, 14.7 mm mean (none: 2 failures, 24.7 mm; the end
+    # walls of its 22 m corridors are the only landmarks that fix travel along them), mine
+    # 0.133 % (none: 0.208 %), but Intel seed 2 0.242 m and Intel x3 500 / 716 / 776 landmarks
+    # after each lap; 10 m: Intel seed 0 0.085 m. None (the default): sensor_max_range_m
+    landmark_occlusion_max_range_m: float | None = None
     # a miss counts only when the beam's return lies within the margin of a landmark associated
     # (or created) this step: another landmark won (duplicates compete); no-returns give none
     landmark_occlusion_explained: bool = False
@@ -392,6 +399,9 @@ class FilterConfig:
                     'landmark_occlusion_hit_weight', 'landmark_occlusion_surface_weight'):
             if getattr(self, key) < 0:
                 raise ConfigError(f'filter.{key} must be >= 0, got {getattr(self, key)}')
+        if self.landmark_occlusion_max_range_m is not None and not self.landmark_occlusion_max_range_m > 0.0:
+            raise ConfigError('filter.landmark_occlusion_max_range_m must be > 0, got '
+                              f'{self.landmark_occlusion_max_range_m}')
         if not 0.0 <= self.landmark_occlusion_min_incidence_deg < 90.0:
             raise ConfigError('filter.landmark_occlusion_min_incidence_deg must be in [0, 90), got '
                               f'{self.landmark_occlusion_min_incidence_deg}')

@@ -684,10 +684,13 @@ class ParticleFilter(abc.ABC):
             prune &= lm.seen[:, :C] < cfg.landmark_min_seen
         act[prune] = False
 
-    def _expected_in_view(self, lm: LandmarkSet, poses: F64, C: int) -> NDArray[np.bool_]:
+    def _expected_in_view(self, lm: LandmarkSet, poses: F64, C: int,
+                          max_range_m: float | None = None) -> NDArray[np.bool_]:
         """(P, C) active landmarks of the slots [0, C) expected in view of ``poses`` (P, 3):
-        within ``sensor_max_range_m`` and the field of view (lines: their extent's midpoint)."""
+        within ``max_range_m`` (None: ``sensor_max_range_m``) and the field of view (lines: their
+        extent's midpoint)."""
         cfg = self.cfg
+        max_range = cfg.sensor_max_range_m if max_range_m is None else max_range_m
         P = lm.active.shape[0]
         act = lm.active[:, :C]
         kind_c = lm.kind[:, :C]
@@ -709,7 +712,7 @@ class ParticleFilter(abc.ABC):
                 kw['trig'] = (ca[:, :C], sa[:, :C]) if cols.size == C else (ca[:, cols], sa[:, cols])
             with np.errstate(invalid='ignore'):
                 ev = model.expected_in_view(poses[:, None, :], means, ext,
-                                            cfg.sensor_max_range_m, half_fov, **kw)
+                                            max_range, half_fov, **kw)
             if cols.size == C:
                 expected |= sel & ev
             else:
@@ -739,7 +742,7 @@ class ParticleFilter(abc.ABC):
         cfg = self.cfg
         P = lm.active.shape[0]
         act = lm.active[:, :C]
-        expected = self._expected_in_view(lm, poses, C)
+        expected = self._expected_in_view(lm, poses, C, self._occlusion_range())
         hit = np.zeros((P, C), bool)
         pp, jj = np.nonzero(has)
         hit[pp, slot[pp, jj]] = True
@@ -801,6 +804,14 @@ class ParticleFilter(abc.ABC):
         score[hh] = np.maximum(score[hh] - cfg.landmark_occlusion_hit_weight, -cfg.landmark_occlusion_cap)
         act[act & (score >= cfg.landmark_prune_missed)] = False
 
+    def _occlusion_range(self) -> float:
+        """The range [m] within which the occlusion-aware life cycle weighs a landmark's evidence:
+        ``sensor_max_range_m`` capped at ``landmark_occlusion_max_range_m`` (None: no cap)."""
+        cfg = self.cfg
+        if cfg.landmark_occlusion_max_range_m is None:
+            return float(cfg.sensor_max_range_m)
+        return float(min(cfg.sensor_max_range_m, cfg.landmark_occlusion_max_range_m))
+
     def _kernel_view(self, lm: LandmarkSet, poses: F64) -> tuple:
         """What the life-cycle kernels take besides the counters: the point and line kind codes
         (-1: no such model), cos / sin of the line directions (the ``TrigCache``; (0, 0) without
@@ -835,7 +846,7 @@ class ParticleFilter(abc.ABC):
         ak.life_cycle_occlusion(
             lm.active, lm.kind, lm.means, lm.extents, ca, sa, x, np.cos(x[:, 2]), np.sin(x[:, 2]),
             np.ascontiguousarray(has), np.ascontiguousarray(slot, np.int64), lm.missed, C,
-            point_kind, line_kind, float(cfg.sensor_max_range_m), bool(half_fov < np.pi),
+            point_kind, line_kind, self._occlusion_range(), bool(half_fov < np.pi),
             float(np.cos(half_fov)), int(cfg.landmark_prune_missed),
             np.ascontiguousarray(beams.ranges, dtype=np.float64), float(beams.angle_min),
             float(beams.angle_increment), float(beams.range_min), float(beams.range_max),

@@ -29,8 +29,10 @@ RMAX = 30.0
 
 def _filter(kernels='numpy', **kw):
     # the rule's unit settings (the defaults are hit weight 5, cap 50 since session 8)
+    # (and 8 m since session 9: the scenes reach further, so the unit filter has no cap)
     kw = {'num_particles': 1, 'sensor_max_range_m': 20.0, 'sensor_fov_deg': 180.0,
-          'landmark_occlusion_cap': 5, 'landmark_occlusion_hit_weight': 1, **kw}
+          'landmark_occlusion_cap': 5, 'landmark_occlusion_hit_weight': 1,
+          'landmark_occlusion_max_range_m': None, **kw}
     cfg = FilterConfig(landmark_occlusion=True, kernels=kernels, **kw)
     return make_filter(cfg, OdometryModel())
 
@@ -281,3 +283,16 @@ def test_explained_mode_counts_a_miss_only_when_a_twin_won_the_return(kernels):
     lm.missed[0] = 0
     scores, _ = _run(filt, lm, _beams(), hits=[6], steps=1)
     assert scores[1, 1] == 0
+
+
+@pytest.mark.parametrize('kernels', ['numpy', 'numba'])
+def test_landmarks_beyond_the_occlusion_range_give_no_evidence(kernels):
+    # 2 (free space behind it) is 5.0 m away, 1 (a return at it) 5.0 m, 5 (no return) 3.2 m
+    filt = _filter(kernels, landmark_occlusion_cap=0, landmark_occlusion_max_range_m=4.0)
+    lm = _points_scene(PTS, seen=[90] * 6, missed=[0] * 6)
+    scores, act = _run(filt, lm, _beams(), hits=[3], steps=6)
+    assert (scores[:, 1] == 0).all() and (scores[:, 2] == 0).all() and act[:, [1, 2]].all()
+    np.testing.assert_array_equal(scores[:3, 5], [0, 1, 2])       # within range: as before
+    assert not act[-1, 5]
+    with pytest.raises(ConfigError, match='max_range'):
+        FilterConfig(landmark_occlusion_max_range_m=0.0)
