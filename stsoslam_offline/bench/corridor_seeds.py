@@ -51,15 +51,13 @@ def parse_seeds(text: str) -> list[int]:
 
 def ate_rmse(traj, gt) -> float:
     """ATE RMSE [m] of ``traj`` (Trajectory) against ``gt``: gt positions interpolated at
-    traj's stamps, a 2-D rigid alignment of traj onto them (Kabsch, reflection excluded), the
-    RMS of the position differences."""
+    traj's stamps, a 2-D rigid alignment of traj onto them (``evaluation.trajectory.umeyama_2d``,
+    reflection excluded), the RMS of the position differences."""
+    from stsoslam_offline.evaluation.trajectory import umeyama_2d
     g = np.stack([np.interp(traj.stamps, gt.stamps, gt.poses[:, i]) for i in (0, 1)], axis=1)
     xy = traj.poses[:, :2]
-    A, B = xy - xy.mean(axis=0), g - g.mean(axis=0)
-    U, _s, Vt = np.linalg.svd(A.T @ B)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, d]) @ U.T
-    e = np.linalg.norm(A @ R.T - B, axis=1)
+    R, t, _ = umeyama_2d(xy, g)
+    e = np.linalg.norm(xy @ R.T + t - g, axis=1)
     return float(np.sqrt(np.mean(e ** 2)))
 
 

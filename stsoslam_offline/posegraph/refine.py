@@ -468,15 +468,13 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     K = len(kfs.index)
     use_helper = bool(cfg.helper_process)
     _WAIT[0] = 0.0
-    helper_cpu = 0.0              # CPU of the helper processes (not in this process's time)
-    helper_parts = 0
+    helper_cpus: list = []        # CPU of each helper process (not in this process's time)
     w0, c0 = time.perf_counter(), time.process_time()
     mark('odometry_edges')
     odo, h_cpu = _odometry_edges_split(kfs, path_nodes, raw_nodes, st, stats, use_helper,
                                        should_stop)
     if h_cpu is not None:
-        helper_cpu += h_cpu
-        helper_parts += 1
+        helper_cpus.append(h_cpu)
     timings['odometry_edges_s'] = time.perf_counter() - w0
     timings['odometry_edges_cpu_s'] = time.process_time() - c0
     nodes = path_nodes.copy()
@@ -498,7 +496,6 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
     iterations = 0
     t_match = c_match = t_opt = c_opt = 0.0
     per_round = []
-    thin_rounds = 0
     for rnd in range(max(cfg.loop_rounds, 1)):
         if should_stop is not None and should_stop():
             raise Interrupted('interrupted while refining the pose graph')
@@ -529,8 +526,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         found, h_cpu = _loop_edges_split(kfs, nodes, travel, pair_list, st, round_stats,
                                          use_helper, should_stop)
         if h_cpu is not None:
-            helper_cpu += h_cpu
-            helper_parts += 1
+            helper_cpus.append(h_cpu)
         # the graph's loops after this round: the active ones so far and the new ones
         thin = (bool(pending) and bool(cfg.loop_shifts_m)
                 and int(sum(active)) + sum(e is not None for e in found) < cfg.loop_thin_below)
@@ -544,10 +540,8 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
             round_stats = EdgeStats()
             found, h_cpu = _loop_edges_split(kfs, nodes, travel, pair_list, st, round_stats,
                                              use_helper, should_stop, tuple(cfg.loop_shifts_m))
-            thin_rounds += 1
             if h_cpu is not None:
-                helper_cpu += h_cpu
-                helper_parts += 1
+                helper_cpus.append(h_cpu)
         stats.merge(round_stats)
         for (j, k, guess), e in zip(pending, found):
             if e is None:
@@ -586,9 +580,9 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         edges_out.update(odometry=odo, loops=loops, loops_active=active)
     timings.update({'loop_search_s': t_match, 'loop_search_cpu_s': c_match,
                     'optimize_s': t_opt, 'optimize_cpu_s': c_opt})
-    if helper_parts:
-        timings['helper_cpu_s'] = helper_cpu
-        timings['helper_parts'] = helper_parts
+    if helper_cpus:
+        timings['helper_cpu_s'] = sum(helper_cpus)
+        timings['helper_parts'] = len(helper_cpus)
         timings['helper_wait_s'] = _WAIT[0]
     out = {
         'nodes': K, 'odometry_edges': len(odo),
@@ -599,7 +593,7 @@ def refine_keyframes(kfs: KeyframeScans, path_nodes: F64, raw_nodes: F64, travel
         'loop_edges_accepted': stats.loop_accepted,
         'loop_edges_rejected': dict(sorted(stats.loop_rejected.items())),
         'loop_edges_pruned': pruned, 'loop_edges_kept': int(sum(active)),
-        'loop_shifted_rounds': thin_rounds, 'loop_shifted_starts': stats.loop_shifted_starts,
+        'loop_shifted_rounds': sum('shifted_starts' in r for r in per_round), 'loop_shifted_starts': stats.loop_shifted_starts,
         'optimizer_iterations': iterations, 'rounds': per_round, 'timings_s': timings,
     }
     return nodes, out
